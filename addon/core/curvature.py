@@ -1,0 +1,119 @@
+"""Per-vertex discrete curvature: uniform mean, Laplace–Beltrami mean, Gaussian.
+
+Every function takes ``V: (n,3) float64`` positions and a
+:class:`~.topology.MeshTopology`, and returns ``(values (n,) float64,
+defined (n,) bool)``. Where ``defined`` is False (boundary, non-manifold
+and unused vertices, zero-area vertices) the value is 0.0 — never NaN — and
+callers should show it distinctly.
+
+Units: ``H_U`` is a length (it grows with the mesh), ``H`` is 1/length,
+``K`` is 1/length². A sphere of radius r gives ``H = 1/r`` and ``K = 1/r²``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .laplace import (
+    check_finite,
+    corner_angles,
+    laplace_beltrami,
+    scatter_add,
+    triangle_geometry,
+    uniform_laplacian,
+    vertex_areas,
+)
+
+__all__ = [
+    "KINDS",
+    "uniform_mean_curvature",
+    "mean_curvature",
+    "gaussian_curvature",
+    "principal_curvatures",
+    "vertex_normals",
+    "curvature",
+]
+
+#: Curvature kinds by their Blender enum identifiers.
+KINDS = ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")
+
+
+def uniform_mean_curvature(V, topology):
+    """``H_U = ½ ‖L_U(v)‖`` (length units; depends on the triangulation, not only the shape)."""
+    V = check_finite(V)
+    L, defined = uniform_laplacian(V, topology)
+    defined = defined & ~topology.fixed_vertices
+    H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
+    return np.where(defined, H, 0.0), defined
+
+
+def vertex_normals(V, topology, geometry=None):
+    """(n,3) float64 unit vertex normals: sum of incident triangle normals weighted by area.
+
+    Follows the polygons' winding (counter-clockwise seen from outside gives
+    an outward normal). Vertices without area get a zero vector.
+    """
+    T = topology.triangles
+    g = geometry if geometry is not None else triangle_geometry(V, T)
+    face_n = np.where(g.valid[:, None], g.normal, 0.0)
+    N = scatter_add(T.reshape(-1), np.repeat(face_n, 3, axis=0), len(V))
+    length = np.sqrt(np.einsum("ij,ij->i", N, N))
+    return np.divide(N, length[:, None], out=np.zeros_like(N), where=length[:, None] > 0)
+
+
+def mean_curvature(V, topology, area="barycentric", signed=False):
+    """Laplace–Beltrami mean curvature ``H = ½ ‖L_B(v)‖`` (1/length).
+
+    ``signed=True`` gives it the sign of ``-L_B · n`` with ``n`` the vertex
+    normal: positive where the surface is convex with respect to its
+    outward normal (a sphere with outward normals has ``H = +1/r``).
+    """
+    V = check_finite(V)
+    g = triangle_geometry(V, topology.triangles)
+    L, _, defined = laplace_beltrami(V, topology, area, geometry=g)
+    H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
+    if signed:
+        n = vertex_normals(V, topology, geometry=g)
+        H = np.where(np.einsum("ij,ij->i", L, n) > 0.0, -H, H)
+    return np.where(defined, H, 0.0), defined
+
+
+def gaussian_curvature(V, topology, area="barycentric"):
+    """Angle-deficit Gaussian curvature ``K = (2π - Σ_j θ_j) / A`` (1/length²).
+
+    ``θ_j`` are the angles at the vertex of its incident triangles, ``A`` the
+    vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
+    zero on a plane, negative at saddles.
+    """
+    V = check_finite(V)
+    T = topology.triangles
+    g = triangle_geometry(V, T)
+    angle_sum = scatter_add(T.reshape(-1), corner_angles(g).reshape(-1), len(V))
+    A = vertex_areas(len(V), T, g, area)
+    defined = (A > 0.0) & ~topology.fixed_vertices
+    K = np.zeros(len(V))
+    K[defined] = (2.0 * np.pi - angle_sum[defined]) / A[defined]
+    return K, defined
+
+
+def principal_curvatures(V, topology, area="voronoi"):
+    """``k1, k2 = H ± sqrt(max(H² - K, 0))`` from signed ``H`` and ``K``.
+
+    Returns ``(k1 (n,), k2 (n,), defined (n,))`` with ``k1 ≥ k2``.
+    """
+    H, defined_h = mean_curvature(V, topology, area=area, signed=True)
+    K, defined_k = gaussian_curvature(V, topology, area=area)
+    root = np.sqrt(np.maximum(H * H - K, 0.0))
+    defined = defined_h & defined_k
+    return np.where(defined, H + root, 0.0), np.where(defined, H - root, 0.0), defined
+
+
+def curvature(V, topology, kind, area="barycentric", signed=False):
+    """Dispatch by Blender enum ``kind`` in :data:`KINDS`. Returns ``(values, defined)``."""
+    if kind == "UNIFORM_MEAN":
+        return uniform_mean_curvature(V, topology)
+    if kind == "MEAN":
+        return mean_curvature(V, topology, area=area, signed=signed)
+    if kind == "GAUSSIAN":
+        return gaussian_curvature(V, topology, area=area)
+    raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")

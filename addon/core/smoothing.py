@@ -1,0 +1,96 @@
+"""Explicit Laplacian smoothing: uniform and Laplace–Beltrami (cotan-normalised).
+
+One iteration is a Jacobi step: every vertex is updated from the previous
+iteration's positions, never in place. Cotan weights are recomputed from the
+current geometry at every iteration. Boundary, non-manifold and unused
+vertices never move.
+
+``V: (n,3) float64`` positions; ``weights: (n,) float`` in [0, 1] scales
+each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
+group). Returns new positions ``(n,3) float64``; the input is not modified.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .laplace import check_finite, cotan_laplacian_terms, triangle_geometry, uniform_laplacian
+
+__all__ = ["METHODS", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
+
+#: Smoothing methods by their Blender enum identifiers.
+METHODS = ("UNIFORM", "COTAN")
+
+
+def movable_weights(topology, weights=None):
+    """(n,) float64 per-vertex step factor: ``weights`` clipped to [0,1], 0 on fixed vertices."""
+    n = topology.n_vertices
+    if weights is None:
+        w = np.ones(n)
+    else:
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if len(w) != n:
+            raise ValueError(f"weights has {len(w)} entries for {n} vertices")
+        w = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
+    return np.where(topology.fixed_vertices, 0.0, w)
+
+
+def _iterate(V, topology, iterations, step, weights, progress, laplacian_of):
+    X = check_finite(V).copy()
+    w = movable_weights(topology, weights)
+    moving = np.flatnonzero(w > 0.0)
+    factor = (step * w[moving])[:, None]
+    for i in range(int(iterations)):
+        L = laplacian_of(X)
+        X[moving] += factor * L[moving]
+        if progress is not None:
+            progress(i + 1, iterations)
+    return X
+
+
+def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=None):
+    """Uniform Laplacian smoothing: ``x' = x + λ L_U(v)``, ``iterations`` times.
+
+    Moves vertices along the surface as well as across it (the result
+    depends on the triangulation); it tends to regularise triangle shapes.
+    ``progress(i, iterations)`` is called after each iteration.
+    """
+
+    def laplacian_of(X):
+        return uniform_laplacian(X, topology)[0]
+
+    return _iterate(V, topology, iterations, step, weights, progress, laplacian_of)
+
+
+def cotan_step_direction(X, topology):
+    """``L̄_B(v) = Σ w_i (x_i - x) / Σ w_i`` (n,3); zero where the weight sum is not positive."""
+    g = triangle_geometry(X, topology.triangles)
+    S, W = cotan_laplacian_terms(X, topology.triangles, g)
+    ok = W > 0.0
+    L = np.zeros_like(X)
+    L[ok] = S[ok] / W[ok, None]
+    return L
+
+
+def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=None):
+    """Laplace–Beltrami smoothing: ``x' = x + λ L̄_B(v)`` with cotan-normalised weights.
+
+    Moves vertices (almost) only along the surface normal, so the
+    triangulation's shape is kept. Weights are recomputed every iteration;
+    a vertex whose cotan weight sum is not positive does not move in that
+    iteration.
+    """
+
+    def laplacian_of(X):
+        return cotan_step_direction(X, topology)
+
+    return _iterate(V, topology, iterations, step, weights, progress, laplacian_of)
+
+
+def smooth(V, topology, method="UNIFORM", iterations=10, step=0.5, weights=None, progress=None):
+    """Dispatch by Blender enum ``method`` in :data:`METHODS`."""
+    if method == "UNIFORM":
+        return smooth_uniform(V, topology, iterations, step, weights, progress)
+    if method == "COTAN":
+        return smooth_cotan(V, topology, iterations, step, weights, progress)
+    raise ValueError(f"method must be one of {METHODS}, not {method!r}")

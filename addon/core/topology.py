@@ -1,0 +1,209 @@
+"""Mesh connectivity for the numerical core: triangles, edges, boundary, one-rings.
+
+Built once per mesh and reused across smoothing iterations (smoothing moves
+vertices, never connectivity). Pure numpy; no bpy.
+
+Conventions
+-----------
+- ``n`` vertices, polygons given as Blender stores them: a flat array of
+  corner vertex indices ``corner_verts: (c,) int`` and the polygon sizes
+  ``face_sizes: (f,) int`` (polygon ``p`` owns corners
+  ``offsets[p] : offsets[p] + face_sizes[p]``).
+- Polygons are triangulated for cotan weights, angles and areas the way
+  Blender's loop triangles do it for triangles and quads (a quad
+  ``(0,1,2,3)`` becomes ``(0,1,2), (0,2,3)``). N-gons are fanned from
+  their first corner unless the caller passes Blender's own triangulation
+  (``triangles=``), which the Blender layer does.
+- Edges are the polygons' own edges, never the triangulation's diagonals:
+  the uniform Laplacian sees a quad's four neighbours, not five.
+- A *boundary edge* has exactly one incident polygon; a *non-manifold edge*
+  has three or more. Vertices on either are *fixed*: smoothing never moves
+  them and their curvature is reported as undefined.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["MeshTopology"]
+
+
+def _fan_triangles(corner_verts, face_sizes, offsets):
+    """Triangulate polygons as fans from their first corner.
+
+    Returns ``(triangles (m,3) int64, triangle_face (m,) int64)``. For
+    triangles and quads this matches Blender's loop triangles exactly.
+    """
+    tris_per_face = np.maximum(face_sizes - 2, 0)
+    triangle_face = np.repeat(np.arange(len(face_sizes), dtype=np.int64), tris_per_face)
+    # k-th triangle of its face uses corners (0, k+1, k+2) of that face.
+    first_tri = np.cumsum(tris_per_face) - tris_per_face
+    k = np.arange(len(triangle_face), dtype=np.int64) - first_tri[triangle_face]
+    base = offsets[triangle_face]
+    triangles = np.stack(
+        (corner_verts[base], corner_verts[base + k + 1], corner_verts[base + k + 2]), axis=1
+    )
+    return triangles.astype(np.int64, copy=False), triangle_face
+
+
+class MeshTopology:
+    """Connectivity of a polygon mesh, with derived arrays computed on demand.
+
+    Attributes (always present):
+        n_vertices: int
+        triangles: (m,3) int64, vertex indices of the triangulation
+        triangle_face: (m,) int64, polygon each triangle came from
+        corner_verts: (c,) int64, face_sizes: (f,) int64, face_offsets: (f,) int64
+
+    Derived (cached on first use): ``edges``, ``edge_face_count``,
+    ``boundary_vertices``, ``nonmanifold_vertices``, ``fixed_vertices``,
+    ``valence``, ``referenced_vertices``.
+    """
+
+    def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
+        self.n_vertices = int(n_vertices)
+        self.corner_verts = np.ascontiguousarray(corner_verts, dtype=np.int64).reshape(-1)
+        self.face_sizes = np.ascontiguousarray(face_sizes, dtype=np.int64).reshape(-1)
+        if np.any(self.face_sizes < 3):
+            raise ValueError("every polygon needs at least 3 corners")
+        if int(self.face_sizes.sum()) != len(self.corner_verts):
+            raise ValueError(
+                f"face sizes add up to {int(self.face_sizes.sum())} corners, "
+                f"but {len(self.corner_verts)} corner vertices were given"
+            )
+        if len(self.corner_verts) and (
+            self.corner_verts.min() < 0 or self.corner_verts.max() >= self.n_vertices
+        ):
+            raise ValueError("a polygon refers to a vertex index outside the vertex array")
+        self.face_offsets = np.cumsum(self.face_sizes) - self.face_sizes
+        if triangles is None:
+            self.triangles, self.triangle_face = _fan_triangles(
+                self.corner_verts, self.face_sizes, self.face_offsets
+            )
+        else:
+            self.triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
+            if triangle_face is None:
+                raise ValueError("triangle_face is required with triangles")
+            self.triangle_face = np.ascontiguousarray(triangle_face, dtype=np.int64).reshape(-1)
+        self._cache = {}
+
+    # -- constructors ------------------------------------------------------------------
+
+    @classmethod
+    def from_triangles(cls, n_vertices, triangles):
+        """Topology of a pure triangle mesh. ``triangles: (m,3) int``."""
+        triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        return cls(n_vertices, triangles.reshape(-1), np.full(len(triangles), 3, dtype=np.int64))
+
+    @classmethod
+    def from_polygons(cls, n_vertices, polygons):
+        """Topology from a list of vertex-index sequences (any sizes)."""
+        sizes = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
+        corners = (
+            np.concatenate([np.asarray(p, dtype=np.int64) for p in polygons])
+            if len(polygons)
+            else np.zeros(0, dtype=np.int64)
+        )
+        return cls(n_vertices, corners, sizes)
+
+    # -- sizes -------------------------------------------------------------------------
+
+    @property
+    def n_faces(self):
+        return len(self.face_sizes)
+
+    @property
+    def n_triangles(self):
+        return len(self.triangles)
+
+    # -- edges and their incidence ----------------------------------------------------
+
+    def _cached(self, key, build):
+        if key not in self._cache:
+            self._cache[key] = build()
+        return self._cache[key]
+
+    def _edge_tables(self):
+        corners = self.corner_verts
+        nxt = np.arange(1, len(corners) + 1, dtype=np.int64)
+        ends = self.face_offsets + self.face_sizes
+        nxt[ends - 1] = self.face_offsets  # the last corner of a polygon wraps to its first
+        a = corners
+        b = corners[nxt]
+        lo = np.minimum(a, b)
+        hi = np.maximum(a, b)
+        keys = lo * np.int64(self.n_vertices) + hi
+        unique_keys, counts = np.unique(keys, return_counts=True)
+        edges = np.stack((unique_keys // self.n_vertices, unique_keys % self.n_vertices), axis=1)
+        # Polygons with a repeated vertex produce zero-length "edges" (a, a): drop them.
+        keep = edges[:, 0] != edges[:, 1]
+        return edges[keep], counts[keep]
+
+    @property
+    def edges(self):
+        """(e,2) int64 unique undirected polygon edges, ``edges[:,0] < edges[:,1]``."""
+        return self._cached("edges", self._edge_tables)[0]
+
+    @property
+    def edge_face_count(self):
+        """(e,) int64 number of polygons using each edge (1 = boundary, ≥3 = non-manifold)."""
+        return self._cached("edges", self._edge_tables)[1]
+
+    def _vertices_on_edges(self, edge_mask):
+        marked = np.zeros(self.n_vertices, dtype=bool)
+        marked[self.edges[edge_mask].reshape(-1)] = True
+        return marked
+
+    @property
+    def boundary_vertices(self):
+        """(n,) bool: vertex lies on an edge with exactly one polygon."""
+        return self._cached("boundary", lambda: self._vertices_on_edges(self.edge_face_count == 1))
+
+    @property
+    def nonmanifold_vertices(self):
+        """(n,) bool: vertex lies on an edge with three or more polygons."""
+        return self._cached("nonmanifold", lambda: self._vertices_on_edges(self.edge_face_count >= 3))
+
+    @property
+    def referenced_vertices(self):
+        """(n,) bool: vertex is a corner of at least one polygon."""
+
+        def build():
+            used = np.zeros(self.n_vertices, dtype=bool)
+            used[self.corner_verts] = True
+            return used
+
+        return self._cached("referenced", build)
+
+    @property
+    def fixed_vertices(self):
+        """(n,) bool: never moved by smoothing, no curvature value.
+
+        Boundary and non-manifold vertices, and vertices no polygon uses.
+        """
+        return self._cached(
+            "fixed",
+            lambda: self.boundary_vertices | self.nonmanifold_vertices | ~self.referenced_vertices,
+        )
+
+    @property
+    def valence(self):
+        """(n,) int64 number of distinct edge neighbours (polygon edges only)."""
+
+        def build():
+            e = self.edges
+            return np.bincount(e.reshape(-1), minlength=self.n_vertices).astype(np.int64)
+
+        return self._cached("valence", build)
+
+    def summary(self):
+        """Counts a user may want to see: a dict of plain ints."""
+        return {
+            "vertices": self.n_vertices,
+            "faces": self.n_faces,
+            "triangles": self.n_triangles,
+            "edges": len(self.edges),
+            "boundary_vertices": int(self.boundary_vertices.sum()),
+            "nonmanifold_vertices": int(self.nonmanifold_vertices.sum()),
+            "unreferenced_vertices": int((~self.referenced_vertices).sum()),
+        }
