@@ -1,0 +1,212 @@
+"""Move mesh data between Blender and numpy arrays, fast.
+
+Object Mode uses ``foreach_get``/``foreach_set`` on attribute arrays (the
+internal ``position``/``.corner_vert`` attributes when present, with the
+documented ``vertices``/``loops`` paths as fallback). Edit Mode reads
+through ``update_from_editmode`` and writes through BMesh, so the change is
+visible without leaving Edit Mode and lands on the edit-mesh undo stack.
+
+Positions are stored by Blender as float32 and computed on in float64;
+vertices Lapis does not move are written back bit-exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import bmesh
+import numpy as np
+
+from ..core.topology import MeshTopology
+
+__all__ = ["MeshData", "read_mesh", "write_positions", "write_point_values", "write_point_colors"]
+
+
+@dataclass
+class MeshData:
+    """One mesh as arrays. ``positions: (n,3) float64``, ``selected: (n,) bool``."""
+
+    object: object
+    mesh: object
+    positions: np.ndarray
+    topology: MeshTopology
+    selected: np.ndarray
+    edit_mode: bool
+
+    @property
+    def n_vertices(self):
+        return len(self.positions)
+
+
+def _foreach_get(collection, prop, dtype, count):
+    buffer = np.empty(count, dtype=dtype)
+    collection.foreach_get(prop, buffer)
+    return buffer
+
+
+def read_positions(mesh):
+    """(n,3) float64 vertex positions of an Object-Mode mesh."""
+    n = len(mesh.vertices)
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.data_type == "FLOAT_VECTOR" and len(attr.data) == n:
+        flat = _foreach_get(attr.data, "vector", np.float32, 3 * n)
+    else:
+        flat = _foreach_get(mesh.vertices, "co", np.float32, 3 * n)
+    return flat.reshape(n, 3).astype(np.float64)
+
+
+def _read_corner_verts(mesh):
+    count = len(mesh.loops)
+    attr = mesh.attributes.get(".corner_vert")
+    if attr is not None and attr.data_type == "INT" and len(attr.data) == count:
+        return _foreach_get(attr.data, "value", np.int32, count)
+    return _foreach_get(mesh.loops, "vertex_index", np.int32, count)
+
+
+def _read_face_sizes(mesh, corner_count):
+    n_faces = len(mesh.polygons)
+    if corner_count == 3 * n_faces:
+        return np.full(n_faces, 3, dtype=np.int64)
+    return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
+
+
+# Topologies of recently seen meshes, checked against the current arrays before reuse:
+# repeated operator calls (redo, slider drags, batch pipelines) skip rebuilding connectivity.
+_topology_cache = {}
+_TOPOLOGY_CACHE_SIZE = 4
+
+
+def _topology(mesh, n_vertices):
+    corner_verts = _read_corner_verts(mesh)
+    face_sizes = _read_face_sizes(mesh, len(corner_verts))
+    key = mesh.as_pointer()
+    cached = _topology_cache.get(key)
+    if (
+        cached is not None
+        and cached.n_vertices == n_vertices
+        and np.array_equal(cached.face_sizes, face_sizes)
+        and np.array_equal(cached.corner_verts, corner_verts)
+    ):
+        return cached
+    triangles = triangle_face = None
+    if len(face_sizes) and face_sizes.max() > 4:
+        # Fans match Blender for triangles and quads only; take n-gons' real triangulation.
+        mesh.calc_loop_triangles()
+        m = len(mesh.loop_triangles)
+        triangles = _foreach_get(mesh.loop_triangles, "vertices", np.int32, 3 * m).reshape(m, 3)
+        triangle_face = _foreach_get(mesh.loop_triangles, "polygon_index", np.int32, m)
+    topology = MeshTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
+    _topology_cache.pop(key, None)
+    _topology_cache[key] = topology
+    while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
+        _topology_cache.pop(next(iter(_topology_cache)))
+    return topology
+
+
+def read_mesh(obj):
+    """Arrays of ``obj``'s base mesh (modifiers and shape keys not applied).
+
+    In Edit Mode the edit mesh is synced first, and ``selected`` is the
+    vertex selection; in Object Mode every vertex counts as selected.
+    """
+    mesh = obj.data
+    edit_mode = obj.mode == "EDIT"
+    if edit_mode:
+        obj.update_from_editmode()
+    n = len(mesh.vertices)
+    positions = read_positions(mesh)
+    topology = _topology(mesh, n)
+    if edit_mode:
+        selected = _foreach_get(mesh.vertices, "select", bool, n)
+    else:
+        selected = np.ones(n, dtype=bool)
+    return MeshData(obj, mesh, positions, topology, selected, edit_mode)
+
+
+def write_positions(data, positions, changed=None):
+    """Write ``positions: (n,3)`` back to the mesh, once.
+
+    ``changed: (n,) bool`` limits Edit-Mode writes to vertices that moved.
+    """
+    mesh = data.mesh
+    if data.edit_mode:
+        bm = bmesh.from_edit_mesh(mesh)
+        bm.verts.ensure_lookup_table()
+        index = np.flatnonzero(changed) if changed is not None else np.arange(len(positions))
+        verts = bm.verts
+        for i, co in zip(index.tolist(), positions[index].tolist()):
+            verts[i].co = co
+        bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=False)
+        return
+    flat = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1)
+    attr = mesh.attributes.get("position")
+    if attr is not None and attr.data_type == "FLOAT_VECTOR" and len(attr.data) == len(positions):
+        attr.data.foreach_set("vector", flat)
+    else:
+        mesh.vertices.foreach_set("co", flat)
+    if mesh.shape_keys is not None:
+        # The basis shape key is what the viewport shows; keep it in step with the positions.
+        mesh.shape_keys.reference_key.data.foreach_set("co", flat)
+    mesh.update()
+
+
+def _replace_attribute(mesh, name, data_type):
+    attr = mesh.attributes.get(name)
+    if attr is not None and (attr.data_type != data_type or attr.domain != "POINT"):
+        mesh.attributes.remove(attr)
+        attr = None
+    if attr is None:
+        mesh.attributes.new(name, data_type, "POINT")
+    # Look the attribute up again: in Blender 4.2 a reference goes stale when another is added.
+    return mesh.attributes[name]
+
+
+def _bmesh_layer(layers, name):
+    layer = layers.get(name)
+    return layer if layer is not None else layers.new(name)
+
+
+def write_point_values(data, name, values):
+    """Store ``values: (n,)`` as a FLOAT attribute on the POINT domain (float32)."""
+    values = np.ascontiguousarray(values, dtype=np.float32)
+    mesh = data.mesh
+    if data.edit_mode:
+        bm = bmesh.from_edit_mesh(mesh)
+        _remove_mismatched_edit_attribute(mesh, name, "FLOAT")
+        layer = _bmesh_layer(bm.verts.layers.float, name)
+        for v, value in zip(bm.verts, values.tolist()):
+            v[layer] = value
+        bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
+        return
+    _replace_attribute(mesh, name, "FLOAT").data.foreach_set("value", values)
+
+
+def _remove_mismatched_edit_attribute(mesh, name, data_type):
+    attr = mesh.attributes.get(name)
+    if attr is not None and (attr.data_type != data_type or attr.domain != "POINT"):
+        mesh.attributes.remove(attr)
+
+
+def write_point_colors(data, name, rgba):
+    """Store ``rgba: (n,4)`` (scene-linear) as a FLOAT_COLOR POINT colour attribute.
+
+    Makes it the active and the render colour attribute, so Solid shading in
+    Attribute mode shows it at once.
+    """
+    rgba = np.ascontiguousarray(rgba, dtype=np.float32)
+    mesh = data.mesh
+    if data.edit_mode:
+        bm = bmesh.from_edit_mesh(mesh)
+        _remove_mismatched_edit_attribute(mesh, name, "FLOAT_COLOR")
+        layer = _bmesh_layer(bm.verts.layers.float_color, name)
+        for v, color in zip(bm.verts, rgba.tolist()):
+            v[layer] = color
+        bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
+    else:
+        _replace_attribute(mesh, name, "FLOAT_COLOR").data.foreach_set("color", rgba.reshape(-1))
+    colors = mesh.color_attributes
+    attr = colors.get(name)
+    if attr is not None:
+        colors.active_color = attr
+        colors.render_color_index = colors.active_color_index
+    mesh.update()

@@ -1,0 +1,92 @@
+"""Per-vertex values to colours, the way the exercise's viewer shows them.
+
+The reference range is robust: the 5th to 95th percentile of the defined
+values (values outside are clamped), so a few outliers do not wash the map
+out. Unsigned quantities use a sequential map (viridis); signed ones a
+diverging map (cool–warm) centred on zero. Vertices without a defined value
+are neutral grey. Colours are returned scene-linear, as Blender's
+FLOAT_COLOR attributes store them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["COLORMAPS", "UNDEFINED_SRGB", "color_range", "map_colors", "srgb_to_linear"]
+
+# Control points in sRGB, evenly spaced on [0, 1].
+COLORMAPS = {
+    "viridis": np.array([
+        (0.267004, 0.004874, 0.329415), (0.282623, 0.140926, 0.457517),
+        (0.253935, 0.265254, 0.529983), (0.206756, 0.371758, 0.553117),
+        (0.163625, 0.471133, 0.558148), (0.127568, 0.566949, 0.550556),
+        (0.134692, 0.658636, 0.517649), (0.266941, 0.748751, 0.440573),
+        (0.477504, 0.821444, 0.318195), (0.741388, 0.873449, 0.149561),
+        (0.993248, 0.906157, 0.143936),
+    ]),
+    "coolwarm": np.array([
+        (0.230, 0.299, 0.754), (0.406, 0.537, 0.934), (0.602, 0.731, 0.999),
+        (0.788, 0.845, 0.939), (0.865, 0.865, 0.865), (0.958, 0.798, 0.704),
+        (0.969, 0.608, 0.472), (0.887, 0.392, 0.300), (0.706, 0.016, 0.150),
+    ]),
+}
+
+#: Colour of vertices without a value (boundary, degenerate), sRGB.
+UNDEFINED_SRGB = (0.35, 0.35, 0.35)
+
+
+def srgb_to_linear(c):
+    """sRGB transfer function inverse, elementwise on an array in [0, 1]."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=(0.0, 1.0),
+                diverging=False):
+    """The value range ``(lo, hi)`` a colour map spans.
+
+    ``mode='PERCENTILE'``: the ``percentile``-th to ``(100 - percentile)``-th
+    percentile of the defined values (5 → the exercise's 5 %–95 % clamp; 0 →
+    full range). ``mode='MANUAL'``: ``manual``. ``diverging=True`` makes the
+    range symmetric about zero so zero maps to the map's neutral middle.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if defined is None:
+        defined = np.ones(len(values), dtype=bool)
+    if mode == "MANUAL":
+        lo, hi = float(manual[0]), float(manual[1])
+    elif mode == "PERCENTILE":
+        picked = values[defined]
+        if len(picked) == 0:
+            return (-1.0, 1.0) if diverging else (0.0, 1.0)
+        p = min(max(float(percentile), 0.0), 49.9)
+        lo, hi = (float(x) for x in np.percentile(picked, [p, 100.0 - p]))
+    else:
+        raise ValueError(f"mode must be 'PERCENTILE' or 'MANUAL', not {mode!r}")
+    if lo > hi:
+        lo, hi = hi, lo
+    if diverging:
+        m = max(abs(lo), abs(hi))
+        lo, hi = -m, m
+    return lo, hi
+
+
+def map_colors(values, defined, lo, hi, colormap="viridis"):
+    """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``."""
+    values = np.asarray(values, dtype=np.float64)
+    points = COLORMAPS[colormap]
+    span = hi - lo
+    if span > 0 and np.isfinite(span):
+        t = np.clip((values - lo) / span, 0.0, 1.0)
+    else:
+        t = np.full(len(values), 0.5)
+    t = np.nan_to_num(t, nan=0.5)
+    x = t * (len(points) - 1)
+    i = np.minimum(x.astype(np.int64), len(points) - 2)
+    f = (x - i)[:, None]
+    srgb = points[i] * (1.0 - f) + points[i + 1] * f
+    if defined is not None:
+        srgb = np.where(np.asarray(defined)[:, None], srgb, np.array(UNDEFINED_SRGB))
+    rgba = np.ones((len(values), 4), dtype=np.float32)
+    rgba[:, :3] = srgb_to_linear(srgb)
+    return rgba

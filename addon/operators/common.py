@@ -1,0 +1,133 @@
+"""What the three operators share: choosing meshes, refusing bad input, progress, messages."""
+
+import time
+
+import bpy
+import numpy as np
+
+from ..blender.mesh_io import read_mesh
+
+__all__ = ["LapisOperatorMixin", "Progress", "target_objects", "load_targets", "poll_targets"]
+
+
+def target_objects(context):
+    """Mesh objects to act on, one per mesh data-block.
+
+    Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh
+    object and the active one.
+    """
+    if context.mode == "EDIT_MESH":
+        objects = list(getattr(context, "objects_in_mode_unique_data", None) or [context.edit_object])
+    else:
+        objects = list(getattr(context, "selected_objects", None) or [])
+        active = context.active_object
+        if active is not None and active not in objects:
+            objects.append(active)
+    seen, targets = set(), []
+    for obj in objects:
+        if obj is None or obj.type != "MESH" or obj.data in seen:
+            continue
+        seen.add(obj.data)
+        targets.append(obj)
+    return targets
+
+
+def poll_targets(cls, context):
+    """Shared ``poll``: explains in the tooltip why a button is disabled."""
+    if context.mode not in {"OBJECT", "EDIT_MESH"}:
+        cls.poll_message_set("Switch to Object Mode or Edit Mode")
+        return False
+    if not target_objects(context):
+        cls.poll_message_set("Select a mesh object")
+        return False
+    return True
+
+
+def _problem(data):
+    """Why Lapis refuses this mesh, or None."""
+    name = data.object.name
+    if data.n_vertices == 0:
+        return f"'{name}' has no vertices"
+    if data.topology.n_triangles == 0:
+        return f"'{name}' has no faces: Lapis needs a surface (loose vertices and edges are not enough)"
+    bad = int((~np.isfinite(data.positions).all(axis=1)).sum())
+    if bad:
+        return (f"'{name}' has {bad:,} vertices with NaN or infinite coordinates: "
+                "delete or fix them first (mesh left unchanged)")
+    return None
+
+
+def load_targets(operator, context, need_selection=False):
+    """Read every target mesh; on any refusal report it and return None (nothing was changed)."""
+    targets = target_objects(context)
+    if not targets:
+        operator.report({"ERROR"}, "No mesh object selected")
+        return None
+    loaded = []
+    for obj in targets:
+        data = read_mesh(obj)
+        problem = _problem(data)
+        if problem:
+            operator.report({"ERROR"}, problem)
+            return None
+        loaded.append(data)
+    if need_selection and all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded):
+        operator.report({"ERROR"}, "No vertices selected: select the vertices to change in Edit Mode")
+        return None
+    for data in loaded:
+        notes = []
+        if data.mesh.shape_keys is not None:
+            notes.append("has shape keys: Lapis used and changed the basis shape")
+        if any(m.show_viewport for m in data.object.modifiers):
+            notes.append("has modifiers: Lapis used the mesh without them")
+        if notes:
+            operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))
+    return loaded
+
+
+class Progress:
+    """Window progress in the UI; silent in the background (scripts print their own lines)."""
+
+    def __init__(self, context, total):
+        self.wm = None if bpy.app.background else context.window_manager
+        self.total = max(int(total), 1)
+        self.done = 0
+        if self.wm is not None:
+            self.wm.progress_begin(0, self.total)
+
+    def advance(self, amount=1):
+        self.done += amount
+        if self.wm is not None:
+            self.wm.progress_update(min(self.done, self.total))
+
+    def callback(self, offset=0):
+        """A ``progress(i, n)`` function for the core's iterations, shifted by ``offset``."""
+
+        def update(i, n):
+            if self.wm is not None:
+                self.wm.progress_update(min(offset + i, self.total))
+
+        return update
+
+    def end(self):
+        if self.wm is not None:
+            self.wm.progress_end()
+
+
+def describe(targets):
+    """"34,835 vertices of 'Bunny'" or "70,000 vertices of 2 objects"."""
+    total = sum(d.n_vertices for d in targets)
+    what = f"'{targets[0].object.name}'" if len(targets) == 1 else f"{len(targets)} objects"
+    return f"{total:,} vertices of {what}"
+
+
+class LapisOperatorMixin:
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return poll_targets(cls, context)
+
+    @staticmethod
+    def clock():
+        return time.perf_counter()

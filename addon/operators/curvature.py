@@ -1,0 +1,119 @@
+"""``mesh.lapis_curvature``: per-vertex curvature as a FLOAT attribute and a colour attribute."""
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, EnumProperty, FloatProperty
+
+from ..blender.mesh_io import write_point_colors, write_point_values
+from ..core.colormap import COLORMAPS, color_range, map_colors
+from ..core.curvature import curvature
+from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
+from .common import LapisOperatorMixin, Progress, describe, load_targets
+
+#: Attribute names by kind (public interface: scripts and users rely on them).
+ATTRIBUTE_NAMES = {
+    "UNIFORM_MEAN": "mean_curvature_uniform",
+    "MEAN": "mean_curvature",
+    "GAUSSIAN": "gaussian_curvature",
+}
+COLOR_SUFFIX = "_color"
+KIND_LABEL = {"UNIFORM_MEAN": "Uniform mean curvature", "MEAN": "Mean curvature", "GAUSSIAN": "Gaussian curvature"}
+
+
+def colormap_for(kind, signed):
+    """Diverging map centred on zero for signed quantities, sequential otherwise."""
+    return "coolwarm" if kind == "GAUSSIAN" or (kind == "MEAN" and signed) else "viridis"
+
+
+def store_legend(scene, name, lo, hi, colormap, undefined):
+    settings = getattr(scene, "lapis", None)
+    if settings is None:
+        return
+    settings.legend_attribute = name
+    settings.legend_min = lo
+    settings.legend_max = hi
+    settings.legend_colormap = colormap
+    settings.legend_undefined = undefined
+    samples = np.linspace(lo, hi, LEGEND_SWATCHES)
+    rgba = map_colors(samples, None, lo, hi, colormap)
+    srgb = np.where(rgba[:, :3] <= 0.0031308, rgba[:, :3] * 12.92,
+                    1.055 * np.power(np.maximum(rgba[:, :3], 0.0), 1 / 2.4) - 0.055)
+    for i, color in enumerate(srgb.tolist()):
+        setattr(settings, f"legend_color_{i}", color)
+
+
+class MESH_OT_lapis_curvature(LapisOperatorMixin, bpy.types.Operator):
+    """Compute per-vertex curvature and show it as vertex colours"""
+
+    bl_idname = "mesh.lapis_curvature"
+    bl_label = "Lapis Curvature"
+
+    kind: EnumProperty(name="Kind", items=KIND_ITEMS, default="MEAN")
+    area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
+                       description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
+    signed: BoolProperty(name="Signed", default=False,
+                         description="Mean curvature only: positive where convex w.r.t. the outward normal")
+    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
+                              description="Percent of values clamped at each end of the colour range")
+    range_min: FloatProperty(name="Min", default=0.0)
+    range_max: FloatProperty(name="Max", default=1.0)
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(self, "kind")
+        if self.kind != "UNIFORM_MEAN":
+            layout.prop(self, "area")
+        if self.kind == "MEAN":
+            layout.prop(self, "signed")
+        layout.prop(self, "range_mode")
+        if self.range_mode == "PERCENTILE":
+            layout.prop(self, "percentile")
+        else:
+            layout.prop(self, "range_min")
+            layout.prop(self, "range_max")
+
+    def execute(self, context):
+        start = self.clock()
+        targets = load_targets(self, context)
+        if targets is None:
+            return {"CANCELLED"}
+        name = ATTRIBUTE_NAMES[self.kind]
+        signed = self.signed and self.kind == "MEAN"
+        colormap = colormap_for(self.kind, signed)
+        progress = Progress(context, len(targets))
+        try:
+            results = []
+            for data in targets:
+                values, defined = curvature(data.positions, data.topology, self.kind,
+                                            area=self.area.lower(), signed=signed)
+                lo, hi = color_range(values, defined, self.range_mode, self.percentile,
+                                     (self.range_min, self.range_max), diverging=colormap != "viridis")
+                results.append((data, values, defined, lo, hi))
+                progress.advance()
+        finally:
+            progress.end()
+        for data, values, defined, lo, hi in results:
+            write_point_values(data, name, values)
+            write_point_colors(data, name + COLOR_SUFFIX, map_colors(values, defined, lo, hi, colormap))
+        data, values, defined, lo, hi = results[0]
+        undefined = int((~defined).sum())
+        store_legend(context.scene, name, lo, hi, colormap, undefined)
+        show_vertex_colors(context)
+        shown = values[defined]
+        span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
+        self.report({"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
+                              f"{self.clock() - start:.2f} s: {span}; colours {lo:.4g} to {hi:.4g}"
+                              + (f"; {undefined:,} vertices without a value (grey)" if undefined else ""))
+        return {"FINISHED"}
+
+
+def show_vertex_colors(context):
+    """Switch the 3D Viewport's Solid shading to show the active colour attribute."""
+    space = getattr(context, "space_data", None)
+    if space is not None and space.type == "VIEW_3D" and space.shading.type == "SOLID":
+        space.shading.color_type = "VERTEX"
+
+
+__all__ = ["MESH_OT_lapis_curvature", "ATTRIBUTE_NAMES", "COLOR_SUFFIX", "COLORMAPS"]

@@ -1,0 +1,37 @@
+"""``mesh.lapis_enhance``: feature enhancement (geometric unsharp masking)."""
+
+import bpy
+from bpy.props import EnumProperty
+
+from ..core.enhancement import blend
+from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
+from .common import LapisOperatorMixin, describe, load_targets
+from .smooth import METHOD_LABEL, flip_advice, smooth_targets, write_all
+
+
+class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
+    """Exaggerate detail: x* = x_out + alpha (x_in - x_out), x_out the smoothed mesh"""
+
+    bl_idname = "mesh.lapis_enhance"
+    bl_label = "Lapis Enhance"
+
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    iterations: iterations_property()
+    alpha: alpha_property()
+    step: step_property()
+
+    def execute(self, context):
+        start = self.clock()
+        targets = load_targets(self, context, need_selection=True)
+        if targets is None:
+            return {"CANCELLED"}
+        smoothed = smooth_targets(context, targets, self.method, self.iterations, self.step)
+        results = [blend(d.positions, s, self.alpha) for d, s in zip(targets, smoothed)]
+        flipped = write_all(self, targets, results)
+        if flipped is None:
+            return {"CANCELLED"}
+        level = {"WARNING"} if flipped else {"INFO"}
+        self.report(level, f"Enhanced {describe(targets)} in {self.clock() - start:.2f} s "
+                           f"({METHOD_LABEL[self.method]}, {self.iterations} iterations, "
+                           f"alpha {self.alpha:g})" + flip_advice(flipped))
+        return {"FINISHED"}

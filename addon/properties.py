@@ -1,0 +1,79 @@
+"""Scene settings shared by the sidebar's buttons, and the colour legend of the last curvature."""
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, StringProperty
+
+AREA_ITEMS = (
+    ("BARYCENTRIC", "Barycentric", "One third of the incident triangle areas (the reference)"),
+    ("VORONOI", "Mixed Voronoi", "Mixed Voronoi area (Meyer et al. 2003): more accurate on irregular meshes"),
+)
+METHOD_ITEMS = (
+    ("UNIFORM", "Uniform", "Uniform Laplacian: moves vertices along the surface too and evens out triangles"),
+    ("COTAN", "Laplace-Beltrami", "Cotan-normalised Laplace-Beltrami: moves vertices along the normal only"),
+)
+KIND_ITEMS = (
+    ("UNIFORM_MEAN", "Uniform Laplacian", "Uniform mean curvature H_U = |L_U| / 2 (a length; depends on the triangulation)"),
+    ("MEAN", "Laplace-Beltrami", "Mean curvature H = |L_B| / 2 (1/length; a sphere of radius r has H = 1/r)"),
+    ("GAUSSIAN", "Gaussian", "Gaussian curvature K = (2 pi - angle sum) / area (1/length squared)"),
+)
+RANGE_ITEMS = (
+    ("PERCENTILE", "Percentile", "Clamp to a robust percentile range of the values (the exercise uses 5 %-95 %)"),
+    ("MANUAL", "Manual", "Clamp to a fixed minimum and maximum"),
+)
+LEGEND_SWATCHES = 7
+
+
+def iterations_property(default=10):
+    return IntProperty(name="Iterations", description="Number of smoothing iterations",
+                       default=default, min=0, soft_max=100, max=100000)
+
+
+def step_property():
+    return FloatProperty(name="Step", description="Step size lambda of each smoothing iteration",
+                         default=0.5, min=0.0, max=1.0)
+
+
+def alpha_property():
+    return FloatProperty(name="Alpha", description="Enhancement factor: x* = x_out + alpha (x_in - x_out); "
+                         "1 leaves the mesh unchanged, larger values exaggerate detail",
+                         default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
+
+
+class LapisSettings(bpy.types.PropertyGroup):
+    iterations: iterations_property()
+    step: step_property()
+    alpha: alpha_property()
+    area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
+                       description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
+    signed: BoolProperty(name="Signed", default=False,
+                         description="Signed mean curvature: positive where convex w.r.t. the outward normal")
+    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
+                              description="Percent of values clamped at each end of the colour range")
+    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map")
+    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map")
+    # Legend of the last curvature computed in this scene (written by the operator).
+    legend_attribute: StringProperty(name="Attribute", default="")
+    legend_min: FloatProperty(name="Min")
+    legend_max: FloatProperty(name="Max")
+    legend_colormap: StringProperty(name="Colour Map", default="")
+    legend_undefined: IntProperty(name="Undefined", default=0)
+
+
+# Colour swatches of the legend, low to high: one colour property each so the panel can draw them.
+for _i in range(LEGEND_SWATCHES):
+    LapisSettings.__annotations__[f"legend_color_{_i}"] = FloatVectorProperty(
+        name="", subtype="COLOR_GAMMA", size=3, min=0.0, max=1.0)
+
+classes = (LapisSettings,)
+_register, _unregister = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register()
+    bpy.types.Scene.lapis = bpy.props.PointerProperty(type=LapisSettings)
+
+
+def unregister():
+    del bpy.types.Scene.lapis
+    _unregister()

@@ -1,0 +1,111 @@
+"""The "Lapis" tab of the 3D Viewport's sidebar, mirroring the exercise's menu."""
+
+import bpy
+
+from .properties import LEGEND_SWATCHES
+
+
+class LapisPanelMixin:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Lapis"
+
+    @classmethod
+    def poll(cls, context):
+        return context.mode in {"OBJECT", "EDIT_MESH"}
+
+
+class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
+    bl_label = "Lapis"
+
+    def draw(self, context):
+        layout = self.layout
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            layout.label(text="Select a mesh object", icon="INFO")
+        elif context.mode == "EDIT_MESH":
+            layout.label(text="Edit Mode: selected vertices only", icon="VERTEXSEL")
+        else:
+            layout.label(text=f"{len(obj.data.vertices):,} vertices", icon="MESH_DATA")
+
+
+class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
+    bl_label = "Curvature"
+    bl_parent_id = "VIEW3D_PT_lapis"
+
+    def draw(self, context):
+        settings = context.scene.lapis
+        layout = self.layout
+        col = layout.column(align=True)
+        for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
+                           ("GAUSSIAN", "Gaussian")):
+            op = col.operator("mesh.lapis_curvature", text=text)
+            op.kind = kind
+            op.area = settings.area
+            op.signed = settings.signed
+            op.range_mode = settings.range_mode
+            op.percentile = settings.percentile
+            op.range_min = settings.range_min
+            op.range_max = settings.range_max
+        layout.use_property_split = True
+        layout.prop(settings, "area")
+        layout.prop(settings, "signed")
+        layout.prop(settings, "range_mode")
+        if settings.range_mode == "PERCENTILE":
+            layout.prop(settings, "percentile")
+        else:
+            col = layout.column(align=True)
+            col.prop(settings, "range_min")
+            col.prop(settings, "range_max")
+        if settings.legend_attribute:
+            box = layout.box()
+            box.label(text=f"{settings.legend_attribute} ({settings.legend_colormap})")
+            row = box.row(align=True)
+            for i in range(LEGEND_SWATCHES):
+                row.prop(settings, f"legend_color_{i}", text="")
+            row = box.row()
+            row.label(text=f"{settings.legend_min:.4g}")
+            row.label(text=f"{settings.legend_max:.4g}")
+            if settings.legend_undefined:
+                box.label(text=f"{settings.legend_undefined:,} without value: grey")
+
+
+class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
+    bl_label = "Smooth"
+    bl_parent_id = "VIEW3D_PT_lapis"
+
+    def draw(self, context):
+        settings = context.scene.lapis
+        layout = self.layout
+        row = layout.row(align=True)
+        for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
+            op = row.operator("mesh.lapis_smooth", text=text)
+            op.method = method
+            op.iterations = settings.iterations
+            op.step = settings.step
+        layout.use_property_split = True
+        layout.prop(settings, "iterations")
+        layout.prop(settings, "step")
+
+
+class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
+    bl_label = "Enhance"
+    bl_parent_id = "VIEW3D_PT_lapis"
+
+    def draw(self, context):
+        settings = context.scene.lapis
+        layout = self.layout
+        row = layout.row(align=True)
+        for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
+            op = row.operator("mesh.lapis_enhance", text=text)
+            op.method = method
+            op.iterations = settings.iterations
+            op.alpha = settings.alpha
+            op.step = settings.step
+        layout.use_property_split = True
+        layout.prop(settings, "iterations")
+        layout.prop(settings, "alpha")
+
+
+classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance)
+register, unregister = bpy.utils.register_classes_factory(classes)
