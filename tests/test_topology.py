@@ -1,0 +1,145 @@
+"""MeshTopology: triangulation of polygons, polygon edges, boundary, non-manifold, valence."""
+
+import numpy as np
+import pytest
+
+from addon.core import MeshTopology, uniform_mean_curvature
+from addon.core.laplace import uniform_laplacian
+from reference import Reference, fan_triangulate
+
+
+def quad_grid(nx, ny):
+    """(V, quads) of an nx × ny vertex grid in z = 0, quads counter-clockwise."""
+    x, y = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float), indexing="ij")
+    V = np.stack((x, y, np.zeros_like(x)), -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    idx = lambda a, b: (a * ny + b).reshape(-1)  # noqa: E731
+    Q = np.stack((idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)), 1)
+    return V, Q
+
+
+def test_quad_is_split_from_first_to_third_corner():
+    t = MeshTopology.from_polygons(4, [[0, 1, 2, 3]])
+    assert t.triangles.tolist() == [[0, 1, 2], [0, 2, 3]]
+    assert t.triangle_face.tolist() == [0, 0]
+    # and with an arbitrary corner order, the split follows the polygon's own first corner
+    t = MeshTopology.from_polygons(4, [[2, 3, 0, 1]])
+    assert t.triangles.tolist() == [[2, 3, 0], [2, 0, 1]]
+
+
+def test_ngon_fan_and_mixed_face_sizes():
+    polys = [[0, 1, 2], [0, 2, 3, 4], [4, 3, 5, 6, 7]]
+    t = MeshTopology.from_polygons(8, polys)
+    assert t.triangles.tolist() == fan_triangulate(polys).tolist()
+    assert t.triangle_face.tolist() == [0, 1, 1, 2, 2, 2]
+    assert t.n_faces == 3 and t.n_triangles == 6
+    assert t.face_offsets.tolist() == [0, 3, 7]
+
+
+def test_quad_grid_edges_are_polygon_edges_not_diagonals():
+    nx, ny = 6, 5
+    V, Q = quad_grid(nx, ny)
+    t = MeshTopology.from_polygons(len(V), Q)
+    expected_edges = nx * (ny - 1) + ny * (nx - 1)
+    assert len(t.edges) == expected_edges
+    assert np.all(t.edges[:, 0] < t.edges[:, 1])
+    # every edge is axis-aligned with unit length: no diagonal was added
+    lengths = np.linalg.norm(V[t.edges[:, 0]] - V[t.edges[:, 1]], axis=1)
+    np.testing.assert_array_equal(lengths, 1.0)
+    interior = ~t.boundary_vertices
+    assert np.all(t.valence[interior] == 4)
+    assert t.boundary_vertices.sum() == 2 * (nx + ny) - 4
+    # the triangle soup of the same quads does have the diagonals
+    tt = MeshTopology.from_triangles(len(V), t.triangles)
+    assert len(tt.edges) == expected_edges + (nx - 1) * (ny - 1)
+
+
+def test_uniform_laplacian_on_quads_uses_four_neighbours():
+    V, Q = quad_grid(5, 5)
+    rng = np.random.default_rng(3)
+    V = V + rng.normal(scale=0.1, size=V.shape)
+    t = MeshTopology.from_polygons(len(V), Q)
+    L, defined = uniform_laplacian(V, t)
+    assert defined.all()
+    c = 2 * 5 + 2  # interior vertex (2,2)
+    nbrs = [c - 5, c + 5, c - 1, c + 1]
+    np.testing.assert_allclose(L[c], V[nbrs].mean(axis=0) - V[c], rtol=0, atol=1e-15)
+    # a triangulated copy would average six neighbours and give something else
+    Lt, _ = uniform_laplacian(V, MeshTopology.from_triangles(len(V), t.triangles))
+    assert np.linalg.norm(Lt[c] - L[c]) > 1e-3
+
+
+def test_fandisk_quads_against_reference(fandisk):
+    V, P = fandisk
+    assert {len(p) for p in P} == {4}
+    t = MeshTopology.from_polygons(len(V), P)
+    ref = Reference(V, P)
+    assert not t.boundary_vertices.any() and not t.nonmanifold_vertices.any()
+    assert len(t.edges) == ref.edge_count.nnz
+    np.testing.assert_array_equal(t.valence, ref.degree)
+    # Euler characteristic of a closed sphere-like quad mesh
+    assert len(V) - len(t.edges) + len(P) == 2
+    H_U, defined = uniform_mean_curvature(V, t)
+    assert defined.all()
+    scale = np.abs(H_U).max()
+    assert np.max(np.abs(H_U - ref.H_uniform(V))) <= 1e-12 * scale
+
+
+def test_boundary_of_hemisphere(hemisphere):
+    V, P = hemisphere
+    t = MeshTopology.from_polygons(len(V), P)
+    b = t.boundary_vertices
+    n_boundary_edges = int((t.edge_face_count == 1).sum())
+    assert b.sum() == n_boundary_edges > 0  # one closed loop: as many vertices as edges
+    assert not t.nonmanifold_vertices.any()
+    # the cap is cut at z ≈ 0.098: boundary vertices are the lowest ones
+    assert V[b, 2].max() < V[~b, 2].min() + 1e-9
+    assert np.array_equal(t.fixed_vertices, b)
+
+
+def test_nonmanifold_and_unreferenced():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [9, 9, 9]], float)
+    t = MeshTopology.from_triangles(len(V), [[0, 1, 2], [1, 0, 3], [0, 1, 4]])
+    counts = dict(zip(map(tuple, t.edges.tolist()), t.edge_face_count.tolist()))
+    assert counts[(0, 1)] == 3
+    assert t.nonmanifold_vertices.tolist() == [True, True, False, False, False, False]
+    assert t.referenced_vertices.tolist() == [True] * 5 + [False]
+    assert t.fixed_vertices.all()
+    s = t.summary()
+    assert s["nonmanifold_vertices"] == 2 and s["unreferenced_vertices"] == 1
+    assert all(isinstance(v, int) for v in s.values())
+
+
+def test_repeated_vertex_in_polygon_gives_no_self_edge():
+    t = MeshTopology.from_polygons(4, [[0, 1, 1, 2], [0, 2, 3]])
+    assert np.all(t.edges[:, 0] != t.edges[:, 1])
+
+
+def test_empty_and_vertices_only():
+    t = MeshTopology.from_polygons(0, [])
+    assert t.triangles.shape == (0, 3) and t.edges.shape == (0, 2)
+    assert t.fixed_vertices.shape == (0,)
+    t = MeshTopology.from_polygons(4, [])
+    assert t.fixed_vertices.all() and (t.valence == 0).all()
+
+
+@pytest.mark.parametrize(
+    "n, corners, sizes, message",
+    [
+        (3, [0, 1], [2], "at least 3"),
+        (3, [0, 1, 2], [4], "corner"),
+        (3, [0, 1, 3], [3], "outside"),
+        (3, [0, -1, 2], [3], "outside"),
+    ],
+)
+def test_invalid_connectivity_raises(n, corners, sizes, message):
+    with pytest.raises(ValueError, match=message):
+        MeshTopology(n, corners, sizes)
+
+
+def test_explicit_triangulation():
+    t = MeshTopology(4, [0, 1, 2, 3], [4], triangles=[[1, 2, 3], [1, 3, 0]], triangle_face=[0, 0])
+    assert t.triangles.tolist() == [[1, 2, 3], [1, 3, 0]]
+    assert len(t.edges) == 4  # still the polygon's edges
+    with pytest.raises(ValueError, match="triangle_face"):
+        MeshTopology(4, [0, 1, 2, 3], [4], triangles=[[1, 2, 3], [1, 3, 0]])
