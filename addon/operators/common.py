@@ -7,7 +7,7 @@ import numpy as np
 
 from ..blender.mesh_io import read_mesh
 
-__all__ = ["LapisOperatorMixin", "Progress", "target_objects", "load_targets", "poll_targets"]
+__all__ = ["LapisOperatorMixin", "Progress", "target_objects", "load_targets", "poll_targets", "typed"]
 
 
 def target_objects(context):
@@ -119,6 +119,12 @@ def describe(targets):
     total = sum(d.n_vertices for d in targets)
     what = f"'{targets[0].object.name}'" if len(targets) == 1 else f"{len(targets)} objects"
     return f"{total:,} vertices of {what}"
+
+
+def typed(value):
+    """The float the user typed: Blender keeps float properties as float32 (0.4 → 0.4000000059604645);
+    the shortest decimal of that float32 gives back 0.4, so operators and scripts compute the same."""
+    return float(str(np.float32(value)))
 
 
 class LapisOperatorMixin:

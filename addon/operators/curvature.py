@@ -8,7 +8,7 @@ from ..blender.mesh_io import write_point_colors, write_point_values
 from ..core.colormap import COLORMAPS, color_range, map_colors
 from ..core.curvature import curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
-from .common import LapisOperatorMixin, Progress, describe, load_targets
+from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -88,8 +88,8 @@ class MESH_OT_lapis_curvature(LapisOperatorMixin, bpy.types.Operator):
             for data in targets:
                 values, defined = curvature(data.positions, data.topology, self.kind,
                                             area=self.area.lower(), signed=signed)
-                lo, hi = color_range(values, defined, self.range_mode, self.percentile,
-                                     (self.range_min, self.range_max), diverging=colormap != "viridis")
+                lo, hi = color_range(values, defined, self.range_mode, typed(self.percentile),
+                                     (typed(self.range_min), typed(self.range_max)), diverging=colormap != "viridis")
                 results.append((data, values, defined, lo, hi))
                 progress.advance()
         finally:

@@ -5,7 +5,7 @@ from bpy.props import EnumProperty
 
 from ..core.enhancement import blend
 from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
-from .common import LapisOperatorMixin, describe, load_targets
+from .common import LapisOperatorMixin, describe, load_targets, typed
 from .smooth import METHOD_LABEL, flip_advice, smooth_targets, write_all
 
 
@@ -25,8 +25,9 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        smoothed = smooth_targets(context, targets, self.method, self.iterations, self.step)
-        results = [blend(d.positions, s, self.alpha) for d, s in zip(targets, smoothed)]
+        smoothed = smooth_targets(context, targets, self.method, self.iterations, typed(self.step))
+        alpha = typed(self.alpha)
+        results = [blend(d.positions, s, alpha) for d, s in zip(targets, smoothed)]
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}

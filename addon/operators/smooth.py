@@ -8,7 +8,7 @@ from ..blender.mesh_io import write_positions
 from ..core.quality import count_flipped_triangles
 from ..core.smoothing import smooth
 from ..properties import METHOD_ITEMS, iterations_property, step_property
-from .common import LapisOperatorMixin, Progress, describe, load_targets
+from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami"}
 
@@ -71,7 +71,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        results = smooth_targets(context, targets, self.method, self.iterations, self.step)
+        results = smooth_targets(context, targets, self.method, self.iterations, typed(self.step))
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}

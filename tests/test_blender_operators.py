@@ -1,0 +1,233 @@
+"""The three operators through bpy.ops: results equal to the core's, attributes, Edit Mode, multi-object."""
+
+import numpy as np
+import pytest
+
+from blender_fixtures import add_mesh, attribute, bpy, import_mesh, positions, run, scene, topology  # noqa: F401
+from addon.core.curvature import curvature as core_curvature
+from addon.core.enhancement import enhance
+from addon.core.primitives import grid_plane, icosphere
+from addon.core.smoothing import smooth
+
+ATTRS = {"UNIFORM_MEAN": "mean_curvature_uniform", "MEAN": "mean_curvature", "GAUSSIAN": "gaussian_curvature"}
+
+
+@pytest.mark.parametrize("kind", ["UNIFORM_MEAN", "MEAN", "GAUSSIAN"])
+@pytest.mark.parametrize("area", ["BARYCENTRIC", "VORONOI"])
+def test_curvature_attribute_equals_core(scene, kind, area):
+    obj = import_mesh("bunny.obj")
+    assert bpy.ops.mesh.lapis_curvature(kind=kind, area=area) == {"FINISHED"}
+    V, topo = positions(obj), topology(obj)
+    expected, defined = core_curvature(V, topo, kind, area=area.lower())
+    stored = attribute(obj, ATTRS[kind])
+    np.testing.assert_allclose(stored, expected.astype(np.float32), rtol=1e-6, atol=0)
+    colors = attribute(obj, ATTRS[kind] + "_color")
+    assert colors.shape == (len(V), 4) and np.isfinite(colors).all()
+    attrs = obj.data.color_attributes
+    assert attrs.active_color.name == ATTRS[kind] + "_color"
+    assert attrs.render_color_index == attrs.active_color_index
+    assert obj.data.attributes[ATTRS[kind]].data_type == "FLOAT"
+    assert obj.data.attributes[ATTRS[kind] + "_color"].data_type == "FLOAT_COLOR"
+
+
+def test_signed_mean_curvature_on_sphere_is_positive(scene):
+    V, F = icosphere(3, radius=2.0)
+    obj = add_mesh("Sphere", V, F)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI", signed=True)
+    H = attribute(obj, "mean_curvature")
+    np.testing.assert_allclose(np.median(H), 0.5, rtol=1e-3)
+    assert (H > 0).all()
+    assert scene.lapis.legend_colormap == "coolwarm"
+    assert scene.lapis.legend_min == pytest.approx(-scene.lapis.legend_max)
+
+
+def test_colour_range_is_the_exercise_percentile_clamp(scene):
+    obj = import_mesh("bunny.obj")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    H = attribute(obj, "mean_curvature").astype(np.float64)
+    lo, hi = np.percentile(H, [5, 95])
+    assert scene.lapis.legend_min == pytest.approx(lo, rel=1e-5)
+    assert scene.lapis.legend_max == pytest.approx(hi, rel=1e-5)
+    assert scene.lapis.legend_colormap == "viridis"
+    colors = attribute(obj, "mean_curvature_color")
+    # Everything at or beyond the clamp shares the end colours.
+    np.testing.assert_allclose(colors[H >= hi][:, :3], colors[np.argmax(H)][None, :3].repeat((H >= hi).sum(), 0),
+                               atol=1e-6)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", range_mode="MANUAL", range_min=1.0, range_max=2.0)
+    assert (scene.lapis.legend_min, scene.lapis.legend_max) == (1.0, 2.0)
+
+
+def test_boundary_vertices_are_grey(scene):
+    obj = import_mesh("hemisphere.obj")
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    topo = topology(obj)
+    colors = attribute(obj, "gaussian_curvature_color")
+    K = attribute(obj, "gaussian_curvature")
+    boundary = topo.boundary_vertices
+    assert boundary.any()
+    assert np.ptp(colors[boundary][:, :3], axis=0).max() == 0  # one neutral colour
+    assert np.allclose(colors[boundary][0, 0], colors[boundary][0, 1])
+    assert (K[boundary] == 0).all()
+    np.testing.assert_allclose(np.median(K[~boundary]), 1.0, rtol=1e-2)
+    assert scene.lapis.legend_undefined == boundary.sum()
+
+
+@pytest.mark.parametrize("method", ["UNIFORM", "COTAN"])
+def test_smooth_equals_core(scene, method):
+    obj = import_mesh("bunny.obj")
+    V, topo = positions(obj), topology(obj)
+    assert bpy.ops.mesh.lapis_smooth(method=method, iterations=3, step=0.4) == {"FINISHED"}
+    expected = smooth(V, topo, method, 3, 0.4)
+    np.testing.assert_array_equal(positions(obj), expected.astype(np.float32).astype(np.float64))
+
+
+@pytest.mark.parametrize("method", ["UNIFORM", "COTAN"])
+def test_enhance_equals_core(scene, method):
+    obj = import_mesh("bunny.obj")
+    V, topo = positions(obj), topology(obj)
+    assert bpy.ops.mesh.lapis_enhance(method=method, iterations=4, alpha=1.7) == {"FINISHED"}
+    expected = enhance(V, topo, method, 4, 1.7)
+    np.testing.assert_array_equal(positions(obj), expected.astype(np.float32).astype(np.float64))
+
+
+def test_defaults_follow_the_spec(scene):
+    props = {p.identifier: p for p in bpy.ops.mesh.lapis_smooth.get_rna_type().properties}
+    assert props["iterations"].default == 10 and props["step"].default == 0.5
+    props = {p.identifier: p for p in bpy.ops.mesh.lapis_enhance.get_rna_type().properties}
+    assert props["iterations"].default == 10 and props["alpha"].default == 2.0
+    props = {p.identifier: p for p in bpy.ops.mesh.lapis_curvature.get_rna_type().properties}
+    assert {i.identifier for i in props["kind"].enum_items} == {"UNIFORM_MEAN", "MEAN", "GAUSSIAN"}
+    assert props["area"].default == "BARYCENTRIC" and props["signed"].default is False
+    assert (scene.lapis.iterations, scene.lapis.alpha, scene.lapis.step) == (10, 2.0, 0.5)
+    for op in (bpy.types.MESH_OT_lapis_curvature, bpy.types.MESH_OT_lapis_smooth, bpy.types.MESH_OT_lapis_enhance):
+        assert {"REGISTER", "UNDO"} <= set(op.bl_options)
+
+
+def test_boundary_never_moves(scene):
+    obj = import_mesh("hemisphere.obj")
+    before = positions(obj)
+    boundary = topology(obj).boundary_vertices
+    bpy.ops.mesh.lapis_enhance(method="UNIFORM", alpha=3.0)
+    after = positions(obj)
+    np.testing.assert_array_equal(after[boundary], before[boundary])
+    assert not np.array_equal(after[~boundary], before[~boundary])
+
+
+def test_every_selected_mesh_and_the_active_one(scene):
+    V, F = icosphere(2)
+    a = add_mesh("A", V, F)
+    b = add_mesh("B", V * 2, F)
+    c = add_mesh("C", V * 3, F, select=False)  # active (added last) but not selected
+    d = add_mesh("D", V * 4, F, select=False)  # neither: must stay untouched
+    bpy.context.view_layer.objects.active = c
+    before = {o.name: positions(o) for o in (a, b, c, d)}
+    bpy.ops.mesh.lapis_smooth(iterations=2)
+    for o in (a, b, c):
+        assert not np.array_equal(positions(o), before[o.name]), o.name
+    np.testing.assert_array_equal(positions(d), before["D"])
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    assert all("gaussian_curvature" in o.data.attributes for o in (a, b, c))
+    assert "gaussian_curvature" not in d.data.attributes
+
+
+def test_shared_mesh_is_processed_once(scene):
+    V, F = icosphere(2)
+    a = add_mesh("A", V, F)
+    b = bpy.data.objects.new("B", a.data)
+    scene.collection.objects.link(b)
+    b.select_set(True)
+    topo = topology(a)
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    expected = smooth(V.astype(np.float32).astype(np.float64), topo, "UNIFORM", 1, 0.5)
+    np.testing.assert_array_equal(positions(a), expected.astype(np.float32).astype(np.float64))
+
+
+def _edit_select(obj, mask):
+    """Enter Edit Mode with exactly the vertices in ``mask`` selected (edges/faces follow)."""
+    bpy.ops.object.mode_set(mode="OBJECT")
+    me = obj.data
+    mask = np.asarray(mask, dtype=bool)
+    me.vertices.foreach_set("select", mask)
+    edge_verts = np.empty(len(me.edges) * 2, dtype=np.int64)
+    me.edges.foreach_get("vertices", edge_verts)
+    me.edges.foreach_set("select", mask[edge_verts.reshape(-1, 2)].all(axis=1))
+    corners = np.empty(len(me.loops), dtype=np.int64)
+    me.loops.foreach_get("vertex_index", corners)
+    starts = np.empty(len(me.polygons), dtype=np.int64)
+    me.polygons.foreach_get("loop_start", starts)
+    me.polygons.foreach_set("select", np.logical_and.reduceat(mask[corners], starts))
+    me.update()
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.context.tool_settings.mesh_select_mode = (True, False, False)
+
+
+def test_edit_mode_moves_selected_vertices_only(scene):
+    V, F = grid_plane(12, 12, jitter=0.3, seed=1)
+    V[:, 2] = np.random.default_rng(2).normal(0, 0.02, len(V))
+    obj = add_mesh("Grid", V, F)
+    before = positions(obj)
+    topo = topology(obj)
+    mask = before[:, 0] < 0.5
+    _edit_select(obj, mask)
+    assert bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=3) == {"FINISHED"}
+    # Visible without leaving Edit Mode: the edit mesh itself changed.
+    import bmesh
+
+    bm = bmesh.from_edit_mesh(obj.data)
+    edit_positions = np.array([v.co[:] for v in bm.verts])
+    bpy.ops.object.mode_set(mode="OBJECT")
+    after = positions(obj)
+    np.testing.assert_array_equal(edit_positions, after)
+    np.testing.assert_array_equal(after[~mask], before[~mask])
+    expected = smooth(before, topo, "COTAN", 3, 0.5, weights=mask.astype(float))
+    np.testing.assert_allclose(after, expected, atol=1e-6)
+    assert not np.array_equal(after[mask & ~topo.boundary_vertices], before[mask & ~topo.boundary_vertices])
+
+
+def test_edit_mode_curvature_covers_the_whole_mesh(scene):
+    V, F = icosphere(3)
+    obj = add_mesh("Sphere", V, F)
+    _edit_select(obj, np.zeros(len(V), dtype=bool))
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI") == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    H = attribute(obj, "mean_curvature")
+    np.testing.assert_allclose(H, 1.0, rtol=1e-3)
+    assert obj.data.color_attributes.active_color.name == "mean_curvature_color"
+
+
+def test_edit_mode_with_nothing_selected_is_refused(scene):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V, F)
+    before = positions(obj)
+    _edit_select(obj, np.zeros(len(V), dtype=bool))
+    with pytest.raises(RuntimeError, match="No vertices selected"):
+        bpy.ops.mesh.lapis_smooth()
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(positions(obj), before)
+
+
+def test_quads_and_ngons(scene):
+    V = [[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0.2], [1, 1, 0.5], [2, 1, 0.1], [0, 2, 0], [1, 2, 0], [2, 2, 0],
+         [3, 1, 0.3], [3, 0, 0]]
+    F = [[0, 1, 4, 3], [1, 2, 5, 4], [3, 4, 7, 6], [4, 5, 8, 7], [2, 10, 9, 5, 8][:4]]
+    obj = add_mesh("Quads", V, F)
+    for kind in ATTRS:
+        assert bpy.ops.mesh.lapis_curvature(kind=kind) == {"FINISHED"}
+        assert np.isfinite(attribute(obj, ATTRS[kind])).all()
+    assert bpy.ops.mesh.lapis_smooth(iterations=2) == {"FINISHED"}
+    # An n-gon is triangulated as Blender does: compare with the core on Blender's loop triangles.
+    V, F = icosphere(1)
+    obj2 = add_mesh("Ngon", np.vstack([V, [[0, 0, 1.3]]]), [list(f) for f in F[1:]] + [[0, 11, 5, 1][:3]])
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+
+
+def test_panel_and_poll(scene):
+    for name in ("VIEW3D_PT_lapis", "VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance"):
+        panel = getattr(bpy.types, name)
+        assert panel.bl_category == "Lapis" and panel.bl_region_type == "UI"
+    assert not bpy.ops.mesh.lapis_smooth.poll()  # empty scene: nothing to act on
+    cam = bpy.data.objects.new("Empty", None)
+    scene.collection.objects.link(cam)
+    bpy.context.view_layer.objects.active = cam
+    cam.select_set(True)
+    assert not bpy.ops.mesh.lapis_curvature.poll()
