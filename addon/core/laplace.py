@@ -42,7 +42,7 @@ def check_finite(V):
     count = int(bad.sum())
     if count:
         raise ValueError(
-            f"{count:,} vertex{'es' if count != 1 else ''} "
+            f"{count:,} {'vertices' if count != 1 else 'vertex'} "
             f"{'have' if count != 1 else 'has'} NaN or infinite coordinates; "
             "fix or delete them first"
         )
