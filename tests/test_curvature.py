@@ -1,0 +1,414 @@
+"""Curvature accuracy: analytic surfaces, convergence, flat planes, the scipy reference, scaling, degeneracies."""
+
+import numpy as np
+import pytest
+
+from addon.core import (
+    MeshTopology,
+    curvature,
+    gaussian_curvature,
+    mean_curvature,
+    principal_curvatures,
+    uniform_mean_curvature,
+)
+from addon.core.primitives import grid_plane, icosphere, torus, torus_curvature, uv_sphere
+from reference import rel_inf
+
+AREAS = ("barycentric", "voronoi")
+
+
+def topo(V, F):
+    return MeshTopology.from_polygons(len(V), F)
+
+
+def all_quantities(V, t):
+    """Every per-vertex curvature output as ``{name: (values, defined)}``."""
+    out = {"H_U": uniform_mean_curvature(V, t)}
+    for a in AREAS:
+        out[f"H_{a}"] = mean_curvature(V, t, area=a)
+        out[f"Hs_{a}"] = mean_curvature(V, t, area=a, signed=True)
+        out[f"K_{a}"] = gaussian_curvature(V, t, area=a)
+    k1, k2, d = principal_curvatures(V, t)
+    out["k1"], out["k2"] = (k1, d), (k2, d)
+    return out
+
+
+# --- analytic surfaces ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def icosphere5():
+    V, F = icosphere(5)
+    return V, topo(V, F)
+
+
+def test_icosphere_voronoi_mean_and_gaussian(icosphere5):
+    V, t = icosphere5
+    H, dh = mean_curvature(V, t, area="voronoi", signed=True)
+    K, dk = gaussian_curvature(V, t, area="voronoi")
+    assert dh.all() and dk.all()
+    assert np.median(np.abs(H - 1.0)) < 1e-3
+    assert np.median(np.abs(K - 1.0)) < 1e-3
+    assert np.all(H > 0)  # outward normals: convex → positive
+    H_unsigned, _ = mean_curvature(V, t, area="voronoi")
+    np.testing.assert_array_equal(H_unsigned, H)
+
+
+def test_icosphere_radius_scaling(icosphere5):
+    V, t = icosphere5
+    r = 3.0
+    H1, _ = mean_curvature(V, t, area="voronoi", signed=True)
+    H3, _ = mean_curvature(r * V, t, area="voronoi", signed=True)
+    K3, _ = gaussian_curvature(r * V, t, area="voronoi")
+    np.testing.assert_allclose(H3 * r, H1, rtol=1e-12)
+    assert np.median(np.abs(K3 * r * r - 1.0)) < 1e-3
+
+
+def test_gauss_bonnet_closed_surfaces(icosphere5):
+    """Σ K·A = 2π χ exactly (angle deficits telescope) with either area."""
+    V, t = icosphere5
+    from addon.core.laplace import triangle_geometry, vertex_areas
+
+    g = triangle_geometry(V, t.triangles)
+    for a in AREAS:
+        K, _ = gaussian_curvature(V, t, area=a)
+        A = vertex_areas(len(V), t.triangles, g, a)
+        assert abs(np.sum(K * A) - 4 * np.pi) < 1e-9
+        assert abs(A.sum() - 0.5 * g.double_area.sum()) < 1e-12  # both areas partition the surface
+    Vt, Ft = torus(32, 12)
+    Kt, _ = gaussian_curvature(Vt, topo(Vt, Ft), area="voronoi")
+    gt = triangle_geometry(Vt, Ft)
+    assert abs(np.sum(Kt * vertex_areas(len(Vt), Ft, gt, "voronoi"))) < 1e-9
+
+
+def torus_errors(nu, nv, area="voronoi"):
+    V, F = torus(nu, nv)
+    t = topo(V, F)
+    H_true, K_true = torus_curvature(V)
+    H, dh = mean_curvature(V, t, area=area, signed=True)
+    K, dk = gaussian_curvature(V, t, area=area)
+    assert dh.all() and dk.all()
+    eH = np.median(np.abs(H - H_true)) / np.abs(H_true).max()
+    eK = np.median(np.abs(K - K_true)) / np.abs(K_true).max()
+    return eH, eK
+
+
+@pytest.fixture(scope="module")
+def torus_convergence():
+    return {area: [torus_errors(64 * 2**k * 2, 16 * 2**k * 2, area) for k in range(3)] for area in AREAS}
+
+
+@pytest.mark.parametrize("area", AREAS)
+def test_torus_accuracy_512x128(torus_convergence, area):
+    eH, eK = torus_convergence[area][-1]  # 512 × 128
+    assert eH < 1e-4
+    assert eK < 2e-4
+
+
+@pytest.mark.parametrize("area", AREAS)
+def test_torus_second_order_convergence(torus_convergence, area):
+    errs = np.array(torus_convergence[area])  # 128×32, 256×64, 512×128
+    ratios = errs[:-1] / errs[1:]
+    # error shrinks ~4× per doubling (h²); first-order would give 2×
+    assert np.all(ratios > 3.5), ratios
+    assert np.all(ratios < 4.6), ratios
+
+
+def test_torus_signed_mean_and_principal_curvatures():
+    V, F = torus(256, 64)
+    t = topo(V, F)
+    H_true, K_true = torus_curvature(V)
+    k1, k2, d = principal_curvatures(V, t, area="voronoi")
+    assert d.all() and np.all(k1 >= k2)
+    # principal curvatures of the torus: 1/r around the tube, cos v / (R + r cos v) along it
+    rho = np.hypot(V[:, 0], V[:, 1])
+    cos_v = (rho - 2.0) / 0.5
+    assert np.median(np.abs(k1 - 2.0)) < 1e-2
+    assert np.median(np.abs(k2 - cos_v / (2.0 + 0.5 * cos_v))) < 1e-2
+    # negative Gaussian curvature on the inner half, positive on the outer
+    K, _ = gaussian_curvature(V, t, area="voronoi")
+    clear = np.abs(cos_v) > 0.2
+    np.testing.assert_array_equal(np.sign(K[clear]), np.sign(K_true[clear]))
+
+
+def test_inward_winding_flips_signed_mean_curvature():
+    V, F = icosphere(3)
+    H_out, _ = mean_curvature(V, topo(V, F), area="voronoi", signed=True)
+    H_in, _ = mean_curvature(V, topo(V, F[:, ::-1]), area="voronoi", signed=True)
+    np.testing.assert_allclose(H_in, -H_out, rtol=1e-13)
+    assert np.all(H_out > 0)
+
+
+def test_uv_sphere_poles_and_body():
+    V, F = uv_sphere(64, 32)
+    t = topo(V, F)
+    H, d = mean_curvature(V, t, area="voronoi", signed=True)
+    K, _ = gaussian_curvature(V, t, area="voronoi")
+    assert d.all()
+    assert np.median(np.abs(H - 1)) < 1e-2 and np.median(np.abs(K - 1)) < 1e-2
+
+
+def test_hemisphere_interior_analytic(hemisphere):
+    V, P = hemisphere
+    t = topo(V, P)
+    b = t.boundary_vertices
+    for area in AREAS:
+        H, dh = mean_curvature(V, t, area=area, signed=True)
+        K, dk = gaussian_curvature(V, t, area=area)
+        np.testing.assert_array_equal(dh, ~b)
+        np.testing.assert_array_equal(dk, ~b)
+        assert np.all(H[b] == 0.0) and np.all(K[b] == 0.0)
+        assert np.median(np.abs(H[~b] - 1.0)) < 1e-3
+        assert np.median(np.abs(K[~b] - 1.0)) < 1e-3
+    H, _ = mean_curvature(V, t, area="voronoi", signed=True)
+    K, _ = gaussian_curvature(V, t, area="voronoi")
+    assert np.abs(H[~b] - 1).max() < 5e-3 and np.abs(K[~b] - 1).max() < 5e-3
+    H_U, du = uniform_mean_curvature(V, t)
+    np.testing.assert_array_equal(du, ~b)
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.3])
+@pytest.mark.parametrize("tilted", [False, True])
+def test_flat_planes_have_zero_curvature(jitter, tilted):
+    V, F = grid_plane(24, 20, jitter=jitter, seed=7)
+    if tilted:  # a general plane, not just z = 0
+        c, s = np.cos(0.7), np.sin(0.7)
+        R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        V = V @ R.T + np.array([0.3, -2.0, 5.0])
+    t = topo(V, F)
+    interior = ~t.boundary_vertices
+    for area in AREAS:
+        H, dh = mean_curvature(V, t, area=area, signed=True)
+        K, dk = gaussian_curvature(V, t, area=area)
+        np.testing.assert_array_equal(dh, interior)
+        np.testing.assert_array_equal(dk, interior)
+        assert np.abs(H).max() < 1e-9
+        assert np.abs(K).max() < 1e-9
+    if jitter:
+        # the irregular grid is a real test: its uniform Laplacian is not zero
+        H_U, _ = uniform_mean_curvature(V, t)
+        assert H_U[interior].max() > 1e-3
+
+
+def test_quad_mesh_matches_its_explicit_triangulation():
+    """A quad torus gives the same cotan/angle/area quantities as triangles (0,1,2),(0,2,3),
+    but its uniform Laplacian sees 4 neighbours, not 6."""
+    nu, nv = 48, 16
+    V, _ = torus(nu, nv)
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    idx = lambda a, b: ((a % nu) * nv + (b % nv)).reshape(-1)  # noqa: E731
+    Q = np.stack((idx(i, j), idx(i + 1, j), idx(i + 1, j + 1), idx(i, j + 1)), 1)
+    T = np.concatenate((Q[:, [0, 1, 2]], Q[:, [0, 2, 3]]))
+    tq, tt = topo(V, Q), topo(V, T)
+    for a in AREAS:
+        np.testing.assert_allclose(
+            mean_curvature(V, tq, a, True)[0], mean_curvature(V, tt, a, True)[0], rtol=1e-12
+        )
+        np.testing.assert_allclose(
+            gaussian_curvature(V, tq, a)[0], gaussian_curvature(V, tt, a)[0], rtol=1e-12, atol=1e-12
+        )
+    assert np.all(tq.valence == 4) and np.all(tt.valence == 6)
+    assert rel_inf(uniform_mean_curvature(V, tq)[0], uniform_mean_curvature(V, tt)[0]) > 1e-2
+    # and the quad torus is still accurate
+    H_true, _ = torus_curvature(V)
+    assert np.median(np.abs(mean_curvature(V, tq, "voronoi", True)[0] - H_true)) < 5e-3
+
+
+def test_fandisk_quads_defined_and_finite(fandisk):
+    V, P = fandisk
+    t = topo(V, P)
+    for name, (val, d) in all_quantities(V, t).items():
+        assert np.isfinite(val).all(), name
+        assert d.all(), name
+
+
+# --- against the independent scipy reference ----------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name, ours, theirs",
+    [
+        ("H_U", lambda V, t: uniform_mean_curvature(V, t), lambda R, V: R.H_uniform(V)),
+        ("H bary", lambda V, t: mean_curvature(V, t, "barycentric"), lambda R, V: R.H(V, "barycentric")),
+        ("H voronoi", lambda V, t: mean_curvature(V, t, "voronoi"), lambda R, V: R.H(V, "voronoi")),
+        (
+            "H signed bary",
+            lambda V, t: mean_curvature(V, t, "barycentric", signed=True),
+            lambda R, V: R.H(V, "barycentric", signed=True),
+        ),
+        (
+            "H signed voronoi",
+            lambda V, t: mean_curvature(V, t, "voronoi", signed=True),
+            lambda R, V: R.H(V, "voronoi", signed=True),
+        ),
+        ("K bary", lambda V, t: gaussian_curvature(V, t, "barycentric"), lambda R, V: R.K(V, "barycentric")),
+        ("K voronoi", lambda V, t: gaussian_curvature(V, t, "voronoi"), lambda R, V: R.K(V, "voronoi")),
+    ],
+)
+def test_bunny_against_reference(bunny_case, name, ours, theirs):
+    V, _, t, R = bunny_case
+    from addon.core.laplace import triangle_geometry
+
+    assert triangle_geometry(V, t.triangles).valid.all()  # the reference assumes no degenerate triangle
+    assert not t.fixed_vertices.any()
+    val, defined = ours(V, t)
+    ref = theirs(R, V)
+    assert defined.all()
+    assert rel_inf(val, ref) < 1e-10, name
+    if not name.startswith("K"):
+        # mean curvatures are well conditioned: also vertex by vertex
+        assert np.all(np.abs(val - ref) <= 1e-10 * np.abs(ref) + 1e-300), name
+    if "signed" in name:
+        assert (val < 0).any() and (val > 0).any()  # the bunny has concave and convex parts
+
+
+# --- units and scale -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def bumpy_sphere():
+    V, F = icosphere(3)
+    rng = np.random.default_rng(11)
+    V = V * (1 + 0.05 * rng.standard_normal(len(V)))[:, None]
+    return V, topo(V, F)
+
+
+@pytest.mark.parametrize("s", [1e-7, 1e7, 2.0**-30, 3.7e5])
+def test_extreme_scales(bumpy_sphere, s):
+    V, t = bumpy_sphere
+    base = all_quantities(V, t)
+    scaled = all_quantities(V * s, t)
+    power = {"H_U": -1}  # H_U ∝ s ; H, k ∝ 1/s ; K ∝ 1/s²
+    for name, (val, d) in scaled.items():
+        p = power.get(name, 2 if name.startswith("K") else 1)
+        ref, dref = base[name]
+        np.testing.assert_array_equal(d, dref)
+        assert np.isfinite(val).all()
+        assert rel_inf(val * s**p, ref) < 1e-9, name
+
+
+def test_translation_far_from_origin(bumpy_sphere):
+    V, t = bumpy_sphere
+    for area in AREAS:
+        H0, _ = mean_curvature(V, t, area)
+        H1, _ = mean_curvature(V + 1000.0, t, area)
+        assert rel_inf(H1, H0) < 1e-8
+
+
+# --- degenerate input ------------------------------------------------------------------
+
+
+def degenerate_cases():
+    V, F = icosphere(1)
+    n = len(V)
+    cases = {}
+    cases["empty"] = (np.zeros((0, 3)), [], np.zeros(0, bool))
+    cases["vertices only"] = (np.random.default_rng(0).normal(size=(4, 3)), [], np.zeros(4, bool))
+    cases["single triangle"] = (np.eye(3), [[0, 1, 2]], np.zeros(3, bool))
+    cases["collinear triangle"] = (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), [[0, 1, 2]], np.zeros(3, bool))
+    cases["zero-size triangle"] = (np.zeros((3, 3)), [[0, 1, 2]], np.zeros(3, bool))
+    # unreferenced vertices (appended) and an isolated one at the origin — undefined there only
+    Vu = np.vstack((V, [[0.0, 0.0, 0.0], [5.0, 5.0, 5.0]]))
+    cases["unreferenced"] = (Vu, F, np.r_[np.ones(n, bool), False, False])
+    # duplicate (coincident) vertices: two vertices of the closed sphere pushed together
+    t = topo(V, F)
+    a, b = t.edges[0]
+    Vd = V.copy()
+    Vd[b] = Vd[a]
+    cases["coincident vertices"] = (Vd, F, np.ones(n, bool))
+    # a vertex flattened onto the segment of two neighbours (collinear, zero-area triangle)
+    Vc = V.copy()
+    tri = F[0]
+    Vc[tri[0]] = 0.5 * (V[tri[1]] + V[tri[2]])
+    cases["collinear in closed mesh"] = (Vc, F, np.ones(n, bool))
+    # a closed mesh with one face duplicated: its three edges become non-manifold
+    Fn = np.vstack((F, F[:1]))
+    dn = np.ones(n, bool)
+    dn[F[0]] = False
+    cases["non-manifold edges"] = (V, Fn, dn)
+    # a vertex whose every triangle is degenerate (its whole fan collapsed) has zero area
+    Vz = V.copy()
+    ring = np.unique(F[(F == 0).any(1)])
+    Vz[ring] = Vz[0]
+    cases["collapsed fan"] = (Vz, F, None)
+    return cases
+
+
+CASES = degenerate_cases()
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_degenerate_input_finite_and_masked(name):
+    V, P, expected_defined = CASES[name]
+    t = topo(V, P)
+    for qname, (val, d) in all_quantities(V, t).items():
+        assert val.shape == (len(V),) and d.shape == (len(V),) and d.dtype == bool
+        assert np.isfinite(val).all(), (name, qname)
+        assert np.all(val[~d] == 0.0), (name, qname)  # undefined → 0.0, never NaN
+        assert not d[t.fixed_vertices].any(), (name, qname)
+        if expected_defined is not None and qname != "H_U":
+            np.testing.assert_array_equal(d, expected_defined, err_msg=f"{name} {qname}")
+
+
+def test_collapsed_fan_vertex_is_undefined():
+    V, P, _ = CASES["collapsed fan"]
+    t = topo(V, P)
+    from addon.core.laplace import triangle_geometry, vertex_areas
+
+    g = triangle_geometry(V, t.triangles)
+    A = vertex_areas(len(V), t.triangles, g)
+    zero = A == 0
+    assert zero[0]
+    for a in AREAS:
+        assert not mean_curvature(V, t, a)[1][zero].any()
+        assert not gaussian_curvature(V, t, a)[1][zero].any()
+        assert mean_curvature(V, t, a)[1][~zero].all()
+
+
+@pytest.mark.parametrize(
+    "fn",
+    [
+        uniform_mean_curvature,
+        mean_curvature,
+        gaussian_curvature,
+        principal_curvatures,
+        lambda V, t: curvature(V, t, "MEAN", area="voronoi"),
+    ],
+)
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_nonfinite_coordinates_raise_with_count(fn, bad):
+    V, F = icosphere(1)
+    V = V.copy()
+    V[[3, 7, 11], 1] = bad
+    V[7, 2] = bad  # two bad coordinates in one vertex still count once
+    with pytest.raises(ValueError, match=r"\b3 vertices\b"):
+        fn(V, topo(V, F))
+    V[[7, 11]] = 0.0
+    with pytest.raises(ValueError, match=r"\b1 vertex\b"):
+        fn(V, topo(V, F))
+
+
+def test_dispatch_matches_functions_and_rejects_unknown():
+    V, F = icosphere(2)
+    t = topo(V, F)
+    np.testing.assert_array_equal(curvature(V, t, "UNIFORM_MEAN")[0], uniform_mean_curvature(V, t)[0])
+    np.testing.assert_array_equal(
+        curvature(V, t, "MEAN", area="voronoi", signed=True)[0], mean_curvature(V, t, "voronoi", True)[0]
+    )
+    np.testing.assert_array_equal(curvature(V, t, "GAUSSIAN", area="voronoi")[0], gaussian_curvature(V, t, "voronoi")[0])
+    with pytest.raises(ValueError, match="kind"):
+        curvature(V, t, "CURVY")
+    with pytest.raises(ValueError, match="area"):
+        mean_curvature(V, t, area="circumcentric")
+    with pytest.raises(ValueError, match="shape"):
+        mean_curvature(V[:, :2], t)
+
+
+def test_float32_input_computed_in_float64():
+    V, F = icosphere(2)
+    t = topo(V, F)
+    V32 = V.astype(np.float32)
+    H32, _ = mean_curvature(V32, t)
+    H64, _ = mean_curvature(V32.astype(np.float64), t)
+    assert H32.dtype == np.float64
+    np.testing.assert_array_equal(H32, H64)
