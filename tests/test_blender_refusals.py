@@ -1,0 +1,110 @@
+"""Bad input through the operators: a clear error, 'CANCELLED', and the mesh exactly as it was."""
+
+import numpy as np
+import pytest
+
+from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene  # noqa: F401
+import addon
+from addon.core.primitives import icosphere
+
+OPERATORS = [
+    ("lapis_curvature", dict(kind="UNIFORM_MEAN")),
+    ("lapis_curvature", dict(kind="MEAN", area="VORONOI")),
+    ("lapis_curvature", dict(kind="GAUSSIAN")),
+    ("lapis_smooth", dict(method="UNIFORM")),
+    ("lapis_smooth", dict(method="COTAN")),
+    ("lapis_enhance", dict(method="UNIFORM")),
+    ("lapis_enhance", dict(method="COTAN")),
+]
+
+
+def _call_expecting_error(op, props, match):
+    with pytest.raises(RuntimeError, match=match):
+        getattr(bpy.ops.mesh, op)(**props)
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_nan_coordinates_are_refused_with_a_count(scene, op, props):
+    V, F = icosphere(2)
+    V[[3, 7, 9]] = [np.nan, 0, np.inf]
+    obj = add_mesh("Broken", V, F)
+    before = positions(obj)
+    names = set(obj.data.attributes.keys())
+    _call_expecting_error(op, props, "3 vertices with NaN or infinite coordinates")
+    np.testing.assert_array_equal(positions(obj), before)  # assert_array_equal treats NaN == NaN
+    assert set(obj.data.attributes.keys()) == names
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_empty_and_faceless_meshes_are_refused(scene, op, props):
+    add_mesh("Empty", np.zeros((0, 3)), [])
+    _call_expecting_error(op, props, "no vertices")
+    scene.objects["Empty"].select_set(False)
+    loose = add_mesh("Loose", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [])
+    before = positions(loose)
+    _call_expecting_error(op, props, "no faces")
+    np.testing.assert_array_equal(positions(loose), before)
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_one_bad_object_leaves_the_others_untouched(scene, op, props):
+    V, F = icosphere(2)
+    good = add_mesh("Good", V * (1 + 0.1 * np.sin(7 * V[:, :1])), F)
+    bad_V = V.copy()
+    bad_V[0] = np.nan
+    add_mesh("Bad", bad_V, F)
+    good.select_set(True)
+    before = positions(good)
+    _call_expecting_error(op, props, "'Bad'")
+    np.testing.assert_array_equal(positions(good), before)
+    assert "mean_curvature" not in good.data.attributes
+
+
+def test_non_mesh_objects_disable_the_buttons(scene):
+    empty = bpy.data.objects.new("Empty", None)
+    scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = empty
+    empty.select_set(True)
+    for op, _ in OPERATORS:
+        assert not getattr(bpy.ops.mesh, op).poll()
+
+
+def test_huge_alpha_and_iterations_stay_finite(scene, capfd):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
+    before = positions(obj)
+    assert bpy.ops.mesh.lapis_enhance(method="COTAN", alpha=1000.0, iterations=200) == {"FINISHED"}
+    after = positions(obj)
+    assert np.isfinite(after).all() and not np.array_equal(after, before)
+
+
+def test_a_single_triangle_is_all_boundary(scene):
+    obj = add_mesh("Tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    before = positions(obj)
+    assert bpy.ops.mesh.lapis_smooth(method="COTAN") == {"FINISHED"}
+    np.testing.assert_array_equal(positions(obj), before)
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    assert (attribute(obj, "gaussian_curvature") == 0).all()
+    assert scene.lapis.legend_undefined == 3
+
+
+def test_shape_keys_use_and_change_the_basis(scene):
+    V, F = icosphere(2)
+    obj = add_mesh("Keyed", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
+    obj.shape_key_add(name="Basis")
+    assert bpy.ops.mesh.lapis_smooth(iterations=2) == {"FINISHED"}
+    basis = np.empty(len(V) * 3, dtype=np.float32)
+    obj.data.shape_keys.reference_key.data.foreach_get("co", basis)
+    np.testing.assert_array_equal(basis.reshape(-1, 3), positions(obj).astype(np.float32))
+
+
+def test_register_and_unregister_twice(scene):
+    for _ in range(2):
+        addon.unregister()
+        assert not hasattr(bpy.types, "MESH_OT_lapis_smooth")
+        assert not hasattr(bpy.types.Scene, "lapis")
+        addon.register()
+        assert hasattr(bpy.types, "MESH_OT_lapis_smooth") and hasattr(bpy.types, "VIEW3D_PT_lapis")
+    V, F = icosphere(1)
+    add_mesh("Sphere", V, F)
+    assert bpy.ops.mesh.lapis_curvature() == {"FINISHED"}
