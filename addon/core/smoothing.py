@@ -8,6 +8,8 @@ vertices never move.
 ``V: (n,3) float64`` positions; ``weights: (n,) float`` in [0, 1] scales
 each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
 group). Returns new positions ``(n,3) float64``; the input is not modified.
+``ValueError`` for non-finite coordinates, a negative ``iterations``, a
+non-finite ``step``, or a step so large that positions would overflow.
 """
 
 from __future__ import annotations
@@ -35,16 +37,37 @@ def movable_weights(topology, weights=None):
     return np.where(topology.fixed_vertices, 0.0, w)
 
 
+def _check_parameters(iterations, step):
+    """Validate ``iterations`` (int ≥ 0) and ``step`` (finite); return them as int and float."""
+    iterations = int(iterations)
+    if iterations < 0:
+        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    step = float(step)
+    if not np.isfinite(step):
+        raise ValueError(f"step must be a finite number, not {step}")
+    return iterations, step
+
+
 def _iterate(V, topology, iterations, step, weights, progress, laplacian_of):
+    iterations, step = _check_parameters(iterations, step)
     X = check_finite(V).copy()
     w = movable_weights(topology, weights)
     moving = np.flatnonzero(w > 0.0)
     factor = (step * w[moving])[:, None]
-    for i in range(int(iterations)):
-        L = laplacian_of(X)
-        X[moving] += factor * L[moving]
-        if progress is not None:
-            progress(i + 1, iterations)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i in range(iterations):
+            L = laplacian_of(X)
+            X[moving] += factor * L[moving]
+            if progress is not None:
+                progress(i + 1, iterations)
+    if not np.isfinite(X).all():
+        # Only reachable with a step far outside (0, 1]: refuse rather than return inf/NaN.
+        bad = int((~np.isfinite(X).all(axis=1)).sum())
+        raise ValueError(
+            f"smoothing diverged (step {step:g}, {iterations} iterations): {bad:,} "
+            f"{'vertices' if bad != 1 else 'vertex'} would get infinite coordinates; "
+            "use a step between 0 and 1"
+        )
     return X
 
 
