@@ -167,10 +167,11 @@ def test_hemisphere_interior_analytic(hemisphere):
     np.testing.assert_array_equal(du, ~b)
 
 
-@pytest.mark.parametrize("jitter", [0.0, 0.3])
+@pytest.mark.parametrize("jitter", [0.0, 0.24])
 @pytest.mark.parametrize("tilted", [False, True])
 def test_flat_planes_have_zero_curvature(jitter, tilted):
     V, F = grid_plane(24, 20, jitter=jitter, seed=7)
+    assert np.all(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])[:, 2] > 0)  # no fold
     if tilted:  # a general plane, not just z = 0
         c, s = np.cos(0.7), np.sin(0.7)
         R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
