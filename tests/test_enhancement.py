@@ -1,0 +1,129 @@
+"""Feature enhancement x* = x_out + α (x_in − x_out): identity at α = 1, boundary, reference, extremes."""
+
+import numpy as np
+import pytest
+
+from addon.core import MeshTopology, count_flipped_triangles, enhance, smooth
+from addon.core.enhancement import blend
+from addon.core.primitives import icosphere
+from reference import Reference, rel_inf
+
+METHODS = ("UNIFORM", "COTAN")
+
+
+def topo(V, F):
+    return MeshTopology.from_polygons(len(V), F)
+
+
+@pytest.fixture(scope="module")
+def bumpy():
+    V, F = icosphere(3)
+    rng = np.random.default_rng(21)
+    V = V * (1 + 0.03 * rng.standard_normal(len(V)))[:, None]
+    return V, topo(V, F)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_alpha_one_returns_input_exactly(bumpy, method):
+    V, t = bumpy
+    X = enhance(V, t, method, iterations=10, alpha=1.0)
+    np.testing.assert_array_equal(X, V)
+    assert X is not V
+    w = np.linspace(0, 1, len(V))
+    np.testing.assert_array_equal(enhance(V, t, method, iterations=3, alpha=1, weights=w), V)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_alpha_zero_is_the_smoothed_mesh_and_linear_in_alpha(bumpy, method):
+    V, t = bumpy
+    S = smooth(V, t, method, iterations=6)
+    np.testing.assert_array_equal(enhance(V, t, method, iterations=6, alpha=0.0), S)
+    for alpha in (2.0, 3.5):
+        X = enhance(V, t, method, iterations=6, alpha=alpha)
+        np.testing.assert_allclose(X, S + alpha * (V - S), rtol=0, atol=1e-15)
+        # amplification: the high-frequency band grows by exactly α
+        np.testing.assert_allclose(X - S, alpha * (V - S), rtol=1e-12, atol=1e-15)
+
+
+def test_defaults_are_cotan_10_iterations_alpha_2(bumpy):
+    V, t = bumpy
+    S = smooth(V, t, "COTAN", iterations=10, step=0.5)
+    np.testing.assert_allclose(enhance(V, t), S + 2.0 * (V - S), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_boundary_fixed(hemisphere, method):
+    V, P = hemisphere
+    t = topo(V, P)
+    b = t.boundary_vertices
+    X = enhance(V, t, method, iterations=10, alpha=4.0)
+    np.testing.assert_array_equal(X[b], V[b])
+    assert np.abs(X[~b] - V[~b]).max() > 1e-4
+
+
+def test_pinned_vertices_stay(bumpy):
+    V, t = bumpy
+    w = np.ones(len(V))
+    w[:50] = 0
+    X = enhance(V, t, "COTAN", iterations=5, alpha=3.0, weights=w)
+    np.testing.assert_array_equal(X[:50], V[:50])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_bunny_against_reference(bunny_case, method):
+    V, _, t, R = bunny_case
+    X = enhance(V, t, method, iterations=10, alpha=2.0)
+    Y = R.enhance(V, method, 10, 2.0)
+    assert rel_inf(X, Y) < 1e-10
+    assert rel_inf(X - V, Y - V) < 1e-10
+
+
+def test_hemisphere_against_reference(hemisphere):
+    V, P = hemisphere
+    R = Reference(V, P)
+    X = enhance(V, topo(V, P), "COTAN", iterations=3, alpha=2.5)
+    assert rel_inf(X - V, R.enhance(V, "COTAN", 3, 2.5) - V) < 1e-10
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(bumpy, method):
+    V, t = bumpy
+    for alpha, iterations in ((1e6, 10), (50.0, 500), (1e12, 50)):
+        X = enhance(V, t, method, iterations=iterations, alpha=alpha)
+        assert np.isfinite(X).all()
+    X = enhance(V, t, method, iterations=10, alpha=1e6)
+    assert count_flipped_triangles(V, X, t) > 0  # folding is reported, not hidden
+    assert count_flipped_triangles(V, enhance(V, t, method, alpha=1.0), t) == 0
+
+
+def test_nonfinite_or_overflowing_alpha_is_refused(bumpy):
+    V, t = bumpy
+    for alpha in (np.inf, -np.inf, np.nan):
+        with pytest.raises(ValueError, match="alpha"):
+            enhance(V, t, "COTAN", iterations=2, alpha=alpha)
+    with pytest.raises(ValueError, match="alpha .*too large"):
+        enhance(V * 1e10, t, "UNIFORM", iterations=2, alpha=1e300)
+    with pytest.raises(ValueError, match="alpha"):
+        blend(V, V * 0.5, np.nan)
+
+
+def test_nonfinite_input_raises_with_count(bumpy):
+    V, t = bumpy
+    V = V.copy()
+    V[4] = np.inf
+    with pytest.raises(ValueError, match=r"\b1 vertex\b"):
+        enhance(V, t)
+
+
+def test_blend_identity_and_formula():
+    rng = np.random.default_rng(0)
+    A, B = rng.normal(size=(2, 20, 3))
+    np.testing.assert_array_equal(blend(A, B, 1.0), A)
+    np.testing.assert_array_equal(blend(A, B, 0.0), B)
+    np.testing.assert_allclose(blend(A, B, 2.0), 2 * A - B, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("s", [1e-7, 1e7])
+def test_enhancement_commutes_with_scaling(bumpy, s):
+    V, t = bumpy
+    np.testing.assert_allclose(enhance(V * s, t, "COTAN", 5, 2.0) / s, enhance(V, t, "COTAN", 5, 2.0), atol=1e-12)

@@ -1,0 +1,78 @@
+"""Flipped-triangle count between two states of a mesh."""
+
+import numpy as np
+import pytest
+
+from addon.core import MeshTopology, count_flipped_triangles
+from addon.core.primitives import grid_plane, icosphere
+from addon.core.quality import flipped_triangles
+
+
+def rotation_z(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+
+
+def test_identical_states_have_no_flips():
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    assert count_flipped_triangles(V, V, t) == 0
+    assert count_flipped_triangles(V, 0.5 * V + 3.0, t) == 0  # scaling/translation keep normals
+
+
+def test_mirror_flips_every_triangle_of_a_plane():
+    V, F = grid_plane(9, 7, jitter=0.2)
+    t = MeshTopology.from_triangles(len(V), F)
+    # mirroring in x reverses the orientation: every normal (0,0,1) becomes (0,0,-1)
+    assert count_flipped_triangles(V, V * np.array([-1.0, 1.0, 1.0]), t) == len(F)
+    # a point reflection of a closed sphere keeps every normal: n(−V) = n(V)
+    S, G = icosphere(2)
+    assert count_flipped_triangles(S, -S, MeshTopology.from_triangles(len(S), G)) == 0
+
+
+def test_ninety_degree_threshold():
+    V, F = grid_plane(6, 6)
+    V = V + np.array([0.0, 0.0, 0.0])
+    t = MeshTopology.from_triangles(len(V), F)
+    tilt = lambda deg: V @ np.array(  # noqa: E731
+        [[1, 0, 0], [0, np.cos(np.radians(deg)), -np.sin(np.radians(deg))], [0, np.sin(np.radians(deg)), np.cos(np.radians(deg))]]
+    ).T
+    assert count_flipped_triangles(V, tilt(89.0), t) == 0
+    assert count_flipped_triangles(V, tilt(91.0), t) == len(F)
+    assert count_flipped_triangles(V, V @ rotation_z(170).T, t) == 0  # in-plane rotation: normal unchanged
+
+
+def test_pushing_one_vertex_through_the_plane_flips_only_its_fan():
+    V, F = grid_plane(7, 7)
+    t = MeshTopology.from_triangles(len(V), F)
+    c = 3 * 7 + 3
+    W = V.copy()
+    # move the centre vertex far across a neighbour's opposite edges, in-plane
+    W[c, :2] += np.array([2.5, 2.5]) / 6
+    flipped = flipped_triangles(V, W, t)
+    assert flipped.any()
+    assert np.all((F[flipped] == c).any(axis=1))  # only triangles containing the moved vertex
+
+
+def test_degenerate_states_are_not_counted():
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0.0]])
+    t = MeshTopology.from_triangles(3, [[0, 1, 2]])
+    collapsed = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]])
+    assert count_flipped_triangles(V, collapsed, t) == 0
+    assert count_flipped_triangles(collapsed, V, t) == 0
+    empty = MeshTopology.from_triangles(0, np.zeros((0, 3), int))
+    assert count_flipped_triangles(np.zeros((0, 3)), np.zeros((0, 3)), empty) == 0
+
+
+@pytest.mark.parametrize("n", [1, 5])
+def test_count_matches_mask(n):
+    V, F = icosphere(n % 3 + 1)
+    t = MeshTopology.from_triangles(len(V), F)
+    rng = np.random.default_rng(n)
+    W = V + rng.normal(scale=0.3, size=V.shape)
+    mask = flipped_triangles(V, W, t)
+    assert mask.dtype == bool and mask.shape == (len(F),)
+    assert count_flipped_triangles(V, W, t) == int(mask.sum()) > 0
+    # independent check from the triangle normals
+    nrm = lambda X: np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])  # noqa: E731
+    np.testing.assert_array_equal(mask, np.einsum("ij,ij->i", nrm(V), nrm(W)) < 0)
