@@ -1,0 +1,1017 @@
+"""Render the README's figures headlessly through Lapis' own operators, and measure the numbers
+that docs/signal_processing.md quotes.
+
+    bash scripts/figures.sh                  # everything (creates the environment once)
+    python scripts/render_figures.py [--quick] [--only fig1,fig4] [--res 720] [--samples 24]
+
+Every mesh change in a figure is a call of ``bpy.ops.mesh.lapis_curvature`` /
+``lapis_smooth`` / ``lapis_enhance`` on the imported mesh; the script only
+snapshots the resulting positions and colour attributes and renders each
+snapshot with Cycles on the CPU (a soft three-point light plus a dim ambient
+world, neutral background, camera fitted to the union of all snapshots of a
+figure, so before/after panels share their framing). Panels, titles and colour
+bars are composed with matplotlib. The measurements (numpy, on Lapis' core
+and on the operators' results) go to ``docs/figures/measurements.json``;
+``docs/figures/README_snippet.md`` lists every image with its parameters.
+"""
+
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from _lapis import REPO_ROOT, ensure_lapis, script_args  # noqa: E402
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+if REPO_ROOT not in sys.path:
+    sys.path.insert(0, REPO_ROOT)
+
+OUT = os.path.join(REPO_ROOT, "docs", "figures")
+DATA = os.path.join(REPO_ROOT, "data")
+TMP = tempfile.mkdtemp(prefix="lapis_figures_")
+
+ARGS = script_args()
+QUICK = "--quick" in ARGS
+
+
+def _arg(name, default):
+    if name in ARGS:
+        return ARGS[ARGS.index(name) + 1]
+    return default
+
+
+RES = int(_arg("--res", 300 if QUICK else 720))
+SAMPLES = int(_arg("--samples", 8 if QUICK else 24))
+ONLY = set(filter(None, _arg("--only", "").split(",")))
+
+# ----------------------------------------------------------------------------------------------
+# Scene, import, operators
+# ----------------------------------------------------------------------------------------------
+
+RENDER_COLOR = "lapis_render_color"
+
+
+def clear_scene():
+    for ob in list(bpy.data.objects):
+        bpy.data.objects.remove(ob, do_unlink=True)
+    for coll in (bpy.data.meshes, bpy.data.materials, bpy.data.lights, bpy.data.cameras):
+        for block in list(coll):
+            coll.remove(block)
+
+
+def setup_render():
+    sc = bpy.context.scene
+    sc.render.engine = "CYCLES"
+    sc.cycles.device = "CPU"
+    sc.cycles.samples = SAMPLES
+    sc.cycles.use_adaptive_sampling = True
+    sc.cycles.max_bounces = 4
+    try:
+        sc.cycles.use_denoising = True
+        sc.cycles.denoiser = "OPENIMAGEDENOISE"
+    except (AttributeError, TypeError):
+        sc.cycles.use_denoising = False
+        sc.cycles.samples = SAMPLES * 4
+    sc.render.film_transparent = True
+    sc.render.resolution_x = RES
+    sc.render.resolution_y = RES
+    sc.render.resolution_percentage = 100
+    sc.render.image_settings.file_format = "PNG"
+    sc.render.image_settings.color_mode = "RGBA"
+    # Standard view transform: the colour maps come out as their sRGB control points (AgX/Filmic
+    # would desaturate them and the colour bar would not match).
+    sc.view_settings.view_transform = "Standard"
+    sc.view_settings.look = "None"
+    world = bpy.data.worlds.get("LapisWorld") or bpy.data.worlds.new("LapisWorld")
+    world.use_nodes = True
+    bg = world.node_tree.nodes.get("Background")
+    bg.inputs["Color"].default_value = (0.85, 0.87, 0.9, 1.0)
+    bg.inputs["Strength"].default_value = 0.45
+    sc.world = world
+
+
+def import_mesh(filename):
+    path = os.path.join(DATA, filename)
+    bpy.ops.object.select_all(action="DESELECT") if bpy.context.view_layer.objects else None
+    if filename.endswith(".obj"):
+        bpy.ops.wm.obj_import(filepath=path)
+    elif filename.endswith(".ply"):
+        bpy.ops.wm.ply_import(filepath=path)
+    else:
+        raise ValueError(filename)
+    ob = bpy.context.selected_objects[0]
+    bpy.context.view_layer.objects.active = ob
+    ob.select_set(True)
+    # Imported colour attributes (PLY) would compete with ours.
+    for attr in list(ob.data.color_attributes):
+        ob.data.color_attributes.remove(attr)
+    return ob
+
+
+def add_primitive(name, V, F):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(V.tolist(), [], F.tolist())
+    me.update()
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    bpy.ops.object.select_all(action="DESELECT")
+    bpy.context.view_layer.objects.active = ob
+    ob.select_set(True)
+    return ob
+
+
+def shade(ob, mode="smooth"):
+    me = ob.data
+    n = len(me.polygons)
+    me.polygons.foreach_set("use_smooth", np.full(n, mode != "flat", dtype=bool))
+    if mode == "angle":
+        try:
+            bpy.ops.object.shade_smooth_by_angle(angle=math.radians(40))
+        except (AttributeError, RuntimeError):
+            pass
+    me.update()
+
+
+def op(name, **props):
+    """Run a Lapis operator on the selected mesh; returns the properties for the record."""
+    fn = getattr(bpy.ops.mesh, "lapis_" + name)
+    result = fn(**props)
+    if "FINISHED" not in result:
+        raise RuntimeError(f"mesh.lapis_{name}({props}) returned {result}")
+    return {"operator": f"mesh.lapis_{name}", **props}
+
+
+def positions(ob):
+    me = ob.data
+    n = len(me.vertices)
+    buf = np.empty(3 * n, dtype=np.float32)
+    me.vertices.foreach_get("co", buf)
+    return buf.reshape(n, 3).astype(np.float64)
+
+
+def set_positions(ob, V):
+    ob.data.vertices.foreach_set("co", V.astype(np.float32).reshape(-1))
+    ob.data.update()
+
+
+def colors(ob, name):
+    attr = ob.data.color_attributes[name]
+    buf = np.empty(4 * len(attr.data), dtype=np.float32)
+    attr.data.foreach_get("color", buf)
+    return buf.reshape(-1, 4)
+
+
+def point_values(ob, name):
+    attr = ob.data.attributes[name]
+    buf = np.empty(len(attr.data), dtype=np.float32)
+    attr.data.foreach_get("value", buf)
+    return buf.astype(np.float64)
+
+
+def legend():
+    s = bpy.context.scene.lapis
+    return {"min": float(s.legend_min), "max": float(s.legend_max), "colormap": s.legend_colormap,
+            "undefined": int(s.legend_undefined)}
+
+
+def topology_of(ob):
+    from addon.blender.mesh_io import read_mesh
+
+    return read_mesh(ob).topology
+
+
+# ----------------------------------------------------------------------------------------------
+# Materials, lights, camera
+# ----------------------------------------------------------------------------------------------
+
+CLAY = (0.72, 0.70, 0.66)
+LIGHT_POWER = float(os.environ.get("LAPIS_LIGHT", "18"))
+
+
+def material(use_colors, wire=False, base=CLAY):
+    mat = bpy.data.materials.new("LapisMat")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    bsdf = nt.nodes.get("Principled BSDF")
+    bsdf.inputs["Roughness"].default_value = 0.55
+    for key in ("Specular IOR Level", "Specular"):
+        if key in bsdf.inputs:
+            bsdf.inputs[key].default_value = 0.25
+            break
+    if use_colors:
+        attr = nt.nodes.new("ShaderNodeVertexColor")
+        attr.layer_name = RENDER_COLOR
+        color_out = attr.outputs["Color"]
+    else:
+        rgb = nt.nodes.new("ShaderNodeRGB")
+        rgb.outputs[0].default_value = (*[c ** 2.2 for c in base], 1.0)
+        color_out = rgb.outputs[0]
+    if wire:
+        wf = nt.nodes.new("ShaderNodeWireframe")
+        wf.use_pixel_size = True
+        wf.inputs["Size"].default_value = 0.9
+        mix = nt.nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        nt.links.new(wf.outputs[0], mix.inputs["Factor"])
+        nt.links.new(color_out, mix.inputs[6])
+        mix.inputs[7].default_value = (0.02, 0.02, 0.025, 1.0)
+        color_out = mix.outputs[2]
+    nt.links.new(color_out, bsdf.inputs["Base Color"])
+    return mat
+
+
+def _basis(azimuth, elevation):
+    """Unit vector from the target to the camera, and the camera's right/up vectors (world, Z up)."""
+    az, el = math.radians(azimuth), math.radians(elevation)
+    back = np.array([math.sin(az) * math.cos(el), -math.cos(az) * math.cos(el), math.sin(el)])
+    right = np.cross(np.array([0.0, 0.0, 1.0]), back)
+    right /= np.linalg.norm(right)
+    up = np.cross(back, right)
+    return back, right, up
+
+
+def fit_camera(points, azimuth, elevation, lens=70.0, margin=1.06):
+    """Perspective camera looking at ``points`` (world, (n,3)) from a direction, all points in view."""
+    back, right, up = _basis(azimuth, elevation)
+    sensor = 36.0
+    t = (sensor / 2) / lens / margin
+    center = 0.5 * (points.min(0) + points.max(0))
+    for _ in range(3):
+        p = points - center
+        pr, pu, pb = p @ right, p @ up, p @ back
+        d = max(np.max(np.abs(pr) / t + pb), np.max(np.abs(pu) / t + pb))
+        # Re-centre on the projected extent.
+        depth = d - pb
+        xr, yu = pr / depth, pu / depth
+        shift_r = 0.5 * (xr.max() + xr.min())
+        shift_u = 0.5 * (yu.max() + yu.min())
+        center = center + (shift_r * right + shift_u * up) * d
+    p = points - center
+    d = max(np.max(np.abs(p @ right) / t + p @ back), np.max(np.abs(p @ up) / t + p @ back))
+    cam_data = bpy.data.cameras.new("LapisCam")
+    cam_data.lens = lens
+    cam_data.sensor_width = sensor
+    cam_data.clip_start = d * 0.01
+    cam_data.clip_end = d * 10
+    cam = bpy.data.objects.new("LapisCam", cam_data)
+    bpy.context.scene.collection.objects.link(cam)
+    loc = center + back * d
+    cam.location = loc.tolist()
+    _look_at(cam, center)
+    bpy.context.scene.camera = cam
+    _lights(center, back, right, up, d)
+    return cam
+
+
+def _look_at(obj, target):
+    from mathutils import Vector
+
+    direction = Vector(target.tolist()) - obj.location
+    obj.rotation_euler = direction.to_track_quat("-Z", "Y").to_euler()
+
+
+def _lights(center, back, right, up, d):
+    """Soft three-point light placed relative to the camera, scaled to the distance."""
+    rigs = [  # (name, direction in camera frame (right, up, back), power factor, size factor)
+        ("Key", (-0.8, 0.7, 0.9), 1.0, 0.6),
+        ("Fill", (1.0, 0.1, 0.8), 0.35, 1.0),
+        ("Rim", (0.3, 0.8, -1.0), 0.6, 0.5),
+    ]
+    for name, (r, u, b), power, size in rigs:
+        v = r * right + u * up + b * back
+        v /= np.linalg.norm(v)
+        ld = bpy.data.lights.new(name, "AREA")
+        ld.shape = "DISK"
+        ld.size = size * d
+        ld.energy = power * LIGHT_POWER * d * d
+        lo = bpy.data.objects.new(name, ld)
+        bpy.context.scene.collection.objects.link(lo)
+        lo.location = (center + v * d).tolist()
+        _look_at(lo, center)
+
+
+def world_points(ob, V):
+    M = np.array(ob.matrix_world)
+    return V @ M[:3, :3].T + M[:3, 3]
+
+
+# ----------------------------------------------------------------------------------------------
+# Snapshots and rendering
+# ----------------------------------------------------------------------------------------------
+
+
+class Snapshot:
+    def __init__(self, ob, label, color_attr=None, wire=False):
+        self.label = label
+        self.V = positions(ob)
+        self.colors = colors(ob, color_attr) if color_attr else None
+        self.legend = legend() if color_attr else None
+        self.wire = wire
+
+
+def render_snapshots(ob, snaps, view, name):
+    """Render each snapshot with one camera fitted to all of them; returns the PNG paths."""
+    az, el = view
+    pts = np.concatenate([world_points(ob, s.V) for s in snaps])
+    if len(pts) > 200000:
+        pts = pts[:: len(pts) // 200000 + 1]
+    fit_camera(pts, az, el)
+    me = ob.data
+    paths = []
+    for i, s in enumerate(snaps):
+        set_positions(ob, s.V)
+        if s.colors is not None:
+            attr = me.color_attributes.get(RENDER_COLOR) or me.color_attributes.new(RENDER_COLOR, "FLOAT_COLOR",
+                                                                                      "POINT")
+            attr.data.foreach_set("color", s.colors.reshape(-1))
+        mat = material(s.colors is not None, s.wire)
+        me.materials.clear()
+        me.materials.append(mat)
+        path = os.path.join(TMP, f"{name}_{i}.png")
+        bpy.context.scene.render.filepath = path
+        bpy.ops.render.render(write_still=True)
+        paths.append(path)
+    set_positions(ob, snaps[0].V)
+    return paths
+
+
+# ----------------------------------------------------------------------------------------------
+# Composition (matplotlib)
+# ----------------------------------------------------------------------------------------------
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update({"font.family": "DejaVu Sans", "font.size": 11, "axes.titlesize": 12})
+    return plt
+
+
+def _cmap(name):
+    from matplotlib.colors import LinearSegmentedColormap
+
+    from addon.core.colormap import COLORMAPS
+
+    return LinearSegmentedColormap.from_list(name, COLORMAPS[name], N=256)
+
+
+def _crop_union(images, pad=0.03):
+    alpha = np.zeros(images[0].shape[:2], dtype=bool)
+    for im in images:
+        alpha |= im[..., 3] > 0.02
+    rows, cols = np.flatnonzero(alpha.any(1)), np.flatnonzero(alpha.any(0))
+    if not len(rows):
+        return images
+    h, w = alpha.shape
+    p = int(pad * max(h, w))
+    r0, r1 = max(rows[0] - p, 0), min(rows[-1] + p + 1, h)
+    c0, c1 = max(cols[0] - p, 0), min(cols[-1] + p + 1, w)
+    return [im[r0:r1, c0:c1] for im in images]
+
+
+BACKGROUND = (0.965, 0.965, 0.97)
+
+
+def compose(paths, captions, out_name, title=None, colorbar=None, ncols=None):
+    """Panels side by side (identical crop), captions below, optional colour bar on the right.
+
+    ``colorbar``: dict(min, max, colormap, label, undefined) from the operator's legend.
+    """
+    import matplotlib.image as mpimg
+
+    plt = _mpl()
+    images = _crop_union([mpimg.imread(p) for p in paths])
+    n = len(images)
+    ncols = ncols or n
+    nrows = math.ceil(n / ncols)
+    h, w = images[0].shape[:2]
+    panel_w = 4.2
+    panel_h = panel_w * h / w
+    cb_w = 1.3 if colorbar else 0.0
+    fig_w = max(panel_w * ncols + cb_w, 7.4)
+    x0 = (fig_w - cb_w - panel_w * ncols) / 2  # panels centred left of the colour bar
+    cap_h = 0.75
+    title_h = 0.5 if title else 0.1
+    fig_h = nrows * (panel_h + cap_h) + title_h
+    fig = plt.figure(figsize=(fig_w, fig_h), facecolor=BACKGROUND)
+    top = 1 - title_h / fig_h
+    cell_h = top / nrows
+    for k, (im, cap) in enumerate(zip(images, captions)):
+        r, c = divmod(k, ncols)
+        left = (x0 + c * panel_w) / fig_w
+        bottom = top - (r + 1) * cell_h + cap_h / fig_h
+        ax = fig.add_axes((left, bottom, panel_w / fig_w, panel_h / fig_h))
+        rgb = im[..., :3] * im[..., 3:4] + np.array(BACKGROUND) * (1 - im[..., 3:4])
+        ax.imshow(np.clip(rgb, 0, 1), interpolation="lanczos")
+        ax.axis("off")
+        fig.text(left + 0.5 * panel_w / fig_w, bottom - 0.04 / fig_h, cap, ha="center", va="top",
+                 fontsize=10, linespacing=1.3, color="0.15")
+    if title:
+        fig.text(0.5, 1 - 0.12 / fig_h, title, ha="center", va="top", fontsize=13, weight="bold", color="0.1")
+    if colorbar:
+        from matplotlib.cm import ScalarMappable
+        from matplotlib.colors import Normalize
+
+        cb_h = min(nrows * panel_h * 0.8, 4.5)
+        cax = fig.add_axes((1 - (cb_w - 0.25) / fig_w, (fig_h - title_h - cb_h) / 2 / fig_h + 0.2 / fig_h,
+                            0.2 / fig_w, cb_h / fig_h))
+        sm = ScalarMappable(Normalize(colorbar["min"], colorbar["max"]), _cmap(colorbar["colormap"]))
+        cb = fig.colorbar(sm, cax=cax, extend="both")
+        cb.set_label(colorbar["label"], fontsize=10)
+        cb.ax.tick_params(labelsize=9)
+        cb.formatter.set_powerlimits((-3, 4))
+        cb.update_ticks()
+    out = os.path.join(OUT, out_name)
+    fig.savefig(out, dpi=_dpi(fig_w), facecolor=BACKGROUND)
+    plt.close(fig)
+    _shrink_png(out)
+    return out
+
+
+def _dpi(fig_w):
+    max_w = 900 if QUICK else 1800
+    return min(150, max_w / fig_w)
+
+
+def _shrink_png(path, limit=380_000):
+    """Quantise a PNG to a 256-colour palette when it is over ``limit`` bytes."""
+    if os.path.getsize(path) <= limit:
+        return
+    from PIL import Image
+
+    im = Image.open(path).convert("RGB")
+    q = im.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.FLOYDSTEINBERG)
+    q.save(path, optimize=True)
+    if os.path.getsize(path) > limit:
+        scale = math.sqrt(limit / os.path.getsize(path)) * 0.95
+        im = im.resize((int(im.width * scale), int(im.height * scale)), Image.Resampling.LANCZOS)
+        im.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# Measurements on arrays (Lapis' core, numpy)
+# ----------------------------------------------------------------------------------------------
+
+
+def fold_edges(V, topology):
+    """Interior edges whose two triangles' normals differ by more than 90° (a fold / crease)."""
+    from addon.core.laplace import triangle_geometry
+
+    T = topology.triangles
+    g = triangle_geometry(V, T)
+    e = np.sort(np.concatenate((T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]])), axis=1)
+    f = np.tile(np.arange(len(T)), 3)
+    key = e[:, 0] * len(V) + e[:, 1]
+    o = np.argsort(key, kind="stable")
+    k, fo, eo = key[o], f[o], e[o]
+    same = k[1:] == k[:-1]
+    a, b = fo[:-1][same], fo[1:][same]
+    folded = np.einsum("ij,ij->i", g.normal[a], g.normal[b]) < 0.0
+    return eo[:-1][same][folded]
+
+
+def volume(V, topology):
+    T = topology.triangles
+    a, b, c = V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def split_displacement(V0, V1, topology):
+    """RMS normal and tangential parts of ``V1 - V0`` w.r.t. the vertex normals of ``V0``."""
+    from addon.core.curvature import vertex_normals
+
+    n = vertex_normals(V0, topology)
+    d = V1 - V0
+    dn = np.einsum("ij,ij->i", d, n)
+    dt = d - dn[:, None] * n
+    moving = ~topology.fixed_vertices
+    rn = float(np.sqrt(np.mean(dn[moving] ** 2)))
+    rt = float(np.sqrt(np.mean(np.sum(dt[moving] ** 2, axis=1))))
+    return {"rms_normal": rn, "rms_tangential": rt, "tangential_over_normal": rt / rn if rn > 0 else None,
+            "tangential_magnitude": np.linalg.norm(dt, axis=1)}
+
+
+def read_obj(path):
+    V, F = [], []
+    with open(path) as fh:
+        for line in fh:
+            s = line.split()
+            if not s:
+                continue
+            if s[0] == "v":
+                V.append([float(x) for x in s[1:4]])
+            elif s[0] == "f":
+                F.append([int(x.split("/")[0]) - 1 for x in s[1:]])
+    return np.array(V, dtype=np.float64), F
+
+
+# ----------------------------------------------------------------------------------------------
+# Figures
+# ----------------------------------------------------------------------------------------------
+
+BUNNY_VIEW = (-35.0, 12.0)   # azimuth (deg from the front, world Z up), elevation
+MEASURE = {}
+SNIPPET = []
+FIGURES = []
+
+
+def figure(key):
+    def register(fn):
+        FIGURES.append((key, fn))
+        return fn
+
+    return register
+
+
+def record(key, image, title, params, text):
+    SNIPPET.append({"key": key, "image": image, "title": title, "params": params, "text": text})
+
+
+def _curvature_figure(key, kind, label, title, filename, fig_title):
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    p = op("curvature", kind=kind, range_mode="PERCENTILE", percentile=5.0)
+    attr = {"UNIFORM_MEAN": "mean_curvature_uniform", "MEAN": "mean_curvature",
+            "GAUSSIAN": "gaussian_curvature"}[kind]
+    snap = Snapshot(ob, title, attr + "_color")
+    values = point_values(ob, attr)
+    lg = snap.legend
+    paths = render_snapshots(ob, [snap], BUNNY_VIEW, key)
+    cap = f"colour range {lg['min']:.4g} … {lg['max']:.4g} (5th–95th percentile, clamped)"
+    compose(paths, [cap], filename, title=fig_title,
+            colorbar={**lg, "label": label})
+    MEASURE[key] = {"legend": lg, "min": float(values.min()), "max": float(values.max()),
+                    "median": float(np.median(values))}
+    record(key, filename, fig_title, [p], f"Values span {values.min():.4g} … {values.max():.4g}; "
+           f"the colours span the 5th–95th percentile {lg['min']:.4g} … {lg['max']:.4g} "
+           f"({lg['colormap']}), values outside are clamped.")
+
+
+@figure("fig1")
+def fig1():
+    _curvature_figure("fig1", "UNIFORM_MEAN", "H_U = ½‖L_U‖ (length units)", "uniform mean curvature",
+                      "fig1_uniform_mean_curvature.png", "1 · Uniform mean curvature  H_U = ½‖L_U(v)‖")
+
+
+@figure("fig2")
+def fig2():
+    _curvature_figure("fig2", "MEAN", "H = ½‖L_B‖ (1/length)", "Laplace–Beltrami mean curvature",
+                      "fig2_mean_curvature.png", "2 · Laplace–Beltrami mean curvature  H = ½‖L_B(v)‖")
+
+
+@figure("fig3")
+def fig3():
+    _curvature_figure("fig3", "GAUSSIAN", "K = (2π − Σθ)/A (1/length²)", "Gaussian curvature",
+                      "fig3_gaussian_curvature.png", "3 · Gaussian curvature  K = (2π − Σθ_j) / A")
+
+
+@figure("fig4")
+def fig4():
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    p0 = op("curvature", kind="MEAN", range_mode="PERCENTILE", percentile=5.0)
+    lg = legend()
+    before = Snapshot(ob, "before", "mean_curvature_color")
+    V0 = before.V
+    p1 = op("smooth", method="UNIFORM", iterations=10, step=0.5)
+    # Same colour range as before, so the colours compare: MANUAL with the first legend.
+    p2 = op("curvature", kind="MEAN", range_mode="MANUAL", range_min=lg["min"], range_max=lg["max"])
+    after = Snapshot(ob, "after", "mean_curvature_color")
+    topo = topology_of(ob)
+    H1 = point_values(ob, "mean_curvature")
+    from addon.core.curvature import mean_curvature
+
+    H0, _ = mean_curvature(V0, topo)
+    paths = render_snapshots(ob, [before, after], BUNNY_VIEW, "fig4")
+    compose(paths, ["input", "after 10 uniform smoothing iterations (λ = ½)"],
+            "fig4_uniform_smoothing_curvature.png",
+            title="4 · Mean curvature before and after uniform smoothing",
+            colorbar={**lg, "label": "H (1/length), same range in both"})
+    MEASURE["fig4"] = {"H_p95_before": float(np.percentile(H0, 95)), "H_p95_after": float(np.percentile(H1, 95)),
+                       "H_median_before": float(np.median(H0)), "H_median_after": float(np.median(H1)),
+                       "volume_ratio": volume(after.V, topo) / volume(V0, topo)}
+    record("fig4", "fig4_uniform_smoothing_curvature.png", "bunny: uniform smoothing",
+           [p0, p1, p2], f"95th percentile of H drops from {np.percentile(H0, 95):.4g} to "
+           f"{np.percentile(H1, 95):.4g}; volume ×{volume(after.V, topo) / volume(V0, topo):.4f}.")
+
+
+@figure("fig5")
+def fig5():
+    clear_scene()
+    ob = import_mesh("face_scan_neutral.ply")
+    shade(ob)
+    before = Snapshot(ob, "before")
+    p1 = op("smooth", method="COTAN", iterations=10, step=0.5)
+    after = Snapshot(ob, "after")
+    topo = topology_of(ob)
+    moved = np.linalg.norm(after.V - before.V, axis=1)
+    fixed = topo.fixed_vertices
+    paths = render_snapshots(ob, [before, after], FACE_VIEW, "fig5")
+    compose(paths, ["scanned face (open mesh, 7,118 vertices)",
+                    "after 10 Laplace–Beltrami iterations (λ = ½)"],
+            "fig5_face_cotan_smoothing.png", title="5 · Scanned face: Laplace–Beltrami smoothing")
+    diag = float(np.linalg.norm(before.V.max(0) - before.V.min(0)))
+    MEASURE["fig5"] = {"boundary_vertices": int(fixed.sum()), "boundary_max_move": float(moved[fixed].max()),
+                       "interior_rms_move_over_diagonal": float(np.sqrt(np.mean(moved[~fixed] ** 2)) / diag),
+                       "split": {k: v for k, v in split_displacement(before.V, after.V, topo).items()
+                                 if k != "tangential_magnitude"}}
+    record("fig5", "fig5_face_cotan_smoothing.png", "scanned face: Laplace–Beltrami smoothing", [p1],
+           f"The {int(fixed.sum())} boundary vertices stay put (largest move {moved[fixed].max():.3g}); "
+           f"interior RMS move {MEASURE['fig5']['interior_rms_move_over_diagonal'] * 100:.2f} % of the diagonal.")
+
+
+FACE_VIEW = (0.0, 5.0)
+MAX_VIEW = (-25.0, 8.0)
+
+
+def _enhance_pair(key, filename, mesh, view, steps, title, captions, shading="smooth", wire=False,
+                  extra_text=""):
+    """Snapshot the input, then after each (label, op, props) step; render the chosen ones."""
+    clear_scene()
+    ob = import_mesh(mesh) if isinstance(mesh, str) else add_primitive(*mesh)
+    shade(ob, shading)
+    topo = topology_of(ob)
+    snaps = [Snapshot(ob, "input", wire=wire)]
+    params, flips, folds = [], [], [len(fold_edges(snaps[0].V, topo))]
+    from addon.core.quality import count_flipped_triangles
+
+    for name, props, keep in steps:
+        prev = positions(ob)
+        params.append(op(name, **props))
+        cur = positions(ob)
+        flips.append(count_flipped_triangles(prev, cur, topo))
+        folds.append(len(fold_edges(cur, topo)))
+        if keep:
+            snaps.append(Snapshot(ob, name, wire=wire))
+    paths = render_snapshots(ob, snaps, view, key)
+    compose(paths, captions, filename, title=title)
+    MEASURE[key] = {"flipped_triangles_per_step": flips, "fold_edges_after_each_step": folds,
+                    "vertices": len(snaps[0].V)}
+    record(key, filename, title, params, (extra_text + " " if extra_text else "") +
+           f"Triangles flipped by each step (normal turned > 90°): {flips}; "
+           f"fold edges (dihedral > 90°) input then after each step: {folds}.")
+
+
+@figure("fig6")
+def fig6():
+    _enhance_pair("fig6", "fig6_bunny_enhanced.png", "bunny.obj", BUNNY_VIEW,
+                  [("enhance", dict(method="COTAN", iterations=10, alpha=2.0, step=0.5), True)],
+                  "6 · Feature enhancement: 10 Laplace–Beltrami iterations, α = 2",
+                  ["input", "x* = x_out + 2 (x_in − x_out)"])
+
+
+@figure("fig7")
+def fig7():
+    steps = []
+    for _ in range(3):
+        steps.append(("enhance", dict(method="COTAN", iterations=10, alpha=2.0, step=0.5), False))
+        steps.append(("smooth", dict(method="UNIFORM", iterations=2, step=0.5), False))
+    steps[1] = (steps[1][0], steps[1][1], True)
+    steps[-1] = (steps[-1][0], steps[-1][1], True)
+    _enhance_pair("fig7", "fig7_max_planck_alternating.png", "max_nice.obj", MAX_VIEW, steps,
+                  "7 · Max Planck: 3 × (enhance α = 2, then 2 uniform smoothing iterations)",
+                  ["input", "after round 1", "after round 3"])
+
+
+# -- further enhancement results ---------------------------------------------------------------
+
+
+@figure("ex1")
+def ex1():
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    topo = topology_of(ob)
+    V0 = positions(ob)
+    snaps = [Snapshot(ob, "input")]
+    params = []
+    for n in (3, 40):
+        set_positions(ob, V0)
+        params.append(op("enhance", method="COTAN", iterations=n, alpha=2.5, step=0.5))
+        snaps.append(Snapshot(ob, f"N={n}"))
+    paths = render_snapshots(ob, snaps, BUNNY_VIEW, "ex1")
+    compose(paths, ["input", "N = 3 iterations, α = 2.5:\nonly the finest band (scan grain, fur ridges)",
+                    "N = 40 iterations, α = 2.5:\na wide band (ears, haunch, face) — a caricature"],
+            "ex1_bunny_band_selection.png", title="A · The iteration count picks the band that is amplified")
+    MEASURE["ex1"] = {f"N{n}": {"fold_edges": len(fold_edges(s.V, topo)),
+                                "rms_change_over_diagonal": float(np.sqrt(np.mean(np.sum((s.V - V0) ** 2, 1))) /
+                                                                  np.linalg.norm(V0.max(0) - V0.min(0)))}
+                      for n, s in zip((3, 40), snaps[1:])}
+    record("ex1", "ex1_bunny_band_selection.png", "band selection by the iteration count", params,
+           "Each panel starts from the input mesh (two independent runs). RMS change relative to the bounding-box "
+           "diagonal: " + ", ".join(f"N={n}: {MEASURE['ex1'][f'N{n}']['rms_change_over_diagonal'] * 100:.2f} %"
+                                    for n in (3, 40)) + ".")
+
+
+@figure("ex2")
+def ex2():
+    _enhance_pair("ex2", "ex2_face_enhanced.png", "face_scan_neutral.ply", FACE_VIEW,
+                  [("enhance", dict(method="COTAN", iterations=5, alpha=3.0, step=0.5), True)],
+                  "B · Scanned face: 5 Laplace–Beltrami iterations, α = 3",
+                  ["input", "enhanced: wrinkles, lips and eyelids sharpened;\nthe open boundary stays fixed"])
+
+
+@figure("ex3")
+def ex3():
+    _enhance_pair("ex3", "ex3_fandisk_quads.png", "fandisk_quads.obj", (-40.0, 25.0),
+                  [("enhance", dict(method="COTAN", iterations=20, alpha=1.6, step=0.5), True)],
+                  "C · Quad mesh (fandisk): 20 Laplace–Beltrami iterations, α = 1.6",
+                  ["input (764 quads)", "enhanced: creases and corners pushed out"],
+                  shading="flat", wire=True,
+                  extra_text="Quads are triangulated from their first to third corner for the cotan weights; "
+                             "the uniform Laplacian uses the quads' own edges.")
+
+
+@figure("ex4")
+def ex4():
+    _enhance_pair("ex4", "ex4_bunny_fold_and_repair.png", "bunny.obj", BUNNY_VIEW,
+                  [("enhance", dict(method="COTAN", iterations=30, alpha=6.0, step=0.5), True),
+                   ("smooth", dict(method="UNIFORM", iterations=3, step=0.5), True)],
+                  "D · Too much: α = 6 folds the creases; 3 uniform iterations unfold them",
+                  ["input", "enhance: 30 Laplace–Beltrami iterations, α = 6",
+                   "then smooth: 3 uniform iterations"])
+
+
+# -- tangential drift ------------------------------------------------------------------------
+
+
+@figure("drift")
+def drift():
+    """Uniform vs Laplace–Beltrami smoothing on an irregular (curvature-adaptive) bunny."""
+    clear_scene()
+    ob = import_mesh("bunny_adaptive.obj")
+    shade(ob)
+    topo = topology_of(ob)
+    V0 = positions(ob)
+    snaps, params, res = [Snapshot(ob, "input", wire=True)], [], {}
+    tmag = {}
+    for method in ("UNIFORM", "COTAN"):
+        set_positions(ob, V0)
+        params.append(op("smooth", method=method, iterations=10, step=0.5))
+        V1 = positions(ob)
+        s = split_displacement(V0, V1, topo)
+        tmag[method] = s.pop("tangential_magnitude")
+        res[method] = s
+        snaps.append(Snapshot(ob, method, wire=True))
+    diag = float(np.linalg.norm(V0.max(0) - V0.min(0)))
+    hi = float(np.percentile(tmag["UNIFORM"], 95))
+    from addon.core.colormap import map_colors
+
+    colored = []
+    for method in ("UNIFORM", "COTAN"):
+        set_positions(ob, V0)
+        s = Snapshot(ob, method)
+        s.colors = map_colors(tmag[method], None, 0.0, hi, "viridis")
+        colored.append(s)
+    paths = render_snapshots(ob, snaps + colored, (-60.0, 10.0), "drift")
+    compose(paths, ["input: curvature-adaptive triangles\n(small on the ears and face)",
+                    f"10 uniform iterations: triangles slide\nand even out (tangential/normal = "
+                    f"{res['UNIFORM']['tangential_over_normal']:.2f})",
+                    f"10 Laplace–Beltrami iterations: triangulation\nkept (tangential/normal = "
+                    f"{res['COTAN']['tangential_over_normal']:.2f})",
+                    "tangential move per vertex, uniform\n(drawn on the input shape)",
+                    "tangential move per vertex, Laplace–Beltrami\n(same colour scale)"],
+            "drift_uniform_vs_cotan.png",
+            title="E · Tangential drift: uniform vs Laplace–Beltrami smoothing (irregular mesh)",
+            colorbar={"min": 0.0, "max": hi, "colormap": "viridis",
+                      "label": "tangential displacement (mesh units)"}, ncols=3)
+    MEASURE["drift"] = {"mesh": "bunny_adaptive.obj", "diagonal": diag, **res,
+                        "tangential_p95_uniform": hi,
+                        "tangential_p95_cotan": float(np.percentile(tmag["COTAN"], 95))}
+    record("drift", "drift_uniform_vs_cotan.png", "tangential drift", params,
+           f"RMS tangential / RMS normal displacement after 10 iterations: uniform "
+           f"{res['UNIFORM']['tangential_over_normal']:.2f}, Laplace–Beltrami "
+           f"{res['COTAN']['tangential_over_normal']:.2f}.")
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure measurements (no rendering)
+# ----------------------------------------------------------------------------------------------
+
+
+def measure_all():
+    from addon.core.curvature import mean_curvature
+    from addon.core.enhancement import enhance
+    from addon.core.quality import count_flipped_triangles
+    from addon.core.smoothing import smooth
+    from addon.core.topology import MeshTopology
+
+    def load(name):
+        V, F = read_obj(os.path.join(DATA, name))
+        return V, MeshTopology.from_polygons(len(V), F)
+
+    m = {}
+    # 1. Tangential vs normal displacement, several meshes, 1 and 10 iterations.
+    tang = {}
+    from addon.core.primitives import grid_plane
+
+    for name in ("bunny_adaptive.obj", "bunny.obj", "max_nice.obj", "grid_plane(48, 48, jitter=0.35)"):
+        if name.startswith("grid_plane"):
+            V, F = grid_plane(48, 48, jitter=0.35)
+            T = MeshTopology.from_triangles(len(V), F)
+        else:
+            V, T = load(name)
+        tang[name] = {}
+        for method in ("UNIFORM", "COTAN"):
+            for n in (1, 10):
+                s = split_displacement(V, smooth(V, T, method, n, 0.5), T)
+                s.pop("tangential_magnitude")
+                tang[name][f"{method}_{n}"] = s
+    m["tangential_vs_normal"] = tang
+    # 2. Volume per iteration (closed bunny).
+    V, T = load("bunny.obj")
+    vol0 = volume(V, T)
+    vols = {}
+    for method in ("UNIFORM", "COTAN"):
+        X, ratios = V.copy(), []
+        for _ in range(20):
+            X = smooth(X, T, method, 1, 0.5)
+            ratios.append(volume(X, T) / vol0)
+        vols[method] = ratios
+    m["bunny_volume_ratio_per_iteration"] = vols
+    # 3. Folds and flips vs alpha (bunny, 10 and 30 cotan iterations), and where they are.
+    H, defined = mean_curvature(V, T, signed=True)
+    concave = defined & (H < 0)
+    alpha_tab = []
+    for n in (10, 30):
+        Vout = smooth(V, T, "COTAN", n, 0.5)
+        for a in (1.0, 2.0, 3.0, 4.0, 6.0, 8.0):
+            X = Vout + a * (V - Vout) if a != 1.0 else V.copy()
+            fe = fold_edges(X, T)
+            alpha_tab.append({"iterations": n, "alpha": a, "fold_edges": int(len(fe)),
+                              "flipped_triangles": count_flipped_triangles(V, X, T),
+                              "fold_edges_touching_concave_vertex": float(
+                                  concave[fe].any(axis=1).mean()) if len(fe) else None})
+    m["bunny_folds_vs_alpha"] = alpha_tab
+    m["bunny_concave_vertex_fraction"] = float(concave[defined].mean())
+    m["bunny_fold_edges_input"] = int(len(fold_edges(V, T)))
+    # 4. Repair: 30 cotan iterations, alpha 6, then k smoothing iterations of each kind.
+    X = enhance(V, T, "COTAN", 30, 6.0)
+    rep = {"start_fold_edges": int(len(fold_edges(X, T)))}
+    for method in ("UNIFORM", "COTAN"):
+        rep[method] = {k: int(len(fold_edges(smooth(X, T, method, k, 0.5), T))) for k in (1, 2, 3, 5, 10)}
+    m["bunny_repair_after_alpha6"] = rep
+    # 5. Spectrum: uniform Laplacian eigenbasis of a 3,485-vertex bunny.
+    m["spectrum"] = spectrum()
+    return m
+
+
+def spectrum():
+    """Eigen-decomposition of the uniform Laplacian of a small closed bunny: smoothing is a filter."""
+    from addon.core.enhancement import enhance
+    from addon.core.smoothing import smooth
+    from addon.core.topology import MeshTopology
+
+    V, F = read_obj(os.path.join(DATA, "bunny_3485.obj"))
+    T = MeshTopology.from_polygons(len(V), F)
+    n = len(V)
+    e = T.edges
+    A = np.zeros((n, n))
+    A[e[:, 0], e[:, 1]] = 1.0
+    A[e[:, 1], e[:, 0]] = 1.0
+    deg = A.sum(1)
+    Dm = 1.0 / np.sqrt(deg)
+    # L_U = D^-1 A - I; similar to the symmetric D^-1/2 A D^-1/2 - I. mu = eigenvalues of -L_U in [0, 2].
+    S = np.eye(n) - Dm[:, None] * A * Dm[None, :]
+    mu, U = np.linalg.eigh(S)
+    Phi = Dm[:, None] * U                   # right eigenvectors of -L_U, D-orthonormal
+    coef = lambda X: Phi.T @ (deg[:, None] * X)  # noqa: E731
+    c0 = coef(V)
+    N, lam = 10, 0.5
+    Vs = smooth(V, T, "UNIFORM", N, lam)
+    cs = coef(Vs)
+    predicted = (1.0 - lam * mu) ** N
+    energy0 = np.sum(c0 ** 2, 1)
+    big = energy0 > 1e-10 * energy0.max()
+    measured = np.sum(cs * c0, 1) / np.where(big, energy0, 1.0)
+    err = float(np.max(np.abs(measured[big] - predicted[big])))
+    Ve = enhance(V, T, "UNIFORM", N, 2.0, lam)
+    ce = coef(Ve)
+    gain_e = np.sum(ce * c0, 1) / np.where(big, energy0, 1.0)
+    pred_e = 2.0 - (2.0 - 1.0) * predicted
+    # Cotan smoothing is not linear (weights follow the geometry), measure its gain in the same basis.
+    Vc = smooth(V, T, "COTAN", N, lam)
+    gain_c = np.sum(coef(Vc) * c0, 1) / np.where(big, energy0, 1.0)
+    bands = [(0.0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0)]
+    table = []
+    for lo, hi in bands:
+        sel = big & (mu >= lo) & (mu < hi + (1e-9 if hi == 2.0 else 0))
+        e_in = float(energy0[sel].sum())
+        table.append({"mu_range": [lo, hi], "modes": int(sel.sum()),
+                      "energy_fraction_input": e_in / float(energy0.sum()),
+                      "energy_gain_uniform_smooth": float(np.sum(cs[sel] ** 2) / e_in) if e_in else None,
+                      "energy_gain_cotan_smooth": float(np.sum(coef(Vc)[sel] ** 2) / e_in) if e_in else None,
+                      "energy_gain_enhance_alpha2": float(np.sum(ce[sel] ** 2) / e_in) if e_in else None})
+    _spectrum_plot(mu, energy0, np.sum(cs ** 2, 1), np.sum(ce ** 2, 1), predicted, pred_e, measured, gain_e,
+                   gain_c, big, N, lam)
+    return {"mesh": "bunny_3485.obj", "vertices": n, "iterations": N, "step": lam,
+            "mu_max": float(mu.max()), "max_abs_error_gain_vs_(1-lam*mu)^N": err,
+            "max_abs_error_enhance_gain_vs_formula": float(np.max(np.abs(gain_e[big] - pred_e[big]))),
+            "bands": table}
+
+
+def _spectrum_plot(mu, e0, es, ee, pred, pred_e, gain, gain_e, gain_c, big, N, lam):
+    plt = _mpl()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.2), facecolor=BACKGROUND)
+    w = 61
+    kernel = np.ones(w) / w
+
+    def smooth_curve(y):
+        return np.convolve(y, kernel, mode="same")
+
+    a1.semilogy(mu, smooth_curve(e0), color="0.2", lw=1.6, label="input")
+    a1.semilogy(mu, smooth_curve(es), color="#2a78b8", lw=1.6, label=f"{N} uniform smoothing iterations")
+    a1.semilogy(mu, smooth_curve(ee), color="#c0392b", lw=1.6, label=f"enhanced, {N} iterations, α = 2")
+    a1.set_xlabel("frequency μ_k (eigenvalue of −L_U)")
+    a1.set_ylabel("energy ‖c_k‖² (running mean)")
+    a1.set_title("Spectrum of the bunny's geometry (3,485 vertices)")
+    a1.legend(fontsize=9, frameon=False)
+    a2.plot(mu[big], gain[big], ".", ms=2.5, color="#2a78b8", alpha=0.5, label="uniform smoothing, measured")
+    a2.plot(mu, pred, color="#174a72", lw=1.2, label=f"(1 − λμ)^{N}, λ = {lam}")
+    a2.plot(mu[big], gain_e[big], ".", ms=2.5, color="#c0392b", alpha=0.5, label="enhancement α = 2, measured")
+    a2.plot(mu, pred_e, color="#7b241c", lw=1.2, label=f"α − (α−1)(1 − λμ)^{N}")
+    a2.plot(mu[big], gain_c[big], ".", ms=2.0, color="#27ae60", alpha=0.35, label="Laplace–Beltrami smoothing")
+    a2.set_xlabel("frequency μ_k")
+    a2.set_ylabel("gain  ⟨c_k(out), c_k(in)⟩ / ‖c_k(in)‖²")
+    a2.set_title("Transfer function: low-pass and its complement")
+    a2.set_ylim(-0.3, 2.3)
+    a2.legend(fontsize=8.5, frameon=False, loc="center right")
+    for a in (a1, a2):
+        a.set_facecolor("white")
+        a.grid(alpha=0.25)
+    fig.tight_layout()
+    out = os.path.join(OUT, "spectrum.png")
+    fig.savefig(out, dpi=110 if QUICK else 140, facecolor=BACKGROUND)
+    plt.close(fig)
+    _shrink_png(out)
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def write_snippet():
+    lines = ["## Pictures", "",
+             "Rendered headlessly by `bash scripts/figures.sh` (Cycles on the CPU) through Lapis' own operators; "
+             "every step below is the exact operator call, in order, on the mesh from `data/`. "
+             "Numbers are from `docs/figures/measurements.json`; why the pictures look as they do is explained in "
+             "[docs/signal_processing.md](docs/signal_processing.md).", ""]
+    for item in SNIPPET:
+        lines.append(f"### {item['title']}")
+        lines.append("")
+        lines.append(f"![{item['title']}](docs/figures/{item['image']})")
+        lines.append("")
+        for k, p in enumerate(item["params"], 1):
+            props = ", ".join(f"{a}={v!r}" if isinstance(v, str) else f"{a}={v:g}" if isinstance(v, float)
+                              else f"{a}={v}" for a, v in p.items() if a != "operator")
+            lines.append(f"{k}. `bpy.ops.{p['operator']}({props})`")
+        lines.append("")
+        lines.append(item["text"])
+        lines.append("")
+    with open(os.path.join(OUT, "README_snippet.md"), "w") as fh:
+        fh.write("\n".join(lines))
+
+
+def main():
+    os.makedirs(OUT, exist_ok=True)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    ensure_lapis()
+    setup_render()
+    start = time.perf_counter()
+    jobs = [(k, f) for k, f in FIGURES if not ONLY or k in ONLY]
+    total = len(jobs) + (0 if ONLY and "measure" not in ONLY else 1)
+    print(f"lapis figures: {total} jobs, {RES}x{RES} px per panel, {SAMPLES} samples, into {OUT}", flush=True)
+    for i, (key, fn) in enumerate(jobs, 1):
+        t = time.perf_counter()
+        fn()
+        print(f"[{i}/{total}] {key:6s} {time.perf_counter() - t:6.1f} s", flush=True)
+    mpath = os.path.join(OUT, "measurements.json")
+    old = {}
+    if os.path.exists(mpath):
+        with open(mpath) as fh:
+            old = json.load(fh)
+    old.setdefault("figures", {}).update(MEASURE)
+    if not ONLY or "measure" in ONLY:
+        t = time.perf_counter()
+        old.update(measure_all())
+        print(f"[{total}/{total}] measure {time.perf_counter() - t:6.1f} s", flush=True)
+    old["settings"] = {"resolution": RES, "samples": SAMPLES, "blender": bpy.app.version_string}
+    with open(mpath, "w") as fh:
+        json.dump(old, fh, indent=1)
+    if not ONLY:
+        write_snippet()
+    print(f"lapis figures: done in {time.perf_counter() - start:.1f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
