@@ -4,7 +4,6 @@ Lapis is registered from this checkout once per test process; every test
 starts from an empty factory scene.
 """
 
-import atexit
 import os
 import sys
 
@@ -22,19 +21,10 @@ import addon  # noqa: E402
 from addon.core.topology import MeshTopology  # noqa: E402
 
 
-def _unregister_at_exit():
-    # bpy 4.2 as a module segfaults at interpreter exit after an undo step while add-on
-    # classes are still registered; unregistering first lets the process exit cleanly.
-    if hasattr(bpy.types, "MESH_OT_lapis_curvature"):
-        addon.unregister()
-
-
 def ensure_registered():
     if not hasattr(bpy.types, "MESH_OT_lapis_curvature"):
         addon.register()
 
-
-atexit.register(_unregister_at_exit)
 
 
 @pytest.fixture
