@@ -20,6 +20,7 @@ import numpy as np
 __all__ = [
     "AREA_KINDS",
     "TriangleGeometry",
+    "Workspace",
     "triangle_geometry",
     "vertex_areas",
     "uniform_laplacian",
@@ -59,51 +60,123 @@ def scatter_add(index, values, n):
     return out
 
 
+class Workspace:
+    """Named scratch arrays, reused across calls (smoothing iterations).
+
+    At a million vertices a fresh 16 MB temporary costs about as much in page
+    faults as the arithmetic on it, so the iterative kernels write into
+    arrays kept here (``out=``) instead of allocating new ones each time.
+    """
+
+    def __init__(self):
+        self._arrays = {}
+
+    def get(self, name, shape, dtype=np.float64):
+        a = self._arrays.get(name)
+        if a is None or a.shape != shape or a.dtype != dtype:
+            a = self._arrays[name] = np.empty(shape, dtype=dtype)
+        return a
+
+
+def _take(source, index, out):
+    # mode="clip" lets numpy gather straight into ``out`` (mode="raise" buffers it: 2-3x slower).
+    # Indices are range-checked once, by MeshTopology.
+    return np.take(source, index, out=out, mode="clip")
+
+
+def _dot3(a, b, out, tmp):
+    """Row-wise dot product of two (3,m) coordinate arrays into ``out`` (m,)."""
+    np.multiply(a[0], b[0], out=out)
+    np.multiply(a[1], b[1], out=tmp)
+    out += tmp
+    np.multiply(a[2], b[2], out=tmp)
+    out += tmp
+    return out
+
+
 class TriangleGeometry:
     """Per-triangle quantities of one geometric state.
 
     Attributes:
-        double_area: (m,) float64, twice the triangle area (``|e1 × e2|``)
+        double_area: (m,) float64, twice the triangle area (``|e1 × e2|``), 0 on degenerate triangles
         cot: (m,3) float64, cotangent of the angle at each corner (0 on degenerate triangles)
         sq_len: (m,3) float64, squared length of the edge opposite each corner
         valid: (m,) bool, False for degenerate triangles
         normal: (m,3) float64, unnormalised normal ``(p1-p0) × (p2-p0)``
         dot: (m,3) float64, dot product of the two edge vectors at each corner
+        edge_vectors: (3,3,m) float64, ``edge_vectors[k, c]`` is coordinate ``c`` of ``e_k``, the
+            edge opposite corner ``k`` (``e_0 = p2 - p1``, ``e_1 = p0 - p2``, ``e_2 = p1 - p0``)
+        raw_double_area: (m,) float64, ``|e1 × e2|`` also on degenerate triangles
+
+    The (m,3) arrays are transposed views of (3,m) arrays: the kernels work
+    coordinate by coordinate on contiguous rows.
     """
 
-    __slots__ = ("double_area", "cot", "sq_len", "valid", "normal", "dot")
+    __slots__ = ("double_area", "cot", "sq_len", "valid", "normal", "dot", "edge_vectors",
+                 "raw_double_area")
 
 
-def triangle_geometry(V, triangles):
-    """Edge vectors, areas and corner cotangents of ``triangles: (m,3)`` at ``V: (n,3)``."""
-    p0 = V[triangles[:, 0]]
-    p1 = V[triangles[:, 1]]
-    p2 = V[triangles[:, 2]]
-    # e_k is the edge opposite corner k.
-    e0 = p2 - p1
-    e1 = p0 - p2
-    e2 = p1 - p0
-    normal = np.cross(e2, -e1)
-    double_area = np.sqrt(np.einsum("ij,ij->i", normal, normal))
-    sq_len = np.stack(
-        (np.einsum("ij,ij->i", e0, e0), np.einsum("ij,ij->i", e1, e1), np.einsum("ij,ij->i", e2, e2)),
-        axis=1,
-    )
-    # The angle at corner k is between edges e_{k+1} and -e_{k+2}.
-    dot = -np.stack(
-        (np.einsum("ij,ij->i", e1, e2), np.einsum("ij,ij->i", e2, e0), np.einsum("ij,ij->i", e0, e1)),
-        axis=1,
-    )
-    valid = double_area > 2.0 * DEGENERATE_RELATIVE_AREA * sq_len.max(axis=1)
-    safe = np.where(valid, double_area, 1.0)
-    cot = np.where(valid[:, None], dot / safe[:, None], 0.0)
+def _triangles_soa(triangles):
+    """(3,m) contiguous int64 corner indices from ``(m,3)`` triangles."""
+    return np.ascontiguousarray(np.asarray(triangles, dtype=np.int64).reshape(-1, 3).T)
+
+
+def triangle_geometry(V, triangles, workspace=None):
+    """Edge vectors, areas and corner cotangents of ``triangles: (m,3)`` at ``V: (n,3)``.
+
+    ``workspace`` (a :class:`Workspace`) keeps the arrays for reuse by the next call; the
+    returned geometry then stays valid only until that next call.
+    """
+    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+    return _triangle_geometry_soa(X, _triangles_soa(triangles), workspace or Workspace())
+
+
+def _triangle_geometry_soa(X, T, work):
+    """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners."""
+    m = T.shape[1]
+    p = work.get("corner_coordinate", (3, m))
+    e = work.get("edge_vectors", (3, 3, m))
+    for c in range(3):
+        for k in range(3):
+            _take(X[c], T[k], p[k])
+        np.subtract(p[2], p[1], out=e[0, c])  # e_k is the edge opposite corner k
+        np.subtract(p[0], p[2], out=e[1, c])
+        np.subtract(p[1], p[0], out=e[2, c])
+    tmp = p[0]
+    sq = work.get("sq_len", (3, m))
+    dot = work.get("dot", (3, m))
+    for k in range(3):
+        _dot3(e[k], e[k], sq[k], tmp)
+        # The angle at corner k is between edges e_{k+1} and -e_{k+2}.
+        np.negative(_dot3(e[(k + 1) % 3], e[(k + 2) % 3], dot[k], tmp), out=dot[k])
+    normal = work.get("normal", (3, m))
+    e1, e2 = e[1], e[2]  # normal = (p1 - p0) × (p2 - p0) = e2 × (-e1) = e1 × e2
+    for c in range(3):
+        a, b = (c + 1) % 3, (c + 2) % 3
+        np.multiply(e1[a], e2[b], out=normal[c])
+        np.multiply(e1[b], e2[a], out=tmp)
+        normal[c] -= tmp
+    raw_double_area = _dot3(normal, normal, work.get("raw_double_area", (m,)), tmp)
+    np.sqrt(raw_double_area, out=raw_double_area)
+    threshold = np.maximum(sq[0], sq[1], out=tmp)
+    np.maximum(threshold, sq[2], out=threshold)
+    threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
+    valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
+    double_area = work.get("double_area", (m,))
+    double_area.fill(0.0)
+    np.copyto(double_area, raw_double_area, where=valid)
+    cot = work.get("cot", (3, m))
+    cot.fill(0.0)
+    np.divide(dot, raw_double_area, out=cot, where=valid)
     g = TriangleGeometry()
-    g.double_area = np.where(valid, double_area, 0.0)
-    g.cot = cot
-    g.sq_len = sq_len
+    g.double_area = double_area
+    g.cot = cot.T
+    g.sq_len = sq.T
     g.valid = valid
-    g.normal = normal
-    g.dot = dot
+    g.normal = normal.T
+    g.dot = dot.T
+    g.edge_vectors = e
+    g.raw_double_area = raw_double_area
     return g
 
 
@@ -114,8 +187,12 @@ def corner_angles(geometry):
     collinear triangle), so angle sums around a vertex stay consistent.
     """
     g = geometry
-    area2 = np.sqrt(np.einsum("ij,ij->i", g.normal, g.normal))
-    return np.arctan2(area2[:, None], g.dot)
+    return np.arctan2(g.raw_double_area, g.dot.T).T
+
+
+def _corner_sum(T, per_corner, n):
+    """Sum per-corner values ``(3,m)`` into their vertices ``T: (3,m)``: (n,) float64."""
+    return np.bincount(T.reshape(-1), weights=np.ascontiguousarray(per_corner).reshape(-1), minlength=n)
 
 
 def vertex_areas(n, triangles, geometry, area="barycentric"):
@@ -128,28 +205,47 @@ def vertex_areas(n, triangles, geometry, area="barycentric"):
     Both partition the total surface area.
     """
     g = geometry
-    tri_area = 0.5 * g.double_area
+    T = _triangles_soa(triangles)
+    tri_area = 0.5 * g.double_area  # 0 on degenerate triangles
     if area == "barycentric":
-        per_corner = np.repeat((tri_area / 3.0)[:, None], 3, axis=1)
-    elif area == "voronoi":
-        cot, sq = g.cot, g.sq_len
-        # Voronoi part at corner k: (|e_{k+1}|² cot_{k+1} + |e_{k+2}|² cot_{k+2}) / 8.
-        voronoi = np.stack(
-            (
-                sq[:, 1] * cot[:, 1] + sq[:, 2] * cot[:, 2],
-                sq[:, 2] * cot[:, 2] + sq[:, 0] * cot[:, 0],
-                sq[:, 0] * cot[:, 0] + sq[:, 1] * cot[:, 1],
-            ),
-            axis=1,
-        ) / 8.0
-        obtuse_corner = g.dot < 0.0
-        obtuse = obtuse_corner.any(axis=1)
-        fallback = np.where(obtuse_corner, 0.5, 0.25) * tri_area[:, None]
-        per_corner = np.where(obtuse[:, None], fallback, voronoi)
-    else:
+        third = tri_area / 3.0
+        return sum(np.bincount(T[k], weights=third, minlength=n) for k in range(3))
+    if area != "voronoi":
         raise ValueError(f"area must be one of {AREA_KINDS}, not {area!r}")
-    per_corner = np.where(g.valid[:, None], per_corner, 0.0)
-    return scatter_add(triangles.reshape(-1), per_corner.reshape(-1), n)
+    cot, sq = g.cot.T, g.sq_len.T
+    # Voronoi part at corner k: (|e_{k+1}|² cot_{k+1} + |e_{k+2}|² cot_{k+2}) / 8.
+    weighted = sq * cot
+    voronoi = (np.roll(weighted, -1, axis=0) + np.roll(weighted, -2, axis=0)) / 8.0
+    obtuse_corner = g.dot.T < 0.0
+    obtuse = obtuse_corner.any(axis=0)
+    fallback = np.where(obtuse_corner, 0.5, 0.25) * tri_area
+    per_corner = np.where(obtuse, fallback, voronoi)
+    per_corner[:, ~g.valid] = 0.0
+    return _corner_sum(T, per_corner, n)
+
+
+def _neighbour_sums(X, topology, work):
+    """``Σ_i x_i`` over each vertex's edge neighbours, per coordinate: (3,n) from ``X: (3,n)``."""
+    target, source = topology.directed_edges
+    n = topology.n_vertices
+    gathered = work.get("neighbour", source.shape)
+    S = work.get("neighbour_sum", (3, n))
+    for c in range(3):
+        S[c] = np.bincount(target, weights=_take(X[c], source, gathered), minlength=n)
+    return S
+
+
+def _uniform_laplacian_soa(X, topology, work):
+    """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour."""
+    valence = topology.valence
+    defined = valence > 0
+    S = _neighbour_sums(X, topology, work)
+    L = work.get("uniform_laplacian", X.shape)
+    L.fill(0.0)
+    for c in range(3):
+        np.divide(S[c], valence, out=L[c], where=defined)
+        np.subtract(L[c], X[c], out=L[c], where=defined)
+    return L, defined
 
 
 def uniform_laplacian(V, topology):
@@ -158,16 +254,31 @@ def uniform_laplacian(V, topology):
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
     neighbours are undefined and get ``L = 0``.
     """
-    n = topology.n_vertices
-    e = topology.edges
-    valence = topology.valence
-    neighbour_sum = scatter_add(
-        np.concatenate((e[:, 0], e[:, 1])), np.concatenate((V[e[:, 1]], V[e[:, 0]])), n
-    )
-    defined = valence > 0
-    L = np.zeros((n, 3))
-    L[defined] = neighbour_sum[defined] / valence[defined, None] - V[defined]
-    return L, defined
+    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+    L, defined = _uniform_laplacian_soa(X, topology, Workspace())
+    return L.T, defined
+
+
+def _cotan_terms_soa(T, geometry, n, work):
+    """``(S (3,n), W (n,))`` of :func:`cotan_laplacian_terms` from ``T: (3,m)`` corners."""
+    m = T.shape[1]
+    cot = geometry.cot.T  # (3,m)
+    e = geometry.edge_vectors
+    index = T.reshape(-1)
+    f = work.get("weighted_edge", (3, m))
+    per_corner = work.get("per_corner", (3, m))
+    # Vertex at corner k receives cot_{k+2} (x_{k+1} - x) + cot_{k+1} (x_{k+2} - x)
+    # = f_{k+2} - f_{k+1} with f_j = cot_j e_j (e.g. corner 0: x1 - x0 = e2, x2 - x0 = -e1).
+    S = work.get("cotan_sum", (3, n))
+    for c in range(3):
+        np.multiply(cot, e[:, c], out=f)
+        for k in range(3):
+            np.subtract(f[(k + 2) % 3], f[(k + 1) % 3], out=per_corner[k])
+        S[c] = np.bincount(index, weights=per_corner.reshape(-1), minlength=n)
+    for k in range(3):
+        np.add(cot[(k + 1) % 3], cot[(k + 2) % 3], out=per_corner[k])
+    W = np.bincount(index, weights=per_corner.reshape(-1), minlength=n)
+    return S, W
 
 
 def cotan_laplacian_terms(V, triangles, geometry):
@@ -177,23 +288,11 @@ def cotan_laplacian_terms(V, triangles, geometry):
     ``W(v) = Σ_i w_i``, where ``w_i = cot α_i + cot β_i`` (one term on a
     boundary edge, all terms on a non-manifold edge).
     """
-    n = len(V)
-    cot = geometry.cot
-    T = triangles
-    # Vertex at corner k receives cot_{k+2} (x_{k+1} - x) + cot_{k+1} (x_{k+2} - x).
-    weighted = np.empty((len(T), 3, 3))
-    weight_sum = np.empty((len(T), 3))
-    for k in range(3):
-        k1, k2 = (k + 1) % 3, (k + 2) % 3
-        c1 = cot[:, k2]  # weight of edge (k, k+1): cot of the angle opposite it
-        c2 = cot[:, k1]  # weight of edge (k, k+2)
-        x = V[T[:, k]]
-        weighted[:, k, :] = c1[:, None] * (V[T[:, k1]] - x) + c2[:, None] * (V[T[:, k2]] - x)
-        weight_sum[:, k] = c1 + c2
-    index = T.reshape(-1)
-    S = scatter_add(index, weighted.reshape(-1, 3), n)
-    W = scatter_add(index, weight_sum.reshape(-1), n)
-    return S, W
+    g = geometry
+    if getattr(g, "edge_vectors", None) is None:
+        g = triangle_geometry(V, triangles)
+    S, W = _cotan_terms_soa(_triangles_soa(triangles), g, len(V), Workspace())
+    return S.T, W
 
 
 def laplace_beltrami(V, topology, area="barycentric", geometry=None):
@@ -209,6 +308,8 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     A = vertex_areas(len(V), T, g, area)
     S, _ = cotan_laplacian_terms(V, T, g)
     defined = (A > 0.0) & ~topology.fixed_vertices
-    L = np.zeros_like(V)
-    L[defined] = S[defined] / (2.0 * A[defined, None])
-    return L, A, defined
+    L = np.zeros((3, len(V)))
+    twice_area = 2.0 * A
+    for c in range(3):
+        np.divide(S[:, c], twice_area, out=L[c], where=defined)
+    return L.T, A, defined

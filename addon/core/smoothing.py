@@ -16,7 +16,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import check_finite, cotan_laplacian_terms, triangle_geometry, uniform_laplacian
+from .laplace import (
+    Workspace,
+    _cotan_terms_soa,
+    _triangle_geometry_soa,
+    _uniform_laplacian_soa,
+    check_finite,
+)
 
 __all__ = ["METHODS", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
 
@@ -48,18 +54,29 @@ def _check_parameters(iterations, step):
     return iterations, step
 
 
-def _iterate(V, topology, iterations, step, weights, progress, laplacian_of):
+def _iterate(V, topology, iterations, step, weights, progress, direction_of):
+    """Jacobi iterations ``x += step · w · direction_of(x)`` on coordinate rows.
+
+    Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate) and
+    ``direction_of(X, workspace)`` returns a (3,n) direction; both reuse the
+    workspace's arrays, so an iteration allocates almost nothing.
+    """
     iterations, step = _check_parameters(iterations, step)
-    X = check_finite(V).copy()
+    X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
-    moving = np.flatnonzero(w > 0.0)
-    factor = (step * w[moving])[:, None]
+    moving = w > 0.0
+    factor = step * w
+    delta = np.zeros(len(w))  # stays 0 where a vertex does not move
+    work = Workspace()
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iterations):
-            L = laplacian_of(X)
-            X[moving] += factor * L[moving]
+            L = direction_of(X, work)
+            for c in range(3):
+                np.multiply(factor, L[c], out=delta, where=moving)
+                X[c] += delta
             if progress is not None:
                 progress(i + 1, iterations)
+    X = np.ascontiguousarray(X.T)
     if not np.isfinite(X).all():
         # Only reachable with a step far outside (0, 1]: refuse rather than return inf/NaN.
         bad = int((~np.isfinite(X).all(axis=1)).sum())
@@ -79,20 +96,29 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     ``progress(i, iterations)`` is called after each iteration.
     """
 
-    def laplacian_of(X):
-        return uniform_laplacian(X, topology)[0]
+    def direction_of(X, work):
+        return _uniform_laplacian_soa(X, topology, work)[0]
 
-    return _iterate(V, topology, iterations, step, weights, progress, laplacian_of)
+    return _iterate(V, topology, iterations, step, weights, progress, direction_of)
+
+
+def _cotan_direction_soa(X, topology, work):
+    """``L̄_B`` as (3,n) from ``X: (3,n)``; zero where the weight sum is not positive."""
+    T = topology.corners_by_triangle_corner
+    g = _triangle_geometry_soa(X, T, work)
+    S, W = _cotan_terms_soa(T, g, X.shape[1], work)
+    ok = W > 0.0
+    L = work.get("cotan_direction", X.shape)
+    L.fill(0.0)
+    for c in range(3):
+        np.divide(S[c], W, out=L[c], where=ok)
+    return L
 
 
 def cotan_step_direction(X, topology):
     """``L̄_B(v) = Σ w_i (x_i - x) / Σ w_i`` (n,3); zero where the weight sum is not positive."""
-    g = triangle_geometry(X, topology.triangles)
-    S, W = cotan_laplacian_terms(X, topology.triangles, g)
-    ok = W > 0.0
-    L = np.zeros_like(X)
-    L[ok] = S[ok] / W[ok, None]
-    return L
+    XT = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)
+    return _cotan_direction_soa(XT, topology, Workspace()).T
 
 
 def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=None):
@@ -104,10 +130,10 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
     iteration.
     """
 
-    def laplacian_of(X):
-        return cotan_step_direction(X, topology)
+    def direction_of(X, work):
+        return _cotan_direction_soa(X, topology, work)
 
-    return _iterate(V, topology, iterations, step, weights, progress, laplacian_of)
+    return _iterate(V, topology, iterations, step, weights, progress, direction_of)
 
 
 def smooth(V, topology, method="UNIFORM", iterations=10, step=0.5, weights=None, progress=None):

@@ -34,6 +34,8 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     Returns ``(triangles (m,3) int64, triangle_face (m,) int64)``. For
     triangles and quads this matches Blender's loop triangles exactly.
     """
+    if len(face_sizes) and face_sizes.min() == 3 and face_sizes.max() == 3:  # all triangles already
+        return corner_verts.reshape(-1, 3).copy(), np.arange(len(face_sizes), dtype=np.int64)
     tris_per_face = np.maximum(face_sizes - 2, 0)
     triangle_face = np.repeat(np.arange(len(face_sizes), dtype=np.int64), tris_per_face)
     # k-th triangle of its face uses corners (0, k+1, k+2) of that face.
@@ -44,6 +46,22 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
         (corner_verts[base], corner_verts[base + k + 1], corner_verts[base + k + 2]), axis=1
     )
     return triangles.astype(np.int64, copy=False), triangle_face
+
+
+def _unique_counts(keys):
+    """``np.unique(keys, return_counts=True)`` for int64 ``keys``, by one in-place sort.
+
+    About 5x faster than ``np.unique`` here at millions of keys (numpy 2.x); ``keys`` is sorted.
+    """
+    keys.sort()
+    if len(keys) == 0:
+        return keys, np.zeros(0, dtype=np.int64)
+    first = np.empty(len(keys), dtype=bool)
+    first[0] = True
+    np.not_equal(keys[1:], keys[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    counts = np.diff(np.append(starts, len(keys)))
+    return keys[starts], counts
 
 
 class MeshTopology:
@@ -85,6 +103,10 @@ class MeshTopology:
             if triangle_face is None:
                 raise ValueError("triangle_face is required with triangles")
             self.triangle_face = np.ascontiguousarray(triangle_face, dtype=np.int64).reshape(-1)
+            if len(self.triangles) and (
+                self.triangles.min() < 0 or self.triangles.max() >= self.n_vertices
+            ):
+                raise ValueError("a triangle refers to a vertex index outside the vertex array")
         self._cache = {}
 
     # -- constructors ------------------------------------------------------------------
@@ -133,7 +155,7 @@ class MeshTopology:
         lo = np.minimum(a, b)
         hi = np.maximum(a, b)
         keys = lo * np.int64(self.n_vertices) + hi
-        unique_keys, counts = np.unique(keys, return_counts=True)
+        unique_keys, counts = _unique_counts(keys)
         edges = np.stack((unique_keys // self.n_vertices, unique_keys % self.n_vertices), axis=1)
         # Polygons with a repeated vertex produce zero-length "edges" (a, a): drop them.
         keep = edges[:, 0] != edges[:, 1]
@@ -195,6 +217,27 @@ class MeshTopology:
             return np.bincount(e.reshape(-1), minlength=self.n_vertices).astype(np.int64)
 
         return self._cached("valence", build)
+
+    @property
+    def directed_edges(self):
+        """``(target, source)``: (2e,) int64 each, every edge in both directions, sorted by target.
+
+        The uniform Laplacian's neighbour sums gather ``x[source]`` and add it into ``target``.
+        """
+
+        def build():
+            e = self.edges
+            target = np.concatenate((e[:, 0], e[:, 1]))
+            source = np.concatenate((e[:, 1], e[:, 0]))
+            order = np.argsort(target, kind="stable")
+            return target[order], source[order]
+
+        return self._cached("directed_edges", build)
+
+    @property
+    def corners_by_triangle_corner(self):
+        """(3,m) int64 contiguous: ``[k, t]`` is the vertex at corner ``k`` of triangle ``t``."""
+        return self._cached("triangles_soa", lambda: np.ascontiguousarray(self.triangles.T))
 
     def summary(self):
         """Counts a user may want to see: a dict of plain ints."""
