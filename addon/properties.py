@@ -39,10 +39,21 @@ def alpha_property():
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
 
 
+def vertex_group_property():
+    return StringProperty(name="Vertex Group", default="",
+                          description="Scale each vertex's step by its weight in this group (0 pins, 1 moves fully)")
+
+
+def invert_vertex_group_property():
+    return BoolProperty(name="Invert", default=False, description="Use 1 - weight: the group marks what stays")
+
+
 class LapisSettings(bpy.types.PropertyGroup):
     iterations: iterations_property()
     step: step_property()
     alpha: alpha_property()
+    vertex_group: vertex_group_property()
+    invert_vertex_group: invert_vertex_group_property()
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,

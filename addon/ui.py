@@ -5,6 +5,14 @@ import bpy
 from .properties import LEGEND_SWATCHES
 
 
+def draw_mask(layout, settings, context):
+    obj = context.active_object
+    if obj is not None and obj.type == "MESH" and obj.vertex_groups:
+        row = layout.row(align=True)
+        row.prop_search(settings, "vertex_group", obj, "vertex_groups", text="Mask")
+        row.prop(settings, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
+
+
 class LapisPanelMixin:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -83,9 +91,12 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
             op.method = method
             op.iterations = settings.iterations
             op.step = settings.step
+            op.vertex_group = settings.vertex_group
+            op.invert_vertex_group = settings.invert_vertex_group
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "step")
+        draw_mask(layout, settings, context)
 
 
 class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
@@ -102,9 +113,12 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
             op.iterations = settings.iterations
             op.alpha = settings.alpha
             op.step = settings.step
+            op.vertex_group = settings.vertex_group
+            op.invert_vertex_group = settings.invert_vertex_group
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "alpha")
+        draw_mask(layout, settings, context)
 
 
 classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance)

@@ -231,3 +231,40 @@ def test_panel_and_poll(scene):
     bpy.context.view_layer.objects.active = cam
     cam.select_set(True)
     assert not bpy.ops.mesh.lapis_curvature.poll()
+
+
+@pytest.mark.parametrize("invert", [False, True])
+@pytest.mark.parametrize("op", ["lapis_smooth", "lapis_enhance"])
+def test_vertex_group_weights_scale_the_step(scene, op, invert):
+    V, F = icosphere(3)
+    V = V * (1 + 0.05 * np.sin(9 * V[:, :1]))
+    obj = add_mesh("Masked", V, F)
+    before, topo = positions(obj), topology(obj)
+    group = obj.vertex_groups.new(name="mask")
+    ones = np.flatnonzero(before[:, 0] > 0.3)
+    halves = np.flatnonzero((before[:, 0] > -0.3) & (before[:, 0] <= 0.3))
+    group.add(ones.tolist(), 1.0, "REPLACE")
+    group.add(halves.tolist(), 0.5, "REPLACE")
+    weights = np.zeros(len(V))
+    weights[ones], weights[halves] = 1.0, 0.5
+    if invert:
+        weights = 1.0 - weights
+    assert getattr(bpy.ops.mesh, op)(vertex_group="mask", invert_vertex_group=invert, iterations=3) == {"FINISHED"}
+    after = positions(obj)
+    pinned = weights == 0
+    assert pinned.any() and (~pinned).any()
+    np.testing.assert_array_equal(after[pinned], before[pinned])
+    if op == "lapis_smooth":
+        expected = smooth(before, topo, "UNIFORM", 3, 0.5, weights=weights)
+    else:
+        expected = enhance(before, topo, "COTAN", 3, 2.0, weights=weights)
+    np.testing.assert_array_equal(after, expected.astype(np.float32).astype(np.float64))
+
+
+def test_missing_vertex_group_is_refused(scene):
+    V, F = icosphere(2)
+    obj = add_mesh("NoGroup", V, F)
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match="no vertex group 'nope'"):
+        bpy.ops.mesh.lapis_smooth(vertex_group="nope")
+    np.testing.assert_array_equal(positions(obj), before)

@@ -210,3 +210,31 @@ def write_point_colors(data, name, rgba):
         colors.active_color = attr
         colors.render_color_index = colors.active_color_index
     mesh.update()
+
+
+def read_vertex_group(obj, name, invert=False):
+    """(n,) float64 weights of vertex group ``name`` (0 where a vertex is not in it); ``1 - w`` if ``invert``.
+
+    Raises ``KeyError`` when the object has no such group. Blender exposes
+    deform weights per vertex only, so this is a Python loop (~1 s per
+    million vertices); it runs only when a group is chosen.
+    """
+    group = obj.vertex_groups[name]
+    index = group.index
+    mesh = obj.data
+    if obj.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(mesh)
+        layer = bm.verts.layers.deform.active
+        if layer is None:
+            weights = np.zeros(len(bm.verts))
+        else:
+            weights = np.fromiter((v[layer].get(index, 0.0) for v in bm.verts), dtype=np.float64,
+                                  count=len(bm.verts))
+    else:
+        weights = np.zeros(len(mesh.vertices))
+        for v in mesh.vertices:
+            for g in v.groups:
+                if g.group == index:
+                    weights[v.index] = g.weight
+                    break
+    return 1.0 - weights if invert else weights

@@ -4,9 +4,10 @@ import bpy
 from bpy.props import EnumProperty
 
 from ..core.enhancement import blend
-from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
+from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
+                          step_property, vertex_group_property)
 from .common import LapisOperatorMixin, describe, load_targets, typed
-from .smooth import METHOD_LABEL, flip_advice, smooth_targets, write_all
+from .smooth import METHOD_LABEL, draw_vertex_group, flip_advice, smooth_targets, write_all
 
 
 class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
@@ -19,13 +20,24 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()
+    vertex_group: vertex_group_property()
+    invert_vertex_group: invert_vertex_group_property()
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        for name in ("method", "iterations", "alpha", "step"):
+            layout.prop(self, name)
+        draw_vertex_group(layout, self, context)
 
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        smoothed = smooth_targets(context, targets, self.method, self.iterations, typed(self.step))
+        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        if smoothed is None:
+            return {"CANCELLED"}
         alpha = typed(self.alpha)
         results = [blend(d.positions, s, alpha) for d, s in zip(targets, smoothed)]
         flipped = write_all(self, targets, results)

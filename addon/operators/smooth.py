@@ -4,30 +4,63 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty
 
-from ..blender.mesh_io import write_positions
+from ..blender.mesh_io import read_vertex_group, write_positions
 from ..core.quality import count_flipped_triangles
 from ..core.smoothing import smooth
-from ..properties import METHOD_ITEMS, iterations_property, step_property
+from ..properties import (METHOD_ITEMS, invert_vertex_group_property, iterations_property, step_property,
+                          vertex_group_property)
 from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami"}
 
 
-def smooth_targets(context, targets, method, iterations, step):
-    """Smoothed positions ``(n,3) float64`` of every target, nothing written yet.
+def vertex_weights(operator, data):
+    """Per-vertex step factor of one target: Edit-Mode selection times the chosen vertex group.
 
-    Edit Mode smooths the selected vertices only.
+    Returns None when every vertex may move fully, and False (after an ERROR
+    report) when the group does not exist.
     """
+    weights = data.selected.astype(float) if data.edit_mode else None
+    name = operator.vertex_group
+    if name:
+        if name not in data.object.vertex_groups:
+            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}'")
+            return False
+        group = read_vertex_group(data.object, name, operator.invert_vertex_group)
+        weights = group if weights is None else weights * group
+    return weights
+
+
+def smooth_targets(operator, context, targets, method, iterations, step):
+    """Smoothed positions ``(n,3) float64`` of every target, nothing written yet (None if refused).
+
+    Edit Mode smooths the selected vertices only; a vertex group scales each
+    vertex's step by its weight (0 pins, 1 moves fully).
+    """
+    weights = [vertex_weights(operator, data) for data in targets]
+    if any(w is False for w in weights):
+        return None
     progress = Progress(context, iterations * len(targets))
     try:
         results = []
-        for k, data in enumerate(targets):
-            weights = data.selected.astype(float) if data.edit_mode else None
-            results.append(smooth(data.positions, data.topology, method, iterations, step, weights,
-                                  progress.callback(k * iterations)))
+        for k, (data, w) in enumerate(zip(targets, weights)):
+            try:
+                results.append(smooth(data.positions, data.topology, method, iterations, step, w,
+                                      progress.callback(k * iterations)))
+            except ValueError as error:  # the core refuses results it cannot represent
+                operator.report({"ERROR"}, f"'{data.object.name}': {error} (mesh left unchanged)")
+                return None
         return results
     finally:
         progress.end()
+
+
+def draw_vertex_group(layout, operator, context):
+    obj = context.active_object
+    if obj is not None and obj.type == "MESH":
+        row = layout.row(align=True)
+        row.prop_search(operator, "vertex_group", obj, "vertex_groups", text="Vertex Group")
+        row.prop(operator, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
 def write_all(operator, targets, results):
@@ -65,13 +98,24 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="UNIFORM")
     iterations: iterations_property()
     step: step_property()
+    vertex_group: vertex_group_property()
+    invert_vertex_group: invert_vertex_group_property()
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        for name in ("method", "iterations", "step"):
+            layout.prop(self, name)
+        draw_vertex_group(layout, self, context)
 
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        results = smooth_targets(context, targets, self.method, self.iterations, typed(self.step))
+        results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        if results is None:
+            return {"CANCELLED"}
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}
