@@ -39,7 +39,11 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         if smoothed is None:
             return {"CANCELLED"}
         alpha = typed(self.alpha)
-        results = [blend(d.positions, s, alpha) for d, s in zip(targets, smoothed)]
+        try:
+            results = [blend(d.positions, s, alpha) for d, s in zip(targets, smoothed)]
+        except ValueError as error:
+            self.report({"ERROR"}, f"{error} (mesh left unchanged)")
+            return {"CANCELLED"}
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}
