@@ -9,6 +9,7 @@ and writes the results.  Run with --help for the step syntax and examples.
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -42,11 +43,14 @@ steps (applied in the order given; each --step calls one Lapis operator):
       method      uniform | cotan               (default uniform; cotan = Laplace-Beltrami)
       iterations  0..100000                     (default 10)
       step        0..1                          lambda (default 0.5)
+      vertex_group NAME                         weights scale the step (.blend inputs)
+      invert_vertex_group 0 | 1                 use 1 - weight
   enhance[:METHOD][,key=value...]   mesh.lapis_enhance
       method      cotan | uniform               (default cotan)
       iterations  0..100000                     (default 10)
       alpha       0..1000                       (default 2.0)
       step        0..1                          (default 0.5)
+      vertex_group, invert_vertex_group         as for smooth
   save:LABEL                        write the outputs of the mesh as it is now, as
                                     <name>.LABEL.* (e.g. before and after smoothing)
   reload                            read the input again (start over from the original)
@@ -150,6 +154,13 @@ def _bool(text):
     raise ValueError("0 or 1")
 
 
+def _name(text):
+    text = text.strip()
+    if not text:
+        raise ValueError("a name")
+    return text
+
+
 def _label(text):
     text = text.strip()
     if not text or not all(c.isalnum() or c in "-_" for c in text):
@@ -174,9 +185,12 @@ STEPS = {
         "range_min": _number(float),
         "range_max": _number(float),
     }),
-    "smooth": ("lapis_smooth", "method", {"method": _METHOD, "iterations": _ITERATIONS, "step": _STEP}),
+    "smooth": ("lapis_smooth", "method", {
+        "method": _METHOD, "iterations": _ITERATIONS, "step": _STEP,
+        "vertex_group": _name, "invert_vertex_group": _bool}),
     "enhance": ("lapis_enhance", "method", {
-        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _number(float, 0.0, 1000.0), "step": _STEP}),
+        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _number(float, 0.0, 1000.0), "step": _STEP,
+        "vertex_group": _name, "invert_vertex_group": _bool}),
     # Not operators: bookkeeping steps of the pipeline itself.
     "save": (None, "label", {"label": _label}),
     "reload": (None, None, {}),
@@ -225,7 +239,7 @@ def parse_step(text):
     name, _, rest = text.strip().partition(":")
     name = name.strip().lower()
     if name not in STEPS:
-        raise ValueError(f"unknown step '{name}' in '{text}' (steps: {', '.join(STEPS)})")
+        raise ValueError(f"unknown step '{name}' (steps: {', '.join(STEPS)})")
     _, bare_key, spec = STEPS[name]
     params = {}
     for item in filter(None, (part.strip() for part in rest.split(","))):
@@ -268,6 +282,10 @@ def _step_arg(text):
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
+        for action in self._actions:  # "argument -s/--step: ..." -> "--step: ..."
+            if action.option_strings:
+                message = message.replace(f"argument {'/'.join(action.option_strings)}:",
+                                          f"{action.option_strings[-1]}:")
         raise BatchError(f"{message} (see --help)", EXIT_USAGE)
 
 
@@ -385,6 +403,23 @@ def _blender_message(error):
     return " ".join(text.split("\n")[0].split()) or type(error).__name__
 
 
+@contextlib.contextmanager
+def _blender_log_to_stdout():
+    """Send what Blender's C code writes to stderr meanwhile to stdout instead, so that stderr
+    holds only this script's one-line error message (the importers log their errors there too)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        os.dup2(1, 2)
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 class Session:
     """Blender work for one run: load, run steps, write. Imports bpy only when created."""
 
@@ -392,10 +427,20 @@ class Session:
         import bpy  # fails early, with a clear message, when bpy is missing
         from _lapis import ensure_lapis
 
+        # Registered by this run (not by an installed extension): unregistered again in close().
+        self.registered_here = not hasattr(bpy.types, "MESH_OT_lapis_curvature")
+        ensure_lapis()
         self.bpy = bpy
         self.ensure_lapis = ensure_lapis
         self.plan = plan
         self.log = log
+
+    def close(self):
+        """Unregister what this run registered: the bpy 4.2 module crashes (SIGSEGV) at exit
+        while Python operator classes are still registered."""
+        if self.registered_here and "addon" in sys.modules:
+            sys.modules["addon"].unregister()
+            self.registered_here = False
 
     # ---- reading
     def load(self, path):
@@ -403,13 +448,14 @@ class Session:
         bpy = self.bpy
         ext = os.path.splitext(path)[1].lower()
         try:
-            if ext == ".blend":
-                bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path), load_ui=False)
-            else:
-                bpy.ops.wm.read_factory_settings(use_empty=True)
-                importer = {".obj": bpy.ops.wm.obj_import, ".ply": bpy.ops.wm.ply_import,
-                            ".stl": bpy.ops.wm.stl_import}[ext]
-                importer(filepath=os.path.abspath(path))
+            with _blender_log_to_stdout():
+                if ext == ".blend":
+                    bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path), load_ui=False)
+                else:
+                    bpy.ops.wm.read_factory_settings(use_empty=True)
+                    importer = {".obj": bpy.ops.wm.obj_import, ".ply": bpy.ops.wm.ply_import,
+                                ".stl": bpy.ops.wm.stl_import}[ext]
+                    importer(filepath=os.path.abspath(path))
         except RuntimeError as error:
             raise BatchError(f"{path}: cannot read: {_blender_message(error)}") from None
         self.ensure_lapis()  # a factory reset may drop add-ons registered earlier
@@ -526,16 +572,8 @@ class Session:
         for obj in objects:
             obj.select_set(True)
         try:
-            if fmt == "ply":
-                bpy.ops.wm.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
-                                      export_uv=False, export_normals=False, export_attributes=True,
-                                      export_colors="SRGB", export_triangulated_mesh=False)
-                _check_ply(tmp, objects)
-            elif fmt == "obj":
-                bpy.ops.wm.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
-                                      export_colors=True, export_materials=False)
-            elif fmt == "blend":
-                bpy.ops.wm.save_as_mainfile(filepath=tmp, copy=True, check_existing=False)
+            with _blender_log_to_stdout():
+                self._export(fmt, tmp, objects)
         except RuntimeError as error:
             raise BatchError(f"cannot write {fmt.upper()}: {_blender_message(error)}") from None
         finally:
@@ -543,6 +581,20 @@ class Session:
                 obj.select_set(False)
             for obj in selected:
                 obj.select_set(True)
+
+    def _export(self, fmt, tmp, objects):
+        """Blender's exporter for ``fmt``, on the selected ``objects``, without modifiers."""
+        ops = self.bpy.ops.wm
+        if fmt == "ply":
+            ops.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
+                           export_uv=False, export_normals=False, export_attributes=True,
+                           export_colors="SRGB", export_triangulated_mesh=False)
+            _check_ply(tmp, objects)
+        elif fmt == "obj":
+            ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
+                           export_colors=True, export_materials=False)
+        elif fmt == "blend":
+            ops.save_as_mainfile(filepath=tmp, copy=True, check_existing=False)
 
 
 def point_values(mesh, name):
@@ -612,6 +664,7 @@ def run(plan):
         written = outputs.commit(log)
     finally:
         outputs.discard()
+        session.close()
     log(f"lapis: {len(written)} file{'s' if len(written) != 1 else ''} written in "
         f"{time.perf_counter() - total:.2f} s")
     print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
