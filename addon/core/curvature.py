@@ -30,6 +30,8 @@ __all__ = [
     "mean_curvature",
     "gaussian_curvature",
     "principal_curvatures",
+    "shape_index",
+    "curvedness",
     "vertex_normals",
     "curvature",
 ]
@@ -117,3 +119,24 @@ def curvature(V, topology, kind, area="barycentric", signed=False):
     if kind == "GAUSSIAN":
         return gaussian_curvature(V, topology, area=area)
     raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
+
+
+def shape_index(k1, k2, defined=None):
+    """Koenderink's shape index ``S = (2/π) atan((k1 + k2) / (k1 - k2))`` in [-1, 1], ``k1 ≥ k2``.
+
+    +1 a convex cap (with outward normals), +0.5 a ridge, 0 a saddle,
+    -0.5 a rut, -1 a concave cup. Umbilics (``k1 = k2``) get ±1 by the
+    sign of the curvature, and 0 on a plane. Dimensionless.
+    """
+    k1 = np.asarray(k1, dtype=np.float64)
+    k2 = np.asarray(k2, dtype=np.float64)
+    S = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
+    # arctan2 maps umbilics (k1 - k2 = 0) to ±π/2 → ±1 and a plane (0, 0) to 0, as wanted.
+    S = np.clip(S, -1.0, 1.0)
+    return S if defined is None else np.where(defined, S, 0.0)
+
+
+def curvedness(k1, k2, defined=None):
+    """Koenderink's curvedness ``C = sqrt((k1² + k2²) / 2)`` (1/length): how strongly curved, whatever the shape."""
+    C = np.sqrt(0.5 * (np.asarray(k1, dtype=np.float64) ** 2 + np.asarray(k2, dtype=np.float64) ** 2))
+    return C if defined is None else np.where(defined, C, 0.0)
