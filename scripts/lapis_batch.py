@@ -62,8 +62,8 @@ outputs:
   --out DIR writes DIR/<input name>.<format> for each --format at the end of the
   pipeline (unless its last step is a save step), and DIR/<input name>.LABEL.*
   at each save:LABEL step.  A .blend input contributes every mesh object of its
-  active view layer (hidden ones are unhidden); when it holds several, each gets its own PLY and value files,
-  <name>.<object>.*.  --values npy writes <name>.<attribute>.npy (float32, one
+  active view layer (hidden ones are unhidden); when it holds several, each gets
+  its own PLY and value files, <name>.<object>.*.  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
   <name>.csv with columns vertex,x,y,z,<curvature attributes>.  --out FILE.ply,
   FILE.obj or FILE.blend names the output file itself (one input only).
