@@ -54,6 +54,12 @@ class LapisSettings(bpy.types.PropertyGroup):
     alpha: alpha_property()
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
+    rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,
+                        description="Enhance and Repair: how many times to enhance and repair")
+    repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,
+                                   description="Enhance and Repair: uniform smoothing iterations after each enhancement")
+    use_evaluated: BoolProperty(name="With Modifiers", default=False,
+                                description="Compute curvature on the mesh with its modifiers applied")
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
@@ -69,6 +75,7 @@ class LapisSettings(bpy.types.PropertyGroup):
     legend_max: FloatProperty(name="Max")
     legend_colormap: StringProperty(name="Colour Map", default="")
     legend_undefined: IntProperty(name="Undefined", default=0)
+    legend_histogram: StringProperty(name="Histogram", default="")
 
 
 # Colour swatches of the legend, low to high: one colour property each so the panel can draw them.

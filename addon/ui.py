@@ -55,6 +55,10 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             op.percentile = settings.percentile
             op.range_min = settings.range_min
             op.range_max = settings.range_max
+            op.use_evaluated = settings.use_evaluated
+        op = col.operator("mesh.lapis_principal_curvatures", text="Principal / Shape Index")
+        op.area = settings.area
+        op.use_evaluated = settings.use_evaluated
         layout.use_property_split = True
         layout.prop(settings, "area")
         layout.prop(settings, "signed")
@@ -74,8 +78,12 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             row = box.row()
             row.label(text=f"{settings.legend_min:.4g}")
             row.label(text=f"{settings.legend_max:.4g}")
+            if settings.legend_histogram:
+                box.label(text=settings.legend_histogram)
             if settings.legend_undefined:
                 box.label(text=f"{settings.legend_undefined:,} without value: grey")
+            box.operator("mesh.lapis_export_values", text="Export Values…", icon="EXPORT")
+        layout.prop(settings, "use_evaluated")
 
 
 class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
@@ -119,6 +127,18 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         layout.prop(settings, "iterations")
         layout.prop(settings, "alpha")
         draw_mask(layout, settings, context)
+        box = layout.box()
+        box.label(text="Enhance and Repair (Figure 7)")
+        box.prop(settings, "rounds")
+        box.prop(settings, "repair_iterations")
+        op = box.operator("mesh.lapis_enhance_repair", text="Enhance and Repair")
+        op.rounds = settings.rounds
+        op.repair_iterations = settings.repair_iterations
+        op.iterations = settings.iterations
+        op.alpha = settings.alpha
+        op.step = settings.step
+        op.vertex_group = settings.vertex_group
+        op.invert_vertex_group = settings.invert_vertex_group
 
 
 classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance)

@@ -83,6 +83,7 @@ def _topology(mesh, n_vertices):
     cached = _topology_cache.get(key)
     if (
         cached is not None
+        and cached.face_sizes.max(initial=0) <= 4  # n-gon triangulations follow the geometry: never reuse
         and cached.n_vertices == n_vertices
         and np.array_equal(cached.face_sizes, face_sizes)
         and np.array_equal(cached.corner_verts, corner_verts)
@@ -103,19 +104,36 @@ def _topology(mesh, n_vertices):
     return topology
 
 
-def read_mesh(obj):
+def read_mesh(obj, depsgraph=None):
     """Arrays of ``obj``'s base mesh (modifiers and shape keys not applied).
 
     In Edit Mode the edit mesh is synced first, and ``selected`` is the
     vertex selection; in Object Mode every vertex counts as selected.
+    With ``depsgraph`` the evaluated mesh (modifiers applied) is read
+    instead; results are still written to the base mesh, so the two must
+    have the same vertices (``ValueError`` otherwise).
     """
     mesh = obj.data
     edit_mode = obj.mode == "EDIT"
     if edit_mode:
         obj.update_from_editmode()
     n = len(mesh.vertices)
-    positions = read_positions(mesh)
-    topology = _topology(mesh, n)
+    if depsgraph is not None:
+        evaluated = obj.evaluated_get(depsgraph)
+        source = evaluated.to_mesh()
+        try:
+            if len(source.vertices) != n:
+                raise ValueError(
+                    f"'{obj.name}': its modifiers change the vertex count ({n:,} to "
+                    f"{len(source.vertices):,}); apply them first, or use the base mesh"
+                )
+            positions = read_positions(source)
+            topology = _topology(source, n)
+        finally:
+            evaluated.to_mesh_clear()
+    else:
+        positions = read_positions(mesh)
+        topology = _topology(mesh, n)
     if edit_mode:
         selected = _foreach_get(mesh.vertices, "select", bool, n)
     else:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COLORMAPS", "UNDEFINED_SRGB", "color_range", "map_colors", "srgb_to_linear"]
+__all__ = ["COLORMAPS", "UNDEFINED_SRGB", "color_range", "map_colors", "srgb_to_linear", "sparkline"]
 
 # Control points in sRGB, evenly spaced on [0, 1].
 COLORMAPS = {
@@ -90,3 +90,21 @@ def map_colors(values, defined, lo, hi, colormap="viridis"):
     rgba = np.ones((len(values), 4), dtype=np.float32)
     rgba[:, :3] = srgb_to_linear(srgb)
     return rgba
+
+
+SPARK_BLOCKS = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values, defined, lo, hi, bins=24):
+    """A histogram of the defined values on ``[lo, hi]`` (clamped) as a string of block characters.
+
+    Short enough for a panel label; empty when there is nothing to show.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    picked = values if defined is None else values[np.asarray(defined)]
+    if len(picked) == 0 or not hi > lo:
+        return ""
+    counts, _ = np.histogram(np.clip(picked, lo, hi), bins=bins, range=(lo, hi))
+    top = counts.max()
+    levels = np.ceil(counts / top * (len(SPARK_BLOCKS) - 1)).astype(int) if top else counts
+    return "".join(SPARK_BLOCKS[k] for k in levels)

@@ -14,7 +14,7 @@ import numpy as np
 from .laplace import check_finite
 from .smoothing import smooth
 
-__all__ = ["enhance", "blend"]
+__all__ = ["enhance", "blend", "enhance_and_repair"]
 
 
 def blend(V_in, V_out, alpha):
@@ -52,3 +52,42 @@ def enhance(V, topology, method="COTAN", iterations=10, alpha=2.0, step=0.5, wei
         raise ValueError(f"alpha must be a finite number, not {float(alpha)}")
     V_out = smooth(V, topology, method, iterations, step, weights, progress)
     return blend(V, V_out, float(alpha))
+
+
+def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alpha=2.0, step=0.5,
+                       repair_iterations=3, max_extra_repair=20, weights=None, progress=None):
+    """The exercise's Figure 7 workflow: ``rounds`` × (enhance, then uniform smoothing to repair).
+
+    Each round enhances, then runs ``repair_iterations`` uniform smoothing
+    iterations; while triangles are still flipped with respect to the
+    round's start it adds single uniform iterations, up to
+    ``max_extra_repair``. A round that cannot be repaired is discarded and
+    the loop stops.
+
+    Returns ``(V_out (n,3) float64, log)`` where ``log`` is a list of dicts
+    per attempted round: ``flipped_after_enhance``, ``repair_iterations``,
+    ``flipped_after_repair``, ``kept`` (bool).
+    """
+    from .quality import count_flipped_triangles
+
+    X = check_finite(V)
+    log = []
+    for r in range(int(rounds)):
+        Y = enhance(X, topology, method, iterations, alpha, step, weights)
+        flipped_enhanced = count_flipped_triangles(X, Y, topology)
+        Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)
+        used = int(repair_iterations)
+        flipped = count_flipped_triangles(X, Z, topology)
+        while flipped and used < repair_iterations + max_extra_repair:
+            Z = smooth(Z, topology, "UNIFORM", 1, step, weights)
+            used += 1
+            flipped = count_flipped_triangles(X, Z, topology)
+        kept = flipped == 0
+        log.append({"round": r + 1, "flipped_after_enhance": flipped_enhanced, "repair_iterations": used,
+                    "flipped_after_repair": flipped, "kept": kept})
+        if progress is not None:
+            progress(r + 1, rounds)
+        if not kept:
+            break
+        X = Z
+    return X, log

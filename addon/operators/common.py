@@ -57,15 +57,23 @@ def _problem(data):
     return None
 
 
-def load_targets(operator, context, need_selection=False):
-    """Read every target mesh; on any refusal report it and return None (nothing was changed)."""
+def load_targets(operator, context, need_selection=False, evaluated=False):
+    """Read every target mesh; on any refusal report it and return None (nothing was changed).
+
+    ``evaluated=True`` reads the meshes with their modifiers applied.
+    """
     targets = target_objects(context)
     if not targets:
         operator.report({"ERROR"}, "No mesh object selected")
         return None
+    depsgraph = context.evaluated_depsgraph_get() if evaluated else None
     loaded = []
     for obj in targets:
-        data = read_mesh(obj)
+        try:
+            data = read_mesh(obj, depsgraph)
+        except ValueError as error:
+            operator.report({"ERROR"}, str(error))
+            return None
         problem = _problem(data)
         if problem:
             operator.report({"ERROR"}, problem)
@@ -78,7 +86,7 @@ def load_targets(operator, context, need_selection=False):
         notes = []
         if data.mesh.shape_keys is not None:
             notes.append("has shape keys: Lapis used and changed the basis shape")
-        if any(m.show_viewport for m in data.object.modifiers):
+        if not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them")
         if notes:
             operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))

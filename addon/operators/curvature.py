@@ -5,7 +5,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
 from ..blender.mesh_io import write_point_colors, write_point_values
-from ..core.colormap import COLORMAPS, color_range, map_colors
+from ..core.colormap import color_range, map_colors, sparkline
 from ..core.curvature import curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
 from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
@@ -25,7 +25,12 @@ def colormap_for(kind, signed):
     return "coolwarm" if kind == "GAUSSIAN" or (kind == "MEAN" and signed) else "viridis"
 
 
-def store_legend(scene, name, lo, hi, colormap, undefined):
+def _linear_to_srgb(c):
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(np.maximum(c, 0.0), 1 / 2.4) - 0.055)
+
+
+def store_legend(scene, name, values, defined, lo, hi, colormap):
+    """Remember what the panel's legend shows: range, colour map, histogram, undefined count."""
     settings = getattr(scene, "lapis", None)
     if settings is None:
         return
@@ -33,16 +38,72 @@ def store_legend(scene, name, lo, hi, colormap, undefined):
     settings.legend_min = lo
     settings.legend_max = hi
     settings.legend_colormap = colormap
-    settings.legend_undefined = undefined
-    samples = np.linspace(lo, hi, LEGEND_SWATCHES)
-    rgba = map_colors(samples, None, lo, hi, colormap)
-    srgb = np.where(rgba[:, :3] <= 0.0031308, rgba[:, :3] * 12.92,
-                    1.055 * np.power(np.maximum(rgba[:, :3], 0.0), 1 / 2.4) - 0.055)
-    for i, color in enumerate(srgb.tolist()):
+    settings.legend_undefined = int((~defined).sum())
+    settings.legend_histogram = sparkline(values, defined, lo, hi)
+    swatches = map_colors(np.linspace(lo, hi, LEGEND_SWATCHES), None, lo, hi, colormap)
+    for i, color in enumerate(_linear_to_srgb(swatches[:, :3]).tolist()):
         setattr(settings, f"legend_color_{i}", color)
 
 
-class MESH_OT_lapis_curvature(LapisOperatorMixin, bpy.types.Operator):
+def show_vertex_colors(context):
+    """Switch the 3D Viewport's Solid shading to show the active colour attribute."""
+    space = getattr(context, "space_data", None)
+    if space is not None and space.type == "VIEW_3D" and space.shading.type == "SOLID":
+        space.shading.color_type = "VERTEX"
+
+
+class ColorRangeMixin:
+    """Colour-range properties shared by the curvature operators."""
+
+    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
+                              description="Percent of values clamped at each end of the colour range")
+    range_min: FloatProperty(name="Min", default=0.0)
+    range_max: FloatProperty(name="Max", default=1.0)
+    use_evaluated: BoolProperty(name="With Modifiers", default=False,
+                                description="Compute on the mesh with its modifiers applied (the vertex count "
+                                            "must not change); the values are stored on the base mesh")
+
+    def draw_range(self, layout):
+        layout.prop(self, "range_mode")
+        if self.range_mode == "PERCENTILE":
+            layout.prop(self, "percentile")
+        else:
+            layout.prop(self, "range_min")
+            layout.prop(self, "range_max")
+        layout.prop(self, "use_evaluated")
+
+    def color_range_of(self, values, defined, diverging):
+        return color_range(values, defined, self.range_mode, typed(self.percentile),
+                           (typed(self.range_min), typed(self.range_max)), diverging=diverging)
+
+    def publish(self, context, targets, name, results, colormap, fixed_range=None):
+        """Write ``results`` [(values, defined)] per target as ``name`` and ``name_color``.
+
+        ``fixed_range=(lo, hi)`` overrides the colour range (for quantities with a fixed scale).
+        Returns the first target's ``(values, defined, lo, hi)`` for the report.
+        """
+        first = None
+        for data, (values, defined) in zip(targets, results):
+            lo, hi = fixed_range or self.color_range_of(values, defined, diverging=colormap != "viridis")
+            write_point_values(data, name, values)
+            write_point_colors(data, name + COLOR_SUFFIX, map_colors(values, defined, lo, hi, colormap))
+            if first is None:
+                first = (values, defined, lo, hi)
+                store_legend(context.scene, name, values, defined, lo, hi, colormap)
+        show_vertex_colors(context)
+        return first
+
+
+def summary(values, defined, lo, hi):
+    shown = values[defined]
+    span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
+    undefined = int((~defined).sum())
+    return (f"{span}; colours {lo:.4g} to {hi:.4g}"
+            + (f"; {undefined:,} vertices without a value (grey)" if undefined else ""))
+
+
+class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Operator):
     """Compute per-vertex curvature and show it as vertex colours"""
 
     bl_idname = "mesh.lapis_curvature"
@@ -53,11 +114,6 @@ class MESH_OT_lapis_curvature(LapisOperatorMixin, bpy.types.Operator):
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
                          description="Mean curvature only: positive where convex w.r.t. the outward normal")
-    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
-    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                              description="Percent of values clamped at each end of the colour range")
-    range_min: FloatProperty(name="Min", default=0.0)
-    range_max: FloatProperty(name="Max", default=1.0)
 
     def draw(self, context):
         layout = self.layout
@@ -67,53 +123,25 @@ class MESH_OT_lapis_curvature(LapisOperatorMixin, bpy.types.Operator):
             layout.prop(self, "area")
         if self.kind == "MEAN":
             layout.prop(self, "signed")
-        layout.prop(self, "range_mode")
-        if self.range_mode == "PERCENTILE":
-            layout.prop(self, "percentile")
-        else:
-            layout.prop(self, "range_min")
-            layout.prop(self, "range_max")
+        self.draw_range(layout)
 
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context)
+        targets = load_targets(self, context, evaluated=self.use_evaluated)
         if targets is None:
             return {"CANCELLED"}
-        name = ATTRIBUTE_NAMES[self.kind]
         signed = self.signed and self.kind == "MEAN"
-        colormap = colormap_for(self.kind, signed)
         progress = Progress(context, len(targets))
         try:
             results = []
             for data in targets:
-                values, defined = curvature(data.positions, data.topology, self.kind,
-                                            area=self.area.lower(), signed=signed)
-                lo, hi = color_range(values, defined, self.range_mode, typed(self.percentile),
-                                     (typed(self.range_min), typed(self.range_max)), diverging=colormap != "viridis")
-                results.append((data, values, defined, lo, hi))
+                results.append(curvature(data.positions, data.topology, self.kind,
+                                         area=self.area.lower(), signed=signed))
                 progress.advance()
         finally:
             progress.end()
-        for data, values, defined, lo, hi in results:
-            write_point_values(data, name, values)
-            write_point_colors(data, name + COLOR_SUFFIX, map_colors(values, defined, lo, hi, colormap))
-        data, values, defined, lo, hi = results[0]
-        undefined = int((~defined).sum())
-        store_legend(context.scene, name, lo, hi, colormap, undefined)
-        show_vertex_colors(context)
-        shown = values[defined]
-        span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
+        first = self.publish(context, targets, ATTRIBUTE_NAMES[self.kind], results,
+                             colormap_for(self.kind, signed))
         self.report({"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
-                              f"{self.clock() - start:.2f} s: {span}; colours {lo:.4g} to {hi:.4g}"
-                              + (f"; {undefined:,} vertices without a value (grey)" if undefined else ""))
+                              f"{self.clock() - start:.2f} s: {summary(*first)}")
         return {"FINISHED"}
-
-
-def show_vertex_colors(context):
-    """Switch the 3D Viewport's Solid shading to show the active colour attribute."""
-    space = getattr(context, "space_data", None)
-    if space is not None and space.type == "VIEW_3D" and space.shading.type == "SOLID":
-        space.shading.color_type = "VERTEX"
-
-
-__all__ = ["MESH_OT_lapis_curvature", "ATTRIBUTE_NAMES", "COLOR_SUFFIX", "COLORMAPS"]

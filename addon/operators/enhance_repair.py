@@ -1,0 +1,77 @@
+"""``mesh.lapis_enhance_repair``: alternate enhancement and uniform smoothing (the exercise's Figure 7)."""
+
+import bpy
+from bpy.props import EnumProperty, IntProperty
+
+from ..core.enhancement import enhance_and_repair
+from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
+                          step_property, vertex_group_property)
+from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
+from .smooth import draw_vertex_group, vertex_weights, write_all
+
+
+class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
+    """Enhance, then repair flipped triangles with a few uniform smoothing iterations; repeat"""
+
+    bl_idname = "mesh.lapis_enhance_repair"
+    bl_label = "Lapis Enhance and Repair"
+
+    rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,
+                        description="How many times to enhance and repair")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    iterations: iterations_property()
+    alpha: alpha_property()
+    step: step_property()
+    repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,
+                                   description="Uniform smoothing iterations after each enhancement")
+    max_extra_repair: IntProperty(name="Extra Repair", default=20, min=0, max=1000,
+                                  description="More single uniform iterations allowed while triangles stay "
+                                              "flipped; a round that cannot be repaired is undone and stops")
+    vertex_group: vertex_group_property()
+    invert_vertex_group: invert_vertex_group_property()
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        for name in ("rounds", "method", "iterations", "alpha", "step", "repair_iterations", "max_extra_repair"):
+            layout.prop(self, name)
+        draw_vertex_group(layout, self, context)
+
+    def execute(self, context):
+        start = self.clock()
+        targets = load_targets(self, context, need_selection=True)
+        if targets is None:
+            return {"CANCELLED"}
+        weights = [vertex_weights(self, data) for data in targets]
+        if any(w is False for w in weights):
+            return {"CANCELLED"}
+        progress = Progress(context, self.rounds * len(targets))
+        results, stops = [], []
+        try:
+            for k, (data, w) in enumerate(zip(targets, weights)):
+                try:
+                    out, log = enhance_and_repair(
+                        data.positions, data.topology, self.rounds, self.method, self.iterations,
+                        typed(self.alpha), typed(self.step), self.repair_iterations, self.max_extra_repair, w,
+                        progress.callback(k * self.rounds))
+                except ValueError as error:
+                    self.report({"ERROR"}, f"'{data.object.name}': {error} (mesh left unchanged)")
+                    return {"CANCELLED"}
+                results.append(out)
+                if log and not log[-1]["kept"]:
+                    last = log[-1]
+                    stops.append(f"'{data.object.name}' round {last['round']}: {last['flipped_after_repair']:,} "
+                                 f"triangle{'s' if last['flipped_after_repair'] != 1 else ''} still flipped after {last['repair_iterations']} uniform iterations, "
+                                 f"so that round was undone")
+        finally:
+            progress.end()
+        if write_all(self, targets, results) is None:
+            return {"CANCELLED"}
+        message = (f"Enhanced and repaired {describe(targets)} in {self.clock() - start:.2f} s "
+                   f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
+        if stops:
+            self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops)
+                        + ". Try a smaller alpha or more repair iterations")
+        else:
+            self.report({"INFO"}, message)
+        return {"FINISHED"}

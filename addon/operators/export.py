@@ -1,0 +1,80 @@
+"""``mesh.lapis_export_values``: save the per-vertex values Lapis computed as CSV or NPY."""
+
+import os
+
+import bpy
+import numpy as np
+from bpy.props import EnumProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper
+
+from ..blender.mesh_io import read_positions
+from ..core.value_export import write_values_csv, write_values_npy
+from .curvature import ATTRIBUTE_NAMES
+from .principal import QUANTITIES
+
+#: Attributes Lapis writes, in a stable column order.
+VALUE_ATTRIBUTES = tuple(ATTRIBUTE_NAMES.values()) + tuple(q[0] for q in QUANTITIES)
+
+
+def lapis_values(mesh):
+    """{name: (n,) float32} of the Lapis FLOAT POINT attributes present on ``mesh``."""
+    out = {}
+    for name in VALUE_ATTRIBUTES:
+        attr = mesh.attributes.get(name)
+        if attr is not None and attr.domain == "POINT" and attr.data_type == "FLOAT":
+            values = np.empty(len(attr.data), dtype=np.float32)
+            attr.data.foreach_get("value", values)
+            out[name] = values
+    return out
+
+
+class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
+    """Save the active mesh's Lapis values (curvatures, shape index...) with the vertex positions"""
+
+    bl_idname = "mesh.lapis_export_values"
+    bl_label = "Export Lapis Values"
+    bl_options = {"REGISTER"}
+
+    filename_ext = ".csv"
+    filter_glob: StringProperty(default="*.csv;*.npy", options={"HIDDEN"})
+    file_format: EnumProperty(name="Format", items=(
+        ("CSV", "CSV", "One table: vertex, x, y, z and one column per value"),
+        ("NPY", "NPY", "One NumPy array per value: <name>.<value>.npy, plus <name>.positions.npy"),
+    ), default="CSV")
+
+    @classmethod
+    def poll(cls, context):
+        obj = context.active_object
+        if obj is None or obj.type != "MESH":
+            cls.poll_message_set("Select a mesh object")
+            return False
+        if not lapis_values(obj.data) and obj.mode != "EDIT":
+            cls.poll_message_set("Compute a curvature first")
+            return False
+        return True
+
+    def check(self, context):
+        self.filename_ext = ".csv" if self.file_format == "CSV" else ".npy"
+        return super().check(context)
+
+    def execute(self, context):
+        obj = context.active_object
+        if obj.mode == "EDIT":
+            obj.update_from_editmode()
+        columns = lapis_values(obj.data)
+        if not columns:
+            self.report({"ERROR"}, f"'{obj.name}' has no Lapis values yet: compute a curvature first")
+            return {"CANCELLED"}
+        positions = read_positions(obj.data)
+        try:
+            if self.file_format == "CSV":
+                written = write_values_csv(self.filepath, positions, columns)
+            else:
+                base = self.filepath[:-4] if self.filepath.lower().endswith(".npy") else self.filepath
+                written = write_values_npy(base, positions, columns)
+        except OSError as error:
+            self.report({"ERROR"}, f"Could not write {self.filepath}: {error.strerror or error}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Wrote {len(columns)} value{'s' if len(columns) != 1 else ''} of "
+                              f"{len(positions):,} vertices to {', '.join(os.path.basename(p) for p in written)}")
+        return {"FINISHED"}

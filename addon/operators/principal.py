@@ -1,0 +1,66 @@
+"""``mesh.lapis_principal_curvatures``: k1, k2, shape index and curvedness as attributes."""
+
+import bpy
+from bpy.props import EnumProperty
+
+from ..blender.mesh_io import write_point_values
+from ..core.curvature import curvedness, principal_curvatures, shape_index
+from ..properties import AREA_ITEMS
+from .common import LapisOperatorMixin, describe, load_targets
+from .curvature import ColorRangeMixin, summary
+
+#: What each attribute holds; the colour attribute shows the one chosen in ``display``.
+QUANTITIES = (
+    ("principal_curvature_max", "Maximum Principal", "k1 = H + sqrt(H² - K), signed (1/length)"),
+    ("principal_curvature_min", "Minimum Principal", "k2 = H - sqrt(H² - K), signed (1/length)"),
+    ("shape_index", "Shape Index", "(2/π) atan((k1 + k2)/(k1 - k2)): -1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"),
+    ("curvedness", "Curvedness", "sqrt((k1² + k2²)/2): how strongly curved (1/length)"),
+)
+
+
+class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bpy.types.Operator):
+    """Principal curvatures, shape index and curvedness from signed mean and Gaussian curvature"""
+
+    bl_idname = "mesh.lapis_principal_curvatures"
+    bl_label = "Lapis Principal Curvatures"
+
+    area: EnumProperty(name="Area", items=AREA_ITEMS, default="VORONOI",
+                       description="Vertex area of the underlying mean and Gaussian curvature")
+    display: EnumProperty(name="Show", items=[(a, b, c) for a, b, c in QUANTITIES], default="shape_index",
+                          description="Which quantity the colour attribute shows")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.prop(self, "area")
+        layout.prop(self, "display")
+        if self.display != "shape_index":
+            self.draw_range(layout)
+        else:
+            layout.prop(self, "use_evaluated")
+
+    def execute(self, context):
+        start = self.clock()
+        targets = load_targets(self, context, evaluated=self.use_evaluated)
+        if targets is None:
+            return {"CANCELLED"}
+        shown = []
+        for data in targets:
+            k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
+            values = {
+                "principal_curvature_max": k1,
+                "principal_curvature_min": k2,
+                "shape_index": shape_index(k1, k2, defined),
+                "curvedness": curvedness(k1, k2, defined),
+            }
+            for name, v in values.items():
+                if name != self.display:
+                    write_point_values(data, name, v)
+            shown.append((values[self.display], defined))
+        # The shape index has a fixed meaning on [-1, 1]: never rescale it.
+        fixed = (-1.0, 1.0) if self.display == "shape_index" else None
+        colormap = "viridis" if self.display == "curvedness" else "coolwarm"
+        first = self.publish(context, targets, self.display, shown, colormap, fixed_range=fixed)
+        self.report({"INFO"}, f"Principal curvatures of {describe(targets)} in {self.clock() - start:.2f} s; "
+                              f"{self.display}: {summary(*first)}")
+        return {"FINISHED"}

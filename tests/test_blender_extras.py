@@ -1,0 +1,164 @@
+"""Beyond the exercise: principal curvatures, Enhance and Repair, value export, modifiers, the panel."""
+
+import os
+
+import numpy as np
+import pytest
+
+from blender_fixtures import add_mesh, attribute, bpy, import_mesh, positions, scene, topology  # noqa: F401
+from addon.core.curvature import principal_curvatures
+from addon.core.enhancement import enhance_and_repair
+from addon.core.primitives import icosphere, torus, torus_curvature
+
+
+def test_principal_curvatures_shape_index_and_curvedness_on_a_torus(scene):
+    V, F = torus(128, 48)
+    obj = add_mesh("Torus", V, F)
+    assert bpy.ops.mesh.lapis_principal_curvatures(area="VORONOI") == {"FINISHED"}
+    P = positions(obj)
+    H, K = torus_curvature(P)
+    root = np.sqrt(np.maximum(H * H - K, 0))
+    k1, k2 = H + root, H - root
+    np.testing.assert_allclose(np.median(np.abs(attribute(obj, "principal_curvature_max") - k1)), 0, atol=2e-3)
+    np.testing.assert_allclose(np.median(np.abs(attribute(obj, "principal_curvature_min") - k2)), 0, atol=2e-3)
+    S = (2 / np.pi) * np.arctan((k1 + k2) / (k1 - k2))
+    np.testing.assert_allclose(attribute(obj, "shape_index"), S, atol=5e-3)
+    np.testing.assert_allclose(attribute(obj, "curvedness"), np.sqrt((k1 ** 2 + k2 ** 2) / 2), rtol=5e-3)
+    assert obj.data.color_attributes.active_color.name == "shape_index_color"
+    assert (scene.lapis.legend_min, scene.lapis.legend_max) == (-1.0, 1.0)
+    # Equal to the core on the stored float32 positions.
+    k1c, k2c, _ = principal_curvatures(P, topology(obj), area="voronoi")
+    np.testing.assert_allclose(attribute(obj, "principal_curvature_max"), k1c.astype(np.float32), rtol=1e-6)
+
+
+def test_enhance_and_repair_equals_the_core(scene):
+    obj = import_mesh("max_nice.obj")
+    V, topo = positions(obj), topology(obj)
+    assert bpy.ops.mesh.lapis_enhance_repair(rounds=2, alpha=2.0, iterations=10, repair_iterations=3) == {"FINISHED"}
+    expected, log = enhance_and_repair(V, topo, 2, "COTAN", 10, 2.0, 0.5, 3, 20)
+    assert [entry["kept"] for entry in log] == [True, True]
+    np.testing.assert_array_equal(positions(obj), expected.astype(np.float32).astype(np.float64))
+
+
+def test_enhance_and_repair_stops_and_undoes_an_unrepairable_round(scene):
+    V, F = icosphere(3)
+    V = V * (1 + 0.1 * np.random.default_rng(3).standard_normal((len(V), 1)))
+    obj = add_mesh("Rough", V, F)
+    before, topo = positions(obj), topology(obj)
+    out, log = enhance_and_repair(before, topo, rounds=3, alpha=40.0, repair_iterations=0, max_extra_repair=0)
+    assert log and not log[-1]["kept"] and log[-1]["flipped_after_repair"] > 0
+    assert bpy.ops.mesh.lapis_enhance_repair(rounds=3, alpha=40.0, repair_iterations=0, max_extra_repair=0) \
+        == {"FINISHED"}
+    np.testing.assert_array_equal(positions(obj), out.astype(np.float32).astype(np.float64))
+    if log[0]["kept"] is False:
+        np.testing.assert_array_equal(positions(obj), before)
+
+
+@pytest.mark.parametrize("file_format", ["CSV", "NPY"])
+def test_export_values(scene, tmp_path, file_format):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V, F)
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    K, H, P = attribute(obj, "gaussian_curvature"), attribute(obj, "mean_curvature"), positions(obj)
+    target = tmp_path / ("values.csv" if file_format == "CSV" else "values.npy")
+    assert bpy.ops.mesh.lapis_export_values(filepath=str(target), file_format=file_format) == {"FINISHED"}
+    if file_format == "CSV":
+        table = np.genfromtxt(target, delimiter=",", names=True)
+        assert table.dtype.names == ("vertex", "x", "y", "z", "mean_curvature", "gaussian_curvature")
+        np.testing.assert_allclose(table["gaussian_curvature"], K, rtol=1e-7)
+        np.testing.assert_allclose(table["x"], P[:, 0], rtol=1e-7, atol=1e-9)
+    else:
+        np.testing.assert_array_equal(np.load(tmp_path / "values.mean_curvature.npy"), H)
+        np.testing.assert_array_equal(np.load(tmp_path / "values.positions.npy"), P.astype(np.float32))
+    assert not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+
+
+def test_export_needs_values_and_a_writable_place(scene, tmp_path):
+    V, F = icosphere(1)
+    obj = add_mesh("Bare", V, F)
+    assert not bpy.ops.mesh.lapis_export_values.poll()
+    bpy.ops.mesh.lapis_curvature()
+    with pytest.raises(RuntimeError, match="Could not write"):
+        bpy.ops.mesh.lapis_export_values(filepath=str(tmp_path / "missing" / "v.csv"))
+    assert obj.name in bpy.data.objects
+
+
+def test_curvature_with_modifiers(scene):
+    V, F = icosphere(3)
+    obj = add_mesh("Sphere", V, F)
+    mod = obj.modifiers.new("Scale", "DISPLACE")
+    mod.strength = 1.0  # displaces along normals by the (constant) texture-less value 1 → radius 2
+    mod.mid_level = 0.0
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI", use_evaluated=True) == {"FINISHED"}
+    np.testing.assert_allclose(np.median(attribute(obj, "mean_curvature")), 0.5, rtol=1e-3)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI") == {"FINISHED"}
+    np.testing.assert_allclose(np.median(attribute(obj, "mean_curvature")), 1.0, rtol=1e-3)
+    obj.modifiers.new("Subdivide", "SUBSURF")
+    with pytest.raises(RuntimeError, match="change the vertex count"):
+        bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
+
+
+def test_histogram_in_the_legend(scene):
+    obj = import_mesh("bunny.obj")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    spark = scene.lapis.legend_histogram
+    assert len(spark) == 24 and set(spark) <= set("▁▂▃▄▅▆▇█") and "█" in spark
+    assert obj.data.attributes["mean_curvature"]
+
+
+class _Recorder:
+    """Stands in for a UILayout: records what a panel draws and checks operator property names."""
+
+    def __init__(self, log):
+        self.log = log
+        self.use_property_split = False
+
+    def _child(self, *args, **kwargs):
+        return _Recorder(self.log)
+
+    row = column = box = split = _child
+
+    def label(self, text="", **kwargs):
+        self.log.append(("label", text))
+
+    def prop(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties, name
+        self.log.append(("prop", name))
+
+    def prop_search(self, data, name, search_data, search_name, **kwargs):
+        assert name in data.bl_rna.properties, name
+
+    def operator(self, idname, **kwargs):
+        module, name = idname.split(".")
+        rna = getattr(getattr(bpy.ops, module), name).get_rna_type()
+        log = self.log
+
+        class Props:
+            def __setattr__(self, key, value):
+                assert key in rna.properties, f"{idname} has no property {key}"
+                log.append(("set", idname, key))
+
+        self.log.append(("operator", idname))
+        return Props()
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_panels_draw_every_button(scene, mode):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V, F)
+    obj.vertex_groups.new(name="mask")
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    log = []
+    for name in ("VIEW3D_PT_lapis", "VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance"):
+        panel_type = getattr(bpy.types, name)
+        assert panel_type.poll(bpy.context)
+        fake = type("FakePanel", (), {"layout": _Recorder(log)})()
+        panel_type.draw(fake, bpy.context)
+    operators = {entry[1] for entry in log if entry[0] == "operator"}
+    assert operators == {"mesh.lapis_curvature", "mesh.lapis_principal_curvatures", "mesh.lapis_smooth",
+                         "mesh.lapis_enhance", "mesh.lapis_enhance_repair", "mesh.lapis_export_values"}
+    assert ("label", "gaussian_curvature (coolwarm)") in log
+    assert ("prop", "alpha") in log and ("prop", "iterations") in log
