@@ -15,13 +15,13 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import (
+    _corner_sum,
+    _vertex_areas_soa,
     check_finite,
     corner_angles,
     laplace_beltrami,
-    scatter_add,
     triangle_geometry,
     uniform_laplacian,
-    vertex_areas,
 )
 
 __all__ = [
@@ -55,10 +55,13 @@ def vertex_normals(V, topology, geometry=None):
     Follows the polygons' winding (counter-clockwise seen from outside gives
     an outward normal). Vertices without area get a zero vector.
     """
-    T = topology.triangles
-    g = geometry if geometry is not None else triangle_geometry(V, T)
-    face_n = np.where(g.valid[:, None], g.normal, 0.0)
-    N = scatter_add(T.reshape(-1), np.repeat(face_n, 3, axis=0), len(V))
+    T = topology.corners_by_triangle_corner
+    g = geometry if geometry is not None else triangle_geometry(V, topology.triangles)
+    face_n = np.where(g.valid, g.normal.T, 0.0)  # (3,m), one row per coordinate
+    n = len(V)
+    N = np.empty((n, 3))
+    for c in range(3):
+        N[:, c] = sum(np.bincount(T[k], weights=face_n[c], minlength=n) for k in range(3))
     length = np.sqrt(np.einsum("ij,ij->i", N, N))
     return np.divide(N, length[:, None], out=np.zeros_like(N), where=length[:, None] > 0)
 
@@ -71,7 +74,7 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     outward normal (a sphere with outward normals has ``H = +1/r``).
     """
     V = check_finite(V)
-    g = triangle_geometry(V, topology.triangles)
+    g = triangle_geometry(V, topology.corners_by_triangle_corner.T)
     L, _, defined = laplace_beltrami(V, topology, area, geometry=g)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -88,12 +91,13 @@ def gaussian_curvature(V, topology, area="barycentric"):
     zero on a plane, negative at saddles.
     """
     V = check_finite(V)
-    T = topology.triangles
-    g = triangle_geometry(V, T)
-    angle_sum = scatter_add(T.reshape(-1), corner_angles(g).reshape(-1), len(V))
-    A = vertex_areas(len(V), T, g, area)
+    T = topology.corners_by_triangle_corner
+    n = len(V)
+    g = triangle_geometry(V, T.T)
+    angle_sum = _corner_sum(T, corner_angles(g).T, n)
+    A = _vertex_areas_soa(n, T, g, area)
     defined = (A > 0.0) & ~topology.fixed_vertices
-    K = np.zeros(len(V))
+    K = np.zeros(n)
     K[defined] = (2.0 * np.pi - angle_sum[defined]) / A[defined]
     return K, defined
 

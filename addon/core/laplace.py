@@ -162,12 +162,14 @@ def _triangle_geometry_soa(X, T, work):
     np.maximum(threshold, sq[2], out=threshold)
     threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
     valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
-    double_area = work.get("double_area", (m,))
-    double_area.fill(0.0)
-    np.copyto(double_area, raw_double_area, where=valid)
     cot = work.get("cot", (3, m))
-    cot.fill(0.0)
-    np.divide(dot, raw_double_area, out=cot, where=valid)
+    if valid.all():  # the usual case: plain (unmasked) arithmetic is several times faster
+        double_area = raw_double_area
+        np.divide(dot, raw_double_area, out=cot)
+    else:
+        double_area = np.where(valid, raw_double_area, 0.0)
+        np.divide(dot, np.where(valid, raw_double_area, 1.0), out=cot)
+        cot[:, ~valid] = 0.0
     g = TriangleGeometry()
     g.double_area = double_area
     g.cot = cot.T
@@ -204,8 +206,12 @@ def vertex_areas(n, triangles, geometry, area="barycentric"):
     triangle half its area at the obtuse corner and a quarter at the others.
     Both partition the total surface area.
     """
+    return _vertex_areas_soa(n, _triangles_soa(triangles), geometry, area)
+
+
+def _vertex_areas_soa(n, T, geometry, area):
+    """:func:`vertex_areas` with ``T: (3,m)`` corners."""
     g = geometry
-    T = _triangles_soa(triangles)
     tri_area = 0.5 * g.double_area  # 0 on degenerate triangles
     if area == "barycentric":
         third = tri_area / 3.0
@@ -241,10 +247,13 @@ def _uniform_laplacian_soa(X, topology, work):
     defined = valence > 0
     S = _neighbour_sums(X, topology, work)
     L = work.get("uniform_laplacian", X.shape)
-    L.fill(0.0)
+    all_defined = defined.all()
+    count = valence if all_defined else np.maximum(valence, 1)
     for c in range(3):
-        np.divide(S[c], valence, out=L[c], where=defined)
-        np.subtract(L[c], X[c], out=L[c], where=defined)
+        np.divide(S[c], count, out=L[c])
+        L[c] -= X[c]
+    if not all_defined:
+        L[:, ~defined] = 0.0
     return L, defined
 
 
@@ -303,13 +312,16 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     Undefined (L = 0): fixed vertices (boundary, non-manifold, unused) and
     vertices with zero area.
     """
-    T = topology.triangles
-    g = geometry if geometry is not None else triangle_geometry(V, T)
-    A = vertex_areas(len(V), T, g, area)
-    S, _ = cotan_laplacian_terms(V, T, g)
+    T = topology.corners_by_triangle_corner
+    g = geometry
+    if g is None or getattr(g, "edge_vectors", None) is None:
+        g = triangle_geometry(V, topology.triangles)
+    n = len(V)
+    A = _vertex_areas_soa(n, T, g, area)
+    S, _ = _cotan_terms_soa(T, g, n, Workspace())
     defined = (A > 0.0) & ~topology.fixed_vertices
-    L = np.zeros((3, len(V)))
+    L = np.zeros((3, n))
     twice_area = 2.0 * A
     for c in range(3):
-        np.divide(S[:, c], twice_area, out=L[c], where=defined)
+        np.divide(S[c], twice_area, out=L[c], where=defined)
     return L.T, A, defined

@@ -15,7 +15,7 @@ def flipped_triangles(V_before, V_after, topology):
     ``V_before, V_after: (n,3) float64`` with the same topology. Triangles
     degenerate in either state are not counted.
     """
-    T = topology.triangles
+    T = topology.corners_by_triangle_corner.T  # (m,3) view of the cached (3,m) array: no copy
     g0 = triangle_geometry(V_before, T)
     g1 = triangle_geometry(V_after, T)
     turned = np.einsum("ij,ij->i", g0.normal, g1.normal) < 0.0

@@ -65,6 +65,7 @@ def _iterate(V, topology, iterations, step, weights, progress, direction_of):
     X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
     moving = w > 0.0
+    all_move = moving.all()
     factor = step * w
     delta = np.zeros(len(w))  # stays 0 where a vertex does not move
     work = Workspace()
@@ -72,7 +73,8 @@ def _iterate(V, topology, iterations, step, weights, progress, direction_of):
         for i in range(iterations):
             L = direction_of(X, work)
             for c in range(3):
-                np.multiply(factor, L[c], out=delta, where=moving)
+                # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
+                np.multiply(factor, L[c], out=delta, where=True if all_move else moving)
                 X[c] += delta
             if progress is not None:
                 progress(i + 1, iterations)
@@ -108,10 +110,11 @@ def _cotan_direction_soa(X, topology, work):
     g = _triangle_geometry_soa(X, T, work)
     S, W = _cotan_terms_soa(T, g, X.shape[1], work)
     ok = W > 0.0
+    all_ok = ok.all()
     L = work.get("cotan_direction", X.shape)
-    L.fill(0.0)
-    for c in range(3):
-        np.divide(S[c], W, out=L[c], where=ok)
+    np.divide(S, W if all_ok else np.where(ok, W, 1.0), out=L)
+    if not all_ok:
+        L[:, ~ok] = 0.0
     return L
 
 
