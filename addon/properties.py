@@ -58,6 +58,9 @@ class LapisSettings(bpy.types.PropertyGroup):
                         description="Enhance and Repair: how many times to enhance and repair")
     repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,
                                    description="Enhance and Repair: uniform smoothing iterations after each enhancement")
+    live_request: EnumProperty(name="Live Request", items=(("NONE", "None", ""), ("APPLY", "Apply", ""),
+                                                          ("CANCEL", "Cancel", "")), default="NONE",
+                               options={"HIDDEN", "SKIP_SAVE"})
     use_evaluated: BoolProperty(name="With Modifiers", default=False,
                                 description="Compute curvature on the mesh with its modifiers applied")
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",

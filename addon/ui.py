@@ -2,6 +2,7 @@
 
 import bpy
 
+from .operators.enhance_live import live_running
 from .properties import LEGEND_SWATCHES
 
 
@@ -127,6 +128,19 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         layout.prop(settings, "iterations")
         layout.prop(settings, "alpha")
         draw_mask(layout, settings, context)
+        box = layout.box()
+        if live_running():
+            box.label(text="Live: drag Alpha above", icon="REC")
+            row = box.row(align=True)
+            row.operator("mesh.lapis_enhance_live_stop", text="Apply").action = "APPLY"
+            row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"
+        else:
+            op = box.operator("mesh.lapis_enhance_live", text="Live Enhance", icon="PLAY")
+            op.iterations = settings.iterations
+            op.alpha = settings.alpha
+            op.step = settings.step
+            op.vertex_group = settings.vertex_group
+            op.invert_vertex_group = settings.invert_vertex_group
         box = layout.box()
         box.label(text="Enhance and Repair (Figure 7)")
         box.prop(settings, "rounds")

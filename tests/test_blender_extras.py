@@ -159,6 +159,36 @@ def test_panels_draw_every_button(scene, mode):
         panel_type.draw(fake, bpy.context)
     operators = {entry[1] for entry in log if entry[0] == "operator"}
     assert operators == {"mesh.lapis_curvature", "mesh.lapis_principal_curvatures", "mesh.lapis_smooth",
-                         "mesh.lapis_enhance", "mesh.lapis_enhance_repair", "mesh.lapis_export_values"}
+                         "mesh.lapis_enhance", "mesh.lapis_enhance_repair", "mesh.lapis_export_values",
+                         "mesh.lapis_enhance_live"}
     assert ("label", "gaussian_curvature (coolwarm)") in log
     assert ("prop", "alpha") in log and ("prop", "iterations") in log
+
+
+def test_live_enhancement_session_blends_and_restores_exactly(scene):
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.enhancement import enhance
+    from addon.core.smoothing import smooth
+
+    obj = import_mesh("bunny.obj")
+    data = read_mesh(obj)
+    original = positions(obj)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5)])
+    for alpha in (1.5, 3.0, 2.0):
+        session.apply(alpha)
+        expected = enhance(original, data.topology, "COTAN", 10, alpha)
+        np.testing.assert_array_equal(positions(obj), expected.astype(np.float32).astype(np.float64))
+    session.restore()
+    np.testing.assert_array_equal(positions(obj), original)
+
+
+def test_live_enhance_without_a_window_applies_once(scene):
+    from addon.core.enhancement import enhance
+
+    obj = import_mesh("bunny.obj")
+    V, topo = positions(obj), topology(obj)
+    assert bpy.ops.mesh.lapis_enhance_live(alpha=2.5, iterations=5) == {"FINISHED"}
+    np.testing.assert_array_equal(positions(obj),
+                                  enhance(V, topo, "COTAN", 5, 2.5).astype(np.float32).astype(np.float64))
+    assert not bpy.ops.mesh.lapis_enhance_live_stop.poll()  # nothing running

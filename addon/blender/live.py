@@ -1,0 +1,46 @@
+"""Live enhancement: cache the smoothed mesh once, then every α is one blend and one write.
+
+``x* = x_out + α (x_in − x_out)`` with ``x_in`` and ``x_out`` fixed for the
+session, so dragging α costs O(n) numpy work and one ``foreach_set`` per
+update instead of a new smoothing run.
+"""
+
+import numpy as np
+
+from ..core.enhancement import blend
+from .mesh_io import write_positions
+
+__all__ = ["LiveEnhancement"]
+
+
+class LiveEnhancement:
+    """Smoothed positions of some meshes, ready to be blended with any α.
+
+    ``targets``: list of :class:`~.mesh_io.MeshData`; ``smoothed``: their
+    smoothed positions ``(n,3) float64``, in the same order.
+    """
+
+    def __init__(self, targets, smoothed):
+        self.targets = list(targets)
+        self.smoothed = list(smoothed)
+        # Only vertices that smoothing moved can change: Edit-Mode writes touch just those.
+        self.moved = [(s != d.positions).any(axis=1) for d, s in zip(self.targets, self.smoothed)]
+        self.alpha = None
+
+    def positions(self, alpha):
+        """Blended positions per target for ``alpha`` (ValueError if they would overflow)."""
+        return [blend(d.positions, s, alpha) for d, s in zip(self.targets, self.smoothed)]
+
+    def apply(self, alpha):
+        """Write the meshes for ``alpha``; returns the blended positions."""
+        blended = self.positions(float(alpha))
+        for data, X, moved in zip(self.targets, blended, self.moved):
+            write_positions(data, X, changed=moved)
+        self.alpha = float(alpha)
+        return blended
+
+    def restore(self):
+        """Put the original positions back (bit-exact: they are the float32 values read)."""
+        for data, moved in zip(self.targets, self.moved):
+            write_positions(data, data.positions, changed=moved)
+        self.alpha = None

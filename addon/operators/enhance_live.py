@@ -1,0 +1,130 @@
+"""``mesh.lapis_enhance_live``: drag α in the sidebar and watch the enhancement follow.
+
+Smooths once, then a modal loop re-blends ``x_out + α (x_in − x_out)``
+whenever the scene's α changes (about 30 checks per second). Enter or the
+panel's Apply button keeps the result as one undo step; Esc or Cancel puts
+the mesh back exactly as it was. Called with EXEC_DEFAULT (scripts), it
+applies the given α once, like ``mesh.lapis_enhance``.
+"""
+
+import bpy
+from bpy.props import EnumProperty
+
+from ..blender.live import LiveEnhancement
+from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
+from .common import LapisOperatorMixin, describe, load_targets, typed
+from .smooth import flip_advice, smooth_targets, write_all
+
+#: The running session (one at a time), so the panel can show it and ask it to stop.
+_session = {"operator": None}
+
+
+def live_running():
+    return _session["operator"] is not None
+
+
+class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
+    """Enhance interactively: drag Alpha in the Lapis panel; Enter applies, Esc cancels"""
+
+    bl_idname = "mesh.lapis_enhance_live"
+    bl_label = "Lapis Live Enhance"
+
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    iterations: iterations_property()
+    alpha: alpha_property()
+    step: step_property()
+    vertex_group: bpy.props.StringProperty(name="Vertex Group", default="")
+    invert_vertex_group: bpy.props.BoolProperty(name="Invert", default=False)
+
+    def _prepare(self, context):
+        targets = load_targets(self, context, need_selection=True)
+        if targets is None:
+            return None
+        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        if smoothed is None:
+            return None
+        return LiveEnhancement(targets, smoothed)
+
+    def _finish(self, context, session, alpha):
+        try:
+            results = session.positions(alpha)
+        except ValueError as error:
+            session.restore()
+            self.report({"ERROR"}, f"{error} (mesh left unchanged)")
+            return {"CANCELLED"}
+        flipped = write_all(self, session.targets, results)
+        if flipped is None:
+            session.restore()
+            return {"CANCELLED"}
+        self.alpha = alpha
+        self.report({"WARNING"} if flipped else {"INFO"},
+                    f"Enhanced {describe(session.targets)} (alpha {alpha:g})" + flip_advice(flipped))
+        return {"FINISHED"}
+
+    def execute(self, context):
+        session = self._prepare(context)
+        if session is None:
+            return {"CANCELLED"}
+        return self._finish(context, session, typed(self.alpha))
+
+    def invoke(self, context, event):
+        if live_running():
+            self.report({"ERROR"}, "A live enhancement is already running: apply or cancel it first")
+            return {"CANCELLED"}
+        self.session = self._prepare(context)
+        if self.session is None:
+            return {"CANCELLED"}
+        settings = context.scene.lapis
+        settings.live_request = "NONE"
+        self.last_alpha = None
+        wm = context.window_manager
+        self.timer = wm.event_timer_add(1.0 / 30.0, window=context.window)
+        wm.modal_handler_add(self)
+        _session["operator"] = self
+        self.report({"INFO"}, "Live enhancement: drag Alpha in the Lapis panel; Enter applies, Esc cancels")
+        return {"RUNNING_MODAL"}
+
+    def _stop(self, context):
+        context.window_manager.event_timer_remove(self.timer)
+        _session["operator"] = None
+        context.scene.lapis.live_request = "NONE"
+
+    def modal(self, context, event):
+        settings = context.scene.lapis
+        if event.type in {"RET", "NUMPAD_ENTER"} and event.value == "PRESS" or settings.live_request == "APPLY":
+            self._stop(context)
+            return self._finish(context, self.session, typed(settings.alpha))
+        if event.type == "ESC" and event.value == "PRESS" or settings.live_request == "CANCEL":
+            self._stop(context)
+            self.session.restore()
+            self.report({"INFO"}, "Live enhancement cancelled: mesh restored")
+            return {"CANCELLED"}
+        if event.type == "TIMER" and settings.alpha != self.last_alpha:
+            try:
+                self.session.apply(typed(settings.alpha))
+            except ValueError as error:
+                self.report({"WARNING"}, str(error))
+            self.last_alpha = settings.alpha
+            for area in context.screen.areas if context.screen else ():
+                if area.type == "VIEW_3D":
+                    area.tag_redraw()
+        return {"PASS_THROUGH"}
+
+
+class MESH_OT_lapis_enhance_live_stop(bpy.types.Operator):
+    """Apply or cancel the running live enhancement"""
+
+    bl_idname = "mesh.lapis_enhance_live_stop"
+    bl_label = "Stop Live Enhance"
+    bl_options = {"INTERNAL"}
+
+    action: EnumProperty(items=(("APPLY", "Apply", "Keep the enhanced mesh"),
+                                ("CANCEL", "Cancel", "Restore the mesh")))
+
+    @classmethod
+    def poll(cls, context):
+        return live_running()
+
+    def execute(self, context):
+        context.scene.lapis.live_request = self.action
+        return {"FINISHED"}
