@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import bmesh
 import numpy as np
 
+from ..core.manifold import RobustTopology
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "read_mesh", "write_positions", "write_point_values", "write_point_colors"]
@@ -76,27 +77,61 @@ _topology_cache = {}
 _TOPOLOGY_CACHE_SIZE = 4
 
 
-def _topology(mesh, n_vertices):
+def _quads_blender_flips(positions, corner_verts, face_sizes):
+    """True when a quad may be one Blender splits along its 2-4 diagonal instead of 1-3.
+
+    Blender's loop triangles split a quad ``(0,1,2,3)`` into ``(0,1,2), (0,2,3)``
+    unless ``is_quad_flip_v3_first_third_fast`` finds the first-third diagonal
+    outside the quad (a concave quad: then ``(0,1,3), (1,2,3)``; seen in 4.2 and 5.3).
+    The test is repeated here in float64 with a margin, so any quad near the
+    decision makes the caller take Blender's own triangles.
+    """
+    quads = np.flatnonzero(face_sizes == 4)
+    if len(quads) == 0:
+        return False
+    offsets = np.cumsum(face_sizes) - face_sizes
+    c = offsets[quads]
+    p1, p2, p3, p4 = (positions[corner_verts[c + k]] for k in range(4))
+    d13 = p3 - p1
+    cross_a = np.cross(p2 - p1, d13)
+    cross_b = np.cross(p4 - p1, d13)
+    dot = np.einsum("ij,ij->i", cross_a, cross_b)
+    scale = np.sqrt(np.einsum("ij,ij->i", cross_a, cross_a) * np.einsum("ij,ij->i", cross_b, cross_b))
+    return bool((dot > -1e-6 * scale).any())
+
+
+def _blender_triangles(mesh):
+    mesh.calc_loop_triangles()
+    m = len(mesh.loop_triangles)
+    triangles = _foreach_get(mesh.loop_triangles, "vertices", np.int32, 3 * m).reshape(m, 3)
+    triangle_face = _foreach_get(mesh.loop_triangles, "polygon_index", np.int32, m)
+    return triangles, triangle_face
+
+
+def _topology(mesh, n_vertices, positions):
     corner_verts = _read_corner_verts(mesh)
     face_sizes = _read_face_sizes(mesh, len(corner_verts))
+    triangles = triangle_face = None
+    if len(face_sizes) and (
+        face_sizes.max() > 4 or _quads_blender_flips(positions, corner_verts, face_sizes)
+    ):
+        # Fans match Blender for triangles and convex quads only; n-gons and concave quads use
+        # Blender's own triangulation, which follows the geometry, so it is read every time.
+        triangles, triangle_face = _blender_triangles(mesh)
     key = mesh.as_pointer()
     cached = _topology_cache.get(key)
     if (
         cached is not None
-        and cached.face_sizes.max(initial=0) <= 4  # n-gon triangulations follow the geometry: never reuse
         and cached.n_vertices == n_vertices
         and np.array_equal(cached.face_sizes, face_sizes)
         and np.array_equal(cached.corner_verts, corner_verts)
+        and (triangles is None) == (not getattr(cached, "blender_triangles", False))
+        and (triangles is None or np.array_equal(cached.triangles, triangles))
     ):
         return cached
-    triangles = triangle_face = None
-    if len(face_sizes) and face_sizes.max() > 4:
-        # Fans match Blender for triangles and quads only; take n-gons' real triangulation.
-        mesh.calc_loop_triangles()
-        m = len(mesh.loop_triangles)
-        triangles = _foreach_get(mesh.loop_triangles, "vertices", np.int32, 3 * m).reshape(m, 3)
-        triangle_face = _foreach_get(mesh.loop_triangles, "polygon_index", np.int32, m)
-    topology = MeshTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
+    # RobustTopology: bow-tie vertices count as fixed, like vertices on non-manifold edges.
+    topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
+    topology.blender_triangles = triangles is not None
     _topology_cache.pop(key, None)
     _topology_cache[key] = topology
     while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
@@ -128,12 +163,12 @@ def read_mesh(obj, depsgraph=None):
                     f"{len(source.vertices):,}); apply them first, or use the base mesh"
                 )
             positions = read_positions(source)
-            topology = _topology(source, n)
+            topology = _topology(source, n, positions)
         finally:
             evaluated.to_mesh_clear()
     else:
         positions = read_positions(mesh)
-        topology = _topology(mesh, n)
+        topology = _topology(mesh, n, positions)
     if edit_mode:
         selected = _foreach_get(mesh.vertices, "select", bool, n)
     else:

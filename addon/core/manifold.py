@@ -1,0 +1,278 @@
+"""Defects real scans have: bow-tie vertices, inconsistent orientation, coincident vertices.
+
+Pure numpy, vectorised (no per-vertex Python loops), no bpy. Everything here
+works on a :class:`~.topology.MeshTopology` without changing it; results that
+depend only on connectivity are cached in the topology's cache, so repeated
+operator calls on the same mesh pay once.
+
+- **Bow-tie (non-manifold) vertex**: the polygons around a vertex form more
+  than one *fan* (set of polygons connected through edges at that vertex),
+  e.g. two cones touching at their apex. The one-ring is not a disk, so
+  curvature is undefined there and smoothing must not move the vertex; Lapis
+  treats it exactly like a vertex on a non-manifold edge (:func:`fixed_vertex_mask`).
+- **Inconsistent orientation**: an edge with two polygons that traverse it in
+  the same direction (one of them is flipped). Unsigned curvature and the
+  smoothers do not depend on winding, but signed mean curvature (via vertex
+  normals) and the flipped-triangle count do: :func:`inconsistent_edge_count`.
+- **Coincident vertices**: a triangle with a zero-length edge. Its corner
+  angles are meaningless (``atan2(0, 0) = 0``), so the angle sums at its
+  vertices are wrong; their curvature is undefined (:func:`coincident_vertices`).
+
+Fans are found as connected components of polygon corners: two corners at the
+same vertex are linked when their polygons share an edge through that vertex.
+Components are labelled by hooking and pointer jumping (a few numpy passes,
+O(log fan size) rounds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .topology import MeshTopology
+
+__all__ = [
+    "RobustTopology",
+    "fans_per_vertex",
+    "bowtie_vertices",
+    "fixed_vertex_mask",
+    "movable_weights",
+    "inconsistent_edges",
+    "inconsistent_edge_count",
+    "coincident_triangles",
+    "coincident_vertices",
+    "robust_curvature",
+    "defect_summary",
+]
+
+#: An edge shorter than this fraction of its triangle's longest edge counts as zero-length.
+COINCIDENT_RELATIVE_LENGTH = 1e-12
+
+
+def _cached(topology, key, build):
+    cache = getattr(topology, "_cache", None)
+    if cache is None:
+        return build()
+    key = "lapis_manifold_" + key
+    if key not in cache:
+        cache[key] = build()
+    return cache[key]
+
+
+def _half_edges(topology):
+    """Polygon half-edges grouped by undirected edge.
+
+    Returns ``(tail_corner, head_corner, tail_vertex, same_edge_as_next)``, all in
+    sorted-by-edge order: half-edge ``h`` goes from corner ``tail_corner[h]`` to the next
+    corner of its polygon; ``same_edge_as_next[h]`` says half-edge ``h+1`` lies on the same
+    undirected edge. Zero-length half-edges (a polygon repeating a vertex) are left out.
+    """
+
+    def build():
+        cv = topology.corner_verts
+        sizes, offsets = topology.face_sizes, topology.face_offsets
+        c = len(cv)
+        nxt = np.arange(1, c + 1, dtype=np.int64)
+        if c:
+            nxt[offsets + sizes - 1] = offsets
+        a, b = cv, cv[nxt]
+        keep = np.flatnonzero(a != b)
+        a, b = a[keep], b[keep]
+        n = np.int64(max(topology.n_vertices, 1))
+        keys = np.minimum(a, b) * n + np.maximum(a, b)
+        corner_bits = max(int(c).bit_length(), 1)
+        if 2 * int(n).bit_length() + corner_bits <= 63:
+            # Sorting packed (edge key, corner) values is ~6x faster than an argsort.
+            packed = (keys << np.int64(corner_bits)) | keep
+            packed.sort()
+            keys = packed >> np.int64(corner_bits)
+            tail_corner = packed & np.int64((1 << corner_bits) - 1)
+        else:
+            order = np.argsort(keys)
+            keys = keys[order]
+            tail_corner = keep[order]
+        head_corner = nxt[tail_corner]
+        same = np.zeros(len(keys), dtype=bool)
+        if len(keys) > 1:
+            np.equal(keys[1:], keys[:-1], out=same[:-1])
+        return tail_corner, head_corner, cv[tail_corner], same
+
+    return _cached(topology, "half_edges", build)
+
+
+def _components(n_items, u, w):
+    """Connected-component label (smallest member) of each item; links ``u[k] -- w[k]``."""
+    label = np.arange(n_items, dtype=np.int64)
+    while len(u):
+        lu, lw = label[u], label[w]
+        differ = lu != lw
+        if not differ.any():
+            break
+        u, w, lu, lw = u[differ], w[differ], lu[differ], lw[differ]
+        # Hook the larger root under the smaller one (labels only ever decrease; when several
+        # links hook the same root one of them wins, the others are redone next round)...
+        label[np.maximum(lu, lw)] = np.minimum(lu, lw)
+        # ...then jump pointers until every item points at its root.
+        while True:
+            jumped = label[label]
+            if np.array_equal(jumped, label):
+                break
+            label = jumped
+    return label
+
+
+def fans_per_vertex(topology):
+    """(n,) int64: number of edge-connected polygon fans around each vertex (0 if unused)."""
+
+    def build():
+        tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+        i = np.flatnonzero(same)  # half-edges i and i+1 share an undirected edge
+        j = i + 1
+        same_direction = tail_vertex[i] == tail_vertex[j]
+        # Corner of half-edge j at the tail vertex of i, and at the head vertex of i.
+        at_tail = np.where(same_direction, tail_corner[j], head_corner[j])
+        at_head = np.where(same_direction, head_corner[j], tail_corner[j])
+        cv = topology.corner_verts
+        c = len(cv)
+        # Number corners vertex by vertex: every link joins corners of one vertex, so the
+        # labelling's gathers then stay within a few cache lines (3x faster at 1M vertices).
+        rank = np.empty(c, dtype=np.int64)
+        bits = max(int(c).bit_length(), 1)
+        if int(max(topology.n_vertices, 1)).bit_length() + bits <= 63:
+            packed = (cv << np.int64(bits)) | np.arange(c, dtype=np.int64)
+            packed.sort()
+            by_vertex = packed & np.int64((1 << bits) - 1)
+        else:
+            by_vertex = np.argsort(cv, kind="stable")
+        rank[by_vertex] = np.arange(c, dtype=np.int64)
+        u = rank[np.concatenate((tail_corner[i], head_corner[i]))]
+        w = rank[np.concatenate((at_tail, at_head))]
+        label = _components(c, u, w)
+        roots = cv[by_vertex[label == np.arange(c)]]
+        return np.bincount(roots, minlength=topology.n_vertices).astype(np.int64)
+
+    return _cached(topology, "fans", build)
+
+
+def bowtie_vertices(topology):
+    """(n,) bool: vertex whose polygons form two or more edge-connected fans."""
+    return _cached(topology, "bowtie", lambda: fans_per_vertex(topology) >= 2)
+
+
+def fixed_vertex_mask(topology):
+    """(n,) bool: vertices Lapis never moves and gives no curvature.
+
+    ``topology.fixed_vertices`` (boundary, non-manifold edge, unused) and bow-tie vertices.
+    """
+    if isinstance(topology, RobustTopology):
+        return topology.fixed_vertices
+    return _cached(topology, "fixed", lambda: topology.fixed_vertices | bowtie_vertices(topology))
+
+
+def movable_weights(topology, weights=None):
+    """Per-vertex step factors for the smoothers with bow-tie vertices pinned.
+
+    ``weights: (n,) float`` or None (all 1). Returns None when nothing needs
+    pinning and ``weights`` was None (so the core's fast path is kept), else an
+    (n,) float64 array, 0 on bow-tie vertices.
+    """
+    bowtie = bowtie_vertices(topology)
+    if not bowtie.any():
+        return weights
+    w = np.ones(topology.n_vertices) if weights is None else np.array(weights, dtype=np.float64)
+    w[bowtie] = 0.0
+    return w
+
+
+def inconsistent_edges(topology):
+    """(e',2) int64: edges with exactly two polygons that traverse them in the same direction."""
+
+    def build():
+        tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+        cv = topology.corner_verts
+        k = len(same)
+        # exactly two half-edges on the edge: i and i+1 share it, i-1 and i+2 do not
+        prev_same = np.zeros(k, dtype=bool)
+        prev_same[1:] = same[:-1]
+        next_same = np.zeros(k, dtype=bool)
+        next_same[:-1] = same[1:]
+        i = np.flatnonzero(same & ~prev_same & ~next_same)
+        bad = i[tail_vertex[i] == tail_vertex[i + 1]]
+        a, b = cv[tail_corner[bad]], cv[head_corner[bad]]
+        return np.stack((np.minimum(a, b), np.maximum(a, b)), axis=1)
+
+    return _cached(topology, "inconsistent", build)
+
+
+def inconsistent_edge_count(topology):
+    """Number of manifold edges whose two polygons disagree on orientation."""
+    return len(inconsistent_edges(topology))
+
+
+def coincident_triangles(V, topology):
+    """(m,) bool: triangles with an edge of (relatively) zero length at positions ``V (n,3)``."""
+    V = np.asarray(V, dtype=np.float64)
+    T = topology.triangles
+    if len(T) == 0:
+        return np.zeros(0, dtype=bool)
+    p = V[T]  # (m,3,3)
+    e = p[:, [1, 2, 0]] - p  # edges 01, 12, 20
+    sq = np.einsum("mkc,mkc->mk", e, e)
+    longest = sq.max(axis=1)
+    return (sq <= longest[:, None] * COINCIDENT_RELATIVE_LENGTH ** 2).any(axis=1)
+
+
+def coincident_vertices(V, topology):
+    """(n,) bool: vertices of a triangle with a zero-length edge (their angle sums are meaningless)."""
+    bad = coincident_triangles(V, topology)
+    out = np.zeros(topology.n_vertices, dtype=bool)
+    out[topology.triangles[bad].reshape(-1)] = True
+    return out
+
+
+def robust_curvature(V, topology, kind, area="barycentric", signed=False):
+    """:func:`~.curvature.curvature` with bow-tie and coincident-triangle vertices undefined.
+
+    Returns ``(values (n,) float64, defined (n,) bool)``; undefined values are 0.0.
+    """
+    from .curvature import curvature
+
+    values, defined = curvature(V, topology, kind, area=area, signed=signed)
+    bad = bowtie_vertices(topology) | coincident_vertices(V, topology)
+    if bad.any():
+        defined = defined & ~bad
+        values = np.where(defined, values, 0.0)
+    return values, defined
+
+
+def defect_summary(V, topology):
+    """Counts of every defect Lapis looks at: a dict of plain ints."""
+    count = topology.edge_face_count
+    return {
+        "boundary_edges": int((count == 1).sum()),
+        "nonmanifold_edges": int((count >= 3).sum()),
+        "bowtie_vertices": int(bowtie_vertices(topology).sum()),
+        "inconsistent_edges": inconsistent_edge_count(topology),
+        "coincident_triangles": int(coincident_triangles(V, topology).sum()),
+        "unreferenced_vertices": int((~topology.referenced_vertices).sum()),
+        "fixed_vertices": int(fixed_vertex_mask(topology).sum()),
+    }
+
+
+class RobustTopology(MeshTopology):
+    """A :class:`~.topology.MeshTopology` whose ``fixed_vertices`` also include bow-tie vertices.
+
+    What the Blender layer builds, so every operator (curvature of each kind,
+    both smoothers, enhancement) treats a bow-tie like a vertex on a
+    non-manifold edge: never moved, no curvature. Same constructor.
+    """
+
+    @property
+    def fixed_vertices(self):
+        return _cached(self, "robust_fixed", lambda: MeshTopology.fixed_vertices.fget(self)
+                       | bowtie_vertices(self))
+
+    def summary(self):
+        out = super().summary()
+        out["bowtie_vertices"] = int(bowtie_vertices(self).sum())
+        out["inconsistent_edges"] = inconsistent_edge_count(self)
+        return out

@@ -1,0 +1,43 @@
+"""Does clamping negative cotan weights help? Flipped triangles after cotan enhancement, exact vs clamped.
+
+    python scripts/measure_clamp_weights.py [data/bunny.obj ...]
+
+Prints one table row per mesh and setting (the numbers in docs/robustness.md). Plain numpy, no bpy.
+"""
+
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
+
+from addon.core import MeshTopology, smooth  # noqa: E402
+from addon.core.clamped import negative_weight_edges, smooth_cotan_clamped, triangle_edges  # noqa: E402
+from addon.core.enhancement import blend  # noqa: E402
+from addon.core.quality import count_flipped_triangles  # noqa: E402
+from reference import read_obj  # noqa: E402
+
+
+def main(paths):
+    print("| mesh | negative-weight edges / edges | iterations | alpha | flipped, exact | flipped, clamped |")
+    print("|---|---|---|---|---|---|")
+    for path in paths:
+        V, P = read_obj(path)
+        t = MeshTopology.from_polygons(len(V), P)
+        neg, total = negative_weight_edges(V, t), len(triangle_edges(t)[0])
+        for iterations, alpha in ((10, 2.0), (10, 3.0), (10, 5.0), (50, 2.0)):
+            exact = blend(V, smooth(V, t, "COTAN", iterations, 0.5), alpha)
+            clamp = blend(V, smooth_cotan_clamped(V, t, iterations, 0.5), alpha)
+            print(f"| {os.path.basename(path)} | {neg:,} / {total:,} | {iterations} | {alpha:g} | "
+                  f"{count_flipped_triangles(V, exact, t):,} | {count_flipped_triangles(V, clamp, t):,} |")
+        for iterations in (10, 100):
+            exact = smooth(V, t, "COTAN", iterations, 0.5)
+            clamp = smooth_cotan_clamped(V, t, iterations, 0.5)
+            print(f"| {os.path.basename(path)} (smoothing only) | | {iterations} | – | "
+                  f"{count_flipped_triangles(V, exact, t):,} | {count_flipped_triangles(V, clamp, t):,} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:] or [os.path.join(ROOT, "data", "bunny.obj")])
