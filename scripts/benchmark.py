@@ -570,7 +570,7 @@ def print_linearity(per_size):
         if key in t_small and t_small[key] > 0:
             ratio = r["seconds"] / t_small[key]
             mark = "" if not r["impl"].startswith("lapis") else ("met" if ratio <= limit else "NOT MET")
-            print(f"  {OPERATIONS[r['op']]:<36} {IMPL_LABELS[r["impl"]]:<40} {ratio:6.1f}  {mark}")
+            print(f"  {OPERATIONS[r['op']]:<36} {IMPL_LABELS[r['impl']]:<40} {ratio:6.1f}  {mark}")
 
 
 def machine_description():
