@@ -469,8 +469,8 @@ def relative_difference(a, b):
 
 
 def run_size(size, args, python):
-    """Run every worker on one torus; return (rows, arrays, skipped messages, notes)."""
-    rows, arrays, skipped, notes = [], {}, [], []
+    """Run every worker on one torus; return (rows, arrays, skipped messages, notes, failures)."""
+    rows, arrays, skipped, notes, failures = [], {}, [], [], []
     with tempfile.TemporaryDirectory(prefix="lapis-bench-") as outdir:
         for name in args.workers:
             cmd = [python if name != "lapis" else sys.executable, os.path.abspath(__file__),
@@ -479,7 +479,7 @@ def run_size(size, args, python):
             proc = subprocess.run(cmd, cwd=REPO_ROOT)
             result = os.path.join(outdir, f"{name}.json")
             if proc.returncode != 0 or not os.path.exists(result):
-                skipped.append(f"{name}: worker failed (exit {proc.returncode})")
+                failures.append(f"{name}: worker failed (exit {proc.returncode})")
                 continue
             with open(result) as f:
                 report = json.load(f)
@@ -490,7 +490,7 @@ def run_size(size, args, python):
             notes += report["notes"]
             with np.load(os.path.join(outdir, f"{name}.npz")) as data:
                 arrays.update({k: data[k] for k in data.files})
-    return rows, arrays, skipped, notes
+    return rows, arrays, skipped, notes, failures
 
 
 def fmt_seconds(s):
@@ -610,7 +610,8 @@ def main(argv=None):
         args.warm_mb = 0 if args.quick else 3072
     if args.worker:
         run_worker(args.worker, args.size, args.repeat, args.outdir, args.warm_mb)
-        return 0
+        sys.stdout.flush()
+        os._exit(0)  # results are saved; skip interpreter teardown (bpy 4.2 can crash in it)
 
     sizes = [2_000] if args.quick else [parse_size(s) for s in args.sizes.split(",") if s.strip()]
     args.workers = [w.strip() for w in args.workers.split(",") if w.strip()]
@@ -620,15 +621,17 @@ def main(argv=None):
     failed, per_size = 0, {}
     for size in sizes:
         print(f"\n--- running torus of about {size:,} vertices ---", flush=True)
-        rows, arrays, skipped, notes = run_size(size, args, args.peer_python)
+        rows, arrays, skipped, notes, failures = run_size(size, args, args.peer_python)
         per_size[size] = rows
         print_size_table(size, rows)
         for message in skipped + notes:
             print(f"skipped: {message}")
-        failed += print_checks(arrays)
+        for message in failures:
+            print(f"FAILED: {message}")
+        failed += len(failures) + print_checks(arrays)
     print_linearity(per_size)
     if failed:
-        print(f"\n{failed} numerical check(s) FAILED")
+        print(f"\n{failed} numerical check(s) or worker(s) FAILED")
         return 1
     print("\nall numerical checks that must agree did")
     return 0
