@@ -46,8 +46,8 @@ def _arg(name, default):
     return default
 
 
-RES = int(_arg("--res", 300 if QUICK else 720))
-SAMPLES = int(_arg("--samples", 8 if QUICK else 24))
+RES = int(_arg("--res", 300 if QUICK else 600))
+SAMPLES = int(_arg("--samples", 6 if QUICK else 10))
 ONLY = set(filter(None, _arg("--only", "").split(",")))
 
 # ----------------------------------------------------------------------------------------------
@@ -71,10 +71,13 @@ def setup_render():
     sc.cycles.device = "CPU"
     sc.cycles.samples = SAMPLES
     sc.cycles.use_adaptive_sampling = True
-    sc.cycles.max_bounces = 4
+    sc.cycles.max_bounces = 3
     try:
         sc.cycles.use_denoising = True
         sc.cycles.denoiser = "OPENIMAGEDENOISE"
+        sc.cycles.denoising_prefilter = "NONE"   # OIDN on 2 CPU cores: the fast settings
+        if hasattr(sc.cycles, "denoising_quality"):
+            sc.cycles.denoising_quality = "FAST"
     except (AttributeError, TypeError):
         sc.cycles.use_denoising = False
         sc.cycles.samples = SAMPLES * 4
@@ -103,6 +106,8 @@ def import_mesh(filename):
         bpy.ops.wm.obj_import(filepath=path)
     elif filename.endswith(".ply"):
         bpy.ops.wm.ply_import(filepath=path)
+        # The face scan is in scanner coordinates (looking along -Z, chin towards +X): stand it up, facing -Y.
+        bpy.context.selected_objects[0].rotation_euler = (-math.pi / 2, math.pi / 2, 0.0)
     else:
         raise ValueError(filename)
     ob = bpy.context.selected_objects[0]
@@ -191,7 +196,7 @@ def topology_of(ob):
 # ----------------------------------------------------------------------------------------------
 
 CLAY = (0.72, 0.70, 0.66)
-LIGHT_POWER = float(os.environ.get("LAPIS_LIGHT", "18"))
+LIGHT_POWER = float(os.environ.get("LAPIS_LIGHT", "15"))
 
 
 def material(use_colors, wire=False, base=CLAY):
@@ -315,13 +320,18 @@ class Snapshot:
         self.wire = wire
 
 
-def render_snapshots(ob, snaps, view, name):
-    """Render each snapshot with one camera fitted to all of them; returns the PNG paths."""
+def render_snapshots(ob, snaps, view, name, focus=None, lens=70.0):
+    """Render each snapshot with one camera fitted to all of them; returns the PNG paths.
+
+    ``focus``: (n,) bool, fit the camera to these vertices only (a close-up).
+    """
     az, el = view
-    pts = np.concatenate([world_points(ob, s.V) for s in snaps])
+    for o in [o for o in bpy.data.objects if o.type in {"CAMERA", "LIGHT"}]:
+        bpy.data.objects.remove(o, do_unlink=True)
+    pts = np.concatenate([world_points(ob, s.V if focus is None else s.V[focus]) for s in snaps])
     if len(pts) > 200000:
         pts = pts[:: len(pts) // 200000 + 1]
-    fit_camera(pts, az, el)
+    fit_camera(pts, az, el, lens=lens)
     me = ob.data
     paths = []
     for i, s in enumerate(snaps):
@@ -611,22 +621,29 @@ def fig5():
     clear_scene()
     ob = import_mesh("face_scan_neutral.ply")
     shade(ob)
+    p0 = op("curvature", kind="MEAN", range_mode="PERCENTILE", percentile=5.0)
+    lg = legend()
     before = Snapshot(ob, "before")
+    before_c = Snapshot(ob, "before", "mean_curvature_color")
     p1 = op("smooth", method="COTAN", iterations=10, step=0.5)
+    p2 = op("curvature", kind="MEAN", range_mode="MANUAL", range_min=lg["min"], range_max=lg["max"])
     after = Snapshot(ob, "after")
+    after_c = Snapshot(ob, "after", "mean_curvature_color")
     topo = topology_of(ob)
     moved = np.linalg.norm(after.V - before.V, axis=1)
     fixed = topo.fixed_vertices
-    paths = render_snapshots(ob, [before, after], FACE_VIEW, "fig5")
+    paths = render_snapshots(ob, [before, after, before_c, after_c], FACE_VIEW, "fig5")
     compose(paths, ["scanned face (open mesh, 7,118 vertices)",
-                    "after 10 Laplace–Beltrami iterations (λ = ½)"],
-            "fig5_face_cotan_smoothing.png", title="5 · Scanned face: Laplace–Beltrami smoothing")
+                    "after 10 Laplace–Beltrami iterations (λ = ½)",
+                    "mean curvature H before", "H after (same colour range; grey: boundary)"],
+            "fig5_face_cotan_smoothing.png", title="5 · Scanned face: Laplace–Beltrami smoothing", ncols=2,
+            colorbar={**lg, "label": "H (1/mm), same range in both"})
     diag = float(np.linalg.norm(before.V.max(0) - before.V.min(0)))
     MEASURE["fig5"] = {"boundary_vertices": int(fixed.sum()), "boundary_max_move": float(moved[fixed].max()),
                        "interior_rms_move_over_diagonal": float(np.sqrt(np.mean(moved[~fixed] ** 2)) / diag),
                        "split": {k: v for k, v in split_displacement(before.V, after.V, topo).items()
                                  if k != "tangential_magnitude"}}
-    record("fig5", "fig5_face_cotan_smoothing.png", "scanned face: Laplace–Beltrami smoothing", [p1],
+    record("fig5", "fig5_face_cotan_smoothing.png", "scanned face: Laplace–Beltrami smoothing", [p0, p1, p2],
            f"The {int(fixed.sum())} boundary vertices stay put (largest move {moved[fixed].max():.3g}); "
            f"interior RMS move {MEASURE['fig5']['interior_rms_move_over_diagonal'] * 100:.2f} % of the diagonal.")
 
@@ -725,10 +742,10 @@ def ex2():
 @figure("ex3")
 def ex3():
     _enhance_pair("ex3", "ex3_fandisk_quads.png", "fandisk_quads.obj", (-40.0, 25.0),
-                  [("enhance", dict(method="COTAN", iterations=20, alpha=1.6, step=0.5), True)],
-                  "C · Quad mesh (fandisk): 20 Laplace–Beltrami iterations, α = 1.6",
-                  ["input (764 quads)", "enhanced: creases and corners pushed out"],
-                  shading="flat", wire=True,
+                  [("enhance", dict(method="COTAN", iterations=10, alpha=2.5, step=0.5), True)],
+                  "C · Quad mesh (fandisk): 10 Laplace–Beltrami iterations, α = 2.5",
+                  ["input (764 quads)", "enhanced: every crease overshoots into a raised lip\n(the ringing of unsharp masking at a step edge)"],
+                  shading="flat",
                   extra_text="Quads are triangulated from their first to third corner for the cotan weights; "
                              "the uniform Laplacian uses the quads' own edges.")
 
@@ -774,11 +791,16 @@ def drift():
         s = Snapshot(ob, method)
         s.colors = map_colors(tmag[method], None, 0.0, hi, "viridis")
         colored.append(s)
-    paths = render_snapshots(ob, snaps + colored, (-60.0, 10.0), "drift")
-    compose(paths, ["input: curvature-adaptive triangles\n(small on the ears and face)",
-                    f"10 uniform iterations: triangles slide\nand even out (tangential/normal = "
+    W = world_points(ob, V0)
+    lo_, hi_ = W.min(0), W.max(0)
+    rel = (W - lo_) / (hi_ - lo_)
+    head = (rel[:, 2] > 0.45) & (rel[:, 2] < 0.8) & (rel[:, 0] < 0.45)
+    close = render_snapshots(ob, snaps, (-60.0, 10.0), "drift_close", focus=head)
+    full = render_snapshots(ob, colored, (-60.0, 10.0), "drift_full")
+    compose(close + full, ["input: curvature-adaptive triangles\n(small where the curvature is high)",
+                    f"10 uniform iterations: triangles slide and\neven out (RMS tangential/normal = "
                     f"{res['UNIFORM']['tangential_over_normal']:.2f})",
-                    f"10 Laplace–Beltrami iterations: triangulation\nkept (tangential/normal = "
+                    f"10 Laplace–Beltrami iterations: the triangulation\nis kept (RMS tangential/normal = "
                     f"{res['COTAN']['tangential_over_normal']:.2f})",
                     "tangential move per vertex, uniform\n(drawn on the input shape)",
                     "tangential move per vertex, Laplace–Beltrami\n(same colour scale)"],
@@ -816,9 +838,9 @@ def measure_all():
     tang = {}
     from addon.core.primitives import grid_plane
 
-    for name in ("bunny_adaptive.obj", "bunny.obj", "max_nice.obj", "grid_plane(48, 48, jitter=0.35)"):
+    for name in ("bunny_adaptive.obj", "bunny.obj", "max_nice.obj", "grid_plane(48, 48, jitter=0.25)"):
         if name.startswith("grid_plane"):
-            V, F = grid_plane(48, 48, jitter=0.35)
+            V, F = grid_plane(48, 48, jitter=0.25)
             T = MeshTopology.from_triangles(len(V), F)
         else:
             V, T = load(name)
@@ -902,7 +924,6 @@ def spectrum():
     pred_e = 2.0 - (2.0 - 1.0) * predicted
     # Cotan smoothing is not linear (weights follow the geometry), measure its gain in the same basis.
     Vc = smooth(V, T, "COTAN", N, lam)
-    gain_c = np.sum(coef(Vc) * c0, 1) / np.where(big, energy0, 1.0)
     bands = [(0.0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0)]
     table = []
     for lo, hi in bands:
@@ -913,15 +934,15 @@ def spectrum():
                       "energy_gain_uniform_smooth": float(np.sum(cs[sel] ** 2) / e_in) if e_in else None,
                       "energy_gain_cotan_smooth": float(np.sum(coef(Vc)[sel] ** 2) / e_in) if e_in else None,
                       "energy_gain_enhance_alpha2": float(np.sum(ce[sel] ** 2) / e_in) if e_in else None})
-    _spectrum_plot(mu, energy0, np.sum(cs ** 2, 1), np.sum(ce ** 2, 1), predicted, pred_e, measured, gain_e,
-                   gain_c, big, N, lam)
+    _spectrum_plot(mu, energy0, np.sum(cs ** 2, 1), np.sum(ce ** 2, 1), np.sum(coef(Vc) ** 2, 1), predicted,
+                   pred_e, measured, gain_e, big, N, lam)
     return {"mesh": "bunny_3485.obj", "vertices": n, "iterations": N, "step": lam,
             "mu_max": float(mu.max()), "max_abs_error_gain_vs_(1-lam*mu)^N": err,
             "max_abs_error_enhance_gain_vs_formula": float(np.max(np.abs(gain_e[big] - pred_e[big]))),
             "bands": table}
 
 
-def _spectrum_plot(mu, e0, es, ee, pred, pred_e, gain, gain_e, gain_c, big, N, lam):
+def _spectrum_plot(mu, e0, es, ee, ec, pred, pred_e, gain, gain_e, big, N, lam):
     plt = _mpl()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11.5, 4.2), facecolor=BACKGROUND)
     w = 61
@@ -941,12 +962,17 @@ def _spectrum_plot(mu, e0, es, ee, pred, pred_e, gain, gain_e, gain_c, big, N, l
     a2.plot(mu, pred, color="#174a72", lw=1.2, label=f"(1 − λμ)^{N}, λ = {lam}")
     a2.plot(mu[big], gain_e[big], ".", ms=2.5, color="#c0392b", alpha=0.5, label="enhancement α = 2, measured")
     a2.plot(mu, pred_e, color="#7b241c", lw=1.2, label=f"α − (α−1)(1 − λμ)^{N}")
-    a2.plot(mu[big], gain_c[big], ".", ms=2.0, color="#27ae60", alpha=0.35, label="Laplace–Beltrami smoothing")
+    edges = np.linspace(0, mu.max() + 1e-9, 30)
+    idx = np.digitize(mu, edges) - 1
+    band_gain = [np.sqrt(ec[big & (idx == b)].sum() / e0[big & (idx == b)].sum()) if (big & (idx == b)).any()
+                 else np.nan for b in range(len(edges) - 1)]
+    a2.plot(0.5 * (edges[1:] + edges[:-1]), band_gain, "o-", ms=3, color="#27ae60", lw=1.2,
+            label="Laplace–Beltrami smoothing, band RMS gain")
     a2.set_xlabel("frequency μ_k")
     a2.set_ylabel("gain  ⟨c_k(out), c_k(in)⟩ / ‖c_k(in)‖²")
     a2.set_title("Transfer function: low-pass and its complement")
     a2.set_ylim(-0.3, 2.3)
-    a2.legend(fontsize=8.5, frameon=False, loc="center right")
+    a2.legend(fontsize=8.5, framealpha=0.85, loc="center right")
     for a in (a1, a2):
         a.set_facecolor("white")
         a.grid(alpha=0.25)

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Renders every README figure and writes docs/figures/measurements.json and README_snippet.md.
+#   bash scripts/figures.sh            # full quality (about 5 minutes on 2 cores)
+#   bash scripts/figures.sh --quick    # low resolution preview
+# Uses .venv/bpy-5.3 (created by scripts/env.sh) plus requirements/docs.txt (matplotlib).
+set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
+PY="$(lapis_python 5.3)"
+if ! "$PY" -c "import matplotlib, PIL" >/dev/null 2>&1; then
+    echo "figures: installing requirements/docs.txt into $(dirname "$(dirname "$PY")")" >&2
+    "$PY" -m pip install --quiet --disable-pip-version-check -r "$LAPIS_ROOT/requirements/docs.txt" >&2
+fi
+cd "$LAPIS_ROOT"
+exec "$PY" scripts/render_figures.py "$@"
