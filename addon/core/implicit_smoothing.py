@@ -1,0 +1,524 @@
+"""Implicit (backward Euler) Laplace–Beltrami smoothing, and enclosed volume.
+
+Desbrun, Meyer, Schröder, Barr (1999), "Implicit fairing of irregular meshes
+using diffusion and curvature flow". One step of the heat flow
+``∂x/∂t = L_B x`` taken backward in time::
+
+    (M − t L) x' = M x
+
+- ``M = diag(A)``, ``A`` the barycentric vertex area of SPEC 1.2 (one third
+  of the incident triangle areas; the lumped mass matrix), length².
+- ``L`` the symmetric cotan matrix, ``(L x)_i = ½ Σ_j w_ij (x_j − x_i)`` with
+  ``w_ij = cot α_ij + cot β_ij`` (one term on a boundary edge, all terms on a
+  non-manifold edge; degenerate triangles contribute nothing), i.e.
+  ``L_ij = ½ w_ij`` (i ≠ j) and ``L_ii = −½ Σ_j w_ij``. ``L`` is negative
+  semi-definite and dimensionless, and ``M⁻¹ L`` is exactly SPEC 1.2's
+  ``L_B = (1/2A) Σ w_ij (x_j − x_i)``.
+
+``M − t L`` is symmetric positive definite for ``t ≥ 0``, so the step is
+unconditionally stable: any time step gives finite, smooth output (large
+steps flatten the mesh towards a point/the boundary, they never blow up).
+Without ``preserve_volume`` a closed surface shrinks towards its centroid
+(a huge ``t̃`` with several iterations collapses it to, numerically, a
+point). One very large step keeps only the lowest Laplacian modes, so the
+result is round but small; *many* very large steps (``t̃ ≳ 100``) let the
+slowest of those modes win and stretch the shape along one axis, so prefer
+a moderate ``t̃`` (1–10) and more iterations.
+
+Time step, scale independent. The user gives a dimensionless ``t̃``
+(``time_step``); Lapis uses ``t = t̃ · h̄²`` with ``h̄`` the mean length of the
+input's polygon edges (``time_unit='EDGE'``, the default), or
+``t = t̃ · area`` with the input's total surface area (``time_unit='AREA'``).
+Both are measured once, on the input, and kept for all iterations. Scaling
+the mesh by ``s`` scales ``M`` and ``t`` by ``s²`` and leaves ``L`` alone, so
+the result scales by ``s`` exactly (up to round-off). ``'EDGE'`` ties the
+step to the sampling: on a regular triangulation ``t̃ = 1/8`` is about one
+explicit SPEC 2.1 step (λ = ½), so ``t̃ = 1`` (default) removes noise like ~8
+explicit iterations, independently of the object's size. ``'AREA'`` ties it
+to the shape: the same ``t̃`` smooths a coarse and a fine tessellation of the
+same surface alike (diffusion length ``≈ √(t̃·area)``); it needs more CG
+iterations on fine meshes.
+
+Constraints. Boundary, non-manifold and unused vertices, vertices with
+weight 0 and vertices with zero area are Dirichlet constraints: they keep
+their positions and their terms move to the right-hand side. The system is
+solved for the displacement ``d = x' − x`` of the free vertices ``U``::
+
+    (M − t L)_UU d_U = t (L x)_U
+
+Fractional weights ``w ∈ (0,1)``: the vertex is free in the solve and its
+result is blended, ``x_new = x + w (x' − x)`` (1 moves fully, 0 pins).
+
+Solver: numpy-only conjugate gradient with a Jacobi (diagonal)
+preconditioner on all three coordinates at once; the matrix is applied by a
+CSR product in numpy (``np.take`` + ``np.add.reduceat`` over the directed
+edges of the triangulation, sorted by vertex; the sparsity structure is built
+once per topology and cached; dot products avoid BLAS, whose thread pool
+made each one ~100x slower on a busy machine). Stops when ``‖r‖ ≤ tol ‖b‖`` for every
+coordinate (relative, default 1e-10), or after ``cg_max_iterations``. No
+scipy at run time.
+
+Volume preservation (``preserve_volume=True``): after every step the free
+vertices are scaled about the centroid of the enclosed solid so that the
+enclosed volume (:func:`enclosed_volume`) equals the input's. Vertex ``i``
+moves to ``x_i + (s − 1) w_i (x_i − c)`` (pinned vertices stay, weights
+blend as above); the volume is then a cubic polynomial in ``s``, solved
+exactly. Only done when the triangulated surface is closed and consistently
+oriented (every edge is used as often in one direction as in the other, so
+the volume does not depend on the origin); otherwise (open meshes, holes,
+inconsistent winding) the rescaling is skipped and the result's info says
+so (``volume_preserved=False`` with a message). Pure numpy, no bpy.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .laplace import Workspace, check_finite, triangle_geometry, vertex_areas
+from .smoothing import movable_weights
+
+__all__ = [
+    "TIME_UNITS",
+    "ImplicitSmoothingInfo",
+    "smooth_implicit",
+    "enclosed_volume",
+    "is_closed_oriented",
+    "time_scale",
+]
+
+#: How the dimensionless ``time_step`` is made a time (length²): mean edge length² or area.
+TIME_UNITS = ("EDGE", "AREA")
+
+#: Default relative CG tolerance ``‖r‖ / ‖b‖`` per coordinate.
+CG_TOLERANCE = 1e-10
+
+#: Default bound on CG iterations per implicit step.
+CG_MAX_ITERATIONS = 2000
+
+
+@dataclass
+class ImplicitSmoothingInfo:
+    """What :func:`smooth_implicit` did.
+
+    Attributes:
+        converged: every CG solve reached the tolerance.
+        cg_iterations: CG iterations of each implicit step (the most of x, y, z).
+        residuals: final true relative residual ``‖b − A d‖ / ‖b‖`` of each step (worst of x, y, z).
+        time: the absolute time step ``t`` used, in length² units.
+        length_scale: ``h̄`` (``'EDGE'``) or ``√area`` (``'AREA'``) of the input, length units.
+        free_vertices: number of vertices solved for in the last step (0 when no step ran).
+        volume_preserved: the volume rescaling was applied (after every step).
+        volume_before: enclosed volume of the input (``None`` when not requested).
+        volume_after: enclosed volume of the result (``None`` when not requested).
+        message: why the volume was not preserved, or ``''``.
+    """
+
+    converged: bool = True
+    cg_iterations: list = field(default_factory=list)
+    residuals: list = field(default_factory=list)
+    time: float = 0.0
+    length_scale: float = 0.0
+    free_vertices: int = 0
+    volume_preserved: bool = False
+    volume_before: float | None = None
+    volume_after: float | None = None
+    message: str = ""
+
+
+# -- volume -------------------------------------------------------------------------------
+
+
+def _triple(a, b, c):
+    """Row-wise ``a · (b × c)`` of (3,m) coordinate arrays: (m,)."""
+    return (a[0] * (b[1] * c[2] - b[2] * c[1])
+            + a[1] * (b[2] * c[0] - b[0] * c[2])
+            + a[2] * (b[0] * c[1] - b[1] * c[0]))
+
+
+def enclosed_volume(V, topology):
+    """Signed volume enclosed by the triangulated surface, by the divergence theorem.
+
+    ``V: (n,3) float``; returns a float in length³ units,
+    ``Σ_t p0 · (p1 × p2) / 6`` over the triangles of ``topology`` (polygons
+    triangulated as everywhere in Lapis). Positive for a closed surface with
+    outward (counter-clockwise seen from outside) winding, negative for
+    inward winding. Exact for closed, consistently oriented surfaces (see
+    :func:`is_closed_oriented`); for open surfaces the value depends on the
+    origin (it is the volume of the cone from the origin over the surface).
+    """
+    X = np.asarray(V, dtype=np.float64)
+    T = topology.corners_by_triangle_corner
+    p = [X[T[k]].T for k in range(3)]
+    return float(_triple(p[0], p[1], p[2]).sum() / 6.0)
+
+
+def _volume_and_centroid(X, T):
+    """Enclosed volume and centroid of the solid, from ``X: (3,n)``, ``T: (3,m)``."""
+    p = [X[:, T[k]] for k in range(3)]
+    det = _triple(p[0], p[1], p[2])
+    six_volume = det.sum()
+    if six_volume == 0.0:
+        return 0.0, X.mean(axis=1)
+    centroid = ((p[0] + p[1] + p[2]) * det).sum(axis=1) / (4.0 * six_volume)
+    return six_volume / 6.0, centroid
+
+
+# -- cached sparsity structure ------------------------------------------------------------
+
+
+class _Structure:
+    """Triangulation edges and the CSR pattern of ``L``, from connectivity only."""
+
+    def __init__(self, topology):
+        n = topology.n_vertices
+        T = topology.corners_by_triangle_corner  # (3,m)
+        m = T.shape[1]
+        # Edge opposite corner k joins corners k+1 and k+2; flat index k*m + t matches
+        # the (3,m) corner-major layout of the cotangents.
+        a = np.concatenate((T[1], T[2], T[0]))
+        b = np.concatenate((T[2], T[0], T[1]))
+        keys = np.minimum(a, b) * np.int64(n) + np.maximum(a, b)
+        # Orientation balance per undirected edge: +1 for a<b, -1 for a>b.
+        sign = np.where(a < b, 1.0, -1.0)
+        order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[order]
+        first = np.empty(len(keys), dtype=bool)
+        if len(keys):
+            first[0] = True
+            np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+        edge_of_sorted = np.cumsum(first) - 1
+        self.edge_of_corner = np.empty(3 * m, dtype=np.int64)
+        self.edge_of_corner[order] = edge_of_sorted  # (3m,) undirected edge of each corner's edge
+        unique = sorted_keys[first]
+        self.n_edges = len(unique)
+        ei = unique // n
+        ej = unique % n
+        self.self_loop = ei == ej  # only from triangles with a repeated vertex: no coupling
+        balance = np.bincount(self.edge_of_corner, weights=sign, minlength=self.n_edges)
+        self.closed_oriented = bool(len(unique)) and not np.any(balance[~self.self_loop])
+        # Directed entries (target, source, undirected edge), sorted by target.
+        target = np.concatenate((ei, ej))
+        source = np.concatenate((ej, ei))
+        edge = np.concatenate((np.arange(self.n_edges), np.arange(self.n_edges)))
+        order = np.argsort(target, kind="stable")
+        self.target = target[order]
+        self.source = source[order]
+        self.edge = edge[order]
+        if len(self.target):
+            starts = np.flatnonzero(np.concatenate(([True], self.target[1:] != self.target[:-1])))
+        else:
+            starts = np.zeros(0, dtype=np.int64)
+        self.starts = starts
+        self.rows = self.target[starts]  # vertices with at least one edge
+        self.all_rows = len(self.rows) == n
+
+
+_STRUCTURES = weakref.WeakKeyDictionary()
+
+
+def _structure(topology):
+    s = _STRUCTURES.get(topology)
+    if s is None:
+        s = _STRUCTURES[topology] = _Structure(topology)
+    return s
+
+
+def is_closed_oriented(topology):
+    """True when every triangulation edge is used equally often in both directions.
+
+    Then the surface bounds a solid (a 2-cycle) and :func:`enclosed_volume`
+    does not depend on the origin. False for open meshes (boundary edges) and
+    inconsistently wound ones.
+    """
+    return _structure(topology).closed_oriented
+
+
+# -- time step ----------------------------------------------------------------------------
+
+
+def time_scale(V, topology, time_unit="EDGE"):
+    """Length² factor turning the dimensionless ``time_step`` into ``t``; and its length.
+
+    Returns ``(factor, length)``: ``'EDGE'`` → ``(h̄², h̄)``, ``h̄`` the mean
+    polygon-edge length; ``'AREA'`` → ``(area, √area)``, the total area of
+    the non-degenerate triangles.
+    """
+    X = np.asarray(V, dtype=np.float64)
+    if time_unit == "EDGE":
+        e = topology.edges
+        if len(e) == 0:
+            return 0.0, 0.0
+        h = float(np.linalg.norm(X[e[:, 1]] - X[e[:, 0]], axis=1).mean())
+        return h * h, h
+    if time_unit == "AREA":
+        area = float(triangle_geometry(X, topology.triangles).double_area.sum() * 0.5)
+        return area, area ** 0.5
+    raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
+
+
+# -- the solve ----------------------------------------------------------------------------
+
+
+class _System:
+    """``A = diag − t W`` restricted to the free vertices, applied coordinate by coordinate."""
+
+    def __init__(self, structure, half_cot, area, t, free):
+        s = structure
+        w = np.bincount(s.edge_of_corner, weights=half_cot, minlength=s.n_edges)  # ½ w_ij
+        w[s.self_loop] = 0.0
+        wd = w[s.edge]  # per directed entry, sorted by target
+        n = len(area)
+        degree = np.zeros(n)  # Σ_j ½ w_ij
+        if len(wd):
+            degree[s.rows] = np.add.reduceat(wd, s.starts)
+        self.structure = s
+        self.w = wd  # ½ w_ij
+        self.degree = degree
+        self.t = t
+        self.tw = t * wd
+        self.diag = area + t * degree
+        self.free = free & (self.diag > 0.0)
+        self.free_f = self.free.astype(np.float64)
+        self.inv_diag = np.zeros(n)
+        np.divide(1.0, self.diag, out=self.inv_diag, where=self.free)
+        self.buffer = np.empty(len(wd))
+
+    def _neighbour_sum(self, y, weights, out):
+        """``out -= Σ_j weights_ij y_j`` per vertex (``out`` (n,))."""
+        s = self.structure
+        if not len(weights):
+            return out
+        np.take(y, s.source, out=self.buffer, mode="clip")
+        self.buffer *= weights
+        sums = np.add.reduceat(self.buffer, s.starts)
+        if s.all_rows:
+            out -= sums
+        else:
+            out[s.rows] -= sums
+        return out
+
+    def apply(self, y, out):
+        """``out = (M − t L)_UU y`` for ``y`` (n,) zero outside ``U``; zero outside ``U``."""
+        np.multiply(self.diag, y, out=out)
+        self._neighbour_sum(y, self.tw, out)
+        out *= self.free_f
+        return out
+
+    def rhs(self, x, out):
+        """``t (L x)_U = t (Σ_j ½ w_ij x_j − degree x)`` on ``U``, 0 elsewhere."""
+        np.multiply(self.degree, x, out=out)
+        self._neighbour_sum(x, self.w, out)  # out = degree x − Σ ½ w x_j = −(L x)
+        out *= -self.t
+        out *= self.free_f
+        return out
+
+
+def _dot(a, b):
+    """``a · b`` of 1-D float64 arrays without BLAS (its thread pool costs more than it saves here)."""
+    return float(np.einsum("i,i->", a, b))
+
+
+def _cg(system, B, tol, max_iterations):
+    """Preconditioned CG for ``A D = B`` column-wise; ``B``: (3,n). Returns ``(D, its, residual, converged)``."""
+    D = np.zeros_like(B)
+    R = B.copy()
+    Z = R * system.inv_diag
+    P = Z.copy()
+    Q = np.empty_like(B)
+    rz = np.einsum("ij,ij->i", R, Z)
+    b_norm = np.sqrt(np.einsum("ij,ij->i", B, B))
+    active = b_norm > 0.0
+    iterations = 0
+    while active.any() and iterations < max_iterations:
+        iterations += 1
+        for c in np.flatnonzero(active):
+            p, q, r, z, d = P[c], Q[c], R[c], Z[c], D[c]
+            system.apply(p, q)
+            pq = _dot(p, q)
+            if not pq > 0.0:  # exact solution reached (or breakdown): stop this column
+                active[c] = False
+                continue
+            alpha = rz[c] / pq
+            d += alpha * p
+            q *= alpha
+            r -= q
+            if _dot(r, r) <= (tol * b_norm[c]) ** 2:
+                active[c] = False
+                continue
+            np.multiply(r, system.inv_diag, out=z)
+            rz_new = _dot(r, z)
+            p *= rz_new / rz[c]
+            p += z
+            rz[c] = rz_new
+    # True residual, reported (the recurrence can drift from it).
+    worst = 0.0
+    for c in range(3):
+        if b_norm[c] > 0.0:
+            system.apply(D[c], Q[c])
+            Q[c] -= B[c]
+            worst = max(worst, float(np.sqrt(_dot(Q[c], Q[c]))) / b_norm[c])
+    return D, iterations, worst, not active.any()
+
+
+def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, preserve_volume=False,
+                    progress=None, time_unit="EDGE", tolerance=CG_TOLERANCE,
+                    cg_max_iterations=CG_MAX_ITERATIONS):
+    """Implicit Laplace–Beltrami smoothing: ``iterations`` backward-Euler steps of ``(M − tL) x' = M x``.
+
+    Parameters
+    ----------
+    V : (n,3) array_like of float
+        Vertex positions (any length unit). Not modified; computed in float64.
+    topology : MeshTopology
+        Connectivity of ``V``; polygons are triangulated as everywhere in Lapis.
+    iterations : int ≥ 0
+        Number of implicit steps; each rebuilds ``L`` and ``M`` from the
+        current geometry (the time ``t`` stays the one measured on the input).
+    time_step : float ≥ 0
+        Dimensionless ``t̃``; ``t = t̃ · h̄²`` (``time_unit='EDGE'``, default,
+        ``h̄`` = mean polygon-edge length of the input) or ``t = t̃ · area``
+        (``'AREA'``). Default 1.0 (≈ 8 explicit λ = ½ steps on a regular
+        mesh). Any size is stable; 0 returns the input.
+    weights : (n,) array_like of float in [0,1], optional
+        0 pins a vertex (Dirichlet constraint), 1 moves it fully, values in
+        between blend ``x + w (x' − x)`` (clipped, NaN counts as 0).
+    preserve_volume : bool
+        Rescale after each step so the enclosed volume equals the input's
+        (closed, consistently oriented meshes only; otherwise skipped and
+        reported in the info).
+    progress : callable, optional
+        ``progress(i, iterations)`` after each step.
+    time_unit : {'EDGE', 'AREA'}
+        See ``time_step``.
+    tolerance : float
+        Relative CG residual ``‖r‖/‖b‖`` per coordinate (default 1e-10).
+    cg_max_iterations : int
+        Bound on CG iterations per step (default 2000). When reached the best
+        iterate is used and ``info.converged`` is False.
+
+    Returns
+    -------
+    (positions, info) : ((n,3) float64, ImplicitSmoothingInfo)
+        Boundary, non-manifold, unused and weight-0 vertices are returned
+        bit-exactly unchanged (unless ``preserve_volume`` rescales a closed
+        mesh: pinned vertices still stay, free ones are scaled).
+
+    Raises
+    ------
+    ValueError
+        Non-finite coordinates, negative ``iterations``, a negative or
+        non-finite ``time_step``, an unknown ``time_unit``, a tolerance not in
+        (0, 1), or ``cg_max_iterations`` < 1.
+    """
+    iterations = int(iterations)
+    if iterations < 0:
+        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    time_step = float(time_step)
+    if not (np.isfinite(time_step) and time_step >= 0.0):
+        raise ValueError(f"time step must be a finite number ≥ 0, not {time_step}")
+    if time_unit not in TIME_UNITS:
+        raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
+    tolerance = float(tolerance)
+    if not (0.0 < tolerance < 1.0):
+        raise ValueError(f"tolerance must be between 0 and 1, not {tolerance}")
+    cg_max_iterations = int(cg_max_iterations)
+    if cg_max_iterations < 1:
+        raise ValueError(f"cg_max_iterations must be 1 or more, not {cg_max_iterations}")
+
+    V = check_finite(V)
+    X = np.ascontiguousarray(V.T)  # (3,n) coordinate rows; a copy, the input is not modified
+    n = X.shape[1]
+    info = ImplicitSmoothingInfo()
+    factor, info.length_scale = time_scale(V, topology, time_unit)
+    t = time_step * factor
+    info.time = t
+    w = movable_weights(topology, weights)
+    free = w > 0.0
+    T = topology.corners_by_triangle_corner
+    structure = _structure(topology)
+
+    target_volume = None
+    if preserve_volume:
+        info.volume_before = enclosed_volume(V, topology)
+        if not structure.closed_oriented:
+            info.message = ("volume not preserved: the mesh is not closed (or its faces are not "
+                            "consistently oriented), so it encloses no volume")
+        elif not info.volume_before != 0.0:
+            info.message = "volume not preserved: the mesh encloses zero volume"
+        else:
+            target_volume = info.volume_before
+
+    nothing_moves = t == 0.0 or not free.any() or structure.n_edges == 0
+    iterations_to_run = 0 if nothing_moves else iterations
+
+    work = Workspace()
+    B = np.empty((3, n))
+    for i in range(iterations_to_run):
+        g = triangle_geometry(X.T, topology.triangles, work)
+        half_cot = 0.5 * np.ascontiguousarray(g.cot.T).reshape(-1)  # corner-major (3m,)
+        area = vertex_areas(n, T.T, g, "barycentric")
+        system = _System(structure, half_cot, area, t, free)
+        info.free_vertices = int(system.free.sum())
+        for c in range(3):
+            system.rhs(X[c], B[c])
+        D, its, residual, converged = _cg(system, B, tolerance, cg_max_iterations)
+        info.cg_iterations.append(its)
+        info.residuals.append(residual)
+        info.converged = info.converged and converged
+        D *= w  # fractional weights blend x + w (x' − x); w = 0 ⇒ D = 0 exactly
+        X += D
+        if target_volume is not None:
+            ok, msg = _rescale_volume(X, T, w, target_volume)
+            if not ok:
+                info.message = msg
+                target_volume = None
+        if progress is not None:
+            progress(i + 1, iterations)
+    if iterations_to_run == 0 and progress is not None:
+        for i in range(iterations):
+            progress(i + 1, iterations)
+
+    out = np.ascontiguousarray(X.T)
+    if preserve_volume:
+        info.volume_after = enclosed_volume(out, topology)
+        info.volume_preserved = target_volume is not None  # (nothing moved: the input's volume)
+    return out, info
+
+
+def _rescale_volume(X, T, w, target):
+    """Scale free vertices about the solid's centroid so the volume is ``target``; in place.
+
+    Vertex ``i`` moves to ``a_i + s b_i`` with ``b_i = w_i (x_i − c)``, ``a_i = x_i − b_i``;
+    the volume is a cubic in ``s``, solved for the positive root nearest to ``(target/V)^⅓``.
+    Returns ``(ok, message)``.
+    """
+    volume, c = _volume_and_centroid(X, T)
+    if not volume * target > 0.0:
+        return False, "volume not preserved: smoothing turned the mesh inside out or flat"
+    Bv = (X - c[:, None]) * w
+    Av = X - Bv
+    a = [Av[:, T[k]] for k in range(3)]
+    b = [Bv[:, T[k]] for k in range(3)]
+    c0 = _triple(a[0], a[1], a[2]).sum()
+    c1 = (_triple(b[0], a[1], a[2]) + _triple(a[0], b[1], a[2]) + _triple(a[0], a[1], b[2])).sum()
+    c2 = (_triple(a[0], b[1], b[2]) + _triple(b[0], a[1], b[2]) + _triple(b[0], b[1], a[2])).sum()
+    c3 = _triple(b[0], b[1], b[2]).sum()
+    poly = np.array([c3, c2, c1, c0 - 6.0 * target])
+    guess = np.cbrt(target / volume)
+    roots = np.roots(poly) if np.any(poly[:3]) else np.zeros(0)
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real
+    real = real[real > 0.0]
+    if len(real) == 0:
+        return False, "volume not preserved: no scale factor restores the volume (too many pinned vertices)"
+    s = float(real[np.argmin(np.abs(real - guess))])
+    for _ in range(3):  # Newton polish of the root
+        f = ((c3 * s + c2) * s + c1) * s + c0 - 6.0 * target
+        df = (3.0 * c3 * s + 2.0 * c2) * s + c1
+        if df == 0.0:
+            break
+        s -= f / df
+    X[:] = Av + s * Bv
+    return True, ""

@@ -1,0 +1,144 @@
+"""Taubin λ|μ smoothing: a low-pass filter that does not shrink the mesh.
+
+Taubin (1995), "A signal processing approach to fair surface design".
+Each iteration is two Jacobi steps on the same Laplacian direction ``D``::
+
+    x ← x + λ w D(x)        (λ > 0: smooth, shrinks like plain smoothing)
+    x ← x + μ w D(x)        (μ < −λ < 0: inflate, undoes the shrinkage)
+
+``w`` is the per-vertex weight (see below). For the uniform Laplacian
+(``D = L_U``, eigenvalues ``k ∈ [0, 2]`` of ``I − W``) one iteration scales
+the frequency-``k`` component of the geometry by ``f(k) = (1 − λk)(1 − μk)``:
+``f(0) = 1`` (the mean, i.e. the overall shape and size, is untouched),
+``f(k_PB) = 1`` at the *pass-band* frequency ``k_PB = 1/λ + 1/μ > 0``, so
+frequencies below ``k_PB`` pass almost unchanged and those above are
+attenuated; ``f(1/λ) = 0``. Hence ``μ = 1 / (k_PB − 1/λ)``; the defaults
+``λ = 0.5``, ``k_PB = 0.1`` give ``μ = −1/1.9 ≈ −0.5263``.
+
+Directions, weights and boundary follow :mod:`.smoothing` exactly:
+``'UNIFORM'`` uses :func:`.laplace.uniform_laplacian` (SPEC 1.1, polygon
+edges), ``'COTAN'`` the cotan-normalised ``L̄_B`` of SPEC 2.2
+(:func:`.smoothing.cotan_step_direction`, recomputed from the current
+geometry before *every* λ and μ step). Boundary, non-manifold and unused
+vertices never move; ``weights`` in [0,1] scale both steps of a vertex
+(:func:`.smoothing.movable_weights`). Pure numpy, no bpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .laplace import check_finite, uniform_laplacian
+from .smoothing import cotan_step_direction, movable_weights
+
+__all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
+
+#: Laplacian directions by their Blender enum identifiers (as in :mod:`.smoothing`).
+METHODS = ("UNIFORM", "COTAN")
+
+
+def taubin_mu(lam=0.5, pass_band=0.1):
+    """The inflation factor ``μ = 1 / (k_PB − 1/λ)`` (a float < −λ).
+
+    ``lam``: λ > 0, the smoothing factor. ``pass_band``: ``k_PB``, with
+    ``0 < k_PB < 1/λ``; typical values 0.01–0.1 (smaller keeps fewer
+    frequencies but needs more iterations). ``ValueError`` otherwise.
+    """
+    lam = float(lam)
+    pass_band = float(pass_band)
+    if not (np.isfinite(lam) and lam > 0.0):
+        raise ValueError(f"lambda must be a positive finite number, not {lam}")
+    if not (np.isfinite(pass_band) and 0.0 < pass_band < 1.0 / lam):
+        raise ValueError(
+            f"pass band must be between 0 and 1/lambda = {1.0 / lam:g} (exclusive), not {pass_band}"
+        )
+    return 1.0 / (pass_band - 1.0 / lam)
+
+
+def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_band=0.1,
+                  weights=None, progress=None, mu=None):
+    """Taubin λ|μ smoothing of ``V`` without shrinkage.
+
+    Parameters
+    ----------
+    V : (n,3) array_like of float
+        Vertex positions (any length unit). Not modified; computed in float64.
+    topology : MeshTopology
+        Connectivity of ``V``.
+    method : {'UNIFORM', 'COTAN'}
+        Laplacian direction: uniform ``L_U`` (moves vertices along the surface
+        too, regularising triangles) or cotan-normalised ``L̄_B`` (moves them
+        mostly along the normal; weights recomputed before every step).
+    iterations : int ≥ 0
+        Number of λ|μ pairs (one iteration = one λ step then one μ step).
+    lam : float > 0
+        λ, the shrinking step (default 0.5, SPEC's λ).
+    pass_band : float in (0, 1/λ)
+        ``k_PB``; sets ``μ = 1/(k_PB − 1/λ)`` (default 0.1 → μ ≈ −0.5263).
+    weights : (n,) array_like of float in [0,1], optional
+        Per-vertex step factor (1 moves fully, 0 pins, values in between
+        scale both the λ and the μ step; clipped, NaN counts as 0).
+    progress : callable, optional
+        ``progress(i, iterations)`` after each completed iteration.
+    mu : float, optional
+        Give μ directly instead of through ``pass_band`` (must be < −λ).
+
+    Returns
+    -------
+    (n,3) float64 new positions. Boundary, non-manifold and unused vertices,
+    and vertices with weight 0, are returned bit-exactly unchanged.
+
+    Raises
+    ------
+    ValueError
+        Non-finite coordinates, negative ``iterations``, invalid λ/k_PB/μ,
+        unknown ``method``, or factors so large that positions would overflow.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, not {method!r}")
+    iterations = int(iterations)
+    if iterations < 0:
+        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    lam = float(lam)
+    if mu is None:
+        mu = taubin_mu(lam, pass_band)
+    else:
+        mu = float(mu)
+        if not (np.isfinite(lam) and lam > 0.0):
+            raise ValueError(f"lambda must be a positive finite number, not {lam}")
+        if not (np.isfinite(mu) and mu < -lam):
+            raise ValueError(f"mu must be a finite number below -lambda = {-lam:g}, not {mu}")
+
+    # Positions as coordinate rows X: (3,n); X.T is the (n,3) view the direction functions
+    # take, and they transpose it back without copying.
+    X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
+    w = movable_weights(topology, weights)
+    moving = w > 0.0
+    factors = (lam * w, mu * w)
+    delta = np.zeros(len(w))  # stays 0 where a vertex does not move: x + 0 is bit-exact
+
+    if method == "UNIFORM":
+        def direction_of(X):
+            return uniform_laplacian(X.T, topology)[0].T
+    else:
+        def direction_of(X):
+            return cotan_step_direction(X.T, topology).T
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i in range(iterations):
+            for factor in factors:  # λ step, then μ step, each from the previous positions
+                D = direction_of(X)  # (3,n)
+                for c in range(3):
+                    np.multiply(factor, D[c], out=delta, where=moving)
+                    X[c] += delta
+            if progress is not None:
+                progress(i + 1, iterations)
+    X = np.ascontiguousarray(X.T)
+    if not np.isfinite(X).all():
+        bad = int((~np.isfinite(X).all(axis=1)).sum())
+        raise ValueError(
+            f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations): "
+            f"{bad:,} {'vertices' if bad != 1 else 'vertex'} would get infinite coordinates; "
+            "use lambda ≤ 1 and a small pass band"
+        )
+    return X
