@@ -907,6 +907,7 @@ def spectrum():
     # L_U = D^-1 A - I; similar to the symmetric D^-1/2 A D^-1/2 - I. mu = eigenvalues of -L_U in [0, 2].
     S = np.eye(n) - Dm[:, None] * A * Dm[None, :]
     mu, U = np.linalg.eigh(S)
+    mu = np.clip(mu, 0.0, None)             # the constant mode comes out as -1e-16
     Phi = Dm[:, None] * U                   # right eigenvectors of -L_U, D-orthonormal
     coef = lambda X: Phi.T @ (deg[:, None] * X)  # noqa: E731
     c0 = coef(V)
@@ -924,7 +925,7 @@ def spectrum():
     pred_e = 2.0 - (2.0 - 1.0) * predicted
     # Cotan smoothing is not linear (weights follow the geometry), measure its gain in the same basis.
     Vc = smooth(V, T, "COTAN", N, lam)
-    bands = [(0.0, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0)]
+    bands = [(0.0, 1e-9), (1e-9, 0.05), (0.05, 0.2), (0.2, 0.5), (0.5, 1.0), (1.0, 2.0)]  # first: constant
     table = []
     for lo, hi in bands:
         sel = big & (mu >= lo) & (mu < hi + (1e-9 if hi == 2.0 else 0))
