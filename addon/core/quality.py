@@ -6,7 +6,7 @@ import numpy as np
 
 from .laplace import triangle_geometry
 
-__all__ = ["flipped_triangles", "count_flipped_triangles"]
+__all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals"]
 
 
 def flipped_triangles(V_before, V_after, topology):
@@ -15,11 +15,28 @@ def flipped_triangles(V_before, V_after, topology):
     ``V_before, V_after: (n,3) float64`` with the same topology. Triangles
     degenerate in either state are not counted.
     """
-    T = topology.corners_by_triangle_corner.T  # (m,3) view of the cached (3,m) array: no copy
-    g0 = triangle_geometry(V_before, T)
-    g1 = triangle_geometry(V_after, T)
-    turned = np.einsum("ij,ij->i", g0.normal, g1.normal) < 0.0
-    return turned & g0.valid & g1.valid
+    T = topology.corners_by_triangle_corner
+    n0 = triangle_normals(V_before, T)
+    n1 = triangle_normals(V_after, T)
+    turned = np.einsum("ij,ij->j", n0, n1) < 0.0
+    candidates = np.flatnonzero(turned)
+    if len(candidates):
+        # The degeneracy test needs the full geometry: only for the (few) turned triangles.
+        sub = T[:, candidates].T
+        turned[candidates] = triangle_geometry(V_before, sub).valid & triangle_geometry(V_after, sub).valid
+    return turned
+
+
+def triangle_normals(V, T):
+    """(3,m) unnormalised normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
+
+    The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry.
+    """
+    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+    p0, p1, p2 = (X[:, T[k]] for k in range(3))  # (3 coordinates, m) each
+    a = p1 - p0
+    b = p2 - p0
+    return np.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
 
 
 def count_flipped_triangles(V_before, V_after, topology):
