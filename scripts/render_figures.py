@@ -611,7 +611,7 @@ def fig4():
     MEASURE["fig4"] = {"H_p95_before": float(np.percentile(H0, 95)), "H_p95_after": float(np.percentile(H1, 95)),
                        "H_median_before": float(np.median(H0)), "H_median_after": float(np.median(H1)),
                        "volume_ratio": volume(after.V, topo) / volume(V0, topo)}
-    record("fig4", "fig4_uniform_smoothing_curvature.png", "bunny: uniform smoothing",
+    record("fig4", "fig4_uniform_smoothing_curvature.png", "4 · Bunny: mean curvature before and after 10 uniform smoothing iterations",
            [p0, p1, p2], f"95th percentile of H drops from {np.percentile(H0, 95):.4g} to "
            f"{np.percentile(H1, 95):.4g}; volume ×{volume(after.V, topo) / volume(V0, topo):.4f}.")
 
@@ -643,7 +643,7 @@ def fig5():
                        "interior_rms_move_over_diagonal": float(np.sqrt(np.mean(moved[~fixed] ** 2)) / diag),
                        "split": {k: v for k, v in split_displacement(before.V, after.V, topo).items()
                                  if k != "tangential_magnitude"}}
-    record("fig5", "fig5_face_cotan_smoothing.png", "scanned face: Laplace–Beltrami smoothing", [p0, p1, p2],
+    record("fig5", "fig5_face_cotan_smoothing.png", "5 · Scanned face (open mesh): 10 Laplace–Beltrami smoothing iterations", [p0, p1, p2],
            f"The {int(fixed.sum())} boundary vertices stay put (largest move {moved[fixed].max():.3g}); "
            f"interior RMS move {MEASURE['fig5']['interior_rms_move_over_diagonal'] * 100:.2f} % of the diagonal.")
 
@@ -684,7 +684,7 @@ def _enhance_pair(key, filename, mesh, view, steps, title, captions, shading="sm
 def fig6():
     _enhance_pair("fig6", "fig6_bunny_enhanced.png", "bunny.obj", BUNNY_VIEW,
                   [("enhance", dict(method="COTAN", iterations=10, alpha=2.0, step=0.5), True)],
-                  "6 · Feature enhancement: 10 Laplace–Beltrami iterations, α = 2",
+                  "6 · Bunny enhanced: 10 Laplace–Beltrami iterations, α = 2",
                   ["input", "x* = x_out + 2 (x_in − x_out)"])
 
 
@@ -725,7 +725,7 @@ def ex1():
                                 "rms_change_over_diagonal": float(np.sqrt(np.mean(np.sum((s.V - V0) ** 2, 1))) /
                                                                   np.linalg.norm(V0.max(0) - V0.min(0)))}
                       for n, s in zip((3, 40), snaps[1:])}
-    record("ex1", "ex1_bunny_band_selection.png", "band selection by the iteration count", params,
+    record("ex1", "ex1_bunny_band_selection.png", "A · Bunny: the iteration count picks the band that is amplified", params,
            "Each panel starts from the input mesh (two independent runs). RMS change relative to the bounding-box "
            "diagonal: " + ", ".join(f"N={n}: {MEASURE['ex1'][f'N{n}']['rms_change_over_diagonal'] * 100:.2f} %"
                                     for n in (3, 40)) + ".")
@@ -811,7 +811,7 @@ def drift():
     MEASURE["drift"] = {"mesh": "bunny_adaptive.obj", "diagonal": diag, **res,
                         "tangential_p95_uniform": hi,
                         "tangential_p95_cotan": float(np.percentile(tmag["COTAN"], 95))}
-    record("drift", "drift_uniform_vs_cotan.png", "tangential drift", params,
+    record("drift", "drift_uniform_vs_cotan.png", "E · Tangential drift: uniform vs Laplace–Beltrami smoothing (irregular bunny)", params,
            f"RMS tangential / RMS normal displacement after 10 iterations: uniform "
            f"{res['UNIFORM']['tangential_over_normal']:.2f}, Laplace–Beltrami "
            f"{res['COTAN']['tangential_over_normal']:.2f}.")
