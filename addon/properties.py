@@ -39,6 +39,12 @@ def alpha_property():
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
 
 
+def clamp_weights_property():
+    return BoolProperty(name="Clamp Weights", default=False,
+                        description="Laplace-Beltrami only: use max(w_ij, 0) for each cotan edge weight. Obtuse and "
+                                    "sliver triangles give negative weights; off (the reference) uses them as they are")
+
+
 def vertex_group_property():
     return StringProperty(name="Vertex Group", default="",
                           description="Scale each vertex's step by its weight in this group (0 pins, 1 moves fully)")

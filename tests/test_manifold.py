@@ -135,9 +135,11 @@ def test_coincident_vertices_make_curvature_undefined():
     t = MeshTopology.from_triangles(len(V), F)
     bad = manifold.coincident_vertices(V, t)
     assert bad[0] and bad[n] and bad[b] and bad.sum() == 3
-    for kind in ("MEAN", "GAUSSIAN", "UNIFORM_MEAN"):
+    for kind in ("MEAN", "GAUSSIAN"):
         values, defined = manifold.robust_curvature(V, t, kind)
         assert not defined[bad].any() and (values[bad] == 0).all() and np.isfinite(values).all()
+    values, defined = manifold.robust_curvature(V, t, "UNIFORM_MEAN")  # no angles: only the usual rules
+    np.testing.assert_array_equal(defined, curvature(V, t, "UNIFORM_MEAN")[1])
     assert manifold.defect_summary(V, t)["coincident_triangles"] == 1
 
 

@@ -6,6 +6,7 @@ import bpy
 import numpy as np
 
 from ..blender.mesh_io import read_mesh
+from ..core import manifold
 
 __all__ = ["LapisOperatorMixin", "Progress", "target_objects", "load_targets", "poll_targets", "typed"]
 
@@ -57,10 +58,37 @@ def _problem(data):
     return None
 
 
-def load_targets(operator, context, need_selection=False, evaluated=False):
+def defect_notes(data, orientation_matters=False, coincident=False):
+    """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation, coincident vertices."""
+    topology = data.topology
+    notes = []
+    nonmanifold = int((topology.edge_face_count >= 3).sum())
+    bowties = int(manifold.bowtie_vertices(topology).sum())
+    if nonmanifold or bowties:
+        parts = [f"{nonmanifold:,} non-manifold edge{'s' if nonmanifold != 1 else ''}" if nonmanifold else "",
+                 f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
+        notes.append(" and ".join(p for p in parts if p) + ": those vertices are not moved and get no curvature "
+                     "(Select > Select All by Trait > Non Manifold shows them)")
+    if orientation_matters:
+        flipped = manifold.inconsistent_edge_count(topology)
+        if flipped:
+            notes.append(f"{flipped:,} edge{'s' if flipped != 1 else ''} between faces of opposite orientation: "
+                         "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
+    if coincident:
+        count = int(manifold.coincident_triangles(data.positions, topology).sum())
+        if count:
+            notes.append(f"{count:,} triangle{'s' if count != 1 else ''} with coincident vertices: their vertices "
+                         "get no curvature (Mesh > Clean Up > Merge by Distance)")
+    return notes
+
+
+def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
+                 coincident=False):
     """Read every target mesh; on any refusal report it and return None (nothing was changed).
 
-    ``evaluated=True`` reads the meshes with their modifiers applied.
+    ``evaluated=True`` reads the meshes with their modifiers applied. Defects Lapis works
+    around are reported as warnings (``orientation_matters``: inconsistent face orientation,
+    for signed curvature; ``coincident``: triangles with coincident vertices, for curvature).
     """
     targets = target_objects(context)
     if not targets:
@@ -88,6 +116,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False):
             notes.append("has shape keys: Lapis used and changed the basis shape")
         if not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them")
+        notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
         if notes:
             operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))
     return loaded

@@ -6,7 +6,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
 from ..blender.mesh_io import write_point_colors, write_point_values
 from ..core.colormap import color_range, map_colors, sparkline
-from ..core.curvature import curvature
+from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
 from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
@@ -127,16 +127,18 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
 
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context, evaluated=self.use_evaluated)
+        signed = self.signed and self.kind == "MEAN"
+        targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=signed,
+                               coincident=self.kind != "UNIFORM_MEAN")
         if targets is None:
             return {"CANCELLED"}
-        signed = self.signed and self.kind == "MEAN"
         progress = Progress(context, len(targets))
         try:
             results = []
             for data in targets:
-                results.append(curvature(data.positions, data.topology, self.kind,
-                                         area=self.area.lower(), signed=signed))
+                # bow-tie vertices and vertices of triangles with coincident vertices: undefined
+                results.append(robust_curvature(data.positions, data.topology, self.kind,
+                                                area=self.area.lower(), signed=signed))
                 progress.advance()
         finally:
             progress.end()

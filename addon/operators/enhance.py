@@ -4,10 +4,11 @@ import bpy
 from bpy.props import EnumProperty
 
 from ..core.enhancement import blend
-from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
-                          step_property, vertex_group_property)
+from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
+                          iterations_property, step_property, vertex_group_property)
 from .common import LapisOperatorMixin, describe, load_targets, typed
-from .smooth import METHOD_LABEL, draw_vertex_group, flip_advice, smooth_targets, write_all
+from .smooth import (METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice, smooth_targets,
+                     write_all)
 
 
 class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
@@ -17,6 +18,7 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     bl_label = "Lapis Enhance"
 
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()
@@ -26,7 +28,8 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
-        for name in ("method", "iterations", "alpha", "step"):
+        draw_method(layout, self)
+        for name in ("iterations", "alpha", "step"):
             layout.prop(self, name)
         draw_vertex_group(layout, self, context)
 
@@ -35,7 +38,8 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
+                                  self.clamp_weights)
         if smoothed is None:
             return {"CANCELLED"}
         alpha = typed(self.alpha)
@@ -47,8 +51,10 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}
-        level = {"WARNING"} if flipped else {"INFO"}
+        stuck = fixed_advice(targets)
+        level = {"WARNING"} if flipped or stuck else {"INFO"}
+        clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Enhanced {describe(targets)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}, {self.iterations} iterations, "
-                           f"alpha {self.alpha:g})" + flip_advice(flipped))
+                           f"({METHOD_LABEL[self.method]}{clamp}, {self.iterations} iterations, "
+                           f"alpha {self.alpha:g})" + flip_advice(flipped) + stuck)
         return {"FINISHED"}

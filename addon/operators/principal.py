@@ -1,10 +1,12 @@
 """``mesh.lapis_principal_curvatures``: k1, k2, shape index and curvedness as attributes."""
 
 import bpy
+import numpy as np
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import write_point_values
 from ..core.curvature import curvedness, principal_curvatures, shape_index
+from ..core.manifold import coincident_vertices
 from ..properties import AREA_ITEMS
 from .common import LapisOperatorMixin, describe, load_targets
 from .curvature import ColorRangeMixin, summary
@@ -41,12 +43,17 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
 
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context, evaluated=self.use_evaluated)
+        targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=True,
+                               coincident=True)
         if targets is None:
             return {"CANCELLED"}
         shown = []
         for data in targets:
             k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
+            bad = coincident_vertices(data.positions, data.topology) & defined  # meaningless angle sums
+            if bad.any():
+                defined = defined & ~bad
+                k1, k2 = np.where(defined, k1, 0.0), np.where(defined, k2, 0.0)
             values = {
                 "principal_curvature_max": k1,
                 "principal_curvature_min": k2,

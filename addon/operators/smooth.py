@@ -6,9 +6,9 @@ from bpy.props import EnumProperty
 
 from ..blender.mesh_io import read_vertex_group, write_positions
 from ..core.quality import count_flipped_triangles
-from ..core.smoothing import smooth
-from ..properties import (METHOD_ITEMS, invert_vertex_group_property, iterations_property, step_property,
-                          vertex_group_property)
+from ..core.clamped import smooth_clamped
+from ..properties import (METHOD_ITEMS, clamp_weights_property, invert_vertex_group_property, iterations_property,
+                          step_property, vertex_group_property)
 from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami"}
@@ -31,11 +31,12 @@ def vertex_weights(operator, data):
     return weights
 
 
-def smooth_targets(operator, context, targets, method, iterations, step):
+def smooth_targets(operator, context, targets, method, iterations, step, clamp_weights=False):
     """Smoothed positions ``(n,3) float64`` of every target, nothing written yet (None if refused).
 
     Edit Mode smooths the selected vertices only; a vertex group scales each
-    vertex's step by its weight (0 pins, 1 moves fully).
+    vertex's step by its weight (0 pins, 1 moves fully). ``clamp_weights``:
+    Laplace-Beltrami with each cotan edge weight clamped to >= 0.
     """
     weights = [vertex_weights(operator, data) for data in targets]
     if any(w is False for w in weights):
@@ -45,8 +46,8 @@ def smooth_targets(operator, context, targets, method, iterations, step):
         results = []
         for k, (data, w) in enumerate(zip(targets, weights)):
             try:
-                results.append(smooth(data.positions, data.topology, method, iterations, step, w,
-                                      progress.callback(k * iterations)))
+                results.append(smooth_clamped(data.positions, data.topology, method, iterations, step, w,
+                                              progress.callback(k * iterations), clamp_weights=clamp_weights))
             except ValueError as error:  # the core refuses results it cannot represent
                 operator.report({"ERROR"}, f"'{data.object.name}': {error} (mesh left unchanged)")
                 return None
@@ -82,6 +83,20 @@ def write_all(operator, targets, results):
     return flipped
 
 
+def fixed_advice(targets):
+    """A note when no vertex can move at all (every one fixed or unselected), else ""."""
+    if any((~d.topology.fixed_vertices & d.selected).any() for d in targets):
+        return ""
+    return ("; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie "
+            "(or not selected), and those never move")
+
+
+def draw_method(layout, operator):
+    layout.prop(operator, "method")
+    if operator.method == "COTAN":
+        layout.prop(operator, "clamp_weights")
+
+
 def flip_advice(flipped):
     if not flipped:
         return ""
@@ -96,6 +111,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     bl_label = "Lapis Smooth"
 
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="UNIFORM")
+    clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     step: step_property()
     vertex_group: vertex_group_property()
@@ -104,7 +120,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
-        for name in ("method", "iterations", "step"):
+        draw_method(layout, self)
+        for name in ("iterations", "step"):
             layout.prop(self, name)
         draw_vertex_group(layout, self, context)
 
@@ -113,14 +130,17 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         targets = load_targets(self, context, need_selection=True)
         if targets is None:
             return {"CANCELLED"}
-        results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
+                                 self.clamp_weights)
         if results is None:
             return {"CANCELLED"}
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}
-        level = {"WARNING"} if flipped else {"INFO"}
+        stuck = fixed_advice(targets)
+        level = {"WARNING"} if flipped or stuck else {"INFO"}
+        clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Smoothed {describe(targets)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}, {self.iterations} iterations)"
-                    + flip_advice(flipped))
+                           f"({METHOD_LABEL[self.method]}{clamp}, {self.iterations} iterations)"
+                    + flip_advice(flipped) + stuck)
         return {"FINISHED"}

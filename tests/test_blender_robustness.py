@@ -1,0 +1,378 @@
+"""Issue 4 through the operators: every kind of bad or unusual input, one test (or a few) per case.
+
+Rules checked throughout: no traceback reaches the user (operators return FINISHED or CANCELLED with a
+report), nothing NaN/inf is written, a refusal leaves the mesh bit-exactly as it was. Reports are printed
+by the bpy module ("Warning: ...", "Info: ..."), so they are read from the captured output.
+docs/robustness.md lists what each case does.
+"""
+
+import numpy as np
+import pytest
+
+from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene  # noqa: F401
+from addon.core.primitives import icosphere
+
+OPERATORS = [
+    ("lapis_curvature", dict(kind="UNIFORM_MEAN")),
+    ("lapis_curvature", dict(kind="MEAN", area="VORONOI")),
+    ("lapis_curvature", dict(kind="MEAN", signed=True)),
+    ("lapis_curvature", dict(kind="GAUSSIAN")),
+    ("lapis_smooth", dict(method="UNIFORM")),
+    ("lapis_smooth", dict(method="COTAN")),
+    ("lapis_smooth", dict(method="COTAN", clamp_weights=True)),
+    ("lapis_enhance", dict(method="UNIFORM")),
+    ("lapis_enhance", dict(method="COTAN")),
+    ("lapis_enhance", dict(method="COTAN", clamp_weights=True)),
+]
+ATTRIBUTE = {"UNIFORM_MEAN": "mean_curvature_uniform", "MEAN": "mean_curvature", "GAUSSIAN": "gaussian_curvature"}
+
+
+def _bumpy(subdivisions=2, seed=0, scale=1.0):
+    V, F = icosphere(subdivisions)
+    V = V * (1 + 0.05 * np.random.default_rng(seed).standard_normal((len(V), 1)))
+    return V * scale, F
+
+
+def _run_all_finite(obj, op, props):
+    """Run ``op`` on ``obj``; assert it finished and wrote only finite numbers. Returns (before, after)."""
+    before = positions(obj)
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+    after = positions(obj)
+    assert np.isfinite(after).all()
+    for name in obj.data.attributes.keys():
+        attr = obj.data.attributes[name]
+        if attr.data_type in {"FLOAT", "FLOAT_COLOR"} and attr.domain == "POINT":
+            assert np.isfinite(attribute(obj, name)).all(), name
+    return before, after
+
+
+def _values(obj, props):
+    return attribute(obj, ATTRIBUTE[props["kind"]]).astype(np.float64)
+
+
+# -- empty, single triangle, loose geometry ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_empty_and_loose_only_are_refused_untouched(scene, op, props):
+    add_mesh("Empty", np.zeros((0, 3)), [])
+    with pytest.raises(RuntimeError, match="no vertices"):
+        getattr(bpy.ops.mesh, op)(**props)
+    scene.objects["Empty"].select_set(False)
+    mesh = bpy.data.meshes.new("Edges")
+    mesh.from_pydata([[0, 0, 0], [1, 0, 0], [0, 1, 0], [5, 5, 5]], [[0, 1], [1, 2]], [])
+    obj = bpy.data.objects.new("Edges", mesh)
+    scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    before = positions(obj)
+    names = set(obj.data.attributes.keys())
+    with pytest.raises(RuntimeError, match="no faces"):
+        getattr(bpy.ops.mesh, op)(**props)
+    np.testing.assert_array_equal(positions(obj), before)
+    assert set(obj.data.attributes.keys()) == names
+
+
+def test_single_triangle_nothing_moves_and_says_so(scene, capfd):
+    obj = add_mesh("Tri", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]])
+    for op, props in OPERATORS:
+        before, after = _run_all_finite(obj, op, props)
+        np.testing.assert_array_equal(after, before)
+    out = capfd.readouterr().out
+    assert "nothing moved: every vertex is on a boundary" in out
+    assert "3 vertices without a value (grey)" in out
+
+
+# -- zero-area, collinear, duplicate vertices, slivers --------------------------------------------------
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_zero_area_and_collinear_triangles(scene, op, props):
+    V, F = _bumpy()
+    a, b, c = F[0]
+    V[c] = 0.5 * (V[a] + V[b])  # collinear triangle
+    a, b, c = F[30]
+    V[b] = V[a] + 1e-9 * (V[c] - V[a])  # nearly zero-length edge
+    _run_all_finite(add_mesh("Flat", V, F), op, props)
+
+
+def test_duplicate_vertices_get_no_curvature_and_a_warning(scene, capfd):
+    V, F = _bumpy()
+    n = len(V)
+    V = np.vstack([V, V[0]])  # vertex n sits exactly on vertex 0
+    i = int(np.flatnonzero((F == 0).any(axis=1))[0])
+    a, b, c = np.roll(F[i], -int(np.flatnonzero(F[i] == 0)[0]))
+    F = np.vstack([np.delete(F, i, axis=0), [[0, b, c], [0, n, b]]])  # (0, n, b) has a zero-length edge
+    obj = add_mesh("Dup", V, F)
+    for kind in ("MEAN", "GAUSSIAN"):
+        _run_all_finite(obj, "lapis_curvature", dict(kind=kind))
+        values = _values(obj, dict(kind=kind))
+        assert values[0] == values[n] == values[b] == 0.0
+    assert "1 triangle with coincident vertices" in capfd.readouterr().out
+    _run_all_finite(obj, "lapis_smooth", dict(method="COTAN"))
+
+
+def test_slivers_and_the_clamp_option(scene, capfd):
+    V, F = _bumpy(3)
+    rng = np.random.default_rng(7)
+    V = V + 0.03 * rng.standard_normal(V.shape)  # many obtuse / sliver triangles: negative cotan weights
+    from addon.core import MeshTopology
+    from addon.core.clamped import negative_weight_edges
+
+    assert negative_weight_edges(V, MeshTopology.from_triangles(len(V), F)) > 0
+    a = add_mesh("Exact", V, F)
+    _, exact = _run_all_finite(a, "lapis_enhance", dict(method="COTAN"))
+    a.select_set(False)
+    b = add_mesh("Clamped", V, F)
+    _, clamp = _run_all_finite(b, "lapis_enhance", dict(method="COTAN", clamp_weights=True))
+    assert not np.array_equal(exact, clamp)
+    assert "weights clamped" in capfd.readouterr().out
+
+
+# -- non-manifold edges, bow-ties, orientation ----------------------------------------------------------
+
+
+def _with_fin(V, F):
+    """Add a triangle on an existing edge: that edge gets three faces."""
+    a, b = F[0][:2]
+    V = np.vstack([V, 0.5 * (V[a] + V[b]) * 1.5])
+    return V, np.vstack([F, [[a, b, len(V) - 1]]]), (a, b)
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_non_manifold_edges_are_fixed(scene, op, props, capfd):
+    V, F, (a, b) = _with_fin(*_bumpy())
+    obj = add_mesh("Fin", V, F)
+    before, after = _run_all_finite(obj, op, props)
+    np.testing.assert_array_equal(after[[a, b]], before[[a, b]])
+    if op == "lapis_curvature":
+        assert (_values(obj, props)[[a, b]] == 0).all()
+    assert "1 non-manifold edge" in capfd.readouterr().out
+
+
+def _bowtie(scale=1.0):
+    V, F = _bumpy()
+    V2, F2 = V + [0, 0, -2.0], F + len(V)
+    top, bottom = int(np.argmax(V2[:, 2])), int(np.argmin(V[:, 2]))
+    F2[F2 == top + len(V)] = bottom
+    V2[top] = V[bottom] + [0, 0, -3]  # the unused vertex, far away
+    return np.vstack([V, V2]) * scale, np.vstack([F, F2]), bottom, top + len(V)
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_bowtie_vertex_is_fixed_and_undefined(scene, op, props, capfd):
+    V, F, shared, unused = _bowtie()
+    obj = add_mesh("Bowtie", V, F)
+    before, after = _run_all_finite(obj, op, props)
+    np.testing.assert_array_equal(after[[shared, unused]], before[[shared, unused]])
+    if op == "lapis_curvature":
+        values = _values(obj, props)
+        assert values[shared] == 0 and values[unused] == 0
+    else:
+        assert not np.array_equal(after, before)
+    assert "1 bow-tie vertex" in capfd.readouterr().out
+
+
+def test_inconsistent_orientation_warns_only_where_it_matters(scene, capfd):
+    V, F = _bumpy()
+    G = F.copy()
+    G[5] = G[5][::-1]
+    good = add_mesh("Good", V, F)
+    _run_all_finite(good, "lapis_curvature", dict(kind="MEAN", signed=False))
+    reference = _values(good, dict(kind="MEAN"))
+    good.select_set(False)
+    obj = add_mesh("Flipped", V, G)
+    _run_all_finite(obj, "lapis_curvature", dict(kind="MEAN", signed=False))
+    np.testing.assert_array_equal(_values(obj, dict(kind="MEAN")), reference)  # unsigned: winding-free
+    assert "opposite orientation" not in capfd.readouterr().out
+    _run_all_finite(obj, "lapis_curvature", dict(kind="MEAN", signed=True))
+    assert "3 edges between faces of opposite orientation" in capfd.readouterr().out
+
+
+# -- isolated/unreferenced vertices, holes, disconnected parts ------------------------------------------
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_isolated_vertex_holes_and_parts(scene, op, props):
+    V, F = _bumpy()
+    keep = np.ones(len(F), bool)
+    keep[[0, 40, 70]] = False  # three holes
+    F = F[keep]
+    V2, F2 = _bumpy(seed=1)
+    V = np.vstack([V, V2 + [3, 0, 0], [[9, 9, 9]]])  # a second part and an isolated vertex
+    F = np.vstack([F, F2 + len(V2)])
+    obj = add_mesh("Parts", V, F)
+    from addon.core import MeshTopology
+
+    t = MeshTopology.from_triangles(len(V), F)
+    fixed = t.fixed_vertices
+    assert fixed[-1] and t.boundary_vertices.sum() >= 9
+    before, after = _run_all_finite(obj, op, props)
+    np.testing.assert_array_equal(after[fixed], before[fixed])
+    if op == "lapis_curvature":
+        assert (_values(obj, props)[fixed] == 0).all()
+    else:
+        # the parts do not interact: the second sphere alone gives the same result
+        obj.select_set(False)
+        alone = add_mesh("Alone", V2 + [3, 0, 0], F2)
+        _run_all_finite(alone, op, props)
+        np.testing.assert_allclose(positions(alone), after[len(V2):2 * len(V2)], atol=1e-6)
+
+
+# -- quads, n-gons, concave and non-planar -------------------------------------------------------------
+
+
+def _polygon_mesh():
+    V = [[0, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0],  # convex quad
+         [1, 1, 0.5],  # unused here
+         [4, 0, 0], [6, 0, 0], [5.2, 0.4, 0], [4, 2, 0],  # concave quad (reflex at corner 2)
+         [8, 0, 0], [11, 0, 0], [11, 3, 0], [10, 3, 0], [9.5, 0.5, 0.6], [9, 3, 0.3], [8, 3, 0]]  # concave non-planar 7-gon
+    F = [[0, 1, 2, 3], [5, 6, 7, 8], [9, 10, 11, 12, 13, 14, 15]]
+    return np.array(V, float), F
+
+
+def test_quads_and_ngons_use_blenders_triangles(scene):
+    from addon.blender.mesh_io import read_mesh
+
+    V, F = _polygon_mesh()
+    obj = add_mesh("Polys", V, F)
+    data = read_mesh(obj)
+    obj.data.calc_loop_triangles()
+    blender = sorted(tuple(sorted(t.vertices)) for t in obj.data.loop_triangles)
+    ours = sorted(tuple(sorted(t)) for t in data.topology.triangles.tolist())
+    assert ours == blender
+    assert (7, 8, 5) not in {tuple(t) for t in data.topology.triangles.tolist()}  # the fan diagonal 5-7 is outside
+    for op, props in OPERATORS:
+        _run_all_finite(obj, op, props)
+
+
+def test_quad_mesh_that_becomes_concave_is_retriangulated(scene):
+    from addon.blender.mesh_io import read_mesh
+
+    V, F = _polygon_mesh()
+    obj = add_mesh("Quad", V[:4], [F[0]])
+    first = read_mesh(obj).topology
+    obj.data.vertices[2].co = (1, 1.5, 0)
+    obj.data.vertices[3].co = (0.2, 0.2, 0)  # now concave at corner 3: the 0-2 diagonal lies outside
+    obj.data.update()
+    second = read_mesh(obj).topology
+    obj.data.calc_loop_triangles()
+    assert sorted(map(tuple, second.triangles.tolist())) == sorted(tuple(t.vertices) for t in obj.data.loop_triangles)
+    assert not np.array_equal(first.triangles, second.triangles)
+
+
+def test_fandisk_quads_all_operators(scene):
+    from blender_fixtures import import_mesh
+
+    obj = import_mesh("fandisk_quads.obj")
+    for op, props in OPERATORS:
+        _run_all_finite(obj, op, props)
+
+
+# -- NaN / inf, extreme scales, enormous parameters -----------------------------------------------------
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_nan_refused_with_count_untouched(scene, op, props):
+    V, F = _bumpy()
+    V[[1, 2]] = np.inf
+    obj = add_mesh("NaN", V, F)
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match="2 vertices with NaN or infinite"):
+        getattr(bpy.ops.mesh, op)(**props)
+    np.testing.assert_array_equal(positions(obj), before)
+
+
+@pytest.mark.parametrize("scale", [1e-7, 1e7])
+def test_extreme_scales(scene, scale):
+    V, F = _bumpy()
+    unit = add_mesh("Unit", V, F)
+    exponent = {"UNIFORM_MEAN": 1, "MEAN": -1, "GAUSSIAN": -2}
+    ref = {}
+    for kind in exponent:
+        _run_all_finite(unit, "lapis_curvature", dict(kind=kind))
+        ref[kind] = _values(unit, dict(kind=kind))
+    unit.select_set(False)
+    # Blender stores float32: scale the float32 positions themselves, so both meshes are exact copies
+    big = add_mesh("Scaled", positions(unit) * scale, F)
+    for kind, e in exponent.items():
+        _run_all_finite(big, "lapis_curvature", dict(kind=kind))
+        np.testing.assert_allclose(_values(big, dict(kind=kind)), ref[kind] * scale**e, rtol=2e-4,
+                                   atol=1e-6 * np.abs(ref[kind]).max() * scale**e)
+    before = positions(big)
+    bpy.context.view_layer.objects.active = big
+    _, after = _run_all_finite(big, "lapis_smooth", dict(method="COTAN"))
+    assert 0 < np.abs(after - before).max() < 0.5 * scale
+
+
+def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd):
+    V, F = _bumpy()
+    V = V + 0.03 * np.random.default_rng(3).standard_normal(V.shape)
+    obj = add_mesh("Huge", V, F)
+    _run_all_finite(obj, "lapis_enhance", dict(method="COTAN", alpha=1000.0, iterations=300))
+    assert "triangles flipped" in capfd.readouterr().out
+    _run_all_finite(obj, "lapis_smooth", dict(method="UNIFORM", iterations=5000))
+    _run_all_finite(obj, "lapis_enhance", dict(method="UNIFORM", alpha=1000.0, iterations=1000, step=1.0))
+
+
+# -- context: non-mesh active, no selection, Edit Mode with nothing selected, modifiers/shape keys ---------
+
+
+def test_non_mesh_active_object_with_a_selected_mesh(scene):
+    V, F = _bumpy()
+    obj = add_mesh("Mesh", V, F)
+    empty = bpy.data.objects.new("Empty", None)
+    scene.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = empty
+    empty.select_set(True)
+    before, after = _run_all_finite(obj, "lapis_smooth", {})
+    assert not np.array_equal(before, after)
+
+
+def test_no_selection_disables_the_buttons(scene):
+    V, F = _bumpy()
+    obj = add_mesh("Mesh", V, F, select=False)
+    bpy.context.view_layer.objects.active = None
+    for op, _ in OPERATORS:
+        assert not getattr(bpy.ops.mesh, op).poll()
+    bpy.context.view_layer.objects.active = obj  # active but unselected counts (Blender's convention)
+    assert bpy.ops.mesh.lapis_smooth.poll()
+
+
+@pytest.mark.parametrize("op, props", [o for o in OPERATORS if o[0] != "lapis_curvature"])
+def test_edit_mode_with_nothing_selected_is_refused_untouched(scene, op, props):
+    V, F = _bumpy()
+    obj = add_mesh("Edit", V, F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="DESELECT")
+    obj.update_from_editmode()
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match="No vertices selected"):
+        getattr(bpy.ops.mesh, op)(**props)
+    obj.update_from_editmode()
+    np.testing.assert_array_equal(positions(obj), before)
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_modifiers_and_shape_keys_warn(scene, capfd):
+    V, F = _bumpy()
+    obj = add_mesh("Mod", V, F)
+    obj.modifiers.new("Subsurf", "SUBSURF")
+    obj.shape_key_add(name="Basis")
+    _run_all_finite(obj, "lapis_smooth", {})
+    out = capfd.readouterr().out
+    assert "has shape keys" in out and "has modifiers: Lapis used the mesh without them" in out
+
+
+def test_refusal_in_one_object_is_bit_exact_with_undo_stack(scene):
+    V, F = _bumpy()
+    good = add_mesh("Good", V, F)
+    bad_V = V.copy()
+    bad_V[3] = np.nan
+    add_mesh("Bad", bad_V, F)
+    good.select_set(True)
+    bpy.ops.ed.undo_push(message="start")
+    before = positions(good)
+    with pytest.raises(RuntimeError, match="'Bad'"):
+        run(bpy.ops.mesh.lapis_enhance, method="COTAN")
+    np.testing.assert_array_equal(positions(bpy.context.scene.objects["Good"]), before)
