@@ -5,13 +5,20 @@ and as   python scripts/lapis_batch.py ARGS            (with the bpy module from
 
 Every step calls the same operator as the sidebar buttons (bpy.ops.mesh.lapis_*);
 this script only reads files, selects the meshes, calls the operators in order,
-and writes the results.  Run with --help for the step syntax and examples.
+and writes the results.  Many inputs (files, folders, glob patterns) can run in
+parallel worker processes (--jobs N).  Run with --help for the step syntax and examples.
 """
 
 import argparse
 import contextlib
+import glob
+import json
 import os
+import signal
+import subprocess
 import sys
+import tempfile
+import threading
 import time
 
 EXIT_OK = 0
@@ -27,8 +34,22 @@ CURVATURE_ATTRIBUTES = {
     "MEAN": "mean_curvature",
     "GAUSSIAN": "gaussian_curvature",
 }
+#: FLOAT POINT attributes written by mesh.lapis_principal_curvatures (all four, every time).
+PRINCIPAL_ATTRIBUTES = ("principal_curvature_max", "principal_curvature_min", "shape_index", "curvedness")
+#: Every per-vertex value the batch exports (PLY properties, .npy files, CSV columns), in CSV order.
+VALUE_ATTRIBUTES = tuple(CURVATURE_ATTRIBUTES.values()) + PRINCIPAL_ATTRIBUTES
+#: Steps that only measure: they leave the vertices (and so earlier values) in place.
+MEASURING_STEPS = ("curvature", "principal")
 
 EPILOG = """\
+inputs:
+  Files (.obj .ply .stl .blend), folders (their mesh files; with --recursive also
+  those of every subfolder, skipping hidden ones) and glob patterns, expanded by
+  the script itself (quote them: 'scans/*.ply', 'scans/**/*.obj').  Files found in
+  subfolders of a folder or glob keep their relative folder under --out
+  (scans/a/x.obj -> OUT/a/x.ply).  Two inputs that would write the same names are
+  a usage error.
+
 steps (applied in the order given; each --step calls one Lapis operator):
   curvature[:KIND][,key=value...]   mesh.lapis_curvature
       kind        uniform | mean | gaussian     (default mean; also UNIFORM_MEAN, MEAN, GAUSSIAN)
@@ -39,6 +60,15 @@ steps (applied in the order given; each --step calls one Lapis operator):
       range_mode  percentile | manual           colour range (default percentile)
       percentile  0..49                         percent clamped at each end (default 5)
       range_min, range_max                      colour range for range_mode=manual
+      use_evaluated 0 | 1                       on the mesh with its modifiers ("With
+                                                Modifiers"; .blend inputs; same vertex count)
+  principal[:DISPLAY][,key=value...] mesh.lapis_principal_curvatures
+      writes principal_curvature_max, principal_curvature_min (k1 >= k2, signed),
+      shape_index (-1 cup .. 0 saddle .. 1 cap) and curvedness, all four at once
+      display     shape_index | curvedness | principal_curvature_max (max, k1)
+                  | principal_curvature_min (min, k2)   the colour map (default shape_index)
+      area        voronoi | barycentric         (default voronoi)
+      range_mode, percentile, range_min, range_max, use_evaluated   as for curvature
   smooth[:METHOD][,key=value...]    mesh.lapis_smooth
       method      uniform | cotan               (default uniform; cotan = Laplace-Beltrami)
       iterations  0..100000                     (default 10)
@@ -51,10 +81,21 @@ steps (applied in the order given; each --step calls one Lapis operator):
       alpha       0..1000                       (default 2.0)
       step        0..1                          (default 0.5)
       vertex_group, invert_vertex_group         as for smooth
+  enhance_repair[:METHOD][,key=value...]  (or repair)  mesh.lapis_enhance_repair
+      The exercise's Figure 7 as one step: ROUNDS x (enhance, then uniform smoothing
+      that repairs flipped triangles); a round that cannot be repaired is undone and
+      the step stops there (Blender prints a warning).
+      rounds      1..100                        (default 2)
+      method, iterations, alpha, step           the enhancement, as for enhance
+      repair_iterations 0..1000                 uniform iterations per round (default 3)
+      max_extra_repair  0..1000                 more single iterations while flipped (default 20)
+      vertex_group, invert_vertex_group         as for smooth
   save:LABEL                        write the outputs of the mesh as it is now, as
                                     <name>.LABEL.* (e.g. before and after smoothing)
   reload                            read the input again (start over from the original)
-  Names and values are case-insensitive; a bare value sets the kind, method or label.
+  Names and values are case-insensitive; a bare value sets the kind, method, display
+  or label.  Parameters and enum values this list does not know are looked up in
+  the operator's own properties (so new operator options work as key=value).
   Smooth and enhance steps remove curvature attributes computed before them (they
   would no longer describe the moved mesh): compute curvature after, or save before.
 
@@ -65,21 +106,35 @@ outputs:
   active view layer (hidden ones are unhidden); when it holds several, each gets
   its own PLY and value files, <name>.<object>.*.  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
-  <name>.csv with columns vertex,x,y,z,<curvature attributes>.  --out FILE.ply,
+  <name>.csv with columns vertex,x,y,z,<value attributes>.  --out FILE.ply,
   FILE.obj or FILE.blend names the output file itself (one input only).
-  PLY files carry each curvature as a float vertex property and the last colour
-  map as red/green/blue/alpha; OBJ files carry the colour map as vertex colours.
+  PLY files carry each curvature, principal curvature, shape index and curvedness
+  as a float vertex property and the last colour map as red/green/blue/alpha; OBJ
+  files carry the colour map as vertex colours.
   Positions are in Blender's world coordinates, as its exporters write them (an
   OBJ is Y-up, so Blender turns it Z-up; its OBJ exporter turns it back).
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
-  Outputs are written to temporary files and renamed into place only when every
-  input and step succeeded: a failed run writes nothing.
+
+all or nothing, or each input on its own:
+  By default (one process, no --keep-going) the run is one transaction: it stops at
+  the first failing input and writes nothing at all; outputs are written to
+  temporary files and renamed into place only when every input and step succeeded.
+  With --keep-going or --jobs N (N > 1) each input is independent: a failing input
+  is reported and the others go on; each input's outputs are still all or nothing
+  (a failed input leaves none of its files, not even temporary ones, also when its
+  worker process crashes), and the inputs that succeeded keep theirs.  --jobs N
+  runs up to N worker processes, each its own Blender (the same bpy module, or the
+  same Blender binary run as blender --background --factory-startup), that take
+  the next input as soon as they are done; --jobs 0 uses one per CPU.  These runs
+  end with a summary table: input, ok or FAILED, vertices, time, and the files
+  written or the one-line error; each failure is also one line on stderr.
 
 exit codes:
-  0  success
+  0  success (every input)
   1  an input is missing, unreadable or has no mesh, an operator refused a mesh
-     (for example empty, no faces, NaN coordinates), or an output failed
-  2  usage error: unknown option, step, parameter or value
+     (for example empty, no faces, NaN coordinates), or an output failed; with
+     --keep-going / --jobs: at least one input failed (the others were written)
+  2  usage error: unknown option, step, parameter or value (nothing was done)
 
 examples:
   # the three curvatures of the bunny, with values for numpy and a spreadsheet
@@ -97,14 +152,21 @@ examples:
   # Figure 7: enhance, smooth 3x uniform, enhance, then the mean curvature
   python scripts/lapis_batch.py data/max_nice.obj --out out/fig7 --format ply,blend \\
       --step enhance --step smooth:uniform,iterations=3 --step enhance --step curvature:mean
+  # ... or as one step that also checks the repair, then the shape index
+  python scripts/lapis_batch.py data/max_nice.obj --out out/fig7 \\
+      --step repair:rounds=2,alpha=2,repair_iterations=3 --step principal:shape_index
 
   # Figure 5: 10 Laplace-Beltrami iterations on the open face scan, written as one OBJ
   python scripts/lapis_batch.py data/face_scan_neutral.ply --out out/face_smooth.obj \\
       --step smooth:cotan,iterations=10
 
+  # a whole folder tree and a glob, 4 worker processes, a summary table at the end
+  python scripts/lapis_batch.py scans/ 'more/*.ply' --recursive --jobs 4 \\
+      --out out/scans --values csv --step smooth:cotan,iterations=5 --step principal
+
   # inside Blender
   blender --background --python scripts/lapis_batch.py -- scene.blend --out out/ \\
-      --format blend --step curvature:kind=mean,area=voronoi,signed=1
+      --format blend --step curvature:kind=mean,area=voronoi,signed=1,use_evaluated=1
 """
 
 
@@ -171,56 +233,100 @@ def _label(text):
 _KIND = _enum("UNIFORM_MEAN", "MEAN", "GAUSSIAN", aliases={
     "uniform": "UNIFORM_MEAN", "laplace_beltrami": "MEAN", "lb": "MEAN", "cotan": "MEAN"})
 _METHOD = _enum("UNIFORM", "COTAN", aliases={"laplace_beltrami": "COTAN", "lb": "COTAN"})
+_AREA = _enum("BARYCENTRIC", "VORONOI", aliases={"mixed": "VORONOI"})
+_DISPLAY = _enum(*PRINCIPAL_ATTRIBUTES, aliases={
+    "max": "principal_curvature_max", "k1": "principal_curvature_max",
+    "min": "principal_curvature_min", "k2": "principal_curvature_min"})
 _ITERATIONS = _number(int, 0, 100000)
 _STEP = _number(float, 0.0, 1.0)
+_ALPHA = _number(float, 0.0, 1000.0)
+_COLOUR_RANGE = {
+    "range_mode": _enum("PERCENTILE", "MANUAL"),
+    "percentile": _number(float, 0.0, 49.0),
+    "range_min": _number(float),
+    "range_max": _number(float),
+    "use_evaluated": _bool,
+}
+_VERTEX_GROUP = {"vertex_group": _name, "invert_vertex_group": _bool}
 
 #: step name -> (operator name in bpy.ops.mesh, key of a bare value, {parameter: converter}).
+#: The table knows the operators' options at the time of writing (with aliases); anything else
+#: is looked up in the operator's RNA when Blender is loaded (:func:`resolve_steps`), so a new
+#: enum item (e.g. a smoothing method) or property works as key=value without changing this table.
 STEPS = {
-    "curvature": ("lapis_curvature", "kind", {
-        "kind": _KIND,
-        "area": _enum("BARYCENTRIC", "VORONOI", aliases={"mixed": "VORONOI"}),
-        "signed": _bool,
-        "range_mode": _enum("PERCENTILE", "MANUAL"),
-        "percentile": _number(float, 0.0, 49.0),
-        "range_min": _number(float),
-        "range_max": _number(float),
-    }),
+    "curvature": ("lapis_curvature", "kind", {"kind": _KIND, "area": _AREA, "signed": _bool, **_COLOUR_RANGE}),
+    "principal": ("lapis_principal_curvatures", "display", {"display": _DISPLAY, "area": _AREA,
+                                                             **_COLOUR_RANGE}),
     "smooth": ("lapis_smooth", "method", {
-        "method": _METHOD, "iterations": _ITERATIONS, "step": _STEP,
-        "vertex_group": _name, "invert_vertex_group": _bool}),
+        "method": _METHOD, "iterations": _ITERATIONS, "step": _STEP, **_VERTEX_GROUP}),
     "enhance": ("lapis_enhance", "method", {
-        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _number(float, 0.0, 1000.0), "step": _STEP,
-        "vertex_group": _name, "invert_vertex_group": _bool}),
+        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA, "step": _STEP, **_VERTEX_GROUP}),
+    "enhance_repair": ("lapis_enhance_repair", "method", {
+        "rounds": _number(int, 1, 100), "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA,
+        "step": _STEP, "repair_iterations": _number(int, 0, 1000), "max_extra_repair": _number(int, 0, 1000),
+        **_VERTEX_GROUP}),
     # Not operators: bookkeeping steps of the pipeline itself.
     "save": (None, "label", {"label": _label}),
     "reload": (None, None, {}),
 }
+STEP_ALIASES = {"repair": "enhance_repair", "enhance_and_repair": "enhance_repair",
+                "principal_curvatures": "principal"}
 #: Defaults shown in progress lines (the operators' own defaults, SPEC §1).
 STEP_DEFAULTS = {
     "curvature": {"kind": "MEAN", "area": "BARYCENTRIC"},
+    "principal": {"display": "shape_index", "area": "VORONOI"},
     "smooth": {"method": "UNIFORM", "iterations": 10, "step": 0.5},
     "enhance": {"method": "COTAN", "iterations": 10, "alpha": 2.0},
+    "enhance_repair": {"rounds": 2, "method": "COTAN", "iterations": 10, "alpha": 2.0, "repair_iterations": 3},
     "save": {},
     "reload": {},
 }
 
 
 class Step:
-    """One pipeline step: an operator and the properties it is called with."""
+    """One pipeline step: an operator and the properties it is called with.
 
-    def __init__(self, name, params):
+    ``deferred`` holds ``{key: text}`` the static table does not know (a new property or enum
+    item of the operator, or a typo): :func:`resolve_steps` converts them from the operator's RNA.
+    """
+
+    def __init__(self, name, params, deferred=None):
         self.name = name
         self.operator = STEPS[name][0]
         self.params = params
+        self.deferred = dict(deferred or {})
+
+    @property
+    def measures(self):
+        """True for steps that leave the vertices where they are."""
+        return self.name in MEASURING_STEPS
+
+    def value_attribute(self):
+        """The attribute a measuring step shows in its colour map."""
+        if self.name == "curvature":
+            return CURVATURE_ATTRIBUTES.get(self.params.get("kind", "MEAN"))
+        if self.name == "principal":
+            return self.params.get("display", "shape_index")
+        return None
 
     def describe(self):
         shown = dict(STEP_DEFAULTS[self.name], **self.params)
         if self.name == "curvature" and shown["kind"] == "UNIFORM_MEAN":
             shown.pop("area")
+        shown.update(self.deferred)
         return " ".join([self.name] + [f"{k}={_show(v)}" for k, v in shown.items()])
 
+    def to_json(self):
+        if self.deferred:
+            raise AssertionError("resolve the step's parameters first")
+        return {"name": self.name, "params": self.params}
+
+    @classmethod
+    def from_json(cls, data):
+        return cls(data["name"], data["params"])
+
     def __repr__(self):
-        return f"Step({self.name!r}, {self.params!r})"
+        return f"Step({self.name!r}, {self.params!r})" + (f" deferred {self.deferred!r}" if self.deferred else "")
 
 
 def _show(value):
@@ -234,31 +340,98 @@ def _show(value):
 def parse_step(text):
     """``"smooth:uniform,iterations=3"`` -> ``Step('smooth', {'method': 'UNIFORM', 'iterations': 3})``.
 
-    Raises ValueError with a message for the user.
+    Raises ValueError with a message for the user. Keys and enum values of an operator step that
+    the static table does not know are kept in ``step.deferred`` for :func:`resolve_steps`.
     """
     name, _, rest = text.strip().partition(":")
-    name = name.strip().lower()
+    name = name.strip().lower().replace("-", "_")
+    name = STEP_ALIASES.get(name, name)
     if name not in STEPS:
-        raise ValueError(f"unknown step '{name}' (steps: {', '.join(STEPS)})")
-    _, bare_key, spec = STEPS[name]
-    params = {}
+        raise ValueError(f"unknown step '{name}' (steps: {', '.join(STEPS)}; also "
+                         f"{', '.join(STEP_ALIASES)})")
+    operator, bare_key, spec = STEPS[name]
+    params, deferred = {}, {}
     for item in filter(None, (part.strip() for part in rest.split(","))):
         key, eq, value = item.partition("=")
         key = key.strip().lower().replace("-", "_")
         if not eq and bare_key:
             key, value = bare_key, item
-        if key not in spec:
-            raise ValueError(f"unknown parameter '{key}' for step '{name}' "
-                             f"(parameters: {', '.join(spec)})")
-        if key in params:
+        if key in params or key in deferred:
             raise ValueError(f"parameter '{key}' given twice in '{text}'")
+        if key not in spec:
+            if operator is None:
+                raise ValueError(f"unknown parameter '{key}' for step '{name}' "
+                                 f"(parameters: {', '.join(spec) or 'none'})")
+            deferred[key] = value.strip()
+            continue
+        convert = spec[key]
+        if hasattr(convert, "choices") and value.strip().lower().replace("-", "_") not in convert.choices:
+            deferred[key] = value.strip()  # perhaps an enum item added to the operator since
+            continue
         try:
-            params[key] = spec[key](value)
+            params[key] = convert(value)
         except ValueError as error:
             raise ValueError(f"{name}: {key}={value.strip()!r} should be {error}") from None
     if name == "save" and "label" not in params:
         raise ValueError("save needs a label, e.g. save:smoothed (it names the files <input>.<label>.*)")
-    return Step(name, params)
+    return Step(name, params, deferred)
+
+
+def operator_properties(bpy, operator):
+    """``{identifier: bpy.types.Property}`` of ``bpy.ops.mesh.<operator>``."""
+    rna = getattr(bpy.ops.mesh, operator).get_rna_type()
+    return {p.identifier: p for p in rna.properties if p.identifier != "rna_type"}
+
+
+def rna_converter(prop):
+    """A converter like the static table's, from an operator property's RNA (type, items, hard range)."""
+    if getattr(prop, "is_array", False) or getattr(prop, "array_length", 0):
+        return None
+    if prop.type == "ENUM":
+        if prop.is_enum_flag:
+            return None
+        return _enum(*(item.identifier for item in prop.enum_items))
+    if prop.type == "BOOLEAN":
+        return _bool
+    if prop.type in ("INT", "FLOAT"):
+        kind = int if prop.type == "INT" else float
+        low = prop.hard_min if abs(prop.hard_min) < 1e30 else None
+        high = prop.hard_max if abs(prop.hard_max) < 1e30 else None
+        return _number(kind, low, high)
+    if prop.type == "STRING":
+        return lambda text: text.strip()
+    return None
+
+
+def resolve_steps(steps, bpy):
+    """Convert every step's ``deferred`` parameters with the operator's own RNA.
+
+    Raises BatchError(code=2) for parameters or values the operator does not have either.
+    """
+    for step in steps:
+        if not step.deferred:
+            continue
+        props = operator_properties(bpy, step.operator)
+        spec = STEPS[step.name][2]
+        for key, text in list(step.deferred.items()):
+            convert = rna_converter(props[key]) if key in props else None
+            if convert is None:
+                known = list(spec) + [k for k, p in props.items() if k not in spec and rna_converter(p)]
+                raise BatchError(f"--step: unknown parameter '{key}' for step '{step.name}' "
+                                 f"(parameters: {', '.join(known)}) (see --help)", EXIT_USAGE)
+            static = spec.get(key)
+            try:
+                value = convert(text)
+            except ValueError as error:
+                message = str(error)
+                if hasattr(convert, "choices"):  # the operator's items, and the table's aliases
+                    extra = [a for a in getattr(static, "choices", {}) if a not in convert.choices]
+                    message = "one of " + ", ".join(list(convert.choices) + extra)
+                raise BatchError(f"--step: {step.name}: {key}={text!r} should be {message} (see --help)",
+                                 EXIT_USAGE) from None
+            step.params[key] = value
+            del step.deferred[key]
+    return steps
 
 
 def _csv_choices(allowed, what):
@@ -280,6 +453,16 @@ def _step_arg(text):
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
+def _jobs_arg(text):
+    try:
+        jobs = int(text)
+    except ValueError:
+        jobs = -1
+    if jobs < 0:
+        raise argparse.ArgumentTypeError(f"'{text}' should be a number of processes (0: one per CPU)")
+    return jobs or max(os.cpu_count() or 1, 1)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         for action in self._actions:  # "argument -s/--step: ..." -> "--step: ..."
@@ -294,9 +477,10 @@ def build_parser():
         prog="lapis_batch.py",
         description="Apply Lapis curvature, smoothing and enhancement steps to mesh files "
                     "(OBJ, PLY, STL, .blend) and write PLY, OBJ or .blend, with the per-vertex "
-                    "values as .npy/.csv on request.",
+                    "values as .npy/.csv on request. Many inputs can run in parallel (--jobs).",
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("inputs", nargs="+", metavar="INPUT", help="mesh files: .obj .ply .stl .blend")
+    parser.add_argument("inputs", nargs="+", metavar="INPUT",
+                        help="mesh files (.obj .ply .stl .blend), folders or glob patterns")
     parser.add_argument("-s", "--step", dest="steps", action="append", type=_step_arg, default=[],
                         metavar="STEP", help="a pipeline step, e.g. smooth:uniform,iterations=3 (repeatable)")
     parser.add_argument("-o", "--out", default="out", metavar="PATH",
@@ -307,26 +491,164 @@ def build_parser():
     parser.add_argument("--values", action="append", type=_csv_choices(VALUE_FORMATS, "value format"),
                         default=[], metavar="FMT[,FMT]",
                         help="also write the per-vertex values: npy, csv")
+    parser.add_argument("-r", "--recursive", action="store_true",
+                        help="folder inputs: also the mesh files of their subfolders")
+    parser.add_argument("-j", "--jobs", type=_jobs_arg, default=1, metavar="N",
+                        help="worker processes, one Blender each (default 1; 0: one per CPU); "
+                             "N > 1 implies --keep-going")
+    parser.add_argument("-k", "--keep-going", action="store_true",
+                        help="each input on its own: a failing input does not stop the others, and only "
+                             "its own outputs are withheld (default: all inputs or nothing)")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     return parser
+
+
+class Input:
+    """One mesh file to process: ``path`` as found, ``subdir`` its folder under --out, and
+    ``problem``, the reason it cannot be processed (missing, unsupported, ...), or None."""
+
+    __slots__ = ("path", "subdir", "problem")
+
+    def __init__(self, path, subdir="", problem=None):
+        self.path, self.subdir, self.problem = path, subdir, problem
+
+    def __repr__(self):
+        return f"Input({self.path!r}, {self.subdir!r}, {self.problem!r})"
+
+    def __eq__(self, other):
+        return isinstance(other, Input) and (self.path, self.subdir, self.problem) == \
+            (other.path, other.subdir, other.problem)
+
+
+def _is_mesh_file(path):
+    return os.path.splitext(path)[1].lower() in INPUT_FORMATS and os.path.isfile(path)
+
+
+def _folder_meshes(folder, recursive):
+    """Mesh files in ``folder`` (and its subfolders), sorted, hidden files and folders skipped."""
+    found = []
+    for root, dirs, files in os.walk(folder):
+        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        found += [os.path.join(root, f) for f in sorted(files)
+                  if not f.startswith(".") and _is_mesh_file(os.path.join(root, f))]
+        if not recursive:
+            break
+    return found
+
+
+def _has_magic(text):
+    return any(c in text for c in "*?[")
+
+
+def _glob_base(pattern):
+    """The leading folders of ``pattern`` without wildcards: 'scans/*/x.obj' -> 'scans'."""
+    parts = pattern.replace(os.sep, "/").split("/")
+    fixed = []
+    for part in parts[:-1]:
+        if _has_magic(part):
+            break
+        fixed.append(part)
+    return "/".join(fixed) + ("/" if fixed == [""] else "") or "."
+
+
+def _subdir(path, base):
+    rel = os.path.dirname(os.path.relpath(path, base))
+    return "" if rel in ("", ".") or rel.startswith("..") else rel
+
+
+def expand_inputs(items, recursive=False):
+    """Command-line inputs -> [:class:`Input`]: files as given, folders and glob patterns expanded
+    (the script's own expansion: no shell needed). Every problem it can see without Blender
+    (missing, not a file, unsupported format, unreadable, no match, no mesh file) is recorded
+    in ``Input.problem``; duplicates (the same file twice) are dropped."""
+    expanded = []
+    for item in items:
+        if os.path.isdir(item):
+            found = _folder_meshes(item, recursive)
+            if not found:
+                hint = ""
+                if not recursive and _folder_meshes(item, True):
+                    hint = "; its subfolders have some: add --recursive"
+                expanded.append(Input(item, "", f"{item}: no mesh files ({' '.join(INPUT_FORMATS)}) in the "
+                                                f"folder{' or its subfolders' if recursive else ''}{hint}"))
+            expanded += [Input(path, _subdir(path, item)) for path in found]
+        elif _has_magic(item) and not os.path.exists(item):
+            matches = sorted(glob.glob(item, recursive=True))
+            base = _glob_base(item)
+            found = []
+            for match in matches:
+                if os.path.isdir(match):
+                    found += _folder_meshes(match, recursive)
+                elif _is_mesh_file(match) and not os.path.basename(match).startswith("."):
+                    found.append(match)
+            if not found:
+                expanded.append(Input(item, "", f"{item}: no mesh file matches" + (
+                    f" ({len(matches)} other file{'s' if len(matches) != 1 else ''} do)" if matches else "")))
+            expanded += [Input(path, _subdir(path, base)) for path in found]
+        else:
+            expanded.append(Input(item, "", _file_problem(item)))
+    unique, seen = [], set()
+    for inp in expanded:
+        key = os.path.realpath(inp.path) if inp.problem is None else ("problem", inp.path, inp.problem)
+        if key not in seen:
+            seen.add(key)
+            unique.append(inp)
+    return unique
+
+
+def _file_problem(path):
+    """Why an explicitly named file cannot be an input, or None."""
+    ext = os.path.splitext(path)[1].lower()
+    if not os.path.exists(path):
+        return f"{path}: no such file"
+    if not os.path.isfile(path):
+        return f"{path}: not a file"
+    if ext not in INPUT_FORMATS:
+        return f"{path}: unsupported format '{ext}' (use {', '.join(INPUT_FORMATS)})"
+    try:
+        with open(path, "rb") as handle:
+            handle.read(1)
+    except OSError as error:
+        return f"{path}: cannot read: {error.strerror or error}"
+    return None
 
 
 class Plan:
     """The parsed command line: what to read, what to do, what to write where."""
 
-    def __init__(self, inputs, steps, out_dir, out_file, formats, values, quiet):
-        self.inputs = inputs
+    def __init__(self, inputs, steps, out_dir, out_file, formats, values, quiet, jobs=1, keep_going=False):
+        self.inputs = inputs      # [Input]
         self.steps = steps
         self.out_dir = out_dir
         self.out_file = out_file  # explicit output file name, or None
         self.formats = formats
         self.values = values
         self.quiet = quiet
+        self.jobs = jobs
+        self.keep_going = keep_going
+
+    @property
+    def independent(self):
+        """Each input on its own (--keep-going or --jobs N > 1), else all inputs or nothing."""
+        return self.keep_going or self.jobs > 1
 
     def base_name(self, path):
         if self.out_file:
             return os.path.splitext(os.path.basename(self.out_file))[0]
         return os.path.splitext(os.path.basename(path))[0]
+
+    def folder(self, inp):
+        """The output folder of an input."""
+        return os.path.join(self.out_dir, inp.subdir) if inp.subdir else self.out_dir
+
+    def to_json(self):
+        return {"steps": [s.to_json() for s in self.steps], "out_dir": self.out_dir, "out_file": self.out_file,
+                "formats": self.formats, "values": self.values, "quiet": self.quiet}
+
+    @classmethod
+    def from_json(cls, data):
+        return cls([], [Step.from_json(s) for s in data["steps"]], data["out_dir"], data["out_file"],
+                   data["formats"], data["values"], data["quiet"], keep_going=True)
 
 
 def _flatten(lists):
@@ -343,12 +665,13 @@ def parse_args(argv):
     args = build_parser().parse_args(argv)
     formats = _flatten(args.formats or [])
     values = _flatten(args.values)
+    inputs = expand_inputs(args.inputs, args.recursive)
     out = args.out
     out_ext = os.path.splitext(out)[1].lower().lstrip(".")
     out_file = None
     if out_ext in OUTPUT_FORMATS:
-        if len(args.inputs) > 1:
-            raise BatchError(f"--out {out} names one file but there are {len(args.inputs)} inputs: "
+        if len(inputs) > 1:
+            raise BatchError(f"--out {out} names one file but there are {len(inputs)} inputs: "
                              "give a folder", EXIT_USAGE)
         if formats and formats != [out_ext]:
             raise BatchError(f"--out {out} is a .{out_ext} file but --format asks for {','.join(formats)}",
@@ -360,36 +683,30 @@ def parse_args(argv):
                          EXIT_USAGE)
     else:
         out_dir = out
-    plan = Plan(args.inputs, args.steps, out_dir, out_file, formats or ["ply"], values, args.quiet)
+    plan = Plan(inputs, args.steps, out_dir, out_file, formats or ["ply"], values, args.quiet,
+                args.jobs, args.keep_going)
     labels = [step.params["label"] for step in plan.steps if step.name == "save"]
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:
         raise BatchError(f"save label '{twice[0]}' used twice", EXIT_USAGE)
     stems = {}
-    for path in plan.inputs:
-        stem = plan.base_name(path)
+    for inp in plan.inputs:
+        if inp.problem and (_has_magic(inp.path) or os.path.isdir(inp.path)):
+            continue  # a pattern or folder without files: reported, writes nothing
+        stem = os.path.join(inp.subdir, plan.base_name(inp.path))
         if stem in stems:
-            raise BatchError(f"inputs {stems[stem]} and {path} would both write '{stem}.*' to {out_dir}",
+            raise BatchError(f"inputs {stems[stem]} and {inp.path} would both write '{stem}.*' to {out_dir}",
                              EXIT_USAGE)
-        stems[stem] = path
+        stems[stem] = inp.path
     return plan
 
 
-def check_inputs(paths):
-    """Fail before any work when an input is missing, not a file, unreadable or of an unknown format."""
-    for path in paths:
-        ext = os.path.splitext(path)[1].lower()
-        if not os.path.exists(path):
-            raise BatchError(f"{path}: no such file")
-        if not os.path.isfile(path):
-            raise BatchError(f"{path}: not a file")
-        if ext not in INPUT_FORMATS:
-            raise BatchError(f"{path}: unsupported format '{ext}' (use {', '.join(INPUT_FORMATS)})")
-        try:
-            with open(path, "rb") as handle:
-                handle.read(1)
-        except OSError as error:
-            raise BatchError(f"{path}: cannot read: {error.strerror or error}") from None
+def check_inputs(inputs):
+    """All or nothing: fail before any work when an input is missing, not a file, unreadable,
+    of an unknown format, or a folder or pattern without mesh files."""
+    for inp in inputs:
+        if inp.problem:
+            raise BatchError(inp.problem)
 
 
 # --------------------------------------------------------------------------- Blender side
@@ -421,26 +738,25 @@ def _blender_log_to_stdout():
 
 
 class Session:
-    """Blender work for one run: load, run steps, write. Imports bpy only when created."""
+    """Blender work for one process: load, run steps, write. Imports bpy only when created."""
 
     def __init__(self, plan, log):
         import bpy  # fails early, with a clear message, when bpy is missing
         from _lapis import ensure_lapis
 
-        # Registered by this run (not by an installed extension): unregistered again in close().
-        self.registered_here = not hasattr(bpy.types, "MESH_OT_lapis_curvature")
-        ensure_lapis()
+        ensure_lapis()  # under the bpy module it also unregisters at exit (bpy 4.2 segfault)
+        resolve_steps(plan.steps, bpy)
         self.bpy = bpy
         self.ensure_lapis = ensure_lapis
         self.plan = plan
         self.log = log
 
     def close(self):
-        """Unregister what this run registered: the bpy 4.2 module crashes (SIGSEGV) at exit
-        while Python operator classes are still registered."""
-        if self.registered_here and "addon" in sys.modules:
-            sys.modules["addon"].unregister()
-            self.registered_here = False
+        """Unregister what this run registered, now rather than at exit: the bpy 4.2 module crashes
+        (SIGSEGV) at exit while Python operator classes are still registered."""
+        from _lapis import unregister_lapis
+
+        unregister_lapis()
 
     # ---- reading
     def load(self, path):
@@ -480,10 +796,10 @@ class Session:
 
     # ---- steps
     def drop_stale(self, objects):
-        """Remove curvature attributes (and their colours) that no longer describe the moved mesh."""
+        """Remove value attributes (and their colours) that no longer describe the moved mesh."""
         dropped = set()
         for mesh in {o.data for o in objects}:
-            for name in CURVATURE_ATTRIBUTES.values():
+            for name in VALUE_ATTRIBUTES:
                 for attr_name in (name, name + "_color"):
                     attr = mesh.attributes.get(attr_name)  # by name: 4.2 references go stale
                     if attr is not None:
@@ -500,13 +816,15 @@ class Session:
         except RuntimeError as error:
             raise BatchError(f"{path}: step {index} ({step.describe()}) failed: {_blender_message(error)}") \
                 from None
+        except TypeError as error:  # a property the operator lost since the table was written
+            raise BatchError(f"{path}: step {index} ({step.describe()}): {error}", EXIT_USAGE) from None
         if "FINISHED" not in result:
             raise BatchError(f"{path}: step {index} ({step.describe()}) did not finish: {sorted(result)}")
         seconds = time.perf_counter() - start
         n = sum(len(o.data.vertices) for o in {o.data: o for o in objects}.values())
         detail = f"{n:,} vertices"
-        if step.name == "curvature":
-            name = CURVATURE_ATTRIBUTES[step.params.get("kind", "MEAN")]
+        name = step.value_attribute()
+        if name and all(_is_point_float(o.data, name) for o in objects):
             import numpy as np
 
             values = np.concatenate([point_values(o.data, name) for o in objects])
@@ -514,11 +832,11 @@ class Session:
         return seconds, detail
 
     # ---- writing
-    def outputs(self, path, objects, label=None):
+    def outputs(self, inp, objects, label=None):
         """``[(final path, writer(temp path))]`` for one input, named ``<stem>[.<label>].*``."""
         plan = self.plan
-        stem = plan.base_name(path) + (f".{label}" if label else "")
-        folder = plan.out_dir
+        stem = plan.base_name(inp.path) + (f".{label}" if label else "")
+        folder = plan.folder(inp)
         items = []
         if plan.out_file and label:
             ext = os.path.splitext(plan.out_file)[1]
@@ -559,8 +877,7 @@ class Session:
         mesh.vertices.foreach_get("co", co)
         matrix = np.array(obj.matrix_world, dtype=np.float64)
         world = co.reshape(n, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
-        values = {name: point_values(mesh, name) for name in CURVATURE_ATTRIBUTES.values()
-                  if _is_point_float(mesh, name)}
+        values = {name: point_values(mesh, name) for name in VALUE_ATTRIBUTES if _is_point_float(mesh, name)}
         return {"positions": world.astype(np.float32), "values": values}
 
     def write_mesh(self, fmt, tmp, objects):
@@ -636,75 +953,81 @@ def _save_csv(tmp, columns):
 
 
 def _check_ply(tmp, objects):
-    """Blender's PLY exporter must have written every curvature attribute as a vertex property."""
+    """Blender's PLY exporter must have written every value attribute as a vertex property."""
     with open(tmp, "rb") as handle:
-        head = handle.read(4096).split(b"end_header")[0].decode("ascii", "replace")
-    wanted = {name for o in objects for name in CURVATURE_ATTRIBUTES.values() if _is_point_float(o.data, name)}
+        head = handle.read(8192).split(b"end_header")[0].decode("ascii", "replace")
+    wanted = {name for o in objects for name in VALUE_ATTRIBUTES if _is_point_float(o.data, name)}
     written = {line.split()[-1] for line in head.splitlines() if line.startswith("property ")}
     missing = sorted(wanted - written)
     if missing:
         raise BatchError(f"Blender's PLY exporter did not write {', '.join(missing)}")
 
 
-# --------------------------------------------------------------------------- main
+# --------------------------------------------------------------------------- one input
 
-def run(plan):
-    log = (lambda line: None) if plan.quiet else (lambda line: print(line, flush=True))
-    check_inputs(plan.inputs)
-    try:
-        session = Session(plan, log)
-    except ImportError as error:
-        raise BatchError(f"cannot import Blender's Python API ({error}): run inside Blender "
-                         "(blender --background --python ...) or install the bpy module") from None
-    total = time.perf_counter()
-    outputs = Outputs()
-    try:
-        for path in plan.inputs:
-            run_input(session, plan, path, outputs, log)
-        written = outputs.commit(log)
-    finally:
-        outputs.discard()
-        session.close()
-    log(f"lapis: {len(written)} file{'s' if len(written) != 1 else ''} written in "
-        f"{time.perf_counter() - total:.2f} s")
-    print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
-    return EXIT_OK
-
-
-def run_input(session, plan, path, outputs, log):
-    """Read one input, run every step on it, and stage its outputs."""
+def run_input(session, plan, inp, outputs, log, stats=None):
+    """Read one input, run every step on it, and stage its outputs. ``stats`` gets ``vertices``."""
+    path = inp.path
     start = time.perf_counter()
     objects = session.load(path)
     n = sum(len(o.data.vertices) for o in objects)
+    if stats is not None:
+        stats["vertices"] = n
     log(f"lapis: {path}: {len(objects)} mesh object{'s' if len(objects) != 1 else ''}, "
         f"{n:,} vertices, read in {time.perf_counter() - start:.2f} s")
     for index, step in enumerate(plan.steps, 1):
         head = f"[{index}/{len(plan.steps)}] {step.describe()}"
         start = time.perf_counter()
         if step.name == "save":
-            staged = outputs.stage(session.outputs(path, objects, step.params["label"]))
+            staged = outputs.stage(session.outputs(inp, objects, step.params["label"]))
             log(f"{head}: {time.perf_counter() - start:.2f} s ({staged} file{'s' if staged != 1 else ''})")
             continue
         if step.name == "reload":
             objects = session.load(path)
             log(f"{head}: {time.perf_counter() - start:.2f} s ({path} read again)")
             continue
-        if step.name != "curvature":
-            dropped = session.drop_stale(objects)
+        dropped = [] if step.measures else session.drop_stale(objects)
         seconds, detail = session.run_step(index, step, path, objects)
         log(f"{head}: {seconds:.2f} s ({detail})")
-        if step.name != "curvature" and dropped:
+        if dropped:
             log(f"  note: removed {', '.join(dropped)}: step {index} moves the vertices, so the values "
                 "would be stale (compute curvature after it, or add a save step before it)")
     if not plan.steps or plan.steps[-1].name != "save":
-        outputs.stage(session.outputs(path, objects))
+        outputs.stage(session.outputs(inp, objects))
+
+
+def process_one(session, plan, inp, log):
+    """One input as its own transaction: ``{status, vertices, seconds, outputs, error}``.
+    Its outputs are renamed into place only when everything succeeded; never raises a BatchError."""
+    outputs = Outputs()
+    stats = {}
+    start = time.perf_counter()
+    record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [], "error": None}
+    try:
+        run_input(session, plan, inp, outputs, log, stats)
+        record["outputs"] = outputs.commit(log)
+        record["status"] = "ok"
+    except BatchError as error:
+        record["error"] = str(error)
+    except Exception as error:  # a bug: this input fails, the others go on
+        if os.environ.get("LAPIS_DEBUG"):
+            raise
+        record["error"] = f"{inp.path}: internal error: {type(error).__name__}: {error}"
+    finally:
+        outputs.discard()
+    record["vertices"] = stats.get("vertices")
+    record["seconds"] = time.perf_counter() - start
+    return record
 
 
 class Outputs:
-    """Outputs of the whole run: written as temporary files next to their targets (``stage``),
-    renamed into place together at the end (``commit``), or removed (``discard``).
+    """Outputs of one transaction (the whole run, or one input): written as temporary files next
+    to their targets (``stage``), renamed into place together at the end (``commit``), or removed
+    (``discard``).
 
-    A failing run leaves no output file, partial or complete, and no temporary file.
+    A failed transaction leaves no output file, partial or complete, and no temporary file.
+    Temporary names are ``.<stem>.lapis-tmp-<pid>-<k><ext>``: if the process dies, the
+    parent of a worker removes them by its pid.
     """
 
     def __init__(self):
@@ -726,6 +1049,7 @@ class Outputs:
                 raise BatchError(f"cannot write {final}: {error.strerror or error}") from None
             if not os.path.isfile(tmp):
                 raise BatchError(f"cannot write {final}: the exporter wrote nothing")
+            _test_crash_hook(name)
         return len(items)
 
     def commit(self, log):
@@ -762,6 +1086,314 @@ class Outputs:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
 
 
+def _test_crash_hook(name):
+    """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
+    staging an output whose file name starts with the prefix, to test the parent's clean-up."""
+    prefix = os.environ.get("LAPIS_BATCH_TEST_CRASH")
+    if prefix and name.startswith(prefix):
+        sys.stdout.flush()
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+# --------------------------------------------------------------------------- runs
+
+def _logger(plan):
+    return (lambda line: None) if plan.quiet else (lambda line: print(line, flush=True))
+
+
+def _open_session(plan, log):
+    try:
+        return Session(plan, log)
+    except ImportError as error:
+        raise BatchError(f"cannot import Blender's Python API ({error}): run inside Blender "
+                         "(blender --background --python ...) or install the bpy module") from None
+
+
+def run(plan):
+    """Run the plan; returns the exit code (raises BatchError for a failed all-or-nothing run)."""
+    if plan.independent:
+        return run_independent(plan)
+    return run_transaction(plan)
+
+
+def run_transaction(plan):
+    """All inputs or nothing, in this process: stops at the first failure, and then writes nothing."""
+    log = _logger(plan)
+    check_inputs(plan.inputs)
+    session = _open_session(plan, log)
+    total = time.perf_counter()
+    outputs = Outputs()
+    records = []
+    try:
+        for inp in plan.inputs:
+            start, stats, before = time.perf_counter(), {}, len(outputs.staged)
+            run_input(session, plan, inp, outputs, log, stats)
+            records.append({"input": inp.path, "status": "ok", "vertices": stats.get("vertices"),
+                            "seconds": time.perf_counter() - start,
+                            "outputs": [final for final, _ in outputs.staged[before:]]})
+        written = outputs.commit(log)
+    finally:
+        outputs.discard()
+        session.close()
+    seconds = time.perf_counter() - total
+    log(f"lapis: {len(written)} file{'s' if len(written) != 1 else ''} written in {seconds:.2f} s")
+    if len(records) > 1:
+        print(summary_table(records, plan.out_dir), flush=True)
+    print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
+    return EXIT_OK
+
+
+def run_independent(plan):
+    """Each input on its own (--keep-going, --jobs): failures are reported, the others go on."""
+    log = _logger(plan)
+    total = time.perf_counter()
+    records = [None] * len(plan.inputs)
+    for i, inp in enumerate(plan.inputs):
+        if inp.problem:
+            records[i] = {"input": inp.path, "status": "FAILED", "vertices": None, "seconds": 0.0,
+                          "outputs": [], "error": inp.problem}
+    todo = [i for i, record in enumerate(records) if record is None]
+    workers = min(plan.jobs, len(todo))
+    if workers > 1:
+        if any(step.deferred for step in plan.steps):  # a usage error must stop the run before any work
+            import bpy  # noqa: F401  (only for parameters the table does not know)
+            from _lapis import ensure_lapis
+
+            ensure_lapis()
+            resolve_steps(plan.steps, bpy)
+        WorkerPool(plan, workers, log).run(todo, records)
+    elif todo:
+        session = _open_session(plan, log)
+        try:
+            for i in todo:
+                records[i] = process_one(session, plan, plan.inputs[i], log)
+                _report_done(log, i, records, len(records))
+        finally:
+            session.close()
+    failed = [r for r in records if r["status"] != "ok"]
+    print(summary_table(records, plan.out_dir), flush=True)
+    print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
+          f"{sum(len(r['outputs']) for r in records)} files written in {time.perf_counter() - total:.2f} s "
+          f"({workers if workers > 1 else 1} process{'es' if workers > 1 else ''})", flush=True)
+    print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
+    for record in failed:
+        print(f"lapis_batch: error: {record['error']}", file=sys.stderr, flush=True)
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def _report_done(log, i, records, total):
+    record = records[i]
+    what = "" if record["status"] == "ok" else f": {_short_error(record)}"
+    log(f"lapis: ({sum(r is not None for r in records)}/{total}) {record['input']}: {record['status']} "
+        f"in {record['seconds']:.2f} s{what}")
+
+
+def _short_error(record):
+    """The error without the input's name in front (the table has a column for it)."""
+    error = record["error"] or ""
+    prefix = f"{record['input']}: "
+    return error[len(prefix):] if error.startswith(prefix) else error
+
+
+def summary_table(records, out_dir):
+    """input | status | vertices | time | outputs (relative to --out) or the one-line error."""
+    rows = []
+    for r in records:
+        if r["status"] == "ok":
+            detail = ", ".join(os.path.relpath(p, out_dir) for p in r["outputs"]) or "(no files)"
+        else:
+            detail = _short_error(r)
+        vertices = f"{r['vertices']:,}" if r.get("vertices") is not None else "-"
+        rows.append((r["input"], r["status"], vertices, f"{r.get('seconds', 0.0):.2f} s", detail))
+    head = ("input", "status", "vertices", "time", "outputs / error")
+    widths = [max(len(row[k]) for row in rows + [head]) for k in range(4)]
+    lines = [f"lapis: summary of {len(records)} input{'s' if len(records) != 1 else ''}"]
+    for row in [head] + rows:
+        lines.append("  " + "  ".join([row[0].ljust(widths[0]), row[1].ljust(widths[1]),
+                                       row[2].rjust(widths[2]), row[3].rjust(widths[3]), row[4]]).rstrip())
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- worker processes
+
+WORKER_FLAG = "--lapis-worker"
+
+
+def worker_command(job_dir, script=None):
+    """The command line of one worker: this script again, in a new Blender of the same kind.
+
+    Under the bpy module ``sys.executable`` is the Python that has it; inside a Blender binary
+    ``sys.executable`` is Blender's bundled Python (no bpy there), so the binary itself is run.
+    """
+    script = os.path.abspath(script or __file__)
+    bpy = sys.modules.get("bpy")
+    binary = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy is not None else ""
+    if binary:
+        return [binary, "--background", "--factory-startup", "--python-exit-code", "1",
+                "--python", script, "--", WORKER_FLAG, job_dir]
+    return [sys.executable, script, WORKER_FLAG, job_dir]
+
+
+class WorkerPool:
+    """Up to ``workers`` long-lived worker processes, fed one input at a time over stdin.
+
+    Each worker writes ``result-<i>.json`` in the job folder when input ``i`` is done (its outputs
+    are committed by then); the worker's progress lines go to this process's stdout as they come.
+    A worker that dies fails only the input it was on: its temporary files are removed here
+    (they carry its pid), and a new worker takes the next input.
+    """
+
+    def __init__(self, plan, workers, log):
+        self.plan, self.workers, self.log = plan, workers, log
+        self.lock = threading.Lock()
+        self.pending = []
+        self.records = None
+        self.job_dir = None
+        self.procs = []
+        self.existing = set()  # output folders that existed before the run
+
+    def run(self, todo, records):
+        self.records = records
+        self.pending = list(todo)
+        for i in todo:
+            folder = os.path.abspath(self.plan.folder(self.plan.inputs[i]))
+            while folder not in self.existing and os.path.isdir(folder):
+                self.existing.add(folder)
+                folder = os.path.dirname(folder)
+        self.job_dir = tempfile.mkdtemp(prefix="lapis-batch-")
+        try:
+            with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
+                json.dump(self.plan.to_json(), handle)
+            threads = [threading.Thread(target=self._slot, args=(k,), daemon=True) for k in range(self.workers)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                while thread.is_alive():
+                    thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
+        except BaseException:
+            with self.lock:
+                self.pending.clear()
+                procs = list(self.procs)
+            for proc in procs:  # stop the workers; they discard their staged files (SIGINT/SIGTERM)
+                if proc.poll() is None:
+                    proc.terminate()
+            for proc in procs:
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+            raise
+        finally:
+            for name in os.listdir(self.job_dir):
+                os.remove(os.path.join(self.job_dir, name))
+            os.rmdir(self.job_dir)
+
+    def _next(self):
+        with self.lock:
+            return self.pending.pop(0) if self.pending else None
+
+    def _spawn(self, k, generation):
+        err = open(os.path.join(self.job_dir, f"worker-{k}-{generation}.err"), "w+b")
+        proc = subprocess.Popen(worker_command(self.job_dir), stdin=subprocess.PIPE, stdout=None, stderr=err,
+                                text=True, bufsize=1)
+        proc.lapis_err = err
+        with self.lock:
+            self.procs.append(proc)
+        return proc
+
+    def _slot(self, k):
+        proc, generation = None, 0
+        while True:
+            i = self._next()
+            if i is None:
+                break
+            inp = self.plan.inputs[i]
+            if proc is None:
+                generation += 1
+                proc = self._spawn(k, generation)
+            result = os.path.join(self.job_dir, f"result-{i}.json")
+            start = time.perf_counter()
+            try:
+                proc.stdin.write(json.dumps({"index": i, "path": inp.path, "subdir": inp.subdir}) + "\n")
+                proc.stdin.flush()
+            except OSError:
+                pass  # it died already: reported below
+            while not os.path.exists(result) and proc.poll() is None:
+                time.sleep(0.02)
+            if os.path.exists(result):
+                with open(result) as handle:
+                    record = json.load(handle)
+            else:
+                record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [],
+                          "seconds": time.perf_counter() - start, "error": self._crash_message(proc, inp)}
+                self._clean_after_crash(proc.pid, inp)
+                proc.lapis_err.close()
+                proc = None
+            with self.lock:
+                self.records[i] = record
+                _report_done(self.log, i, self.records, len(self.records))
+        if proc is not None:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            proc.wait()
+            proc.lapis_err.close()
+
+    @staticmethod
+    def _crash_message(proc, inp):
+        code = proc.wait()
+        if code < 0:
+            try:
+                how = f"was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"was killed by signal {-code}"
+        else:
+            how = f"exited with code {code}"
+        proc.lapis_err.seek(0)
+        lines = [line.strip() for line in proc.lapis_err.read().decode("utf-8", "replace").splitlines()
+                 if line.strip()]
+        last = f": {lines[-1]}" if lines else ""
+        return f"{inp.path}: the worker process {how} while processing it{last}"
+
+    def _clean_after_crash(self, pid, inp):
+        """Remove what the dead worker staged for ``inp``, and the folders it made that are now empty."""
+        folder = os.path.abspath(self.plan.folder(inp))
+        for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.lapis-tmp-{pid}-*")):
+            with contextlib.suppress(OSError):
+                os.remove(tmp)
+        while folder not in self.existing and os.path.isdir(folder):
+            try:
+                os.rmdir(folder)
+            except OSError:
+                break
+            folder = os.path.dirname(folder)
+
+
+def worker_main(job_dir):
+    """A worker: read the plan, then process the inputs it is sent on stdin, one JSON line each."""
+    with open(os.path.join(job_dir, "plan.json")) as handle:
+        plan = Plan.from_json(json.load(handle))
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    log = _logger(plan)
+    session = _open_session(plan, log)
+    try:
+        for line in sys.stdin:
+            if not line.strip():
+                continue
+            task = json.loads(line)
+            record = process_one(session, plan, Input(task["path"], task["subdir"]), log)
+            path = os.path.join(job_dir, f"result-{task['index']}.json")
+            with open(path + ".tmp", "w") as handle:
+                json.dump(record, handle)
+            os.replace(path + ".tmp", path)
+    finally:
+        session.close()
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------- main
+
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     if argv is None:
@@ -769,6 +1401,8 @@ def main(argv=None):
 
         argv = script_args()
     try:
+        if argv[:1] == [WORKER_FLAG] and len(argv) == 2:
+            return worker_main(argv[1])
         return run(parse_args(argv))
     except SystemExit as done:  # --help
         return done.code if isinstance(done.code, int) else EXIT_OK
