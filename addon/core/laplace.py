@@ -77,6 +77,13 @@ class Workspace:
             a = self._arrays[name] = np.empty(shape, dtype=dtype)
         return a
 
+    def get_workspace(self, name):
+        """A nested :class:`Workspace` (e.g. for block-sized scratch arrays)."""
+        w = self._arrays.get(name)
+        if not isinstance(w, Workspace):
+            w = self._arrays[name] = Workspace()
+        return w
+
 
 def _take(source, index, out):
     # mode="clip" lets numpy gather straight into ``out`` (mode="raise" buffers it: 2-3x slower).
@@ -268,26 +275,61 @@ def uniform_laplacian(V, topology):
     return L.T, defined
 
 
-def _cotan_terms_soa(T, geometry, n, work):
-    """``(S (3,n), W (n,))`` of :func:`cotan_laplacian_terms` from ``T: (3,m)`` corners."""
-    m = T.shape[1]
+def _cotan_corner_values(geometry, out, f):
+    """Per-corner cotan terms of a set of triangles into ``out: (4,3,m)``.
+
+    ``out[c, k]`` (c < 3) is coordinate c of what the vertex at corner k receives,
+    ``cot_{k+2} (x_{k+1} - x) + cot_{k+1} (x_{k+2} - x)``, and ``out[3, k]`` its weight
+    ``cot_{k+1} + cot_{k+2}``. ``f: (3,m)`` is scratch.
+    """
     cot = geometry.cot.T  # (3,m)
     e = geometry.edge_vectors
-    index = T.reshape(-1)
-    f = work.get("weighted_edge", (3, m))
-    per_corner = work.get("per_corner", (3, m))
-    # Vertex at corner k receives cot_{k+2} (x_{k+1} - x) + cot_{k+1} (x_{k+2} - x)
     # = f_{k+2} - f_{k+1} with f_j = cot_j e_j (e.g. corner 0: x1 - x0 = e2, x2 - x0 = -e1).
-    S = work.get("cotan_sum", (3, n))
     for c in range(3):
         np.multiply(cot, e[:, c], out=f)
         for k in range(3):
-            np.subtract(f[(k + 2) % 3], f[(k + 1) % 3], out=per_corner[k])
-        S[c] = np.bincount(index, weights=per_corner.reshape(-1), minlength=n)
+            np.subtract(f[(k + 2) % 3], f[(k + 1) % 3], out=out[c, k])
     for k in range(3):
-        np.add(cot[(k + 1) % 3], cot[(k + 2) % 3], out=per_corner[k])
-    W = np.bincount(index, weights=per_corner.reshape(-1), minlength=n)
-    return S, W
+        np.add(cot[(k + 1) % 3], cot[(k + 2) % 3], out=out[3, k])
+    return out
+
+
+def _scatter_corner_values(T, values, n, work):
+    """``(S (3,n), W (n,))``: the per-corner values ``(4,3,m)`` summed into the corners' vertices."""
+    index = T.reshape(-1)
+    S = work.get("cotan_sum", (3, n))
+    for c in range(3):
+        S[c] = np.bincount(index, weights=values[c].reshape(-1), minlength=n)
+    return S, np.bincount(index, weights=values[3].reshape(-1), minlength=n)
+
+
+def _cotan_terms_soa(T, geometry, n, work):
+    """``(S (3,n), W (n,))`` of :func:`cotan_laplacian_terms` from ``T: (3,m)`` corners."""
+    m = T.shape[1]
+    values = _cotan_corner_values(geometry, work.get("corner_values", (4, 3, m)),
+                                  work.get("weighted_edge", (3, m)))
+    return _scatter_corner_values(T, values, n, work)
+
+
+#: Triangles per block in :func:`_cotan_terms_blocked`: a block's scratch arrays (~30 of
+#: 64 KB) stay in the CPU cache, which makes the elementwise work about 1.5x faster at 1M.
+BLOCK_TRIANGLES = 8192
+
+
+def _cotan_terms_blocked(X, T, work):
+    """``(S (3,n), W (n,))`` at positions ``X: (3,n)``, computed block by block of triangles.
+
+    Same numbers as ``_cotan_terms_soa(T, _triangle_geometry_soa(X, T, ...), ...)``; only
+    the per-corner values (4 rows of 3m) are kept for the whole mesh.
+    """
+    m = T.shape[1]
+    values = work.get("corner_values", (4, 3, m))
+    block_work = work.get_workspace("block")
+    for start in range(0, m, BLOCK_TRIANGLES):
+        stop = min(start + BLOCK_TRIANGLES, m)
+        g = _triangle_geometry_soa(X, T[:, start:stop], block_work)
+        _cotan_corner_values(g, values[:, :, start:stop], block_work.get("f", (3, stop - start)))
+    return _scatter_corner_values(T, values, X.shape[1], work)
 
 
 def cotan_laplacian_terms(V, triangles, geometry):

@@ -18,8 +18,7 @@ import numpy as np
 
 from .laplace import (
     Workspace,
-    _cotan_terms_soa,
-    _triangle_geometry_soa,
+    _cotan_terms_blocked,
     _uniform_laplacian_soa,
     check_finite,
 )
@@ -106,9 +105,7 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
 
 def _cotan_direction_soa(X, topology, work):
     """``L̄_B`` as (3,n) from ``X: (3,n)``; zero where the weight sum is not positive."""
-    T = topology.corners_by_triangle_corner
-    g = _triangle_geometry_soa(X, T, work)
-    S, W = _cotan_terms_soa(T, g, X.shape[1], work)
+    S, W = _cotan_terms_blocked(X, topology.corners_by_triangle_corner, work)
     ok = W > 0.0
     all_ok = ok.all()
     L = work.get("cotan_direction", X.shape)
