@@ -180,10 +180,10 @@ class _Structure:
         # the (3,m) corner-major layout of the cotangents.
         a = np.concatenate((T[1], T[2], T[0]))
         b = np.concatenate((T[2], T[0], T[1]))
-        keys = np.minimum(a, b) * np.int64(n) + np.maximum(a, b)
-        # Orientation balance per undirected edge: +1 for a<b, -1 for a>b.
-        sign = np.where(a < b, 1.0, -1.0)
-        order = np.argsort(keys, kind="stable")
+        keys = np.minimum(a, b)
+        keys *= np.int64(n)
+        keys += np.maximum(a, b)
+        order = np.argsort(keys)  # equal keys are the same edge: stability is not needed
         sorted_keys = keys[order]
         first = np.empty(len(keys), dtype=bool)
         if len(keys):
@@ -192,28 +192,40 @@ class _Structure:
         edge_of_sorted = np.cumsum(first) - 1
         self.edge_of_corner = np.empty(3 * m, dtype=np.int64)
         self.edge_of_corner[order] = edge_of_sorted  # (3m,) undirected edge of each corner's edge
+        self._T = T  # topology's own cached array, for the (lazy) orientation check
+        del a, b, keys
         unique = sorted_keys[first]
         self.n_edges = len(unique)
         ei = unique // n
-        ej = unique % n
+        ej = unique - ei * n
         self.self_loop = ei == ej  # only from triangles with a repeated vertex: no coupling
-        balance = np.bincount(self.edge_of_corner, weights=sign, minlength=self.n_edges)
-        self.closed_oriented = bool(len(unique)) and not np.any(balance[~self.self_loop])
+        self._closed_oriented = None
         # Directed entries (target, source, undirected edge), sorted by target.
         target = np.concatenate((ei, ej))
         source = np.concatenate((ej, ei))
-        edge = np.concatenate((np.arange(self.n_edges), np.arange(self.n_edges)))
         order = np.argsort(target, kind="stable")
-        self.target = target[order]
+        target = target[order]
         self.source = source[order]
-        self.edge = edge[order]
-        if len(self.target):
-            starts = np.flatnonzero(np.concatenate(([True], self.target[1:] != self.target[:-1])))
+        self.edge = np.where(order < self.n_edges, order, order - self.n_edges)
+        if len(target):
+            starts = np.flatnonzero(np.concatenate(([True], target[1:] != target[:-1])))
         else:
             starts = np.zeros(0, dtype=np.int64)
         self.starts = starts
-        self.rows = self.target[starts]  # vertices with at least one edge
+        self.rows = target[starts]  # vertices with at least one edge
         self.all_rows = len(self.rows) == n
+
+    @property
+    def closed_oriented(self):
+        """Every undirected edge is used as often as a→b as b→a (computed on first use)."""
+        if self._closed_oriented is None:
+            T = self._T
+            a = np.concatenate((T[1], T[2], T[0]))
+            b = np.concatenate((T[2], T[0], T[1]))
+            sign = np.where(a < b, 1.0, -1.0)
+            balance = np.bincount(self.edge_of_corner, weights=sign, minlength=self.n_edges)
+            self._closed_oriented = bool(self.n_edges) and not np.any(balance[~self.self_loop])
+        return self._closed_oriented
 
 
 _STRUCTURES = weakref.WeakKeyDictionary()
@@ -251,7 +263,13 @@ def time_scale(V, topology, time_unit="EDGE"):
         e = topology.edges
         if len(e) == 0:
             return 0.0, 0.0
-        h = float(np.linalg.norm(X[e[:, 1]] - X[e[:, 0]], axis=1).mean())
+        i, j = np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
+        sq = np.zeros(len(e))
+        for c in range(3):
+            d = X[j, c] - X[i, c]
+            d *= d
+            sq += d
+        h = float(np.sqrt(sq, out=sq).mean())
         return h * h, h
     if time_unit == "AREA":
         area = float(triangle_geometry(X, topology.triangles).double_area.sum() * 0.5)
