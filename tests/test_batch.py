@@ -19,9 +19,13 @@ import pytest
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(REPO_ROOT, "scripts", "lapis_batch.py")
 sys.path.insert(0, os.path.join(REPO_ROOT, "scripts"))
+sys.path.insert(0, REPO_ROOT)
+
+from addon.core.primitives import torus, torus_curvature  # noqa: E402  (plain numpy)
 
 import lapis_batch  # noqa: E402
-from lapis_batch import EXIT_FAILED, EXIT_USAGE, BatchError, parse_args, parse_step  # noqa: E402
+from lapis_batch import (EXIT_FAILED, EXIT_USAGE, BatchError, Input, expand_inputs, parse_args,  # noqa: E402
+                         parse_step, resolve_steps)
 
 HAVE_BPY = importlib.util.find_spec("bpy") is not None
 needs_bpy = pytest.mark.skipif(not HAVE_BPY, reason="bpy is not installed")
@@ -29,9 +33,9 @@ needs_bpy = pytest.mark.skipif(not HAVE_BPY, reason="bpy is not installed")
 
 # --------------------------------------------------------------------------- helpers
 
-def run_batch(*args, cwd=None):
+def run_batch(*args, cwd=None, env=None):
     proc = subprocess.run([sys.executable, SCRIPT, *map(str, args)], capture_output=True, text=True,
-                          cwd=cwd, timeout=300)
+                          cwd=cwd, timeout=300, env=None if env is None else dict(os.environ, **env))
     return proc
 
 
@@ -139,6 +143,11 @@ BLEND_FIXTURES = textwrap.dedent("""
     bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2)
     bpy.context.object.data.vertices[0].co = (math.nan, 0.0, 0.0)
     bpy.ops.wm.save_as_mainfile(filepath=folder + "/nan.blend")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=2.0)
+    displace = bpy.context.object.modifiers.new("Displace", "DISPLACE")  # no texture: +1 along the normal
+    displace.strength = 2.0
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/displaced.blend")
 """)
 
 
@@ -155,6 +164,10 @@ def inputs(tmp_path_factory):
     (folder / "garbage.ply").write_bytes(b"not a ply file\n" + bytes(range(256)))
     (folder / "zero.stl").write_bytes(b"\0" * 80 + struct.pack("<I", 0))
     (folder / "mesh.xyz").write_text("1 2 3\n")
+    Vt, Ft = torus(48, 24, 2.0, 0.7)
+    write_ply_ascii(folder / "torus.ply", Vt, Ft)
+    noisy = V * (1 + 0.03 * np.random.default_rng(7).standard_normal((len(V), 1)))
+    write_ply_ascii(folder / "noisy.ply", noisy.astype(np.float32).astype(np.float64), F)  # exact in float32
     if HAVE_BPY:
         proc = subprocess.run([sys.executable, "-c", BLEND_FIXTURES, str(folder)], capture_output=True,
                               text=True, timeout=300)
@@ -181,26 +194,33 @@ def inputs(tmp_path_factory):
     ("enhance:uniform,alpha=1.5", "enhance", {"method": "UNIFORM", "alpha": 1.5}),
     ("smooth:vertex_group=Top Half,invert_vertex_group=yes", "smooth",
      {"vertex_group": "Top Half", "invert_vertex_group": True}),
+    ("curvature:mean,use_evaluated=1", "curvature", {"kind": "MEAN", "use_evaluated": True}),
+    ("principal", "principal", {}),
+    ("principal:curvedness,area=barycentric", "principal", {"display": "curvedness", "area": "BARYCENTRIC"}),
+    ("principal:display=k1,use_evaluated=yes,percentile=2", "principal",
+     {"display": "principal_curvature_max", "use_evaluated": True, "percentile": 2.0}),
+    ("repair", "enhance_repair", {}),
+    ("enhance_repair:uniform,rounds=3,alpha=1.5,repair_iterations=4,max_extra_repair=0", "enhance_repair",
+     {"method": "UNIFORM", "rounds": 3, "alpha": 1.5, "repair_iterations": 4, "max_extra_repair": 0}),
     ("save:smoothed", "save", {"label": "smoothed"}),
     ("reload", "reload", {}),
 ])
 def test_parse_step(text, name, params):
     step = parse_step(text)
-    assert (step.name, step.params) == (name, params)
+    assert (step.name, step.params, step.deferred) == (name, params, {})
     assert type(step.params.get("iterations", 0)) is int
 
 
 @pytest.mark.parametrize("text, fragment", [
     ("sharpen", "unknown step 'sharpen'"),
-    ("smooth:uniform,iters=3", "unknown parameter 'iters'"),
     ("smooth:iterations=-1", "iterations='-1' should be"),
     ("smooth:iterations=2.5", "should be an integer"),
     ("smooth:step=1.5", "step='1.5' should be a number from 0.0 to 1.0"),
-    ("smooth:bilateral", "method='bilateral' should be one of uniform, cotan"),
-    ("curvature:kind=principal", "kind='principal'"),
     ("curvature:signed=maybe", "should be 0 or 1"),
     ("curvature:percentile=nan", "percentile"),
     ("enhance:alpha=3,alpha=4", "given twice"),
+    ("repair:rounds=0", "rounds='0' should be a number from 1 to 100"),
+    ("principal:use_evaluated=2", "should be 0 or 1"),
     ("save", "save needs a label"),
     ("save:a/b", "letters, digits"),
     ("reload:now", "unknown parameter"),
@@ -209,6 +229,48 @@ def test_parse_step_errors(text, fragment):
     with pytest.raises(ValueError, match=None) as error:
         parse_step(text)
     assert fragment in str(error.value)
+
+
+# Keys and enum values the table does not know are looked up in the operator's RNA once Blender is
+# loaded (before any input is read): typos are usage errors then, new operator options just work.
+@needs_bpy
+@pytest.mark.parametrize("text, fragment", [
+    ("smooth:uniform,iters=3", "unknown parameter 'iters' for step 'smooth'"),
+    ("smooth:bilateral", "method='bilateral' should be one of uniform, cotan"),
+    ("curvature:kind=principal", "kind='principal'"),
+    ("principal:display=gauss", "display='gauss' should be one of principal_curvature_max"),
+    ("repair:rounds=2,alpha=2,flips=0", "unknown parameter 'flips' for step 'enhance_repair'"),
+])
+def test_unknown_parameters_are_usage_errors_from_the_operator_rna(text, fragment):
+    import bpy
+    from _lapis import ensure_lapis
+
+    ensure_lapis()
+    step = parse_step(text)
+    assert step.deferred
+    with pytest.raises(BatchError) as error:
+        resolve_steps([step], bpy)
+    assert error.value.code == EXIT_USAGE and fragment in str(error.value)
+
+
+@needs_bpy
+def test_new_operator_options_are_picked_up_from_the_rna(monkeypatch):
+    """What the table does not list (here: COTAN and 'step' hidden from it, as a new smoothing method
+    or property would be) is converted with the operator's own enum items and ranges."""
+    import bpy
+    from _lapis import ensure_lapis
+
+    ensure_lapis()
+    operator, bare, spec = lapis_batch.STEPS["smooth"]
+    narrow = dict(spec, method=lapis_batch._enum("UNIFORM"))
+    del narrow["step"]
+    monkeypatch.setitem(lapis_batch.STEPS, "smooth", (operator, bare, narrow))
+    step = parse_step("smooth:cotan,step=0.25,iterations=3")
+    assert (step.params, step.deferred) == ({"iterations": 3}, {"method": "cotan", "step": "0.25"})
+    resolve_steps([step], bpy)
+    assert (step.params, step.deferred) == ({"iterations": 3, "method": "COTAN", "step": 0.25}, {})
+    with pytest.raises(BatchError, match="step='2' should be a number from 0.0 to 1.0"):
+        resolve_steps([parse_step("smooth:step=2")], bpy)
 
 
 def test_figure7_is_one_command_in_order():
@@ -221,6 +283,9 @@ def test_figure7_is_one_command_in_order():
         "smooth method=UNIFORM iterations=3 step=0.5",
         "enhance method=COTAN iterations=10 alpha=2"]
     assert (plan.out_dir, plan.out_file, plan.formats, plan.values) == ("out", None, ["ply"], [])
+    assert (plan.jobs, plan.keep_going, plan.independent) == (1, False, False)
+    assert parse_args(["a.obj", "--keep-going"]).independent
+    assert parse_args(["a.obj", "-j", "2"]).independent and parse_args(["a.obj", "--jobs", "0"]).jobs >= 1
 
 
 def test_parse_outputs():
@@ -244,6 +309,8 @@ def test_parse_outputs():
     (["a.obj", "--out", "x.stl"], "cannot write .stl"),
     (["a.obj", "--step", "save:x", "--step", "save:x"], "save label 'x' used twice"),
     (["a/m.obj", "b/m.ply"], "would both write 'm.*'"),
+    (["a.obj", "--jobs", "-1"], "--jobs: '-1' should be a number of processes"),
+    (["a.obj", "--jobs", "many"], "--jobs: 'many' should be"),
 ])
 def test_parse_args_errors(argv, fragment):
     with pytest.raises(BatchError) as error:
@@ -263,6 +330,8 @@ def test_help_documents_steps_examples_and_exit_codes(capsys):
     assert lapis_batch.main(["--help"]) == 0
     text = capsys.readouterr().out
     for fragment in ("curvature[:KIND]", "smooth[:METHOD]", "enhance[:METHOD]", "save:LABEL", "reload",
+                     "principal[:DISPLAY]", "enhance_repair[:METHOD]", "use_evaluated", "--jobs N", "--recursive",
+                     "--keep-going", "all or nothing, or each input on its own:", "summary table", "glob",
                      "exit codes:", "examples:", "--step enhance --step smooth:uniform,iterations=3 --step enhance",
                      "blender --background --python scripts/lapis_batch.py --"):
         assert fragment in text
@@ -270,7 +339,9 @@ def test_help_documents_steps_examples_and_exit_codes(capsys):
 
 @needs_bpy
 def test_steps_match_the_operators():
-    """The script's parameter table is the operators' own properties, enum items and ranges."""
+    """The script's parameter table is the operators' own properties, enum items and ranges;
+    options the table does not list yet (new enum items or properties) only warn: the script
+    takes them from the operator's RNA at run time."""
     import bpy
     from _lapis import ensure_lapis
 
@@ -278,23 +349,96 @@ def test_steps_match_the_operators():
     for name, (operator, _, spec) in lapis_batch.STEPS.items():
         if operator is None:
             continue
-        props = {p.identifier: p for p in getattr(bpy.ops.mesh, operator).get_rna_type().properties
-                 if p.identifier != "rna_type"}
+        props = lapis_batch.operator_properties(bpy, operator)
         assert set(spec) <= set(props), name  # every script parameter is an operator property
         unexposed = sorted(set(props) - set(spec))
-        if unexposed:  # new operator options: the batch script should learn them
-            warnings.warn(f"lapis_batch step '{name}' does not expose {', '.join(unexposed)}")
+        if unexposed:  # new operator options: usable as key=value, but without aliases or --help
+            warnings.warn(f"lapis_batch step '{name}' does not list {', '.join(unexposed)} (taken from the RNA)")
         for key, convert in spec.items():
             prop = props[key]
             if prop.type == "ENUM":
-                assert set(convert.choices.values()) == {item.identifier for item in prop.enum_items}
+                items = {item.identifier for item in prop.enum_items}
+                assert set(convert.choices.values()) <= items, (name, key)
+                if items - set(convert.choices.values()):
+                    warnings.warn(f"lapis_batch step '{name}': {key} items {sorted(items - set(convert.choices.values()))} "
+                                  "come from the RNA")
             if prop.type in ("INT", "FLOAT") and prop.hard_max < 1e30:
                 convert(str(prop.hard_min)), convert(str(prop.hard_max))
                 for outside in (prop.hard_min - 1, prop.hard_max + 1):
                     with pytest.raises(ValueError):
                         convert(str(outside))
+            if prop.type in ("INT", "FLOAT", "BOOLEAN", "ENUM") and key in lapis_batch.STEP_DEFAULTS[name]:
+                assert lapis_batch.STEP_DEFAULTS[name][key] == prop.default, (name, key)
     assert set(lapis_batch.CURVATURE_ATTRIBUTES.values()) == {
         "mean_curvature_uniform", "mean_curvature", "gaussian_curvature"}
+    display = lapis_batch.operator_properties(bpy, "lapis_principal_curvatures")["display"]
+    assert {item.identifier for item in display.enum_items} == set(lapis_batch.PRINCIPAL_ATTRIBUTES)
+
+
+# --------------------------------------------------------------------------- many inputs (no bpy)
+
+def test_expand_inputs_files_folders_and_globs(tmp_path):
+    for rel in ("a.obj", "b.PLY", "notes.txt", ".hidden.obj", "sub/c.stl", "sub/deep/d.blend", ".git/e.obj",
+                "empty/readme.md"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x")
+    t = str(tmp_path)
+    paths = lambda found: [(os.path.relpath(i.path, t), i.subdir, i.problem) for i in found]  # noqa: E731
+    assert paths(expand_inputs([t])) == [("a.obj", "", None), ("b.PLY", "", None)]
+    assert paths(expand_inputs([t], recursive=True)) == [
+        ("a.obj", "", None), ("b.PLY", "", None), ("sub/c.stl", "sub", None), ("sub/deep/d.blend", "sub/deep", None)]
+    # globs are expanded by the script: '**' always, subfolders kept under --out, duplicates dropped
+    assert paths(expand_inputs([f"{t}/*.obj", f"{t}/a.obj", f"{t}/**/*.stl"])) == [
+        ("a.obj", "", None), ("sub/c.stl", "sub", None)]
+    assert paths(expand_inputs([f"{t}/s*"])) == [("sub/c.stl", "sub", None)]  # a matched folder: its files
+    [empty] = expand_inputs([f"{t}/empty"])
+    assert "no mesh files (.obj .ply .stl .blend) in the folder" in empty.problem
+    (tmp_path / "nest" / "inner").mkdir(parents=True)
+    (tmp_path / "nest" / "inner" / "x.obj").write_text("x")
+    [nested] = expand_inputs([f"{t}/nest"])
+    assert nested.problem.endswith("its subfolders have some: add --recursive")
+    [nothing] = expand_inputs([f"{t}/*.xyz"])
+    assert nothing == Input(f"{t}/*.xyz", "", f"{t}/*.xyz: no mesh file matches")
+    assert expand_inputs([f"{t}/notes.txt"])[0].problem.endswith("unsupported format '.txt' (use .obj, .ply, .stl, .blend)")
+    assert expand_inputs([f"{t}/gone.obj"])[0].problem == f"{t}/gone.obj: no such file"
+    # a folder whose files share a stem would overwrite each other: a usage error before any work
+    (tmp_path / "a.ply").write_text("x")
+    with pytest.raises(BatchError, match="would both write 'a.*'") as error:
+        parse_args([t])
+    assert error.value.code == EXIT_USAGE
+    plan = parse_args([f"{t}/**/*.stl", f"{t}/*.obj", "-o", "res"])
+    assert [plan.folder(i) for i in plan.inputs] == [os.path.join("res", "sub"), "res"]
+
+
+def test_summary_table():
+    records = [
+        {"input": "scans/a.obj", "status": "ok", "vertices": 34835, "seconds": 1.234,
+         "outputs": ["out/a.ply", "out/sub/a.csv"]},
+        {"input": "scans/broken.ply", "status": "FAILED", "vertices": None, "seconds": 0.01,
+         "outputs": [], "error": "scans/broken.ply: cannot read: PLY Importer: invalid header"},
+    ]
+    lines = lapis_batch.summary_table(records, "out").splitlines()
+    assert lines[0] == "lapis: summary of 2 inputs"
+    assert lines[1].split() == ["input", "status", "vertices", "time", "outputs", "/", "error"]
+    assert lines[2].split() == ["scans/a.obj", "ok", "34,835", "1.23", "s", "a.ply,", "sub/a.csv"]
+    assert lines[3].split()[:5] == ["scans/broken.ply", "FAILED", "-", "0.01", "s"]
+    assert lines[3].endswith("  cannot read: PLY Importer: invalid header")  # without the input's name again
+    assert lines[1].index("status") == lines[2].index(" ok ") + 1 == lines[3].index("FAILED")  # aligned
+
+
+def test_worker_command_under_the_module_and_in_a_blender_binary(monkeypatch):
+    class App:
+        binary_path = ""
+
+    class FakeBpy:
+        app = App()
+
+    monkeypatch.setitem(sys.modules, "bpy", FakeBpy())
+    assert lapis_batch.worker_command("/tmp/job") == [sys.executable, SCRIPT, "--lapis-worker", "/tmp/job"]
+    App.binary_path = "/opt/blender/blender"
+    assert lapis_batch.worker_command("/tmp/job") == [
+        "/opt/blender/blender", "--background", "--factory-startup", "--python-exit-code", "1",
+        "--python", SCRIPT, "--", "--lapis-worker", "/tmp/job"]
 
 
 # --------------------------------------------------------------------------- error paths
@@ -311,7 +455,9 @@ def test_unknown_step_and_unsupported_or_directory_input(tmp_path, inputs):
     assert_failed(run_batch(inputs / "ball.obj", "--out", out, "--step", "smooth:lowpass"), EXIT_USAGE,
                   "method='lowpass'")
     assert_failed(run_batch(inputs / "mesh.xyz", "--out", out), EXIT_FAILED, "unsupported format '.xyz'")
-    assert_failed(run_batch(inputs, "--out", out), EXIT_FAILED, "not a file")
+    # a folder is expanded; ball.obj, ball.ply and ball.stl there would overwrite each other
+    assert_failed(run_batch(inputs, "--out", out), EXIT_USAGE, "would both write 'ball.*'")
+    assert_failed(run_batch(inputs / "*.none", "--out", out), EXIT_FAILED, "*.none: no mesh file matches")
     assert no_files(out)
 
 
@@ -437,3 +583,146 @@ def test_figure7_pipeline_save_reload_and_out_file(tmp_path, inputs):
     np.testing.assert_allclose(np.load(tmp_path / "fig7.positions.npy"), V, atol=1e-6)
     np.testing.assert_allclose(np.load(tmp_path / "fig7.original.positions.npy"), V, atol=1e-6)
     assert np.load(tmp_path / "fig7.original.mean_curvature.npy").shape == (len(V),)
+
+
+# --------------------------------------------------------------------------- many inputs, end to end
+
+def listing(folder):
+    return sorted(os.path.relpath(os.path.join(root, f), folder) for root, _, files in os.walk(folder) for f in files)
+
+
+@needs_bpy
+def test_jobs_folder_and_glob_with_a_bad_and_a_crashing_input(tmp_path, inputs):
+    """--jobs 2 over a folder tree and a glob: a refused mesh and a worker that dies mid-write fail
+    alone (reported in the table and on stderr, exit 1, none of their files left, not even temporary
+    ones); every other input is written."""
+    scans = tmp_path / "scans"
+    (scans / "sub").mkdir(parents=True)
+    V, F = sphere()
+    write_obj(scans / "good1.obj", V, F)
+    write_ply_ascii(scans / "sub" / "good2.ply", V, F)
+    write_obj(scans / "crash.obj", V, F)
+    (scans / "loose.obj").write_text((inputs / "loose.obj").read_text())
+    other = tmp_path / "other"
+    other.mkdir()
+    write_stl(other / "good3.stl", V, F)
+    out = tmp_path / "out"
+    proc = run_batch(scans, other / "*.stl", "--recursive", "--jobs", "2", "--out", out, "--format", "ply,obj",
+                     "--values", "npy,csv", "--step", "smooth:iterations=1", "--step", "principal",
+                     env={"LAPIS_BATCH_TEST_CRASH": "crash."})
+    assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
+    assert "Traceback" not in proc.stdout + proc.stderr
+    errors = sorted(proc.stderr.strip().splitlines())
+    assert len(errors) == 2 and all(line.startswith("lapis_batch: error: ") for line in errors), proc.stderr
+    assert f"{scans}/crash.obj: the worker process was killed by SIGKILL while processing it" in errors[0]
+    assert f"{scans}/loose.obj: step 1 (smooth method=UNIFORM iterations=1 step=0.5) failed: 'loose' has no " \
+           "faces" in errors[1]
+    per_input = ["{0}.ply", "{0}.obj", "{0}.positions.npy", "{0}.principal_curvature_max.npy",
+                 "{0}.principal_curvature_min.npy", "{0}.shape_index.npy", "{0}.curvedness.npy", "{0}.csv"]
+    expected = [p.format(stem) for stem in ("good1", "sub/good2", "good3") for p in per_input]
+    assert listing(out) == sorted(expected)  # nothing of crash or loose, no temporary file
+    table = proc.stdout[proc.stdout.index("lapis: summary of 5 inputs"):].splitlines()
+    rows = {line.split()[0]: line for line in table[2:7]}
+    assert sorted(rows) == sorted(f"{p}" for p in (scans / "crash.obj", scans / "good1.obj", scans / "loose.obj",
+                                                   scans / "sub" / "good2.ply", other / "good3.stl"))
+    n = len(V)
+    for name in ("good1.obj", "sub/good2.ply"):
+        words = rows[str(scans / name)].split()
+        assert words[1:3] == ["ok", f"{n}"] and words[4] == "s"
+        stem = name.rsplit(".", 1)[0]
+        assert " ".join(words[5:]) == ", ".join(p.format(stem) for p in per_input)
+    assert rows[str(scans / "loose.obj")].split()[1:3] == ["FAILED", "2"]
+    assert rows[str(scans / "crash.obj")].split()[1:3] == ["FAILED", "-"]
+    assert "lapis: 3 ok, 2 FAILED, 24 files written in " in proc.stdout and "(2 processes)" in proc.stdout
+    assert proc.stdout.strip().splitlines()[-1] == f"Outputs in {out}"
+    shape_index = np.load(out / "sub" / "good2.shape_index.npy")
+    np.testing.assert_array_equal(read_ply(out / "sub" / "good2.ply")["shape_index"], shape_index)
+
+
+@needs_bpy
+def test_keep_going_in_one_process_and_usage_errors_before_any_work(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "nothing.obj", inputs / "ball.obj", inputs / "gone.obj", "--keep-going", "--out", out,
+                     "--step", "curvature:gaussian")
+    assert proc.returncode == EXIT_FAILED, proc.stderr
+    assert proc.stderr.count("lapis_batch: error: ") == 2
+    assert "nothing.obj: no mesh object" in proc.stderr and "gone.obj: no such file" in proc.stderr
+    assert os.listdir(out) == ["ball.ply"]
+    assert "lapis: 1 ok, 2 FAILED, 1 files written in " in proc.stdout and "(1 process)" in proc.stdout
+    # A parameter neither the table nor the operator knows stops a parallel run before any work.
+    out2 = tmp_path / "out2"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--jobs", "2", "--out", out2,
+                     "--step", "smooth:iters=3")
+    assert_failed(proc, EXIT_USAGE, "unknown parameter 'iters' for step 'smooth' (parameters: method, iterations")
+    assert no_files(out2)
+
+
+def shape_index_of(H, K):
+    root = np.sqrt(np.maximum(H * H - K, 0.0))
+    k1, k2 = H + root, H - root
+    return (2 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
+
+
+@needs_bpy
+def test_principal_curvatures_shape_index_on_a_torus_and_a_sphere(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "torus.ply", inputs / "ball.ply", "--out", out, "--values", "npy,csv",
+                     "--step", "principal:curvedness")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert "principal display=curvedness area=VORONOI" in proc.stdout
+    assert "lapis: summary of 2 inputs" in proc.stdout  # several inputs: a table, all or nothing
+    Vt = torus(48, 24, 2.0, 0.7)[0]
+    S = np.load(out / "torus.shape_index.npy")
+    assert S.shape == (len(Vt),) and S.min() >= -1 and S.max() <= 1
+    H, K = torus_curvature(Vt, 2.0, 0.7)
+    np.testing.assert_allclose(S, shape_index_of(H, K), atol=0.03)
+    assert S.min() < 0.25 and S.max() > 0.6  # ridge-like inside (k2 < 0), cap-like outside
+    k1, k2 = np.load(out / "torus.principal_curvature_max.npy"), np.load(out / "torus.principal_curvature_min.npy")
+    assert (k1 >= k2).all()
+    np.testing.assert_allclose(k1, 1 / 0.7, rtol=0.03)  # the tube's curvature
+    np.testing.assert_allclose(np.load(out / "torus.curvedness.npy"), np.sqrt((k1**2 + k2**2) / 2), rtol=1e-5)
+    table = read_ply(out / "torus.ply")
+    for name in lapis_batch.PRINCIPAL_ATTRIBUTES:
+        np.testing.assert_array_equal(table[name], np.load(out / f"torus.{name}.npy"))
+    csv = np.genfromtxt(out / "ball.csv", delimiter=",", names=True)
+    assert csv.dtype.names == ("vertex", "x", "y", "z", *lapis_batch.PRINCIPAL_ATTRIBUTES)
+    sphere_index = np.load(out / "ball.shape_index.npy")
+    assert np.median(sphere_index) > 0.95 and sphere_index.min() >= -1 and sphere_index.max() <= 1  # a cap
+
+
+@needs_bpy
+def test_use_evaluated_measures_the_mesh_with_its_modifiers(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "displaced.blend", "--out", out, "--values", "npy",
+                     "--step", "curvature:mean,use_evaluated=1", "--step", "principal:k1,use_evaluated=1",
+                     "--step", "save:evaluated", "--step", "curvature:mean")
+    assert proc.returncode == 0, proc.stderr
+    assert "curvature kind=MEAN area=BARYCENTRIC use_evaluated=1" in proc.stdout
+    # Displace moves the radius-2 sphere out to radius 3; the base mesh is untouched.
+    assert np.median(np.load(out / "displaced.evaluated.mean_curvature.npy")) == pytest.approx(1 / 3, rel=0.03)
+    assert np.median(np.load(out / "displaced.evaluated.principal_curvature_max.npy")) == \
+        pytest.approx(1 / 3, rel=0.05)
+    assert np.median(np.load(out / "displaced.mean_curvature.npy")) == pytest.approx(1 / 2, rel=0.03)
+
+
+@needs_bpy
+def test_enhance_repair_equals_the_core_on_the_same_float32_positions(tmp_path, inputs):
+    from addon.core.enhancement import enhance_and_repair
+    from addon.core.topology import MeshTopology
+
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "noisy.ply", "--out", out, "--values", "npy",
+                     "--step", "repair:rounds=2,alpha=2.5,repair_iterations=2,max_extra_repair=5")
+    assert proc.returncode == 0, proc.stderr
+    assert "[1/1] enhance_repair rounds=2 method=COTAN iterations=10 alpha=2.5 repair_iterations=2 " \
+           "max_extra_repair=5: " in proc.stdout
+    V, F = sphere()
+    written = read_ply(out / "noisy.ply")
+    data = open(inputs / "noisy.ply").read().split("end_header\n")[1].split("\n")[:len(V)]
+    V32 = np.array([[float(x) for x in line.split()] for line in data], dtype=np.float32)
+    expected, log = enhance_and_repair(V32.astype(np.float64), MeshTopology.from_triangles(len(V), F), 2, "COTAN",
+                                       10, 2.5, 0.5, 2, 5)
+    assert log and np.abs(expected - V32).max() > 0.01  # it did move the mesh
+    positions = np.load(out / "noisy.positions.npy")
+    np.testing.assert_allclose(positions, expected, rtol=0, atol=2e-6)
+    np.testing.assert_array_equal(np.column_stack([written["x"], written["y"], written["z"]]), positions)
