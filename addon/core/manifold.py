@@ -210,15 +210,18 @@ def inconsistent_edge_count(topology):
 
 def coincident_triangles(V, topology):
     """(m,) bool: triangles with an edge of (relatively) zero length at positions ``V (n,3)``."""
-    V = np.asarray(V, dtype=np.float64)
-    T = topology.triangles
-    if len(T) == 0:
+    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)  # (3,n): one row per coordinate
+    T = topology.corners_by_triangle_corner  # (3,m)
+    if T.shape[1] == 0:
         return np.zeros(0, dtype=bool)
-    p = V[T]  # (m,3,3)
-    e = p[:, [1, 2, 0]] - p  # edges 01, 12, 20
-    sq = np.einsum("mkc,mkc->mk", e, e)
-    longest = sq.max(axis=1)
-    return (sq <= longest[:, None] * COINCIDENT_RELATIVE_LENGTH ** 2).any(axis=1)
+    sq = np.zeros((3, T.shape[1]))  # squared lengths of edges 01, 12, 20
+    for c in range(3):
+        p = X[c][T]  # coordinate c of the three corners, (3,m)
+        for k in range(3):
+            d = p[(k + 1) % 3] - p[k]
+            sq[k] += d * d
+    limit = sq.max(axis=0) * COINCIDENT_RELATIVE_LENGTH ** 2
+    return (sq <= limit).any(axis=0)
 
 
 def coincident_vertices(V, topology):
