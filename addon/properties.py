@@ -11,6 +11,14 @@ METHOD_ITEMS = (
     ("UNIFORM", "Uniform", "Uniform Laplacian: moves vertices along the surface too and evens out triangles"),
     ("COTAN", "Laplace-Beltrami", "Cotan-normalised Laplace-Beltrami: moves vertices along the normal only"),
 )
+SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
+    ("TAUBIN", "Taubin", "Taubin lambda|mu smoothing: alternating shrink and inflate steps, almost no shrinkage"),
+    ("IMPLICIT", "Implicit", "Implicit (backward Euler) Laplace-Beltrami smoothing: large stable steps"),
+)
+TAUBIN_LAPLACIAN_ITEMS = (
+    ("UNIFORM", "Uniform", "Taubin steps along the uniform Laplacian"),
+    ("COTAN", "Laplace-Beltrami", "Taubin steps along the cotan-normalised Laplace-Beltrami operator"),
+)
 KIND_ITEMS = (
     ("UNIFORM_MEAN", "Uniform Laplacian", "Uniform mean curvature H_U = |L_U| / 2 (a length; depends on the triangulation)"),
     ("MEAN", "Laplace-Beltrami", "Mean curvature H = |L_B| / 2 (1/length; a sphere of radius r has H = 1/r)"),
@@ -54,12 +62,34 @@ def invert_vertex_group_property():
     return BoolProperty(name="Invert", default=False, description="Use 1 - weight: the group marks what stays")
 
 
+def pass_band_property():
+    return FloatProperty(name="Pass Band", default=0.1, min=0.001, max=0.99,
+                         description="Taubin pass-band frequency k_PB: mu = 1 / (k_PB - 1/lambda)")
+
+
+def time_step_property():
+    return FloatProperty(name="Time Step", default=1.0, min=1e-6, soft_max=100.0, max=1e6,
+                         description="Implicit smoothing time step in units of the squared mean edge length "
+                                     "(scale-independent; about 8 explicit iterations per unit)")
+
+
+def preserve_volume_property():
+    return BoolProperty(name="Preserve Volume", default=False,
+                        description="Implicit smoothing: rescale about the centroid to keep the enclosed "
+                                    "volume (closed, consistently oriented meshes only)")
+
+
 class LapisSettings(bpy.types.PropertyGroup):
     iterations: iterations_property()
     step: step_property()
     alpha: alpha_property()
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
+    clamp_weights: clamp_weights_property()
+    pass_band: pass_band_property()
+    time_step: time_step_property()
+    preserve_volume: preserve_volume_property()
+    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
     rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,
                         description="Enhance and Repair: how many times to enhance and repair")
     repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,

@@ -94,18 +94,33 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
     def draw(self, context):
         settings = context.scene.lapis
         layout = self.layout
-        row = layout.row(align=True)
-        for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
-            op = row.operator("mesh.lapis_smooth", text=text)
-            op.method = method
-            op.iterations = settings.iterations
-            op.step = settings.step
-            op.vertex_group = settings.vertex_group
-            op.invert_vertex_group = settings.invert_vertex_group
+        col = layout.column(align=True)
+        for methods in ((("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")),
+                        (("TAUBIN", "Taubin"), ("IMPLICIT", "Implicit"))):
+            row = col.row(align=True)
+            for method, text in methods:
+                op = row.operator("mesh.lapis_smooth", text=text)
+                op.method = method
+                op.iterations = settings.iterations
+                op.step = settings.step
+                op.vertex_group = settings.vertex_group
+                op.invert_vertex_group = settings.invert_vertex_group
+                op.clamp_weights = settings.clamp_weights
+                op.taubin_laplacian = settings.taubin_laplacian
+                op.pass_band = settings.pass_band
+                op.time_step = settings.time_step
+                op.preserve_volume = settings.preserve_volume
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "step")
         draw_mask(layout, settings, context)
+        layout.prop(settings, "clamp_weights")
+        sub = layout.column(heading="Taubin")
+        sub.prop(settings, "taubin_laplacian")
+        sub.prop(settings, "pass_band")
+        sub = layout.column(heading="Implicit")
+        sub.prop(settings, "time_step")
+        sub.prop(settings, "preserve_volume")
 
 
 class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
@@ -122,6 +137,7 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
             op.iterations = settings.iterations
             op.alpha = settings.alpha
             op.step = settings.step
+            op.clamp_weights = settings.clamp_weights
             op.vertex_group = settings.vertex_group
             op.invert_vertex_group = settings.invert_vertex_group
         layout.use_property_split = True

@@ -192,3 +192,26 @@ def test_live_enhance_without_a_window_applies_once(scene):
     np.testing.assert_array_equal(positions(obj),
                                   enhance(V, topo, "COTAN", 5, 2.5).astype(np.float32).astype(np.float64))
     assert not bpy.ops.mesh.lapis_enhance_live_stop.poll()  # nothing running
+
+
+def test_taubin_and_implicit_smoothing_equal_the_core(scene):
+    from addon.core.implicit_smoothing import smooth_implicit
+    from addon.core.taubin import smooth_taubin
+
+    V, F = icosphere(3)
+    V = V * (1 + 0.03 * np.random.default_rng(5).standard_normal((len(V), 1)))
+    obj = add_mesh("Noisy", V, F)
+    before, topo = positions(obj), topology(obj)
+    assert bpy.ops.mesh.lapis_smooth(method="TAUBIN", taubin_laplacian="COTAN", iterations=5, step=0.5,
+                                     pass_band=0.1) == {"FINISHED"}
+    expected = smooth_taubin(before, topo, "COTAN", 5, 0.5, 0.1)
+    np.testing.assert_array_equal(positions(obj), expected.astype(np.float32).astype(np.float64))
+    obj.data.vertices.foreach_set("co", before.astype(np.float32).ravel())
+    obj.data.update()
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=3.0,
+                                     preserve_volume=True) == {"FINISHED"}
+    expected, info = smooth_implicit(before, topo, 2, 3.0, None, True)
+    assert info.converged and info.volume_preserved
+    np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
+    radius = np.linalg.norm(positions(obj), axis=1)
+    assert radius.std() < np.linalg.norm(before, axis=1).std() / 2  # the noise is smoothed away

@@ -7,11 +7,14 @@ from bpy.props import EnumProperty
 from ..blender.mesh_io import read_vertex_group, write_positions
 from ..core.quality import count_flipped_triangles
 from ..core.clamped import smooth_clamped
-from ..properties import (METHOD_ITEMS, clamp_weights_property, invert_vertex_group_property, iterations_property,
-                          step_property, vertex_group_property)
+from ..core.implicit_smoothing import smooth_implicit
+from ..core.taubin import smooth_taubin
+from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
+                          invert_vertex_group_property, iterations_property, pass_band_property,
+                          preserve_volume_property, step_property, time_step_property, vertex_group_property)
 from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
 
-METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami"}
+METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
 
 
 def vertex_weights(operator, data):
@@ -31,13 +34,24 @@ def vertex_weights(operator, data):
     return weights
 
 
-def smooth_targets(operator, context, targets, method, iterations, step, clamp_weights=False):
+def explicit_smoother(method, clamp_weights=False):
+    """``smoother(V, topology, iterations, step, weights, progress) -> V'`` for UNIFORM / COTAN."""
+
+    def smoother(V, topology, iterations, step, weights, progress):
+        return smooth_clamped(V, topology, method, iterations, step, weights, progress, clamp_weights=clamp_weights)
+
+    return smoother
+
+
+def smooth_targets(operator, context, targets, method, iterations, step, clamp_weights=False, smoother=None):
     """Smoothed positions ``(n,3) float64`` of every target, nothing written yet (None if refused).
 
     Edit Mode smooths the selected vertices only; a vertex group scales each
     vertex's step by its weight (0 pins, 1 moves fully). ``clamp_weights``:
-    Laplace-Beltrami with each cotan edge weight clamped to >= 0.
+    Laplace-Beltrami with each cotan edge weight clamped to >= 0. ``smoother``
+    replaces the explicit UNIFORM/COTAN iteration (Taubin, implicit).
     """
+    smoother = smoother or explicit_smoother(method, clamp_weights)
     weights = [vertex_weights(operator, data) for data in targets]
     if any(w is False for w in weights):
         return None
@@ -46,8 +60,8 @@ def smooth_targets(operator, context, targets, method, iterations, step, clamp_w
         results = []
         for k, (data, w) in enumerate(zip(targets, weights)):
             try:
-                results.append(smooth_clamped(data.positions, data.topology, method, iterations, step, w,
-                                              progress.callback(k * iterations), clamp_weights=clamp_weights))
+                results.append(smoother(data.positions, data.topology, iterations, step, w,
+                                        progress.callback(k * iterations)))
             except ValueError as error:  # the core refuses results it cannot represent
                 operator.report({"ERROR"}, f"'{data.object.name}': {error} (mesh left unchanged)")
                 return None
@@ -95,6 +109,12 @@ def draw_method(layout, operator):
     layout.prop(operator, "method")
     if operator.method == "COTAN":
         layout.prop(operator, "clamp_weights")
+    elif operator.method == "TAUBIN":
+        layout.prop(operator, "taubin_laplacian")
+        layout.prop(operator, "pass_band")
+    elif operator.method == "IMPLICIT":
+        layout.prop(operator, "time_step")
+        layout.prop(operator, "preserve_volume")
 
 
 def flip_advice(flipped):
@@ -110,20 +130,50 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     bl_idname = "mesh.lapis_smooth"
     bl_label = "Lapis Smooth"
 
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="UNIFORM")
+    method: EnumProperty(name="Method", items=SMOOTH_METHOD_ITEMS, default="UNIFORM")
     clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     step: step_property()
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
+    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
+    pass_band: pass_band_property()
+    time_step: time_step_property()
+    preserve_volume: preserve_volume_property()
 
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
         draw_method(layout, self)
-        for name in ("iterations", "step"):
-            layout.prop(self, name)
+        layout.prop(self, "iterations")
+        if self.method != "IMPLICIT":
+            layout.prop(self, "step")
         draw_vertex_group(layout, self, context)
+
+    def smoother(self):
+        """The core function for ``method``, as ``smoother(V, topology, iterations, step, weights, progress)``."""
+        if self.method == "TAUBIN":
+            laplacian, pass_band = self.taubin_laplacian, typed(self.pass_band)
+
+            def taubin(V, topology, iterations, step, weights, progress):
+                return smooth_taubin(V, topology, laplacian, iterations, step, pass_band, weights, progress)
+
+            return taubin
+        if self.method == "IMPLICIT":
+            time_step, preserve_volume = typed(self.time_step), self.preserve_volume
+            self.implicit_notes = []
+
+            def implicit(V, topology, iterations, step, weights, progress):
+                X, info = smooth_implicit(V, topology, iterations, time_step, weights, preserve_volume, progress)
+                if not info.converged:
+                    self.implicit_notes.append("the implicit solver stopped before converging: "
+                                               "use a smaller time step or more iterations")
+                if preserve_volume and not info.volume_preserved and info.message:
+                    self.implicit_notes.append(info.message)
+                return X
+
+            return implicit
+        return explicit_smoother(self.method, self.clamp_weights)
 
     def execute(self, context):
         start = self.clock()
@@ -131,13 +181,16 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         if targets is None:
             return {"CANCELLED"}
         results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
-                                 self.clamp_weights)
+                                 smoother=self.smoother())
         if results is None:
             return {"CANCELLED"}
         flipped = write_all(self, targets, results)
         if flipped is None:
             return {"CANCELLED"}
         stuck = fixed_advice(targets)
+        notes = getattr(self, "implicit_notes", None)
+        if notes:
+            stuck += "; " + "; ".join(dict.fromkeys(notes))
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Smoothed {describe(targets)} in {self.clock() - start:.2f} s "
