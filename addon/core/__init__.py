@@ -2,25 +2,34 @@
 
 One algorithm per module: :mod:`.topology` (connectivity), :mod:`.laplace`
 (Laplacians, cotan weights, vertex areas), :mod:`.curvature`,
-:mod:`.smoothing`, :mod:`.enhancement`, :mod:`.quality` (flipped
-triangles), :mod:`.colormap` (value → colour).
+:mod:`.smoothing` (explicit), :mod:`.taubin`, :mod:`.implicit_smoothing`,
+:mod:`.enhancement`, :mod:`.quality` (flipped triangles), :mod:`.manifold`
+(bow-ties, orientation, coincident vertices), :mod:`.clamped` (cotan
+smoothing with clamped weights), :mod:`.colormap` (value → colour),
+:mod:`.value_export`, :mod:`.primitives` (shapes with analytic curvature).
 """
 
 from .topology import MeshTopology
 from .curvature import (
     curvature,
+    curvedness,
+    shape_index,
     gaussian_curvature,
     mean_curvature,
     principal_curvatures,
     uniform_mean_curvature,
 )
 from .smoothing import smooth, smooth_cotan, smooth_uniform
-from .enhancement import enhance
+from .enhancement import enhance, enhance_and_repair
+from .implicit_smoothing import smooth_implicit
+from .taubin import smooth_taubin
 from .quality import count_flipped_triangles
 
 __all__ = [
     "MeshTopology",
     "curvature",
+    "curvedness",
+    "shape_index",
     "gaussian_curvature",
     "mean_curvature",
     "principal_curvatures",
@@ -29,5 +38,8 @@ __all__ = [
     "smooth_cotan",
     "smooth_uniform",
     "enhance",
+    "enhance_and_repair",
+    "smooth_implicit",
+    "smooth_taubin",
     "count_flipped_triangles",
 ]
