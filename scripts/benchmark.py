@@ -569,7 +569,9 @@ def print_linearity(per_size):
         key = (r["op"], r["impl"])
         if key in t_small and t_small[key] > 0:
             ratio = r["seconds"] / t_small[key]
-            mark = "" if not r["impl"].startswith("lapis") else ("met" if ratio <= limit else "NOT MET")
+            mark = ""
+            if r["impl"].startswith("lapis_op"):
+                mark = ("met" if ratio <= limit else "NOT MET") if small >= 100_000 else "(target: 1M/100k)"
             print(f"  {OPERATIONS[r['op']]:<36} {IMPL_LABELS[r['impl']]:<40} {ratio:6.1f}  {mark}")
 
 

@@ -220,17 +220,15 @@ class MeshTopology:
 
     @property
     def directed_edges(self):
-        """``(target, source)``: (2e,) int64 each, every edge in both directions, sorted by target.
+        """``(target, source)``: (2e,) int64 each, every edge in both directions.
 
         The uniform Laplacian's neighbour sums gather ``x[source]`` and add it into ``target``.
+        (Sorting by target was measured: no faster for ``np.bincount``, and the sort costs.)
         """
 
         def build():
             e = self.edges
-            target = np.concatenate((e[:, 0], e[:, 1]))
-            source = np.concatenate((e[:, 1], e[:, 0]))
-            order = np.argsort(target, kind="stable")
-            return target[order], source[order]
+            return np.concatenate((e[:, 0], e[:, 1])), np.concatenate((e[:, 1], e[:, 0]))
 
         return self._cached("directed_edges", build)
 
