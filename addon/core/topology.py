@@ -51,7 +51,7 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
 def _unique_counts(keys):
     """``np.unique(keys, return_counts=True)`` for int64 ``keys``, by one in-place sort.
 
-    About 5x faster than ``np.unique`` here at millions of keys (numpy 2.x); ``keys`` is sorted.
+    About 2x less CPU than ``np.unique`` at 6M keys here (numpy 2.5); sorts ``keys`` in place.
     """
     keys.sort()
     if len(keys) == 0:
