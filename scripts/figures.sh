@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Renders every README figure and writes docs/figures/measurements.json and README_snippet.md.
-#   bash scripts/figures.sh            # full quality (about 5 minutes on 2 cores)
+# Renders every README figure and writes docs/figures/measurements.json, README_snippet.md and docs/beyond.md.
+#   bash scripts/figures.sh            # full quality, with docs/beyond.md (about 5 minutes on 2 cores)
+#   bash scripts/figures.sh --only extras   # only the additions beyond the exercise (x1..x7)
 #   bash scripts/figures.sh --quick    # low resolution preview
 # Uses .venv/bpy-5.3 (created by scripts/env.sh) plus requirements/docs.txt (matplotlib).
 set -euo pipefail

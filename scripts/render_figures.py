@@ -2,7 +2,14 @@
 that docs/signal_processing.md quotes.
 
     bash scripts/figures.sh                  # everything (creates the environment once)
-    python scripts/render_figures.py [--quick] [--only fig1,fig4] [--res 720] [--samples 24]
+    bash scripts/figures.sh --only extras    # just the additions beyond the exercise (x1..x7)
+    python scripts/render_figures.py [--quick] [--only fig1,fig4,x3,measure] [--res 720] [--samples 24]
+
+Groups: fig1..fig7 (the exercise), ex1..ex4 and drift (further results), measure (numbers of
+docs/signal_processing.md), extras = x1..x7 (issue 8: Taubin/implicit shrinkage, shape index
+and curvedness, vertex-group mask, enhance-and-repair, exported values and the legend's
+histogram, live enhancement with benchmark_live.py, a --jobs 2 batch run); the extras write
+docs/beyond.md and measurements.json["extras"].
 
 Every mesh change in a figure is a call of ``bpy.ops.mesh.lapis_curvature`` /
 ``lapis_smooth`` / ``lapis_enhance`` on the imported mesh; the script only
@@ -461,7 +468,9 @@ def _shrink_png(path, limit=380_000):
     im = Image.open(path).convert("RGB")
     q = im.quantize(colors=256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.FLOYDSTEINBERG)
     q.save(path, optimize=True)
-    if os.path.getsize(path) > limit:
+    for _ in range(4):  # still too big: scale down until it fits
+        if os.path.getsize(path) <= limit:
+            break
         scale = math.sqrt(limit / os.path.getsize(path)) * 0.95
         im = im.resize((int(im.width * scale), int(im.height * scale)), Image.Resampling.LANCZOS)
         im.quantize(colors=256, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
@@ -818,6 +827,519 @@ def drift():
 
 
 # ----------------------------------------------------------------------------------------------
+# Extras: the additions beyond the exercise (issue 8), docs/beyond.md
+# ----------------------------------------------------------------------------------------------
+
+EXTRAS = {}          # measurements.json["extras"]
+EXTRA_KEYS = ("x1", "x2", "x3", "x4", "x5", "x6", "x7")
+SHAPE_TICKS = [(-1.0, "cup"), (-0.5, "rut"), (0.0, "saddle"), (0.5, "ridge"), (1.0, "cap")]
+
+
+def _rms(a, b):
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+def _bar(ax, bar):
+    """A horizontal colour bar in ``ax``: dict(min, max, colormap, label, ticks=[(v, text)])."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    plt = _mpl()
+    sm = ScalarMappable(Normalize(bar["min"], bar["max"]), _cmap(bar["colormap"]))
+    cb = plt.colorbar(sm, cax=ax, orientation="horizontal", extend=bar.get("extend", "neither"))
+    if bar.get("ticks"):
+        cb.set_ticks([v for v, _ in bar["ticks"]])
+        cb.set_ticklabels([t for _, t in bar["ticks"]])
+    else:
+        cb.formatter.set_powerlimits((-3, 4))
+        cb.update_ticks()
+    cb.ax.tick_params(labelsize=8.5, length=2.5, pad=1.5)
+    cb.set_label(bar["label"], fontsize=9, labelpad=2)
+    return cb
+
+
+def compose_bars(paths, captions, out_name, title, bars, ncols=None, cap_h=0.8, note=None):
+    """Like :func:`compose` (identical crop, captions below), with a horizontal colour bar under
+    each panel whose ``bars[k]`` is a dict (None: no bar), so panels with different value
+    encodings each carry their own scale."""
+    import matplotlib.image as mpimg
+
+    plt = _mpl()
+    images = _crop_union([mpimg.imread(p) for p in paths])
+    n = len(images)
+    ncols = ncols or n
+    nrows = math.ceil(n / ncols)
+    h, w = images[0].shape[:2]
+    panel_w = 4.2
+    panel_h = panel_w * h / w
+    bar_h = 0.78 if any(bars) else 0.0
+    fig_w = max(panel_w * ncols, 7.4)
+    x0 = (fig_w - panel_w * ncols) / 2
+    title_h = 0.5
+    note_h = 0.35 if note else 0.0
+    cell = panel_h + bar_h + cap_h
+    fig_h = nrows * cell + title_h + note_h
+    fig = plt.figure(figsize=(fig_w, fig_h), facecolor=BACKGROUND)
+    for k, (im, cap) in enumerate(zip(images, captions)):
+        r, c = divmod(k, ncols)
+        left = x0 + c * panel_w
+        top = fig_h - title_h - r * cell
+        ax = fig.add_axes((left / fig_w, (top - panel_h) / fig_h, panel_w / fig_w, panel_h / fig_h))
+        rgb = im[..., :3] * im[..., 3:4] + np.array(BACKGROUND) * (1 - im[..., 3:4])
+        ax.imshow(np.clip(rgb, 0, 1), interpolation="lanczos")
+        ax.axis("off")
+        y = top - panel_h
+        if bars[k]:
+            cax = fig.add_axes(((left + 0.55) / fig_w, (y - 0.2) / fig_h, (panel_w - 1.1) / fig_w, 0.13 / fig_h))
+            _bar(cax, bars[k])
+        fig.text((left + panel_w / 2) / fig_w, (y - bar_h - 0.02) / fig_h, cap, ha="center", va="top",
+                 fontsize=10, linespacing=1.3, color="0.15")
+    fig.text(0.5, 1 - 0.12 / fig_h, title, ha="center", va="top", fontsize=13, weight="bold", color="0.1")
+    if note:
+        fig.text(0.5, 0.12 / fig_h, note, ha="center", va="bottom", fontsize=10.5, color="0.1")
+    out = os.path.join(OUT, out_name)
+    fig.savefig(out, dpi=_dpi(fig_w), facecolor=BACKGROUND)
+    plt.close(fig)
+    _shrink_png(out)
+    return out
+
+
+def _colored(ob, V, label, rgba):
+    s = Snapshot(ob, label)
+    s.V = V
+    s.colors = np.asarray(rgba, dtype=np.float32)
+    return s
+
+
+def _calls(params):
+    return [p for p in params]
+
+
+NOISE_SEED = 8
+NOISE_SIGMA = 0.35   # x mean edge length, along the vertex normals
+
+
+@figure("x1")
+def x1():
+    """Shrinkage: uniform vs Taubin vs implicit (with and without volume preservation) on a noisy bunny."""
+    from addon.core.colormap import map_colors
+    from addon.core.curvature import vertex_normals
+    from addon.core.implicit_smoothing import enclosed_volume
+
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    topo = topology_of(ob)
+    V = positions(ob)
+    e = topo.edges
+    h = float(np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1).mean())
+    diag = float(np.linalg.norm(V.max(0) - V.min(0)))
+    nrm = vertex_normals(V, topo)
+    rng = np.random.default_rng(NOISE_SEED)
+    Vn = V + (NOISE_SIGMA * h * rng.standard_normal(len(V)))[:, None] * nrm
+    vol0 = enclosed_volume(V, topo)
+    runs = [("noisy", None),
+            ("uniform", dict(method="UNIFORM", iterations=50, step=0.5)),
+            ("taubin", dict(method="TAUBIN", taubin_laplacian="UNIFORM", iterations=50, step=0.5, pass_band=0.1)),
+            ("implicit", dict(method="IMPLICIT", iterations=5, time_step=1.0, preserve_volume=False)),
+            ("implicit_pv", dict(method="IMPLICIT", iterations=5, time_step=1.0, preserve_volume=True))]
+    results, params, out = {}, [], {}
+    for key, props in runs:
+        set_positions(ob, Vn)
+        t = time.perf_counter()
+        if props:
+            params.append(op("smooth", **props))
+        X = positions(ob)
+        sec = time.perf_counter() - t
+        d = np.einsum("ij,ij->i", X - V, nrm) / h   # in mean edge lengths
+        results[key] = (X, d)
+        out[key] = {"volume_ratio": enclosed_volume(X, topo) / vol0,
+                    "rms_distance_to_clean_over_diagonal": _rms(X, V) / diag,
+                    "rms_normal_offset_over_mean_edge": float(np.sqrt(np.mean(d ** 2))),
+                    "mean_normal_offset_over_mean_edge": float(d.mean()),
+                    **({"seconds": sec, "operator": props} if props else {})}
+    hi = float(np.percentile(np.abs(results["uniform"][1]), 95))
+    set_positions(ob, V)
+    snaps = [Snapshot(ob, "clean")]
+    for key, _ in runs:
+        X, d = results[key]
+        snaps.append(_colored(ob, X, key, map_colors(d, None, -hi, hi, "coolwarm")))
+
+    def cap(key, text):
+        m = out[key]
+        return (f"{text}\nvolume ×{m['volume_ratio']:.4f}, "
+                f"RMS to clean {m['rms_distance_to_clean_over_diagonal'] * 100:.3f} % diag")
+
+    paths = render_snapshots(ob, snaps, BUNNY_VIEW, "x1")
+    compose(paths, ["clean bunny (reference)\nvolume ×1, RMS 0",
+                         cap("noisy", f"noisy: σ = {NOISE_SIGMA} mean edge\nalong the normals (seed {NOISE_SEED})"),
+                         cap("uniform", "uniform, 50 iterations (λ = ½)"),
+                         cap("taubin", "Taubin, 50 λ|μ pairs (λ = ½, k_PB = 0.1)"),
+                         cap("implicit", "implicit, 5 steps of t̃ = 1"),
+                         cap("implicit_pv", "implicit, 5 steps of t̃ = 1,\npreserve_volume")],
+            "x1_shrinkage.png", title="X1 · Shrinkage: uniform vs Taubin vs implicit smoothing of a noisy bunny",
+            colorbar={"min": -hi, "max": hi, "colormap": "coolwarm",
+                      "label": "offset from the clean surface along its normal\n(× mean edge length; blue: inside)"},
+            ncols=3)
+    EXTRAS["x1"] = {"mesh": "bunny.obj", "vertices": len(V), "mean_edge": h, "diagonal": diag,
+                    "noise": {"sigma_over_mean_edge": NOISE_SIGMA, "seed": NOISE_SEED,
+                              "direction": "vertex normals of the clean mesh",
+                              "numpy": "np.random.default_rng(seed).standard_normal(n)"},
+                    "color_range_normal_offset_over_mean_edge": [-hi, hi], "runs": out}
+
+
+X2_TIME_STEP = 1.0
+
+
+@figure("x2")
+def x2():
+    """Shape index and curvedness on Max Planck (ridges, ruts, cups and caps)."""
+    clear_scene()
+    ob = import_mesh("max_nice.obj")
+    shade(ob)
+    p0 = op("smooth", method="IMPLICIT", iterations=1, time_step=X2_TIME_STEP)
+    p1 = op("principal_curvatures", area="VORONOI", display="shape_index")
+    s_shape = Snapshot(ob, "shape index", "shape_index_color")
+    lg_shape = legend()
+    S = point_values(ob, "shape_index")
+    C = point_values(ob, "curvedness")
+    p2 = op("principal_curvatures", area="VORONOI", display="curvedness", range_mode="PERCENTILE", percentile=5.0)
+    s_curv = Snapshot(ob, "curvedness", "curvedness_color")
+    lg_curv = legend()
+    topo = topology_of(ob)
+    defined = ~topo.fixed_vertices
+    paths = render_snapshots(ob, [s_shape, s_curv], MAX_VIEW, "x2")
+    frac = {name: float(np.mean((S[defined] >= lo) & (S[defined] < hi))) for name, lo, hi in
+            (("cup", -1.0, -0.75), ("rut", -0.75, -0.25), ("saddle", -0.25, 0.25), ("ridge", 0.25, 0.75),
+             ("cap", 0.75, 1.01))}
+    compose_bars(paths, ["shape index S = (2/π) atan((k1 + k2)/(k1 − k2)):\nnose and brows ridge/cap, "
+                         "eye sockets\nand the mouth line cup/rut",
+                         f"curvedness C = √((k1² + k2²)/2):\nhow strongly curved, whatever the shape\n"
+                         f"(5–95 % range {lg_curv['min']:.3g} … {lg_curv['max']:.3g})"],
+                 "x2_shape_index_curvedness.png",
+                 "X2 · Principal curvatures: shape index and curvedness (Max Planck)",
+                 [{"min": -1.0, "max": 1.0, "colormap": lg_shape["colormap"], "label": "shape index",
+                   "ticks": [(v, f"{t}\n{v:+g}" if v else f"{t}\n0") for v, t in SHAPE_TICKS]},
+                  {"min": lg_curv["min"], "max": lg_curv["max"], "colormap": lg_curv["colormap"],
+                   "extend": "both", "label": "curvedness (1/length)"}])
+    EXTRAS["x2"] = {"mesh": "max_nice.obj", "operators": [p0, p1, p2], "legend_shape_index": lg_shape,
+                    "legend_curvedness": lg_curv, "shape_index_fraction_by_class": frac,
+                    "shape_index_median": float(np.median(S[defined])),
+                    "curvedness_median": float(np.median(C[defined])), "boundary_vertices": int((~defined).sum())}
+
+
+HEAD_CENTER_REL = (0.12, 0.4, 0.62)   # of the bunny's world bounding box (x, y, z)
+HEAD_RADII = (0.15, 0.27)           # x diagonal: weight 1 inside the first, 0 outside the second
+
+
+def head_weights(V):
+    """Position-based soft mask: 1 near the bunny's head, smoothstep falloff to 0."""
+    lo, hi = V.min(0), V.max(0)
+    c = lo + np.array(HEAD_CENTER_REL) * (hi - lo)
+    diag = np.linalg.norm(hi - lo)
+    r = np.linalg.norm(V - c, axis=1) / diag
+    t = np.clip((HEAD_RADII[1] - r) / (HEAD_RADII[1] - HEAD_RADII[0]), 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+@figure("x3")
+def x3():
+    """Vertex-group mask: enhance only the bunny's head."""
+    from addon.core.colormap import map_colors
+
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    V0 = positions(ob)
+    W = np.round(head_weights(world_points(ob, V0)), 3)
+    group = ob.vertex_groups.new(name="head")
+    for value in np.unique(W[W > 0]):
+        idx = np.flatnonzero(W == value)
+        group.add(idx.tolist(), float(value), "REPLACE")
+    before = Snapshot(ob, "before")
+    props = dict(method="COTAN", iterations=20, alpha=4.0, step=0.5, vertex_group="head")
+    p = op("enhance", **props)
+    after = Snapshot(ob, "after")
+    mask = _colored(ob, V0, "mask", map_colors(W, None, 0.0, 1.0, "viridis"))
+    # Unmasked reference: the same enhancement everywhere, to compare the moves.
+    set_positions(ob, V0)
+    op("enhance", **{k: v for k, v in props.items() if k != "vertex_group"})
+    full = positions(ob)
+    set_positions(ob, V0)
+    move = np.linalg.norm(after.V - V0, axis=1)
+    full_move = np.linalg.norm(full - V0, axis=1)
+    inside, outside, soft = W >= 0.999, W <= 0.0, (W > 0) & (W < 0.999)
+    # Close-up on the head and the shoulders (all of the falloff and some pinned body).
+    Wp = world_points(ob, V0)
+    lo_, hi_ = Wp.min(0), Wp.max(0)
+    W_near = np.linalg.norm(Wp - (lo_ + np.array(HEAD_CENTER_REL) * (hi_ - lo_)), axis=1) < \
+        1.45 * HEAD_RADII[1] * np.linalg.norm(hi_ - lo_)
+    paths = render_snapshots(ob, [before, mask, after], BUNNY_VIEW, "x3", focus=W_near)
+    m = {"vertices_weight_1": int(inside.sum()), "vertices_weight_0": int(outside.sum()),
+         "vertices_soft": int(soft.sum()),
+         "max_move_weight_0": float(move[outside].max()),
+         "rms_move_weight_1_over_unmasked": float(np.sqrt(np.mean(move[inside] ** 2)) /
+                                                  np.sqrt(np.mean(full_move[inside] ** 2))),
+         "rms_move_soft_over_unmasked": float(np.sqrt(np.mean(move[soft] ** 2)) /
+                                              np.sqrt(np.mean(full_move[soft] ** 2)))}
+    compose_bars(paths, ["input", "vertex group 'head' (weights as colours):\n"
+                         f"1 within {HEAD_RADII[0]:g}, 0 beyond {HEAD_RADII[1]:g} diagonals,\nsmoothstep between",
+                         "enhance 20 Laplace–Beltrami iterations, α = 4,\nvertex_group='head': the body "
+                         f"stays exactly\n(max move at weight 0: {m['max_move_weight_0']:g})"],
+                 "x3_vertex_group_mask.png", "X3 · A vertex-group mask: enhance only the bunny's head",
+                 [None, {"min": 0.0, "max": 1.0, "colormap": "viridis", "label": "weight (0 pins, 1 moves fully)"},
+                  None])
+    EXTRAS["x3"] = {"mesh": "bunny.obj", "operator": p,
+                    "mask": {"center_rel_bbox": HEAD_CENTER_REL, "radii_over_diagonal": HEAD_RADII,
+                             "falloff": "smoothstep"}, **m}
+
+
+@figure("x4")
+def x4():
+    """Enhance and Repair: the one-operator Figure 7, and a run that stops early."""
+    from addon.core.enhancement import enhance_and_repair
+    from addon.core.enhancement import enhance
+    from addon.core.smoothing import smooth
+
+    clear_scene()
+    ob = import_mesh("max_nice.obj")
+    shade(ob)
+    topo = topology_of(ob)
+    V0 = positions(ob)
+    before = Snapshot(ob, "input")
+    runs = {"fig7": dict(rounds=3, method="COTAN", iterations=10, alpha=2.0, step=0.5, repair_iterations=2,
+                         max_extra_repair=20),
+            "stops": dict(rounds=3, method="COTAN", iterations=10, alpha=2.5, step=0.5, repair_iterations=2,
+                          max_extra_repair=0)}
+    snaps, out = [before], {}
+    for key, props in runs.items():
+        set_positions(ob, V0)
+        p = op("enhance_repair", **props)
+        X = positions(ob)
+        _, log = enhance_and_repair(V0, topo, props["rounds"], props["method"], props["iterations"],
+                                    props["alpha"], props["step"], props["repair_iterations"],
+                                    props["max_extra_repair"])
+        out[key] = {"operator": p, "log": log, "kept_rounds": sum(r["kept"] for r in log),
+                    "fold_edges": int(len(fold_edges(X, topo)))}
+        snaps.append(Snapshot(ob, key))
+    # Figure 7 by hand (3 x enhance, 2 uniform iterations): the operator gives the same mesh.
+    Y = V0
+    for _ in range(3):
+        Y = smooth(enhance(Y, topo, "COTAN", 10, 2.0, 0.5), topo, "UNIFORM", 2, 0.5)
+    out["fig7"]["max_difference_to_manual_sequence"] = float(np.abs(snaps[1].V - Y).max())
+    # The round the second run undid, as it would have been kept.
+    Z = snaps[2].V
+    Z = smooth(enhance(Z, topo, "COTAN", 10, 2.5, 0.5), topo, "UNIFORM", 2, 0.5)
+    out["stops"]["undone_round_fold_edges"] = int(len(fold_edges(Z, topo)))
+    set_positions(ob, V0)
+
+    def logline(log):
+        return "\n".join(f"round {r['round']}: {r['flipped_after_enhance']} flipped → {r['flipped_after_repair']} "
+                         f"after {r['repair_iterations']} it.{'' if r['kept'] else ' — undone'}" for r in log)
+
+    paths = render_snapshots(ob, snaps, MAX_VIEW, "x4")
+    compose_bars(paths, ["input", "rounds=3, α = 2, repair_iterations=2\n" + logline(out["fig7"]["log"]),
+                         "rounds=3, α = 2.5, repair_iterations=2,\nmax_extra_repair=0: stops early\n"
+                         + logline(out["stops"]["log"]) + f"\n(result: the mesh after round {out['stops']['kept_rounds']})"],
+                 "x4_enhance_repair.png", "X4 · Enhance and Repair: Figure 7 as one operator, and an early stop",
+                 [None, None, None], cap_h=1.45)
+    EXTRAS["x4"] = {"mesh": "max_nice.obj", **out}
+
+
+@figure("x5")
+def x5():
+    """The exported values as a histogram, beside the panel's sparkline."""
+    import csv
+
+    clear_scene()
+    ob = import_mesh("bunny.obj")
+    shade(ob)
+    p0 = op("curvature", kind="MEAN", range_mode="PERCENTILE", percentile=5.0)
+    lg = legend()
+    spark = bpy.context.scene.lapis.legend_histogram
+    snap = Snapshot(ob, "H", "mean_curvature_color")
+    path = os.path.join(TMP, "bunny_values.csv")
+    res = bpy.ops.mesh.lapis_export_values(filepath=path, file_format="CSV")
+    if "FINISHED" not in res:
+        raise RuntimeError(f"mesh.lapis_export_values returned {res}")
+    p1 = {"operator": "mesh.lapis_export_values", "filepath": "bunny_values.csv", "file_format": "CSV"}
+    with open(path) as fh:
+        header = next(csv.reader(fh))
+    table = np.loadtxt(path, delimiter=",", skiprows=1)
+    H = table[:, header.index("mean_curvature")]
+    topo = topology_of(ob)
+    defined = ~topo.fixed_vertices
+    shown = H[defined]
+    lo, hi = lg["min"], lg["max"]
+    paths = render_snapshots(ob, [snap], BUNNY_VIEW, "x5")
+    import matplotlib.image as mpimg
+
+    plt = _mpl()
+    im = _crop_union([mpimg.imread(paths[0])])[0]
+    fig = plt.figure(figsize=(12.0, 4.9), facecolor=BACKGROUND)
+    ax = fig.add_axes((0.0, 0.2, 0.3, 0.68))
+    rgb = im[..., :3] * im[..., 3:4] + np.array(BACKGROUND) * (1 - im[..., 3:4])
+    ax.imshow(np.clip(rgb, 0, 1), interpolation="lanczos")
+    ax.axis("off")
+    ax.set_title("mean curvature H (viridis, 5–95 % clamp)", fontsize=10)
+    _bar(fig.add_axes((0.04, 0.12, 0.22, 0.035)), {"min": lo, "max": hi, "colormap": lg["colormap"],
+                                                   "extend": "both", "label": "H (1/length)"})
+    cmap = _cmap(lg["colormap"])
+    # Histogram of every exported value up to the 99.5th percentile.
+    top = float(np.percentile(shown, 99.5))
+    a1 = fig.add_axes((0.37, 0.44, 0.6, 0.44))
+    counts, edges, patches = a1.hist(shown, bins=120, range=(0.0, top), color="0.6")
+    for c, left, patch in zip(counts, edges[:-1], patches):
+        patch.set_facecolor(cmap(np.clip((left - lo) / (hi - lo), 0, 1)))
+    a1.axvspan(lo, hi, color="0.5", alpha=0.1, zorder=0)
+    a1.set_ylim(0, counts.max() * 1.3)
+    for v, t in ((lo, "5th percentile"), (hi, "95th percentile")):
+        a1.axvline(v, color="0.2", lw=1.0, ls="--")
+        a1.text(v, counts.max() * 1.27, f" {t} = {v:.4g}", fontsize=8.5, va="top", color="0.2")
+    a1.text(0.5 * (lo + hi), counts.max() * 1.12, "colour range (values outside are clamped)", fontsize=8.5,
+            ha="center", va="top", color="0.35")
+    a1.set_xlim(0, top)
+    a1.set_ylabel("vertices")
+    a1.set_xlabel("H (1/length), from the exported CSV", labelpad=1)
+    a1.set_title(f"{len(shown):,} values of mean_curvature in bunny_values.csv "
+                 f"(max {shown.max():.4g}; axis cut at the 99.5th percentile {top:.4g})", fontsize=10)
+    a1.set_facecolor("white")
+    # The legend's 24-bin clamped histogram and its sparkline.
+    a2 = fig.add_axes((0.37, 0.17, 0.6, 0.12))
+    c24, e24 = np.histogram(np.clip(shown, lo, hi), bins=24, range=(lo, hi))
+    a2.bar(0.5 * (e24[1:] + e24[:-1]), c24, width=(hi - lo) / 24 * 0.92,
+           color=[cmap(k / 23) for k in range(24)])
+    a2.set_xlim(lo, hi)
+    a2.set_yticks([])
+    a2.set_facecolor("white")
+    a2.tick_params(labelsize=8.5)
+    a2.set_title("what the panel's legend bins: 24 bins on [5th, 95th percentile], values outside clamped "
+                 "into the end bins", fontsize=9.5)
+    # The sparkline string as the panel shows it, one character under each of the 24 bins.
+    fig.text(0.365, 0.035, "legend_histogram:", fontsize=9.5, color="0.2", va="baseline", ha="right")
+    for k, ch in enumerate(spark):
+        fig.text(0.37 + 0.6 * (k + 0.5) / len(spark), 0.035, ch, fontsize=19, family="DejaVu Sans Mono",
+                 va="baseline", ha="center", color="0.1")
+    fig.text(0.5, 0.975, "X5 · Exported values and the legend's histogram (bunny, Laplace–Beltrami mean curvature)",
+             ha="center", va="top", fontsize=13, weight="bold", color="0.1")
+    out = os.path.join(OUT, "x5_histogram.png")
+    fig.savefig(out, dpi=_dpi(12.0), facecolor=BACKGROUND)
+    plt.close(fig)
+    _shrink_png(out)
+    spark_check = "".join(__import__("addon.core.colormap", fromlist=["sparkline"]).sparkline(
+        H, defined, lo, hi))
+    EXTRAS["x5"] = {"mesh": "bunny.obj", "operators": [p0, p1], "csv_columns": header, "rows": int(len(table)),
+                    "legend_min": lo, "legend_max": hi, "legend_histogram": spark,
+                    "sparkline_from_csv_values": spark_check, "sparkline_matches_csv": spark_check == spark,
+                    "max": float(shown.max()), "clamped_below": int((shown < lo).sum()), "clamped_above": int((shown > hi).sum()),
+                    "max_abs_difference_csv_vs_attribute": float(np.abs(H - point_values(ob, "mean_curvature")).max())}
+
+
+def _run_script(script, args):
+    import subprocess
+
+    binary = bpy.app.binary_path
+    cmd = ([binary, "--background", "--factory-startup", "--python", script, "--"] if binary
+           else [sys.executable, script]) + list(args)
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True)
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@figure("x6")
+def x6():
+    """Live enhancement: α = 1, 1.5, 2, 3 from one cached smoothing; updates/s at 100k vertices."""
+    import re
+
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.smoothing import smooth
+
+    clear_scene()
+    ob = import_mesh("max_nice.obj")
+    shade(ob)
+    data = read_mesh(ob)
+    t = time.perf_counter()
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5)])
+    setup = time.perf_counter() - t
+    alphas = (1.0, 1.5, 2.0, 3.0)
+    snaps, ms = [], []
+    for a in alphas:
+        t = time.perf_counter()
+        session.apply(a)
+        bpy.context.view_layer.update()
+        ms.append(1000 * (time.perf_counter() - t))
+        snaps.append(Snapshot(ob, f"{a:g}"))
+    session.restore()
+    # The operator with the same α gives the same mesh (its EXEC path = one blend).
+    op("enhance", method="COTAN", iterations=10, alpha=2.0, step=0.5)
+    diff = float(np.abs(positions(ob) - snaps[2].V).max())
+    set_positions(ob, data.positions)
+    code, stdout, stderr = _run_script(os.path.join(HERE, "benchmark_live.py"), ["--vertices", "100000",
+                                                                                  "--updates", "60"])
+    line = next((s for s in stdout.splitlines() if "updates/s" in s), "")
+    m = re.search(r"([\d,]+) vertices: setup .*? ([\d.]+) s; (\d+) updates in ([\d.]+) s = (\d+) updates/s "
+                  r"\(([\d.]+) ms each", line)
+    bench = {"command": "python scripts/benchmark_live.py --vertices 100000 --updates 60", "output": line,
+             "exit_code": code}
+    if m:
+        bench.update(vertices=int(m.group(1).replace(",", "")), setup_seconds=float(m.group(2)),
+                     updates=int(m.group(3)), seconds=float(m.group(4)), updates_per_second=int(m.group(5)),
+                     ms_per_update=float(m.group(6)))
+    else:
+        print("x6: benchmark_live.py output not understood:", stdout[-500:], stderr[-500:], flush=True)
+    rate = bench.get("updates_per_second")
+    paths = render_snapshots(ob, snaps, MAX_VIEW, "x6")
+    compose_bars(paths, [f"α = {a:g}" + (" (the input)" if a == 1 else "") + f"\n{v:.1f} ms: blend, write, depsgraph update"
+                         for a, v in zip(alphas, ms)],
+                 "x6_live_enhancement.png",
+                 "X6 · Live enhancement: α = 1, 1.5, 2, 3 from one cached smoothing", [None] * 4,
+                 note=f"One LiveEnhancement: 10 Laplace–Beltrami iterations once ({setup:.2f} s, "
+                      f"{len(data.positions):,} vertices), then each α is one blend and one write. "
+                      f"scripts/benchmark_live.py: {rate if rate else '?'} updates/s at "
+                      f"{bench.get('vertices', 100000):,} vertices (target ≥ 20).")
+    EXTRAS["x6"] = {"mesh": "max_nice.obj", "vertices": len(data.positions), "smoothing": "COTAN, 10 iterations, λ = 0.5",
+                    "setup_seconds": setup, "alphas": list(alphas), "ms_per_update_here": ms,
+                    "max_difference_alpha2_vs_lapis_enhance": diff, "benchmark_100k": bench}
+
+
+@figure("x7")
+def x7():
+    """Batch at scale: data/*.obj plus one broken file, --jobs 2; the summary table."""
+    import shutil
+
+    folder = tempfile.mkdtemp(prefix="lapis_batch_")
+    with open(os.path.join(folder, "broken.obj"), "w") as fh:
+        fh.write("this is not a mesh\n")
+    out = os.path.join(folder, "out")
+    args = ["data/*.obj", os.path.join(folder, "broken.obj"), "--jobs", "2", "--out", out, "--values", "csv",
+            "--step", "smooth:taubin,iterations=10", "--step", "principal"]
+    t = time.perf_counter()
+    code, stdout, stderr = _run_script(os.path.join(HERE, "lapis_batch.py"), args)
+    wall = time.perf_counter() - t
+    import re
+
+    lines = stdout.splitlines()
+    start = next((i for i, s in enumerate(lines) if s.startswith("lapis: summary")), None)
+    table = lines[start:] if start is not None else lines[-12:]
+    # The temporary folder's name, shortened to $TMP, and the columns re-aligned.
+    rows = [re.split(r"\s{2,}", r.strip().replace(folder, "$TMP"), maxsplit=4) for r in table[1:]]
+    body = [r for r in rows if len(r) == 5]
+    widths = [max(len(r[k]) for r in body) for k in range(4)]
+    table = [table[0]] + ["  " + "  ".join([r[0].ljust(widths[0]), r[1].ljust(widths[1]), r[2].rjust(widths[2]),
+                                            r[3].rjust(widths[3]), r[4]]).rstrip() if len(r) == 5
+                          else " ".join(r).replace(folder, "$TMP") for r in rows]
+    written = sorted(os.listdir(out)) if os.path.isdir(out) else []
+    EXTRAS["x7"] = {"command": "python scripts/lapis_batch.py 'data/*.obj' $TMP/broken.obj --jobs 2 --out $TMP/out "
+                               "--values csv --step smooth:taubin,iterations=10 --step principal",
+                    "broken_file": "$TMP/broken.obj containing the text 'this is not a mesh'",
+                    "exit_code": code, "wall_seconds": wall, "summary": table,
+                    "stderr_errors": [s.replace(folder, "$TMP") for s in stderr.splitlines() if "error" in s.lower()],
+                    "files_written": written,
+                    "partial_files_of_broken": [f for f in written if f.startswith("broken")]}
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------------
 # Pure measurements (no rendering)
 # ----------------------------------------------------------------------------------------------
 
@@ -987,6 +1509,190 @@ def _spectrum_plot(mu, e0, es, ee, ec, pred, pred_e, gain, gain_e, big, N, lam):
 # ----------------------------------------------------------------------------------------------
 
 
+def _call(p):
+    props = ", ".join(f"{a}={v!r}" if isinstance(v, str) else f"{a}={v:g}" if isinstance(v, float)
+                      else f"{a}={v}" for a, v in p.items() if a != "operator")
+    return f"`bpy.ops.{p['operator']}({props})`"
+
+
+def write_beyond(x, settings):
+    """docs/beyond.md: one section per addition beyond the exercise, numbers from measurements.json."""
+    x1, x2, x3, x4, x5, x6, x7 = (x[k] for k in EXTRA_KEYS)
+    L = ["# Beyond the exercise: pictures and measurements", "",
+         "Every picture below is rendered by `bash scripts/figures.sh` (or only these: "
+         "`bash scripts/figures.sh --only extras`) with Cycles on the CPU, through Lapis' own operators on the "
+         "meshes in `data/`; the numbers are measured by the same run and stored under `\"extras\"` in "
+         "[figures/measurements.json](figures/measurements.json) "
+         f"({settings['resolution']} px per panel, {settings['samples']} samples, Blender {settings['blender']}). "
+         "This page is written by the script, so the text and the numbers always come from the same run.", ""]
+
+    # X1
+    r = x1["runs"]
+    L += ["## Taubin λ|μ and implicit smoothing: smoothing without shrinking", "",
+          "![X1](figures/x1_shrinkage.png)", "",
+          f"The clean bunny ({x1['vertices']:,} vertices) gets seeded noise along its vertex normals, "
+          f"σ = {x1['noise']['sigma_over_mean_edge']} × the mean edge length "
+          f"(`numpy.random.default_rng({x1['noise']['seed']})`, mean edge {x1['mean_edge']:.4g} mesh units); each run starts "
+          "from that same noisy mesh. Colours: the offset of each vertex from its clean position along the clean "
+          "normal, in mean edge lengths (blue: moved inside), same scale in every panel.", "",
+          "| run (each from the noisy mesh) | operator call | volume / clean | RMS distance to clean (% of diagonal) "
+          "| mean normal offset (mean edges) | time |", "|---|---|---|---|---|---|",
+          f"| noisy input | — | {r['noisy']['volume_ratio']:.4f} | "
+          f"{r['noisy']['rms_distance_to_clean_over_diagonal'] * 100:.3f} | "
+          f"{r['noisy']['mean_normal_offset_over_mean_edge']:+.3f} | |"]
+    names = {"uniform": "uniform ×50", "taubin": "Taubin ×50", "implicit": "implicit, 5 × t̃ = 1",
+             "implicit_pv": "implicit, 5 × t̃ = 1, preserve volume"}
+    for k, label in names.items():
+        m = r[k]
+        L.append(f"| {label} | {_call({'operator': 'mesh.lapis_smooth', **m['operator']})} | "
+                 f"{m['volume_ratio']:.4f} | {m['rms_distance_to_clean_over_diagonal'] * 100:.3f} | "
+                 f"{m['mean_normal_offset_over_mean_edge']:+.3f} | {m['seconds']:.2f} s |")
+    L += ["",
+          f"Uniform smoothing removes the noise and shrinks the bunny by {(1 - r['uniform']['volume_ratio']) * 100:.1f} % "
+          "of its volume — most at the ears and paws, where the curvature is high (blue), while the creases at the "
+          "neck and the haunch fill in (red): it ends up farther from the clean surface than the noisy input. "
+          f"Taubin's alternating λ = ½ and μ = 1/(k_PB − 1/λ) ≈ {1 / (0.1 - 2):.4f} steps pass the low "
+          f"frequencies unchanged: volume ×{r['taubin']['volume_ratio']:.4f} and the smallest distance to the "
+          f"clean mesh ({r['taubin']['rms_distance_to_clean_over_diagonal'] * 100:.3f} % of the diagonal, "
+          f"below the noise's {r['noisy']['rms_distance_to_clean_over_diagonal'] * 100:.3f} %). "
+          "Implicit smoothing `(M − tL) x' = M x` is a mean-curvature flow: five steps of t̃ = 1 (t = t̃ h̄², "
+          "h̄ the mean edge length, about 40 explicit iterations) shrink it like the uniform run "
+          f"(×{r['implicit']['volume_ratio']:.4f}). `preserve_volume` rescales about the centroid after every step and "
+          f"gives the volume back (×{r['implicit_pv']['volume_ratio']:.4f}), but not the shape: the ears stay thinner "
+          "and the body is pushed out instead (red), so the RMS distance does not improve "
+          f"({r['implicit_pv']['rms_distance_to_clean_over_diagonal'] * 100:.3f} %). Use Taubin to denoise without "
+          "losing size, implicit smoothing for large, stable steps (any t̃ converges) and fairing.", ""]
+
+    # X2
+    f = x2["shape_index_fraction_by_class"]
+    L += ["## Principal curvatures, shape index and curvedness", "",
+          "![X2](figures/x2_shape_index_curvedness.png)", "",
+          "Max Planck (`data/max_nice.obj`), after one light implicit smoothing step (the scan's grain would "
+          "otherwise dominate a scale-free quantity like the shape index):", ""]
+    L += [f"{i}. {_call(p)}" for i, p in enumerate(x2["operators"], 1)]
+    L += ["",
+          "`k1, k2 = H ± √max(H² − K, 0)` from the signed mean curvature and the Gaussian curvature (mixed Voronoi "
+          "area), written as `principal_curvature_max`, `principal_curvature_min`, `shape_index` and `curvedness` "
+          "in one call; `display` only picks which one the colour attribute shows. The shape index "
+          "`S = (2/π) atan((k1 + k2)/(k1 − k2))` has a fixed meaning, so its colours are always the fixed range "
+          "[−1, 1] (coolwarm): −1 cup, −0.5 rut, 0 saddle, +0.5 ridge, +1 cap. The convex forehead, nose, "
+          "cheeks and chin are mostly ridge and cap (red); the eye sockets, the line of the mouth and the folds "
+          "beside the nose are ruts and cups (blue), with saddles (white) where the two meet. Curvedness `C = √((k1² + k2²)/2)` (how strongly, "
+          "whatever the shape; viridis, 5–95 % clamp "
+          f"{x2['legend_curvedness']['min']:.3g} … {x2['legend_curvedness']['max']:.3g}) marks the same features "
+          "by strength. Share of the interior vertices per shape class (S in [−1, −0.75), [−0.75, −0.25), "
+          "[−0.25, 0.25), [0.25, 0.75), [0.75, 1]): "
+          + ", ".join(f"{k} {v * 100:.0f} %" for k, v in f.items())
+          + f"; the {x2['boundary_vertices']} boundary vertices have no value (grey). "
+          "`use_evaluated=True` computes all of this on the mesh with its modifiers applied.", ""]
+
+    # X3
+    L += ["## Vertex-group masks", "", "![X3](figures/x3_vertex_group_mask.png)", "",
+          "A vertex group `head` with a soft position-based falloff (weight 1 within "
+          f"{x3['mask']['radii_over_diagonal'][0]} bounding-box diagonals of a point in the head, 0 beyond "
+          f"{x3['mask']['radii_over_diagonal'][1]}, smoothstep between; the script builds it with "
+          "`obj.vertex_groups.new(name='head').add(...)`), then:", "",
+          f"1. {_call(x3['operator'])}", "",
+          f"{x3['vertices_weight_0']:,} vertices have weight 0: their largest move is "
+          f"{x3['max_move_weight_0']:g} — pinned exactly. The {x3['vertices_weight_1']:,} vertices of weight 1 "
+          f"move {x3['rms_move_weight_1_over_unmasked']:.4f} × as far (RMS) as without a mask, the "
+          f"{x3['vertices_soft']:,} in the falloff {x3['rms_move_soft_over_unmasked']:.2f} ×, so the enhanced head "
+          "blends into the untouched body without a seam. The weight scales every smoothing step of a vertex "
+          "(`x + w λ L(x)`), so enhancement `x_out + α (x_in − x_out)` leaves weight-0 vertices where they are. "
+          "`invert_vertex_group=True` uses 1 − weight (the group marks what stays). The same two properties work "
+          "on `mesh.lapis_smooth` (every method), `mesh.lapis_enhance` and `mesh.lapis_enhance_repair`.", ""]
+
+    # X4
+    a, b = x4["fig7"], x4["stops"]
+
+    def logrows(log):
+        return [f"| {e['round']} | {e['flipped_after_enhance']} | {e['repair_iterations']} | "
+                f"{e['flipped_after_repair']} | {'kept' if e['kept'] else 'undone, stop'} |" for e in log]
+
+    L += ["## Enhance and Repair: Figure 7 as one operator", "", "![X4](figures/x4_enhance_repair.png)", "",
+          f"1. {_call(a['operator'])}", "",
+          "| round | flipped after enhance | uniform repair iterations used | flipped after repair | |",
+          "|---|---|---|---|---|"] + logrows(a["log"]) + [
+          "",
+          "Each round enhances, then runs `repair_iterations` uniform smoothing iterations, and adds single "
+          "iterations (up to `max_extra_repair`) while triangles are still flipped relative to the round's start. "
+          "With the exercise's parameters every round is repaired by its 2 iterations, so the operator gives "
+          "Figure 7's mesh (three times `mesh.lapis_enhance(method='COTAN', iterations=10, alpha=2)` then "
+          "`mesh.lapis_smooth(method='UNIFORM', iterations=2)`; largest coordinate difference "
+          f"{a['max_difference_to_manual_sequence']:.2g}, float32 storage). A larger α with no extra repair "
+          "allowed:", "",
+          f"1. {_call(b['operator'])}", "",
+          "| round | flipped after enhance | uniform repair iterations used | flipped after repair | |",
+          "|---|---|---|---|---|"] + logrows(b["log"]) + [
+          "",
+          f"Round {b['log'][-1]['round']} leaves {b['log'][-1]['flipped_after_repair']} triangle flipped, so the "
+          f"operator undoes that round, stops, and reports it (a WARNING: “stopped early: … round "
+          f"{b['log'][-1]['round']}: {b['log'][-1]['flipped_after_repair']} triangle still flipped after "
+          f"{b['log'][-1]['repair_iterations']} uniform iterations, so that round was undone”); the result is the "
+          f"mesh after round {b['kept_rounds']}. The logs above come from `addon.core.enhancement.enhance_and_repair` "
+          "with the same parameters (the function the operator calls). Fold edges (dihedral > 90°) of the result: "
+          f"{a['fold_edges']} for α = 2, {b['fold_edges']} for the early stop ({b['undone_round_fold_edges']} if "
+          "the unrepaired round had been kept).", ""]
+
+    # X5
+    L += ["## Exported values and the legend's histogram", "", "![X5](figures/x5_histogram.png)", "",
+          f"1. {_call(x5['operators'][0])}",
+          f"2. {_call(x5['operators'][1])}", "",
+          f"The CSV has the columns `{','.join(x5['csv_columns'])}` and {x5['rows']:,} rows; read back with numpy its "
+          f"`mean_curvature` column equals the attribute to {x5['max_abs_difference_csv_vs_attribute']:.2g} "
+          "(written with 9 significant digits; `file_format='NPY'` writes one float32 `.npy` per value "
+          "instead, plus `<name>.positions.npy`). The histogram shows why the colour range is clamped: the values "
+          f"have a long tail (up to {x5['max']:.4g} on the bunny's sharpest creases), and the 5th–95th "
+          f"percentile range {x5['legend_min']:.4g} … {x5['legend_max']:.4g} keeps the colours for the bulk "
+          f"({x5['clamped_below']:,} vertices below and {x5['clamped_above']:,} above are clamped). The sidebar "
+          "legend shows the same range and, as `scene.lapis.legend_histogram`, a 24-bin histogram of the "
+          "clamped values on that range as block characters:", "",
+          f"    {x5['legend_histogram']}", "",
+          "(the last bin rises again because every value above the 95th percentile is clamped into it, the "
+          "first holds the values below the 5th). Recomputed from the CSV's values with "
+          "`addon.core.colormap.sparkline`, the string is "
+          + ("identical." if x5["sparkline_matches_csv"] else "different (see measurements.json)."),
+          "Alongside it the panel shows `legend_min`, `legend_max`, the colour swatches and the count of "
+          "vertices without a value.", ""]
+
+    # X6
+    bench = x6["benchmark_100k"]
+    L += ["## Live enhancement", "", "![X6](figures/x6_live_enhancement.png)", "",
+          "`mesh.lapis_enhance_live` (sidebar: Live Enhance; Enter/Apply keeps it as one undo step, Esc/Cancel "
+          "restores the mesh) smooths once and caches `x_out`; every change of the sidebar's α is then "
+          "`x_out + α (x_in − x_out)` and one position write. The strip is four `LiveEnhancement.apply(α)` "
+          f"calls (`addon/blender/live.py`) on one cache of {x6['vertices']:,} vertices ({x6['smoothing']}, "
+          f"{x6['setup_seconds']:.2f} s once), each followed by a depsgraph update: "
+          + ", ".join(f"α = {a_:g} {m_:.1f} ms" for a_, m_ in zip(x6["alphas"], x6["ms_per_update_here"]))
+          + ". α = 2 from the cache equals `mesh.lapis_enhance(method='COTAN', iterations=10, alpha=2)` "
+          + ("exactly (largest coordinate difference 0)." if x6["max_difference_alpha2_vs_lapis_enhance"] == 0 else
+             f"to {x6['max_difference_alpha2_vs_lapis_enhance']:.2g}."), "",
+          f"Speed at 100k vertices (`{bench['command']}`, a torus of {bench.get('vertices', 0):,} vertices with "
+          "noise; one update = blend, write, depsgraph update):", "",
+          f"    {bench['output']}", "",
+          f"{bench.get('updates_per_second', '?')} updates per second, well above the target of 20.", ""]
+
+    # X7
+    L += ["## Batch at scale", "",
+          "Every mesh in `data/` plus one deliberately broken file (`broken.obj`, containing the text "
+          "“this is not a mesh”) in a temporary folder, two worker processes:", "",
+          "```bash", x7["command"], "```", "",
+          "Summary table, as printed (the temporary folder shortened to `$TMP`):", "", "```"] + x7["summary"] + [
+          "```", "",
+          f"Exit code {x7['exit_code']} (an input failed); wall time {x7['wall_seconds']:.1f} s including the "
+          "two worker start-ups. The broken file is reported on stderr (`" + "; ".join(x7["stderr_errors"])
+          + "`) and left no file behind ("
+          + ("none" if not x7["partial_files_of_broken"] else ", ".join(x7["partial_files_of_broken"]))
+          + f" of its names in the output folder); the other {len(x7['files_written'])} files were written. "
+          "Each input's outputs are written to temporary names and renamed into place only when all its steps "
+          "succeeded; a worker process that crashes fails only its own input (its temporary files are removed), "
+          "so one bad file never stops the others. "
+          "`smooth:taubin` resolves the method from the operator's own properties; see "
+          "`python scripts/lapis_batch.py --help` for all steps.", ""]
+    with open(os.path.join(REPO_ROOT, "docs", "beyond.md"), "w") as fh:
+        fh.write("\n".join(L))
+
+
 def write_snippet():
     lines = ["## Pictures", "",
              "Rendered headlessly by `bash scripts/figures.sh` (Cycles on the CPU) through Lapis' own operators; "
@@ -1015,6 +1721,8 @@ def main():
     ensure_lapis()
     setup_render()
     start = time.perf_counter()
+    if "extras" in ONLY:
+        ONLY.update(EXTRA_KEYS)
     jobs = [(k, f) for k, f in FIGURES if not ONLY or k in ONLY]
     total = len(jobs) + (0 if ONLY and "measure" not in ONLY else 1)
     print(f"lapis figures: {total} jobs, {RES}x{RES} px per panel, {SAMPLES} samples, into {OUT}", flush=True)
@@ -1028,6 +1736,7 @@ def main():
         with open(mpath) as fh:
             old = json.load(fh)
     old.setdefault("figures", {}).update(MEASURE)
+    old.setdefault("extras", {}).update(EXTRAS)
     if not ONLY or "measure" in ONLY:
         t = time.perf_counter()
         old.update(measure_all())
@@ -1037,6 +1746,8 @@ def main():
         json.dump(old, fh, indent=1)
     if not ONLY:
         write_snippet()
+    if all(k in old["extras"] for k in EXTRA_KEYS) and (not ONLY or ONLY & {*EXTRA_KEYS, "beyond"}):
+        write_beyond(old["extras"], old["settings"])
     print(f"lapis figures: done in {time.perf_counter() - start:.1f} s", flush=True)
 
 
