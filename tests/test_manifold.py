@@ -1,5 +1,7 @@
 """Core robustness: bow-tie vertices, orientation, coincident vertices, clamped cotan weights (no bpy)."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -244,3 +246,41 @@ def test_extreme_scales_scale_correctly(method):
         np.testing.assert_allclose(curvature(V * s, t, "UNIFORM_MEAN")[0], HU * s, rtol=1e-9)
         np.testing.assert_allclose(smooth(V * s, t, method, 3), S * s, rtol=1e-9, atol=1e-12 * s)
         assert not manifold.coincident_vertices(V * s, t).any()
+
+
+def _fan_meshes():
+    from addon.core.primitives import grid_plane, icosphere, torus
+    from conftest import DATA_DIR
+    from reference import read_obj
+
+    yield "bunny", MeshTopology.from_triangles(*_count_and_faces(read_obj(os.path.join(DATA_DIR, "bunny.obj"))))
+    yield "hemisphere", MeshTopology.from_triangles(*_count_and_faces(read_obj(os.path.join(DATA_DIR,
+                                                                                         "hemisphere.obj"))))
+    V, F = icosphere(2)
+    yield "two spheres touching at a vertex", MeshTopology.from_triangles(
+        2 * len(V) - 1, np.concatenate((F, np.where(F == 0, 0, F + len(V) - 1))))
+    V, F = torus(16, 8)
+    rng = np.random.default_rng(4)
+    holes = F[rng.random(len(F)) > 0.15]
+    yield "torus with random holes", MeshTopology.from_triangles(len(V), holes)
+    flipped = holes.copy()
+    flipped[::7] = flipped[::7, ::-1]
+    yield "torus with flipped faces", MeshTopology.from_triangles(len(V), flipped)
+    V, F = grid_plane(6, 6)
+    yield "grid with a duplicated face", MeshTopology.from_triangles(len(V), np.concatenate((F, F[:3])))
+
+
+def _count_and_faces(mesh):
+    V, polygons = mesh
+    return len(V), np.asarray(polygons, dtype=np.int64)
+
+
+@pytest.mark.parametrize("name, topo", list(_fan_meshes()), ids=lambda x: x if isinstance(x, str) else "")
+def test_fast_fan_count_agrees_with_connected_components(name, topo):
+    from addon.core.manifold import _general_fans, fans_per_vertex
+
+    everything = np.ones(topo.n_vertices, dtype=bool)
+    fans = fans_per_vertex(topo)
+    np.testing.assert_array_equal(fans, _general_fans(topo, everything))
+    if name == "two spheres touching at a vertex":
+        assert fans[0] == 2 and (fans[1:] == 1).all()

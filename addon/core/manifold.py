@@ -68,33 +68,17 @@ def _half_edges(topology):
     """
 
     def build():
+        keys, corner = topology.half_edges_by_edge
         cv = topology.corner_verts
-        sizes, offsets = topology.face_sizes, topology.face_offsets
-        c = len(cv)
-        nxt = np.arange(1, c + 1, dtype=np.int64)
-        if c:
-            nxt[offsets + sizes - 1] = offsets
-        a, b = cv, cv[nxt]
-        keep = np.flatnonzero(a != b)
-        a, b = a[keep], b[keep]
-        n = np.int64(max(topology.n_vertices, 1))
-        keys = np.minimum(a, b) * n + np.maximum(a, b)
-        corner_bits = max(int(c).bit_length(), 1)
-        if 2 * int(n).bit_length() + corner_bits <= 63:
-            # Sorting packed (edge key, corner) values is ~6x faster than an argsort.
-            packed = (keys << np.int64(corner_bits)) | keep
-            packed.sort()
-            keys = packed >> np.int64(corner_bits)
-            tail_corner = packed & np.int64((1 << corner_bits) - 1)
-        else:
-            order = np.argsort(keys)
-            keys = keys[order]
-            tail_corner = keep[order]
-        head_corner = nxt[tail_corner]
+        nxt = topology.next_corner
+        keep = cv[corner] != cv[nxt[corner]]
+        if not keep.all():
+            keys, corner = keys[keep], corner[keep]
+        head_corner = nxt[corner]
         same = np.zeros(len(keys), dtype=bool)
         if len(keys) > 1:
             np.equal(keys[1:], keys[:-1], out=same[:-1])
-        return tail_corner, head_corner, cv[tail_corner], same
+        return corner, head_corner, cv[corner], same
 
     return _cached(topology, "half_edges", build)
 
@@ -120,10 +104,67 @@ def _components(n_items, u, w):
     return label
 
 
+def _single_fan_vertices(topology):
+    """(n,) bool: vertices certainly surrounded by exactly one fan (the common case, found cheaply).
+
+    From one corner of each vertex, walk "across the outgoing edge, then to the next corner of
+    that polygon" while the edge has exactly two polygons traversing it in opposite directions.
+    The walk stays at the vertex and visits the corners of one fan; when it closes after as many
+    steps as the vertex has corners, that fan is all of them. Vertices where the walk meets
+    another kind of edge, or closes early, are left to :func:`_general_fans`.
+    """
+    tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+    cv = topology.corner_verts
+    n, c = topology.n_vertices, len(cv)
+    k = len(same)
+    prev_same = np.zeros(k, dtype=bool)
+    prev_same[1:] = same[:-1]
+    next_same = np.zeros(k, dtype=bool)
+    next_same[:-1] = same[1:]
+    pair = np.flatnonzero(same & ~prev_same & ~next_same)  # edges with exactly two half-edges
+    pair = pair[tail_vertex[pair] != tail_vertex[pair + 1]]  # ...traversed in opposite directions
+    successor = np.full(c, -1, dtype=np.int64)
+    nxt = topology.next_corner
+    successor[tail_corner[pair]] = nxt[tail_corner[pair + 1]]
+    successor[tail_corner[pair + 1]] = nxt[tail_corner[pair]]
+    degree = np.bincount(cv, minlength=n)
+    start = np.full(n, -1, dtype=np.int64)
+    start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
+    single = np.zeros(n, dtype=bool)
+    active = np.flatnonzero(start >= 0)
+    position = start[active]
+    steps = 0
+    while len(active):
+        position = successor[position]
+        steps += 1
+        alive = position >= 0
+        closed = alive & (position == start[active])
+        single[active[closed]] = degree[active[closed]] == steps
+        # A walk longer than the vertex's corner count can only come from odd polygons
+        # (a vertex repeated in one polygon): give up on it, the general labelling decides.
+        going = alive & ~closed & (degree[active] > steps)
+        active, position = active[going], position[going]
+    return single
+
+
 def fans_per_vertex(topology):
     """(n,) int64: number of edge-connected polygon fans around each vertex (0 if unused)."""
 
     def build():
+        single = _single_fan_vertices(topology)
+        rest = topology.referenced_vertices & ~single
+        if not rest.any():
+            return single.astype(np.int64)
+        # Boundary, non-manifold and inconsistently oriented neighbourhoods, and real bow-ties:
+        # label the components of the corner graph, restricted to the corners of those vertices.
+        return np.where(single, 1, _general_fans(topology, rest))
+
+    return _cached(topology, "fans", build)
+
+
+def _general_fans(topology, wanted):
+    """Fan count by connected components of the corner graph, for the vertices in ``wanted``."""
+    with np.errstate(all="ignore"):
         tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
         i = np.flatnonzero(same)  # half-edges i and i+1 share an undirected edge
         j = i + 1
@@ -144,13 +185,13 @@ def fans_per_vertex(topology):
         else:
             by_vertex = np.argsort(cv, kind="stable")
         rank[by_vertex] = np.arange(c, dtype=np.int64)
-        u = rank[np.concatenate((tail_corner[i], head_corner[i]))]
-        w = rank[np.concatenate((at_tail, at_head))]
+        u = np.concatenate((tail_corner[i], head_corner[i]))
+        w = np.concatenate((at_tail, at_head))
+        keep = wanted[cv[u]]
+        u, w = rank[u[keep]], rank[w[keep]]
         label = _components(c, u, w)
         roots = cv[by_vertex[label == np.arange(c)]]
         return np.bincount(roots, minlength=topology.n_vertices).astype(np.int64)
-
-    return _cached(topology, "fans", build)
 
 
 def bowtie_vertices(topology):

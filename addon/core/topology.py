@@ -48,22 +48,6 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     return triangles.astype(np.int64, copy=False), triangle_face
 
 
-def _unique_counts(keys):
-    """``np.unique(keys, return_counts=True)`` for int64 ``keys``, by one in-place sort.
-
-    About 2x less CPU than ``np.unique`` at 6M keys here (numpy 2.5); sorts ``keys`` in place.
-    """
-    keys.sort()
-    if len(keys) == 0:
-        return keys, np.zeros(0, dtype=np.int64)
-    first = np.empty(len(keys), dtype=bool)
-    first[0] = True
-    np.not_equal(keys[1:], keys[:-1], out=first[1:])
-    starts = np.flatnonzero(first)
-    counts = np.diff(np.append(starts, len(keys)))
-    return keys[starts], counts
-
-
 class MeshTopology:
     """Connectivity of a polygon mesh, with derived arrays computed on demand.
 
@@ -145,18 +129,57 @@ class MeshTopology:
             self._cache[key] = build()
         return self._cache[key]
 
+    @property
+    def next_corner(self):
+        """(c,) int64: the corner after each corner in its polygon (the last wraps to the first)."""
+
+        def build():
+            nxt = np.arange(1, len(self.corner_verts) + 1, dtype=np.int64)
+            if len(nxt):
+                nxt[self.face_offsets + self.face_sizes - 1] = self.face_offsets
+            return nxt
+
+        return self._cached("next_corner", build)
+
+    @property
+    def half_edges_by_edge(self):
+        """Polygon half-edges sorted by undirected edge: ``(keys (c,), corner (c,))`` int64.
+
+        Half-edge ``h`` leaves corner ``corner[h]`` for the next corner of its polygon;
+        ``keys[h] = min(a,b) * n + max(a,b)`` names its undirected edge ``{a, b}`` and is
+        sorted. One sort serves the edge table and the manifold checks (:mod:`.manifold`).
+        Zero-length half-edges (a polygon repeating a vertex) are included.
+        """
+
+        def build():
+            a = self.corner_verts
+            b = a[self.next_corner]
+            n = np.int64(max(self.n_vertices, 1))
+            keys = np.minimum(a, b) * n + np.maximum(a, b)
+            c = len(a)
+            bits = max(int(c).bit_length(), 1)
+            if 2 * int(n).bit_length() + bits <= 63:
+                # Sorting packed (edge key, corner) values is much faster than an argsort.
+                packed = (keys << np.int64(bits)) | np.arange(c, dtype=np.int64)
+                packed.sort()
+                return packed >> np.int64(bits), packed & np.int64((1 << bits) - 1)
+            order = np.argsort(keys, kind="stable")
+            return keys[order], order
+
+        return self._cached("half_edges_by_edge", build)
+
     def _edge_tables(self):
-        corners = self.corner_verts
-        nxt = np.arange(1, len(corners) + 1, dtype=np.int64)
-        ends = self.face_offsets + self.face_sizes
-        nxt[ends - 1] = self.face_offsets  # the last corner of a polygon wraps to its first
-        a = corners
-        b = corners[nxt]
-        lo = np.minimum(a, b)
-        hi = np.maximum(a, b)
-        keys = lo * np.int64(self.n_vertices) + hi
-        unique_keys, counts = _unique_counts(keys)
-        edges = np.stack((unique_keys // self.n_vertices, unique_keys % self.n_vertices), axis=1)
+        keys, _ = self.half_edges_by_edge
+        if len(keys) == 0:
+            return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+        first = np.empty(len(keys), dtype=bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+        counts = np.diff(np.append(starts, len(keys)))
+        unique_keys = keys[starts]
+        n = max(self.n_vertices, 1)
+        edges = np.stack((unique_keys // n, unique_keys % n), axis=1)
         # Polygons with a repeated vertex produce zero-length "edges" (a, a): drop them.
         keep = edges[:, 0] != edges[:, 1]
         return edges[keep], counts[keep]
