@@ -1551,7 +1551,7 @@ def write_beyond(x, settings):
           f"Uniform smoothing removes the noise and shrinks the bunny by {(1 - r['uniform']['volume_ratio']) * 100:.1f} % "
           "of its volume — most at the ears and paws, where the curvature is high (blue), while the creases at the "
           "neck and the haunch fill in (red): it ends up farther from the clean surface than the noisy input. "
-          f"Taubin's alternating λ = ½ and μ = 1/(k_PB − 1/λ) ≈ {1 / (0.1 - 2):.4f} steps pass the low "
+          f"Taubin's alternating λ = ½ and μ = 1/(k_PB − 1/λ) ≈ −{-1 / (0.1 - 2):.4f} steps pass the low "
           f"frequencies unchanged: volume ×{r['taubin']['volume_ratio']:.4f} and the smallest distance to the "
           f"clean mesh ({r['taubin']['rms_distance_to_clean_over_diagonal'] * 100:.3f} % of the diagonal, "
           f"below the noise's {r['noisy']['rms_distance_to_clean_over_diagonal'] * 100:.3f} %). "
