@@ -9,7 +9,8 @@ Groups: fig1..fig7 (the exercise), ex1..ex4 and drift (further results), measure
 docs/signal_processing.md), extras = x1..x7 (issue 8: Taubin/implicit shrinkage, shape index
 and curvedness, vertex-group mask, enhance-and-repair, exported values and the legend's
 histogram, live enhancement with benchmark_live.py, a --jobs 2 batch run); the extras write
-docs/beyond.md and measurements.json["extras"].
+docs/beyond.md and measurements.json["extras"] (``--only beyond`` rewrites just the page from
+measurements.json).
 
 Every mesh change in a figure is a call of ``bpy.ops.mesh.lapis_curvature`` /
 ``lapis_smooth`` / ``lapis_enhance`` on the imported mesh; the script only
