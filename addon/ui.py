@@ -14,6 +14,23 @@ def draw_mask(layout, settings, context):
         row.prop(settings, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
+def button(layout, idname, settings, text, icon="NONE", **fixed):
+    """An operator button that carries the sidebar's settings.
+
+    Every scene setting whose name is also a property of the operator is
+    passed on (iterations, α, step, mask, colour range …), then ``fixed``
+    (the button's own kind or method).
+    """
+    op = layout.operator(idname, text=text, icon=icon)
+    names = op.bl_rna.properties.keys()
+    for name in settings.bl_rna.properties.keys():
+        if name in names and name != "rna_type" and name not in fixed:
+            setattr(op, name, getattr(settings, name))
+    for name, value in fixed.items():
+        setattr(op, name, value)
+    return op
+
+
 class LapisPanelMixin:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -48,18 +65,8 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
         col = layout.column(align=True)
         for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
                            ("GAUSSIAN", "Gaussian")):
-            op = col.operator("mesh.lapis_curvature", text=text)
-            op.kind = kind
-            op.area = settings.area
-            op.signed = settings.signed
-            op.range_mode = settings.range_mode
-            op.percentile = settings.percentile
-            op.range_min = settings.range_min
-            op.range_max = settings.range_max
-            op.use_evaluated = settings.use_evaluated
-        op = col.operator("mesh.lapis_principal_curvatures", text="Principal / Shape Index")
-        op.area = settings.area
-        op.use_evaluated = settings.use_evaluated
+            button(col, "mesh.lapis_curvature", settings, text, kind=kind)
+        button(col, "mesh.lapis_principal_curvatures", settings, "Principal / Shape Index")
         layout.use_property_split = True
         layout.prop(settings, "area")
         layout.prop(settings, "signed")
@@ -99,17 +106,7 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
                         (("TAUBIN", "Taubin"), ("IMPLICIT", "Implicit"))):
             row = col.row(align=True)
             for method, text in methods:
-                op = row.operator("mesh.lapis_smooth", text=text)
-                op.method = method
-                op.iterations = settings.iterations
-                op.step = settings.step
-                op.vertex_group = settings.vertex_group
-                op.invert_vertex_group = settings.invert_vertex_group
-                op.clamp_weights = settings.clamp_weights
-                op.taubin_laplacian = settings.taubin_laplacian
-                op.pass_band = settings.pass_band
-                op.time_step = settings.time_step
-                op.preserve_volume = settings.preserve_volume
+                button(row, "mesh.lapis_smooth", settings, text, method=method)
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "step")
@@ -132,14 +129,7 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         layout = self.layout
         row = layout.row(align=True)
         for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
-            op = row.operator("mesh.lapis_enhance", text=text)
-            op.method = method
-            op.iterations = settings.iterations
-            op.alpha = settings.alpha
-            op.step = settings.step
-            op.clamp_weights = settings.clamp_weights
-            op.vertex_group = settings.vertex_group
-            op.invert_vertex_group = settings.invert_vertex_group
+            button(row, "mesh.lapis_enhance", settings, text, method=method)
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "alpha")
@@ -151,24 +141,12 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
             row.operator("mesh.lapis_enhance_live_stop", text="Apply").action = "APPLY"
             row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"
         else:
-            op = box.operator("mesh.lapis_enhance_live", text="Live Enhance", icon="PLAY")
-            op.iterations = settings.iterations
-            op.alpha = settings.alpha
-            op.step = settings.step
-            op.vertex_group = settings.vertex_group
-            op.invert_vertex_group = settings.invert_vertex_group
+            button(box, "mesh.lapis_enhance_live", settings, "Live Enhance", icon="PLAY")
         box = layout.box()
         box.label(text="Enhance and Repair (Figure 7)")
         box.prop(settings, "rounds")
         box.prop(settings, "repair_iterations")
-        op = box.operator("mesh.lapis_enhance_repair", text="Enhance and Repair")
-        op.rounds = settings.rounds
-        op.repair_iterations = settings.repair_iterations
-        op.iterations = settings.iterations
-        op.alpha = settings.alpha
-        op.step = settings.step
-        op.vertex_group = settings.vertex_group
-        op.invert_vertex_group = settings.invert_vertex_group
+        button(box, "mesh.lapis_enhance_repair", settings, "Enhance and Repair")
 
 
 classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance)

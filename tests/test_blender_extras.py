@@ -135,9 +135,11 @@ class _Recorder:
         log = self.log
 
         class Props:
+            bl_rna = rna
+
             def __setattr__(self, key, value):
                 assert key in rna.properties, f"{idname} has no property {key}"
-                log.append(("set", idname, key))
+                log.append(("set", idname, key, value))
 
         self.log.append(("operator", idname))
         return Props()
@@ -163,6 +165,13 @@ def test_panels_draw_every_button(scene, mode):
                          "mesh.lapis_enhance_live"}
     assert ("label", "gaussian_curvature (coolwarm)") in log
     assert ("prop", "alpha") in log and ("prop", "iterations") in log
+    # The buttons carry the sidebar's settings: iterations and alpha reach every enhancement.
+    settings = bpy.context.scene.lapis
+    for idname in ("mesh.lapis_enhance", "mesh.lapis_enhance_live", "mesh.lapis_enhance_repair"):
+        assert ("set", idname, "alpha", settings.alpha) in log
+        assert ("set", idname, "iterations", settings.iterations) in log
+    assert ("set", "mesh.lapis_curvature", "kind", "GAUSSIAN") in log
+    assert ("set", "mesh.lapis_smooth", "method", "TAUBIN") in log
 
 
 def test_live_enhancement_session_blends_and_restores_exactly(scene):
