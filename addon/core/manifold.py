@@ -250,7 +250,22 @@ def inconsistent_edge_count(topology):
 
 
 def coincident_triangles(V, topology):
-    """(m,) bool: triangles with an edge of (relatively) zero length at positions ``V (n,3)``."""
+    """(m,) bool: triangles with an edge of (relatively) zero length at positions ``V (n,3)``.
+
+    The last answer is kept with the topology: asking again for the same positions (the
+    operators' warning, then their curvature) costs one comparison instead of a recount.
+    """
+    cache = getattr(topology, "_cache", None)
+    last = cache.get("lapis_manifold_coincident") if cache is not None else None
+    if last is not None and last[0].shape == np.shape(V) and np.array_equal(last[0], V):
+        return last[1]
+    mask = _coincident_triangles(V, topology)
+    if cache is not None:
+        cache["lapis_manifold_coincident"] = (np.array(V, dtype=np.float64, copy=True), mask)
+    return mask
+
+
+def _coincident_triangles(V, topology):
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)  # (3,n): one row per coordinate
     T = topology.corners_by_triangle_corner  # (3,m)
     if T.shape[1] == 0:
