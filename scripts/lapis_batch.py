@@ -70,9 +70,17 @@ steps (applied in the order given; each --step calls one Lapis operator):
       area        voronoi | barycentric         (default voronoi)
       range_mode, percentile, range_min, range_max, use_evaluated   as for curvature
   smooth[:METHOD][,key=value...]    mesh.lapis_smooth
-      method      uniform | cotan               (default uniform; cotan = Laplace-Beltrami)
-      iterations  0..100000                     (default 10)
+      method      uniform | cotan | taubin | implicit
+                                                (default uniform; cotan = Laplace-Beltrami;
+                                                taubin = lambda|mu, no shrinkage; implicit =
+                                                backward Euler Laplace-Beltrami)
+      iterations  0..100000                     (default 10; implicit: steps)
       step        0..1                          lambda (default 0.5)
+      clamp_weights 0 | 1                       cotan: negative cotan weights -> 0 (default 0)
+      taubin_laplacian uniform | cotan          taubin: the Laplacian stepped along
+      pass_band   0.001..0.99                   taubin: k_PB, mu = 1/(k_PB - 1/lambda) (0.1)
+      time_step   > 0                           implicit: in squared mean edge lengths (1.0)
+      preserve_volume 0 | 1                     implicit: keep the enclosed volume (0)
       vertex_group NAME                         weights scale the step (.blend inputs)
       invert_vertex_group 0 | 1                 use 1 - weight
   enhance[:METHOD][,key=value...]   mesh.lapis_enhance
@@ -80,7 +88,7 @@ steps (applied in the order given; each --step calls one Lapis operator):
       iterations  0..100000                     (default 10)
       alpha       0..1000                       (default 2.0)
       step        0..1                          (default 0.5)
-      vertex_group, invert_vertex_group         as for smooth
+      clamp_weights, vertex_group, invert_vertex_group   as for smooth
   enhance_repair[:METHOD][,key=value...]  (or repair)  mesh.lapis_enhance_repair
       The exercise's Figure 7 as one step: ROUNDS x (enhance, then uniform smoothing
       that repairs flipped triangles); a round that cannot be repaired is undone and
@@ -233,6 +241,8 @@ def _label(text):
 _KIND = _enum("UNIFORM_MEAN", "MEAN", "GAUSSIAN", aliases={
     "uniform": "UNIFORM_MEAN", "laplace_beltrami": "MEAN", "lb": "MEAN", "cotan": "MEAN"})
 _METHOD = _enum("UNIFORM", "COTAN", aliases={"laplace_beltrami": "COTAN", "lb": "COTAN"})
+_SMOOTH_METHOD = _enum("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT",
+                       aliases={"laplace_beltrami": "COTAN", "lb": "COTAN"})
 _AREA = _enum("BARYCENTRIC", "VORONOI", aliases={"mixed": "VORONOI"})
 _DISPLAY = _enum(*PRINCIPAL_ATTRIBUTES, aliases={
     "max": "principal_curvature_max", "k1": "principal_curvature_max",
@@ -258,9 +268,12 @@ STEPS = {
     "principal": ("lapis_principal_curvatures", "display", {"display": _DISPLAY, "area": _AREA,
                                                              **_COLOUR_RANGE}),
     "smooth": ("lapis_smooth", "method", {
-        "method": _METHOD, "iterations": _ITERATIONS, "step": _STEP, **_VERTEX_GROUP}),
+        "method": _SMOOTH_METHOD, "iterations": _ITERATIONS, "step": _STEP, "clamp_weights": _bool,
+        "taubin_laplacian": _METHOD, "pass_band": _number(float, 0.001, 0.99),
+        "time_step": _number(float, 1e-6, 1e6), "preserve_volume": _bool, **_VERTEX_GROUP}),
     "enhance": ("lapis_enhance", "method", {
-        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA, "step": _STEP, **_VERTEX_GROUP}),
+        "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA, "step": _STEP, "clamp_weights": _bool,
+        **_VERTEX_GROUP}),
     "enhance_repair": ("lapis_enhance_repair", "method", {
         "rounds": _number(int, 1, 100), "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA,
         "step": _STEP, "repair_iterations": _number(int, 0, 1000), "max_extra_repair": _number(int, 0, 1000),

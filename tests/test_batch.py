@@ -363,7 +363,9 @@ def test_steps_match_the_operators():
                     warnings.warn(f"lapis_batch step '{name}': {key} items {sorted(items - set(convert.choices.values()))} "
                                   "come from the RNA")
             if prop.type in ("INT", "FLOAT") and prop.hard_max < 1e30:
-                convert(str(prop.hard_min)), convert(str(prop.hard_max))
+                # Blender keeps float limits as float32: compare the decimals they were written as.
+                shown = (lambda x: str(np.float32(x))) if prop.type == "FLOAT" else str
+                convert(shown(prop.hard_min)), convert(shown(prop.hard_max))
                 for outside in (prop.hard_min - 1, prop.hard_max + 1):
                     with pytest.raises(ValueError):
                         convert(str(outside))
