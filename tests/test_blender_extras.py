@@ -224,3 +224,16 @@ def test_taubin_and_implicit_smoothing_equal_the_core(scene):
     np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
     radius = np.linalg.norm(positions(obj), axis=1)
     assert radius.std() < np.linalg.norm(before, axis=1).std() / 2  # the noise is smoothed away
+
+
+def test_reports_say_when_curvature_values_are_stale(scene, capfd):
+    V, F = icosphere(2)
+    add_mesh("Sphere", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    first = capfd.readouterr().out
+    assert "Smoothed 162 vertices of 'Sphere'" in first and "(uniform, 1 iteration)" in first
+    assert "compute them again" not in first
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    bpy.ops.mesh.lapis_enhance(iterations=2)
+    out = capfd.readouterr().out
+    assert "2 iterations" in out and "still describe the mesh before this change" in out

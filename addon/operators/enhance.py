@@ -7,8 +7,8 @@ from ..core.enhancement import blend
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import LapisOperatorMixin, describe, load_targets, typed
-from .smooth import (METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice, smooth_targets,
-                     write_all)
+from .smooth import (METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice, plural,
+                     smooth_targets, stale_values_note, write_all)
 
 
 class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
@@ -55,6 +55,6 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Enhanced {describe(targets)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}{clamp}, {self.iterations} iterations, "
-                           f"alpha {self.alpha:g})" + flip_advice(flipped) + stuck)
+                           f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')}, "
+                           f"alpha {self.alpha:g})" + flip_advice(flipped) + stuck + stale_values_note(targets))
         return {"FINISHED"}

@@ -9,11 +9,7 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..blender.mesh_io import read_positions
 from ..core.value_export import write_values_csv, write_values_npy
-from .curvature import ATTRIBUTE_NAMES
-from .principal import QUANTITIES
-
-#: Attributes Lapis writes, in a stable column order.
-VALUE_ATTRIBUTES = tuple(ATTRIBUTE_NAMES.values()) + tuple(q[0] for q in QUANTITIES)
+from .smooth import VALUE_ATTRIBUTES
 
 
 def lapis_values(mesh):

@@ -97,6 +97,18 @@ def write_all(operator, targets, results):
     return flipped
 
 
+#: Per-vertex values Lapis writes; they describe the mesh as it was when computed.
+VALUE_ATTRIBUTES = ("mean_curvature_uniform", "mean_curvature", "gaussian_curvature", "principal_curvature_max",
+                    "principal_curvature_min", "shape_index", "curvedness")
+
+
+def stale_values_note(targets):
+    """A reminder when moved meshes carry curvature values computed before the move, else ""."""
+    if any(name in d.mesh.attributes for d in targets for name in VALUE_ATTRIBUTES):
+        return "; curvature values and colours still describe the mesh before this change: compute them again"
+    return ""
+
+
 def fixed_advice(targets):
     """A note when no vertex can move at all (every one fixed or unselected), else ""."""
     if any((~d.topology.fixed_vertices & d.selected).any() for d in targets):
@@ -117,11 +129,17 @@ def draw_method(layout, operator):
         layout.prop(operator, "preserve_volume")
 
 
-def flip_advice(flipped):
+def plural(count, word):
+    """"1 iteration", "10 iterations"."""
+    return f"{count:,} {word}{'' if count == 1 else 's'}"
+
+
+def flip_advice(flipped, repair_hint=True):
+    """The flipped-triangle warning; uniform smoothing is the repair, so it is not offered after it."""
     if not flipped:
         return ""
-    return (f"; {flipped:,} triangle{'s' if flipped != 1 else ''} flipped: "
-            "try 2 iterations of uniform smoothing")
+    hint = ": try 2 iterations of uniform smoothing" if repair_hint else " (thin or folded triangles there)"
+    return f"; {plural(flipped, 'triangle')} flipped" + hint
 
 
 class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
@@ -194,6 +212,6 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Smoothed {describe(targets)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}{clamp}, {self.iterations} iterations)"
-                    + flip_advice(flipped) + stuck)
+                           f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')})"
+                    + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck + stale_values_note(targets))
         return {"FINISHED"}
