@@ -79,6 +79,16 @@ def preserve_volume_property():
                                     "volume (closed, consistently oriented meshes only)")
 
 
+def _recolor(settings, context):
+    """Changing the colour range in the sidebar recolours the shown values at once."""
+    try:
+        from .operators.curvature import recolor_from_settings
+
+        recolor_from_settings(context)
+    except Exception as error:  # an update callback must never raise into the UI
+        print(f"Lapis: could not recolour: {error}")
+
+
 class LapisSettings(bpy.types.PropertyGroup):
     iterations: iterations_property()
     step: step_property()
@@ -103,11 +113,17 @@ class LapisSettings(bpy.types.PropertyGroup):
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
                          description="Signed mean curvature: positive where convex w.r.t. the outward normal")
-    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE", update=_recolor)
     percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                              description="Percent of values clamped at each end of the colour range")
-    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map")
-    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map")
+                              description="Percent of values clamped at each end of the colour range",
+                              update=_recolor)
+    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map",
+                             update=_recolor)
+    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map",
+                             update=_recolor)
+    live_curvature: BoolProperty(name="Live Curvature Colours", default=False,
+                                 description="Live enhancement: recompute the shown curvature at every alpha "
+                                             "(slower on big meshes)")
     # Legend of the last curvature computed in this scene (written by the operator).
     legend_attribute: StringProperty(name="Attribute", default="")
     legend_min: FloatProperty(name="Min")

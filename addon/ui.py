@@ -142,6 +142,7 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
             row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"
         else:
             button(box, "mesh.lapis_enhance_live", settings, "Live Enhance", icon="PLAY")
+        box.prop(settings, "live_curvature")
         box = layout.box()
         box.label(text="Enhance and Repair (Figure 7)")
         box.prop(settings, "rounds")

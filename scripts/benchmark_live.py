@@ -6,7 +6,8 @@
 One update = blend the cached smoothed mesh with a new α, write the
 positions to the Blender mesh, and let the depsgraph re-evaluate it (what a
 viewport redraw needs). The target (issue 8) is ≥ 20 updates/s at 100k
-vertices.
+vertices. ``--curvature`` also recomputes and recolours the shown mean curvature at
+every update (the sidebar's "Live Curvature Colours").
 """
 
 import argparse
@@ -23,6 +24,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--vertices", type=int, default=100_000)
     parser.add_argument("--updates", type=int, default=60)
+    parser.add_argument("--curvature", action="store_true",
+                        help="recompute the mean curvature colours at every update too")
+    parser.add_argument("--colour-range", action="store_true",
+                        help="drag the sidebar's colour range instead of alpha (recolouring only)")
     args = parser.parse_args(script_args())
 
     import bpy
@@ -34,6 +39,7 @@ def main():
     from addon.blender.mesh_io import read_mesh
     from addon.core.primitives import torus
     from addon.core.smoothing import smooth
+    from addon.operators.curvature import recompute_shown_curvature
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     side = int(math.sqrt(args.vertices / 4))
@@ -50,6 +56,8 @@ def main():
     bpy.context.scene.collection.objects.link(obj)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
+    if args.curvature or args.colour_range:
+        bpy.ops.mesh.lapis_curvature(kind="MEAN")
     data = read_mesh(obj)
     rng = np.random.default_rng(0)
     data.positions += rng.normal(0, 1e-3, data.positions.shape)
@@ -58,12 +66,20 @@ def main():
     setup = time.perf_counter() - start
     alphas = np.linspace(1.0, 3.0, args.updates)
     start = time.perf_counter()
-    for alpha in alphas:
-        session.apply(alpha)
+    settings = bpy.context.scene.lapis
+    for k, alpha in enumerate(alphas):
+        if args.colour_range:
+            settings.percentile = 1.0 + 20.0 * k / len(alphas)  # the update callback recolours
+        else:
+            blended = session.apply(alpha)
+            if args.curvature:
+                recompute_shown_curvature(bpy.context, session.targets, blended)
         bpy.context.view_layer.update()
     elapsed = time.perf_counter() - start
     rate = args.updates / elapsed
-    print(f"live enhancement, {len(V):,} vertices: setup (10 cotan iterations) {setup:.2f} s; "
+    what = ("colour-range drag (recolouring)" if args.colour_range else
+            "live enhancement with curvature colours" if args.curvature else "live enhancement")
+    print(f"{what}, {len(V):,} vertices: setup (10 cotan iterations) {setup:.2f} s; "
           f"{args.updates} updates in {elapsed:.2f} s = {rate:.0f} updates/s "
           f"({1000 * elapsed / args.updates:.1f} ms each; target >= 20/s)")
     session.restore()

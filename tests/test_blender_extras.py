@@ -237,3 +237,38 @@ def test_reports_say_when_curvature_values_are_stale(scene, capfd):
     bpy.ops.mesh.lapis_enhance(iterations=2)
     out = capfd.readouterr().out
     assert "2 iterations" in out and "still describe the mesh before this change" in out
+
+
+def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
+    obj = import_mesh("hemisphere.obj")  # has a boundary: grey vertices must stay grey
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    values = attribute(obj, "gaussian_curvature").copy()
+    before = attribute(obj, "gaussian_curvature_color").copy()
+    grey = np.all(before[:, :3] == before[topology(obj).boundary_vertices][0, :3], axis=1)
+    scene.lapis.range_mode = "MANUAL"
+    scene.lapis.range_min, scene.lapis.range_max = 0.9, 1.1
+    after = attribute(obj, "gaussian_curvature_color")
+    np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), values)  # values untouched
+    assert not np.array_equal(after, before)
+    np.testing.assert_array_equal(after[grey], before[grey])
+    assert (scene.lapis.legend_min, scene.lapis.legend_max) == (pytest.approx(-1.1), pytest.approx(1.1))
+    # Same colours as computing with that range in the first place (up to the float32 values used).
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", range_mode="MANUAL", range_min=0.9, range_max=1.1)
+    np.testing.assert_allclose(attribute(obj, "gaussian_curvature_color"), after, atol=1e-5)
+
+
+def test_live_curvature_follows_alpha(scene):
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.smoothing import smooth
+    from addon.operators.curvature import recompute_shown_curvature
+
+    obj = import_mesh("bunny.obj")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    data = read_mesh(obj)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5)])
+    blended = session.apply(2.5)
+    recompute_shown_curvature(bpy.context, session.targets, blended)
+    live = attribute(obj, "mean_curvature").copy()
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # the same, computed by the operator on the written mesh
+    np.testing.assert_array_equal(live, attribute(obj, "mean_curvature"))

@@ -20,7 +20,8 @@ import numpy as np
 from ..core.manifold import RobustTopology
 from ..core.topology import MeshTopology
 
-__all__ = ["MeshData", "read_mesh", "write_positions", "write_point_values", "write_point_colors"]
+__all__ = ["MeshData", "read_mesh", "read_point_attribute", "write_positions", "write_point_values",
+           "write_point_colors"]
 
 
 @dataclass
@@ -232,6 +233,19 @@ def write_point_values(data, name, values):
         bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
         return
     _replace_attribute(mesh, name, "FLOAT").data.foreach_set("value", values)
+
+
+def read_point_attribute(data, name, data_type):
+    """Values of a POINT attribute: (n,) float32 for FLOAT, (n,4) for FLOAT_COLOR; None if absent."""
+    if data.edit_mode:
+        data.object.update_from_editmode()
+    attr = data.mesh.attributes.get(name)
+    if attr is None or attr.domain != "POINT" or attr.data_type != data_type:
+        return None
+    width = 4 if data_type == "FLOAT_COLOR" else 1
+    out = np.empty(len(attr.data) * width, dtype=np.float32)
+    attr.data.foreach_get("color" if width == 4 else "value", out)
+    return out.reshape(-1, 4) if width == 4 else out
 
 
 def _remove_mismatched_edit_attribute(mesh, name, data_type):

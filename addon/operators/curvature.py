@@ -4,11 +4,11 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
-from ..blender.mesh_io import write_point_colors, write_point_values
+from ..blender.mesh_io import MeshData, read_point_attribute, write_point_colors, write_point_values
 from ..core.colormap import color_range, map_colors, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
-from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
+from .common import LapisOperatorMixin, Progress, describe, load_targets, target_objects, typed
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -73,26 +73,85 @@ class ColorRangeMixin:
             layout.prop(self, "range_max")
         layout.prop(self, "use_evaluated")
 
-    def color_range_of(self, values, defined, diverging):
-        return color_range(values, defined, self.range_mode, typed(self.percentile),
-                           (typed(self.range_min), typed(self.range_max)), diverging=diverging)
-
     def publish(self, context, targets, name, results, colormap, fixed_range=None):
-        """Write ``results`` [(values, defined)] per target as ``name`` and ``name_color``.
+        """Write ``results`` [(values, defined)] per target as ``name`` and ``name_color``."""
+        return publish_values(context, targets, name, results, colormap, self, fixed_range)
 
-        ``fixed_range=(lo, hi)`` overrides the colour range (for quantities with a fixed scale).
-        Returns the first target's ``(values, defined, lo, hi)`` for the report.
-        """
-        first = None
-        for data, (values, defined) in zip(targets, results):
-            lo, hi = fixed_range or self.color_range_of(values, defined, diverging=colormap != "viridis")
-            write_point_values(data, name, values)
-            write_point_colors(data, name + COLOR_SUFFIX, map_colors(values, defined, lo, hi, colormap))
-            if first is None:
-                first = (values, defined, lo, hi)
-                store_legend(context.scene, name, values, defined, lo, hi, colormap)
-        show_vertex_colors(context)
-        return first
+
+def range_of(ranges, values, defined, diverging):
+    """The colour range from an object with ``range_mode``, ``percentile``, ``range_min``, ``range_max``
+    (the operator's own properties, or the scene settings)."""
+    return color_range(values, defined, ranges.range_mode, typed(ranges.percentile),
+                       (typed(ranges.range_min), typed(ranges.range_max)), diverging=diverging)
+
+
+#: Quantities with a fixed meaning on a fixed scale: never rescaled.
+FIXED_RANGES = {"shape_index": (-1.0, 1.0)}
+
+
+def publish_values(context, targets, name, results, colormap, ranges, fixed_range=None, values=True):
+    """Write ``results`` [(values, defined)] per target as ``name`` (if ``values``) and ``name_color``.
+
+    ``fixed_range=(lo, hi)`` overrides the colour range. Returns the first target's
+    ``(values, defined, lo, hi)`` for the report; the legend shows it.
+    """
+    first = None
+    fixed_range = fixed_range or FIXED_RANGES.get(name)
+    for data, (v, defined) in zip(targets, results):
+        lo, hi = fixed_range or range_of(ranges, v, defined, diverging=colormap != "viridis")
+        if values:
+            write_point_values(data, name, v)
+        write_point_colors(data, name + COLOR_SUFFIX, map_colors(v, defined, lo, hi, colormap))
+        if first is None:
+            first = (v, defined, lo, hi)
+            store_legend(context.scene, name, v, defined, lo, hi, colormap)
+    show_vertex_colors(context)
+    return first
+
+
+def _undefined_linear():
+    return map_colors(np.zeros(1), np.zeros(1, dtype=bool), 0.0, 1.0)[0, :3]
+
+
+def recolor_from_settings(context):
+    """Recolour the legend's attribute on the selected meshes with the scene's colour range.
+
+    What the sidebar does while the user drags the range: no recomputation, only the
+    colour map. Vertices without a value are recognised by their neutral grey.
+    """
+    settings = context.scene.lapis
+    name = settings.legend_attribute
+    if not name:
+        return
+    targets = [MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT") for obj in target_objects(context)]
+    results, kept = [], []
+    for data in targets:
+        values = read_point_attribute(data, name, "FLOAT")
+        colors = read_point_attribute(data, name + COLOR_SUFFIX, "FLOAT_COLOR")
+        if values is None or colors is None:
+            continue
+        defined = ~(colors[:, :3] == _undefined_linear().astype(np.float32)).all(axis=1)
+        results.append((values.astype(np.float64), defined))
+        kept.append(data)
+    if kept:
+        publish_values(context, kept, name, results, settings.legend_colormap or "viridis", settings, values=False)
+
+
+def recompute_shown_curvature(context, targets, positions):
+    """Recompute the legend's curvature (if it is one of the three kinds) at new ``positions``.
+
+    Live enhancement calls this after each α so the colours follow the mesh.
+    """
+    settings = context.scene.lapis
+    kind = {v: k for k, v in ATTRIBUTE_NAMES.items()}.get(settings.legend_attribute)
+    if kind is None:
+        return
+    signed = kind == "MEAN" and settings.legend_colormap == "coolwarm"
+    # On the positions as Blender stores them (float32), so the colours describe the mesh shown.
+    results = [robust_curvature(np.asarray(P, dtype=np.float32).astype(np.float64), d.topology, kind,
+                                area=settings.area.lower(), signed=signed)
+               for d, P in zip(targets, positions)]
+    publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings)
 
 
 def summary(values, defined, lo, hi):

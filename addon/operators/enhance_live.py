@@ -13,6 +13,7 @@ from bpy.props import EnumProperty
 from ..blender.live import LiveEnhancement
 from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
 from .common import LapisOperatorMixin, describe, load_targets, typed
+from .curvature import recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
 
 #: The running session (one at a time), so the panel can show it and ask it to stop.
@@ -101,7 +102,9 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             return {"CANCELLED"}
         if event.type == "TIMER" and settings.alpha != self.last_alpha:
             try:
-                self.session.apply(typed(settings.alpha))
+                blended = self.session.apply(typed(settings.alpha))
+                if settings.live_curvature:
+                    recompute_shown_curvature(context, self.session.targets, blended)
             except ValueError as error:
                 self.report({"WARNING"}, str(error))
             self.last_alpha = settings.alpha

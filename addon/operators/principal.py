@@ -64,10 +64,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
                 if name != self.display:
                     write_point_values(data, name, v)
             shown.append((values[self.display], defined))
-        # The shape index has a fixed meaning on [-1, 1]: never rescale it.
-        fixed = (-1.0, 1.0) if self.display == "shape_index" else None
         colormap = "viridis" if self.display == "curvedness" else "coolwarm"
-        first = self.publish(context, targets, self.display, shown, colormap, fixed_range=fixed)
+        first = self.publish(context, targets, self.display, shown, colormap)
         self.report({"INFO"}, f"Principal curvatures of {describe(targets)} in {self.clock() - start:.2f} s; "
                               f"{self.display}: {summary(*first)}")
         return {"FINISHED"}
