@@ -79,13 +79,18 @@ def preserve_volume_property():
                                     "volume (closed, consistently oriented meshes only)")
 
 
-def _recolor(settings, context):
+#: Owner of the message-bus subscriptions below (cleared on unregister).
+_RECOLOR_OWNER = object()
+RECOLOR_PROPERTIES = ("range_mode", "percentile", "range_min", "range_max")
+
+
+def _recolor():
     """Changing the colour range in the sidebar recolours the shown values at once."""
     try:
         from .operators.curvature import recolor_from_settings
 
-        recolor_from_settings(context)
-    except Exception as error:  # an update callback must never raise into the UI
+        recolor_from_settings(bpy.context)
+    except Exception as error:  # a notification must never raise into the UI
         print(f"Lapis: could not recolour: {error}")
 
 
@@ -113,14 +118,11 @@ class LapisSettings(bpy.types.PropertyGroup):
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
                          description="Signed mean curvature: positive where convex w.r.t. the outward normal")
-    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE", update=_recolor)
+    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
     percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                              description="Percent of values clamped at each end of the colour range",
-                              update=_recolor)
-    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map",
-                             update=_recolor)
-    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map",
-                             update=_recolor)
+                              description="Percent of values clamped at each end of the colour range")
+    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map")
+    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map")
     live_curvature: BoolProperty(name="Live Curvature Colours", default=False,
                                  description="Live enhancement: recompute the shown curvature at every alpha "
                                              "(slower on big meshes)")
@@ -142,11 +144,30 @@ classes = (LapisSettings,)
 _register, _unregister = bpy.utils.register_classes_factory(classes)
 
 
+def _subscribe():
+    # The message bus rather than property update callbacks: the bpy 4.2 module crashes at exit
+    # once a registered property has had a Python update function, even after unregistering.
+    bpy.msgbus.clear_by_owner(_RECOLOR_OWNER)
+    for name in RECOLOR_PROPERTIES:
+        bpy.msgbus.subscribe_rna(key=(LapisSettings, name), owner=_RECOLOR_OWNER, args=(), notify=_recolor)
+
+
+@bpy.app.handlers.persistent
+def _resubscribe_after_load(*_args):
+    """Loading a file drops message-bus subscriptions: subscribe again."""
+    _subscribe()
+
+
 def register():
     _register()
     bpy.types.Scene.lapis = bpy.props.PointerProperty(type=LapisSettings)
+    _subscribe()
+    bpy.app.handlers.load_post.append(_resubscribe_after_load)
 
 
 def unregister():
+    if _resubscribe_after_load in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_resubscribe_after_load)
+    bpy.msgbus.clear_by_owner(_RECOLOR_OWNER)
     del bpy.types.Scene.lapis
     _unregister()

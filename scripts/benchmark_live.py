@@ -39,7 +39,7 @@ def main():
     from addon.blender.mesh_io import read_mesh
     from addon.core.primitives import torus
     from addon.core.smoothing import smooth
-    from addon.operators.curvature import recompute_shown_curvature
+    from addon.operators.curvature import recolor_from_settings, recompute_shown_curvature
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     side = int(math.sqrt(args.vertices / 4))
@@ -69,7 +69,8 @@ def main():
     settings = bpy.context.scene.lapis
     for k, alpha in enumerate(alphas):
         if args.colour_range:
-            settings.percentile = 1.0 + 20.0 * k / len(alphas)  # the update callback recolours
+            settings.percentile = 1.0 + 20.0 * k / len(alphas)
+            recolor_from_settings(bpy.context)  # what the message bus calls in the GUI
         else:
             blended = session.apply(alpha)
             if args.curvature:

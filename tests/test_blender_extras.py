@@ -240,6 +240,12 @@ def test_reports_say_when_curvature_values_are_stale(scene, capfd):
 
 
 def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
+    """In the GUI the message bus calls ``recolor_from_settings`` when a range setting changes;
+    background mode dispatches no notifications, so the test calls it as the bus would."""
+    from addon.operators.curvature import recolor_from_settings
+    from addon.properties import RECOLOR_PROPERTIES
+
+    assert set(RECOLOR_PROPERTIES) == {"range_mode", "percentile", "range_min", "range_max"}
     obj = import_mesh("hemisphere.obj")  # has a boundary: grey vertices must stay grey
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
     values = attribute(obj, "gaussian_curvature").copy()
@@ -247,6 +253,7 @@ def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
     grey = np.all(before[:, :3] == before[topology(obj).boundary_vertices][0, :3], axis=1)
     scene.lapis.range_mode = "MANUAL"
     scene.lapis.range_min, scene.lapis.range_max = 0.9, 1.1
+    recolor_from_settings(bpy.context)
     after = attribute(obj, "gaussian_curvature_color")
     np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), values)  # values untouched
     assert not np.array_equal(after, before)
@@ -272,3 +279,14 @@ def test_live_curvature_follows_alpha(scene):
     live = attribute(obj, "mean_curvature").copy()
     bpy.ops.mesh.lapis_curvature(kind="MEAN")  # the same, computed by the operator on the written mesh
     np.testing.assert_array_equal(live, attribute(obj, "mean_curvature"))
+
+
+def test_colour_range_subscription_survives_file_loads_and_unregister(scene):
+    import addon
+    from addon import properties
+
+    assert properties._resubscribe_after_load in bpy.app.handlers.load_post
+    addon.unregister()
+    assert properties._resubscribe_after_load not in bpy.app.handlers.load_post
+    addon.register()
+    assert bpy.app.handlers.load_post.count(properties._resubscribe_after_load) == 1
