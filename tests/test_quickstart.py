@@ -27,10 +27,9 @@ def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
         assert os.path.isfile(os.path.join(REPO_ROOT, command.split()[1]))
 
 
-def test_demo_runs_under_a_blender_binary(tmp_path):
-    pytest.importorskip("bpy")
-    # A stand-in for `blender`: runs the --python script with this interpreter and the arguments after `--`,
-    # the way `blender --background --python script.py -- ARGS` hands them over.
+def _blender_stand_in(tmp_path):
+    """A stand-in for `blender`: runs the --python script with this interpreter, keeping `--` and what
+    follows in sys.argv, the way `blender --background --python script.py -- ARGS` hands them over."""
     shim = tmp_path / "blender"
     shim.write_text(
         "#!/usr/bin/env bash\n"
@@ -38,6 +37,22 @@ def test_demo_runs_under_a_blender_binary(tmp_path):
         "while [ $# -gt 0 ]; do case \"$1\" in --python) script=\"$2\"; shift 2;; --) break;; *) shift;; esac; done\n"
         f"exec '{sys.executable}' \"$script\" \"$@\"\n")
     shim.chmod(shim.stat().st_mode | stat.S_IEXEC)
+    return shim
+
+
+def test_tests_run_under_a_blender_binary(tmp_path):
+    pytest.importorskip("bpy")
+    shim = _blender_stand_in(tmp_path)
+    result = subprocess.run(["bash", os.path.join(REPO_ROOT, "scripts", "test.sh"), "-q", "-p", "no:cacheprovider",
+                             "tests/test_quality.py"], capture_output=True, text=True,
+                            env=dict(os.environ, BLENDER=str(shim)), timeout=300)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert f"testing with {shim}" in result.stdout and " passed" in result.stdout
+
+
+def test_demo_runs_under_a_blender_binary(tmp_path):
+    pytest.importorskip("bpy")
+    shim = _blender_stand_in(tmp_path)
     out = tmp_path / "demo"
     result = subprocess.run(["bash", os.path.join(REPO_ROOT, "scripts", "demo.sh"), "--out", str(out)],
                             capture_output=True, text=True, env=dict(os.environ, BLENDER=str(shim)), timeout=300)
