@@ -290,3 +290,17 @@ def test_colour_range_subscription_survives_file_loads_and_unregister(scene):
     assert properties._resubscribe_after_load not in bpy.app.handlers.load_post
     addon.register()
     assert bpy.app.handlers.load_post.count(properties._resubscribe_after_load) == 1
+
+
+def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):
+    from addon.operators import common
+
+    monkeypatch.setattr(common.Progress, "PRINT_EVERY", 0.0)  # every update counts as "long" here
+    V, F = icosphere(2)
+    add_mesh("Sphere", V, F)
+    bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=3)
+    out = capfd.readouterr().out
+    assert "Lapis cotan smoothing (iterations): 3 of 3 done" in out
+    monkeypatch.setattr(common.Progress, "PRINT_EVERY", 3600.0)
+    bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=3)
+    assert "of 3 done" not in capfd.readouterr().out  # short work stays quiet

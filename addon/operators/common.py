@@ -123,26 +123,38 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
 
 
 class Progress:
-    """Window progress in the UI; silent in the background (scripts print their own lines)."""
+    """Window progress in the UI; in the background, a line at most every ``PRINT_EVERY`` seconds
+    once the work has run that long (short calls stay quiet; batch scripts print their own steps)."""
 
-    def __init__(self, context, total):
+    PRINT_EVERY = 2.0
+
+    def __init__(self, context, total, label="Lapis"):
         self.wm = None if bpy.app.background else context.window_manager
         self.total = max(int(total), 1)
+        self.label = label
         self.done = 0
+        self.start = self.last_print = time.perf_counter()
         if self.wm is not None:
             self.wm.progress_begin(0, self.total)
 
-    def advance(self, amount=1):
-        self.done += amount
+    def _show(self, done):
+        self.done = min(done, self.total)
         if self.wm is not None:
-            self.wm.progress_update(min(self.done, self.total))
+            self.wm.progress_update(self.done)
+            return
+        now = time.perf_counter()
+        if now - self.last_print >= self.PRINT_EVERY:
+            self.last_print = now
+            print(f"{self.label}: {self.done:,} of {self.total:,} done, {now - self.start:.1f} s", flush=True)
+
+    def advance(self, amount=1):
+        self._show(self.done + amount)
 
     def callback(self, offset=0):
         """A ``progress(i, n)`` function for the core's iterations, shifted by ``offset``."""
 
         def update(i, n):
-            if self.wm is not None:
-                self.wm.progress_update(min(offset + i, self.total))
+            self._show(offset + i)
 
         return update
 

@@ -191,7 +191,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
                                coincident=self.kind != "UNIFORM_MEAN")
         if targets is None:
             return {"CANCELLED"}
-        progress = Progress(context, len(targets))
+        progress = Progress(context, len(targets), f"Lapis {KIND_LABEL[self.kind].lower()} (meshes)")
         try:
             results = []
             for data in targets:

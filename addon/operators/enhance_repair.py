@@ -45,7 +45,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         weights = [vertex_weights(self, data) for data in targets]
         if any(w is False for w in weights):
             return {"CANCELLED"}
-        progress = Progress(context, self.rounds * len(targets))
+        progress = Progress(context, self.rounds * len(targets), "Lapis enhance and repair (rounds)")
         results, stops = [], []
         try:
             for k, (data, w) in enumerate(zip(targets, weights)):

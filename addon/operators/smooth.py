@@ -55,7 +55,7 @@ def smooth_targets(operator, context, targets, method, iterations, step, clamp_w
     weights = [vertex_weights(operator, data) for data in targets]
     if any(w is False for w in weights):
         return None
-    progress = Progress(context, iterations * len(targets))
+    progress = Progress(context, iterations * len(targets), f"Lapis {method.lower()} smoothing (iterations)")
     try:
         results = []
         for k, (data, w) in enumerate(zip(targets, weights)):
