@@ -220,19 +220,30 @@ def _bmesh_layer(layers, name):
     return layer if layer is not None else layers.new(name)
 
 
-def write_point_values(data, name, values):
-    """Store ``values: (n,)`` as a FLOAT attribute on the POINT domain (float32)."""
+def _write_point_attribute(data, name, data_type, values):
+    """Store per-vertex ``values`` as a POINT attribute of ``data_type`` ('FLOAT' or 'FLOAT_COLOR').
+
+    Object Mode: one ``foreach_set``. Edit Mode: through a BMesh layer, so the values are
+    part of the edit mesh (and its undo step) and survive leaving Edit Mode.
+    """
     values = np.ascontiguousarray(values, dtype=np.float32)
     mesh = data.mesh
-    if data.edit_mode:
-        bm = bmesh.from_edit_mesh(mesh)
-        _remove_mismatched_edit_attribute(mesh, name, "FLOAT")
-        layer = _bmesh_layer(bm.verts.layers.float, name)
-        for v, value in zip(bm.verts, values.tolist()):
-            v[layer] = value
-        bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
+    if not data.edit_mode:
+        key = "color" if data_type == "FLOAT_COLOR" else "value"
+        _replace_attribute(mesh, name, data_type).data.foreach_set(key, values.reshape(-1))
         return
-    _replace_attribute(mesh, name, "FLOAT").data.foreach_set("value", values)
+    bm = bmesh.from_edit_mesh(mesh)
+    _remove_mismatched_edit_attribute(mesh, name, data_type)
+    layers = bm.verts.layers.float_color if data_type == "FLOAT_COLOR" else bm.verts.layers.float
+    layer = _bmesh_layer(layers, name)
+    for v, value in zip(bm.verts, values.tolist()):
+        v[layer] = value
+    bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
+
+
+def write_point_values(data, name, values):
+    """Store ``values: (n,)`` as a FLOAT attribute on the POINT domain (float32)."""
+    _write_point_attribute(data, name, "FLOAT", values)
 
 
 def read_point_attribute(data, name, data_type):
@@ -260,17 +271,8 @@ def write_point_colors(data, name, rgba):
     Makes it the active and the render colour attribute, so Solid shading in
     Attribute mode shows it at once.
     """
-    rgba = np.ascontiguousarray(rgba, dtype=np.float32)
+    _write_point_attribute(data, name, "FLOAT_COLOR", rgba)
     mesh = data.mesh
-    if data.edit_mode:
-        bm = bmesh.from_edit_mesh(mesh)
-        _remove_mismatched_edit_attribute(mesh, name, "FLOAT_COLOR")
-        layer = _bmesh_layer(bm.verts.layers.float_color, name)
-        for v, color in zip(bm.verts, rgba.tolist()):
-            v[layer] = color
-        bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
-    else:
-        _replace_attribute(mesh, name, "FLOAT_COLOR").data.foreach_set("color", rgba.reshape(-1))
     colors = mesh.color_attributes
     attr = colors.get(name)
     if attr is not None:
