@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import check_finite
-from .smoothing import smooth
+from .smoothing import refuse_non_finite, smooth
 
 __all__ = ["enhance", "blend", "enhance_and_repair"]
 
@@ -30,12 +30,7 @@ def blend(V_in, V_out, alpha):
         return np.array(V_in, dtype=np.float64, copy=True)
     with np.errstate(over="ignore", invalid="ignore"):
         out = V_out + alpha * (V_in - V_out)
-    if not np.isfinite(out).all():
-        bad = int((~np.isfinite(out).all(axis=1)).sum())
-        raise ValueError(
-            f"alpha {alpha:g} is too large: {bad:,} {'vertices' if bad != 1 else 'vertex'} "
-            "would get infinite coordinates; use a smaller alpha"
-        )
+    refuse_non_finite(out, f"alpha {alpha:g} is too large", "use a smaller alpha")
     return out
 
 

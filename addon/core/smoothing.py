@@ -78,15 +78,20 @@ def _iterate(V, topology, iterations, step, weights, progress, direction_of):
             if progress is not None:
                 progress(i + 1, iterations)
     X = np.ascontiguousarray(X.T)
-    if not np.isfinite(X).all():
-        # Only reachable with a step far outside (0, 1]: refuse rather than return inf/NaN.
-        bad = int((~np.isfinite(X).all(axis=1)).sum())
-        raise ValueError(
-            f"smoothing diverged (step {step:g}, {iterations} iterations): {bad:,} "
-            f"{'vertices' if bad != 1 else 'vertex'} would get infinite coordinates; "
-            "use a step between 0 and 1"
-        )
+    # Only reachable with a step far outside (0, 1]: refuse rather than return inf/NaN.
+    refuse_non_finite(X, f"smoothing diverged (step {step:g}, {iterations} iterations)",
+                      "use a step between 0 and 1")
     return X
+
+
+def refuse_non_finite(X, what, advice):
+    """Raise ``ValueError`` "<what>: N vertices would get infinite coordinates; <advice>" if ``X (n,3)``
+    is not finite everywhere."""
+    if np.isfinite(X).all():
+        return
+    bad = int((~np.isfinite(X).all(axis=1)).sum())
+    raise ValueError(f"{what}: {bad:,} {'vertices' if bad != 1 else 'vertex'} would get infinite "
+                     f"coordinates; {advice}")
 
 
 def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=None):

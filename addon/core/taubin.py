@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import check_finite, uniform_laplacian
-from .smoothing import cotan_step_direction, movable_weights
+from .smoothing import cotan_step_direction, movable_weights, refuse_non_finite
 
 __all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
 
@@ -134,11 +134,6 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
             if progress is not None:
                 progress(i + 1, iterations)
     X = np.ascontiguousarray(X.T)
-    if not np.isfinite(X).all():
-        bad = int((~np.isfinite(X).all(axis=1)).sum())
-        raise ValueError(
-            f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations): "
-            f"{bad:,} {'vertices' if bad != 1 else 'vertex'} would get infinite coordinates; "
-            "use lambda ≤ 1 and a small pass band"
-        )
+    refuse_non_finite(X, f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
+                      "use lambda ≤ 1 and a small pass band")
     return X
