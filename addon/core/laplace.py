@@ -351,8 +351,10 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
 
     ``V: (n,3) float64``. ``area`` is ``'barycentric'`` (reference) or
     ``'voronoi'``. Returns ``(L (n,3) float64, A (n,) float64, defined (n,) bool)``.
-    Undefined (L = 0): fixed vertices (boundary, non-manifold, unused) and
-    vertices with zero area.
+    Undefined (L = 0): fixed vertices (boundary, non-manifold, unused),
+    vertices with zero area and vertices whose cotan weight sum is not
+    positive. (Each valid triangle adds ``cot β + cot γ = sin α / (sin β sin γ) > 0``
+    to the sum at its corner, so the last case only arises where the area is zero too.)
     """
     T = topology.corners_by_triangle_corner
     g = geometry
@@ -360,8 +362,8 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
         g = triangle_geometry(V, topology.triangles)
     n = len(V)
     A = _vertex_areas_soa(n, T, g, area)
-    S, _ = _cotan_terms_soa(T, g, n, Workspace())
-    defined = (A > 0.0) & ~topology.fixed_vertices
+    S, W = _cotan_terms_soa(T, g, n, Workspace())
+    defined = (A > 0.0) & (W > 0.0) & ~topology.fixed_vertices
     L = np.zeros((3, n))
     twice_area = 2.0 * A
     for c in range(3):
