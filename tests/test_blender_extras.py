@@ -304,3 +304,21 @@ def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):
     monkeypatch.setattr(common.Progress, "PRINT_EVERY", 3600.0)
     bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=3)
     assert "of 3 done" not in capfd.readouterr().out  # short work stays quiet
+
+
+@pytest.mark.parametrize("kind, name", [("GAUSSIAN", "gaussian_curvature"), ("MEAN", "mean_curvature")])
+def test_a_flat_plane_shows_as_flat(scene, kind, name):
+    from addon.core.primitives import grid_plane
+
+    V, F = grid_plane(30, 30, jitter=0.24, seed=3)
+    obj = add_mesh("Plane", V, F)
+    bpy.ops.mesh.lapis_curvature(kind=kind, signed=True)
+    values = attribute(obj, name)
+    assert np.abs(values).max() < 1e-9  # rounding noise only
+    # The colour range is not stretched over the noise: every defined vertex gets the map's middle.
+    from addon.operators.curvature import noise_floor
+
+    assert noise_floor(name, V) > 1e3 * np.abs(values).max()
+    assert scene.lapis.legend_max == pytest.approx(noise_floor(name, positions(obj)), rel=1e-6)
+    colors = attribute(obj, name + "_color")[~topology(obj).boundary_vertices]
+    assert np.ptp(colors[:, :3], axis=0).max() < 1e-3

@@ -42,13 +42,16 @@ def srgb_to_linear(c):
 
 
 def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=(0.0, 1.0),
-                diverging=False):
+                diverging=False, min_span=0.0):
     """The value range ``(lo, hi)`` a colour map spans.
 
     ``mode='PERCENTILE'``: the ``percentile``-th to ``(100 - percentile)``-th
     percentile of the defined values (5 → the exercise's 5 %–95 % clamp; 0 →
     full range). ``mode='MANUAL'``: ``manual``. ``diverging=True`` makes the
     range symmetric about zero so zero maps to the map's neutral middle.
+    ``min_span``: a percentile range narrower than this (``hi - lo``, or the
+    half-width when diverging) is widened to it, so rounding noise on a flat
+    region is not stretched over the whole colour map.
     """
     values = np.asarray(values, dtype=np.float64)
     if defined is None:
@@ -67,7 +70,11 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
         lo, hi = hi, lo
     if diverging:
         m = max(abs(lo), abs(hi))
+        if mode == "PERCENTILE":
+            m = max(m, min_span)
         lo, hi = -m, m
+    elif mode == "PERCENTILE" and hi - lo < min_span:
+        hi = lo + min_span
     return lo, hi
 
 

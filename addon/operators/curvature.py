@@ -4,7 +4,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
-from ..blender.mesh_io import MeshData, read_point_attribute, write_point_colors, write_point_values
+from ..blender.mesh_io import MeshData, read_point_attribute, read_positions, write_point_colors, write_point_values
 from ..core.colormap import color_range, map_colors, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
@@ -78,11 +78,29 @@ class ColorRangeMixin:
         return publish_values(context, targets, name, results, colormap, self, fixed_range)
 
 
-def range_of(ranges, values, defined, diverging):
+def range_of(ranges, values, defined, diverging, min_span=0.0):
     """The colour range from an object with ``range_mode``, ``percentile``, ``range_min``, ``range_max``
     (the operator's own properties, or the scene settings)."""
     return color_range(values, defined, ranges.range_mode, typed(ranges.percentile),
-                       (typed(ranges.range_min), typed(ranges.range_max)), diverging=diverging)
+                       (typed(ranges.range_min), typed(ranges.range_max)), diverging=diverging,
+                       min_span=min_span)
+
+
+#: Length dimension of each quantity (H_U is a length, H 1/length, K 1/length²).
+LENGTH_POWER = {"mean_curvature_uniform": 1, "mean_curvature": -1, "gaussian_curvature": -2,
+                "principal_curvature_max": -1, "principal_curvature_min": -1, "curvedness": -1}
+#: Below this fraction of the mesh's own scale (its bounding-box diagonal to the power of the
+#: quantity's dimension) a spread of values is rounding noise: a plane shows as flat.
+NOISE_FLOOR = 1e-8
+
+
+def noise_floor(name, positions):
+    """The smallest colour span worth showing for ``name`` on a mesh at ``positions (n,3)``."""
+    power = LENGTH_POWER.get(name)
+    if power is None or positions is None or len(positions) == 0:
+        return 0.0
+    diagonal = float(np.linalg.norm(np.ptp(positions, axis=0)))
+    return NOISE_FLOOR * diagonal ** power if diagonal > 0 else 0.0
 
 
 #: Quantities with a fixed meaning on a fixed scale: never rescaled.
@@ -98,7 +116,9 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
     first = None
     fixed_range = fixed_range or FIXED_RANGES.get(name)
     for data, (v, defined) in zip(targets, results):
-        lo, hi = fixed_range or range_of(ranges, v, defined, diverging=colormap != "viridis")
+        positions = data.positions if data.positions is not None else read_positions(data.mesh)
+        lo, hi = fixed_range or range_of(ranges, v, defined, diverging=colormap != "viridis",
+                                         min_span=noise_floor(name, positions))
         if values:
             write_point_values(data, name, v)
         write_point_colors(data, name + COLOR_SUFFIX, map_colors(v, defined, lo, hi, colormap))

@@ -1,0 +1,54 @@
+"""Values to colours: the exercise's percentile clamp, diverging maps centred on zero, the noise floor."""
+
+import numpy as np
+import pytest
+
+from addon.core.colormap import COLORMAPS, UNDEFINED_SRGB, color_range, map_colors, sparkline, srgb_to_linear
+
+
+def test_percentile_range_is_the_exercise_clamp():
+    values = np.arange(1001, dtype=float)  # 0 … 1000
+    assert color_range(values) == (pytest.approx(50.0), pytest.approx(950.0))
+    assert color_range(values, percentile=0) == (0.0, 1000.0)
+    defined = values < 500
+    assert color_range(values, defined) == (pytest.approx(np.percentile(values[:500], 5)),
+                                            pytest.approx(np.percentile(values[:500], 95)))
+
+
+def test_diverging_range_is_symmetric_about_zero():
+    values = np.linspace(-1.0, 3.0, 401)
+    lo, hi = color_range(values, diverging=True)
+    assert lo == -hi and hi == pytest.approx(np.percentile(values, 95))
+    assert color_range(values, mode="MANUAL", manual=(2.0, -1.0)) == (-1.0, 2.0)
+
+
+def test_noise_floor_widens_only_narrow_percentile_ranges():
+    noise = np.random.default_rng(0).normal(0, 1e-13, 1000)
+    assert color_range(noise, diverging=True, min_span=1e-8) == (-1e-8, 1e-8)
+    lo, hi = color_range(np.abs(noise), min_span=1e-8)
+    assert hi - lo == pytest.approx(1e-8)
+    wide = np.linspace(0, 1, 100)
+    assert color_range(wide, min_span=1e-8) == color_range(wide)
+    assert color_range(noise, mode="MANUAL", manual=(-1e-12, 1e-12), min_span=1.0) == (-1e-12, 1e-12)
+
+
+def test_map_colors_ends_clamp_and_grey():
+    values = np.array([-5.0, 0.0, 0.5, 1.0, 7.0, 0.3])
+    defined = np.array([True, True, True, True, True, False])
+    rgba = map_colors(values, defined, 0.0, 1.0, "viridis")
+    assert rgba.dtype == np.float32 and rgba.shape == (6, 4) and (rgba[:, 3] == 1).all()
+    np.testing.assert_allclose(rgba[0, :3], srgb_to_linear(COLORMAPS["viridis"][0]), rtol=1e-6)
+    np.testing.assert_array_equal(rgba[0], rgba[1])  # clamped below
+    np.testing.assert_array_equal(rgba[3], rgba[4])  # clamped above
+    np.testing.assert_allclose(rgba[5, :3], srgb_to_linear(UNDEFINED_SRGB), rtol=1e-6)
+    middle = map_colors(np.zeros(1), None, -1.0, 1.0, "coolwarm")[0, :3]
+    np.testing.assert_allclose(middle, srgb_to_linear(COLORMAPS["coolwarm"][4]), rtol=1e-6)
+    flat = map_colors(np.ones(3), None, 2.0, 2.0)  # empty range: the middle, not NaN
+    assert np.isfinite(flat).all()
+
+
+def test_sparkline_is_a_histogram_of_the_clamped_values():
+    values = np.concatenate((np.zeros(100), np.ones(10), [50.0]))
+    line = sparkline(values, None, 0.0, 1.0, bins=4)
+    assert line == "█▁▁▂"  # 100 in the first bin, 11 (10 + the clamped outlier) in the last
+    assert sparkline(values, np.zeros(len(values), bool), 0.0, 1.0) == ""
