@@ -322,3 +322,23 @@ def test_a_flat_plane_shows_as_flat(scene, kind, name):
     assert scene.lapis.legend_max == pytest.approx(noise_floor(name, positions(obj)), rel=1e-6)
     colors = attribute(obj, name + "_color")[~topology(obj).boundary_vertices]
     assert np.ptp(colors[:, :3], axis=0).max() < 1e-3
+
+
+def test_export_and_recolour_in_edit_mode(scene, tmp_path):
+    from addon.operators.curvature import recolor_from_settings
+
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    target = tmp_path / "edit.csv"
+    assert bpy.ops.mesh.lapis_export_values(filepath=str(target)) == {"FINISHED"}
+    scene.lapis.percentile = 25.0
+    recolor_from_settings(bpy.context)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    table = np.genfromtxt(target, delimiter=",", names=True)
+    np.testing.assert_allclose(table["gaussian_curvature"], attribute(obj, "gaussian_curvature"), rtol=1e-7)
+    K = attribute(obj, "gaussian_curvature").astype(np.float64)
+    lo, hi = np.percentile(K, [25, 75])
+    m = max(abs(lo), abs(hi))
+    assert scene.lapis.legend_max == pytest.approx(m, rel=1e-5)

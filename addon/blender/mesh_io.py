@@ -247,9 +247,20 @@ def write_point_values(data, name, values):
 
 
 def read_point_attribute(data, name, data_type):
-    """Values of a POINT attribute: (n,) float32 for FLOAT, (n,4) for FLOAT_COLOR; None if absent."""
+    """Values of a POINT attribute: (n,) float32 for FLOAT, (n,4) for FLOAT_COLOR; None if absent.
+
+    In Edit Mode the attributes live in the edit mesh (the mesh's own arrays are empty
+    there), so they are read from its BMesh layers.
+    """
     if data.edit_mode:
-        data.object.update_from_editmode()
+        bm = bmesh.from_edit_mesh(data.mesh)
+        colour = data_type == "FLOAT_COLOR"
+        layer = (bm.verts.layers.float_color if colour else bm.verts.layers.float).get(name)
+        if layer is None:
+            return None
+        if colour:
+            return np.array([tuple(v[layer]) for v in bm.verts], dtype=np.float32).reshape(-1, 4)
+        return np.fromiter((v[layer] for v in bm.verts), dtype=np.float32, count=len(bm.verts))
     attr = data.mesh.attributes.get(name)
     if attr is None or attr.domain != "POINT" or attr.data_type != data_type:
         return None

@@ -3,23 +3,21 @@
 import os
 
 import bpy
-import numpy as np
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..blender.mesh_io import read_positions
+from ..blender.mesh_io import MeshData, read_point_attribute, read_positions
 from ..core.value_export import write_values_csv, write_values_npy
 from .smooth import VALUE_ATTRIBUTES
 
 
-def lapis_values(mesh):
-    """{name: (n,) float32} of the Lapis FLOAT POINT attributes present on ``mesh``."""
+def lapis_values(obj):
+    """{name: (n,) float32} of the Lapis FLOAT POINT attributes present on ``obj``'s mesh."""
+    data = MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT")
     out = {}
     for name in VALUE_ATTRIBUTES:
-        attr = mesh.attributes.get(name)
-        if attr is not None and attr.domain == "POINT" and attr.data_type == "FLOAT":
-            values = np.empty(len(attr.data), dtype=np.float32)
-            attr.data.foreach_get("value", values)
+        values = read_point_attribute(data, name, "FLOAT")
+        if values is not None:
             out[name] = values
     return out
 
@@ -44,7 +42,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         if obj is None or obj.type != "MESH":
             cls.poll_message_set("Select a mesh object")
             return False
-        if not lapis_values(obj.data) and obj.mode != "EDIT":
+        if obj.mode != "EDIT" and not lapis_values(obj):
             cls.poll_message_set("Compute a curvature first")
             return False
         return True
@@ -57,7 +55,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         obj = context.active_object
         if obj.mode == "EDIT":
             obj.update_from_editmode()
-        columns = lapis_values(obj.data)
+        columns = lapis_values(obj)
         if not columns:
             self.report({"ERROR"}, f"'{obj.name}' has no Lapis values yet: compute a curvature first")
             return {"CANCELLED"}
