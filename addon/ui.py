@@ -3,15 +3,12 @@
 import bpy
 
 from .operators.enhance_live import live_running
+from .operators.smooth import draw_vertex_group
 from .properties import LEGEND_SWATCHES
 
 
 def draw_mask(layout, settings, context):
-    obj = context.active_object
-    if obj is not None and obj.type == "MESH" and obj.vertex_groups:
-        row = layout.row(align=True)
-        row.prop_search(settings, "vertex_group", obj, "vertex_groups", text="Mask")
-        row.prop(settings, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
+    draw_vertex_group(layout, settings, context, text="Mask", only_if_groups=True)
 
 
 def button(layout, idname, settings, text, icon="NONE", **fixed):

@@ -11,7 +11,8 @@ import bpy
 from bpy.props import EnumProperty
 
 from ..blender.live import LiveEnhancement
-from ..properties import METHOD_ITEMS, alpha_property, iterations_property, step_property
+from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
+                          step_property, vertex_group_property)
 from .common import LapisOperatorMixin, describe, load_targets, typed
 from .curvature import recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
@@ -34,8 +35,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()
-    vertex_group: bpy.props.StringProperty(name="Vertex Group", default="")
-    invert_vertex_group: bpy.props.BoolProperty(name="Invert", default=False)
+    vertex_group: vertex_group_property()
+    invert_vertex_group: invert_vertex_group_property()
 
     def _prepare(self, context):
         targets = load_targets(self, context, need_selection=True)

@@ -70,12 +70,17 @@ def smooth_targets(operator, context, targets, method, iterations, step, clamp_w
         progress.end()
 
 
-def draw_vertex_group(layout, operator, context):
+def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_groups=False):
+    """The mask row: ``owner.vertex_group`` searched in the active mesh's groups, and the invert toggle.
+
+    ``owner`` is an operator (redo panel) or the scene settings (sidebar).
+    """
     obj = context.active_object
-    if obj is not None and obj.type == "MESH":
-        row = layout.row(align=True)
-        row.prop_search(operator, "vertex_group", obj, "vertex_groups", text="Vertex Group")
-        row.prop(operator, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
+    if obj is None or obj.type != "MESH" or (only_if_groups and not obj.vertex_groups):
+        return
+    row = layout.row(align=True)
+    row.prop_search(owner, "vertex_group", obj, "vertex_groups", text=text)
+    row.prop(owner, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
 def write_all(operator, targets, results):
