@@ -1,5 +1,6 @@
 """What the three operators share: choosing meshes, refusing bad input, progress, messages."""
 
+import functools
 import time
 
 import bpy
@@ -7,8 +8,9 @@ import numpy as np
 
 from ..blender.mesh_io import read_mesh
 from ..core import manifold
+from ..core.memory import reuse_freed_memory
 
-__all__ = ["LapisOperatorMixin", "Progress", "target_objects", "load_targets", "poll_targets", "typed"]
+__all__ = ["LapisOperatorMixin", "Progress", "reusing_memory", "target_objects", "load_targets", "poll_targets", "typed"]
 
 
 def target_objects(context):
@@ -174,6 +176,26 @@ def typed(value):
     """The float the user typed: Blender keeps float properties as float32 (0.4 → 0.4000000059604645);
     the shortest decimal of that float32 gives back 0.4, so operators and scripts compute the same."""
     return float(str(np.float32(value)))
+
+
+def reusing_memory(method):
+    """Decorator for ``execute(self, context)`` / ``invoke(self, context, event)``: big temporaries
+    reuse freed memory (:mod:`..core.memory`). Blender checks the argument count, so it is kept."""
+    if method.__code__.co_argcount == 3:
+
+        @functools.wraps(method)
+        def invoke(self, context, event):
+            with reuse_freed_memory():
+                return method(self, context, event)
+
+        return invoke
+
+    @functools.wraps(method)
+    def execute(self, context):
+        with reuse_freed_memory():
+            return method(self, context)
+
+    return execute
 
 
 class LapisOperatorMixin:

@@ -8,7 +8,7 @@ from ..blender.mesh_io import MeshData, read_point_attribute, read_positions, wr
 from ..core.colormap import color_range, map_colors, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
-from .common import LapisOperatorMixin, Progress, describe, load_targets, target_objects, typed
+from .common import LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, target_objects, typed
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -204,6 +204,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
             layout.prop(self, "signed")
         self.draw_range(layout)
 
+    @reusing_memory
     def execute(self, context):
         start = self.clock()
         signed = self.signed and self.kind == "MEAN"

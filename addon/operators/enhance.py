@@ -6,7 +6,7 @@ from bpy.props import EnumProperty
 from ..core.enhancement import blend
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import LapisOperatorMixin, describe, load_targets, typed
+from .common import LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .smooth import (METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice, plural,
                      smooth_targets, stale_values_note, write_all)
 
@@ -33,6 +33,7 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
             layout.prop(self, name)
         draw_vertex_group(layout, self, context)
 
+    @reusing_memory
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, need_selection=True)

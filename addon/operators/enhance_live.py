@@ -13,7 +13,7 @@ from bpy.props import EnumProperty
 from ..blender.live import LiveEnhancement
 from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
                           step_property, vertex_group_property)
-from .common import LapisOperatorMixin, describe, load_targets, typed
+from .common import LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .curvature import recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
 
@@ -63,12 +63,14 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
                     f"Enhanced {describe(session.targets)} (alpha {alpha:g})" + flip_advice(flipped))
         return {"FINISHED"}
 
+    @reusing_memory
     def execute(self, context):
         session = self._prepare(context)
         if session is None:
             return {"CANCELLED"}
         return self._finish(context, session, typed(self.alpha))
 
+    @reusing_memory
     def invoke(self, context, event):
         if live_running():
             self.report({"ERROR"}, "A live enhancement is already running: apply or cancel it first")

@@ -6,7 +6,7 @@ from bpy.props import EnumProperty, IntProperty
 from ..core.enhancement import enhance_and_repair
 from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
                           step_property, vertex_group_property)
-from .common import LapisOperatorMixin, Progress, describe, load_targets, typed
+from .common import LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
 from .smooth import draw_vertex_group, vertex_weights, write_all
 
 
@@ -37,6 +37,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             layout.prop(self, name)
         draw_vertex_group(layout, self, context)
 
+    @reusing_memory
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, need_selection=True)

@@ -8,7 +8,7 @@ from ..blender.mesh_io import write_point_values
 from ..core.curvature import curvedness, principal_curvatures, shape_index
 from ..core.manifold import coincident_vertices
 from ..properties import AREA_ITEMS
-from .common import LapisOperatorMixin, describe, load_targets
+from .common import LapisOperatorMixin, describe, load_targets, reusing_memory
 from .curvature import ColorRangeMixin, summary
 
 #: What each attribute holds; the colour attribute shows the one chosen in ``display``.
@@ -41,6 +41,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
         else:
             layout.prop(self, "use_evaluated")
 
+    @reusing_memory
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=True,
