@@ -76,3 +76,21 @@ def test_count_matches_mask(n):
     # independent check from the triangle normals
     nrm = lambda X: np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])  # noqa: E731
     np.testing.assert_array_equal(mask, np.einsum("ij,ij->i", nrm(V), nrm(W)) < 0)
+
+
+def test_blocked_check_matches_the_direct_formula():
+    """A mesh of several blocks, half of it pushed through: the same triangles as the plain cross product."""
+    from addon.core.laplace import BLOCK_TRIANGLES
+
+    V, F = icosphere(5)
+    assert len(F) > 2 * BLOCK_TRIANGLES
+    t = MeshTopology.from_triangles(len(V), F)
+    rng = np.random.default_rng(3)
+    W = V + rng.normal(scale=0.02, size=V.shape) * (V[:, 2:] > 0)
+
+    def normals(X):
+        return np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+
+    expected = np.einsum("ij,ij->i", normals(V), normals(W)) < 0.0
+    assert 0 < expected.sum() < len(F)
+    np.testing.assert_array_equal(flipped_triangles(V, W, t), expected)

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .parallel import map_parts, part_slices, sum_parts
+
 __all__ = [
     "AREA_KINDS",
     "TriangleGeometry",
@@ -70,6 +72,7 @@ class Workspace:
 
     def __init__(self):
         self._arrays = {}
+        self.flags = {}  # e.g. which arrays already hold data that does not change
 
     def get(self, name, shape, dtype=np.float64):
         a = self._arrays.get(name)
@@ -138,8 +141,13 @@ def triangle_geometry(V, triangles, workspace=None):
     return _triangle_geometry_soa(X, _triangles_soa(triangles), workspace or Workspace())
 
 
-def _triangle_geometry_soa(X, T, work):
-    """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners."""
+def _triangle_geometry_soa(X, T, work, lengths=True):
+    """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners.
+
+    ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out and
+    takes the degeneracy threshold's longest edge from the corner dot products instead
+    (``|e_k|² = dot_{k+1} + dot_{k+2}`` since the edges add up to zero): 11 fewer array passes.
+    """
     m = T.shape[1]
     p = work.get("corner_coordinate", (3, m))
     e = work.get("edge_vectors", (3, 3, m))
@@ -150,12 +158,15 @@ def _triangle_geometry_soa(X, T, work):
         np.subtract(p[0], p[2], out=e[1, c])
         np.subtract(p[1], p[0], out=e[2, c])
     tmp = p[0]
-    sq = work.get("sq_len", (3, m))
     dot = work.get("dot", (3, m))
     for k in range(3):
-        _dot3(e[k], e[k], sq[k], tmp)
         # The angle at corner k is between edges e_{k+1} and -e_{k+2}.
         np.negative(_dot3(e[(k + 1) % 3], e[(k + 2) % 3], dot[k], tmp), out=dot[k])
+    sq = None
+    if lengths:
+        sq = work.get("sq_len", (3, m))
+        for k in range(3):
+            _dot3(e[k], e[k], sq[k], tmp)
     normal = work.get("normal", (3, m))
     e1, e2 = e[1], e[2]  # normal = (p1 - p0) × (p2 - p0) = e2 × (-e1) = e1 × e2
     for c in range(3):
@@ -165,8 +176,14 @@ def _triangle_geometry_soa(X, T, work):
         normal[c] -= tmp
     raw_double_area = _dot3(normal, normal, work.get("raw_double_area", (m,)), tmp)
     np.sqrt(raw_double_area, out=raw_double_area)
-    threshold = np.maximum(sq[0], sq[1], out=tmp)
-    np.maximum(threshold, sq[2], out=threshold)
+    if lengths:
+        threshold = np.maximum(sq[0], sq[1], out=tmp)
+        np.maximum(threshold, sq[2], out=threshold)
+    else:  # max_k (dot_{k+1} + dot_{k+2}) = Σ dot - min dot
+        threshold = np.minimum(dot[0], dot[1], out=p[1])
+        np.minimum(threshold, dot[2], out=threshold)
+        np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
+        threshold = np.add(tmp, dot[2], out=tmp)
     threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
     valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
     cot = work.get("cot", (3, m))
@@ -180,7 +197,7 @@ def _triangle_geometry_soa(X, T, work):
     g = TriangleGeometry()
     g.double_area = double_area
     g.cot = cot.T
-    g.sq_len = sq.T
+    g.sq_len = None if sq is None else sq.T
     g.valid = valid
     g.normal = normal.T
     g.dot = dot.T
@@ -238,7 +255,11 @@ def _vertex_areas_soa(n, T, geometry, area):
 
 
 def _neighbour_sums(X, topology, work):
-    """``Σ_i x_i`` over each vertex's edge neighbours, per coordinate: (3,n) from ``X: (3,n)``."""
+    """``Σ_i x_i`` over each vertex's edge neighbours, per coordinate: (3,n) from ``X: (3,n)``.
+
+    (Cutting this into parts on threads was measured: no faster on 2 cores; gather and
+    scatter of 6M values are bound by memory bandwidth, not by the core.)
+    """
     target, source = topology.directed_edges
     n = topology.n_vertices
     gathered = work.get("neighbour", source.shape)
@@ -314,22 +335,49 @@ def _cotan_terms_soa(T, geometry, n, work):
 #: Triangles per block in :func:`_cotan_terms_blocked`: a block's scratch arrays (~30 of
 #: 64 KB) stay in the CPU cache, which makes the elementwise work about 1.5x faster at 1M.
 BLOCK_TRIANGLES = 8192
+#: Triangles per block when the work runs in threads (:mod:`.parallel`).
+THREADED_BLOCK_TRIANGLES = 65536
+
+
+def _corner_index_of_part(T, part, work):
+    """Vertex of each corner of the triangles ``part`` (a slice), flat and contiguous: (3m_p,)."""
+    index = work.get("corner_index", (3, part.stop - part.start), np.int64)
+    if not work.flags.get("corner_index_filled"):
+        index[...] = T[:, part]
+        work.flags["corner_index_filled"] = True
+    return index.reshape(-1)
 
 
 def _cotan_terms_blocked(X, T, work):
     """``(S (3,n), W (n,))`` at positions ``X: (3,n)``, computed block by block of triangles.
 
-    Same numbers as ``_cotan_terms_soa(T, _triangle_geometry_soa(X, T, ...), ...)``; only
-    the per-corner values (4 rows of 3m) are kept for the whole mesh.
+    Same numbers as ``_cotan_terms_soa(T, _triangle_geometry_soa(X, T, ...), ...)`` up to
+    rounding; big meshes are cut into parts (:mod:`.parallel`) that run on all cores.
     """
-    m = T.shape[1]
-    values = work.get("corner_values", (4, 3, m))
-    block_work = work.get_workspace("block")
-    for start in range(0, m, BLOCK_TRIANGLES):
-        stop = min(start + BLOCK_TRIANGLES, m)
-        g = _triangle_geometry_soa(X, T[:, start:stop], block_work)
-        _cotan_corner_values(g, values[:, :, start:stop], block_work.get("f", (3, stop - start)))
-    return _scatter_corner_values(T, values, X.shape[1], work)
+    n, m = X.shape[1], T.shape[1]
+    parts = part_slices(m)
+    # Threads share the GIL between numpy calls: bigger blocks, fewer calls (measured 15 % faster
+    # on 2 cores than 8192 in threads, which was slower than one thread).
+    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
+
+    def part_sums(p):
+        part = parts[p]
+        part_work = work.get_workspace(f"part{p}")
+        block_work = part_work.get_workspace("block")
+        values = part_work.get("corner_values", (4, 3, part.stop - part.start))
+        for start in range(part.start, part.stop, block):
+            stop = min(start + block, part.stop)
+            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=False)
+            _cotan_corner_values(g, values[:, :, start - part.start:stop - part.start],
+                                 block_work.get("f", (3, stop - start)))
+        index = _corner_index_of_part(T, part, part_work) if len(parts) > 1 else T.reshape(-1)
+        return [np.bincount(index, weights=values[c].reshape(-1), minlength=n) for c in range(4)]
+
+    sums = map_parts(part_sums, range(len(parts)))
+    S = work.get("cotan_sum", (3, n))
+    for c in range(3):
+        S[c] = sum_parts([s[c] for s in sums])
+    return S, sum_parts([s[3] for s in sums])
 
 
 def cotan_laplacian_terms(V, triangles, geometry):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import triangle_geometry
+from .laplace import BLOCK_TRIANGLES, Workspace, _dot3, _take, triangle_geometry
 
 __all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals"]
 
@@ -16,9 +16,18 @@ def flipped_triangles(V_before, V_after, topology):
     degenerate in either state are not counted.
     """
     T = topology.corners_by_triangle_corner
-    n0 = triangle_normals(V_before, T)
-    n1 = triangle_normals(V_after, T)
-    turned = np.einsum("ij,ij->j", n0, n1) < 0.0
+    X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
+    X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
+    m = T.shape[1]
+    turned = np.empty(m, dtype=bool)
+    work0, work1 = Workspace(), Workspace()
+    for start in range(0, m, BLOCK_TRIANGLES):  # block by block: the scratch arrays stay in cache
+        stop = min(start + BLOCK_TRIANGLES, m)
+        block = T[:, start:stop]
+        n0 = _triangle_normals_soa(X0, block, work0)
+        n1 = _triangle_normals_soa(X1, block, work1)
+        cosine = work0.get("cosine", (stop - start,))
+        np.less(_dot3(n0, n1, cosine, work1.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
     candidates = np.flatnonzero(turned)
     if len(candidates):
         # The degeneracy test needs the full geometry: only for the (few) turned triangles.
@@ -27,16 +36,33 @@ def flipped_triangles(V_before, V_after, topology):
     return turned
 
 
+def _triangle_normals_soa(X, T, work):
+    """(3,m) ``(p1-p0) × (p2-p0)`` from ``X: (3,n)`` and ``T: (3,m)``, in ``work``'s arrays."""
+    m = T.shape[1]
+    p = work.get("corner", (3, m))
+    a = work.get("a", (3, m))
+    b = work.get("b", (3, m))
+    for c in range(3):
+        for k in range(3):
+            _take(X[c], T[k], p[k])
+        np.subtract(p[1], p[0], out=a[c])
+        np.subtract(p[2], p[0], out=b[c])
+    normal = work.get("normal", (3, m))
+    tmp = p[0]
+    for c in range(3):
+        i, j = (c + 1) % 3, (c + 2) % 3
+        np.multiply(a[i], b[j], out=normal[c])
+        normal[c] -= np.multiply(a[j], b[i], out=tmp)
+    return normal
+
+
 def triangle_normals(V, T):
     """(3,m) unnormalised normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
 
     The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry.
     """
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-    p0, p1, p2 = (X[:, T[k]] for k in range(3))  # (3 coordinates, m) each
-    a = p1 - p0
-    b = p2 - p0
-    return np.stack((a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]))
+    return _triangle_normals_soa(X, np.asarray(T), Workspace()).copy()
 
 
 def count_flipped_triangles(V_before, V_after, topology):

@@ -1,0 +1,56 @@
+"""addon.core.parallel: parts depend on the size only, and threaded kernels give the single-part numbers."""
+
+import numpy as np
+import pytest
+
+from addon.core import laplace, parallel
+from addon.core.parallel import map_parts, part_slices, sum_parts
+from addon.core.smoothing import smooth_cotan
+from reference import rel_inf
+
+
+@pytest.mark.parametrize("count", [0, 1, 199_999, 200_000, 400_001, 2_000_000, 10_000_000])
+def test_parts_cover_the_range_in_order(count):
+    parts = part_slices(count)
+    assert 1 <= len(parts) <= parallel.MAX_PARTS
+    assert parts[0].start == 0 and parts[-1].stop == count
+    assert all(a.stop == b.start for a, b in zip(parts, parts[1:]))
+    sizes = [p.stop - p.start for p in parts]
+    assert max(sizes) - min(sizes) <= 1
+    if len(parts) > 1:
+        assert min(sizes) >= parallel.MIN_PART_ITEMS
+
+
+def test_map_and_sum_keep_part_order():
+    arrays = map_parts(lambda p: np.full(3, float(p)), range(4))
+    assert [a[0] for a in arrays] == [0.0, 1.0, 2.0, 3.0]
+    assert sum_parts(arrays).tolist() == [6.0, 6.0, 6.0]
+
+
+@pytest.fixture
+def small_parts(monkeypatch):
+    """The bunny (69k triangles) cut into 4 parts of several blocks each, as a 1M mesh would be."""
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 10_000)
+    monkeypatch.setattr(laplace, "THREADED_BLOCK_TRIANGLES", 4096)
+
+
+def test_threaded_cotan_smoothing_matches_the_reference(bunny_case, small_parts):
+    V, _, t, R = bunny_case
+    assert len(part_slices(t.n_triangles)) == 4
+    X = smooth_cotan(V, t, iterations=2)
+    assert rel_inf(X - V, R.smooth(V, "COTAN", 2) - V) < 1e-10
+
+
+def test_threaded_results_do_not_depend_on_the_number_of_threads(bunny_case, small_parts, monkeypatch):
+    V, _, t, _ = bunny_case
+    threaded = smooth_cotan(V, t, iterations=2)
+    monkeypatch.setattr(parallel, "THREADS", 1)
+    np.testing.assert_array_equal(smooth_cotan(V, t, iterations=2), threaded)
+
+
+def test_parts_change_only_the_rounding(bunny_case, small_parts, monkeypatch):
+    V, _, t, _ = bunny_case
+    parted = smooth_cotan(V, t, iterations=1)
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 10**9)
+    single = smooth_cotan(V, t, iterations=1)
+    assert rel_inf(parted - V, single - V) < 1e-13
