@@ -52,3 +52,16 @@ def test_sparkline_is_a_histogram_of_the_clamped_values():
     line = sparkline(values, None, 0.0, 1.0, bins=4)
     assert line == "█▁▁▂"  # 100 in the first bin, 11 (10 + the clamped outlier) in the last
     assert sparkline(values, np.zeros(len(values), bool), 0.0, 1.0) == ""
+
+
+@pytest.mark.parametrize("colormap", sorted(COLORMAPS))
+def test_lookup_table_matches_exact_srgb_interpolation(colormap):
+    points = COLORMAPS[colormap]
+    t = np.linspace(0.0, 1.0, 100_001)
+    x = t * (len(points) - 1)
+    i = np.minimum(x.astype(np.int64), len(points) - 2)
+    f = (x - i)[:, None]
+    exact = srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f)
+    rgba = map_colors(t, None, 0.0, 1.0, colormap)
+    assert np.abs(rgba[:, :3] - exact).max() < 1e-6
+    np.testing.assert_array_equal(rgba[:, 3], 1.0)

@@ -54,3 +54,24 @@ def test_parts_change_only_the_rounding(bunny_case, small_parts, monkeypatch):
     monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 10**9)
     single = smooth_cotan(V, t, iterations=1)
     assert rel_inf(parted - V, single - V) < 1e-13
+
+
+@pytest.mark.parametrize("area", ["barycentric", "voronoi"])
+@pytest.mark.parametrize("parted", [False, True])
+def test_vertex_sums_match_the_whole_mesh_functions(bunny_case, monkeypatch, area, parted):
+    if parted:
+        monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 10_000)
+        monkeypatch.setattr(laplace, "THREADED_BLOCK_TRIANGLES", 4096)
+    V, _, t, _ = bunny_case
+    T = t.corners_by_triangle_corner
+    g = laplace.triangle_geometry(V, t.triangles)
+    sums = laplace.vertex_sums(np.ascontiguousarray(V.T), T, ("cotan", "area", "angle", "normal"), area)
+    S, W = laplace.cotan_laplacian_terms(V, t.triangles, g)
+    assert rel_inf(sums["cotan"][0].T, S) < 1e-12 and rel_inf(sums["cotan"][1], W) < 1e-12
+    assert rel_inf(sums["area"], laplace.vertex_areas(len(V), t.triangles, g, area)) < 1e-12
+    angles = np.bincount(t.triangles.reshape(-1), weights=laplace.corner_angles(g).reshape(-1), minlength=len(V))
+    assert rel_inf(sums["angle"], angles) < 1e-12
+    face_normals = np.where(g.valid[:, None], g.normal, 0.0)
+    normals = np.stack([np.bincount(t.triangles.reshape(-1), weights=np.repeat(face_normals[:, c], 3),
+                                    minlength=len(V)) for c in range(3)])
+    assert rel_inf(sums["normal"], normals) < 1e-12

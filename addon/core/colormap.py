@@ -78,24 +78,47 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     return lo, hi
 
 
+#: Lookup-table entries per colour-map segment: linear interpolation between them is within
+#: 1e-6 of the exact sRGB-interpolated colour, and skips a power function per channel.
+_LUT_STEPS = 256
+_luts = {}
+
+
+def _linear_lut(colormap):
+    """(L,3) scene-linear colours of ``colormap`` sampled finely (the control points exactly)."""
+    lut = _luts.get(colormap)
+    if lut is None:
+        points = COLORMAPS[colormap]
+        segments = len(points) - 1
+        x = np.linspace(0.0, segments, segments * _LUT_STEPS + 1)
+        i = np.minimum(x.astype(np.int64), segments - 1)
+        f = (x - i)[:, None]
+        lut = _luts[colormap] = srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f)
+    return lut
+
+
 def map_colors(values, defined, lo, hi, colormap="viridis"):
-    """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``."""
+    """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``.
+
+    The map is interpolated in sRGB between its control points, then converted to linear.
+    """
     values = np.asarray(values, dtype=np.float64)
-    points = COLORMAPS[colormap]
+    lut = _linear_lut(colormap)
     span = hi - lo
     if span > 0 and np.isfinite(span):
         t = np.clip((values - lo) / span, 0.0, 1.0)
     else:
         t = np.full(len(values), 0.5)
     t = np.nan_to_num(t, nan=0.5)
-    x = t * (len(points) - 1)
-    i = np.minimum(x.astype(np.int64), len(points) - 2)
+    x = t * (len(lut) - 1)
+    i = np.minimum(x.astype(np.int64), len(lut) - 2)
     f = (x - i)[:, None]
-    srgb = points[i] * (1.0 - f) + points[i + 1] * f
+    low = lut[i]
+    rgb = low + (lut[i + 1] - low) * f
     if defined is not None:
-        srgb = np.where(np.asarray(defined)[:, None], srgb, np.array(UNDEFINED_SRGB))
+        rgb[~np.asarray(defined, dtype=bool)] = srgb_to_linear(UNDEFINED_SRGB)
     rgba = np.ones((len(values), 4), dtype=np.float32)
-    rgba[:, :3] = srgb_to_linear(srgb)
+    rgba[:, :3] = rgb
     return rgba
 
 

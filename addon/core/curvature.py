@@ -15,13 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import (
-    _corner_sum,
-    _vertex_areas_soa,
+    _laplace_beltrami_from_sums,
     check_finite,
-    corner_angles,
-    laplace_beltrami,
-    triangle_geometry,
     uniform_laplacian,
+    vertex_sums,
 )
 
 __all__ = [
@@ -53,15 +50,19 @@ def vertex_normals(V, topology, geometry=None):
     """(n,3) float64 unit vertex normals: sum of incident triangle normals weighted by area.
 
     Follows the polygons' winding (counter-clockwise seen from outside gives
-    an outward normal). Vertices without area get a zero vector.
+    an outward normal). Vertices without area get a zero vector. ``geometry``
+    (a :class:`~.laplace.TriangleGeometry` of ``V``) skips recomputing the triangle normals.
     """
     T = topology.corners_by_triangle_corner
-    g = geometry if geometry is not None else triangle_geometry(V, topology.triangles)
-    face_n = np.where(g.valid, g.normal.T, 0.0)  # (3,m), one row per coordinate
     n = len(V)
-    N = np.empty((n, 3))
-    for c in range(3):
-        N[:, c] = sum(np.bincount(T[k], weights=face_n[c], minlength=n) for k in range(3))
+    if geometry is None:
+        X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+        N = vertex_sums(X, T, ("normal",))["normal"].T
+    else:
+        face_n = np.where(geometry.valid, geometry.normal.T, 0.0)  # (3,m), one row per coordinate
+        N = np.empty((n, 3))
+        for c in range(3):
+            N[:, c] = sum(np.bincount(T[k], weights=face_n[c], minlength=n) for k in range(3))
     length = np.sqrt(np.einsum("ij,ij->i", N, N))
     return np.divide(N, length[:, None], out=np.zeros_like(N), where=length[:, None] > 0)
 
@@ -73,13 +74,14 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     normal: positive where the surface is convex with respect to its
     outward normal (a sphere with outward normals has ``H = +1/r``).
     """
-    V = check_finite(V)
-    g = triangle_geometry(V, topology.corners_by_triangle_corner.T)
-    L, _, defined = laplace_beltrami(V, topology, area, geometry=g)
+    X = np.ascontiguousarray(check_finite(V).T)
+    sums = vertex_sums(X, topology.corners_by_triangle_corner,
+                       ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
+    L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
-        n = vertex_normals(V, topology, geometry=g)
-        H = np.where(np.einsum("ij,ij->i", L, n) > 0.0, -H, H)
+        # The normal's length does not change the sign: no need to normalise it.
+        H = np.where(np.einsum("ij,ji->i", L, sums["normal"]) > 0.0, -H, H)
     return np.where(defined, H, 0.0), defined
 
 
@@ -90,14 +92,11 @@ def gaussian_curvature(V, topology, area="barycentric"):
     vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
     zero on a plane, negative at saddles.
     """
-    V = check_finite(V)
-    T = topology.corners_by_triangle_corner
-    n = len(V)
-    g = triangle_geometry(V, T.T)
-    angle_sum = _corner_sum(T, corner_angles(g).T, n)
-    A = _vertex_areas_soa(n, T, g, area)
+    X = np.ascontiguousarray(check_finite(V).T)
+    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area)
+    angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
-    K = np.zeros(n)
+    K = np.zeros(len(A))
     K[defined] = (2.0 * np.pi - angle_sum[defined]) / A[defined]
     return K, defined
 

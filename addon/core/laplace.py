@@ -380,6 +380,86 @@ def _cotan_terms_blocked(X, T, work):
     return S, sum_parts([s[3] for s in sums])
 
 
+#: What :func:`vertex_sums` can add up per vertex, and how many rows each takes.
+VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
+
+
+def vertex_sums(X, T, quantities, area="barycentric", work=None):
+    """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
+
+    ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
+
+    - ``"cotan"``: ``(S (3,n), W (n,))`` as in :func:`cotan_laplacian_terms`;
+    - ``"area"``: ``A (n,)``, the vertex area of kind ``area`` (see :func:`vertex_areas`);
+    - ``"angle"``: ``(n,)`` the sum of the interior angles at the vertex (radians);
+    - ``"normal"``: ``(3,n)`` the sum of the (unnormalised) normals of the valid triangles.
+
+    Returns a dict of those. The same numbers as the whole-mesh functions up to rounding;
+    each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
+    """
+    if area not in AREA_KINDS:
+        raise ValueError(f"area must be one of {AREA_KINDS}, not {area!r}")
+    work = work or Workspace()
+    n, m = X.shape[1], T.shape[1]
+    rows = {}
+    for q in quantities:
+        rows[q] = slice(sum(VERTEX_SUMS[p] for p in rows), sum(VERTEX_SUMS[p] for p in rows) + VERTEX_SUMS[q])
+    n_rows = sum(VERTEX_SUMS[q] for q in rows)
+    parts = part_slices(m)
+    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
+    lengths = "area" in rows and area == "voronoi"
+
+    def part_sums(p):
+        part = parts[p]
+        part_work = work.get_workspace(f"part{p}")
+        block_work = part_work.get_workspace("block")
+        values = part_work.get("corner_values", (n_rows, 3, part.stop - part.start))
+        for start in range(part.start, part.stop, block):
+            stop = min(start + block, part.stop)
+            out = values[:, :, start - part.start:stop - part.start]
+            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths)
+            if "cotan" in rows:
+                _cotan_corner_values(g, out[rows["cotan"]], block_work.get("f", (3, stop - start)))
+            if "area" in rows:
+                out[rows["area"].start] = _corner_areas(g, area)
+            if "angle" in rows:
+                np.arctan2(g.raw_double_area, g.dot.T, out=out[rows["angle"].start])
+            if "normal" in rows:
+                r = rows["normal"].start
+                for c in range(3):
+                    face = np.multiply(g.normal.T[c], g.valid, out=block_work.get("face_normal", (stop - start,)))
+                    out[r + c] = face  # the same value at each of the three corners
+        index = _corner_index_of_part(T, part, part_work) if len(parts) > 1 else T.reshape(-1)
+        return [np.bincount(index, weights=values[r].reshape(-1), minlength=n) for r in range(n_rows)]
+
+    sums = map_parts(part_sums, range(len(parts)))
+    total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
+    result = {}
+    for q, r in rows.items():
+        if q == "cotan":
+            result[q] = (np.stack(total[r.start:r.start + 3]), total[r.start + 3])
+        elif q == "normal":
+            result[q] = np.stack(total[r])
+        else:
+            result[q] = total[r.start]
+    return result
+
+
+def _corner_areas(g, area):
+    """(3,m) each corner's share of its triangle's area (0 on degenerate triangles)."""
+    if area == "barycentric":
+        return np.broadcast_to(g.double_area / 6.0, (3, len(g.double_area)))
+    cot, sq = g.cot.T, g.sq_len.T
+    weighted = sq * cot  # Voronoi part at corner k: (|e_{k+1}|² cot_{k+1} + |e_{k+2}|² cot_{k+2}) / 8
+    voronoi = (np.roll(weighted, -1, axis=0) + np.roll(weighted, -2, axis=0)) / 8.0
+    obtuse_corner = g.dot.T < 0.0
+    obtuse = obtuse_corner.any(axis=0)
+    tri_area = 0.5 * g.double_area
+    per_corner = np.where(obtuse, np.where(obtuse_corner, 0.5, 0.25) * tri_area, voronoi)
+    per_corner[:, ~g.valid] = 0.0
+    return per_corner
+
+
 def cotan_laplacian_terms(V, triangles, geometry):
     """Unnormalised cotan sums per vertex.
 
@@ -406,11 +486,23 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     """
     T = topology.corners_by_triangle_corner
     g = geometry
-    if g is None or getattr(g, "edge_vectors", None) is None:
-        g = triangle_geometry(V, topology.triangles)
     n = len(V)
-    A = _vertex_areas_soa(n, T, g, area)
-    S, W = _cotan_terms_soa(T, g, n, Workspace())
+    if g is None:
+        X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+        sums = vertex_sums(X, T, ("cotan", "area"), area)
+        S, W = sums["cotan"]
+        A = sums["area"]
+    else:
+        if getattr(g, "edge_vectors", None) is None:
+            g = triangle_geometry(V, topology.triangles)
+        A = _vertex_areas_soa(n, T, g, area)
+        S, W = _cotan_terms_soa(T, g, n, Workspace())
+    return _laplace_beltrami_from_sums(S, W, A, topology)
+
+
+def _laplace_beltrami_from_sums(S, W, A, topology):
+    """``(L (n,3), A, defined)`` of :func:`laplace_beltrami` from the sums ``S (3,n)``, ``W``, ``A``."""
+    n = len(A)
     defined = (A > 0.0) & (W > 0.0) & ~topology.fixed_vertices
     L = np.zeros((3, n))
     twice_area = 2.0 * A
