@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .laplace import BLOCK_TRIANGLES, Workspace, _take
 from .topology import MeshTopology
 
 __all__ = [
@@ -268,16 +269,26 @@ def coincident_triangles(V, topology):
 def _coincident_triangles(V, topology):
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)  # (3,n): one row per coordinate
     T = topology.corners_by_triangle_corner  # (3,m)
-    if T.shape[1] == 0:
-        return np.zeros(0, dtype=bool)
-    sq = np.zeros((3, T.shape[1]))  # squared lengths of edges 01, 12, 20
-    for c in range(3):
-        p = X[c][T]  # coordinate c of the three corners, (3,m)
-        for k in range(3):
-            d = p[(k + 1) % 3] - p[k]
-            sq[k] += d * d
-    limit = sq.max(axis=0) * COINCIDENT_RELATIVE_LENGTH ** 2
-    return (sq <= limit).any(axis=0)
+    m = T.shape[1]
+    coincident = np.empty(m, dtype=bool)
+    work = Workspace()
+    for start in range(0, m, BLOCK_TRIANGLES):  # block by block: the scratch arrays stay in cache
+        stop = min(start + BLOCK_TRIANGLES, m)
+        size = stop - start
+        sq = work.get("sq", (3, size))  # squared lengths of edges 01, 12, 20
+        p = work.get("p", (3, size))
+        d = work.get("d", (size,))
+        sq[...] = 0.0
+        for c in range(3):
+            for k in range(3):
+                _take(X[c], T[k, start:stop], p[k])
+            for k in range(3):
+                np.subtract(p[(k + 1) % 3], p[k], out=d)
+                sq[k] += np.multiply(d, d, out=d)
+        limit = np.max(sq, axis=0, out=d)
+        limit *= COINCIDENT_RELATIVE_LENGTH ** 2
+        np.any(np.less_equal(sq, limit, out=work.get("short", (3, size), bool)), axis=0, out=coincident[start:stop])
+    return coincident
 
 
 def coincident_vertices(V, topology):
