@@ -342,9 +342,9 @@ THREADED_BLOCK_TRIANGLES = 65536
 def _corner_index_of_part(T, part, work):
     """Vertex of each corner of the triangles ``part`` (a slice), flat and contiguous: (3m_p,)."""
     index = work.get("corner_index", (3, part.stop - part.start), np.int64)
-    if not work.flags.get("corner_index_filled"):
+    if work.flags.get("corner_index_filled") is not index:  # once per workspace (topology)
         index[...] = T[:, part]
-        work.flags["corner_index_filled"] = True
+        work.flags["corner_index_filled"] = index
     return index.reshape(-1)
 
 
