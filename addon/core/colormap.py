@@ -85,7 +85,8 @@ _luts = {}
 
 
 def _linear_lut(colormap):
-    """(L,3) scene-linear colours of ``colormap`` sampled finely (the control points exactly)."""
+    """``(colours (3,L), steps (3,L-1))``: scene-linear colours of ``colormap`` sampled finely
+    (the control points exactly), one row per channel, and the differences of neighbours."""
     lut = _luts.get(colormap)
     if lut is None:
         points = COLORMAPS[colormap]
@@ -93,7 +94,8 @@ def _linear_lut(colormap):
         x = np.linspace(0.0, segments, segments * _LUT_STEPS + 1)
         i = np.minimum(x.astype(np.int64), segments - 1)
         f = (x - i)[:, None]
-        lut = _luts[colormap] = srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f)
+        colours = np.ascontiguousarray(srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f).T)
+        lut = _luts[colormap] = (colours, np.ascontiguousarray(np.diff(colours, axis=1)))
     return lut
 
 
@@ -103,22 +105,22 @@ def map_colors(values, defined, lo, hi, colormap="viridis"):
     The map is interpolated in sRGB between its control points, then converted to linear.
     """
     values = np.asarray(values, dtype=np.float64)
-    lut = _linear_lut(colormap)
+    colours, steps = _linear_lut(colormap)
+    top = colours.shape[1] - 1
     span = hi - lo
     if span > 0 and np.isfinite(span):
-        t = np.clip((values - lo) / span, 0.0, 1.0)
+        x = np.clip((values - lo) * (top / span), 0.0, top)
     else:
-        t = np.full(len(values), 0.5)
-    t = np.nan_to_num(t, nan=0.5)
-    x = t * (len(lut) - 1)
-    i = np.minimum(x.astype(np.int64), len(lut) - 2)
-    f = (x - i)[:, None]
-    low = lut[i]
-    rgb = low + (lut[i + 1] - low) * f
+        x = np.full(len(values), 0.5 * top)
+    x = np.nan_to_num(x, nan=0.5 * top)
+    i = np.minimum(x.astype(np.int64), top - 1)
+    f = x - i
+    rgba = np.empty((len(values), 4), dtype=np.float32)
+    for c in range(3):  # channel by channel: gathers from a small contiguous row
+        rgba[:, c] = np.take(colours[c], i) + np.take(steps[c], i) * f
+    rgba[:, 3] = 1.0
     if defined is not None:
-        rgb[~np.asarray(defined, dtype=bool)] = srgb_to_linear(UNDEFINED_SRGB)
-    rgba = np.ones((len(values), 4), dtype=np.float32)
-    rgba[:, :3] = rgb
+        rgba[~np.asarray(defined, dtype=bool), :3] = srgb_to_linear(UNDEFINED_SRGB)
     return rgba
 
 

@@ -57,7 +57,7 @@ def vertex_normals(V, topology, geometry=None):
     n = len(V)
     if geometry is None:
         X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-        N = vertex_sums(X, T, ("normal",))["normal"].T
+        N = vertex_sums(X, T, ("normal",), corner_parts=topology.corner_index_by_part)["normal"].T
     else:
         face_n = np.where(geometry.valid, geometry.normal.T, 0.0)  # (3,m), one row per coordinate
         N = np.empty((n, 3))
@@ -76,7 +76,8 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     """
     X = np.ascontiguousarray(check_finite(V).T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner,
-                       ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
+                       ("cotan", "area", "normal") if signed else ("cotan", "area"), area,
+                       corner_parts=topology.corner_index_by_part)
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -93,7 +94,8 @@ def gaussian_curvature(V, topology, area="barycentric"):
     zero on a plane, negative at saddles.
     """
     X = np.ascontiguousarray(check_finite(V).T)
-    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area)
+    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area,
+                       corner_parts=topology.corner_index_by_part)
     angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
     K = np.zeros(len(A))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .parallel import map_parts, part_slices, sum_parts
+from .topology import corner_index_by_part
 
 __all__ = [
     "AREA_KINDS",
@@ -72,7 +73,6 @@ class Workspace:
 
     def __init__(self):
         self._arrays = {}
-        self.flags = {}  # e.g. which arrays already hold data that does not change
 
     def get(self, name, shape, dtype=np.float64):
         a = self._arrays.get(name)
@@ -339,23 +339,16 @@ BLOCK_TRIANGLES = 8192
 THREADED_BLOCK_TRIANGLES = 65536
 
 
-def _corner_index_of_part(T, part, work):
-    """Vertex of each corner of the triangles ``part`` (a slice), flat and contiguous: (3m_p,)."""
-    index = work.get("corner_index", (3, part.stop - part.start), np.int64)
-    if work.flags.get("corner_index_filled") is not index:  # once per workspace (topology)
-        index[...] = T[:, part]
-        work.flags["corner_index_filled"] = index
-    return index.reshape(-1)
-
-
-def _cotan_terms_blocked(X, T, work):
+def _cotan_terms_blocked(X, T, work, corner_parts=None):
     """``(S (3,n), W (n,))`` at positions ``X: (3,n)``, computed block by block of triangles.
 
     Same numbers as ``_cotan_terms_soa(T, _triangle_geometry_soa(X, T, ...), ...)`` up to
     rounding; big meshes are cut into parts (:mod:`.parallel`) that run on all cores.
+    ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
     """
     n, m = X.shape[1], T.shape[1]
     parts = part_slices(m)
+    corner_parts = corner_parts or corner_index_by_part(T)
     # Threads share the GIL between numpy calls: bigger blocks, fewer calls (measured 15 % faster
     # on 2 cores than 8192 in threads, which was slower than one thread).
     block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
@@ -370,8 +363,7 @@ def _cotan_terms_blocked(X, T, work):
             g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=False)
             _cotan_corner_values(g, values[:, :, start - part.start:stop - part.start],
                                  block_work.get("f", (3, stop - start)))
-        index = _corner_index_of_part(T, part, part_work) if len(parts) > 1 else T.reshape(-1)
-        return [np.bincount(index, weights=values[c].reshape(-1), minlength=n) for c in range(4)]
+        return [np.bincount(corner_parts[p], weights=values[c].reshape(-1), minlength=n) for c in range(4)]
 
     sums = map_parts(part_sums, range(len(parts)))
     S = work.get("cotan_sum", (3, n))
@@ -384,7 +376,7 @@ def _cotan_terms_blocked(X, T, work):
 VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
 
 
-def vertex_sums(X, T, quantities, area="barycentric", work=None):
+def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None):
     """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
 
     ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
@@ -396,6 +388,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None):
 
     Returns a dict of those. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
+    ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
     """
     if area not in AREA_KINDS:
         raise ValueError(f"area must be one of {AREA_KINDS}, not {area!r}")
@@ -406,6 +399,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None):
         rows[q] = slice(sum(VERTEX_SUMS[p] for p in rows), sum(VERTEX_SUMS[p] for p in rows) + VERTEX_SUMS[q])
     n_rows = sum(VERTEX_SUMS[q] for q in rows)
     parts = part_slices(m)
+    corner_parts = corner_parts or corner_index_by_part(T)
     block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
     lengths = "area" in rows and area == "voronoi"
 
@@ -429,8 +423,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None):
                 for c in range(3):
                     face = np.multiply(g.normal.T[c], g.valid, out=block_work.get("face_normal", (stop - start,)))
                     out[r + c] = face  # the same value at each of the three corners
-        index = _corner_index_of_part(T, part, part_work) if len(parts) > 1 else T.reshape(-1)
-        return [np.bincount(index, weights=values[r].reshape(-1), minlength=n) for r in range(n_rows)]
+        return [np.bincount(corner_parts[p], weights=values[r].reshape(-1), minlength=n) for r in range(n_rows)]
 
     sums = map_parts(part_sums, range(len(parts)))
     total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
@@ -489,7 +482,7 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     n = len(V)
     if g is None:
         X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-        sums = vertex_sums(X, T, ("cotan", "area"), area)
+        sums = vertex_sums(X, T, ("cotan", "area"), area, corner_parts=topology.corner_index_by_part)
         S, W = sums["cotan"]
         A = sums["area"]
     else:

@@ -25,7 +25,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MeshTopology"]
+from .parallel import part_slices
+
+__all__ = ["MeshTopology", "corner_index_by_part"]
+
+
+def corner_index_by_part(T):
+    """``T: (3,m)`` corners cut into :func:`.parallel.part_slices` parts, each flattened ``(3m_p,)``."""
+    parts = part_slices(T.shape[1])
+    if len(parts) == 1:
+        return [np.ascontiguousarray(T).reshape(-1)]
+    return [np.ascontiguousarray(T[:, part]).reshape(-1) for part in parts]
 
 
 def _fan_triangles(corner_verts, face_sizes, offsets):
@@ -259,6 +269,14 @@ class MeshTopology:
     def corners_by_triangle_corner(self):
         """(3,m) int64 contiguous: ``[k, t]`` is the vertex at corner ``k`` of triangle ``t``."""
         return self._cached("triangles_soa", lambda: np.ascontiguousarray(self.triangles.T))
+
+    @property
+    def corner_index_by_part(self):
+        """The corner vertices of :func:`.parallel.part_slices` parts of the triangles, each flat
+        and contiguous: a list of ``(3m_p,) int64`` (what the threaded kernels sum into)."""
+        T = self.corners_by_triangle_corner
+        key = ("corner_index_by_part", len(part_slices(T.shape[1])))  # parts depend on a setting
+        return self._cached(key, lambda: corner_index_by_part(T))
 
     def summary(self):
         """Counts a user may want to see: a dict of plain ints."""
