@@ -266,3 +266,22 @@ def test_smoothing_commutes_with_scaling(method, s):
     t = topo(V, F)
     np.testing.assert_allclose(smooth(V * s, t, method, 3) / s, smooth(V, t, method, 3), rtol=0, atol=1e-12)
     assert triangle_geometry(V * s, t.triangles).valid.all()
+
+
+@pytest.mark.parametrize("chunk", [7, 16384])
+@pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
+def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, chunk):
+    """The iterations' gather plan (valence groups, chunked) gives the bincount path's Laplacian."""
+    from addon.core import laplace
+
+    monkeypatch.setattr(laplace, "UNIFORM_CHUNK", chunk)
+    V, P = request.getfixturevalue(mesh)
+    V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbours, L = 0
+    t = topo(V, P)
+    X = np.ascontiguousarray(V.T)
+    push, defined = laplace._uniform_laplacian_soa(X, t, laplace.Workspace(), pull=False)
+    pull, defined_pull = laplace._uniform_laplacian_soa(X, t, laplace.Workspace(), pull=True)
+    np.testing.assert_array_equal(defined_pull, defined)
+    assert not defined[-1] and np.all(pull[:, -1] == 0.0)
+    assert len(laplace._valence_groups(t)) > 1 or mesh == "fandisk"
+    np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())

@@ -269,19 +269,116 @@ def _neighbour_sums(X, topology, work):
     return S
 
 
-def _uniform_laplacian_soa(X, topology, work):
-    """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour."""
+#: Neighbour entries gathered at a time in :func:`_uniform_laplacian_soa` (a few hundred KB: in cache).
+UNIFORM_CHUNK = 16384
+
+
+def _neighbours_by_vertex(edges, n):
+    """(2E,) int64: every vertex's edge neighbours in ascending order, vertex after vertex (CSR).
+
+    ``edges (E,2)`` sorted by ``(a, b)`` with ``a < b`` already lists each vertex's larger
+    neighbours in order; only the smaller ones need a sort (of E keys, not 2E).
+    """
+    a, b = edges[:, 0], edges[:, 1]
+    smaller_count = np.bincount(b, minlength=n)  # neighbours below each vertex
+    valence = smaller_count + np.bincount(a, minlength=n)
+    first = np.cumsum(valence) - valence
+    out = np.empty(2 * len(edges), dtype=np.int64)
+    E = len(edges)
+    if 2 * int(max(n, 1)).bit_length() <= 63:
+        keys = b * np.int64(n) + a
+        keys.sort()
+        v = np.repeat(np.arange(n, dtype=np.int64), smaller_count)
+        smaller = keys - v * np.int64(n)
+    else:
+        order = np.lexsort((a, b))
+        v, smaller = b[order], a[order]
+    # Entry j of the sorted lower list is rank j - (its vertex's first lower entry) at that vertex.
+    lower_start = np.cumsum(smaller_count) - smaller_count
+    out[(first - lower_start)[v] + np.arange(E, dtype=np.int64)] = smaller
+    upper_start = np.cumsum(valence - smaller_count) - (valence - smaller_count)
+    out[(first + smaller_count - upper_start)[a] + np.arange(E, dtype=np.int64)] = b
+    return out
+
+
+def _valence_groups(topology):
+    """The uniform Laplacian's gather plan, cached with the topology.
+
+    Vertices grouped by valence ``d`` and cut into chunks of ``k = UNIFORM_CHUNK // d`` vertices;
+    a list of ``(d, k, members (n_d,) int64, neighbours (n_d*d,) int64)`` where, chunk by chunk,
+    ``neighbours`` lists the first neighbour of each of the chunk's vertices, then the second,
+    and so on (so each neighbour rank is a contiguous run of the gathered rows).
+    """
+
+    def build():
+        edges = topology.edges  # (E,2), a < b, sorted by (a, b)
+        n = topology.n_vertices
+        if len(edges) == 0:
+            return []
+        neighbours = _neighbours_by_vertex(edges, n)
+        valence = topology.valence
+        first = np.cumsum(valence) - valence
+        groups = []
+        for d in np.unique(valence[valence > 0]):
+            d = int(d)
+            members = np.flatnonzero(valence == d)
+            k = max(1, UNIFORM_CHUNK // d)
+            table = neighbours[first[members][:, None] + np.arange(d, dtype=np.int64)]  # (n_d, d)
+            full = len(members) // k * k
+            chunked = [table[:full].reshape(-1, k, d).transpose(0, 2, 1).reshape(-1),
+                       table[full:].T.reshape(-1)]
+            groups.append((d, k, members, np.concatenate(chunked)))
+        return groups
+
+    return topology._cached("valence_groups", build)
+
+
+def _uniform_laplacian_soa(X, topology, work, pull=True):
+    """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour.
+
+    ``pull=True`` (iterations): chunk by chunk of vertices of one valence, the neighbours'
+    rows of an ``(n,3)`` copy of the positions are gathered (one index for all three
+    coordinates) and added in the CPU cache, with no ``bincount`` scatter: 50 instead of
+    100 ms per evaluation at 1M, after a one-off plan (:func:`_valence_groups`, 0.2 s).
+    ``pull=False``: gather and ``bincount`` per coordinate, for a single evaluation.
+    """
     valence = topology.valence
     defined = valence > 0
-    S = _neighbour_sums(X, topology, work)
-    L = work.get("uniform_laplacian", X.shape)
-    all_defined = defined.all()
-    count = valence if all_defined else np.maximum(valence, 1)
-    for c in range(3):
-        np.divide(S[c], count, out=L[c])
-        L[c] -= X[c]
-    if not all_defined:
+    n = X.shape[1]
+    if not pull:
+        S = _neighbour_sums(X, topology, work)
+        L = work.get("uniform_laplacian", X.shape)
+        count = valence if defined.all() else np.maximum(valence, 1)
+        for c in range(3):
+            np.divide(S[c], count, out=L[c])
+            L[c] -= X[c]
         L[:, ~defined] = 0.0
+        return L, defined
+    rows = work.get("uniform_rows", (n, 3))
+    np.copyto(rows, X.T)
+    L = work.get("uniform_laplacian", X.shape)
+    if not defined.all():
+        L[:, ~defined] = 0.0
+    for d, k, members, neighbours in _valence_groups(topology):
+        gathered = work.get(f"uniform_gathered{d}", (d * k * 3,))
+        mean = work.get(f"uniform_mean{d}", (k * 3,))
+        for start in range(0, len(members), k):
+            stop = min(start + k, len(members))
+            size = 3 * (stop - start)
+            g = np.take(rows, neighbours[start * d:stop * d], axis=0, out=gathered[:d * size].reshape(-1, 3),
+                        mode="clip").reshape(d, size)
+            m = mean[:size]
+            if d == 1:
+                m[...] = g[0]
+            else:
+                np.add(g[0], g[1], out=m)
+                for j in range(2, d):
+                    m += g[j]
+            np.divide(m, d, out=m)
+            chunk = members[start:stop]
+            m3 = m.reshape(-1, 3)
+            m3 -= rows[chunk]
+            L[:, chunk] = m3.T
     return L, defined
 
 
@@ -292,7 +389,9 @@ def uniform_laplacian(V, topology):
     neighbours are undefined and get ``L = 0``.
     """
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-    L, defined = _uniform_laplacian_soa(X, topology, Workspace())
+    # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
+    pull = "valence_groups" in getattr(topology, "_cache", {})
+    L, defined = _uniform_laplacian_soa(X, topology, Workspace(), pull=pull)
     return L.T, defined
 
 
