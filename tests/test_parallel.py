@@ -75,3 +75,21 @@ def test_vertex_sums_match_the_whole_mesh_functions(bunny_case, monkeypatch, are
     normals = np.stack([np.bincount(t.triangles.reshape(-1), weights=np.repeat(face_normals[:, c], 3),
                                     minlength=len(V)) for c in range(3)])
     assert rel_inf(sums["normal"], normals) < 1e-12
+
+
+def test_pulled_cotan_direction_matches_the_scatter_sums(bunny_case, small_parts, monkeypatch):
+    """The iterations' gather kernel (threads, small chunks) against bincount sums S / W."""
+    from addon.core import gather
+
+    monkeypatch.setattr(gather, "CHUNK_ROWS", 64)
+    V, P, _, _ = bunny_case
+    from addon.core import MeshTopology
+
+    t = MeshTopology.from_polygons(len(V), P)  # a fresh plan with the small chunks
+    X = np.ascontiguousarray(V.T)
+    S, W = laplace._cotan_terms_blocked(X, t.corners_by_triangle_corner, laplace.Workspace())
+    expected = np.where(W > 0, S / np.where(W > 0, W, 1.0), 0.0)
+    pulled = laplace.cotan_direction_pull(X, t, laplace.Workspace())
+    assert rel_inf(pulled, expected) < 1e-12
+    monkeypatch.setattr(parallel, "THREADS", 1)
+    np.testing.assert_array_equal(laplace.cotan_direction_pull(X, t, laplace.Workspace()), pulled)

@@ -272,9 +272,9 @@ def test_smoothing_commutes_with_scaling(method, s):
 @pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
 def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, chunk):
     """The iterations' gather plan (valence groups, chunked) gives the bincount path's Laplacian."""
-    from addon.core import laplace
+    from addon.core import gather, laplace
 
-    monkeypatch.setattr(laplace, "UNIFORM_CHUNK", chunk)
+    monkeypatch.setattr(gather, "CHUNK_ROWS", chunk)
     V, P = request.getfixturevalue(mesh)
     V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbours, L = 0
     t = topo(V, P)
@@ -283,5 +283,5 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
     pull, defined_pull = laplace._uniform_laplacian_soa(X, t, laplace.Workspace(), pull=True)
     np.testing.assert_array_equal(defined_pull, defined)
     assert not defined[-1] and np.all(pull[:, -1] == 0.0)
-    assert len(laplace._valence_groups(t)) > 1 or mesh == "fandisk"
+    assert len({d for d, _, _ in laplace.neighbour_plan(t).chunks}) > 1 or mesh == "fandisk"
     np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())

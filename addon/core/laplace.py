@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .gather import GatherPlan, items_by_owner
 from .parallel import map_parts, part_slices, sum_parts
 from .topology import corner_index_by_part
 
@@ -269,10 +270,6 @@ def _neighbour_sums(X, topology, work):
     return S
 
 
-#: Neighbour entries gathered at a time in :func:`_uniform_laplacian_soa` (a few hundred KB: in cache).
-UNIFORM_CHUNK = 16384
-
-
 def _neighbours_by_vertex(edges, n):
     """(2E,) int64: every vertex's edge neighbours in ascending order, vertex after vertex (CSR).
 
@@ -301,53 +298,43 @@ def _neighbours_by_vertex(edges, n):
     return out
 
 
-def _valence_groups(topology):
-    """The uniform Laplacian's gather plan, cached with the topology.
-
-    Vertices grouped by valence ``d`` and cut into chunks of ``k = UNIFORM_CHUNK // d`` vertices;
-    a list of ``(d, k, members (n_d,) int64, neighbours (n_d*d,) int64)`` where, chunk by chunk,
-    ``neighbours`` lists the first neighbour of each of the chunk's vertices, then the second,
-    and so on (so each neighbour rank is a contiguous run of the gathered rows).
-    """
+def neighbour_plan(topology):
+    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours (cached with the topology)."""
 
     def build():
-        edges = topology.edges  # (E,2), a < b, sorted by (a, b)
         n = topology.n_vertices
-        if len(edges) == 0:
-            return []
-        neighbours = _neighbours_by_vertex(edges, n)
-        valence = topology.valence
-        first = np.cumsum(valence) - valence
-        groups = []
-        for d in np.unique(valence[valence > 0]):
-            d = int(d)
-            members = np.flatnonzero(valence == d)
-            k = max(1, UNIFORM_CHUNK // d)
-            table = neighbours[first[members][:, None] + np.arange(d, dtype=np.int64)]  # (n_d, d)
-            full = len(members) // k * k
-            chunked = [table[:full].reshape(-1, k, d).transpose(0, 2, 1).reshape(-1),
-                       table[full:].T.reshape(-1)]
-            groups.append((d, k, members, np.concatenate(chunked)))
-        return groups
+        edges = topology.edges  # (E,2), a < b, sorted by (a, b)
+        return GatherPlan(topology.valence, _neighbours_by_vertex(edges, n) if len(edges) else np.zeros(0, np.int64))
 
-    return topology._cached("valence_groups", build)
+    return topology._cached("neighbour_plan", build)
+
+
+def corner_plan(topology):
+    """:class:`~.gather.GatherPlan` of each vertex's triangle corners, as row ids ``k*m + t``
+    of a ``(3, m, w)`` per-corner table (cached with the topology)."""
+
+    def build():
+        owners = topology.corners_by_triangle_corner.reshape(-1)
+        n = topology.n_vertices
+        return GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n))
+
+    return topology._cached("corner_plan", build)
 
 
 def _uniform_laplacian_soa(X, topology, work, pull=True):
     """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour.
 
-    ``pull=True`` (iterations): chunk by chunk of vertices of one valence, the neighbours'
-    rows of an ``(n,3)`` copy of the positions are gathered (one index for all three
-    coordinates) and added in the CPU cache, with no ``bincount`` scatter: 50 instead of
-    100 ms per evaluation at 1M, after a one-off plan (:func:`_valence_groups`, 0.2 s).
+    ``pull=True`` (iterations): the neighbours' rows of an ``(n,3)`` copy of the positions
+    are gathered and added chunk by chunk (:mod:`.gather`): 50 instead of 100 ms per
+    evaluation at 1M, after a one-off plan (:func:`neighbour_plan`, 0.2 s).
     ``pull=False``: gather and ``bincount`` per coordinate, for a single evaluation.
     """
     valence = topology.valence
     defined = valence > 0
     n = X.shape[1]
+    L = work.get("uniform_laplacian", X.shape)
     if not pull:
         S = _neighbour_sums(X, topology, work)
-        L = work.get("uniform_laplacian", X.shape)
         count = valence if defined.all() else np.maximum(valence, 1)
         for c in range(3):
             np.divide(S[c], count, out=L[c])
@@ -356,29 +343,16 @@ def _uniform_laplacian_soa(X, topology, work, pull=True):
         return L, defined
     rows = work.get("uniform_rows", (n, 3))
     np.copyto(rows, X.T)
-    L = work.get("uniform_laplacian", X.shape)
     if not defined.all():
         L[:, ~defined] = 0.0
-    for d, k, members, neighbours in _valence_groups(topology):
-        gathered = work.get(f"uniform_gathered{d}", (d * k * 3,))
-        mean = work.get(f"uniform_mean{d}", (k * 3,))
-        for start in range(0, len(members), k):
-            stop = min(start + k, len(members))
-            size = 3 * (stop - start)
-            g = np.take(rows, neighbours[start * d:stop * d], axis=0, out=gathered[:d * size].reshape(-1, 3),
-                        mode="clip").reshape(d, size)
-            m = mean[:size]
-            if d == 1:
-                m[...] = g[0]
-            else:
-                np.add(g[0], g[1], out=m)
-                for j in range(2, d):
-                    m += g[j]
-            np.divide(m, d, out=m)
-            chunk = members[start:stop]
-            m3 = m.reshape(-1, 3)
-            m3 -= rows[chunk]
-            L[:, chunk] = m3.T
+
+    def visit(members, sums):
+        d = valence[members[0]]
+        np.divide(sums, d, out=sums)
+        sums -= rows[members]
+        L[:, members] = sums.T
+
+    neighbour_plan(topology).visit_sums(rows, visit)
     return L, defined
 
 
@@ -390,7 +364,7 @@ def uniform_laplacian(V, topology):
     """
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
-    pull = "valence_groups" in getattr(topology, "_cache", {})
+    pull = "neighbour_plan" in getattr(topology, "_cache", {})
     L, defined = _uniform_laplacian_soa(X, topology, Workspace(), pull=pull)
     return L.T, defined
 
@@ -469,6 +443,46 @@ def _cotan_terms_blocked(X, T, work, corner_parts=None):
     for c in range(3):
         S[c] = sum_parts([s[c] for s in sums])
     return S, sum_parts([s[3] for s in sums])
+
+
+def cotan_direction_pull(X, topology, work):
+    """``L̄_B = Σ w_i (x_i - x) / Σ w_i`` as (3,n) from ``X: (3,n)``; 0 where ``Σ w_i ≤ 0``.
+
+    The iterations' kernel: per-corner cotan terms are computed block by block of triangles
+    into a ``(3m, 4)`` table, then every vertex gathers and adds its corners' rows
+    (:func:`corner_plan`); both halves run on all cores. The same numbers as
+    :func:`_cotan_terms_blocked` followed by ``S / W`` up to rounding, and identical for any
+    number of threads.
+    """
+    T = topology.corners_by_triangle_corner
+    n, m = X.shape[1], T.shape[1]
+    table = work.get("corner_rows", (3, m, 4))
+    parts = part_slices(m)
+    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
+
+    def fill(p):
+        part = parts[p]
+        block_work = work.get_workspace(f"part{p}").get_workspace("block")
+        for start in range(part.start, part.stop, block):
+            stop = min(start + block, part.stop)
+            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=False)
+            # Written straight into the table's rows (a strided (4,3,b) view): no copy.
+            _cotan_corner_values(g, table[:, start:stop, :].transpose(2, 0, 1), block_work.get("f", (3, stop - start)))
+
+    map_parts(fill, range(len(parts)))
+    L = work.get("cotan_direction", (3, n))
+    L[...] = 0.0  # vertices without corners
+
+    def visit(members, sums):
+        W = sums[:, 3]
+        if (W > 0.0).all():
+            L[:, members] = (sums[:, :3] / W[:, None]).T
+        else:
+            ok = W > 0.0
+            L[:, members] = np.where(ok[:, None], sums[:, :3] / np.where(ok, W, 1.0)[:, None], 0.0).T
+
+    corner_plan(topology).visit_sums(table.reshape(-1, 4), visit, parts=len(parts))
+    return L
 
 
 #: What :func:`vertex_sums` can add up per vertex, and how many rows each takes.

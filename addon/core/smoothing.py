@@ -18,7 +18,7 @@ import numpy as np
 
 from .laplace import (
     Workspace,
-    _cotan_terms_blocked,
+    cotan_direction_pull,
     _uniform_laplacian_soa,
     check_finite,
 )
@@ -110,14 +110,7 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
 
 def _cotan_direction_soa(X, topology, work):
     """``L̄_B`` as (3,n) from ``X: (3,n)``; zero where the weight sum is not positive."""
-    S, W = _cotan_terms_blocked(X, topology.corners_by_triangle_corner, work, topology.corner_index_by_part)
-    ok = W > 0.0
-    all_ok = ok.all()
-    L = work.get("cotan_direction", X.shape)
-    np.divide(S, W if all_ok else np.where(ok, W, 1.0), out=L)
-    if not all_ok:
-        L[:, ~ok] = 0.0
-    return L
+    return cotan_direction_pull(X, topology, work)
 
 
 def cotan_step_direction(X, topology):

@@ -1,0 +1,90 @@
+"""Per-vertex sums by gathering ("pull") instead of scattering with ``np.bincount`` ("push").
+
+Smoothing evaluates the same sums over the same connectivity every iteration: each vertex
+adds up rows of a table (its neighbours' positions for the uniform Laplacian, its corners'
+cotan terms for Laplace–Beltrami). A :class:`GatherPlan`, built once per topology, lists
+each vertex's items; vertices with the same number ``d`` of items are taken a chunk at a time,
+their items' rows gathered with one ``np.take`` (all columns of a row at once) and added as
+``d`` contiguous slices in the CPU cache. At 1M vertices that is 2–3x faster than one
+``bincount`` per column, whose scattered read-modify-writes miss the cache.
+
+The sums do not depend on how chunks are spread over threads: every chunk writes its own
+vertices, so results are identical on any number of cores.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .parallel import map_parts
+
+__all__ = ["GatherPlan", "items_by_owner"]
+
+#: Gathered rows per chunk (a few hundred KB of scratch: stays in the CPU cache).
+CHUNK_ROWS = 16384
+
+
+def items_by_owner(owners, n):
+    """Indices ``0..len(owners)-1`` listed owner by owner (ascending within an owner): ``(k,) int64``.
+
+    ``owners: (k,) int`` in ``[0, n)``. One sort of packed (owner, index) keys.
+    """
+    owners = np.asarray(owners, dtype=np.int64).reshape(-1)
+    k = len(owners)
+    bits = max(int(k).bit_length(), 1)
+    if int(max(n, 1)).bit_length() + bits <= 63:
+        packed = (owners << np.int64(bits)) | np.arange(k, dtype=np.int64)
+        packed.sort()
+        return packed & np.int64((1 << bits) - 1)
+    return np.argsort(owners, kind="stable")
+
+
+class GatherPlan:
+    """Which rows each owner (vertex) sums, arranged for chunked gathers.
+
+    ``counts: (n,) int`` items per owner; ``items: (Σ counts,) int`` the row indices, listed owner
+    by owner. Owners with no item are left out (their sums are never visited).
+    """
+
+    def __init__(self, counts, items, chunk_rows=None):
+        chunk_rows = chunk_rows or CHUNK_ROWS
+        counts = np.asarray(counts, dtype=np.int64)
+        items = np.asarray(items, dtype=np.int64)
+        first = np.cumsum(counts) - counts
+        self.chunks = []  # (d, members (k,), rows (d*k,)): rows listed rank by rank
+        for d in np.unique(counts[counts > 0]):
+            d = int(d)
+            members = np.flatnonzero(counts == d)
+            k = max(1, chunk_rows // d)
+            table = items[first[members][:, None] + np.arange(d, dtype=np.int64)]  # (n_d, d)
+            for start in range(0, len(members), k):
+                stop = min(start + k, len(members))
+                self.chunks.append((d, members[start:stop], np.ascontiguousarray(table[start:stop].T).reshape(-1)))
+        self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
+        self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
+
+    def visit_sums(self, table, visit, parts=1):
+        """For every chunk, ``visit(members (k,), sums (k,w))`` with ``sums[j]`` the sum of the
+        ``table: (R,w) float64`` rows of ``members[j]``. ``sums`` is scratch: use it before returning.
+
+        ``parts > 1`` spreads the chunks over threads; ``visit`` must then only write its members.
+        """
+        width = table.shape[1]
+        bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
+
+        def run(p):
+            gathered = np.empty((self.max_rows, width))
+            total = np.empty(self.max_members * width)
+            for d, members, rows in self.chunks[bounds[p]:bounds[p + 1]]:
+                size = len(members) * width
+                g = np.take(table, rows, axis=0, out=gathered[:len(rows)], mode="clip").reshape(d, size)
+                s = total[:size]
+                if d == 1:
+                    s[...] = g[0]
+                else:
+                    np.add(g[0], g[1], out=s)
+                    for j in range(2, d):
+                        s += g[j]
+                visit(members, s.reshape(-1, width))
+
+        map_parts(run, range(parts))

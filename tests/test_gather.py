@@ -1,0 +1,33 @@
+"""addon.core.gather: chunked pull sums equal plain per-owner sums, in any chunking and thread split."""
+
+import numpy as np
+import pytest
+
+from addon.core import gather, parallel
+from addon.core.gather import GatherPlan, items_by_owner
+
+
+def test_items_by_owner_lists_each_owner_in_order():
+    owners = np.array([2, 0, 2, 1, 0, 2])
+    np.testing.assert_array_equal(items_by_owner(owners, 3), [1, 4, 3, 0, 2, 5])
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 16384])
+@pytest.mark.parametrize("parts", [1, 3])
+def test_sums_match_bincount(chunk, parts, monkeypatch):
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    rng = np.random.default_rng(7)
+    n, k = 50, 400
+    owners = rng.integers(0, n - 3, k)  # the last vertices own nothing
+    table = rng.normal(size=(k, 4))
+    plan = GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n), chunk_rows=chunk)
+    out = np.full((n, 4), np.nan)
+
+    def visit(members, sums):
+        out[members] = sums
+
+    plan.visit_sums(table, visit, parts=parts)
+    expected = np.stack([np.bincount(owners, weights=table[:, c], minlength=n) for c in range(4)], axis=1)
+    owned = np.bincount(owners, minlength=n) > 0
+    np.testing.assert_allclose(out[owned], expected[owned], rtol=1e-13, atol=1e-13)
+    assert np.isnan(out[~owned]).all()  # never visited
