@@ -1264,6 +1264,7 @@ class WorkerPool:
         self.job_dir = None
         self.procs = []
         self.existing = set()  # output folders that existed before the run
+        self.crash_folders = []  # output folders of inputs whose worker died
 
     def run(self, todo, records):
         self.records = records
@@ -1283,6 +1284,7 @@ class WorkerPool:
             for thread in threads:
                 while thread.is_alive():
                     thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
+            self._remove_empty_crash_folders()
         except BaseException:
             with self.lock:
                 self.pending.clear()
@@ -1370,17 +1372,23 @@ class WorkerPool:
         return f"{inp.path}: the worker process {how} while processing it{last}"
 
     def _clean_after_crash(self, pid, inp):
-        """Remove what the dead worker staged for ``inp``, and the folders it made that are now empty."""
+        """Remove what the dead worker staged for ``inp``; the folders it made are removed at the
+        end of the run if still empty (now, another worker may be about to write into them)."""
         folder = os.path.abspath(self.plan.folder(inp))
         for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.lapis-tmp-{pid}-*")):
             with contextlib.suppress(OSError):
                 os.remove(tmp)
-        while folder not in self.existing and os.path.isdir(folder):
-            try:
-                os.rmdir(folder)
-            except OSError:
-                break
-            folder = os.path.dirname(folder)
+        with self.lock:
+            self.crash_folders.append(folder)
+
+    def _remove_empty_crash_folders(self):
+        for folder in self.crash_folders:
+            while folder not in self.existing and os.path.isdir(folder):
+                try:
+                    os.rmdir(folder)
+                except OSError:
+                    break
+                folder = os.path.dirname(folder)
 
 
 def worker_main(job_dir):

@@ -728,3 +728,20 @@ def test_enhance_repair_equals_the_core_on_the_same_float32_positions(tmp_path, 
     positions = np.load(out / "noisy.positions.npy")
     np.testing.assert_allclose(positions, expected, rtol=0, atol=2e-6)
     np.testing.assert_array_equal(np.column_stack([written["x"], written["y"], written["z"]]), positions)
+
+
+@needs_bpy
+def test_jobs_crash_leaves_no_folder_and_spares_the_others(tmp_path):
+    """The folder a dead worker made is removed at the end if empty, never while others write."""
+    scans = tmp_path / "scans"
+    (scans / "deep" / "er").mkdir(parents=True)
+    V, F = sphere()
+    write_obj(scans / "deep" / "er" / "crash.obj", V, F)
+    for k in range(3):
+        write_obj(scans / f"good{k}.obj", V, F)
+    out = tmp_path / "out"
+    proc = run_batch(scans, "--recursive", "--jobs", "2", "--out", out, "--format", "obj",
+                     "--step", "smooth:iterations=1", env={"LAPIS_BATCH_TEST_CRASH": "crash."})
+    assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
+    assert listing(out) == [f"good{k}.obj" for k in range(3)]
+    assert not (out / "deep").exists()
