@@ -1078,7 +1078,9 @@ class Outputs:
         for _, tmp in self.staged:
             if os.path.exists(tmp):
                 os.remove(tmp)
-        for folder in self.created:
+        # A --jobs worker leaves the folders: another worker may be about to write into them
+        # (the parent removes the empty ones at the end of the run).
+        for folder in self.created if not _IN_WORKER else ():
             try:
                 os.rmdir(folder)  # only if still empty
             except OSError:
@@ -1093,7 +1095,12 @@ class Outputs:
         path = folder
         try:
             for path in reversed(missing):
-                os.mkdir(path)
+                try:
+                    os.mkdir(path)
+                except FileExistsError:  # another --jobs worker made it just now
+                    if not os.path.isdir(path):
+                        raise
+                    continue
                 self.created.insert(0, path)
         except OSError as error:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
@@ -1264,7 +1271,6 @@ class WorkerPool:
         self.job_dir = None
         self.procs = []
         self.existing = set()  # output folders that existed before the run
-        self.crash_folders = []  # output folders of inputs whose worker died
 
     def run(self, todo, records):
         self.records = records
@@ -1284,7 +1290,7 @@ class WorkerPool:
             for thread in threads:
                 while thread.is_alive():
                     thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
-            self._remove_empty_crash_folders()
+            self._remove_empty_new_folders(todo)
         except BaseException:
             with self.lock:
                 self.pending.clear()
@@ -1297,6 +1303,7 @@ class WorkerPool:
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+            self._remove_empty_new_folders(todo)
             raise
         finally:
             for name in os.listdir(self.job_dir):
@@ -1372,17 +1379,17 @@ class WorkerPool:
         return f"{inp.path}: the worker process {how} while processing it{last}"
 
     def _clean_after_crash(self, pid, inp):
-        """Remove what the dead worker staged for ``inp``; the folders it made are removed at the
+        """Remove what the dead worker staged for ``inp``. The folders it made are removed at the
         end of the run if still empty (now, another worker may be about to write into them)."""
         folder = os.path.abspath(self.plan.folder(inp))
         for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.lapis-tmp-{pid}-*")):
             with contextlib.suppress(OSError):
                 os.remove(tmp)
-        with self.lock:
-            self.crash_folders.append(folder)
 
-    def _remove_empty_crash_folders(self):
-        for folder in self.crash_folders:
+    def _remove_empty_new_folders(self, todo):
+        """Once no worker runs: the output folders this run made that stayed empty (failed inputs)."""
+        for i in todo:
+            folder = os.path.abspath(self.plan.folder(self.plan.inputs[i]))
             while folder not in self.existing and os.path.isdir(folder):
                 try:
                     os.rmdir(folder)
@@ -1391,8 +1398,14 @@ class WorkerPool:
                 folder = os.path.dirname(folder)
 
 
+#: True in a --jobs worker process (see :meth:`Outputs.discard`).
+_IN_WORKER = False
+
+
 def worker_main(job_dir):
     """A worker: read the plan, then process the inputs it is sent on stdin, one JSON line each."""
+    global _IN_WORKER
+    _IN_WORKER = True
     with open(os.path.join(job_dir, "plan.json")) as handle:
         plan = Plan.from_json(json.load(handle))
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
