@@ -93,3 +93,44 @@ def test_pulled_cotan_direction_matches_the_scatter_sums(bunny_case, small_parts
     assert rel_inf(pulled, expected) < 1e-12
     monkeypatch.setattr(parallel, "THREADS", 1)
     np.testing.assert_array_equal(laplace.cotan_direction_pull(X, t, laplace.Workspace()), pulled)
+
+
+def test_run_concurrently_returns_in_order_and_raises(monkeypatch):
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    assert parallel.run_concurrently([lambda: 1, lambda: 2, lambda: 3]) == [1, 2, 3]
+
+    def boom():
+        raise ValueError("no")
+
+    with pytest.raises(ValueError, match="no"):
+        parallel.run_concurrently([lambda: 1, boom])
+
+
+def test_work_started_concurrently_may_itself_use_parts(monkeypatch):
+    """map_parts inside run_concurrently runs inline: no pool thread waits for the pool."""
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    inner = lambda: map_parts(lambda p: p * 10, range(4))  # noqa: E731
+    assert parallel.run_concurrently([inner, inner, inner]) == [[0, 10, 20, 30]] * 3
+
+
+def test_a_table_asked_for_by_two_threads_is_built_once(monkeypatch):
+    import threading
+    import time
+
+    from addon.core import MeshTopology
+    from addon.core.primitives import icosphere
+
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    builds = []
+    lock = threading.Lock()
+
+    def build():
+        with lock:
+            builds.append(1)
+        time.sleep(0.05)
+        return object()
+
+    results = parallel.run_concurrently([lambda: t._cached("slow", build)] * 2)
+    assert len(builds) == 1 and results[0] is results[1]

@@ -53,13 +53,9 @@ COINCIDENT_RELATIVE_LENGTH = 1e-12
 
 
 def _cached(topology, key, build):
-    cache = getattr(topology, "_cache", None)
-    if cache is None:
+    if getattr(topology, "_cache", None) is None:
         return build()
-    key = "lapis_manifold_" + key
-    if key not in cache:
-        cache[key] = build()
-    return cache[key]
+    return topology._cached("lapis_manifold_" + key, build)
 
 
 def _half_edges(topology):

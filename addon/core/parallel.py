@@ -17,7 +17,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["THREADS", "part_slices", "map_parts", "sum_parts"]
+__all__ = ["THREADS", "part_slices", "map_parts", "sum_parts", "run_concurrently"]
 
 #: Items (triangles, directed edges) per part at least; fewer items make one part.
 MIN_PART_ITEMS = 200_000
@@ -48,12 +48,33 @@ def _executor():
         return _pool
 
 
+def _in_worker():
+    return threading.current_thread().name.startswith("lapis")
+
+
 def map_parts(function, parts):
-    """``[function(p) for p in parts]``, the parts run concurrently when there are several."""
+    """``[function(p) for p in parts]``, the parts run concurrently when there are several.
+
+    Called from one of the pool's own threads (work started by :func:`run_concurrently`),
+    the parts run in that thread: waiting for the pool from inside it could deadlock.
+    """
     parts = list(parts)
-    if len(parts) == 1 or THREADS == 1:
+    if len(parts) == 1 or THREADS == 1 or _in_worker():
         return [function(p) for p in parts]
     return list(_executor().map(function, parts))
+
+
+def run_concurrently(functions):
+    """Call independent no-argument ``functions`` on all cores; their results, in order.
+
+    For one-off preparations (connectivity tables of a new mesh) whose numpy work releases
+    the GIL. The first exception raised is re-raised here.
+    """
+    functions = list(functions)
+    if len(functions) <= 1 or THREADS == 1 or _in_worker():
+        return [f() for f in functions]
+    futures = [_executor().submit(f) for f in functions]
+    return [future.result() for future in futures]
 
 
 def sum_parts(arrays):

@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import check_finite, uniform_laplacian
-from .smoothing import cotan_step_direction, movable_weights, refuse_non_finite
+from .laplace import Workspace, _uniform_laplacian_soa, check_finite, cotan_direction_pull
+from .smoothing import movable_weights, refuse_non_finite
 
 __all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
 
@@ -117,12 +117,13 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
     factors = (lam * w, mu * w)
     delta = np.zeros(len(w))  # stays 0 where a vertex does not move: x + 0 is bit-exact
 
+    work = Workspace()  # the iterations' kernels reuse its arrays (pull plans: see .gather)
     if method == "UNIFORM":
         def direction_of(X):
-            return uniform_laplacian(X.T, topology)[0].T
+            return _uniform_laplacian_soa(X, topology, work)[0]
     else:
         def direction_of(X):
-            return cotan_step_direction(X.T, topology).T
+            return cotan_direction_pull(X, topology, work)
 
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iterations):

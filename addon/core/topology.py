@@ -23,6 +23,8 @@ Conventions
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .parallel import part_slices
@@ -102,6 +104,8 @@ class MeshTopology:
             ):
                 raise ValueError("a triangle refers to a vertex index outside the vertex array")
         self._cache = {}
+        self._locks = {}
+        self._locks_guard = threading.Lock()
 
     # -- constructors ------------------------------------------------------------------
 
@@ -135,8 +139,17 @@ class MeshTopology:
     # -- edges and their incidence ----------------------------------------------------
 
     def _cached(self, key, build):
-        if key not in self._cache:
-            self._cache[key] = build()
+        """``self._cache[key]``, built on first use. Thread-safe: when two threads ask for the same
+        table (:func:`.parallel.run_concurrently` preparing a new mesh), one builds, the other waits."""
+        try:
+            return self._cache[key]
+        except KeyError:
+            pass
+        with self._locks_guard:
+            lock = self._locks.setdefault(key, threading.RLock())
+        with lock:
+            if key not in self._cache:
+                self._cache[key] = build()
         return self._cache[key]
 
     @property

@@ -7,10 +7,12 @@ import bpy
 import numpy as np
 
 from ..blender.mesh_io import read_mesh
-from ..core import manifold
+from ..core import laplace, manifold
 from ..core.memory import reuse_freed_memory
+from ..core.parallel import run_concurrently
 
-__all__ = ["LapisOperatorMixin", "Progress", "reusing_memory", "target_objects", "load_targets", "poll_targets", "typed"]
+__all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARATIONS", "reusing_memory",
+           "target_objects", "load_targets", "poll_targets", "typed"]
 
 
 def target_objects(context):
@@ -84,13 +86,43 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     return notes
 
 
+#: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).
+PREPARATIONS = {
+    "corner_parts": lambda data: data.topology.corner_index_by_part,  # curvature sums
+    "corner_plan": lambda data: laplace.corner_plan(data.topology),  # Laplace-Beltrami iterations
+    "neighbour_plan": lambda data: laplace.neighbour_plan(data.topology),  # uniform iterations
+}
+
+#: What the smoothers of each method iterate with.
+SMOOTHING_PREPARATIONS = {"UNIFORM": ("neighbour_plan",), "COTAN": ("corner_plan",)}
+
+
+def prepare_topologies(loaded, orientation_matters=False, coincident=False, prepare=()):
+    """Build, concurrently on all cores, the connectivity tables of new meshes: the defect checks
+    and the ``prepare`` tables (names of :data:`PREPARATIONS`). Cached meshes cost nothing."""
+    tasks = []
+    for data in loaded:
+        topology = data.topology
+        tasks.append(lambda t=topology: (t.edge_face_count, t.fixed_vertices))  # boundary, bow-ties
+        if orientation_matters:
+            tasks.append(lambda t=topology: manifold.inconsistent_edge_count(t))
+        tasks += [lambda d=data, name=name: PREPARATIONS[name](d) for name in prepare]
+    run_concurrently(tasks)
+    if coincident:
+        # Not beside the others: its many small block-sized numpy calls would wait for the GIL
+        # (measured: cold curvature 1.90 -> 2.22 s at 1M when it ran concurrently).
+        for data in loaded:
+            manifold.coincident_triangles(data.positions, data.topology)
+
+
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
-                 coincident=False):
+                 coincident=False, prepare=()):
     """Read every target mesh; on any refusal report it and return None (nothing was changed).
 
     ``evaluated=True`` reads the meshes with their modifiers applied. Defects Lapis works
     around are reported as warnings (``orientation_matters``: inconsistent face orientation,
     for signed curvature; ``coincident``: triangles with coincident vertices, for curvature).
+    ``prepare``: names of :data:`PREPARATIONS` to build with the defect checks, on all cores.
     """
     targets = target_objects(context)
     if not targets:
@@ -112,6 +144,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     if need_selection and all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded):
         operator.report({"ERROR"}, "No vertices selected: select the vertices to change in Edit Mode")
         return None
+    prepare_topologies(loaded, orientation_matters, coincident, prepare)
     for data in loaded:
         notes = []
         if data.mesh.shape_keys is not None:

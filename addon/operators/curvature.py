@@ -209,7 +209,8 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         start = self.clock()
         signed = self.signed and self.kind == "MEAN"
         targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=signed,
-                               coincident=self.kind != "UNIFORM_MEAN")
+                               coincident=self.kind != "UNIFORM_MEAN",
+                               prepare=() if self.kind == "UNIFORM_MEAN" else ("corner_parts",))
         if targets is None:
             return {"CANCELLED"}
         progress = Progress(context, len(targets), f"Lapis {KIND_LABEL[self.kind].lower()} (meshes)")

@@ -6,7 +6,7 @@ from bpy.props import EnumProperty
 from ..core.enhancement import blend
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import LapisOperatorMixin, describe, load_targets, reusing_memory, typed
+from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .smooth import (METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice, plural,
                      smooth_targets, stale_values_note, write_all)
 
@@ -36,7 +36,8 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     @reusing_memory
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context, need_selection=True)
+        targets = load_targets(self, context, need_selection=True,
+                               prepare=SMOOTHING_PREPARATIONS.get(self.method, ()))
         if targets is None:
             return {"CANCELLED"}
         smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),

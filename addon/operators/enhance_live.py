@@ -13,7 +13,7 @@ from bpy.props import EnumProperty
 from ..blender.live import LiveEnhancement
 from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
                           step_property, vertex_group_property)
-from .common import LapisOperatorMixin, describe, load_targets, reusing_memory, typed
+from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .curvature import recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
 
@@ -39,7 +39,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     invert_vertex_group: invert_vertex_group_property()
 
     def _prepare(self, context):
-        targets = load_targets(self, context, need_selection=True)
+        targets = load_targets(self, context, need_selection=True,
+                               prepare=SMOOTHING_PREPARATIONS.get(self.method, ()))
         if targets is None:
             return None
         smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))

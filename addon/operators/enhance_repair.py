@@ -6,7 +6,7 @@ from bpy.props import EnumProperty, IntProperty
 from ..core.enhancement import enhance_and_repair
 from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
                           step_property, vertex_group_property)
-from .common import LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
+from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
 from .smooth import draw_vertex_group, vertex_weights, write_all
 
 
@@ -40,7 +40,8 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
     @reusing_memory
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context, need_selection=True)
+        targets = load_targets(self, context, need_selection=True,
+                               prepare=("neighbour_plan",) + SMOOTHING_PREPARATIONS[self.method])
         if targets is None:
             return {"CANCELLED"}
         weights = [vertex_weights(self, data) for data in targets]

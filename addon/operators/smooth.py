@@ -12,7 +12,7 @@ from ..core.taubin import smooth_taubin
 from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
                           invert_vertex_group_property, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
-from .common import LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
+from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
 
@@ -201,7 +201,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     @reusing_memory
     def execute(self, context):
         start = self.clock()
-        targets = load_targets(self, context, need_selection=True)
+        targets = load_targets(self, context, need_selection=True,
+                               prepare=SMOOTHING_PREPARATIONS.get(self.method, ()))
         if targets is None:
             return {"CANCELLED"}
         results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
