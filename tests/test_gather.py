@@ -22,11 +22,7 @@ def test_sums_match_bincount(chunk, parts, monkeypatch):
     table = rng.normal(size=(k, 4))
     plan = GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n), chunk_rows=chunk)
     out = np.full((n, 4), np.nan)
-
-    def visit(members, sums):
-        out[members] = sums
-
-    plan.visit_sums(table, visit, parts=parts)
+    assert plan.sums(table, out, parts=parts) is out
     expected = np.stack([np.bincount(owners, weights=table[:, c], minlength=n) for c in range(4)], axis=1)
     owned = np.bincount(owners, minlength=n) > 0
     np.testing.assert_allclose(out[owned], expected[owned], rtol=1e-13, atol=1e-13)

@@ -87,7 +87,7 @@ def test_pulled_cotan_direction_matches_the_scatter_sums(bunny_case, small_parts
 
     t = MeshTopology.from_polygons(len(V), P)  # a fresh plan with the small chunks
     X = np.ascontiguousarray(V.T)
-    S, W = laplace._cotan_terms_blocked(X, t.corners_by_triangle_corner, laplace.Workspace())
+    S, W = laplace.vertex_sums(X, t.corners_by_triangle_corner, ("cotan",))["cotan"]
     expected = np.where(W > 0, S / np.where(W > 0, W, 1.0), 0.0)
     pulled = laplace.cotan_direction_pull(X, t, laplace.Workspace())
     assert rel_inf(pulled, expected) < 1e-12

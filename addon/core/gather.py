@@ -63,11 +63,11 @@ class GatherPlan:
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
 
-    def visit_sums(self, table, visit, parts=1):
-        """For every chunk, ``visit(members (k,), sums (k,w))`` with ``sums[j]`` the sum of the
-        ``table: (R,w) float64`` rows of ``members[j]``. ``sums`` is scratch: use it before returning.
+    def sums(self, table, out, parts=1):
+        """``out[v] = Σ table[rows of v]`` for every owner ``v`` with items; ``table: (R,w)``,
+        ``out: (n,w)`` float64 (rows of owners without items are left as they are).
 
-        ``parts > 1`` spreads the chunks over threads; ``visit`` must then only write its members.
+        ``parts > 1`` spreads the chunks over threads (each writes only its owners' rows).
         """
         width = table.shape[1]
         bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
@@ -85,6 +85,7 @@ class GatherPlan:
                     np.add(g[0], g[1], out=s)
                     for j in range(2, d):
                         s += g[j]
-                visit(members, s.reshape(-1, width))
+                out[members] = s.reshape(-1, width)
 
         map_parts(run, range(parts))
+        return out

@@ -343,16 +343,14 @@ def _uniform_laplacian_soa(X, topology, work, pull=True):
         return L, defined
     rows = work.get("uniform_rows", (n, 3))
     np.copyto(rows, X.T)
+    sums = work.get("uniform_sums", (n, 3))
+    neighbour_plan(topology).sums(rows, sums)
+    count = valence if defined.all() else np.maximum(valence, 1)
+    for c in range(3):
+        np.divide(sums[:, c], count, out=L[c])
+        L[c] -= X[c]
     if not defined.all():
         L[:, ~defined] = 0.0
-
-    def visit(members, sums):
-        d = valence[members[0]]
-        np.divide(sums, d, out=sums)
-        sums -= rows[members]
-        L[:, members] = sums.T
-
-    neighbour_plan(topology).visit_sums(rows, visit)
     return L, defined
 
 
@@ -405,44 +403,13 @@ def _cotan_terms_soa(T, geometry, n, work):
     return _scatter_corner_values(T, values, n, work)
 
 
-#: Triangles per block in :func:`_cotan_terms_blocked`: a block's scratch arrays (~30 of
-#: 64 KB) stay in the CPU cache, which makes the elementwise work about 1.5x faster at 1M.
+#: Triangles per block of the blocked kernels: a block's scratch arrays (~30 of 64 KB) stay
+#: in the CPU cache, which makes the elementwise work about 1.5x faster at 1M.
 BLOCK_TRIANGLES = 8192
-#: Triangles per block when the work runs in threads (:mod:`.parallel`).
-THREADED_BLOCK_TRIANGLES = 65536
-
-
-def _cotan_terms_blocked(X, T, work, corner_parts=None):
-    """``(S (3,n), W (n,))`` at positions ``X: (3,n)``, computed block by block of triangles.
-
-    Same numbers as ``_cotan_terms_soa(T, _triangle_geometry_soa(X, T, ...), ...)`` up to
-    rounding; big meshes are cut into parts (:mod:`.parallel`) that run on all cores.
-    ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
-    """
-    n, m = X.shape[1], T.shape[1]
-    parts = part_slices(m)
-    corner_parts = corner_parts or corner_index_by_part(T)
-    # Threads share the GIL between numpy calls: bigger blocks, fewer calls (measured 15 % faster
-    # on 2 cores than 8192 in threads, which was slower than one thread).
-    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
-
-    def part_sums(p):
-        part = parts[p]
-        part_work = work.get_workspace(f"part{p}")
-        block_work = part_work.get_workspace("block")
-        values = part_work.get("corner_values", (4, 3, part.stop - part.start))
-        for start in range(part.start, part.stop, block):
-            stop = min(start + block, part.stop)
-            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=False)
-            _cotan_corner_values(g, values[:, :, start - part.start:stop - part.start],
-                                 block_work.get("f", (3, stop - start)))
-        return [np.bincount(corner_parts[p], weights=values[c].reshape(-1), minlength=n) for c in range(4)]
-
-    sums = map_parts(part_sums, range(len(parts)))
-    S = work.get("cotan_sum", (3, n))
-    for c in range(3):
-        S[c] = sum_parts([s[c] for s in sums])
-    return S, sum_parts([s[3] for s in sums])
+#: Triangles per block when the work runs in threads (:mod:`.parallel`): threads take turns
+#: for the GIL between numpy calls, so fewer, bigger calls (8192 made two threads slower than
+#: one; 32768 was the fastest of 16k-64k on 2 cores).
+THREADED_BLOCK_TRIANGLES = 32768
 
 
 def cotan_direction_pull(X, topology, work):
@@ -451,8 +418,7 @@ def cotan_direction_pull(X, topology, work):
     The iterations' kernel: per-corner cotan terms are computed block by block of triangles
     into a ``(3m, 4)`` table, then every vertex gathers and adds its corners' rows
     (:func:`corner_plan`); both halves run on all cores. The same numbers as
-    :func:`_cotan_terms_blocked` followed by ``S / W`` up to rounding, and identical for any
-    number of threads.
+    ``S / W`` from :func:`vertex_sums` up to rounding, and identical for any number of threads.
     """
     T = topology.corners_by_triangle_corner
     n, m = X.shape[1], T.shape[1]
@@ -470,18 +436,17 @@ def cotan_direction_pull(X, topology, work):
             _cotan_corner_values(g, table[:, start:stop, :].transpose(2, 0, 1), block_work.get("f", (3, stop - start)))
 
     map_parts(fill, range(len(parts)))
+    sums = work.get("cotan_sums", (n, 4))
+    sums[:, 3] = 0.0  # vertices without corners: W = 0, so L = 0
+    corner_plan(topology).sums(table.reshape(-1, 4), sums, parts=len(parts))
+    W = sums[:, 3]
+    ok = W > 0.0
+    all_ok = ok.all()
     L = work.get("cotan_direction", (3, n))
-    L[...] = 0.0  # vertices without corners
-
-    def visit(members, sums):
-        W = sums[:, 3]
-        if (W > 0.0).all():
-            L[:, members] = (sums[:, :3] / W[:, None]).T
-        else:
-            ok = W > 0.0
-            L[:, members] = np.where(ok[:, None], sums[:, :3] / np.where(ok, W, 1.0)[:, None], 0.0).T
-
-    corner_plan(topology).visit_sums(table.reshape(-1, 4), visit, parts=len(parts))
+    for c in range(3):
+        np.divide(sums[:, c], W if all_ok else np.where(ok, W, 1.0), out=L[c])
+    if not all_ok:
+        L[:, ~ok] = 0.0
     return L
 
 
