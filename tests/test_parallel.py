@@ -67,14 +67,14 @@ def test_vertex_sums_match_the_whole_mesh_functions(bunny_case, monkeypatch, are
     g = laplace.triangle_geometry(V, t.triangles)
     sums = laplace.vertex_sums(np.ascontiguousarray(V.T), T, ("cotan", "area", "angle", "normal"), area)
     S, W = laplace.cotan_laplacian_terms(V, t.triangles, g)
-    assert rel_inf(sums["cotan"][0].T, S) < 1e-12 and rel_inf(sums["cotan"][1], W) < 1e-12
+    assert rel_inf(np.stack(sums["cotan"][0], axis=1), S) < 1e-12 and rel_inf(sums["cotan"][1], W) < 1e-12
     assert rel_inf(sums["area"], laplace.vertex_areas(len(V), t.triangles, g, area)) < 1e-12
     angles = np.bincount(t.triangles.reshape(-1), weights=laplace.corner_angles(g).reshape(-1), minlength=len(V))
     assert rel_inf(sums["angle"], angles) < 1e-12
     face_normals = np.where(g.valid[:, None], g.normal, 0.0)
     normals = np.stack([np.bincount(t.triangles.reshape(-1), weights=np.repeat(face_normals[:, c], 3),
                                     minlength=len(V)) for c in range(3)])
-    assert rel_inf(sums["normal"], normals) < 1e-12
+    assert rel_inf(np.stack(sums["normal"]), normals) < 1e-12
 
 
 def test_pulled_cotan_direction_matches_the_scatter_sums(bunny_case, small_parts, monkeypatch):
@@ -88,6 +88,7 @@ def test_pulled_cotan_direction_matches_the_scatter_sums(bunny_case, small_parts
     t = MeshTopology.from_polygons(len(V), P)  # a fresh plan with the small chunks
     X = np.ascontiguousarray(V.T)
     S, W = laplace.vertex_sums(X, t.corners_by_triangle_corner, ("cotan",))["cotan"]
+    S = np.stack(S)
     expected = np.where(W > 0, S / np.where(W > 0, W, 1.0), 0.0)
     pulled = laplace.cotan_direction_pull(X, t, laplace.Workspace())
     assert rel_inf(pulled, expected) < 1e-12

@@ -57,7 +57,7 @@ def vertex_normals(V, topology, geometry=None):
     n = len(V)
     if geometry is None:
         X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-        N = vertex_sums(X, T, ("normal",), corner_parts=topology.corner_index_by_part)["normal"].T
+        N = np.stack(vertex_sums(X, T, ("normal",), corner_parts=topology.corner_index_by_part)["normal"], axis=1)
     else:
         face_n = np.where(geometry.valid, geometry.normal.T, 0.0)  # (3,m), one row per coordinate
         N = np.empty((n, 3))
@@ -82,7 +82,9 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
         # The normal's length does not change the sign: no need to normalise it.
-        H = np.where(np.einsum("ij,ji->i", L, sums["normal"]) > 0.0, -H, H)
+        normal = sums["normal"]
+        along = L[:, 0] * normal[0] + L[:, 1] * normal[1] + L[:, 2] * normal[2]
+        H = np.where(along > 0.0, -H, H)
     return np.where(defined, H, 0.0), defined
 
 

@@ -43,8 +43,8 @@ def check_finite(V):
     V = np.asarray(V)
     if V.ndim != 2 or V.shape[1] != 3:
         raise ValueError(f"positions must have shape (n,3), not {V.shape}")
-    bad = ~np.isfinite(V).all(axis=1)
-    count = int(bad.sum())
+    finite = np.isfinite(V)
+    count = 0 if finite.all() else int((~finite.all(axis=1)).sum())  # (the count is slow: only when needed)
     if count:
         raise ValueError(
             f"{count:,} {'vertices' if count != 1 else 'vertex'} "
@@ -459,10 +459,12 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
 
-    - ``"cotan"``: ``(S (3,n), W (n,))`` as in :func:`cotan_laplacian_terms`;
+    - ``"cotan"``: ``(S, W (n,))``, ``S`` a list of the three (n,) coordinate rows of the
+      :func:`cotan_laplacian_terms` sums;
     - ``"area"``: ``A (n,)``, the vertex area of kind ``area`` (see :func:`vertex_areas`);
     - ``"angle"``: ``(n,)`` the sum of the interior angles at the vertex (radians);
-    - ``"normal"``: ``(3,n)`` the sum of the (unnormalised) normals of the valid triangles.
+    - ``"normal"``: a list of three (n,) rows, the sum of the (unnormalised) normals of the
+      valid triangles.
 
     Returns a dict of those. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
@@ -507,10 +509,10 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
     result = {}
     for q, r in rows.items():
-        if q == "cotan":
-            result[q] = (np.stack(total[r.start:r.start + 3]), total[r.start + 3])
+        if q == "cotan":  # coordinate rows as a list, not stacked: a (3,n) copy cost 0.1 s at 1M
+            result[q] = (total[r.start:r.start + 3], total[r.start + 3])
         elif q == "normal":
-            result[q] = np.stack(total[r])
+            result[q] = total[r]
         else:
             result[q] = total[r.start]
     return result

@@ -55,7 +55,8 @@ def _problem(data):
         return f"'{name}' has no vertices"
     if data.topology.n_triangles == 0:
         return f"'{name}' has no faces: Lapis needs a surface (loose vertices and edges are not enough)"
-    bad = int((~np.isfinite(data.positions).all(axis=1)).sum())
+    finite = np.isfinite(data.positions)
+    bad = 0 if finite.all() else int((~finite.all(axis=1)).sum())  # (the count is slow: only when needed)
     if bad:
         return (f"'{name}' has {bad:,} vertices with NaN or infinite coordinates: "
                 "delete or fix them first (mesh left unchanged)")

@@ -99,7 +99,7 @@ def noise_floor(name, positions):
     power = LENGTH_POWER.get(name)
     if power is None or positions is None or len(positions) == 0:
         return 0.0
-    diagonal = float(np.linalg.norm(np.ptp(positions, axis=0)))
+    diagonal = float(np.linalg.norm([np.ptp(positions[:, c]) for c in range(3)]))  # (axis=0: 9x slower)
     return NOISE_FLOOR * diagonal ** power if diagonal > 0 else 0.0
 
 

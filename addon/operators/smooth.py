@@ -97,7 +97,8 @@ def write_all(operator, targets, results):
     flipped = 0
     for data, after in zip(targets, results):
         before = data.positions
-        write_positions(data, after, changed=(after != before).any(axis=1))
+        differs = after != before
+        write_positions(data, after, changed=differs[:, 0] | differs[:, 1] | differs[:, 2])  # (any(axis=1): slow)
         flipped += count_flipped_triangles(before, after, data.topology)
     return flipped
 
