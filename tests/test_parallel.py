@@ -58,14 +58,16 @@ def test_parts_change_only_the_rounding(bunny_case, small_parts, monkeypatch):
 
 @pytest.mark.parametrize("area", ["barycentric", "voronoi"])
 @pytest.mark.parametrize("parted", [False, True])
-def test_vertex_sums_match_the_whole_mesh_functions(bunny_case, monkeypatch, area, parted):
+@pytest.mark.parametrize("pulled", [False, True])
+def test_vertex_sums_match_the_whole_mesh_functions(bunny_case, monkeypatch, area, parted, pulled):
     if parted:
         monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 10_000)
         monkeypatch.setattr(laplace, "THREADED_BLOCK_TRIANGLES", 4096)
     V, _, t, _ = bunny_case
     T = t.corners_by_triangle_corner
     g = laplace.triangle_geometry(V, t.triangles)
-    sums = laplace.vertex_sums(np.ascontiguousarray(V.T), T, ("cotan", "area", "angle", "normal"), area)
+    plan = laplace.corner_plan(t) if pulled else None
+    sums = laplace.vertex_sums(np.ascontiguousarray(V.T), T, ("cotan", "area", "angle", "normal"), area, plan=plan)
     S, W = laplace.cotan_laplacian_terms(V, t.triangles, g)
     assert rel_inf(np.stack(sums["cotan"][0], axis=1), S) < 1e-12 and rel_inf(sums["cotan"][1], W) < 1e-12
     assert rel_inf(sums["area"], laplace.vertex_areas(len(V), t.triangles, g, area)) < 1e-12

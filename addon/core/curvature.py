@@ -17,6 +17,7 @@ import numpy as np
 from .laplace import (
     _laplace_beltrami_from_sums,
     check_finite,
+    corner_plan,
     uniform_laplacian,
     vertex_sums,
 )
@@ -44,6 +45,15 @@ def uniform_mean_curvature(V, topology):
     defined = defined & ~topology.fixed_vertices
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     return np.where(defined, H, 0.0), defined
+
+
+def _summing(topology):
+    """How :func:`~.laplace.vertex_sums` adds up corners for ``topology``: gathering with the
+    corner plan when the topology already has one (the operators build it beside their
+    other checks; it pays off from the second use), else one ``bincount`` per row."""
+    if "corner_plan" in getattr(topology, "_cache", {}):
+        return {"plan": corner_plan(topology)}
+    return {"corner_parts": topology.corner_index_by_part}
 
 
 def vertex_normals(V, topology, geometry=None):
@@ -77,7 +87,7 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     X = np.ascontiguousarray(check_finite(V).T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner,
                        ("cotan", "area", "normal") if signed else ("cotan", "area"), area,
-                       corner_parts=topology.corner_index_by_part)
+                       **_summing(topology))
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -96,8 +106,7 @@ def gaussian_curvature(V, topology, area="barycentric"):
     zero on a plane, negative at saddles.
     """
     X = np.ascontiguousarray(check_finite(V).T)
-    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area,
-                       corner_parts=topology.corner_index_by_part)
+    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area, **_summing(topology))
     angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
     K = np.zeros(len(A))

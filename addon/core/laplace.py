@@ -454,7 +454,7 @@ def cotan_direction_pull(X, topology, work):
 VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
 
 
-def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None):
+def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None):
     """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
 
     ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
@@ -469,6 +469,8 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     Returns a dict of those. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
     ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
+    ``plan``: the topology's :func:`corner_plan`: the corners' values are then gathered per
+    vertex (:mod:`.gather`) instead of summed with one ``bincount`` per row.
     """
     if area not in AREA_KINDS:
         raise ValueError(f"area must be one of {AREA_KINDS}, not {area!r}")
@@ -479,18 +481,25 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
         rows[q] = slice(sum(VERTEX_SUMS[p] for p in rows), sum(VERTEX_SUMS[p] for p in rows) + VERTEX_SUMS[q])
     n_rows = sum(VERTEX_SUMS[q] for q in rows)
     parts = part_slices(m)
-    corner_parts = corner_parts or corner_index_by_part(T)
+    if plan is None:
+        corner_parts = corner_parts or corner_index_by_part(T)
     block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
     lengths = "area" in rows and area == "voronoi"
+
+    table = work.get("corner_table", (3, m, n_rows)) if plan is not None else None
 
     def part_sums(p):
         part = parts[p]
         part_work = work.get_workspace(f"part{p}")
         block_work = part_work.get_workspace("block")
-        values = part_work.get("corner_values", (n_rows, 3, part.stop - part.start))
+        if table is None:
+            values = part_work.get("corner_values", (n_rows, 3, part.stop - part.start))
         for start in range(part.start, part.stop, block):
             stop = min(start + block, part.stop)
-            out = values[:, :, start - part.start:stop - part.start]
+            if table is None:
+                out = values[:, :, start - part.start:stop - part.start]
+            else:  # straight into the table's rows, as a strided (rows, 3, b) view
+                out = table[:, start:stop, :].transpose(2, 0, 1)
             g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths)
             if "cotan" in rows:
                 _cotan_corner_values(g, out[rows["cotan"]], block_work.get("f", (3, stop - start)))
@@ -503,10 +512,16 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
                 for c in range(3):
                     face = np.multiply(g.normal.T[c], g.valid, out=block_work.get("face_normal", (stop - start,)))
                     out[r + c] = face  # the same value at each of the three corners
+        if table is not None:
+            return None
         return [np.bincount(corner_parts[p], weights=values[r].reshape(-1), minlength=n) for r in range(n_rows)]
 
     sums = map_parts(part_sums, range(len(parts)))
-    total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
+    if table is not None:
+        pulled = plan.sums(table.reshape(-1, n_rows), np.zeros((n, n_rows)), parts=len(parts))
+        total = list(np.ascontiguousarray(pulled.T))
+    else:
+        total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
     result = {}
     for q, r in rows.items():
         if q == "cotan":  # coordinate rows as a list, not stacked: a (3,n) copy cost 0.1 s at 1M

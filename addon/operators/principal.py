@@ -45,7 +45,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=True,
-                               coincident=True, prepare=("corner_parts",))
+                               coincident=True, prepare=("corner_plan",))
         if targets is None:
             return {"CANCELLED"}
         shown = []
