@@ -45,9 +45,6 @@ __all__ = [
     "defect_summary",
 ]
 
-#: Vertices with at most this many corners are walked in lockstep by :func:`_single_fan_vertices`.
-WALK_LOCKSTEP_STEPS = 16
-
 #: An edge shorter than this fraction of its triangle's longest edge counts as zero-length.
 COINCIDENT_RELATIVE_LENGTH = 1e-12
 
@@ -131,34 +128,13 @@ def _single_fan_vertices(topology):
     start = np.full(n, -1, dtype=np.int64)
     start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
     single = np.zeros(n, dtype=bool)
-    # Walk every vertex in lockstep without compacting the active set (compaction cost more
-    # than the walk): ``c`` is a sink where walks that hit another kind of edge stay.
-    successor = np.append(successor, c)
-    successor[successor < 0] = c
-    walkers = np.flatnonzero(start >= 0)
-    lockstep = walkers[degree[walkers] <= WALK_LOCKSTEP_STEPS]
-    position = start[lockstep]
-    target = position.copy()
-    degrees = degree[lockstep]
-    returned_early = np.zeros(len(lockstep), dtype=bool)
-    back = np.empty(len(lockstep), dtype=bool)
-    final = np.empty(len(lockstep), dtype=bool)
-    for step in range(1, int(degrees.max(initial=0)) + 1):
-        np.take(successor, position, out=position)
-        np.equal(position, target, out=back)
-        np.equal(degrees, step, out=final)
-        if final.any():
-            single[lockstep[back & final & ~returned_early]] = True
-            back &= ~final
-        returned_early |= back
-    # The few vertices with more corners than that: walk them with a shrinking active set.
-    active = walkers[degree[walkers] > WALK_LOCKSTEP_STEPS]
+    active = np.flatnonzero(start >= 0)
     position = start[active]
     steps = 0
     while len(active):
         position = successor[position]
         steps += 1
-        alive = position < c
+        alive = position >= 0
         closed = alive & (position == start[active])
         single[active[closed]] = degree[active[closed]] == steps
         # A walk longer than the vertex's corner count can only come from odd polygons
