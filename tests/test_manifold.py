@@ -284,3 +284,59 @@ def test_fast_fan_count_agrees_with_connected_components(name, topo):
     np.testing.assert_array_equal(fans, _general_fans(topo, everything))
     if name == "two spheres touching at a vertex":
         assert fans[0] == 2 and (fans[1:] == 1).all()
+
+
+def _with_given_edges(topo, seed=0):
+    """The same mesh with its own edge table, as Blender gives it: edges in shuffled order with
+    shuffled ends, one loose edge, and each corner's edge index."""
+    rng = np.random.default_rng(seed)
+    edges = topo.edges.copy()
+    order = rng.permutation(len(edges))
+    table = edges[order]
+    swap = rng.random(len(table)) < 0.5
+    table[swap] = table[swap, ::-1]
+    table = np.vstack((table, [[0, topo.n_vertices - 1]]))  # a loose edge (no polygon)
+    a = topo.corner_verts
+    b = a[topo.next_corner]
+    keys = np.minimum(a, b) * topo.n_vertices + np.maximum(a, b)
+    sorted_keys = edges[:, 0] * topo.n_vertices + edges[:, 1]
+    corner_edge = np.argsort(order)[np.searchsorted(sorted_keys, keys)]
+    return RobustTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes, corner_edges=corner_edge,
+                          edge_verts=table), corner_edge, table
+
+
+@pytest.mark.parametrize("name, topo", list(_fan_meshes()) + [
+    ("double cone", MeshTopology.from_triangles(15, _double_cone()[1])),
+    ("quads", MeshTopology(4 * 4, np.array([[r * 4 + c, r * 4 + c + 1, r * 4 + c + 5, r * 4 + c + 4]
+                                           for r in range(3) for c in range(3)]).reshape(-1), np.full(9, 4)))],
+    ids=lambda x: x if isinstance(x, str) else "")
+def test_the_meshes_own_edge_table_gives_the_same_answers(name, topo):
+    given, corner_edge, table = _with_given_edges(topo)
+    assert given.corner_edges is not None  # accepted, so the sort-free paths ran
+    robust = RobustTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes)
+    np.testing.assert_array_equal(given.edges, robust.edges)
+    np.testing.assert_array_equal(given.edge_face_count, robust.edge_face_count)
+    np.testing.assert_array_equal(manifold.fans_per_vertex(given), manifold.fans_per_vertex(robust))
+    np.testing.assert_array_equal(manifold.inconsistent_edges(given), manifold.inconsistent_edges(robust))
+    np.testing.assert_array_equal(given.fixed_vertices, robust.fixed_vertices)
+
+
+def test_a_closed_mesh_with_its_edge_table_needs_no_sort():
+    V, F = icosphere(3)
+    given, _, _ = _with_given_edges(MeshTopology.from_triangles(len(V), F))
+    given.fixed_vertices, given.edge_face_count, manifold.inconsistent_edge_count(given)
+    assert "half_edges_by_edge" not in given._cache
+
+
+def test_an_edge_table_that_does_not_match_is_ignored():
+    V, F = icosphere(1)
+    topo = MeshTopology.from_triangles(len(V), F)
+    _, corner_edge, table = _with_given_edges(topo)
+    wrong = corner_edge.copy()
+    wrong[0] = (wrong[0] + 1) % len(table)
+    bad = RobustTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes, corner_edges=wrong, edge_verts=table)
+    assert bad.corner_edges is None
+    np.testing.assert_array_equal(bad.edges, topo.edges)
+    short = RobustTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes, corner_edges=corner_edge[:-1],
+                           edge_verts=table)
+    assert short.corner_edges is None and len(short.edges) == len(topo.edges)
