@@ -376,34 +376,3 @@ def test_refusal_in_one_object_is_bit_exact_with_undo_stack(scene):
     with pytest.raises(RuntimeError, match="'Bad'"):
         run(bpy.ops.mesh.lapis_enhance, method="COTAN")
     np.testing.assert_array_equal(positions(bpy.context.scene.objects["Good"]), before)
-
-
-def test_blenders_own_edge_table_is_used_and_agrees(scene):
-    """Read from Blender, the topology takes the mesh's own edges (no half-edge sort); its edges,
-    counts and fans equal those sorted from the polygons, for a closed mesh, an n-gon mesh with
-    a loose edge, and a bow-tie."""
-    from addon.blender.mesh_io import read_mesh
-    from addon.core import manifold
-    from addon.core.manifold import RobustTopology
-
-    V, F = icosphere(2)
-    meshes = [add_mesh("Closed", V, F)]
-    P, G = _polygon_mesh()
-    polys = add_mesh("Polys", P, G)
-    polys.data.edges.add(1)
-    polys.data.edges[-1].vertices = (4, 0)  # vertex 4 is loose: a loose edge to it
-    polys.data.update()
-    meshes.append(polys)
-    W = np.vstack((V, V[1:] + [0.0, 0.0, 2.1]))  # a second sphere sharing vertex 0: a bow-tie
-    meshes.append(add_mesh("Bowtie", W, np.vstack((F, np.where(F == 0, 0, F + len(V) - 1)))))
-    for obj in meshes:
-        data = read_mesh(obj)
-        given = data.topology
-        assert given.corner_edges is not None, obj.name
-        sorted_ = RobustTopology(given.n_vertices, given.corner_verts, given.face_sizes, given.triangles,
-                                 given.triangle_face)
-        np.testing.assert_array_equal(given.edges, sorted_.edges)
-        np.testing.assert_array_equal(given.edge_face_count, sorted_.edge_face_count)
-        np.testing.assert_array_equal(manifold.fans_per_vertex(given), manifold.fans_per_vertex(sorted_))
-        np.testing.assert_array_equal(given.fixed_vertices, sorted_.fixed_vertices)
-    assert manifold.bowtie_vertices(read_mesh(meshes[2]).topology)[0]

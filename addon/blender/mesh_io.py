@@ -65,24 +65,6 @@ def _read_corner_verts(mesh):
     return _foreach_get(mesh.loops, "vertex_index", np.int32, count)
 
 
-def _read_edge_table(mesh, corner_count):
-    """``(corner_edge (c,), edge_verts (E,2))`` int32: Blender's own edge table (the topology checks
-    it against the polygons before use), or ``(None, None)`` if the mesh has no edges."""
-    n_edges = len(mesh.edges)
-    if n_edges == 0 or corner_count == 0:
-        return None, None
-    corner_attr = mesh.attributes.get(".corner_edge")
-    edge_attr = mesh.attributes.get(".edge_verts")
-    if (corner_attr is not None and corner_attr.data_type == "INT" and len(corner_attr.data) == corner_count
-            and edge_attr is not None and edge_attr.data_type == "INT32_2D" and len(edge_attr.data) == n_edges):
-        corner_edge = _foreach_get(corner_attr.data, "value", np.int32, corner_count)
-        edge_verts = _foreach_get(edge_attr.data, "value", np.int32, 2 * n_edges)
-    else:
-        corner_edge = _foreach_get(mesh.loops, "edge_index", np.int32, corner_count)
-        edge_verts = _foreach_get(mesh.edges, "vertices", np.int32, 2 * n_edges)
-    return corner_edge, edge_verts.reshape(-1, 2)
-
-
 def _read_face_sizes(mesh, corner_count):
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
@@ -149,9 +131,7 @@ def _topology(mesh, n_vertices, positions):
     ):
         return cached
     # RobustTopology: bow-tie vertices count as fixed, like vertices on non-manifold edges.
-    corner_edges, edge_verts = _read_edge_table(mesh, len(corner_verts))
-    topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face,
-                              corner_edges=corner_edges, edge_verts=edge_verts)
+    topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
     topology.blender_triangles = triangles is not None
     _topology_cache.pop(key, None)
     _topology_cache[key] = topology

@@ -101,29 +101,6 @@ def _components(n_items, u, w):
     return label
 
 
-def _edge_partners(topology):
-    """(c,) int64: for each corner, the other corner whose half-edge lies on the same edge when
-    the edge has exactly two (else -1); from the mesh's own edge table without sorting, or None
-    when the topology has none (:attr:`~.topology.MeshTopology.corner_edges`)."""
-
-    def build():
-        given = getattr(topology, "corner_edges", None)
-        if given is None:
-            return None
-        corner_edge, edge_verts = given
-        c = len(corner_edge)
-        if c >= 1 << 52:  # the corner sums below must stay exact in float64
-            return None
-        count = np.bincount(corner_edge, minlength=len(edge_verts))
-        # On an edge with two corners, their index sum minus one of them is the other.
-        index_sum = np.bincount(corner_edge, weights=np.arange(c, dtype=np.float64), minlength=len(edge_verts))
-        partner = index_sum[corner_edge].astype(np.int64) - np.arange(c, dtype=np.int64)
-        partner[count[corner_edge] != 2] = -1
-        return partner
-
-    return _cached(topology, "edge_partners", build)
-
-
 def _single_fan_vertices(topology):
     """(n,) bool: vertices certainly surrounded by exactly one fan (the common case, found cheaply).
 
@@ -133,26 +110,20 @@ def _single_fan_vertices(topology):
     steps as the vertex has corners, that fan is all of them. Vertices where the walk meets
     another kind of edge, or closes early, are left to :func:`_general_fans`.
     """
+    tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
     cv = topology.corner_verts
     n, c = topology.n_vertices, len(cv)
+    k = len(same)
+    prev_same = np.zeros(k, dtype=bool)
+    prev_same[1:] = same[:-1]
+    next_same = np.zeros(k, dtype=bool)
+    next_same[:-1] = same[1:]
+    pair = np.flatnonzero(same & ~prev_same & ~next_same)  # edges with exactly two half-edges
+    pair = pair[tail_vertex[pair] != tail_vertex[pair + 1]]  # ...traversed in opposite directions
+    successor = np.full(c, -1, dtype=np.int64)
     nxt = topology.next_corner
-    partner = _edge_partners(topology)
-    if partner is not None:
-        opposite = partner >= 0
-        opposite[opposite] = cv[partner[opposite]] != cv[opposite]
-        successor = np.where(opposite, nxt[np.maximum(partner, 0)], -1)
-    else:
-        tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
-        k = len(same)
-        prev_same = np.zeros(k, dtype=bool)
-        prev_same[1:] = same[:-1]
-        next_same = np.zeros(k, dtype=bool)
-        next_same[:-1] = same[1:]
-        pair = np.flatnonzero(same & ~prev_same & ~next_same)  # edges with exactly two half-edges
-        pair = pair[tail_vertex[pair] != tail_vertex[pair + 1]]  # ...traversed in opposite directions
-        successor = np.full(c, -1, dtype=np.int64)
-        successor[tail_corner[pair]] = nxt[tail_corner[pair + 1]]
-        successor[tail_corner[pair + 1]] = nxt[tail_corner[pair]]
+    successor[tail_corner[pair]] = nxt[tail_corner[pair + 1]]
+    successor[tail_corner[pair + 1]] = nxt[tail_corner[pair]]
     degree = np.bincount(cv, minlength=n)
     start = np.full(n, -1, dtype=np.int64)
     start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
@@ -254,15 +225,8 @@ def inconsistent_edges(topology):
     """(e',2) int64: edges with exactly two polygons that traverse them in the same direction."""
 
     def build():
-        cv = topology.corner_verts
-        partner = _edge_partners(topology)
-        if partner is not None:
-            c = np.flatnonzero(partner > np.arange(len(cv)))  # each two-corner edge once
-            c = c[cv[partner[c]] == cv[c]]  # both polygons go the same way along it
-            a, b = cv[c], cv[topology.next_corner[c]]
-            edges = np.stack((np.minimum(a, b), np.maximum(a, b)), axis=1)
-            return edges[np.lexsort((edges[:, 1], edges[:, 0]))] if len(edges) else edges
         tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+        cv = topology.corner_verts
         k = len(same)
         # exactly two half-edges on the edge: i and i+1 share it, i-1 and i+2 do not
         prev_same = np.zeros(k, dtype=bool)

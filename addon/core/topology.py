@@ -74,14 +74,7 @@ class MeshTopology:
     ``valence``, ``referenced_vertices``.
     """
 
-    def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None,
-                 corner_edges=None, edge_verts=None):
-        """``corner_edges: (c,) int``, ``edge_verts: (E,2) int``: the mesh's own edge table, if it
-        has one (Blender's ``.corner_edge`` and ``.edge_verts``); it saves sorting the half-edges.
-        Checked against the polygons on first use and ignored if it does not match them."""
-        self._given_edges = None if corner_edges is None or edge_verts is None else (
-            np.ascontiguousarray(corner_edges, dtype=np.int64).reshape(-1),
-            np.ascontiguousarray(edge_verts, dtype=np.int64).reshape(-1, 2))
+    def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
         self.n_vertices = int(n_vertices)
         self.corner_verts = np.ascontiguousarray(corner_verts, dtype=np.int64).reshape(-1)
         self.face_sizes = np.ascontiguousarray(face_sizes, dtype=np.int64).reshape(-1)
@@ -198,51 +191,7 @@ class MeshTopology:
 
         return self._cached("half_edges_by_edge", build)
 
-    @property
-    def corner_edges(self):
-        """``(corner_edge (c,), edge_verts (E,2))`` int64 of the mesh's own edge table, or None when
-        none was given or it does not describe the polygons' edges exactly (then Lapis sorts)."""
-
-        def build():
-            if self._given_edges is None:
-                return None
-            corner_edge, edge_verts = self._given_edges
-            c, E = len(self.corner_verts), len(edge_verts)
-            if len(corner_edge) != c or c == 0 or corner_edge.min() < 0 or corner_edge.max() >= E:
-                return None
-            a = self.corner_verts
-            b = a[self.next_corner]
-            ends = edge_verts[corner_edge]
-            matches = ((ends[:, 0] == a) & (ends[:, 1] == b)) | ((ends[:, 0] == b) & (ends[:, 1] == a))
-            if not matches.all() or (a == b).any():
-                return None
-            return corner_edge, edge_verts
-
-        return self._cached("corner_edges", build)
-
-    def _edge_tables_from_given(self):
-        corner_edge, edge_verts = self.corner_edges
-        n = np.int64(max(self.n_vertices, 1))
-        count = np.bincount(corner_edge, minlength=len(edge_verts))
-        used = np.flatnonzero(count)  # loose edges (no polygon) are not polygon edges
-        a, b = edge_verts[used, 0], edge_verts[used, 1]
-        keys = np.minimum(a, b) * n + np.maximum(a, b)
-        bits = max(int(len(keys)).bit_length(), 1)
-        if 2 * int(n).bit_length() + bits > 63:
-            return None
-        packed = (keys << np.int64(bits)) | np.arange(len(keys), dtype=np.int64)
-        packed.sort()  # the same (a, b) order as the half-edge path
-        keys = packed >> np.int64(bits)
-        if len(keys) > 1 and (keys[1:] == keys[:-1]).any():
-            return None  # two edges between the same vertices: let the half-edge path merge them
-        order = packed & np.int64((1 << bits) - 1)
-        return np.stack((keys // n, keys % n), axis=1), count[used][order]
-
     def _edge_tables(self):
-        if self.corner_edges is not None:
-            tables = self._edge_tables_from_given()
-            if tables is not None:
-                return tables
         keys, _ = self.half_edges_by_edge
         if len(keys) == 0:
             return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
