@@ -27,3 +27,13 @@ def test_sums_match_bincount(chunk, parts, monkeypatch):
     owned = np.bincount(owners, minlength=n) > 0
     np.testing.assert_allclose(out[owned], expected[owned], rtol=1e-13, atol=1e-13)
     assert np.isnan(out[~owned]).all()  # never visited
+
+
+def test_a_vertex_of_very_high_valence(monkeypatch):
+    """One owner with 5,000 items (a fan centre) and many with 1: one chunk each way, exact sums."""
+    owners = np.concatenate((np.zeros(5000, dtype=np.int64), np.arange(1, 301)))
+    table = np.random.default_rng(2).normal(size=(len(owners), 3))
+    plan = GatherPlan(np.bincount(owners), items_by_owner(owners, 301), chunk_rows=64)
+    out = plan.sums(table, np.zeros((301, 3)))
+    np.testing.assert_allclose(out[0], table[:5000].sum(axis=0), rtol=1e-12)
+    np.testing.assert_array_equal(out[1:], table[5000:])

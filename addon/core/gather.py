@@ -78,13 +78,8 @@ class GatherPlan:
             for d, members, rows in self.chunks[bounds[p]:bounds[p + 1]]:
                 size = len(members) * width
                 g = np.take(table, rows, axis=0, out=gathered[:len(rows)], mode="clip").reshape(d, size)
-                s = total[:size]
-                if d == 1:
-                    s[...] = g[0]
-                else:
-                    np.add(g[0], g[1], out=s)
-                    for j in range(2, d):
-                        s += g[j]
+                # Rank by rank, each a contiguous run (one call for any d; sequential, like a loop).
+                s = np.add.reduce(g, axis=0, out=total[:size])
                 out[members] = s.reshape(-1, width)
 
         map_parts(run, range(parts))
