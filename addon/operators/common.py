@@ -104,11 +104,16 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
     tasks = []
     for data in loaded:
         topology = data.topology
-        tasks.append(lambda t=topology: (t.edge_face_count, t.fixed_vertices))  # boundary, bow-ties
+        # The edge table and the bow-tie walk share the half-edge sort (one builds it, the other
+        # waits), then run side by side.
+        tasks.append(lambda t=topology: t.edge_face_count)
+        tasks.append(lambda t=topology: manifold.bowtie_vertices(t))
         if orientation_matters:
             tasks.append(lambda t=topology: manifold.inconsistent_edge_count(t))
         tasks += [lambda d=data, name=name: PREPARATIONS[name](d) for name in prepare]
     run_concurrently(tasks)
+    for data in loaded:
+        data.topology.fixed_vertices  # noqa: B018 - boundary | non-manifold | bow-tie, from the above
     if coincident:
         # Not beside the others: its many small block-sized numpy calls would wait for the GIL
         # (measured: cold curvature 1.90 -> 2.22 s at 1M when it ran concurrently).
