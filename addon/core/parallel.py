@@ -2,9 +2,10 @@
 
 Work on triangles (or edges) is cut into a fixed number of equal *parts* that depends
 only on the number of items, never on the machine: each part is summed into its own
-per-vertex arrays and the parts are added in order, so a mesh gives bit-identical
-results on 2 cores and on 32 (and with :data:`THREADS` = 1). Small meshes are one part
-and run without threads (there, thread overhead would cost more than it brings).
+per-vertex arrays and the parts are added in order (or, for the gathers of :mod:`.gather`,
+each part writes only its own vertices), so a mesh gives bit-identical results on 2 cores
+and on 32 (and with :data:`THREADS` = 1). Small meshes are one part and run without
+threads (there, thread overhead would cost more than it brings).
 
 Measured on the 2-core benchmark machine, 6M items: ``np.bincount`` 43.5 → 29.6 ms,
 ``np.take`` 36 → 23 ms, ``np.divide`` 16.7 → 9.6 ms with two threads.
