@@ -54,33 +54,42 @@ def _check_parameters(iterations, step):
 
 
 def _iterate(V, topology, iterations, step, weights, progress, direction_of):
-    """Jacobi iterations ``x += step · w · direction_of(x)`` on coordinate rows.
+    """Jacobi iterations ``x += step · w · direction_of(x)`` on coordinate rows (see :func:`_iterate_steps`)."""
+    iterations, step = _check_parameters(iterations, step)
+    return _iterate_steps(V, topology, iterations, (step,), weights, progress, direction_of,
+                          (f"smoothing diverged (step {step:g}, {iterations} iterations)",
+                           "use a step between 0 and 1"))
+
+
+def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged):
+    """Jacobi iterations; each applies ``x += s · w · direction_of(x)`` for every factor ``s`` of
+    ``steps`` in turn, each from the previous positions (Taubin: ``(λ, μ)``).
 
     Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate) and
     ``direction_of(X, workspace)`` returns a (3,n) direction; both reuse the
-    workspace's arrays, so an iteration allocates almost nothing.
+    workspace's arrays, so an iteration allocates almost nothing. ``diverged``:
+    ``(what, advice)`` of the :func:`refuse_non_finite` message.
     """
-    iterations, step = _check_parameters(iterations, step)
     X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
     moving = w > 0.0
     all_move = moving.all()
-    factor = step * w
+    factors = [s * w for s in steps]
     delta = np.zeros(len(w))  # stays 0 where a vertex does not move
     work = Workspace()
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iterations):
-            L = direction_of(X, work)
-            for c in range(3):
-                # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
-                np.multiply(factor, L[c], out=delta, where=True if all_move else moving)
-                X[c] += delta
+            for factor in factors:
+                L = direction_of(X, work)
+                for c in range(3):
+                    # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
+                    np.multiply(factor, L[c], out=delta, where=True if all_move else moving)
+                    X[c] += delta
             if progress is not None:
                 progress(i + 1, iterations)
     X = np.ascontiguousarray(X.T)
-    # Only reachable with a step far outside (0, 1]: refuse rather than return inf/NaN.
-    refuse_non_finite(X, f"smoothing diverged (step {step:g}, {iterations} iterations)",
-                      "use a step between 0 and 1")
+    # Only reachable with factors far outside (0, 1]: refuse rather than return inf/NaN.
+    refuse_non_finite(X, *diverged)
     return X
 
 
@@ -108,15 +117,10 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     return _iterate(V, topology, iterations, step, weights, progress, direction_of)
 
 
-def _cotan_direction_soa(X, topology, work):
-    """``L̄_B`` as (3,n) from ``X: (3,n)``; zero where the weight sum is not positive."""
-    return cotan_direction_pull(X, topology, work)
-
-
 def cotan_step_direction(X, topology):
     """``L̄_B(v) = Σ w_i (x_i - x) / Σ w_i`` (n,3); zero where the weight sum is not positive."""
     XT = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)
-    return _cotan_direction_soa(XT, topology, Workspace()).T
+    return cotan_direction_pull(XT, topology, Workspace()).T
 
 
 def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=None):
@@ -129,7 +133,7 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
     """
 
     def direction_of(X, work):
-        return _cotan_direction_soa(X, topology, work)
+        return cotan_direction_pull(X, topology, work)
 
     return _iterate(V, topology, iterations, step, weights, progress, direction_of)
 

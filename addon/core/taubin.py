@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import Workspace, _uniform_laplacian_soa, check_finite, cotan_direction_pull
-from .smoothing import movable_weights, refuse_non_finite
+from .laplace import _uniform_laplacian_soa, cotan_direction_pull
+from .smoothing import _iterate_steps
 
 __all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
 
@@ -109,32 +109,12 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         if not (np.isfinite(mu) and mu < -lam):
             raise ValueError(f"mu must be a finite number below -lambda = {-lam:g}, not {mu}")
 
-    # Positions as coordinate rows X: (3,n); X.T is the (n,3) view the direction functions
-    # take, and they transpose it back without copying.
-    X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
-    w = movable_weights(topology, weights)
-    moving = w > 0.0
-    factors = (lam * w, mu * w)
-    delta = np.zeros(len(w))  # stays 0 where a vertex does not move: x + 0 is bit-exact
-
-    work = Workspace()  # the iterations' kernels reuse its arrays (pull plans: see .gather)
     if method == "UNIFORM":
-        def direction_of(X):
+        def direction_of(X, work):
             return _uniform_laplacian_soa(X, topology, work)[0]
     else:
-        def direction_of(X):
+        def direction_of(X, work):
             return cotan_direction_pull(X, topology, work)
-
-    with np.errstate(over="ignore", invalid="ignore"):
-        for i in range(iterations):
-            for factor in factors:  # λ step, then μ step, each from the previous positions
-                D = direction_of(X)  # (3,n)
-                for c in range(3):
-                    np.multiply(factor, D[c], out=delta, where=moving)
-                    X[c] += delta
-            if progress is not None:
-                progress(i + 1, iterations)
-    X = np.ascontiguousarray(X.T)
-    refuse_non_finite(X, f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
-                      "use lambda ≤ 1 and a small pass band")
-    return X
+    return _iterate_steps(V, topology, iterations, (lam, mu), weights, progress, direction_of,
+                          (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
+                           "use lambda ≤ 1 and a small pass band"))
