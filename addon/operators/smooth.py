@@ -202,8 +202,9 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     @reusing_memory
     def execute(self, context):
         start = self.clock()
+        laplacian = self.taubin_laplacian if self.method == "TAUBIN" else self.method
         targets = load_targets(self, context, need_selection=True,
-                               prepare=SMOOTHING_PREPARATIONS.get(self.method, ()))
+                               prepare=SMOOTHING_PREPARATIONS.get(laplacian, ()))
         if targets is None:
             return {"CANCELLED"}
         results = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
