@@ -415,36 +415,17 @@ THREADED_BLOCK_TRIANGLES = 32768
 def cotan_direction_pull(X, topology, work):
     """``L̄_B = Σ w_i (x_i - x) / Σ w_i`` as (3,n) from ``X: (3,n)``; 0 where ``Σ w_i ≤ 0``.
 
-    The iterations' kernel: per-corner cotan terms are computed block by block of triangles
-    into a ``(3m, 4)`` table, then every vertex gathers and adds its corners' rows
-    (:func:`corner_plan`); both halves run on all cores. The same numbers as
-    ``S / W`` from :func:`vertex_sums` up to rounding, and identical for any number of threads.
+    The iterations' kernel: :func:`vertex_sums` of the cotan terms with the topology's
+    :func:`corner_plan` (each vertex gathers its corners' rows; on all cores, identical for
+    any number of threads), reusing ``work``'s arrays from one iteration to the next.
     """
-    T = topology.corners_by_triangle_corner
-    n, m = X.shape[1], T.shape[1]
-    table = work.get("corner_rows", (3, m, 4))
-    parts = part_slices(m)
-    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
-
-    def fill(p):
-        part = parts[p]
-        block_work = work.get_workspace(f"part{p}").get_workspace("block")
-        for start in range(part.start, part.stop, block):
-            stop = min(start + block, part.stop)
-            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=False)
-            # Written straight into the table's rows (a strided (4,3,b) view): no copy.
-            _cotan_corner_values(g, table[:, start:stop, :].transpose(2, 0, 1), block_work.get("f", (3, stop - start)))
-
-    map_parts(fill, range(len(parts)))
-    sums = work.get("cotan_sums", (n, 4))
-    sums[:, 3] = 0.0  # vertices without corners: W = 0, so L = 0
-    corner_plan(topology).sums(table.reshape(-1, 4), sums, parts=len(parts))
-    W = sums[:, 3]
+    S, W = vertex_sums(X, topology.corners_by_triangle_corner, ("cotan",), work=work,
+                       plan=corner_plan(topology))["cotan"]
     ok = W > 0.0
     all_ok = ok.all()
-    L = work.get("cotan_direction", (3, n))
+    L = work.get("cotan_direction", X.shape)
     for c in range(3):
-        np.divide(sums[:, c], W if all_ok else np.where(ok, W, 1.0), out=L[c])
+        np.divide(S[c], W if all_ok else np.where(ok, W, 1.0), out=L[c])
     if not all_ok:
         L[:, ~ok] = 0.0
     return L
@@ -518,8 +499,10 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     sums = map_parts(part_sums, range(len(parts)))
     if table is not None:
-        pulled = plan.sums(table.reshape(-1, n_rows), np.zeros((n, n_rows)), parts=len(parts))
-        total = list(np.ascontiguousarray(pulled.T))
+        pulled = work.get("vertex_rows", (n, n_rows))
+        pulled[...] = 0.0  # vertices without corners
+        plan.sums(table.reshape(-1, n_rows), pulled, parts=len(parts))
+        total = list(pulled.T)  # column views: no copy
     else:
         total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
     result = {}
