@@ -89,7 +89,6 @@ def defect_notes(data, orientation_matters=False, coincident=False):
 
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).
 PREPARATIONS = {
-    "corner_parts": lambda data: data.topology.corner_index_by_part,  # bincount sums (core default)
     "corner_plan": lambda data: laplace.corner_plan(data.topology),  # curvature, Laplace-Beltrami
     "neighbour_plan": lambda data: laplace.neighbour_plan(data.topology),  # uniform iterations
 }
