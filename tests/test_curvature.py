@@ -413,3 +413,29 @@ def test_float32_input_computed_in_float64():
     H64, _ = mean_curvature(V32.astype(np.float64), t)
     assert H32.dtype == np.float64
     np.testing.assert_array_equal(H32, H64)
+
+
+@pytest.mark.parametrize("area", AREAS)
+def test_second_kind_on_unchanged_positions_reuses_the_sums(area):
+    """Mean then Gaussian curvature share one pass over the triangles, remembered with the
+    topology for the positions it was made from: equal to a fresh computation, bit for bit,
+    and never reused once the positions change (even in place, in the same array)."""
+    V, F = torus(48, 16)
+    V = V + 0.01 * np.random.default_rng(3).standard_normal(V.shape)
+    t = topo(V, F)
+    H, _ = mean_curvature(V, t, area=area)
+    assert ("curvature_sums", area) in t._cache
+    K, _ = gaussian_curvature(V, t, area=area)
+    np.testing.assert_array_equal(K, gaussian_curvature(V, topo(V, F), area=area)[0])
+    H_again, _ = mean_curvature(V, t, area=area)
+    np.testing.assert_array_equal(H_again, H)  # the shared sums were not modified by their users
+
+    moved = V.copy()
+    mean_curvature(moved, t, area=area)
+    moved[::7] *= 1.1  # in place: the remembered copy must not follow
+    for fn in (gaussian_curvature, mean_curvature):
+        np.testing.assert_array_equal(fn(moved, t, area=area)[0], fn(moved, topo(V, F), area=area)[0])
+        assert not np.array_equal(fn(moved, t, area=area)[0], fn(V, topo(V, F), area=area)[0])
+    # Signed mean curvature needs normals the unsigned pass did not sum: computed, not reused wrongly.
+    Hs, _ = mean_curvature(moved, t, area=area, signed=True)
+    np.testing.assert_array_equal(Hs, mean_curvature(moved, topo(V, F), area=area, signed=True)[0])

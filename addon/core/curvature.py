@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import (
+    VERTEX_SUMS,
     _laplace_beltrami_from_sums,
     check_finite,
     corner_plan,
@@ -56,6 +57,34 @@ def _summing(topology):
     return {"corner_parts": topology.corner_index_by_part}
 
 
+#: Quantities that cost almost nothing beside others in one pass over the triangles: the angles
+#: next to the cotangents (303 vs 301 ms at 1M), so a mean curvature call also prepares Gaussian.
+_FREE_WITH = {"cotan": ("angle",)}
+
+
+def _curvature_sums(V, topology, quantities, area):
+    """:func:`~.laplace.vertex_sums` of ``quantities`` at positions ``V: (n,3) float64``,
+    remembered with the topology for the last positions it saw (per vertex-area kind).
+
+    Mean then Gaussian curvature of an unchanged mesh (the exercise's menu, principal
+    curvatures) is one pass over the triangles: the second call costs a comparison of positions.
+    """
+    cache = getattr(topology, "_cache", None)
+    key = ("curvature_sums", area)
+    entry = None if cache is None else cache.get(key)
+    if entry is not None and set(quantities) <= entry[1].keys() and np.array_equal(entry[0], V):
+        return entry[1]
+    wanted = set(quantities)
+    for q in quantities:
+        wanted.update(_FREE_WITH.get(q, ()))
+    X = np.ascontiguousarray(V.T)
+    sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
+                       area, **_summing(topology))
+    if cache is not None:
+        cache[key] = (np.array(V, dtype=np.float64, copy=True), sums)
+    return sums
+
+
 def vertex_normals(V, topology, geometry=None):
     """(n,3) float64 unit vertex normals: sum of incident triangle normals weighted by area.
 
@@ -84,10 +113,8 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     normal: positive where the surface is convex with respect to its
     outward normal (a sphere with outward normals has ``H = +1/r``).
     """
-    X = np.ascontiguousarray(check_finite(V).T)
-    sums = vertex_sums(X, topology.corners_by_triangle_corner,
-                       ("cotan", "area", "normal") if signed else ("cotan", "area"), area,
-                       **_summing(topology))
+    sums = _curvature_sums(check_finite(V), topology, ("cotan", "area", "normal") if signed else ("cotan", "area"),
+                           area)
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -105,8 +132,7 @@ def gaussian_curvature(V, topology, area="barycentric"):
     vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
     zero on a plane, negative at saddles.
     """
-    X = np.ascontiguousarray(check_finite(V).T)
-    sums = vertex_sums(X, topology.corners_by_triangle_corner, ("angle", "area"), area, **_summing(topology))
+    sums = _curvature_sums(check_finite(V), topology, ("angle", "area"), area)
     angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
     K = np.zeros(len(A))
