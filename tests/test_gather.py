@@ -27,6 +27,11 @@ def test_sums_match_bincount(chunk, parts, monkeypatch):
     owned = np.bincount(owners, minlength=n) > 0
     np.testing.assert_allclose(out[owned], expected[owned], rtol=1e-13, atol=1e-13)
     assert np.isnan(out[~owned]).all()  # never visited
+    # The same table stored row by row: the same sums (numpy may add a long run pairwise).
+    by_row = np.full((4, n), np.nan)
+    assert plan.sums_by_row(np.ascontiguousarray(table.T), by_row, parts=parts) is by_row
+    np.testing.assert_allclose(by_row.T[owned], expected[owned], rtol=1e-13, atol=1e-13)
+    assert np.isnan(by_row.T[~owned]).all()
 
 
 def test_a_vertex_of_very_high_valence(monkeypatch):

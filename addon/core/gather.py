@@ -84,3 +84,23 @@ class GatherPlan:
 
         map_parts(run, range(parts))
         return out
+
+    def sums_by_row(self, table, out, parts=1):
+        """:meth:`sums` of a table stored row by row: ``table: (w,R)``, ``out: (w,n)`` float64.
+
+        For tables the kernels fill row by row (contiguous writes): each row is gathered on its
+        own (more cache lines touched than one ``(R,w)`` row, but no transposing write).
+        """
+        width = table.shape[0]
+        bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
+
+        def run(p):
+            gathered = np.empty(self.max_rows)
+            for d, members, rows in self.chunks[bounds[p]:bounds[p + 1]]:
+                g = gathered[:len(rows)].reshape(d, len(members))
+                for r in range(width):
+                    np.take(table[r], rows, out=g.reshape(-1), mode="clip")
+                    out[r][members] = np.add.reduce(g, axis=0)
+
+        map_parts(run, range(parts))
+        return out
