@@ -57,9 +57,13 @@ class GatherPlan:
             members = np.flatnonzero(counts == d)
             k = max(1, chunk_rows // d)
             table = items[first[members][:, None] + np.arange(d, dtype=np.int64)]  # (n_d, d)
-            for start in range(0, len(members), k):
-                stop = min(start + k, len(members))
-                self.chunks.append((d, members[start:stop], np.ascontiguousarray(table[start:stop].T).reshape(-1)))
+            # Every full chunk's rows rank by rank, in one transposing copy (one per chunk cost
+            # a Python loop of hundreds of small copies at 1M vertices).
+            full = len(members) // k
+            ranked = np.ascontiguousarray(table[:full * k].reshape(full, k, d).transpose(0, 2, 1)).reshape(full, d * k)
+            self.chunks += [(d, members[i * k:(i + 1) * k], ranked[i]) for i in range(full)]
+            if full * k < len(members):
+                self.chunks.append((d, members[full * k:], np.ascontiguousarray(table[full * k:].T).reshape(-1)))
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
 
