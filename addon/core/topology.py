@@ -165,23 +165,28 @@ class MeshTopology:
         return self._cached("next_corner", build)
 
     @property
+    def _edge_key_bits(self):
+        """Bits of a vertex index in an edge key (shifts and masks: no slow integer division)."""
+        return max(int(self.n_vertices - 1).bit_length(), 1)
+
+    @property
     def half_edges_by_edge(self):
         """Polygon half-edges sorted by undirected edge: ``(keys (c,), corner (c,))`` int64.
 
         Half-edge ``h`` leaves corner ``corner[h]`` for the next corner of its polygon;
-        ``keys[h] = min(a,b) * n + max(a,b)`` names its undirected edge ``{a, b}`` and is
-        sorted. One sort serves the edge table and the manifold checks (:mod:`.manifold`).
+        ``keys[h] = min(a,b) << B | max(a,b)`` (``B`` = :attr:`_edge_key_bits`) names its
+        undirected edge ``{a, b}`` and is sorted. One sort serves the edge table and the manifold checks (:mod:`.manifold`).
         Zero-length half-edges (a polygon repeating a vertex) are included.
         """
 
         def build():
             a = self.corner_verts
             b = a[self.next_corner]
-            n = np.int64(max(self.n_vertices, 1))
-            keys = np.minimum(a, b) * n + np.maximum(a, b)
+            vertex_bits = self._edge_key_bits
+            keys = (np.minimum(a, b) << np.int64(vertex_bits)) | np.maximum(a, b)
             c = len(a)
             bits = max(int(c).bit_length(), 1)
-            if 2 * int(n).bit_length() + bits <= 63:
+            if 2 * vertex_bits + bits <= 63:
                 # Sorting packed (edge key, corner) values is much faster than an argsort.
                 packed = (keys << np.int64(bits)) | np.arange(c, dtype=np.int64)
                 packed.sort()
@@ -201,10 +206,14 @@ class MeshTopology:
         starts = np.flatnonzero(first)
         counts = np.diff(np.append(starts, len(keys)))
         unique_keys = keys[starts]
-        n = max(self.n_vertices, 1)
-        edges = np.stack((unique_keys // n, unique_keys % n), axis=1)
+        bits = np.int64(self._edge_key_bits)
+        edges = np.empty((len(unique_keys), 2), dtype=np.int64)
+        np.right_shift(unique_keys, bits, out=edges[:, 0])
+        np.bitwise_and(unique_keys, (np.int64(1) << bits) - 1, out=edges[:, 1])
         # Polygons with a repeated vertex produce zero-length "edges" (a, a): drop them.
         keep = edges[:, 0] != edges[:, 1]
+        if keep.all():  # the usual case: no 48 MB copy at 1M vertices
+            return edges, counts
         return edges[keep], counts[keep]
 
     @property
