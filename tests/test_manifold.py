@@ -268,6 +268,14 @@ def _fan_meshes():
     yield "torus with flipped faces", MeshTopology.from_triangles(len(V), flipped)
     V, F = grid_plane(6, 6)
     yield "grid with a duplicated face", MeshTopology.from_triangles(len(V), np.concatenate((F, F[:3])))
+    # Vertices with more corners than the lockstep walk takes (manifold.LOCKSTEP_DEGREES).
+    k = 100
+    ring = 1 + np.arange(k)
+    cone = np.stack((np.zeros(k, dtype=np.int64), ring, np.roll(ring, -1)), axis=1)  # apex 0
+    closed_cone = np.concatenate((cone, np.stack((np.full(k, k + 1), np.roll(ring, -1), ring), axis=1)))
+    yield "closed cone of 100 sides", MeshTopology.from_triangles(k + 2, closed_cone)
+    other = np.where(closed_cone == 0, 0, closed_cone + k + 1)
+    yield "two cones touching at the apex", MeshTopology.from_triangles(2 * k + 3, np.concatenate((closed_cone, other)))
 
 
 def _count_and_faces(mesh):
@@ -282,5 +290,7 @@ def test_fast_fan_count_agrees_with_connected_components(name, topo):
     everything = np.ones(topo.n_vertices, dtype=bool)
     fans = fans_per_vertex(topo)
     np.testing.assert_array_equal(fans, _general_fans(topo, everything))
-    if name == "two spheres touching at a vertex":
+    if name in ("two spheres touching at a vertex", "two cones touching at the apex"):
         assert fans[0] == 2 and (fans[1:] == 1).all()
+    if name == "closed cone of 100 sides":
+        assert (fans == 1).all()

@@ -45,6 +45,9 @@ __all__ = [
     "defect_summary",
 ]
 
+#: Vertices with at most this many corners are walked in lockstep, one corner count at a time.
+LOCKSTEP_DEGREES = 64
+
 #: An edge shorter than this fraction of its triangle's longest edge counts as zero-length.
 COINCIDENT_RELATIVE_LENGTH = 1e-12
 
@@ -67,15 +70,15 @@ def _half_edges(topology):
     def build():
         keys, corner = topology.half_edges_by_edge
         cv = topology.corner_verts
-        nxt = topology.next_corner
-        keep = cv[corner] != cv[nxt[corner]]
+        head_corner = topology.next_corner[corner]
+        tail_vertex = cv[corner]
+        keep = tail_vertex != cv[head_corner]
         if not keep.all():
-            keys, corner = keys[keep], corner[keep]
-        head_corner = nxt[corner]
+            keys, corner, head_corner, tail_vertex = keys[keep], corner[keep], head_corner[keep], tail_vertex[keep]
         same = np.zeros(len(keys), dtype=bool)
         if len(keys) > 1:
             np.equal(keys[1:], keys[:-1], out=same[:-1])
-        return corner, head_corner, cv[corner], same
+        return corner, head_corner, tail_vertex, same
 
     return _cached(topology, "half_edges", build)
 
@@ -113,34 +116,46 @@ def _single_fan_vertices(topology):
     tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
     cv = topology.corner_verts
     n, c = topology.n_vertices, len(cv)
-    k = len(same)
-    prev_same = np.zeros(k, dtype=bool)
-    prev_same[1:] = same[:-1]
-    next_same = np.zeros(k, dtype=bool)
-    next_same[:-1] = same[1:]
-    pair = np.flatnonzero(same & ~prev_same & ~next_same)  # edges with exactly two half-edges
-    pair = pair[tail_vertex[pair] != tail_vertex[pair + 1]]  # ...traversed in opposite directions
-    successor = np.full(c, -1, dtype=np.int64)
-    nxt = topology.next_corner
-    successor[tail_corner[pair]] = nxt[tail_corner[pair + 1]]
-    successor[tail_corner[pair + 1]] = nxt[tail_corner[pair]]
+    # Edges with exactly two half-edges, traversed in opposite directions: all sequential passes.
+    pair = same.copy()
+    pair[1:] &= ~same[:-1]
+    pair[:-1] &= ~same[1:]
+    pair[:-1] &= tail_vertex[:-1] != tail_vertex[1:]
+    pair = np.flatnonzero(pair)
+    # Across half-edge h, then on to the next corner of the other polygon: that is the head
+    # corner of the other half-edge. Corners that cannot go on lead to a sentinel corner c,
+    # which leads to itself.
+    successor = np.full(c + 1, c, dtype=np.int64)
+    successor[tail_corner[pair]] = head_corner[1:][pair]
+    successor[tail_corner[1:][pair]] = head_corner[pair]
     degree = np.bincount(cv, minlength=n)
     start = np.full(n, -1, dtype=np.int64)
     start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
     single = np.zeros(n, dtype=bool)
-    active = np.flatnonzero(start >= 0)
-    position = start[active]
-    steps = 0
-    while len(active):
-        position = successor[position]
-        steps += 1
-        alive = position >= 0
-        closed = alive & (position == start[active])
-        single[active[closed]] = degree[active[closed]] == steps
-        # A walk longer than the vertex's corner count can only come from odd polygons
-        # (a vertex repeated in one polygon): give up on it, the general labelling decides.
-        going = alive & ~closed & (degree[active] > steps)
-        active, position = active[going], position[going]
+    # Vertices of one corner count d at a time, d steps each, in lockstep: no compaction and no
+    # per-vertex bookkeeping, three passes a step (about twice as fast as stopping each walk
+    # when it closes). A walk that is back at its start after d steps, and not before, has
+    # visited d distinct corners: all of the vertex's.
+    common = (degree > 0) & (degree <= LOCKSTEP_DEGREES)
+    for d in np.unique(degree[common]).tolist():
+        members = np.flatnonzero(degree == d)
+        first = start[members]
+        position = successor[first]
+        closed_early = np.zeros(len(members), dtype=bool)
+        for _ in range(d - 1):
+            closed_early |= position == first
+            position = successor[position]
+        single[members] = (position == first) & ~closed_early
+    # The few vertices with more corners walk together (one walk per distinct degree would
+    # cost a Python loop as long as the sum of those degrees).
+    members = np.flatnonzero(degree > LOCKSTEP_DEGREES)
+    if len(members):
+        first, d = start[members], degree[members]
+        position, returned = first, np.zeros(len(members), dtype=np.int64)
+        for step in range(1, int(d.max()) + 1):
+            position = successor[position]
+            returned[(position == first) & (returned == 0)] = step
+        single[members] = returned == d
     return single
 
 
