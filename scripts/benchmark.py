@@ -13,7 +13,8 @@ and compared here, where the definitions match, so a fast wrong answer cannot pa
 exits 1 when a check that should agree does not.
 
 Lapis is timed three ways: through its Blender operators on a Blender mesh (reading and writing
-the mesh included; "cold" = its connectivity cache cleared first, "cached" = a repeated call),
+the mesh included; "cold" = its connectivity cache cleared first, "cached" = a repeated call on
+known connectivity, positions not seen before),
 and its numpy core from arrays (topology built inside the timing). Peers that are not installed
 are skipped with a message (``pip install -r requirements/benchmark.txt``).
 """
@@ -247,6 +248,14 @@ def _blender_rows(bpy, V, F, repeat, rec):
         restore()
         mesh_io._topology_cache.clear()
 
+    def known_connectivity():
+        # A repeated call: the connectivity is cached, but the curvature sums that Lapis keeps
+        # for the last positions it saw are dropped, so each run computes its curvature.
+        restore()
+        for topology in mesh_io._topology_cache.values():
+            for key in [k for k in topology._cache if isinstance(k, tuple) and k[0] == "curvature_sums"]:
+                del topology._cache[key]
+
     def point_values(name):
         out = np.empty(n, dtype=np.float32)
         me.attributes[name].data.foreach_get("value", out)
@@ -259,7 +268,7 @@ def _blender_rows(bpy, V, F, repeat, rec):
 
     keep_hk = lambda impl: lambda r: {f"curvature/{impl}/H": r[0], f"curvature/{impl}/K": r[1]}  # noqa: E731
     rec.time("curvature", "lapis_op", op_curvature, repeat, before=cold, keep=keep_hk("lapis_op"))
-    rec.time("curvature", "lapis_op_cached", op_curvature, repeat, before=restore)
+    rec.time("curvature", "lapis_op_cached", op_curvature, repeat, before=known_connectivity)
     rec.time("uniform_mean", "lapis_op", lambda: bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN"),
              repeat, before=cold)
     for op, call in (
@@ -269,7 +278,7 @@ def _blender_rows(bpy, V, F, repeat, rec):
     ):
         # Every run starts from the same positions, so the last run's result is the first's.
         rec.time(op, "lapis_op", call, repeat, before=cold, keep=lambda r, op=op: {f"{op}/lapis_op/X": positions()})
-        rec.time(op, "lapis_op_cached", call, repeat, before=restore)
+        rec.time(op, "lapis_op_cached", call, repeat, before=known_connectivity)
 
     # Blender's own "Smooth Vertices" (Edit Mode, everything selected), for reference.
     def enter_edit():
