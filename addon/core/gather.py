@@ -33,9 +33,11 @@ def items_by_owner(owners, n):
     k = len(owners)
     bits = max(int(k).bit_length(), 1)
     if int(max(n, 1)).bit_length() + bits <= 63:
-        packed = (owners << np.int64(bits)) | np.arange(k, dtype=np.int64)
+        packed = owners << np.int64(bits)
+        packed |= np.arange(k, dtype=np.int64)
         packed.sort()
-        return packed & np.int64((1 << bits) - 1)
+        packed &= np.int64((1 << bits) - 1)
+        return packed
     return np.argsort(owners, kind="stable")
 
 

@@ -175,22 +175,30 @@ class MeshTopology:
 
         Half-edge ``h`` leaves corner ``corner[h]`` for the next corner of its polygon;
         ``keys[h] = min(a,b) << B | max(a,b)`` (``B`` = :attr:`_edge_key_bits`) names its
-        undirected edge ``{a, b}`` and is sorted. One sort serves the edge table and the manifold checks (:mod:`.manifold`).
+        undirected edge ``{a, b}`` and is sorted. One sort serves the edge table and the
+        manifold checks (:mod:`.manifold`).
         Zero-length half-edges (a polygon repeating a vertex) are included.
         """
 
         def build():
             a = self.corner_verts
             b = a[self.next_corner]
-            vertex_bits = self._edge_key_bits
-            keys = (np.minimum(a, b) << np.int64(vertex_bits)) | np.maximum(a, b)
+            # In place where possible: each fresh 48 MB array costs page faults at 1M vertices.
+            keys = np.minimum(a, b)
+            keys <<= np.int64(self._edge_key_bits)
+            np.maximum(a, b, out=b)
+            keys |= b
             c = len(a)
             bits = max(int(c).bit_length(), 1)
-            if 2 * vertex_bits + bits <= 63:
+            if 2 * self._edge_key_bits + bits <= 63:
                 # Sorting packed (edge key, corner) values is much faster than an argsort.
-                packed = (keys << np.int64(bits)) | np.arange(c, dtype=np.int64)
+                packed = keys
+                packed <<= np.int64(bits)
+                packed |= np.arange(c, dtype=np.int64)
                 packed.sort()
-                return packed >> np.int64(bits), packed & np.int64((1 << bits) - 1)
+                keys = packed >> np.int64(bits)
+                packed &= np.int64((1 << bits) - 1)
+                return keys, packed
             order = np.argsort(keys, kind="stable")
             return keys[order], order
 
