@@ -577,8 +577,11 @@ def _laplace_beltrami_from_sums(S, W, A, topology):
     """``(L (n,3), A, defined)`` of :func:`laplace_beltrami` from the sums ``S (3,n)``, ``W``, ``A``."""
     n = len(A)
     defined = (A > 0.0) & (W > 0.0) & ~topology.fixed_vertices
-    L = np.zeros((3, n))
-    twice_area = 2.0 * A
+    L = np.empty((3, n))
+    all_defined = defined.all()
+    twice_area = 2.0 * A if all_defined else np.where(defined, 2.0 * A, 1.0)
     for c in range(3):
-        np.divide(S[c], twice_area, out=L[c], where=defined)
+        np.divide(S[c], twice_area, out=L[c])  # plain, then masked: where= is several times slower
+    if not all_defined:
+        L[:, ~defined] = 0.0
     return L.T, A, defined
