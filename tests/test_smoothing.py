@@ -279,8 +279,9 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
     V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbours, L = 0
     t = topo(V, P)
     X = np.ascontiguousarray(V.T)
-    push, defined = laplace._uniform_laplacian_soa(X, t, laplace.Workspace(), pull=False)
-    pull, defined_pull = laplace._uniform_laplacian_soa(X, t, laplace.Workspace(), pull=True)
+    push, defined = laplace._uniform_laplacian_soa(X, t, laplace.Workspace())
+    pull, defined_pull = laplace.uniform_laplacian_points(np.ascontiguousarray(X.T), t, laplace.Workspace())
+    pull = pull.T
     np.testing.assert_array_equal(defined_pull, defined)
     assert not defined[-1] and np.all(pull[:, -1] == 0.0)
     assert len({d for d, _, _ in laplace.neighbour_plan(t).chunks}) > 1 or mesh == "fandisk"

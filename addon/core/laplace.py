@@ -321,36 +321,41 @@ def corner_plan(topology):
     return topology._cached("corner_plan", build)
 
 
-def _uniform_laplacian_soa(X, topology, work, pull=True):
+def _uniform_laplacian_soa(X, topology, work):
     """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour.
 
-    ``pull=True`` (iterations): the neighbours' rows of an ``(n,3)`` copy of the positions
-    are gathered and added chunk by chunk (:mod:`.gather`): 50 instead of 100 ms per
-    evaluation at 1M, after a one-off plan (:func:`neighbour_plan`, 0.2 s).
-    ``pull=False``: gather and ``bincount`` per coordinate, for a single evaluation.
+    Gather and ``bincount`` per coordinate: for a single evaluation (the iterations use
+    :func:`uniform_laplacian_points` and a plan).
     """
     valence = topology.valence
     defined = valence > 0
-    n = X.shape[1]
     L = work.get("uniform_laplacian", X.shape)
-    if not pull:
-        S = _neighbour_sums(X, topology, work)
-        count = valence if defined.all() else np.maximum(valence, 1)
-        for c in range(3):
-            np.divide(S[c], count, out=L[c])
-            L[c] -= X[c]
-        L[:, ~defined] = 0.0
-        return L, defined
-    rows = work.get("uniform_rows", (n, 3))
-    np.copyto(rows, X.T)
-    sums = work.get("uniform_sums", (n, 3))
-    neighbour_plan(topology).sums(rows, sums)
+    S = _neighbour_sums(X, topology, work)
     count = valence if defined.all() else np.maximum(valence, 1)
     for c in range(3):
-        np.divide(sums[:, c], count, out=L[c])
+        np.divide(S[c], count, out=L[c])
         L[c] -= X[c]
-    if not defined.all():
-        L[:, ~defined] = 0.0
+    L[:, ~defined] = 0.0
+    return L, defined
+
+
+def uniform_laplacian_points(P, topology, work):
+    """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbour.
+
+    The iterations' kernel: each vertex gathers its neighbours' rows of ``P`` and adds them
+    chunk by chunk (:func:`neighbour_plan`, :mod:`.gather`): 50 instead of 100 ms per
+    evaluation at 1M. Working on the ``(n,3)`` points themselves needs no transposed copies.
+    Returns ``(L, defined)``; ``L`` is one of ``work``'s arrays.
+    """
+    valence = topology.valence
+    defined = valence > 0
+    all_defined = defined.all()
+    L = work.get("uniform_laplacian_points", P.shape)
+    neighbour_plan(topology).sums(P, L)  # (rows of vertices without neighbours: left as they were)
+    np.divide(L, (valence if all_defined else np.maximum(valence, 1))[:, None], out=L)
+    L -= P
+    if not all_defined:
+        L[~defined] = 0.0
     return L, defined
 
 
@@ -360,10 +365,11 @@ def uniform_laplacian(V, topology):
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
     neighbours are undefined and get ``L = 0``.
     """
-    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
-    pull = "neighbour_plan" in getattr(topology, "_cache", {})
-    L, defined = _uniform_laplacian_soa(X, topology, Workspace(), pull=pull)
+    if "neighbour_plan" in getattr(topology, "_cache", {}):
+        return uniform_laplacian_points(np.ascontiguousarray(V, dtype=np.float64), topology, Workspace())
+    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+    L, defined = _uniform_laplacian_soa(X, topology, Workspace())
     return L.T, defined
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from .laplace import (
     Workspace,
     cotan_direction_pull,
-    _uniform_laplacian_soa,
+    uniform_laplacian_points,
     check_finite,
 )
 
@@ -53,41 +53,47 @@ def _check_parameters(iterations, step):
     return iterations, step
 
 
-def _iterate(V, topology, iterations, step, weights, progress, direction_of):
-    """Jacobi iterations ``x += step · w · direction_of(x)`` on coordinate rows (see :func:`_iterate_steps`)."""
+def _iterate(V, topology, iterations, step, weights, progress, direction_of, points=False):
+    """Jacobi iterations ``x += step · w · direction_of(x)`` (see :func:`_iterate_steps`)."""
     iterations, step = _check_parameters(iterations, step)
     return _iterate_steps(V, topology, iterations, (step,), weights, progress, direction_of,
                           (f"smoothing diverged (step {step:g}, {iterations} iterations)",
-                           "use a step between 0 and 1"))
+                           "use a step between 0 and 1"), points)
 
 
-def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged):
+def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged, points=False):
     """Jacobi iterations; each applies ``x += s · w · direction_of(x)`` for every factor ``s`` of
     ``steps`` in turn, each from the previous positions (Taubin: ``(λ, μ)``).
 
-    Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate) and
-    ``direction_of(X, workspace)`` returns a (3,n) direction; both reuse the
-    workspace's arrays, so an iteration allocates almost nothing. ``diverged``:
-    ``(what, advice)`` of the :func:`refuse_non_finite` message.
+    Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate), or with
+    ``points=True`` as ``X: (n,3)``, and ``direction_of(X, workspace)`` returns a direction of
+    the same shape; both reuse the workspace's arrays, so an iteration allocates almost
+    nothing. ``diverged``: ``(what, advice)`` of the :func:`refuse_non_finite` message.
     """
-    X = np.ascontiguousarray(check_finite(V).T)  # a copy: the input is not modified
+    V = check_finite(V)
+    X = V.copy() if points else np.ascontiguousarray(V.T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
     moving = w > 0.0
     all_move = moving.all()
     factors = [s * w for s in steps]
-    delta = np.zeros(len(w))  # stays 0 where a vertex does not move
+    delta = np.zeros(X.shape if points else len(w))  # stays 0 where a vertex does not move
     work = Workspace()
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iterations):
             for factor in factors:
                 L = direction_of(X, work)
+                # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
+                if points:
+                    np.multiply(factor[:, None], L, out=delta, where=True if all_move else moving[:, None])
+                    X += delta
+                    continue
                 for c in range(3):
-                    # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
                     np.multiply(factor, L[c], out=delta, where=True if all_move else moving)
                     X[c] += delta
             if progress is not None:
                 progress(i + 1, iterations)
-    X = np.ascontiguousarray(X.T)
+    if not points:
+        X = np.ascontiguousarray(X.T)
     # Only reachable with factors far outside (0, 1]: refuse rather than return inf/NaN.
     refuse_non_finite(X, *diverged)
     return X
@@ -111,10 +117,10 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     ``progress(i, iterations)`` is called after each iteration.
     """
 
-    def direction_of(X, work):
-        return _uniform_laplacian_soa(X, topology, work)[0]
+    def direction_of(P, work):
+        return uniform_laplacian_points(P, topology, work)[0]
 
-    return _iterate(V, topology, iterations, step, weights, progress, direction_of)
+    return _iterate(V, topology, iterations, step, weights, progress, direction_of, points=True)
 
 
 def cotan_step_direction(X, topology):
