@@ -133,9 +133,8 @@ def _single_fan_vertices(topology):
     start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
     single = np.zeros(n, dtype=bool)
     # Vertices of one corner count d at a time, d steps each, in lockstep: no compaction and no
-    # per-vertex bookkeeping, three passes a step (about twice as fast as stopping each walk
-    # when it closes). A walk that is back at its start after d steps, and not before, has
-    # visited d distinct corners: all of the vertex's.
+    # per-vertex bookkeeping, three passes a step. A walk that is back at its start after d
+    # steps, and not before, has visited d distinct corners: all of the vertex's.
     common = (degree > 0) & (degree <= LOCKSTEP_DEGREES)
     for d in np.unique(degree[common]).tolist():
         members = np.flatnonzero(degree == d)
