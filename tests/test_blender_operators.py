@@ -30,6 +30,30 @@ def test_curvature_attribute_equals_core(scene, kind, area):
     assert obj.data.attributes[ATTRS[kind] + "_color"].data_type == "FLOAT_COLOR"
 
 
+def test_gaussian_after_mean_reuses_nothing_stale(scene):
+    """Mean then Gaussian shares one pass over the triangles: the same values as Gaussian alone,
+    and after the mesh moves, the values of the new positions."""
+    from addon.blender import mesh_io
+
+    obj = import_mesh("bunny.obj")
+    for area in ("BARYCENTRIC", "VORONOI"):
+        assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area=area) == {"FINISHED"}
+        assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", area=area) == {"FINISHED"}
+        after_mean = attribute(obj, "gaussian_curvature")
+        mesh_io._topology_cache.clear()
+        assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", area=area) == {"FINISHED"}
+        np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), after_mean)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    before_move = attribute(obj, "gaussian_curvature")
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    assert bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=2) == {"FINISHED"}
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    expected, _ = core_curvature(positions(obj), topology(obj), "GAUSSIAN")
+    np.testing.assert_allclose(attribute(obj, "gaussian_curvature"), expected.astype(np.float32), rtol=1e-6, atol=0)
+    assert not np.allclose(attribute(obj, "gaussian_curvature"), before_move, rtol=1e-3)
+
+
 def test_signed_mean_curvature_on_sphere_is_positive(scene):
     V, F = icosphere(3, radius=2.0)
     obj = add_mesh("Sphere", V, F)
