@@ -136,7 +136,7 @@ def _single_fan_vertices(topology):
     # per-vertex bookkeeping, three passes a step. A walk that is back at its start after d
     # steps, and not before, has visited d distinct corners: all of the vertex's.
     common = (degree > 0) & (degree <= LOCKSTEP_DEGREES)
-    for d in np.unique(degree[common]).tolist():
+    for d in np.flatnonzero(np.bincount(degree[common], minlength=1)).tolist():  # (all > 0)
         members = np.flatnonzero(degree == d)
         first = start[members]
         position = successor[first]
