@@ -276,6 +276,10 @@ def _fan_meshes():
     yield "closed cone of 100 sides", MeshTopology.from_triangles(k + 2, closed_cone)
     other = np.where(closed_cone == 0, 0, closed_cone + k + 1)
     yield "two cones touching at the apex", MeshTopology.from_triangles(2 * k + 3, np.concatenate((closed_cone, other)))
+    # Polygons that repeat a vertex (next to itself, and across the polygon): odd corners.
+    V, F = grid_plane(5, 5)
+    polygons = [list(f) for f in F[2:]] + [[F[0][0], F[0][0], F[0][1], F[0][2]], [F[1][0], F[1][1], F[1][0], F[1][2]]]
+    yield "polygons repeating a vertex", MeshTopology.from_polygons(len(V), polygons)
 
 
 def _count_and_faces(mesh):
