@@ -47,7 +47,7 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     triangles and quads this matches Blender's loop triangles exactly.
     """
     if len(face_sizes) and face_sizes.min() == 3 and face_sizes.max() == 3:  # all triangles already
-        return corner_verts.reshape(-1, 3).copy(), np.arange(len(face_sizes), dtype=np.int64)
+        return corner_verts.reshape(-1, 3), np.arange(len(face_sizes), dtype=np.int64)  # a view: both read-only
     tris_per_face = np.maximum(face_sizes - 2, 0)
     triangle_face = np.repeat(np.arange(len(face_sizes), dtype=np.int64), tris_per_face)
     # k-th triangle of its face uses corners (0, k+1, k+2) of that face.
