@@ -1290,7 +1290,6 @@ class WorkerPool:
             for thread in threads:
                 while thread.is_alive():
                     thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
-            self._remove_empty_new_folders(todo)
         except BaseException:
             with self.lock:
                 self.pending.clear()
@@ -1303,9 +1302,9 @@ class WorkerPool:
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-            self._remove_empty_new_folders(todo)
             raise
-        finally:
+        finally:  # no worker runs any more
+            self._remove_empty_new_folders(todo)
             for name in os.listdir(self.job_dir):
                 os.remove(os.path.join(self.job_dir, name))
             os.rmdir(self.job_dir)
