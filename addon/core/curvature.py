@@ -50,8 +50,9 @@ def uniform_mean_curvature(V, topology):
 
 def _summing(topology):
     """How :func:`~.laplace.vertex_sums` adds up corners for ``topology``: gathering with the
-    corner plan when the topology already has one (the operators build it beside their
-    other checks; it pays off from the second use), else one ``bincount`` per row."""
+    corner plan when the topology already has one (the operators build it beside their other
+    checks; once built, a gather is faster than the scatter: 260 vs 300 ms at 1M), else one
+    ``bincount`` per row."""
     if "corner_plan" in getattr(topology, "_cache", {}):
         return {"plan": corner_plan(topology)}
     return {"corner_parts": topology.corner_index_by_part}
@@ -81,7 +82,7 @@ def _curvature_sums(V, topology, quantities, area):
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
                        area, **_summing(topology))
     if cache is not None:
-        cache[key] = (np.array(V, dtype=np.float64, copy=True), sums)
+        cache[key] = (V.copy(), sums)  # V: float64 from check_finite
     return sums
 
 

@@ -310,8 +310,8 @@ def neighbour_plan(topology):
 
 
 def corner_plan(topology):
-    """:class:`~.gather.GatherPlan` of each vertex's triangle corners, as row ids ``k*m + t``
-    of a ``(3, m, w)`` per-corner table (cached with the topology)."""
+    """:class:`~.gather.GatherPlan` of each vertex's triangle corners, as ids ``k*m + t`` into
+    each row of a ``(w, 3, m)`` per-corner table (cached with the topology)."""
 
     def build():
         owners = topology.corners_by_triangle_corner.reshape(-1)
@@ -331,11 +331,13 @@ def _uniform_laplacian_soa(X, topology, work):
     defined = valence > 0
     L = work.get("uniform_laplacian", X.shape)
     S = _neighbour_sums(X, topology, work)
-    count = valence if defined.all() else np.maximum(valence, 1)
+    all_defined = defined.all()
+    count = valence if all_defined else np.maximum(valence, 1)
     for c in range(3):
         np.divide(S[c], count, out=L[c])
         L[c] -= X[c]
-    L[:, ~defined] = 0.0
+    if not all_defined:
+        L[:, ~defined] = 0.0
     return L, defined
 
 
