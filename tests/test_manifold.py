@@ -268,7 +268,7 @@ def _fan_meshes():
     yield "torus with flipped faces", MeshTopology.from_triangles(len(V), flipped)
     V, F = grid_plane(6, 6)
     yield "grid with a duplicated face", MeshTopology.from_triangles(len(V), np.concatenate((F, F[:3])))
-    # Vertices with more corners than the lockstep walk takes (manifold.LOCKSTEP_DEGREES).
+    # Vertices with more corners than the lockstep walk takes (fans.LOCKSTEP_DEGREES).
     k = 100
     ring = 1 + np.arange(k)
     cone = np.stack((np.zeros(k, dtype=np.int64), ring, np.roll(ring, -1)), axis=1)  # apex 0

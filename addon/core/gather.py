@@ -18,7 +18,7 @@ import numpy as np
 
 from .parallel import map_parts
 
-__all__ = ["GatherPlan", "items_by_owner"]
+__all__ = ["GatherPlan", "items_by_owner", "owner_tables"]
 
 #: Gathered rows per chunk (a few hundred KB of scratch: stays in the CPU cache).
 CHUNK_ROWS = 16384
@@ -41,32 +41,54 @@ def items_by_owner(owners, n):
     return np.argsort(owners, kind="stable")
 
 
+def owner_tables(counts, items):
+    """``items`` listed owner by owner, regrouped by item count: a list of ``(members (k,), rows
+    (d,k))`` int64, one per count ``d`` above 0, rank by rank (``rows[r, j]`` is the ``r``-th item
+    of owner ``members[j]``). ``counts: (n,) int``; owners with no item are left out."""
+    counts = np.asarray(counts, dtype=np.int64)
+    items = np.asarray(items, dtype=np.int64)
+    first = np.cumsum(counts) - counts
+    tables = []
+    # The distinct counts above 0, by bincount (np.unique hashes all n of them: 10x slower).
+    for d in (np.flatnonzero(np.bincount(counts, minlength=1)[1:]) + 1).tolist():
+        members = np.flatnonzero(counts == d)
+        tables.append((members, items[np.arange(d, dtype=np.int64)[:, None] + first[members]]))
+    return tables
+
+
 class GatherPlan:
     """Which rows each owner (vertex) sums, arranged for chunked gathers.
 
     ``counts: (n,) int`` items per owner; ``items: (Σ counts,) int`` the row indices, listed owner
     by owner. Owners with no item are left out (their sums are never visited).
+    :meth:`from_tables` builds the same from tables already grouped by count.
     """
 
     def __init__(self, counts, items, chunk_rows=None):
-        chunk_rows = chunk_rows or CHUNK_ROWS
-        counts = np.asarray(counts, dtype=np.int64)
-        items = np.asarray(items, dtype=np.int64)
-        first = np.cumsum(counts) - counts
+        self._cut_into_chunks(owner_tables(counts, items), chunk_rows or CHUNK_ROWS)
+
+    @classmethod
+    def from_tables(cls, tables, chunk_rows=None):
+        """A plan from ``(members (k,), rows (d,k))`` tables as :func:`owner_tables` gives them;
+        every owner in at most one table, tables of the same ``d`` allowed."""
+        plan = cls.__new__(cls)
+        plan._cut_into_chunks(tables, chunk_rows or CHUNK_ROWS)
+        return plan
+
+    def _cut_into_chunks(self, tables, chunk_rows):
         self.chunks = []  # (d, members (k,), rows (d*k,)): rows listed rank by rank
-        # The distinct counts above 0, by bincount (np.unique hashes all n of them: 10x slower).
-        for d in np.flatnonzero(np.bincount(counts, minlength=1)[1:]) + 1:
-            d = int(d)
-            members = np.flatnonzero(counts == d)
+        for members, rows in tables:
+            d, count = rows.shape
+            if count == 0:
+                continue
             k = max(1, chunk_rows // d)
-            table = items[first[members][:, None] + np.arange(d, dtype=np.int64)]  # (n_d, d)
-            # Every full chunk's rows rank by rank, in one transposing copy (one per chunk cost
-            # a Python loop of hundreds of small copies at 1M vertices).
-            full = len(members) // k
-            ranked = np.ascontiguousarray(table[:full * k].reshape(full, k, d).transpose(0, 2, 1)).reshape(full, d * k)
+            # Every full chunk's rows in one copy (one per chunk cost a Python loop of hundreds
+            # of small copies at 1M vertices).
+            full = count // k
+            ranked = np.ascontiguousarray(rows[:, :full * k].reshape(d, full, k).transpose(1, 0, 2)).reshape(full, d * k)
             self.chunks += [(d, members[i * k:(i + 1) * k], ranked[i]) for i in range(full)]
-            if full * k < len(members):
-                self.chunks.append((d, members[full * k:], np.ascontiguousarray(table[full * k:].T).reshape(-1)))
+            if full * k < count:
+                self.chunks.append((d, members[full * k:], np.ascontiguousarray(rows[:, full * k:]).reshape(-1)))
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
 

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .gather import GatherPlan, items_by_owner
+from .fans import fan_walk
+from .gather import GatherPlan, items_by_owner, owner_tables
 from .parallel import map_parts, part_slices, sum_parts
 from .topology import corner_index_by_part
 
@@ -298,25 +299,71 @@ def _neighbours_by_vertex(edges, n):
     return out
 
 
+def _walked_and_rest(topology):
+    """The fan walk's tables (:func:`.fans.fan_walk`) and an (n,) bool of the referenced vertices
+    it did not list (boundary, non-manifold, bow-tie, very high valence): those few need a sort."""
+    walk = fan_walk(topology)
+    rest = topology.referenced_vertices.copy()
+    for members, _ in walk.tables:
+        rest[members] = False
+    return walk.tables, rest
+
+
 def neighbour_plan(topology):
-    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours (cached with the topology)."""
+    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours (cached with the topology).
+
+    Around a vertex the fan walk visited, the corners' next corners are its neighbours, each
+    once (every edge there has exactly two polygons): no sort of the edges. The other vertices'
+    neighbours come from the edge table.
+    """
 
     def build():
         n = topology.n_vertices
-        edges = topology.edges  # (E,2), a < b, sorted by (a, b)
-        return GatherPlan(topology.valence, _neighbours_by_vertex(edges, n) if len(edges) else np.zeros(0, np.int64))
+        tables, rest = _walked_and_rest(topology)
+        cv, next_corner = topology.corner_verts, topology.next_corner
+        tables = [(members, cv[next_corner[corners]]) for members, corners in tables]
+        if rest.any():
+            edges = topology.edges  # (E,2), a < b, sorted by (a, b)
+            edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
+            neighbours = _neighbours_by_vertex(edges, n)
+            counts = np.bincount(edges.reshape(-1), minlength=n)
+            walked = ~rest
+            if walked.any():  # an edge of a rest vertex also lists its walked end: drop those
+                keep = np.repeat(rest, counts)
+                neighbours, counts = neighbours[keep], np.where(rest, counts, 0)
+            tables += owner_tables(counts, neighbours)
+        return GatherPlan.from_tables(tables)
 
     return topology._cached("neighbour_plan", build)
 
 
 def corner_plan(topology):
     """:class:`~.gather.GatherPlan` of each vertex's triangle corners, as ids ``k*m + t`` into
-    each row of a ``(w, 3, m)`` per-corner table (cached with the topology)."""
+    each row of a ``(w, 3, m)`` per-corner table (cached with the topology).
+
+    On an all-triangle mesh the fan walk already listed the corners of most vertices (polygon
+    corner ``3t + k`` is corner ``k`` of triangle ``t``); only the others are sorted.
+    """
 
     def build():
         owners = topology.corners_by_triangle_corner.reshape(-1)
         n = topology.n_vertices
-        return GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n))
+        if not topology.triangles_are_corners:
+            return GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n))
+        m = topology.n_triangles
+        tables = []
+        walked, rest = _walked_and_rest(topology)
+        for members, corners in walked:
+            triangle = corners // 3
+            ids = corners - 3 * triangle  # the corner's place k in its triangle
+            ids *= m
+            ids += triangle
+            tables.append((members, ids))
+        if rest.any():
+            ids = np.flatnonzero(rest[owners])
+            counts = np.bincount(owners[ids], minlength=n)
+            tables += owner_tables(counts, ids[items_by_owner(owners[ids], n)])
+        return GatherPlan.from_tables(tables)
 
     return topology._cached("corner_plan", build)
 

@@ -18,16 +18,18 @@ operator calls on the same mesh pay once.
   angles are meaningless (``atan2(0, 0) = 0``), so the angle sums at its
   vertices are wrong; their curvature is undefined (:func:`coincident_vertices`).
 
-Fans are found as connected components of polygon corners: two corners at the
-same vertex are linked when their polygons share an edge through that vertex.
-Components are labelled by hooking and pointer jumping (a few numpy passes,
-O(log fan size) rounds).
+Fans are first walked (:func:`.fans.fan_walk`), which settles every interior vertex of a
+manifold surface; around the others they are found as connected components of polygon
+corners: two corners at the same vertex are linked when their polygons share an edge
+through that vertex. Components are labelled by hooking and pointer jumping (a few numpy
+passes, O(log fan size) rounds).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .fans import fan_walk, half_edges
 from .laplace import BLOCK_TRIANGLES, Workspace, _take
 from .topology import MeshTopology
 
@@ -45,9 +47,6 @@ __all__ = [
     "defect_summary",
 ]
 
-#: Vertices with at most this many corners are walked in lockstep, one corner count at a time.
-LOCKSTEP_DEGREES = 64
-
 #: An edge shorter than this fraction of its triangle's longest edge counts as zero-length.
 COINCIDENT_RELATIVE_LENGTH = 1e-12
 
@@ -56,31 +55,6 @@ def _cached(topology, key, build):
     if getattr(topology, "_cache", None) is None:
         return build()
     return topology._cached("lapis_manifold_" + key, build)
-
-
-def _half_edges(topology):
-    """Polygon half-edges grouped by undirected edge.
-
-    Returns ``(tail_corner, head_corner, tail_vertex, same_edge_as_next)``, all in
-    sorted-by-edge order: half-edge ``h`` goes from corner ``tail_corner[h]`` to the next
-    corner of its polygon; ``same_edge_as_next[h]`` says half-edge ``h+1`` lies on the same
-    undirected edge. Zero-length half-edges (a polygon repeating a vertex) are left out.
-    """
-
-    def build():
-        keys, corner = topology.half_edges_by_edge
-        cv = topology.corner_verts
-        head_corner = topology.next_corner[corner]
-        tail_vertex = cv[corner]
-        keep = tail_vertex != cv[head_corner]
-        if not keep.all():
-            keys, corner, head_corner, tail_vertex = keys[keep], corner[keep], head_corner[keep], tail_vertex[keep]
-        same = np.zeros(len(keys), dtype=bool)
-        if len(keys) > 1:
-            np.equal(keys[1:], keys[:-1], out=same[:-1])
-        return corner, head_corner, tail_vertex, same
-
-    return _cached(topology, "half_edges", build)
 
 
 def _components(n_items, u, w):
@@ -104,65 +78,11 @@ def _components(n_items, u, w):
     return label
 
 
-def _single_fan_vertices(topology):
-    """(n,) bool: vertices certainly surrounded by exactly one fan (the common case, found cheaply).
-
-    From one corner of each vertex, walk "across the outgoing edge, then to the next corner of
-    that polygon" while the edge has exactly two polygons traversing it in opposite directions.
-    The walk stays at the vertex and visits the corners of one fan; when it closes after as many
-    steps as the vertex has corners, that fan is all of them. Vertices where the walk meets
-    another kind of edge, or closes early, are left to :func:`_general_fans`.
-    """
-    tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
-    cv = topology.corner_verts
-    n, c = topology.n_vertices, len(cv)
-    # Edges with exactly two half-edges, traversed in opposite directions: all sequential passes.
-    pair = same.copy()
-    pair[1:] &= ~same[:-1]
-    pair[:-1] &= ~same[1:]
-    pair[:-1] &= tail_vertex[:-1] != tail_vertex[1:]
-    pair = np.flatnonzero(pair)
-    # Across half-edge h, then on to the next corner of the other polygon: that is the head
-    # corner of the other half-edge. Corners that cannot go on lead to a sentinel corner c,
-    # which leads to itself.
-    successor = np.full(c + 1, c, dtype=np.int64)
-    successor[tail_corner[pair]] = head_corner[1:][pair]
-    successor[tail_corner[1:][pair]] = head_corner[pair]
-    degree = np.bincount(cv, minlength=n)
-    start = np.full(n, -1, dtype=np.int64)
-    start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
-    single = np.zeros(n, dtype=bool)
-    # Vertices of one corner count d at a time, d steps each, in lockstep: no compaction and no
-    # per-vertex bookkeeping, three passes a step. A walk that is back at its start after d
-    # steps, and not before, has visited d distinct corners: all of the vertex's.
-    common = (degree > 0) & (degree <= LOCKSTEP_DEGREES)
-    for d in np.flatnonzero(np.bincount(degree[common], minlength=1)).tolist():  # (all > 0)
-        members = np.flatnonzero(degree == d)
-        first = start[members]
-        position = successor[first]
-        closed_early = np.zeros(len(members), dtype=bool)
-        for _ in range(d - 1):
-            closed_early |= position == first
-            position = successor[position]
-        single[members] = (position == first) & ~closed_early
-    # The few vertices with more corners walk together (one walk per distinct degree would
-    # cost a Python loop as long as the sum of those degrees).
-    members = np.flatnonzero(degree > LOCKSTEP_DEGREES)
-    if len(members):
-        first, d = start[members], degree[members]
-        position, returned = first, np.zeros(len(members), dtype=np.int64)
-        for step in range(1, int(d.max()) + 1):
-            position = successor[position]
-            returned[(position == first) & (returned == 0)] = step
-        single[members] = returned == d
-    return single
-
-
 def fans_per_vertex(topology):
     """(n,) int64: number of edge-connected polygon fans around each vertex (0 if unused)."""
 
     def build():
-        single = _single_fan_vertices(topology)
+        single = fan_walk(topology).single  # the common case, found cheaply
         rest = topology.referenced_vertices & ~single
         if not rest.any():
             return single.astype(np.int64)
@@ -176,7 +96,7 @@ def fans_per_vertex(topology):
 def _general_fans(topology, wanted):
     """Fan count by connected components of the corner graph, for the vertices in ``wanted``."""
     with np.errstate(all="ignore"):
-        tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+        tail_corner, head_corner, tail_vertex, same = half_edges(topology)
         i = np.flatnonzero(same)  # half-edges i and i+1 share an undirected edge
         j = i + 1
         same_direction = tail_vertex[i] == tail_vertex[j]
@@ -239,7 +159,7 @@ def inconsistent_edges(topology):
     """(e',2) int64: edges with exactly two polygons that traverse them in the same direction."""
 
     def build():
-        tail_corner, head_corner, tail_vertex, same = _half_edges(topology)
+        tail_corner, head_corner, tail_vertex, same = half_edges(topology)
         cv = topology.corner_verts
         k = len(same)
         # exactly two half-edges on the edge: i and i+1 share it, i-1 and i+2 do not

@@ -67,6 +67,7 @@ class MeshTopology:
         n_vertices: int
         triangles: (m,3) int64, vertex indices of the triangulation
         triangle_face: (m,) int64, polygon each triangle came from
+        triangles_are_corners: bool, triangle ``t`` is polygon corners ``3t..3t+2`` (all triangles)
         corner_verts: (c,) int64, face_sizes: (f,) int64, face_offsets: (f,) int64
 
     Derived (cached on first use): ``edges``, ``edge_face_count``,
@@ -90,10 +91,13 @@ class MeshTopology:
         ):
             raise ValueError("a polygon refers to a vertex index outside the vertex array")
         self.face_offsets = np.cumsum(self.face_sizes) - self.face_sizes
+        #: Triangle ``t``'s corners are polygon corners ``3t, 3t+1, 3t+2`` (an all-triangle mesh).
+        self.triangles_are_corners = False
         if triangles is None:
             self.triangles, self.triangle_face = _fan_triangles(
                 self.corner_verts, self.face_sizes, self.face_offsets
             )
+            self.triangles_are_corners = len(self.triangles) * 3 == len(self.corner_verts)
         else:
             self.triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
             if triangle_face is None:
