@@ -94,3 +94,31 @@ def test_a_torus_is_walked_whole_and_needs_no_sort_for_its_plans(monkeypatch):
     assert fan_walk(topo).single.all()
     assert sum(len(m) for _, m, _ in laplace.corner_plan(topo).chunks) == len(V)
     assert sum(len(m) for _, m, _ in laplace.neighbour_plan(topo).chunks) == len(V)
+
+
+@pytest.mark.parametrize("name, topo", [m for m in MESHES if m[0] in ("bunny", "torus with random holes")],
+                         ids=["bunny", "holes"])
+def test_walk_and_plans_do_not_depend_on_the_parts(name, topo, monkeypatch):
+    """Cut into many parts on two threads (as a 1M mesh is): the very same tables."""
+    from addon.core import parallel
+
+    def build(t):
+        walk = fan_walk(t)
+        return walk, laplace.corner_plan(t), laplace.neighbour_plan(t)
+
+    whole = build(MeshTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes))
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 7)
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    parted_topology = MeshTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes)
+    assert len(parallel.part_slices(len(topo.corner_verts))) == parallel.MAX_PARTS
+    parted = build(parted_topology)
+    np.testing.assert_array_equal(parted[0].single, whole[0].single)
+    for (m1, c1), (m2, c2) in zip(parted[0].tables, whole[0].tables, strict=True):
+        np.testing.assert_array_equal(m1, m2)
+        np.testing.assert_array_equal(c1, c2)
+    for p1, p2 in zip(parted[1:], whole[1:]):
+        assert len(p1.chunks) == len(p2.chunks)
+        for (d1, m1, r1), (d2, m2, r2) in zip(p1.chunks, p2.chunks):
+            assert d1 == d2
+            np.testing.assert_array_equal(m1, m2)
+            np.testing.assert_array_equal(r1, r2)

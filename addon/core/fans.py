@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .parallel import map_parts, part_slices
+
 __all__ = ["LOCKSTEP_DEGREES", "FanWalk", "half_edges", "fan_walk"]
 
 #: Vertices with at most this many corners are walked in lockstep, one corner count at a time.
@@ -39,10 +41,16 @@ def half_edges(topology):
 
     def build():
         keys, corner = topology.half_edges_by_edge
-        cv = topology.corner_verts
-        head_corner = topology.next_corner[corner]
-        tail_vertex = cv[corner]
-        keep = tail_vertex != cv[head_corner]
+        cv, next_corner = topology.corner_verts, topology.next_corner
+        head_corner, tail_vertex = np.empty_like(corner), np.empty_like(corner)
+        keep = np.empty(len(corner), dtype=bool)
+
+        def gather(part):  # random reads: twice as fast on two cores
+            np.take(next_corner, corner[part], out=head_corner[part])
+            np.take(cv, corner[part], out=tail_vertex[part])
+            np.not_equal(tail_vertex[part], cv[head_corner[part]], out=keep[part])
+
+        map_parts(gather, part_slices(len(corner)))
         if not keep.all():
             keys, corner, head_corner, tail_vertex = keys[keep], corner[keep], head_corner[keep], tail_vertex[keep]
         same = np.zeros(len(keys), dtype=bool)
@@ -96,8 +104,13 @@ def _walk(topology):
     # corner of the other half-edge. Corners that cannot go on lead to a sentinel corner c,
     # which leads to itself.
     successor = np.full(c + 1, c, dtype=np.int64)
-    successor[tail_corner[pair]] = head_corner[1:][pair]
-    successor[tail_corner[1:][pair]] = head_corner[pair]
+
+    def link(part):  # every corner is written once: the parts write disjoint entries
+        i = pair[part]
+        successor[tail_corner[i]] = head_corner[i + 1]
+        successor[tail_corner[i + 1]] = head_corner[i]
+
+    map_parts(link, part_slices(len(pair)))
     degree = np.bincount(cv, minlength=n)
     start = np.full(n, -1, dtype=np.int64)
     start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
@@ -110,15 +123,21 @@ def _walk(topology):
     for d in np.flatnonzero(np.bincount(degree[common], minlength=1)).tolist():  # (all > 0)
         members = np.flatnonzero(degree == d)
         corners = np.empty((d, len(members)), dtype=np.int64)
-        first = corners[0]
-        np.take(start, members, out=first)
-        closed_early = np.zeros(len(members), dtype=bool)
-        for step in range(1, d):
-            np.take(successor, corners[step - 1], out=corners[step])
-            closed_early |= corners[step] == first
-        closed = (successor[corners[d - 1]] == first) & ~closed_early
+        closed = np.empty(len(members), dtype=bool)
+
+        def walk(part, d=d, members=members, corners=corners, closed=closed):
+            first = corners[0, part]
+            np.take(start, members[part], out=first)
+            closed_early = np.zeros(len(first), dtype=bool)
+            for step in range(1, d):
+                np.take(successor, corners[step - 1, part], out=corners[step, part])
+                closed_early |= corners[step, part] == first
+            np.equal(successor[corners[d - 1, part]], first, out=closed[part])
+            closed[part] &= ~closed_early
+
+        map_parts(walk, part_slices(len(members)))
         single[members] = closed
-        tables.append((members, corners) if closed.all() else (members[closed], corners[:, closed]))
+        tables.append((members, corners) if closed.all() else (members[closed], np.ascontiguousarray(corners[:, closed])))
     # The few vertices with more corners walk together (one walk per distinct degree would
     # cost a Python loop as long as the sum of those degrees); their corners are not kept.
     members = np.flatnonzero(degree > LOCKSTEP_DEGREES)

@@ -299,6 +299,20 @@ def _neighbours_by_vertex(edges, n):
     return out
 
 
+def _map_in_parts(function, a):
+    """``function(a)`` for an elementwise ``function`` of an int64 array, part by part on all cores
+    (random gathers run twice as fast on two)."""
+    flat = np.ascontiguousarray(a).reshape(-1)
+    out = np.empty(a.shape, dtype=np.int64)
+    out_flat = out.reshape(-1)  # a view: out is C-contiguous
+
+    def run(part):
+        out_flat[part] = function(flat[part])
+
+    map_parts(run, part_slices(len(flat)))
+    return out
+
+
 def _walked_and_rest(topology):
     """The fan walk's tables (:func:`.fans.fan_walk`) and an (n,) bool of the referenced vertices
     it did not list (boundary, non-manifold, bow-tie, very high valence): those few need a sort."""
@@ -321,7 +335,7 @@ def neighbour_plan(topology):
         n = topology.n_vertices
         tables, rest = _walked_and_rest(topology)
         cv, next_corner = topology.corner_verts, topology.next_corner
-        tables = [(members, cv[next_corner[corners]]) for members, corners in tables]
+        tables = [(members, _map_in_parts(lambda c: cv[next_corner[c]], corners)) for members, corners in tables]
         if rest.any():
             edges = topology.edges  # (E,2), a < b, sorted by (a, b)
             edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
@@ -353,12 +367,15 @@ def corner_plan(topology):
         m = topology.n_triangles
         tables = []
         walked, rest = _walked_and_rest(topology)
-        for members, corners in walked:
+
+        def ids_of(corners):
             triangle = corners // 3
             ids = corners - 3 * triangle  # the corner's place k in its triangle
             ids *= m
             ids += triangle
-            tables.append((members, ids))
+            return ids
+
+        tables += [(members, _map_in_parts(ids_of, corners)) for members, corners in walked]
         if rest.any():
             ids = np.flatnonzero(rest[owners])
             counts = np.bincount(owners[ids], minlength=n)

@@ -7,7 +7,7 @@ import bpy
 import numpy as np
 
 from ..blender.mesh_io import read_mesh
-from ..core import laplace, manifold
+from ..core import fans, laplace, manifold
 from ..core.memory import reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -98,26 +98,27 @@ SMOOTHING_PREPARATIONS = {"UNIFORM": ("neighbour_plan",), "COTAN": ("corner_plan
 
 
 def prepare_topologies(loaded, orientation_matters=False, coincident=False, prepare=()):
-    """Build, concurrently on all cores, the connectivity tables of new meshes: the defect checks
-    and the ``prepare`` tables (names of :data:`PREPARATIONS`). Cached meshes cost nothing."""
+    """Build the connectivity tables of new meshes on all cores: the defect checks and the
+    ``prepare`` tables (names of :data:`PREPARATIONS`). Cached meshes cost nothing."""
+    # First, side by side: the half-edge sort (then the edge table, and the half-edges the fan
+    # walk follows) and the coincident-vertex check, which needs no sort.
     tasks = []
     for data in loaded:
         topology = data.topology
-        # The edge table and the bow-tie walk share the half-edge sort (one builds it, the other
-        # waits), then run side by side.
-        tasks.append(lambda t=topology: t.edge_face_count)
-        tasks.append(lambda t=topology: manifold.bowtie_vertices(t))
-        if orientation_matters:
-            tasks.append(lambda t=topology: manifold.inconsistent_edge_count(t))
-        tasks += [lambda d=data, name=name: PREPARATIONS[name](d) for name in prepare]
+        tasks.append(lambda t=topology: fans.half_edges(t))
+        if coincident:
+            tasks.append(lambda d=data: manifold.coincident_triangles(d.positions, d.topology))
+        tasks.append(lambda t=topology: t.edge_face_count)  # waits for the sort
     run_concurrently(tasks)
+    # Then one after the other, each spreading its random gathers over the cores itself (from a
+    # worker thread it could not): the fan walk, the checks that use it, the gather plans.
     for data in loaded:
-        data.topology.fixed_vertices  # noqa: B018 - boundary | non-manifold | bow-tie, from the above
-    if coincident:
-        # Not beside the others: its many small block-sized numpy calls would wait for the GIL
-        # (measured: cold curvature 1.90 -> 2.22 s at 1M when it ran concurrently).
-        for data in loaded:
-            manifold.coincident_triangles(data.positions, data.topology)
+        topology = data.topology
+        topology.fixed_vertices  # noqa: B018 - boundary | non-manifold | bow-tie
+        if orientation_matters:
+            manifold.inconsistent_edge_count(topology)
+        for name in prepare:
+            PREPARATIONS[name](data)
 
 
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
