@@ -1,6 +1,8 @@
 """Lapis numerical core: plain numpy, no bpy.
 
-One algorithm per module: :mod:`.topology` (connectivity), :mod:`.laplace`
+One algorithm per module: :mod:`.topology` (connectivity), :mod:`.fans` (the
+corners around each vertex, in fan order), :mod:`.gather` (per-vertex sums by
+gathering), :mod:`.laplace`
 (Laplacians, cotan weights, vertex areas), :mod:`.curvature`,
 :mod:`.smoothing` (explicit), :mod:`.taubin`, :mod:`.implicit_smoothing`,
 :mod:`.enhancement`, :mod:`.quality` (flipped triangles), :mod:`.manifold`
