@@ -300,8 +300,8 @@ def _neighbours_by_vertex(edges, n):
 
 
 def _map_in_parts(function, a):
-    """``function(a)`` for an elementwise ``function`` of an int64 array, part by part on all cores
-    (random gathers run twice as fast on two)."""
+    """``function(a)`` for a ``function`` of an int64 array that works element by element (gathers),
+    part by part on all cores (random gathers run twice as fast on two)."""
     flat = np.ascontiguousarray(a).reshape(-1)
     out = np.empty(a.shape, dtype=np.int64)
     out_flat = out.reshape(-1)  # a view: out is C-contiguous
@@ -339,13 +339,10 @@ def neighbour_plan(topology):
         if rest.any():
             edges = topology.edges  # (E,2), a < b, sorted by (a, b)
             edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
-            neighbours = _neighbours_by_vertex(edges, n)
             counts = np.bincount(edges.reshape(-1), minlength=n)
-            walked = ~rest
-            if walked.any():  # an edge of a rest vertex also lists its walked end: drop those
-                keep = np.repeat(rest, counts)
-                neighbours, counts = neighbours[keep], np.where(rest, counts, 0)
-            tables += owner_tables(counts, neighbours)
+            # Those edges also list their walked ends' neighbours, in part: leave them out.
+            keep = np.repeat(rest, counts)
+            tables += owner_tables(np.where(rest, counts, 0), _neighbours_by_vertex(edges, n)[keep])
         return GatherPlan.from_tables(tables)
 
     return topology._cached("neighbour_plan", build)
@@ -365,7 +362,6 @@ def corner_plan(topology):
         if not topology.triangles_are_corners:
             return GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n))
         m = topology.n_triangles
-        tables = []
         walked, rest = _walked_and_rest(topology)
 
         def ids_of(corners):
@@ -375,7 +371,7 @@ def corner_plan(topology):
             ids += triangle
             return ids
 
-        tables += [(members, _map_in_parts(ids_of, corners)) for members, corners in walked]
+        tables = [(members, _map_in_parts(ids_of, corners)) for members, corners in walked]
         if rest.any():
             ids = np.flatnonzero(rest[owners])
             counts = np.bincount(owners[ids], minlength=n)
