@@ -86,6 +86,10 @@ def fan_walk(topology):
     steps as the vertex has corners, that fan is all of them. Vertices where the walk meets
     another kind of edge (boundary, non-manifold, flipped), or closes early (a bow-tie), are not
     ``single``: :mod:`.manifold` looks at them more closely.
+
+    The random gathers and scatters run in :func:`.parallel.part_slices` parts on all cores
+    (twice as fast on two); every part writes its own entries, so the result is the same for
+    any number of parts or threads.
     """
     return _cached(topology, "walk", lambda: _walk(topology))
 
