@@ -292,6 +292,33 @@ def test_colour_range_subscription_survives_file_loads_and_unregister(scene):
     assert bpy.app.handlers.load_post.count(properties._resubscribe_after_load) == 1
 
 
+def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene):
+    """Batch runs load file after file: the old meshes' connectivity must not stay in memory."""
+    import addon
+    from addon import operators
+    from addon.blender import mesh_io
+
+    V, F = icosphere(2)
+    add_mesh("Sphere", V, F)
+    bpy.ops.ed.undo_push(message="start")
+    assert bpy.ops.mesh.lapis_smooth("EXEC_DEFAULT", True, iterations=1) == {"FINISHED"}
+    kept = list(mesh_io._topology_cache.values())
+    assert len(kept) == 1
+    bpy.ops.ed.undo()
+    assert bpy.ops.mesh.lapis_smooth("EXEC_DEFAULT", True, iterations=2) == {"FINISHED"}
+    assert list(mesh_io._topology_cache.values()) == kept  # the same mesh after undo: reused
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert not mesh_io._topology_cache
+    add_mesh("Sphere", V, F)
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    assert mesh_io._topology_cache
+    addon.unregister()
+    assert not mesh_io._topology_cache
+    assert operators._forget_topologies_after_load not in bpy.app.handlers.load_post
+    addon.register()
+    assert bpy.app.handlers.load_post.count(operators._forget_topologies_after_load) == 1
+
+
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):
     from addon.operators import common
 

@@ -20,8 +20,8 @@ import numpy as np
 from ..core.manifold import RobustTopology
 from ..core.topology import MeshTopology
 
-__all__ = ["MeshData", "read_mesh", "read_point_attribute", "write_positions", "write_point_values",
-           "write_point_colors"]
+__all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "write_positions",
+           "write_point_values", "write_point_colors"]
 
 
 @dataclass
@@ -76,6 +76,12 @@ def _read_face_sizes(mesh, corner_count):
 # repeated operator calls (redo, slider drags, batch pipelines) skip rebuilding connectivity.
 _topology_cache = {}
 _TOPOLOGY_CACHE_SIZE = 4
+
+
+def forget_topologies():
+    """Drop the connectivity kept for recently seen meshes (a new file, Lapis disabled): the next
+    call on a mesh builds it again."""
+    _topology_cache.clear()
 
 
 def _quads_blender_flips(positions, corner_verts, face_sizes):

@@ -2,6 +2,7 @@
 
 import bpy
 
+from ..blender import mesh_io
 from .curvature import MESH_OT_lapis_curvature
 from .enhance import MESH_OT_lapis_enhance
 from .enhance_live import MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop
@@ -13,4 +14,23 @@ from .smooth import MESH_OT_lapis_smooth
 classes = (MESH_OT_lapis_curvature, MESH_OT_lapis_principal_curvatures, MESH_OT_lapis_smooth, MESH_OT_lapis_enhance,
            MESH_OT_lapis_enhance_repair, MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop,
            MESH_OT_lapis_export_values)
-register, unregister = bpy.utils.register_classes_factory(classes)
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+@bpy.app.handlers.persistent
+def _forget_topologies_after_load(*_args):
+    """A loaded file brings other meshes: the connectivity kept for the old ones only holds memory
+    (about 0.7 GB per million vertices; batch runs load one file after another)."""
+    mesh_io.forget_topologies()
+
+
+def register():
+    _register_classes()
+    bpy.app.handlers.load_post.append(_forget_topologies_after_load)
+
+
+def unregister():
+    if _forget_topologies_after_load in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_forget_topologies_after_load)
+    mesh_io.forget_topologies()
+    _unregister_classes()
