@@ -26,7 +26,8 @@ def _forget_topologies_after_load(*_args):
 
 def register():
     _register_classes()
-    bpy.app.handlers.load_post.append(_forget_topologies_after_load)
+    if _forget_topologies_after_load not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_forget_topologies_after_load)
 
 
 def unregister():
