@@ -30,6 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from .fans import fan_walk, half_edges
+from .gather import items_by_owner
 from .laplace import BLOCK_TRIANGLES, Workspace, _take
 from .topology import MeshTopology
 
@@ -108,13 +109,7 @@ def _general_fans(topology, wanted):
         # Number corners vertex by vertex: every link joins corners of one vertex, so the
         # labelling's gathers then stay within a few cache lines (3x faster at 1M vertices).
         rank = np.empty(c, dtype=np.int64)
-        bits = max(int(c).bit_length(), 1)
-        if int(max(topology.n_vertices, 1)).bit_length() + bits <= 63:
-            packed = (cv << np.int64(bits)) | np.arange(c, dtype=np.int64)
-            packed.sort()
-            by_vertex = packed & np.int64((1 << bits) - 1)
-        else:
-            by_vertex = np.argsort(cv, kind="stable")
+        by_vertex = items_by_owner(cv, topology.n_vertices)
         rank[by_vertex] = np.arange(c, dtype=np.int64)
         u = np.concatenate((tail_corner[i], head_corner[i]))
         w = np.concatenate((at_tail, at_head))
