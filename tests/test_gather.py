@@ -25,6 +25,7 @@ def test_sums_match_bincount(chunk, parts, monkeypatch):
     assert plan.sums(table, out, parts=parts) is out
     expected = np.stack([np.bincount(owners, weights=table[:, c], minlength=n) for c in range(4)], axis=1)
     owned = np.bincount(owners, minlength=n) > 0
+    assert plan.n_owners == owned.sum()
     np.testing.assert_allclose(out[owned], expected[owned], rtol=1e-13, atol=1e-13)
     assert np.isnan(out[~owned]).all()  # never visited
     # The same table stored row by row: the same sums (numpy may add a long run pairwise).

@@ -91,6 +91,7 @@ class GatherPlan:
                 self.chunks.append((d, members[full * k:], np.ascontiguousarray(rows[:, full * k:]).reshape(-1)))
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
+        self.n_owners = sum(len(m) for _, m, _ in self.chunks)  # owners whose sums are written
 
     def sums(self, table, out, parts=1):
         """``out[v] = Σ table[rows of v]`` for every owner ``v`` with items; ``table: (R,w)``,

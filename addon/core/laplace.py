@@ -568,7 +568,10 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     sums = map_parts(part_sums, range(len(parts)))
     if table is not None:
         pulled = work.get("vertex_rows", (n_rows, n))
-        pulled[...] = 0.0  # vertices without corners
+        # Vertices without corners sum to 0. When every vertex has corners every row is written:
+        # no 32 MB fill per Laplace-Beltrami iteration at 1M.
+        if plan.n_owners < n:
+            pulled[...] = 0.0
         # Row by row: the blocks above write contiguous rows (an (R, rows) table made them
         # write strided: 10% slower per Laplace-Beltrami iteration at 1M, same sums).
         plan.sums_by_row(table.reshape(n_rows, -1), pulled, parts=len(parts))
