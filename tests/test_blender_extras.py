@@ -319,6 +319,41 @@ def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene):
     assert bpy.app.handlers.load_post.count(operators._forget_topologies_after_load) == 1
 
 
+def _rebuild(mesh, V, corner_verts, face_sizes):
+    """Give ``mesh`` new polygons in place (the same datablock, so the same cache key)."""
+    mesh.clear_geometry()
+    mesh.vertices.add(len(V))
+    mesh.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
+    mesh.loops.add(len(corner_verts))
+    mesh.loops.foreach_set("vertex_index", np.asarray(corner_verts, dtype=np.int32))
+    mesh.polygons.add(len(face_sizes))
+    mesh.polygons.foreach_set("loop_start", np.asarray(np.cumsum(face_sizes) - face_sizes, dtype=np.int32))
+    mesh.polygons.foreach_set("loop_total", np.asarray(face_sizes, dtype=np.int32))
+    mesh.update(calc_edges=True)
+
+
+def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
+    """The same corner list as four triangles, then as three quads, then with a polygon turned
+    over: each time the connectivity Lapis uses is that of the mesh as it is now."""
+    from addon.blender import mesh_io
+
+    squares = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float)
+    V = np.concatenate([squares + [2.0 * k, 0.0, 0.0] for k in range(3)])
+    corners = np.arange(12)
+    obj = add_mesh("Strip", V, corners.reshape(4, 3))
+    for sizes, corner_verts in (([3] * 4, corners), ([4] * 3, corners),
+                                ([4] * 3, np.r_[corners[:4][::-1], corners[4:]])):
+        _rebuild(obj.data, V, corner_verts, sizes)
+        assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
+        used = mesh_io._topology_cache[obj.data.as_pointer()]
+        np.testing.assert_array_equal(used.face_sizes, sizes)
+        np.testing.assert_array_equal(used.corner_verts, corner_verts)
+        assert used.all_triangles == (sizes[0] == 3)
+        reference = topology(obj)
+        np.testing.assert_array_equal(used.edges, reference.edges)
+        np.testing.assert_array_equal(used.boundary_vertices, reference.boundary_vertices)
+
+
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):
     from addon.operators import common
 

@@ -66,9 +66,11 @@ def _read_corner_verts(mesh):
 
 
 def _read_face_sizes(mesh, corner_count):
+    """(f,) polygon sizes, or ``None`` for an all-triangle mesh (its corner count says so:
+    every polygon has at least three corners)."""
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
-        return np.full(n_faces, 3, dtype=np.int64)
+        return None
     return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
 
 
@@ -119,7 +121,7 @@ def _topology(mesh, n_vertices, positions):
     corner_verts = _read_corner_verts(mesh)
     face_sizes = _read_face_sizes(mesh, len(corner_verts))
     triangles = triangle_face = None
-    if len(face_sizes) and (
+    if face_sizes is not None and len(face_sizes) and (
         face_sizes.max() > 4 or _quads_blender_flips(positions, corner_verts, face_sizes)
     ):
         # Fans match Blender for triangles and convex quads only; n-gons and concave quads use
@@ -130,15 +132,21 @@ def _topology(mesh, n_vertices, positions):
     if (
         cached is not None
         and cached.n_vertices == n_vertices
-        and np.array_equal(cached.face_sizes, face_sizes)
+        # All triangles on both: equal corner arrays say the rest (no 2M-entry sizes compared).
+        and cached.all_triangles == (face_sizes is None)
+        and (face_sizes is None or np.array_equal(cached.face_sizes, face_sizes))
         and np.array_equal(cached.corner_verts, corner_verts)
         and (triangles is None) == (not getattr(cached, "blender_triangles", False))
         and (triangles is None or np.array_equal(cached.triangles, triangles))
     ):
         return cached
     # RobustTopology: bow-tie vertices count as fixed, like vertices on non-manifold edges.
+    all_triangles = face_sizes is None
+    if all_triangles:
+        face_sizes = np.full(len(corner_verts) // 3, 3, dtype=np.int64)
     topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
     topology.blender_triangles = triangles is not None
+    topology.all_triangles = all_triangles
     _topology_cache.pop(key, None)
     _topology_cache[key] = topology
     while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
