@@ -292,11 +292,14 @@ def test_colour_range_subscription_survives_file_loads_and_unregister(scene):
     assert bpy.app.handlers.load_post.count(properties._resubscribe_after_load) == 1
 
 
-def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene):
+def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene, monkeypatch):
     """Batch runs load file after file: the old meshes' connectivity must not stay in memory."""
     import addon
     from addon import operators
     from addon.blender import mesh_io
+
+    returned = []
+    monkeypatch.setattr(mesh_io, "return_freed_memory", lambda: returned.append(len(mesh_io._topology_cache)))
 
     V, F = icosphere(2)
     add_mesh("Sphere", V, F)
@@ -309,6 +312,7 @@ def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene):
     assert list(mesh_io._topology_cache.values()) == kept  # the same mesh after undo: reused
     bpy.ops.wm.read_factory_settings(use_empty=True)
     assert not mesh_io._topology_cache
+    assert returned == [0]  # and its memory is given back to the system once it is dropped
     add_mesh("Sphere", V, F)
     bpy.ops.mesh.lapis_smooth(iterations=1)
     assert mesh_io._topology_cache
@@ -352,6 +356,38 @@ def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
         reference = topology(obj)
         np.testing.assert_array_equal(used.edges, reference.edges)
         np.testing.assert_array_equal(used.boundary_vertices, reference.boundary_vertices)
+
+
+def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
+    """Four meshes at most, the others within the byte budget besides the one in use; the one
+    used last is dropped last."""
+    from addon.blender import mesh_io
+
+    V, F = icosphere(3)
+    objects = [add_mesh(f"Sphere{i}", V + 3.0 * i, F, select=False) for i in range(6)]
+
+    def run_on(obj):
+        for other in objects:
+            other.select_set(other is obj)
+        bpy.context.view_layer.objects.active = obj
+        assert bpy.ops.mesh.lapis_smooth(iterations=1) == {"FINISHED"}
+
+    def kept():
+        return [o.name for o in objects if o.data.as_pointer() in mesh_io._topology_cache]
+
+    for obj in objects:
+        run_on(obj)
+    assert kept() == ["Sphere2", "Sphere3", "Sphere4", "Sphere5"]
+    run_on(objects[2])  # reused: now the newest
+    run_on(objects[0])
+    assert kept() == ["Sphere0", "Sphere2", "Sphere4", "Sphere5"]
+    one = mesh_io._topology_cache[objects[0].data.as_pointer()].held_bytes()
+    monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", int(1.5 * one))
+    run_on(objects[1])
+    assert kept() == ["Sphere0", "Sphere1"]  # Sphere1 in use, and one other
+    monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
+    run_on(objects[3])
+    assert kept() == ["Sphere3"]  # the mesh in use is always kept
 
 
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):

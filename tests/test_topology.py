@@ -143,3 +143,34 @@ def test_explicit_triangulation():
     assert len(t.edges) == 4  # still the polygon's edges
     with pytest.raises(ValueError, match="triangle_face"):
         MeshTopology(4, [0, 1, 2, 3], [4], triangles=[[1, 2, 3], [1, 3, 0]])
+
+
+def test_held_bytes_counts_every_kept_buffer_once():
+    from addon.core.fans import fan_walk
+    from addon.core.laplace import corner_plan
+    from addon.core.primitives import torus
+
+    V, F = torus(24, 12)
+    t = MeshTopology.from_triangles(len(V), F)
+    own = [t.corner_verts, t.face_sizes, t.face_offsets, t.triangle_face]  # triangles: a view of corner_verts
+    assert np.shares_memory(t.triangles, t.corner_verts)
+    assert t.held_bytes() == sum(a.nbytes for a in own)
+    edges, counts, keys = t.edges, t.edge_face_count, t.half_edges_by_edge[0]
+    walk, plan = fan_walk(t), corner_plan(t)
+    grown = t.held_bytes() - sum(a.nbytes for a in own)
+    # At least the tables reachable through tuples, lists, dicts and plain objects:
+    assert grown >= edges.nbytes + counts.nbytes + keys.nbytes + walk.single.nbytes + sum(
+        corners.nbytes for _, corners in walk.tables) + sum(rows.nbytes for _, _, rows in plan.chunks)
+    # ... and no more than every array in the cache counted in full, views included.
+    def every_array(item, seen):
+        if isinstance(item, np.ndarray):
+            return item.nbytes
+        if id(item) in seen:
+            return 0
+        seen.add(id(item))
+        if isinstance(item, dict):
+            return sum(every_array(v, seen) for v in item.values())
+        if isinstance(item, (list, tuple)):
+            return sum(every_array(v, seen) for v in item)
+        return every_array(vars(item), seen) if hasattr(item, "__dict__") else 0
+    assert grown <= every_array(t._cache, set())

@@ -18,6 +18,7 @@ import bmesh
 import numpy as np
 
 from ..core.manifold import RobustTopology
+from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "write_positions",
@@ -78,12 +79,27 @@ def _read_face_sizes(mesh, corner_count):
 # repeated operator calls (redo, slider drags, batch pipelines) skip rebuilding connectivity.
 _topology_cache = {}
 _TOPOLOGY_CACHE_SIZE = 4
+#: Besides the mesh in use, keep at most this much of other meshes' connectivity (a 1M-vertex
+#: mesh's is about 0.73 GB): two such meshes, or four small ones.
+_TOPOLOGY_CACHE_BYTES = 2 << 30
 
 
 def forget_topologies():
-    """Drop the connectivity kept for recently seen meshes (a new file, Lapis disabled): the next
-    call on a mesh builds it again."""
+    """Drop the connectivity kept for recently seen meshes (a new file, Lapis disabled) and give
+    its memory back to the system: the next call on a mesh builds it again."""
     _topology_cache.clear()
+    return_freed_memory()
+
+
+def _keep_topology(key, topology):
+    """Remember ``topology`` as the newest entry; drop the oldest while there are more than
+    :data:`_TOPOLOGY_CACHE_SIZE` entries or the others hold more than :data:`_TOPOLOGY_CACHE_BYTES`."""
+    _topology_cache.pop(key, None)
+    others = [t.held_bytes() for t in _topology_cache.values()]
+    _topology_cache[key] = topology
+    while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE or sum(others) > _TOPOLOGY_CACHE_BYTES:
+        _topology_cache.pop(next(iter(_topology_cache)))
+        others.pop(0)
 
 
 def _quads_blender_flips(positions, corner_verts, face_sizes):
@@ -139,6 +155,7 @@ def _topology(mesh, n_vertices, positions):
         and (triangles is None) == (not getattr(cached, "blender_triangles", False))
         and (triangles is None or np.array_equal(cached.triangles, triangles))
     ):
+        _topology_cache[key] = _topology_cache.pop(key)  # the newest again: dropped last
         return cached
     # RobustTopology: bow-tie vertices count as fixed, like vertices on non-manifold edges.
     all_triangles = face_sizes is None
@@ -147,10 +164,7 @@ def _topology(mesh, n_vertices, positions):
     topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
     topology.blender_triangles = triangles is not None
     topology.all_triangles = all_triangles
-    _topology_cache.pop(key, None)
-    _topology_cache[key] = topology
-    while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
-        _topology_cache.pop(next(iter(_topology_cache)))
+    _keep_topology(key, topology)
     return topology
 
 

@@ -20,7 +20,7 @@ import ctypes.util
 import sys
 import threading
 
-__all__ = ["reuse_freed_memory"]
+__all__ = ["reuse_freed_memory", "return_freed_memory"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -78,3 +78,18 @@ def reuse_freed_memory():
                 mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
                 mallopt(_M_MMAP_THRESHOLD, _DEFAULT_MMAP_THRESHOLD)
                 malloc_trim(0)
+
+
+def return_freed_memory():
+    """Give the heap's free pages back to the system (``malloc_trim``); a no-op inside
+    :func:`reuse_freed_memory`, which does it on leaving, and off glibc.
+
+    Why: arrays made inside :func:`reuse_freed_memory` live on the heap, and freeing them
+    later (e.g. the kept connectivity, when a file loads) returns their pages only to the
+    heap, not to the system: measured here, 0.65 GB of a 1M-vertex mesh's stayed resident.
+    """
+    if _glibc is None:
+        return
+    with _lock:
+        if _depth == 0:
+            _glibc[1](0)

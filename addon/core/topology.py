@@ -140,6 +140,35 @@ class MeshTopology:
     def n_triangles(self):
         return len(self.triangles)
 
+    def held_bytes(self):
+        """Bytes of the numpy arrays this topology holds, its cached tables included.
+
+        Each buffer counts once, however many views of it are kept.
+        """
+        seen_objects, seen_buffers = {id(self)}, set()
+        total = 0
+        stack = [self.__dict__]
+        while stack:
+            item = stack.pop()
+            if isinstance(item, np.ndarray):
+                base = item
+                while isinstance(base.base, np.ndarray):
+                    base = base.base
+                if id(base) not in seen_buffers:
+                    seen_buffers.add(id(base))
+                    total += base.nbytes
+                continue
+            if id(item) in seen_objects:
+                continue
+            seen_objects.add(id(item))
+            if isinstance(item, dict):
+                stack.extend(item.values())
+            elif isinstance(item, (list, tuple)):
+                stack.extend(item)
+            elif hasattr(item, "__dict__"):  # the cached tables' own classes (plans, walks)
+                stack.append(vars(item))
+        return total
+
     # -- edges and their incidence ----------------------------------------------------
 
     def _cached(self, key, build):
