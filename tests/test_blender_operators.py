@@ -208,6 +208,35 @@ def test_edit_mode_moves_selected_vertices_only(scene):
     assert not np.array_equal(after[mask & ~topo.boundary_vertices], before[mask & ~topo.boundary_vertices])
 
 
+def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene):
+    """Polygons added in Edit Mode after a first call are seen by the next one, and reading the
+    edit mesh through a temporary copy leaves no mesh behind."""
+    import bmesh
+
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V, F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=1) == {"FINISHED"}
+    bm = bmesh.from_edit_mesh(obj.data)
+    bmesh.ops.subdivide_edges(bm, edges=bm.edges[:40], cuts=1, use_grid_fill=True)
+    for v in bm.verts:
+        v.select = v.co.z > 0.0
+    bm.select_flush(True)
+    bmesh.update_edit_mesh(obj.data)
+    meshes = set(bpy.data.meshes)
+    obj.update_from_editmode()
+    before, topo = positions(obj), topology(obj)
+    selected = np.array([v.select for v in bm.verts])
+    assert len(before) > len(V) and 0 < selected.sum() < len(before)
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}
+    assert set(bpy.data.meshes) == meshes
+    obj.update_from_editmode()
+    expected = smooth(before, topo, "UNIFORM", 2, 0.5, weights=selected.astype(float))
+    np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
 def test_edit_mode_curvature_covers_the_whole_mesh(scene):
     V, F = icosphere(3)
     obj = add_mesh("Sphere", V, F)

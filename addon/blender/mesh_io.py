@@ -3,8 +3,10 @@
 Object Mode uses ``foreach_get``/``foreach_set`` on attribute arrays (the
 internal ``position``/``.corner_vert`` attributes when present, with the
 documented ``vertices``/``loops`` paths as fallback). Edit Mode reads
-through ``update_from_editmode`` and writes through BMesh, so the change is
-visible without leaving Edit Mode and lands on the edit-mesh undo stack.
+through ``update_from_editmode`` and a short-lived copy of the synced mesh
+(its arrays are shared, not copied, and read like Object Mode's), and writes
+through BMesh, so the change is visible without leaving Edit Mode and lands
+on the edit-mesh undo stack.
 
 Positions are stored by Blender as float32 and computed on in float64;
 vertices Lapis does not move are written back bit-exactly.
@@ -12,17 +14,19 @@ vertices Lapis does not move are written back bit-exactly.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import bmesh
+import bpy
 import numpy as np
 
 from ..core.manifold import RobustTopology
 from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
-__all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "write_positions",
-           "write_point_values", "write_point_colors"]
+__all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "read_point_attributes",
+           "write_positions", "write_point_values", "write_point_colors"]
 
 
 @dataclass
@@ -133,7 +137,9 @@ def _blender_triangles(mesh):
     return triangles, triangle_face
 
 
-def _topology(mesh, n_vertices, positions):
+def _topology(mesh, n_vertices, positions, key=None):
+    """The topology of ``mesh``, reused from the cache (under ``key``, by default the mesh's
+    own pointer) when its polygons are unchanged."""
     corner_verts = _read_corner_verts(mesh)
     face_sizes = _read_face_sizes(mesh, len(corner_verts))
     triangles = triangle_face = None
@@ -143,7 +149,7 @@ def _topology(mesh, n_vertices, positions):
         # Fans match Blender for triangles and convex quads only; n-gons and concave quads use
         # Blender's own triangulation, which follows the geometry, so it is read every time.
         triangles, triangle_face = _blender_triangles(mesh)
-    key = mesh.as_pointer()
+    key = mesh.as_pointer() if key is None else key
     cached = _topology_cache.get(key)
     if (
         cached is not None
@@ -166,6 +172,30 @@ def _topology(mesh, n_vertices, positions):
     topology.all_triangles = all_triangles
     _keep_topology(key, topology)
     return topology
+
+
+@contextlib.contextmanager
+def _synced_copy(mesh):
+    """An Object-Mode copy of an Edit-Mode mesh just synced (``Object.update_from_editmode``).
+
+    Why: in Edit Mode a mesh's attributes are its edit mesh's, which Python reads element by
+    element; a copy's are plain arrays, shared with the mesh rather than copied (Blender's
+    implicit sharing), read with one ``foreach_get`` each. At 1M vertices: 10 ms for the copy
+    and its reads against 0.4 s (corners 0.31 s, selection 0.06 s). The copy is removed again.
+    """
+    copy = mesh.copy()
+    try:
+        yield copy
+    finally:
+        bpy.data.meshes.remove(copy)
+
+
+def _read_selection(mesh, n):
+    """(n,) bool vertex selection of an Object-Mode mesh (none selected when the layer is absent)."""
+    attr = mesh.attributes.get(".select_vert")
+    if attr is not None and attr.data_type == "BOOLEAN" and attr.domain == "POINT" and len(attr.data) == n:
+        return _foreach_get(attr.data, "value", bool, n)
+    return _foreach_get(mesh.vertices, "select", bool, n)
 
 
 def read_mesh(obj, depsgraph=None):
@@ -193,14 +223,17 @@ def read_mesh(obj, depsgraph=None):
                 )
             positions = read_positions(source)
             topology = _topology(source, n, positions)
+            selected = _read_selection(mesh, n) if edit_mode else np.ones(n, dtype=bool)
         finally:
             evaluated.to_mesh_clear()
+    elif edit_mode:
+        with _synced_copy(mesh) as synced:
+            positions = read_positions(synced)
+            topology = _topology(synced, n, positions, key=mesh.as_pointer())
+            selected = _read_selection(synced, n)
     else:
         positions = read_positions(mesh)
         topology = _topology(mesh, n, positions)
-    if edit_mode:
-        selected = _foreach_get(mesh.vertices, "select", bool, n)
-    else:
         selected = np.ones(n, dtype=bool)
     return MeshData(obj, mesh, positions, topology, selected, edit_mode)
 
@@ -213,11 +246,15 @@ def write_positions(data, positions, changed=None):
     mesh = data.mesh
     if data.edit_mode:
         bm = bmesh.from_edit_mesh(mesh)
-        bm.verts.ensure_lookup_table()
-        index = np.flatnonzero(changed) if changed is not None else np.arange(len(positions))
-        verts = bm.verts
-        for i, co in zip(index.tolist(), positions[index].tolist()):
-            verts[i].co = co
+        index = None if changed is None else np.flatnonzero(changed)
+        if index is None or len(index) == len(positions):
+            for v, co in zip(bm.verts, positions.tolist()):  # no index lookups: 10% faster
+                v.co = co
+        else:
+            bm.verts.ensure_lookup_table()
+            verts = bm.verts
+            for i, co in zip(index.tolist(), positions[index].tolist()):
+                verts[i].co = co
         bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=False)
         return
     flat = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1)
@@ -274,22 +311,34 @@ def write_point_values(data, name, values):
     _write_point_attribute(data, name, "FLOAT", values)
 
 
-def read_point_attribute(data, name, data_type):
-    """Values of a POINT attribute: (n,) float32 for FLOAT, (n,4) for FLOAT_COLOR; None if absent.
+def read_point_attributes(data, requests):
+    """Values of POINT attributes ``requests = [(name, data_type), ...]``: for each, (n,) float32
+    for FLOAT, (n,4) for FLOAT_COLOR, or None if the mesh has no such attribute.
 
-    In Edit Mode the attributes live in the edit mesh (the mesh's own arrays are empty
-    there), so they are read from its BMesh layers.
+    In Edit Mode the attributes live in the edit mesh (the mesh's own arrays are stale there):
+    it is synced once and read through a copy (:func:`_synced_copy`; at 1M vertices a colour
+    attribute takes 0.86 s element by element, 0.23 s with the sync).
     """
-    if data.edit_mode:
-        bm = bmesh.from_edit_mesh(data.mesh)
-        colour = data_type == "FLOAT_COLOR"
-        layer = (bm.verts.layers.float_color if colour else bm.verts.layers.float).get(name)
-        if layer is None:
-            return None
-        if colour:
-            return np.array([tuple(v[layer]) for v in bm.verts], dtype=np.float32).reshape(-1, 4)
-        return np.fromiter((v[layer] for v in bm.verts), dtype=np.float32, count=len(bm.verts))
-    attr = data.mesh.attributes.get(name)
+    if not data.edit_mode:
+        return [_read_point_attribute(data.mesh, name, data_type) for name, data_type in requests]
+    layers = bmesh.from_edit_mesh(data.mesh).verts.layers
+    present = [(layers.float_color if data_type == "FLOAT_COLOR" else layers.float).get(name) is not None
+               for name, data_type in requests]
+    if not any(present):
+        return [None] * len(requests)
+    data.object.update_from_editmode()
+    with _synced_copy(data.mesh) as synced:
+        return [_read_point_attribute(synced, name, data_type) if here else None
+                for (name, data_type), here in zip(requests, present)]
+
+
+def read_point_attribute(data, name, data_type):
+    """One attribute of :func:`read_point_attributes`."""
+    return read_point_attributes(data, [(name, data_type)])[0]
+
+
+def _read_point_attribute(mesh, name, data_type):
+    attr = mesh.attributes.get(name)
     if attr is None or attr.domain != "POINT" or attr.data_type != data_type:
         return None
     width = 4 if data_type == "FLOAT_COLOR" else 1

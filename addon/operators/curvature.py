@@ -4,7 +4,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
-from ..blender.mesh_io import MeshData, read_point_attribute, read_positions, write_point_colors, write_point_values
+from ..blender.mesh_io import MeshData, read_point_attributes, read_positions, write_point_colors, write_point_values
 from ..core.colormap import color_range, map_colors, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
@@ -146,8 +146,7 @@ def recolor_from_settings(context):
     targets = [MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT") for obj in target_objects(context)]
     results, kept = [], []
     for data in targets:
-        values = read_point_attribute(data, name, "FLOAT")
-        colors = read_point_attribute(data, name + COLOR_SUFFIX, "FLOAT_COLOR")
+        values, colors = read_point_attributes(data, [(name, "FLOAT"), (name + COLOR_SUFFIX, "FLOAT_COLOR")])
         if values is None or colors is None:
             continue
         defined = ~(colors[:, :3] == _undefined_linear().astype(np.float32)).all(axis=1)

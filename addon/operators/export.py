@@ -6,7 +6,7 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..blender.mesh_io import MeshData, read_point_attribute, read_positions
+from ..blender.mesh_io import MeshData, read_point_attributes, read_positions
 from ..core.value_export import write_values_csv, write_values_npy
 from .smooth import VALUE_ATTRIBUTES
 
@@ -14,12 +14,8 @@ from .smooth import VALUE_ATTRIBUTES
 def lapis_values(obj):
     """{name: (n,) float32} of the Lapis FLOAT POINT attributes present on ``obj``'s mesh."""
     data = MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT")
-    out = {}
-    for name in VALUE_ATTRIBUTES:
-        values = read_point_attribute(data, name, "FLOAT")
-        if values is not None:
-            out[name] = values
-    return out
+    read = read_point_attributes(data, [(name, "FLOAT") for name in VALUE_ATTRIBUTES])
+    return {name: values for name, values in zip(VALUE_ATTRIBUTES, read) if values is not None}
 
 
 class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
