@@ -215,9 +215,13 @@ def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene):
 
     V, F = icosphere(2)
     obj = add_mesh("Sphere", V, F)
+    material = bpy.data.materials.new("Clay")
+    obj.data.materials.append(material)
+    obj.shape_key_add(name="Basis")
     bpy.ops.object.mode_set(mode="EDIT")
     bpy.ops.mesh.select_all(action="SELECT")
     assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=1) == {"FINISHED"}
+    assert material.users == 1 and len(bpy.data.shape_keys) == 1
     bm = bmesh.from_edit_mesh(obj.data)
     bmesh.ops.subdivide_edges(bm, edges=bm.edges[:40], cuts=1, use_grid_fill=True)
     for v in bm.verts:
@@ -231,6 +235,7 @@ def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene):
     assert len(before) > len(V) and 0 < selected.sum() < len(before)
     assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}
     assert set(bpy.data.meshes) == meshes
+    assert material.users == 1 and len(bpy.data.shape_keys) == 1
     obj.update_from_editmode()
     expected = smooth(before, topo, "UNIFORM", 2, 0.5, weights=selected.astype(float))
     np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
