@@ -288,6 +288,17 @@ def _blender_rows(bpy, V, F, repeat, rec):
         bpy.ops.object.mode_set(mode="EDIT")
         bpy.ops.mesh.select_all(action="SELECT")
 
+    def edit_positions():
+        obj.update_from_editmode()
+        out = np.empty(3 * n, dtype=np.float32)
+        me.vertices.foreach_get("co", out)
+        return out.reshape(n, 3).astype(np.float64)
+
+    # Lapis in Edit Mode as well, like Blender's row (the connectivity is known from the rows above).
+    for op, method in (("uniform", "UNIFORM"), ("cotan", "COTAN")):
+        rec.time(op, "lapis_op_edit",
+                 lambda method=method: bpy.ops.mesh.lapis_smooth(method=method, iterations=ITERATIONS, step=0.5),
+                 repeat, before=enter_edit, keep=lambda r, op=op: {f"{op}/lapis_op_edit/X": edit_positions()})
     rec.time("uniform", "blender_smooth",
              lambda: bpy.ops.mesh.vertices_smooth(factor=0.5, repeat=ITERATIONS), repeat, before=enter_edit)
     bpy.ops.object.mode_set(mode="OBJECT")
@@ -429,6 +440,7 @@ def run_worker(name, size, repeat, outdir, warm_mb):
 IMPL_LABELS = {
     "lapis_op": "Lapis operator(s), cold",
     "lapis_op_cached": "Lapis operator(s), topology cached",
+    "lapis_op_edit": "Lapis operator, Edit Mode, topology cached",
     "lapis_core": "Lapis numpy core (incl. topology)",
     "libigl": "libigl",
     "meshlab": "MeshLab (pymeshlab)",
@@ -444,6 +456,8 @@ IMPL_DETAIL = {
     ("cotan", "libigl"): "cotmatrix rebuilt each iteration",
     ("cotan", "meshlab"): "coord Laplacian, cotangent weights",
     ("uniform", "blender_smooth"): "factor 0.5, Edit Mode",
+    ("uniform", "lapis_op_edit"): "all selected",
+    ("cotan", "lapis_op_edit"): "all selected",
 }
 
 # (key, reference key, tolerance, what is compared). Tolerance on max|a-b| / max|b|; None = report only.
@@ -463,6 +477,8 @@ CHECKS = [
     ("uniform/open3d_laplacian/X", "uniform/lapis_core/X", None, "Open3D Laplacian (lambda 0.5) vs Lapis uniform"),
     ("uniform/trimesh/X", "uniform/lapis_core/X", 1e-9, "trimesh (equal weights, no volume constraint) vs Lapis"),
     ("uniform/lapis_op/X", "uniform/lapis_core/X", 1e-6, "Lapis operator (float32 positions) vs core"),
+    ("uniform/lapis_op_edit/X", "uniform/lapis_core/X", 1e-6, "Lapis operator in Edit Mode vs core"),
+    ("cotan/lapis_op_edit/X", "cotan/lapis_core/X", 1e-6, "Lapis operator in Edit Mode vs core"),
     ("uniform/blender_smooth/X", "uniform/lapis_core/X", 1e-5,
      "Blender vertices_smooth(factor 0.5) = x + 0.5 L_U (float32) vs Lapis uniform"),
     ("enhance/lapis_op/X", "enhance/lapis_core/X", 1e-6, "Lapis operator (float32 positions) vs core"),
