@@ -307,6 +307,9 @@ def _blender_rows(bpy, V, F, repeat, rec):
     bpy.ops.mesh.vertices_smooth(factor=0.5, repeat=ITERATIONS)
     bpy.ops.object.mode_set(mode="OBJECT")
     rec.arrays["uniform/blender_smooth/X"] = positions()
+    held = sum(topology.held_bytes() for topology in mesh_io._topology_cache.values())
+    rec.notes.append(f"connectivity Lapis keeps between calls on this mesh: {held / 1e6:,.0f} MB "
+                     f"(the tables of every operator above)")
 
 
 def worker_libigl(V, F, repeat, rec):
@@ -651,8 +654,10 @@ def main(argv=None):
         rows, arrays, skipped, notes, failures = run_size(size, args, args.peer_python)
         per_size[size] = rows
         print_size_table(size, rows)
-        for message in skipped + notes:
+        for message in skipped:
             print(f"skipped: {message}")
+        for message in notes:
+            print(f"note: {message}")
         for message in failures:
             print(f"FAILED: {message}")
         failed += len(failures) + print_checks(arrays)
