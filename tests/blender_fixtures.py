@@ -88,3 +88,18 @@ def attribute(obj, name):
 def run(op, **props):
     """Call an operator the way the UI does, so it pushes an undo step."""
     return op("EXEC_DEFAULT", True, **props)
+
+
+def forbid_mesh_copies(monkeypatch):
+    """Make Lapis' Edit-Mode reads find new data forbidden, as in some Blender contexts: it must
+    then read the edit mesh itself. Returns the list of refused copies."""
+    from addon.blender import mesh_io
+
+    refused = []
+
+    def refuse(mesh):
+        refused.append(mesh.name)
+        raise AttributeError("Writing to ID classes in this context is not allowed")
+
+    monkeypatch.setattr(mesh_io, "_copy_mesh", refuse)
+    return refused

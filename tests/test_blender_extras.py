@@ -5,7 +5,8 @@ import os
 import numpy as np
 import pytest
 
-from blender_fixtures import add_mesh, attribute, bpy, import_mesh, positions, scene, topology  # noqa: F401
+from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions,  # noqa: F401
+                              scene, topology)
 from addon.core.curvature import principal_curvatures
 from addon.core.enhancement import enhance_and_repair
 from addon.core.primitives import icosphere, torus, torus_curvature
@@ -422,9 +423,11 @@ def test_a_flat_plane_shows_as_flat(scene, kind, name):
     assert np.ptp(colors[:, :3], axis=0).max() < 1e-3
 
 
-def test_export_and_recolour_in_edit_mode(scene, tmp_path):
+@pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
+def test_export_and_recolour_in_edit_mode(scene, tmp_path, monkeypatch, copies):
     from addon.operators.curvature import recolor_from_settings
 
+    refused = [] if copies else forbid_mesh_copies(monkeypatch)
     V, F = icosphere(2)
     obj = add_mesh("Sphere", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
     bpy.ops.object.mode_set(mode="EDIT")
@@ -440,3 +443,4 @@ def test_export_and_recolour_in_edit_mode(scene, tmp_path):
     lo, hi = np.percentile(K, [25, 75])
     m = max(abs(lo), abs(hi))
     assert scene.lapis.legend_max == pytest.approx(m, rel=1e-5)
+    assert len(refused) == (0 if copies else 3)  # curvature, export, recolour

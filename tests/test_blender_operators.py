@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from blender_fixtures import add_mesh, attribute, bpy, import_mesh, positions, run, scene, topology  # noqa: F401
+from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions, run,  # noqa: F401
+                              scene, topology)
 from addon.core.curvature import curvature as core_curvature
 from addon.core.enhancement import enhance
 from addon.core.primitives import grid_plane, icosphere
@@ -185,7 +186,9 @@ def _edit_select(obj, mask):
     bpy.context.tool_settings.mesh_select_mode = (True, False, False)
 
 
-def test_edit_mode_moves_selected_vertices_only(scene):
+@pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
+def test_edit_mode_moves_selected_vertices_only(scene, monkeypatch, copies):
+    refused = [] if copies else forbid_mesh_copies(monkeypatch)
     V, F = grid_plane(12, 12, jitter=0.3, seed=1)
     V[:, 2] = np.random.default_rng(2).normal(0, 0.02, len(V))
     obj = add_mesh("Grid", V, F)
@@ -206,13 +209,16 @@ def test_edit_mode_moves_selected_vertices_only(scene):
     expected = smooth(before, topo, "COTAN", 3, 0.5, weights=mask.astype(float))
     np.testing.assert_allclose(after, expected, atol=1e-6)
     assert not np.array_equal(after[mask & ~topo.boundary_vertices], before[mask & ~topo.boundary_vertices])
+    assert refused == ([] if copies else ["Grid"])
 
 
-def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene):
+@pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
+def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene, monkeypatch, copies):
     """Polygons added in Edit Mode after a first call are seen by the next one, and reading the
     edit mesh through a temporary copy leaves no mesh behind."""
     import bmesh
 
+    refused = [] if copies else forbid_mesh_copies(monkeypatch)
     V, F = icosphere(2)
     obj = add_mesh("Sphere", V, F)
     material = bpy.data.materials.new("Clay")
@@ -239,6 +245,7 @@ def test_edit_mode_reads_the_edit_mesh_as_it_is_now(scene):
     obj.update_from_editmode()
     expected = smooth(before, topo, "UNIFORM", 2, 0.5, weights=selected.astype(float))
     np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
+    assert refused == ([] if copies else ["Sphere"] * 2)
     bpy.ops.object.mode_set(mode="OBJECT")
 
 

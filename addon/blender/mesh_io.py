@@ -174,16 +174,25 @@ def _topology(mesh, n_vertices, positions, key=None):
     return topology
 
 
+def _copy_mesh(mesh):
+    return mesh.copy()
+
+
 @contextlib.contextmanager
 def _synced_copy(mesh):
-    """An Object-Mode copy of an Edit-Mode mesh just synced (``Object.update_from_editmode``).
+    """An Object-Mode copy of an Edit-Mode mesh just synced (``Object.update_from_editmode``),
+    or None where Blender does not allow new data (the caller then reads the mesh itself).
 
     Why: in Edit Mode a mesh's attributes are its edit mesh's, which Python reads element by
     element; a copy's are plain arrays, shared with the mesh rather than copied (Blender's
     implicit sharing), read with one ``foreach_get`` each. At 1M vertices: 10 ms for the copy
     and its reads against 0.4 s (corners 0.31 s, selection 0.06 s). The copy is removed again.
     """
-    copy = mesh.copy()
+    try:
+        copy = _copy_mesh(mesh)
+    except (AttributeError, RuntimeError):  # "Writing to ID classes in this context is not allowed"
+        yield None
+        return
     try:
         yield copy
     finally:
@@ -228,9 +237,10 @@ def read_mesh(obj, depsgraph=None):
             evaluated.to_mesh_clear()
     elif edit_mode:
         with _synced_copy(mesh) as synced:
-            positions = read_positions(synced)
-            topology = _topology(synced, n, positions, key=mesh.as_pointer())
-            selected = _read_selection(synced, n)
+            source = mesh if synced is None else synced  # the synced mesh reads slowly, but right
+            positions = read_positions(source)
+            topology = _topology(source, n, positions, key=mesh.as_pointer())
+            selected = _read_selection(source, n)
     else:
         positions = read_positions(mesh)
         topology = _topology(mesh, n, positions)
@@ -321,15 +331,26 @@ def read_point_attributes(data, requests):
     """
     if not data.edit_mode:
         return [_read_point_attribute(data.mesh, name, data_type) for name, data_type in requests]
-    layers = bmesh.from_edit_mesh(data.mesh).verts.layers
-    present = [(layers.float_color if data_type == "FLOAT_COLOR" else layers.float).get(name) is not None
-               for name, data_type in requests]
-    if not any(present):
+    bm = bmesh.from_edit_mesh(data.mesh)
+    layers = [(bm.verts.layers.float_color if data_type == "FLOAT_COLOR" else bm.verts.layers.float).get(name)
+              for name, data_type in requests]
+    if all(layer is None for layer in layers):
         return [None] * len(requests)
     data.object.update_from_editmode()
     with _synced_copy(data.mesh) as synced:
-        return [_read_point_attribute(synced, name, data_type) if here else None
-                for (name, data_type), here in zip(requests, present)]
+        if synced is not None:
+            return [_read_point_attribute(synced, name, data_type) if layer is not None else None
+                    for (name, data_type), layer in zip(requests, layers)]
+    return [_read_edit_layer(bm, layer, data_type) for (_, data_type), layer in zip(requests, layers)]
+
+
+def _read_edit_layer(bm, layer, data_type):
+    """A BMesh vertex layer's values, element by element (None for no layer)."""
+    if layer is None:
+        return None
+    if data_type == "FLOAT_COLOR":
+        return np.array([tuple(v[layer]) for v in bm.verts], dtype=np.float32).reshape(-1, 4)
+    return np.fromiter((v[layer] for v in bm.verts), dtype=np.float32, count=len(bm.verts))
 
 
 def read_point_attribute(data, name, data_type):
