@@ -283,6 +283,40 @@ def test_nan_refused_with_count_untouched(scene, op, props):
     np.testing.assert_array_equal(positions(obj), before)
 
 
+def _raw_mesh(name, V, corner_verts, face_sizes):
+    """A mesh made the way scripts can, with no validation: polygons of any size."""
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(V))
+    mesh.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
+    mesh.loops.add(len(corner_verts))
+    mesh.loops.foreach_set("vertex_index", np.asarray(corner_verts, dtype=np.int32))
+    mesh.polygons.add(len(face_sizes))
+    sizes = np.asarray(face_sizes, dtype=np.int32)
+    mesh.polygons.foreach_set("loop_start", np.cumsum(sizes) - sizes)
+    mesh.polygons.foreach_set("loop_total", sizes)
+    mesh.update()
+    obj = bpy.data.objects.new(name, mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    for other in bpy.context.scene.objects:
+        other.select_set(other is obj)
+    bpy.context.view_layer.objects.active = obj
+    return obj
+
+
+@pytest.mark.parametrize("sizes", [[2, 4], [2, 3, 4], [2, 5]], ids=["three-per-polygon", "mixed", "other"])
+@pytest.mark.parametrize("op, props", [OPERATORS[0], OPERATORS[4], OPERATORS[8]])
+def test_polygons_with_two_corners_are_refused_untouched(scene, op, props, sizes):
+    """An invalid mesh (a script can make one): refused with the object's name, even when its
+    corner count alone looks like an all-triangle mesh's."""
+    V = np.random.default_rng(3).random((sum(sizes), 3))
+    obj = _raw_mesh("Broken", V, np.arange(sum(sizes)), sizes)
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match="'Broken' is not a valid mesh: every polygon needs at least 3 corners"):
+        getattr(bpy.ops.mesh, op)(**props)
+    np.testing.assert_array_equal(positions(obj), before)
+    assert not any(name.startswith(("mean", "gaussian")) for name in obj.data.attributes.keys())
+
+
 @pytest.mark.parametrize("scale", [1e-7, 1e7])
 def test_extreme_scales(scene, scale):
     V, F = _bumpy()

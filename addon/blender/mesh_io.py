@@ -71,12 +71,24 @@ def _read_corner_verts(mesh):
 
 
 def _read_face_sizes(mesh, corner_count):
-    """(f,) polygon sizes, or ``None`` for an all-triangle mesh (its corner count says so:
-    every polygon has at least three corners)."""
+    """(f,) polygon sizes, or ``None`` when there are three corners per polygon: an all-triangle
+    mesh if valid (reading the sizes costs 0.1 s per 2M polygons; see :func:`_all_triangles`)."""
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
         return None
     return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
+
+
+def _all_triangles(mesh):
+    """True when every polygon is a triangle, given three corners per polygon on average: then
+    each polygon has exactly one loop triangle (an invalid mesh with, say, a 2-gon and a quad
+    has not). 15 ms at 2M polygons, where reading their sizes costs 0.1 s."""
+    mesh.calc_loop_triangles()
+    n_faces = len(mesh.polygons)
+    if len(mesh.loop_triangles) != n_faces:
+        return False
+    owners = _foreach_get(mesh.loop_triangle_polygons, "value", np.int32, n_faces)
+    return bool(np.array_equal(owners, np.arange(n_faces, dtype=np.int32)))
 
 
 # Topologies of recently seen meshes, checked against the current arrays before reuse:
@@ -137,9 +149,9 @@ def _blender_triangles(mesh):
     return triangles, triangle_face
 
 
-def _topology(mesh, n_vertices, positions, key=None):
+def _topology(mesh, n_vertices, positions, owner, key=None):
     """The topology of ``mesh``, reused from the cache (under ``key``, by default the mesh's
-    own pointer) when its polygons are unchanged."""
+    own pointer) when its polygons are unchanged. ``owner``: the object's name, for messages."""
     corner_verts = _read_corner_verts(mesh)
     face_sizes = _read_face_sizes(mesh, len(corner_verts))
     triangles = triangle_face = None
@@ -164,10 +176,16 @@ def _topology(mesh, n_vertices, positions, key=None):
         _topology_cache[key] = _topology_cache.pop(key)  # the newest again: dropped last
         return cached
     # RobustTopology: bow-tie vertices count as fixed, like vertices on non-manifold edges.
-    all_triangles = face_sizes is None
+    all_triangles = face_sizes is None and _all_triangles(mesh)
     if all_triangles:
         face_sizes = np.full(len(corner_verts) // 3, 3, dtype=np.int64)
-    topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
+    elif face_sizes is None:  # an invalid mesh: its real sizes, which the topology refuses
+        face_sizes = _foreach_get(mesh.polygons, "loop_total", np.int32, len(mesh.polygons))
+    try:
+        topology = RobustTopology(n_vertices, corner_verts, face_sizes, triangles, triangle_face)
+    except ValueError as error:  # only a mesh Blender's own checks would reject
+        raise ValueError(f"'{owner}' is not a valid mesh: {error} (Blender's mesh.validate() "
+                         "repairs it; Lapis left it unchanged)") from None
     topology.blender_triangles = triangles is not None
     topology.all_triangles = all_triangles
     _keep_topology(key, topology)
@@ -231,7 +249,7 @@ def read_mesh(obj, depsgraph=None):
                     f"{len(source.vertices):,}); apply them first, or use the base mesh"
                 )
             positions = read_positions(source)
-            topology = _topology(source, n, positions)
+            topology = _topology(source, n, positions, obj.name)
             selected = _read_selection(mesh, n) if edit_mode else np.ones(n, dtype=bool)
         finally:
             evaluated.to_mesh_clear()
@@ -239,11 +257,11 @@ def read_mesh(obj, depsgraph=None):
         with _synced_copy(mesh) as synced:
             source = mesh if synced is None else synced  # the synced mesh reads slowly, but right
             positions = read_positions(source)
-            topology = _topology(source, n, positions, key=mesh.as_pointer())
+            topology = _topology(source, n, positions, obj.name, key=mesh.as_pointer())
             selected = _read_selection(source, n)
     else:
         positions = read_positions(mesh)
-        topology = _topology(mesh, n, positions)
+        topology = _topology(mesh, n, positions, obj.name)
         selected = np.ones(n, dtype=bool)
     return MeshData(obj, mesh, positions, topology, selected, edit_mode)
 
