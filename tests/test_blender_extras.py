@@ -338,22 +338,22 @@ def _rebuild(mesh, V, corner_verts, face_sizes):
 
 
 def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
-    """The same corner list as four triangles, then as three quads, then with a polygon turned
-    over: each time the connectivity Lapis uses is that of the mesh as it is now."""
+    """The same corner list as four triangles, three quads, a triangle, a quad and a pentagon, then
+    with a polygon turned over: each time the connectivity Lapis uses is the mesh's as it is now."""
     from addon.blender import mesh_io
 
     squares = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float)
     V = np.concatenate([squares + [2.0 * k, 0.0, 0.0] for k in range(3)])
     corners = np.arange(12)
     obj = add_mesh("Strip", V, corners.reshape(4, 3))
-    for sizes, corner_verts in (([3] * 4, corners), ([4] * 3, corners),
+    for sizes, corner_verts in (([3] * 4, corners), ([4] * 3, corners), ([3, 4, 5], corners),
                                 ([4] * 3, np.r_[corners[:4][::-1], corners[4:]])):
         _rebuild(obj.data, V, corner_verts, sizes)
         assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
         used = mesh_io._topology_cache[obj.data.as_pointer()]
         np.testing.assert_array_equal(used.face_sizes, sizes)
         np.testing.assert_array_equal(used.corner_verts, corner_verts)
-        assert used.all_triangles == (sizes[0] == 3)
+        assert used.all_triangles == (sizes == [3] * 4)
         reference = topology(obj)
         np.testing.assert_array_equal(used.edges, reference.edges)
         np.testing.assert_array_equal(used.boundary_vertices, reference.boundary_vertices)

@@ -261,6 +261,41 @@ def test_quad_mesh_that_becomes_concave_is_retriangulated(scene):
     assert not np.array_equal(first.triangles, second.triangles)
 
 
+def _may_flip_reference(P, quads):
+    """The quad test with whole-array cross products: per quad, True if it may split along 2-4."""
+    p1, p2, p3, p4 = (P[quads[:, k]] for k in range(4))
+    cross_a, cross_b = np.cross(p2 - p1, p3 - p1), np.cross(p4 - p1, p3 - p1)
+    dot = np.einsum("ij,ij->i", cross_a, cross_b)
+    return dot > -1e-6 * np.sqrt(np.einsum("ij,ij->i", cross_a, cross_a) * np.einsum("ij,ij->i", cross_b, cross_b))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_quad_flip_test_block_by_block_matches_the_whole_array_one(monkeypatch, seed):
+    """Whatever block a quad falls in, and wherever a concave or degenerate one sits."""
+    from addon.blender import mesh_io
+
+    monkeypatch.setattr(mesh_io, "_QUAD_BLOCK", 7)
+    rng = np.random.default_rng(seed)
+    n_quads = 50
+    square = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=float)
+    P = np.concatenate([square + rng.normal(0, 0.05, (4, 3)) + [2.0 * q, 0, 0] for q in range(n_quads)])
+    quads = np.arange(4 * n_quads).reshape(-1, 4)
+    polygons = [quads[q] for q in range(n_quads)] + [np.array([0, 1, 5])]  # and a triangle
+    corner_verts = np.concatenate(polygons)
+    sizes = np.array([len(p) for p in polygons])
+    assert not _may_flip_reference(P, quads).any()
+    assert not mesh_io._quads_blender_flips(P, corner_verts, sizes)
+    for q in rng.choice(n_quads, 6, replace=False):
+        bent, moved = P.copy(), 4 * q + rng.choice([1, 3])
+        if rng.random() < 0.5:  # the second or fourth corner pulled across the 1-3 diagonal: concave
+            bent[moved] = 0.3 * bent[moved] + 0.7 * bent[8 * q + 4 - moved]
+        else:  # or just across it: near the decision
+            middle = 0.5 * (bent[4 * q] + bent[4 * q + 2])
+            bent[moved] = middle + 1e-9 * (bent[8 * q + 4 - moved] - middle)
+        assert _may_flip_reference(bent, quads).sum() == 1
+        assert mesh_io._quads_blender_flips(bent, corner_verts, sizes)
+
+
 def test_fandisk_quads_all_operators(scene):
     from blender_fixtures import import_mesh
 

@@ -72,23 +72,33 @@ def _read_corner_verts(mesh):
 
 def _read_face_sizes(mesh, corner_count):
     """(f,) polygon sizes, or ``None`` when there are three corners per polygon: an all-triangle
-    mesh if valid (reading the sizes costs 0.1 s per 2M polygons; see :func:`_all_triangles`)."""
+    mesh if valid (see :func:`_all_triangles`).
+
+    Counted from Blender's loop triangles (a polygon of ``s`` corners has ``s - 2``): reading
+    the sizes themselves costs 54 ms per 1M polygons, the triangles' owners 13-23 ms. Only a
+    mesh with a polygon of fewer than 3 corners (invalid) has its sizes read.
+    """
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
         return None
-    return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
+    sizes = np.bincount(_loop_triangle_owners(mesh), minlength=n_faces) + 2
+    if int(sizes.sum()) != corner_count:
+        return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
+    return sizes
+
+
+def _loop_triangle_owners(mesh):
+    """(t,) int32: the polygon of each of Blender's loop triangles, in Blender's order."""
+    mesh.calc_loop_triangles()
+    return _foreach_get(mesh.loop_triangle_polygons, "value", np.int32, len(mesh.loop_triangles))
 
 
 def _all_triangles(mesh):
     """True when every polygon is a triangle, given three corners per polygon on average: then
     each polygon has exactly one loop triangle (an invalid mesh with, say, a 2-gon and a quad
     has not). 15 ms at 2M polygons, where reading their sizes costs 0.1 s."""
-    mesh.calc_loop_triangles()
-    n_faces = len(mesh.polygons)
-    if len(mesh.loop_triangles) != n_faces:
-        return False
-    owners = _foreach_get(mesh.loop_triangle_polygons, "value", np.int32, n_faces)
-    return bool(np.array_equal(owners, np.arange(n_faces, dtype=np.int32)))
+    owners = _loop_triangle_owners(mesh)
+    return len(owners) == len(mesh.polygons) and bool(np.array_equal(owners, np.arange(len(owners), dtype=np.int32)))
 
 
 # Topologies of recently seen meshes, checked against the current arrays before reuse:
@@ -118,6 +128,10 @@ def _keep_topology(key, topology):
         others.pop(0)
 
 
+#: Quads per block of :func:`_quads_blender_flips`: its scratch rows stay in the CPU cache.
+_QUAD_BLOCK = 32768
+
+
 def _quads_blender_flips(positions, corner_verts, face_sizes):
     """True when a quad may be one Blender splits along its 2-4 diagonal instead of 1-3.
 
@@ -125,20 +139,37 @@ def _quads_blender_flips(positions, corner_verts, face_sizes):
     unless ``is_quad_flip_v3_first_third_fast`` finds the first-third diagonal
     outside the quad (a concave quad: then ``(0,1,3), (1,2,3)``; seen in 4.2 and 5.3).
     The test is repeated here in float64 with a margin, so any quad near the
-    decision makes the caller take Blender's own triangles.
+    decision makes the caller take Blender's own triangles: with ``a = p2 - p1``,
+    ``b = p4 - p1``, ``d = p3 - p1``, a quad may flip unless
+    ``(a × d)·(b × d) ≤ -1e-6 |a × d| |b × d|`` (p2 and p4 clearly on opposite sides of 1-3).
+
+    Every call on a quad mesh runs this (smoothing can make a quad concave), so it works on
+    coordinate rows block by block and stops at the first quad that may flip: at 1M quads
+    0.28 s with whole-array ``np.cross`` and ``einsum``, now about 0.05 s.
     """
     quads = np.flatnonzero(face_sizes == 4)
     if len(quads) == 0:
         return False
-    offsets = np.cumsum(face_sizes) - face_sizes
-    c = offsets[quads]
-    p1, p2, p3, p4 = (positions[corner_verts[c + k]] for k in range(4))
-    d13 = p3 - p1
-    cross_a = np.cross(p2 - p1, d13)
-    cross_b = np.cross(p4 - p1, d13)
-    dot = np.einsum("ij,ij->i", cross_a, cross_b)
-    scale = np.sqrt(np.einsum("ij,ij->i", cross_a, cross_a) * np.einsum("ij,ij->i", cross_b, cross_b))
-    return bool((dot > -1e-6 * scale).any())
+    first_corner = (np.cumsum(face_sizes) - face_sizes)[quads]
+    X = np.ascontiguousarray(positions.T)
+    for start in range(0, len(first_corner), _QUAD_BLOCK):
+        c = first_corner[start:start + _QUAD_BLOCK]
+        p1, p2, p3, p4 = (np.take(X, corner_verts[c + k], axis=1) for k in range(4))  # (3,q) each
+        d = p3 - p1
+        a = p2 - p1
+        b = p4 - p1
+        cross_a = np.empty_like(d)
+        cross_b = np.empty_like(d)
+        for axis in range(3):
+            u, v = (axis + 1) % 3, (axis + 2) % 3
+            cross_a[axis] = a[u] * d[v] - a[v] * d[u]
+            cross_b[axis] = b[u] * d[v] - b[v] * d[u]
+        dot = cross_a[0] * cross_b[0] + cross_a[1] * cross_b[1] + cross_a[2] * cross_b[2]
+        norms = ((cross_a[0] * cross_a[0] + cross_a[1] * cross_a[1] + cross_a[2] * cross_a[2])
+                 * (cross_b[0] * cross_b[0] + cross_b[1] * cross_b[1] + cross_b[2] * cross_b[2]))
+        if (dot > -1e-6 * np.sqrt(norms)).any():
+            return True
+    return False
 
 
 def _blender_triangles(mesh):
