@@ -172,12 +172,17 @@ def _quads_blender_flips(positions, corner_verts, face_sizes):
     return False
 
 
-def _blender_triangles(mesh):
-    mesh.calc_loop_triangles()
-    m = len(mesh.loop_triangles)
-    triangles = _foreach_get(mesh.loop_triangles, "vertices", np.int32, 3 * m).reshape(m, 3)
-    triangle_face = _foreach_get(mesh.loop_triangles, "polygon_index", np.int32, m)
-    return triangles, triangle_face
+def _blender_triangles(mesh, corner_verts):
+    """Blender's loop triangles: ``(triangles (t,3), triangle_face (t,))`` int32.
+
+    Read as corners and looked up in ``corner_verts``, and the polygons from
+    ``loop_triangle_polygons``: at 2M triangles 0.21-0.24 s instead of 0.37-0.48 s for the
+    triangles' ``vertices`` and ``polygon_index``, which Blender gives element by element.
+    """
+    triangle_face = _loop_triangle_owners(mesh)  # (computes the loop triangles)
+    m = len(triangle_face)
+    corners = _foreach_get(mesh.loop_triangles, "loops", np.int32, 3 * m)
+    return np.take(corner_verts, corners).reshape(m, 3), triangle_face
 
 
 def _topology(mesh, n_vertices, positions, owner, key=None):
@@ -191,7 +196,7 @@ def _topology(mesh, n_vertices, positions, owner, key=None):
     ):
         # Fans match Blender for triangles and convex quads only; n-gons and concave quads use
         # Blender's own triangulation, which follows the geometry, so it is read every time.
-        triangles, triangle_face = _blender_triangles(mesh)
+        triangles, triangle_face = _blender_triangles(mesh, corner_verts)
     key = mesh.as_pointer() if key is None else key
     cached = _topology_cache.get(key)
     if (
