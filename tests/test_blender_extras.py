@@ -360,8 +360,8 @@ def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
 
 
 def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
-    """Four meshes at most, the others within the byte budget besides the one in use; the one
-    used last is dropped last."""
+    """Besides the mesh in use, the others within the byte budget and the count; the one used
+    last is dropped last."""
     from addon.blender import mesh_io
 
     V, F = icosphere(3)
@@ -378,6 +378,11 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
 
     for obj in objects:
         run_on(obj)
+    assert kept() == [o.name for o in objects]  # small meshes: all of them
+    mesh_io.forget_topologies()
+    monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_SIZE", 4)
+    for obj in objects:
+        run_on(obj)
     assert kept() == ["Sphere2", "Sphere3", "Sphere4", "Sphere5"]
     run_on(objects[2])  # reused: now the newest
     run_on(objects[0])
@@ -389,6 +394,14 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
     run_on(objects[3])
     assert kept() == ["Sphere3"]  # the mesh in use is always kept
+    # One call on several meshes: the budget holds once their tables are built, not only as
+    # each is read (when their tables are still small).
+    mesh_io.forget_topologies()
+    monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", int(1.5 * one))
+    for obj in objects:
+        obj.select_set(True)
+    assert bpy.ops.mesh.lapis_smooth(iterations=1) == {"FINISHED"}
+    assert len(kept()) == 2
 
 
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):

@@ -26,7 +26,7 @@ from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "read_point_attributes",
-           "write_positions", "write_point_values", "write_point_colors"]
+           "trim_kept_topologies", "write_positions", "write_point_values", "write_point_colors"]
 
 
 @dataclass
@@ -104,10 +104,12 @@ def _all_triangles(mesh):
 # Topologies of recently seen meshes, checked against the current arrays before reuse:
 # repeated operator calls (redo, slider drags, batch pipelines) skip rebuilding connectivity.
 _topology_cache = {}
-_TOPOLOGY_CACHE_SIZE = 4
 #: Besides the mesh in use, keep at most this much of other meshes' connectivity (a 1M-vertex
-#: mesh's is about 0.73 GB): two such meshes, or four small ones.
+#: mesh's is about 0.73 GB): two such meshes, or hundreds of small ones ...
 _TOPOLOGY_CACHE_BYTES = 2 << 30
+#: ... but no more than this many meshes (100 selected 2.5k-vertex objects: a repeated uniform
+#: smoothing 0.45 -> 0.18 s, curvature 0.37 -> 0.07 s once they all fit).
+_TOPOLOGY_CACHE_SIZE = 256
 
 
 def forget_topologies():
@@ -118,11 +120,17 @@ def forget_topologies():
 
 
 def _keep_topology(key, topology):
-    """Remember ``topology`` as the newest entry; drop the oldest while there are more than
-    :data:`_TOPOLOGY_CACHE_SIZE` entries or the others hold more than :data:`_TOPOLOGY_CACHE_BYTES`."""
+    """Remember ``topology`` as the newest entry (see :func:`trim_kept_topologies`)."""
     _topology_cache.pop(key, None)
-    others = [t.held_bytes() for t in _topology_cache.values()]
     _topology_cache[key] = topology
+    trim_kept_topologies()
+
+
+def trim_kept_topologies():
+    """Drop the oldest kept topologies while there are more than :data:`_TOPOLOGY_CACHE_SIZE`
+    or those besides the newest hold more than :data:`_TOPOLOGY_CACHE_BYTES`. Run when a mesh
+    is added, and after an operator has built its tables (they are most of the memory)."""
+    others = [_held_bytes(t) for t in list(_topology_cache.values())[:-1]]
     while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE or sum(others) > _TOPOLOGY_CACHE_BYTES:
         _topology_cache.pop(next(iter(_topology_cache)))
         others.pop(0)
@@ -130,6 +138,17 @@ def _keep_topology(key, topology):
 
 #: Quads per block of :func:`_quads_blender_flips`: its scratch rows stay in the CPU cache.
 _QUAD_BLOCK = 32768
+
+
+def _held_bytes(topology):
+    """``topology.held_bytes()``, remembered until its table count changes (walking every kept
+    topology's arrays at each new mesh would cost a multi-object call time quadratic in its
+    number of objects)."""
+    tables = len(topology._cache)
+    memo = getattr(topology, "_lapis_held", None)
+    if memo is None or memo[0] != tables:
+        memo = topology._lapis_held = (tables, topology.held_bytes())
+    return memo[1]
 
 
 def _quads_blender_flips(positions, corner_verts, face_sizes):

@@ -6,7 +6,7 @@ import time
 import bpy
 import numpy as np
 
-from ..blender.mesh_io import read_mesh
+from ..blender.mesh_io import read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
 from ..core.memory import reuse_freed_memory
 from ..core.parallel import run_concurrently
@@ -119,6 +119,7 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
             manifold.inconsistent_edge_count(topology)
         for name in prepare:
             PREPARATIONS[name](data)
+    trim_kept_topologies()  # now that the new tables are built, with their sizes
 
 
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
