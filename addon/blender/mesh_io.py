@@ -75,8 +75,8 @@ def _read_face_sizes(mesh, corner_count):
     mesh if valid (see :func:`_all_triangles`).
 
     Counted from Blender's loop triangles (a polygon of ``s`` corners has ``s - 2``): reading
-    the sizes themselves costs 54 ms per 1M polygons, the triangles' owners 13-23 ms. Only a
-    mesh with a polygon of fewer than 3 corners (invalid) has its sizes read.
+    the sizes themselves costs 54 ms per 1M polygons, the triangles' owners 13-23 ms. Only an
+    invalid mesh, with a polygon of fewer than 2 corners, has its sizes read instead.
     """
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
@@ -126,6 +126,17 @@ def _keep_topology(key, topology):
     trim_kept_topologies()
 
 
+def _held_bytes(topology):
+    """``topology.held_bytes()``, remembered until its table count changes (walking every kept
+    topology's arrays at each new mesh would cost a multi-object call time quadratic in its
+    number of objects)."""
+    tables = len(topology._cache)
+    memo = getattr(topology, "_lapis_held", None)
+    if memo is None or memo[0] != tables:
+        memo = topology._lapis_held = (tables, topology.held_bytes())
+    return memo[1]
+
+
 def trim_kept_topologies():
     """Drop the oldest kept topologies while there are more than :data:`_TOPOLOGY_CACHE_SIZE`
     or those besides the newest hold more than :data:`_TOPOLOGY_CACHE_BYTES`. Run when a mesh
@@ -138,17 +149,6 @@ def trim_kept_topologies():
 
 #: Quads per block of :func:`_quads_blender_flips`: its scratch rows stay in the CPU cache.
 _QUAD_BLOCK = 32768
-
-
-def _held_bytes(topology):
-    """``topology.held_bytes()``, remembered until its table count changes (walking every kept
-    topology's arrays at each new mesh would cost a multi-object call time quadratic in its
-    number of objects)."""
-    tables = len(topology._cache)
-    memo = getattr(topology, "_lapis_held", None)
-    if memo is None or memo[0] != tables:
-        memo = topology._lapis_held = (tables, topology.held_bytes())
-    return memo[1]
 
 
 def _quads_blender_flips(positions, corner_verts, face_sizes):
@@ -164,7 +164,7 @@ def _quads_blender_flips(positions, corner_verts, face_sizes):
 
     Every call on a quad mesh runs this (smoothing can make a quad concave), so it works on
     coordinate rows block by block and stops at the first quad that may flip: at 1M quads
-    0.28 s with whole-array ``np.cross`` and ``einsum``, now about 0.05 s.
+    0.28 s with whole-array ``np.cross`` and ``einsum``, now 0.08 s.
     """
     quads = np.flatnonzero(face_sizes == 4)
     if len(quads) == 0:
