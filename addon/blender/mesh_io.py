@@ -25,8 +25,8 @@ from ..core.manifold import RobustTopology
 from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
-__all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attribute", "read_point_attributes",
-           "trim_kept_topologies", "write_positions", "write_point_values", "write_point_colors"]
+__all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
+           "write_positions", "write_point_values", "write_point_colors"]
 
 
 @dataclass
@@ -424,11 +424,6 @@ def _read_edit_layer(bm, layer, data_type):
     if data_type == "FLOAT_COLOR":
         return np.array([tuple(v[layer]) for v in bm.verts], dtype=np.float32).reshape(-1, 4)
     return np.fromiter((v[layer] for v in bm.verts), dtype=np.float32, count=len(bm.verts))
-
-
-def read_point_attribute(data, name, data_type):
-    """One attribute of :func:`read_point_attributes`."""
-    return read_point_attributes(data, [(name, data_type)])[0]
 
 
 def _read_point_attribute(mesh, name, data_type):
