@@ -47,6 +47,20 @@ def add_mesh(name, V, F, select=True):
     return obj
 
 
+def set_polygons(mesh, V, corner_verts, face_sizes, calc_edges=False):
+    """Give an empty ``mesh`` vertices ``V (n,3)`` and polygons of any sizes (``corner_verts``,
+    ``face_sizes``), the way scripts can: Blender does not validate them."""
+    sizes = np.asarray(face_sizes, dtype=np.int32)
+    mesh.vertices.add(len(V))
+    mesh.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
+    mesh.loops.add(len(corner_verts))
+    mesh.loops.foreach_set("vertex_index", np.asarray(corner_verts, dtype=np.int32))
+    mesh.polygons.add(len(sizes))
+    mesh.polygons.foreach_set("loop_start", np.cumsum(sizes) - sizes)
+    mesh.polygons.foreach_set("loop_total", sizes)
+    mesh.update(calc_edges=calc_edges)
+
+
 def import_mesh(filename):
     bpy.ops.wm.obj_import(filepath=os.path.join(DATA, filename))
     obj = bpy.context.selected_objects[0]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions,  # noqa: F401
-                              scene, topology)
+                              scene, set_polygons, topology)
 from addon.core.curvature import principal_curvatures
 from addon.core.enhancement import enhance_and_repair
 from addon.core.primitives import icosphere, torus, torus_curvature
@@ -324,19 +324,6 @@ def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene, m
     assert bpy.app.handlers.load_post.count(operators._forget_topologies_after_load) == 1
 
 
-def _rebuild(mesh, V, corner_verts, face_sizes):
-    """Give ``mesh`` new polygons in place (the same datablock, so the same cache key)."""
-    mesh.clear_geometry()
-    mesh.vertices.add(len(V))
-    mesh.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
-    mesh.loops.add(len(corner_verts))
-    mesh.loops.foreach_set("vertex_index", np.asarray(corner_verts, dtype=np.int32))
-    mesh.polygons.add(len(face_sizes))
-    mesh.polygons.foreach_set("loop_start", np.asarray(np.cumsum(face_sizes) - face_sizes, dtype=np.int32))
-    mesh.polygons.foreach_set("loop_total", np.asarray(face_sizes, dtype=np.int32))
-    mesh.update(calc_edges=True)
-
-
 def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
     """The same corner list as four triangles, three quads, a triangle, a quad and a pentagon, then
     with a polygon turned over: each time the connectivity Lapis uses is the mesh's as it is now."""
@@ -348,7 +335,8 @@ def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
     obj = add_mesh("Strip", V, corners.reshape(4, 3))
     for sizes, corner_verts in (([3] * 4, corners), ([4] * 3, corners), ([3, 4, 5], corners),
                                 ([4] * 3, np.r_[corners[:4][::-1], corners[4:]])):
-        _rebuild(obj.data, V, corner_verts, sizes)
+        obj.data.clear_geometry()  # the same datablock, so the same cache key
+        set_polygons(obj.data, V, corner_verts, sizes, calc_edges=True)
         assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
         used = mesh_io._topology_cache[obj.data.as_pointer()]
         np.testing.assert_array_equal(used.face_sizes, sizes)

@@ -9,7 +9,7 @@ docs/robustness.md lists what each case does.
 import numpy as np
 import pytest
 
-from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene  # noqa: F401
+from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene, set_polygons  # noqa: F401
 from addon.core.primitives import icosphere
 
 OPERATORS = [
@@ -319,17 +319,9 @@ def test_nan_refused_with_count_untouched(scene, op, props):
 
 
 def _raw_mesh(name, V, corner_verts, face_sizes):
-    """A mesh made the way scripts can, with no validation: polygons of any size."""
+    """A selected, active object on a mesh made with no validation: polygons of any size."""
     mesh = bpy.data.meshes.new(name)
-    mesh.vertices.add(len(V))
-    mesh.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
-    mesh.loops.add(len(corner_verts))
-    mesh.loops.foreach_set("vertex_index", np.asarray(corner_verts, dtype=np.int32))
-    mesh.polygons.add(len(face_sizes))
-    sizes = np.asarray(face_sizes, dtype=np.int32)
-    mesh.polygons.foreach_set("loop_start", np.cumsum(sizes) - sizes)
-    mesh.polygons.foreach_set("loop_total", sizes)
-    mesh.update()
+    set_polygons(mesh, V, corner_verts, face_sizes)
     obj = bpy.data.objects.new(name, mesh)
     bpy.context.scene.collection.objects.link(obj)
     for other in bpy.context.scene.objects:
