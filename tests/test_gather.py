@@ -1,10 +1,11 @@
-"""addon.core.gather: chunked pull sums equal plain per-owner sums, in any chunking and thread split."""
+"""addon.core.gather: chunked pull sums equal plain per-owner sums, in any chunking and thread split;
+the plan-order blend equals its formula."""
 
 import numpy as np
 import pytest
 
 from addon.core import gather, parallel
-from addon.core.gather import GatherPlan, items_by_owner
+from addon.core.gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 
 
 def test_items_by_owner_lists_each_owner_in_order():
@@ -43,3 +44,38 @@ def test_a_vertex_of_very_high_valence(monkeypatch):
     out = plan.sums(table, np.zeros((301, 3)))
     np.testing.assert_allclose(out[0], table[:5000].sum(axis=0), rtol=1e-12)
     np.testing.assert_array_equal(out[1:], table[5000:])
+
+
+def _random_neighbours(rng, n, k):
+    """``(owner, item)`` pairs: ``k`` random items (vertex ids) of owners ``0..n-4`` (the last three
+    vertices own nothing, as isolated vertices)."""
+    return rng.integers(0, n - 3, k), rng.integers(0, n, k)
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 16384])
+@pytest.mark.parametrize("parts", [1, 3])
+def test_blend_in_plan_order_matches_the_formula(chunk, parts, monkeypatch):
+    """``out = own·x + of_sum·Σ x_j`` per vertex, in plan order; vertices without items get
+    ``own·x``; the same bits for any thread split."""
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    rng = np.random.default_rng(11)
+    n, k = 60, 500
+    owners, items = _random_neighbours(rng, n, k)
+    order_of_items = items_by_owner(owners, n)
+    tables = owner_tables(np.bincount(owners, minlength=n), items[order_of_items])
+    order, rank = plan_order([members for members, _ in tables], n)
+    assert sorted(order) == list(range(n)) and np.all(rank[order] == np.arange(n))
+    plan = ConsecutivePlan([(members, rank[rows]) for members, rows in tables], order, rank, chunk_rows=chunk)
+    assert plan.n_owners == len(np.unique(owners))
+    X = rng.normal(size=(n, 3))
+    own, of_sum = rng.normal(size=(n, 1)), rng.normal(size=(n, 1))
+    sums = np.stack([np.bincount(owners, weights=X[items, c], minlength=n) for c in range(3)], axis=1)
+    expected = own * X + of_sum * sums
+    X_plan = plan.to_plan_order(X)
+    out = plan.blend(X_plan, own[order], of_sum[order], np.full((n, 3), np.nan), parts=parts)
+    np.testing.assert_allclose(plan.from_plan_order(out), expected, rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(plan.from_plan_order(X_plan), X)
+    # Scalars for a coefficient, and no dependence on the split.
+    single = plan.blend(X_plan, -1.0, of_sum[order], np.empty((n, 3)), parts=1)
+    np.testing.assert_array_equal(plan.blend(X_plan, -1.0, of_sum[order], np.empty((n, 3)), parts=parts), single)
+    np.testing.assert_allclose(plan.from_plan_order(single), of_sum * sums - X, rtol=1e-13, atol=1e-13)

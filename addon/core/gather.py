@@ -18,7 +18,7 @@ import numpy as np
 
 from .parallel import map_parts
 
-__all__ = ["GatherPlan", "items_by_owner", "owner_tables"]
+__all__ = ["ConsecutivePlan", "GatherPlan", "cut_into_chunks", "items_by_owner", "owner_tables", "plan_order"]
 
 #: Gathered rows per chunk (a few hundred KB of scratch: stays in the CPU cache).
 CHUNK_ROWS = 16384
@@ -56,6 +56,26 @@ def owner_tables(counts, items):
     return tables
 
 
+def cut_into_chunks(tables, chunk_rows):
+    """``(members (k,), rows (d,k))`` tables cut into chunks of about ``chunk_rows`` rows:
+    a list of ``(d, members (k,), rows (d*k,))``, the rows listed rank by rank, tables and
+    members in the order given."""
+    chunks = []
+    for members, rows in tables:
+        d, count = rows.shape
+        if count == 0:
+            continue
+        k = max(1, chunk_rows // d)
+        # Every full chunk's rows in one copy (one per chunk cost a Python loop of hundreds
+        # of small copies at 1M vertices).
+        full = count // k
+        ranked = np.ascontiguousarray(rows[:, :full * k].reshape(d, full, k).transpose(1, 0, 2)).reshape(full, d * k)
+        chunks += [(d, members[i * k:(i + 1) * k], ranked[i]) for i in range(full)]
+        if full * k < count:
+            chunks.append((d, members[full * k:], np.ascontiguousarray(rows[:, full * k:]).reshape(-1)))
+    return chunks
+
+
 class GatherPlan:
     """Which rows each owner (vertex) sums, arranged for chunked gathers.
 
@@ -76,19 +96,7 @@ class GatherPlan:
         return plan
 
     def _cut_into_chunks(self, tables, chunk_rows):
-        self.chunks = []  # (d, members (k,), rows (d*k,)): rows listed rank by rank
-        for members, rows in tables:
-            d, count = rows.shape
-            if count == 0:
-                continue
-            k = max(1, chunk_rows // d)
-            # Every full chunk's rows in one copy (one per chunk cost a Python loop of hundreds
-            # of small copies at 1M vertices).
-            full = count // k
-            ranked = np.ascontiguousarray(rows[:, :full * k].reshape(d, full, k).transpose(1, 0, 2)).reshape(full, d * k)
-            self.chunks += [(d, members[i * k:(i + 1) * k], ranked[i]) for i in range(full)]
-            if full * k < count:
-                self.chunks.append((d, members[full * k:], np.ascontiguousarray(rows[:, full * k:]).reshape(-1)))
+        self.chunks = cut_into_chunks(tables, chunk_rows)  # (d, members (k,), rows (d*k,))
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
         self.n_owners = sum(len(m) for _, m, _ in self.chunks)  # owners whose sums are written
@@ -133,4 +141,85 @@ class GatherPlan:
                     out[r][members] = np.add.reduce(g, axis=0)
 
         map_parts(run, range(parts))
+        return out
+
+
+def plan_order(members, n):
+    """``(order, rank)``, both ``(n,) int64``: the vertices renumbered so that the owners of
+    ``members`` (a list of ``(k,)`` arrays, every owner in at most one) come first, array by
+    array, then every other vertex. ``order[i]`` is the vertex at plan position ``i``,
+    ``rank`` its inverse."""
+    owners = np.concatenate(members) if members else np.empty(0, dtype=np.int64)
+    others = np.ones(n, dtype=bool)
+    others[owners] = False
+    order = np.concatenate((owners, np.flatnonzero(others))).astype(np.int64, copy=False)
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n, dtype=np.int64)
+    return order, rank
+
+
+class ConsecutivePlan:
+    """A plan whose items are rows of the owners themselves (each vertex sums its neighbours'
+    positions), on vertices renumbered so that every chunk's owners are consecutive: *plan
+    order* (:func:`plan_order`).
+
+    An iteration keeps its positions in plan order (:meth:`to_plan_order`,
+    :meth:`from_plan_order`, once per call) and does its whole update ``x' = a·x + b·Σ x_j`` while
+    a chunk is in the CPU cache (:meth:`blend`): the chunk's own rows are one slice read and one
+    slice written, instead of a gather and a scatter per chunk plus four passes over all
+    vertices for the division, subtraction, scaling and addition.
+
+    ``tables``: ``(members (k,), rows (d,k))`` as :func:`owner_tables` gives, the members as
+    vertex ids and the rows already in plan order; ``order, rank`` from :func:`plan_order` of
+    the tables' members. ``n_owners``: how many vertices have items (plan positions
+    ``0..n_owners-1``).
+    """
+
+    def __init__(self, tables, order, rank, chunk_rows=None):
+        self.order, self.rank = order, rank
+        self.chunks = []  # (d, start, stop, rows (d*k,) in plan order, rank by rank)
+        self.n_owners = 0
+        for d, members, rows in cut_into_chunks(tables, chunk_rows or CHUNK_ROWS):
+            self.chunks.append((d, self.n_owners, self.n_owners + len(members), rows))
+            self.n_owners += len(members)
+        self.max_rows = max((len(rows) for *_, rows in self.chunks), default=0)
+        self.max_members = max((stop - start for _, start, stop, _ in self.chunks), default=0)
+
+    def to_plan_order(self, V, out=None):
+        """``V: (n,w)`` rows in plan order (a copy)."""
+        return np.take(V, self.order, axis=0, out=out, mode="clip")
+
+    def from_plan_order(self, X, out=None):
+        """``X: (n,w)`` in plan order back in vertex order (a copy)."""
+        return np.take(X, self.rank, axis=0, out=out, mode="clip")
+
+    def blend(self, X, own, of_sum, out, parts=1):
+        """``out[i] = own[i]·X[i] + of_sum[i]·Σ_j X[j]`` over the items ``j`` of every row ``i``
+        (vertices without items: ``own[i]·X[i]``), all in plan order.
+
+        ``X, out: (n,w)`` float64, distinct arrays; ``own, of_sum``: ``(n,1)`` float64 in plan
+        order, or scalars. ``parts > 1`` spreads the chunks over threads (each writes only its
+        own rows: the result does not depend on ``parts``). Returns ``out``.
+        """
+        width = X.shape[1]
+        bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
+
+        def rows_of(coefficient, start, stop):
+            return coefficient if np.ndim(coefficient) == 0 else coefficient[start:stop]
+
+        def run(p):
+            gathered = np.empty((self.max_rows, width))
+            total = np.empty((self.max_members, width))
+            scaled = np.empty((self.max_members, width))
+            for d, start, stop, rows in self.chunks[bounds[p]:bounds[p + 1]]:
+                k = stop - start
+                g = np.take(X, rows, axis=0, out=gathered[:len(rows)], mode="clip").reshape(d, k * width)
+                s = np.add.reduce(g, axis=0, out=total[:k].reshape(-1)).reshape(k, width)
+                s *= rows_of(of_sum, start, stop)
+                mine = np.multiply(X[start:stop], rows_of(own, start, stop), out=scaled[:k])
+                np.add(s, mine, out=out[start:stop])
+
+        map_parts(run, range(parts))
+        tail = slice(self.n_owners, len(X))
+        np.multiply(X[tail], rows_of(own, tail.start, tail.stop), out=out[tail])
         return out

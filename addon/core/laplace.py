@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from .fans import fan_walk
-from .gather import GatherPlan, items_by_owner, owner_tables
+from .gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 from .parallel import map_parts, part_slices, sum_parts
 from .topology import corner_index_by_part
 
@@ -323,29 +323,50 @@ def _walked_and_rest(topology):
     return walk.tables, rest
 
 
-def neighbour_plan(topology):
-    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours (cached with the topology).
+def _neighbour_tables(topology):
+    """``(walked, others)``: ``(members (k,), rows (d,k))`` tables of the vertices' edge
+    neighbours. ``walked`` lists corners (a neighbour is ``corner_verts[next_corner[c]]``),
+    ``others`` vertex ids.
 
     Around a vertex the fan walk visited, the corners' next corners are its neighbours, each
     once (every edge there has exactly two polygons): no sort of the edges. The other vertices'
     neighbours come from the edge table.
     """
+    n = topology.n_vertices
+    walked, rest = _walked_and_rest(topology)
+    others = []
+    if rest.any():
+        edges = topology.edges  # (E,2), a < b, sorted by (a, b)
+        edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
+        counts = np.bincount(edges.reshape(-1), minlength=n)
+        # Those edges also list their walked ends' neighbours, in part: leave them out.
+        keep = np.repeat(rest, counts)
+        others = owner_tables(np.where(rest, counts, 0), _neighbours_by_vertex(edges, n)[keep])
+    return walked, others
+
+
+def neighbour_plan(topology):
+    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours, in vertex ids (built anew
+    each call; the evaluations and iterations use :func:`uniform_plan`)."""
+    walked, others = _neighbour_tables(topology)
+    cv, next_corner = topology.corner_verts, topology.next_corner
+    tables = [(members, _map_in_parts(lambda c: cv[next_corner[c]], corners)) for members, corners in walked]
+    return GatherPlan.from_tables(tables + others)
+
+
+def uniform_plan(topology):
+    """The vertices' edge neighbours as a :class:`~.gather.ConsecutivePlan` (in plan order),
+    cached with the topology: what the uniform Laplacian's evaluations and iterations run on."""
 
     def build():
-        n = topology.n_vertices
-        tables, rest = _walked_and_rest(topology)
+        walked, others = _neighbour_tables(topology)
+        order, rank = plan_order([members for members, _ in walked + others], topology.n_vertices)
         cv, next_corner = topology.corner_verts, topology.next_corner
-        tables = [(members, _map_in_parts(lambda c: cv[next_corner[c]], corners)) for members, corners in tables]
-        if rest.any():
-            edges = topology.edges  # (E,2), a < b, sorted by (a, b)
-            edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
-            counts = np.bincount(edges.reshape(-1), minlength=n)
-            # Those edges also list their walked ends' neighbours, in part: leave them out.
-            keep = np.repeat(rest, counts)
-            tables += owner_tables(np.where(rest, counts, 0), _neighbours_by_vertex(edges, n)[keep])
-        return GatherPlan.from_tables(tables)
+        tables = [(members, _map_in_parts(lambda c: rank[cv[next_corner[c]]], corners)) for members, corners in walked]
+        tables += [(members, _map_in_parts(lambda v: rank[v], rows)) for members, rows in others]
+        return ConsecutivePlan(tables, order, rank)
 
-    return topology._cached("neighbour_plan", build)
+    return topology._cached("uniform_plan", build)
 
 
 def corner_plan(topology):
@@ -404,19 +425,20 @@ def _uniform_laplacian_soa(X, topology, work):
 def uniform_laplacian_points(P, topology, work):
     """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbour.
 
-    The iterations' kernel: each vertex gathers its neighbours' rows of ``P`` and adds them
-    chunk by chunk (:func:`neighbour_plan`, :mod:`.gather`): 50 instead of 100 ms per
-    evaluation at 1M. Working on the ``(n,3)`` points themselves needs no transposed copies.
+    One evaluation on the :func:`uniform_plan` (each vertex gathers its neighbours' rows and
+    adds them chunk by chunk, :mod:`.gather`), as ``L = (1/N)·Σ x_j - x``. The smoothers' iterations
+    run the same plan on positions kept in plan order (:func:`.smoothing.smooth_uniform`).
     Returns ``(L, defined)``; ``L`` is one of ``work``'s arrays.
     """
+    plan = uniform_plan(topology)
     valence = topology.valence
     defined = valence > 0
-    all_defined = defined.all()
-    L = work.get("uniform_laplacian_points", P.shape)
-    neighbour_plan(topology).sums(P, L)  # (rows of vertices without neighbours: left as they were)
-    np.divide(L, (valence if all_defined else np.maximum(valence, 1))[:, None], out=L)
-    L -= P
-    if not all_defined:
+    inverse_valence = work.get("inverse_valence", (len(valence), 1))
+    np.divide(1.0, np.maximum(valence, 1)[plan.order, None], out=inverse_valence)
+    ordered = plan.to_plan_order(P, work.get("plan_order_points", P.shape))
+    L_ordered = plan.blend(ordered, -1.0, inverse_valence, work.get("plan_order_laplacian", P.shape))
+    L = plan.from_plan_order(L_ordered, work.get("uniform_laplacian_points", P.shape))
+    if not defined.all():
         L[~defined] = 0.0
     return L, defined
 
@@ -428,7 +450,7 @@ def uniform_laplacian(V, topology):
     neighbours are undefined and get ``L = 0``.
     """
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
-    if "neighbour_plan" in getattr(topology, "_cache", {}):
+    if "uniform_plan" in getattr(topology, "_cache", {}):
         return uniform_laplacian_points(np.ascontiguousarray(V, dtype=np.float64), topology, Workspace())
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
     L, defined = _uniform_laplacian_soa(X, topology, Workspace())

@@ -19,9 +19,10 @@ import numpy as np
 from .laplace import (
     Workspace,
     cotan_direction_pull,
-    uniform_laplacian_points,
     check_finite,
+    uniform_plan,
 )
+from .parallel import THREADS, part_slices
 
 __all__ = ["METHODS", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
 
@@ -53,47 +54,42 @@ def _check_parameters(iterations, step):
     return iterations, step
 
 
-def _iterate(V, topology, iterations, step, weights, progress, direction_of, points=False):
+def _iterate(V, topology, iterations, step, weights, progress, direction_of):
     """Jacobi iterations ``x += step · w · direction_of(x)`` (see :func:`_iterate_steps`)."""
     iterations, step = _check_parameters(iterations, step)
     return _iterate_steps(V, topology, iterations, (step,), weights, progress, direction_of,
                           (f"smoothing diverged (step {step:g}, {iterations} iterations)",
-                           "use a step between 0 and 1"), points)
+                           "use a step between 0 and 1"))
 
 
-def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged, points=False):
+def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged):
     """Jacobi iterations; each applies ``x += s · w · direction_of(x)`` for every factor ``s`` of
     ``steps`` in turn, each from the previous positions (Taubin: ``(λ, μ)``).
 
-    Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate), or with
-    ``points=True`` as ``X: (n,3)``, and ``direction_of(X, workspace)`` returns a direction of
-    the same shape; both reuse the workspace's arrays, so an iteration allocates almost
-    nothing. ``diverged``: ``(what, advice)`` of the :func:`refuse_non_finite` message.
+    Positions are kept as ``X: (3,n)`` (one contiguous row per coordinate), and
+    ``direction_of(X, workspace)`` returns a ``(3,n)`` direction; both reuse the workspace's
+    arrays, so an iteration allocates almost nothing. ``diverged``: ``(what, advice)`` of the
+    :func:`refuse_non_finite` message.
     """
     V = check_finite(V)
-    X = V.copy() if points else np.ascontiguousarray(V.T)  # a copy: the input is not modified
+    X = np.ascontiguousarray(V.T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
     moving = w > 0.0
     all_move = moving.all()
     factors = [s * w for s in steps]
-    delta = np.zeros(X.shape if points else len(w))  # stays 0 where a vertex does not move
+    delta = np.zeros(len(w))  # stays 0 where a vertex does not move
     work = Workspace()
     with np.errstate(over="ignore", invalid="ignore"):
         for i in range(iterations):
             for factor in factors:
                 L = direction_of(X, work)
-                # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
-                if points:
-                    np.multiply(factor[:, None], L, out=delta, where=True if all_move else moving[:, None])
-                    X += delta
-                    continue
                 for c in range(3):
+                    # Masked only when some vertices are pinned (a pinned vertex stays bit-exact).
                     np.multiply(factor, L[c], out=delta, where=True if all_move else moving)
                     X[c] += delta
             if progress is not None:
                 progress(i + 1, iterations)
-    if not points:
-        X = np.ascontiguousarray(X.T)
+    X = np.ascontiguousarray(X.T)
     # Only reachable with factors far outside (0, 1]: refuse rather than return inf/NaN.
     refuse_non_finite(X, *diverged)
     return X
@@ -109,6 +105,34 @@ def refuse_non_finite(X, what, advice):
                      f"coordinates; {advice}")
 
 
+def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged):
+    """:func:`_iterate_steps` with the uniform Laplacian, each step done in one pass per chunk.
+
+    ``x + s·w·((1/N)·Σ x_j - x)`` is computed as ``(1 - s·w)·x + (s·w/N)·Σ x_j`` on positions
+    kept in plan order (:class:`~.gather.ConsecutivePlan`): each chunk gathers its neighbours,
+    adds them and writes its vertices' new rows while they are in the CPU cache. The same
+    numbers up to rounding in the last bits; a vertex with ``w = 0`` keeps its exact position.
+    """
+    V = check_finite(V)
+    plan = uniform_plan(topology)
+    w = movable_weights(topology, weights)[plan.order]
+    of_neighbours = w / np.maximum(topology.valence, 1)[plan.order]
+    coefficients = [((1.0 - s * w)[:, None], (s * of_neighbours)[:, None]) for s in steps]
+    parts = min(THREADS, len(part_slices(plan.n_owners * 6)))  # results do not depend on it
+    X = plan.to_plan_order(V)
+    Y = np.empty_like(X)
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i in range(iterations):
+            for own, of_sum in coefficients:
+                plan.blend(X, own, of_sum, out=Y, parts=parts)
+                X, Y = Y, X
+            if progress is not None:
+                progress(i + 1, iterations)
+    X = plan.from_plan_order(X, out=Y)
+    refuse_non_finite(X, *diverged)
+    return X
+
+
 def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=None):
     """Uniform Laplacian smoothing: ``x' = x + λ L_U(v)``, ``iterations`` times.
 
@@ -117,10 +141,10 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     ``progress(i, iterations)`` is called after each iteration.
     """
 
-    def direction_of(P, work):
-        return uniform_laplacian_points(P, topology, work)[0]
-
-    return _iterate(V, topology, iterations, step, weights, progress, direction_of, points=True)
+    iterations, step = _check_parameters(iterations, step)
+    return _iterate_uniform(V, topology, iterations, (step,), weights, progress,
+                            (f"smoothing diverged (step {step:g}, {iterations} iterations)",
+                             "use a step between 0 and 1"))
 
 
 def cotan_step_direction(X, topology):

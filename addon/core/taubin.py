@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import cotan_direction_pull, uniform_laplacian_points
-from .smoothing import _iterate_steps
+from .laplace import cotan_direction_pull
+from .smoothing import _iterate_steps, _iterate_uniform
 
 __all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
 
@@ -109,12 +109,12 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         if not (np.isfinite(mu) and mu < -lam):
             raise ValueError(f"mu must be a finite number below -lambda = {-lam:g}, not {mu}")
 
+    diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
+                "use lambda ≤ 1 and a small pass band")
     if method == "UNIFORM":
-        def direction_of(P, work):
-            return uniform_laplacian_points(P, topology, work)[0]
-    else:
-        def direction_of(X, work):
-            return cotan_direction_pull(X, topology, work)
-    return _iterate_steps(V, topology, iterations, (lam, mu), weights, progress, direction_of,
-                          (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
-                           "use lambda ≤ 1 and a small pass band"), points=method == "UNIFORM")
+        return _iterate_uniform(V, topology, iterations, (lam, mu), weights, progress, diverged)
+
+    def direction_of(X, work):
+        return cotan_direction_pull(X, topology, work)
+
+    return _iterate_steps(V, topology, iterations, (lam, mu), weights, progress, direction_of, diverged)

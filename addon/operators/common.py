@@ -90,11 +90,11 @@ def defect_notes(data, orientation_matters=False, coincident=False):
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).
 PREPARATIONS = {
     "corner_plan": lambda data: laplace.corner_plan(data.topology),  # curvature, Laplace-Beltrami
-    "neighbour_plan": lambda data: laplace.neighbour_plan(data.topology),  # uniform iterations
+    "uniform_plan": lambda data: laplace.uniform_plan(data.topology),  # uniform iterations
 }
 
 #: What the smoothers of each method iterate with.
-SMOOTHING_PREPARATIONS = {"UNIFORM": ("neighbour_plan",), "COTAN": ("corner_plan",)}
+SMOOTHING_PREPARATIONS = {"UNIFORM": ("uniform_plan",), "COTAN": ("corner_plan",)}
 
 
 def prepare_topologies(loaded, orientation_matters=False, coincident=False, prepare=()):

@@ -41,7 +41,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, need_selection=True,
-                               prepare=("neighbour_plan",) + SMOOTHING_PREPARATIONS[self.method])
+                               prepare=("uniform_plan",) + SMOOTHING_PREPARATIONS[self.method])
         if targets is None:
             return {"CANCELLED"}
         weights = [vertex_weights(self, data) for data in targets]
