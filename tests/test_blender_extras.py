@@ -324,6 +324,34 @@ def test_kept_connectivity_is_dropped_when_a_file_loads_but_not_on_undo(scene, m
     assert bpy.app.handlers.load_post.count(operators._forget_topologies_after_load) == 1
 
 
+def test_memory_kept_for_the_next_call_is_returned_when_lapis_is_idle(scene, monkeypatch):
+    """After an operator the freed heap is kept for the next call; Blender's UI gives it back
+    once Lapis has been idle for RETURN_MEMORY_WHEN_IDLE seconds (a timer), and disabling
+    Lapis stops that timer."""
+    import addon
+    from addon import operators
+    from addon.operators import common
+
+    returned = []
+    monkeypatch.setattr(common, "return_freed_memory", lambda: returned.append(True))
+    V, F = icosphere(2)
+    add_mesh("Sphere", V, F)
+    assert bpy.ops.mesh.lapis_smooth(iterations=1) == {"FINISHED"}
+    assert not bpy.app.timers.is_registered(common._return_memory_if_idle)  # background: kept
+    monkeypatch.setattr(common, "_timers_run", lambda: True)  # as in Blender's UI
+    assert bpy.ops.mesh.lapis_smooth(iterations=1) == {"FINISHED"}
+    assert bpy.app.timers.is_registered(common._return_memory_if_idle)
+    # Called back early (another call came in since): it asks to be called again, later.
+    wait = common._return_memory_if_idle()
+    assert wait is not None and 0 < wait <= common.RETURN_MEMORY_WHEN_IDLE and not returned
+    monkeypatch.setattr(common, "_last_call", common._last_call - common.RETURN_MEMORY_WHEN_IDLE)
+    assert common._return_memory_if_idle() is None and returned == [True]
+    addon.unregister()
+    assert not bpy.app.timers.is_registered(common._return_memory_if_idle)
+    addon.register()
+    assert operators.common is common
+
+
 def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
     """The same corner list as four triangles, three quads, a triangle, a quad and a pentagon, then
     with a polygon turned over: each time the connectivity Lapis uses is the mesh's as it is now."""

@@ -16,18 +16,20 @@ def test_glibc_is_found_on_linux():
     assert memory._glibc is not None
 
 
-def test_nesting_restores_the_defaults_once(monkeypatch):
+def test_nesting_restores_mmap_once_and_keeps_the_freed_heap(monkeypatch):
     calls = []
     monkeypatch.setattr(memory, "_glibc", (lambda p, v: calls.append((p, v)) or 1,
                                            lambda pad: calls.append(("trim", pad)) or 1))
     with reuse_freed_memory():
         with reuse_freed_memory():
             assert memory._depth == 2
-        assert ("trim", 0) not in calls
+        assert len(calls) == 2
     assert memory._depth == 0
+    # Big blocks are mmap'ed again; the heap is not trimmed: the next call reuses it.
     assert calls == [(memory._M_MMAP_THRESHOLD, memory._LARGE), (memory._M_TRIM_THRESHOLD, memory._LARGE),
-                     (memory._M_TRIM_THRESHOLD, memory._DEFAULT_TRIM_THRESHOLD),
-                     (memory._M_MMAP_THRESHOLD, memory._DEFAULT_MMAP_THRESHOLD), ("trim", 0)]
+                     (memory._M_MMAP_THRESHOLD, memory._DEFAULT_MMAP_THRESHOLD)]
+    memory.return_freed_memory()
+    assert calls[3:] == [(memory._M_TRIM_THRESHOLD, memory._DEFAULT_TRIM_THRESHOLD), ("trim", 0)]
 
 
 def test_restored_after_an_exception():
@@ -87,6 +89,35 @@ def test_return_freed_memory_waits_while_memory_is_reused(monkeypatch):
     with reuse_freed_memory():
         memory.return_freed_memory()
         assert calls == []
-    assert calls == [0]  # once, on leaving
+    assert calls == []  # kept on leaving
     memory.return_freed_memory()
-    assert calls == [0, 0]
+    assert calls == [0]
+
+
+def _minor_faults():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
+def test_the_next_call_reuses_the_kept_memory_without_page_faults():
+    """What keeping the freed heap is for: a second call's big temporaries need no new pages."""
+    if memory._glibc is None or not sys.platform.startswith("linux"):
+        pytest.skip("glibc only")
+    size = 64 << 20
+    memory.return_freed_memory()
+
+    def call():
+        with reuse_freed_memory():
+            faults = _minor_faults()
+            a = np.ones(size // 8)
+            a += 1.0
+            return _minor_faults() - faults
+
+    try:
+        first = call()
+        second = call()
+    finally:
+        memory.return_freed_memory()
+    assert first > 1000 or first > 10 * max(second, 1), first  # 4 KB pages, or huge pages
+    assert second < 0.1 * first, (first, second)

@@ -1,13 +1,20 @@
-"""Keep freed memory for reuse while a large computation runs (glibc only; elsewhere a no-op).
+"""Keep freed memory for reuse by large computations (glibc only; elsewhere a no-op).
 
 Why: glibc's ``malloc`` serves every block above 32 MB (and, until it adapts, above
 128 KB) with a fresh ``mmap`` and gives it back with ``munmap`` when numpy frees it.
-Each new temporary array then pays one page fault per 4 KB page before its first
-use: measured here, a fresh 48 MB array costs 18.7 ms to fill against 5.9 ms for a
-reused one, and at a million vertices the kernels make hundreds of such temporaries.
-Inside :func:`reuse_freed_memory` big blocks come from the heap and freed ones stay
-there for the next temporary; on leaving, the defaults are set back and the free heap
-is returned to the system (``malloc_trim``), so Blender holds no more memory than before.
+Each new temporary array then pays its page faults before its first use: measured here,
+a fresh 48 MB array costs 18.7 ms to fill against 5.9 ms for a reused one, and at a
+million vertices the kernels make hundreds of such temporaries. Inside
+:func:`reuse_freed_memory` big blocks come from the heap and freed ones stay there for
+the next temporary.
+
+On leaving, new big blocks are ``mmap``'ed again, but the freed heap is *kept* for the next
+call until :func:`return_freed_memory` gives it back to the system. Returning it after
+every call made the next one fault its pages in again, and on this VM that was not only
+slow but erratic: numpy asks for huge pages, and refaulting them cost 0.1 s in one call and
+1.1–1.5 s of kernel time in the next (a 1M-vertex curvature call: 0.25 s or 1.2 s for the
+same sums). The Blender layer returns the memory when a file loads, when Lapis is disabled
+and, in Blender's UI, after a short idle time.
 
 Other allocators (macOS, Windows, a Blender built with jemalloc, musl) are left alone.
 """
@@ -55,8 +62,9 @@ _glibc = _load_glibc()
 def reuse_freed_memory():
     """Context manager: inside it, freed numpy arrays are reused instead of returned to the system.
 
-    Re-entrant and thread-safe (the outermost use restores the defaults). Results do not
-    depend on it; only the time spent in page faults does.
+    Re-entrant and thread-safe. The outermost use restores ``mmap`` for big blocks on leaving
+    and keeps the freed heap for the next use, until :func:`return_freed_memory`. Results do
+    not depend on it; only the time spent in page faults does.
     """
     global _depth
     if _glibc is None:
@@ -75,21 +83,22 @@ def reuse_freed_memory():
         with _lock:
             _depth -= 1
             if _depth == 0:
-                mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
                 mallopt(_M_MMAP_THRESHOLD, _DEFAULT_MMAP_THRESHOLD)
-                malloc_trim(0)
+                # _M_TRIM_THRESHOLD stays large: the freed heap is kept (see the module's doc).
 
 
 def return_freed_memory():
-    """Give the heap's free pages back to the system (``malloc_trim``); a no-op inside
-    :func:`reuse_freed_memory`, which does it on leaving, and off glibc.
+    """Give the heap's free pages back to the system (``malloc_trim``) and let glibc trim it
+    again as usual; a no-op inside :func:`reuse_freed_memory`, and off glibc.
 
-    Why: arrays made inside :func:`reuse_freed_memory` live on the heap, and freeing them
-    later (e.g. the kept connectivity, when a file loads) returns their pages only to the
-    heap, not to the system: measured here, 0.65 GB of a 1M-vertex mesh's stayed resident.
+    Arrays made inside :func:`reuse_freed_memory` live on the heap, and freeing them returns
+    their pages only to the heap: measured here, 0.65 GB of a 1M-vertex mesh's kept
+    connectivity stayed resident after it was dropped, until this call.
     """
     if _glibc is None:
         return
+    mallopt, malloc_trim = _glibc
     with _lock:
         if _depth == 0:
-            _glibc[1](0)
+            mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
+            malloc_trim(0)

@@ -3,6 +3,7 @@
 import bpy
 
 from ..blender import mesh_io
+from .common import stop_returning_memory
 from .curvature import MESH_OT_lapis_curvature
 from .enhance import MESH_OT_lapis_enhance
 from .enhance_live import MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop
@@ -33,5 +34,6 @@ def register():
 def unregister():
     if _forget_topologies_after_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_forget_topologies_after_load)
-    mesh_io.forget_topologies()
+    stop_returning_memory()
+    mesh_io.forget_topologies()  # and the memory kept for the next call
     _unregister_classes()

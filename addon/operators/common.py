@@ -8,7 +8,7 @@ import numpy as np
 
 from ..blender.mesh_io import read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
-from ..core.memory import reuse_freed_memory
+from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
 __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARATIONS", "reusing_memory",
@@ -218,22 +218,65 @@ def typed(value):
     return float(str(np.float32(value)))
 
 
+#: Seconds without a Lapis call after which Blender's UI gives the memory kept for the next call
+#: back to the system (:func:`..core.memory.return_freed_memory`). Scripts and ``--background``
+#: jobs, where timers do not run, keep it until a file loads or Lapis is disabled.
+RETURN_MEMORY_WHEN_IDLE = 30.0
+
+_last_call = 0.0
+
+
+def _return_memory_if_idle():
+    """Timer: return the kept memory once Lapis has been idle long enough (else check again then)."""
+    idle = time.monotonic() - _last_call
+    if idle < RETURN_MEMORY_WHEN_IDLE:
+        return RETURN_MEMORY_WHEN_IDLE - idle
+    return_freed_memory()
+    return None
+
+
+def _timers_run():
+    """Blender's UI runs timers; ``--background`` and the ``bpy`` module do not (and bpy 4.2
+    crashes on exit with one still registered)."""
+    return not bpy.app.background
+
+
+def _kept_memory_returned_when_idle():
+    global _last_call
+    _last_call = time.monotonic()
+    if _timers_run() and not bpy.app.timers.is_registered(_return_memory_if_idle):
+        bpy.app.timers.register(_return_memory_if_idle, first_interval=RETURN_MEMORY_WHEN_IDLE)
+
+
+def stop_returning_memory():
+    """Unregister the idle timer (Lapis disabled; the memory is returned right away instead)."""
+    if bpy.app.timers.is_registered(_return_memory_if_idle):
+        bpy.app.timers.unregister(_return_memory_if_idle)
+
+
 def reusing_memory(method):
     """Decorator for ``execute(self, context)`` / ``invoke(self, context, event)``: big temporaries
-    reuse freed memory (:mod:`..core.memory`). Blender checks the argument count, so it is kept."""
+    reuse freed memory (:mod:`..core.memory`), kept for the next call until Lapis is idle
+    (:data:`RETURN_MEMORY_WHEN_IDLE`). Blender checks the argument count, so it is kept."""
     if method.__code__.co_argcount == 3:
 
         @functools.wraps(method)
         def invoke(self, context, event):
-            with reuse_freed_memory():
-                return method(self, context, event)
+            try:
+                with reuse_freed_memory():
+                    return method(self, context, event)
+            finally:
+                _kept_memory_returned_when_idle()
 
         return invoke
 
     @functools.wraps(method)
     def execute(self, context):
-        with reuse_freed_memory():
-            return method(self, context)
+        try:
+            with reuse_freed_memory():
+                return method(self, context)
+        finally:
+            _kept_memory_returned_when_idle()
 
     return execute
 
