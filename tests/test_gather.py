@@ -66,7 +66,7 @@ def test_blend_in_plan_order_matches_the_formula(chunk, parts, monkeypatch):
     order, rank = plan_order([members for members, _ in tables], n)
     assert sorted(order) == list(range(n)) and np.all(rank[order] == np.arange(n))
     plan = ConsecutivePlan([(members, rank[rows]) for members, rows in tables], order, rank, chunk_rows=chunk)
-    assert plan.n_owners == len(np.unique(owners))
+    assert plan.n_owners == len(np.unique(owners)) and plan.n_items == k
     X = rng.normal(size=(n, 3))
     own, of_sum = rng.normal(size=(n, 1)), rng.normal(size=(n, 1))
     sums = np.stack([np.bincount(owners, weights=X[items, c], minlength=n) for c in range(3)], axis=1)

@@ -172,7 +172,7 @@ class ConsecutivePlan:
     ``tables``: ``(members (k,), rows (d,k))`` as :func:`owner_tables` gives, the members as
     vertex ids and the rows already in plan order; ``order, rank`` from :func:`plan_order` of
     the tables' members. ``n_owners``: how many vertices have items (plan positions
-    ``0..n_owners-1``).
+    ``0..n_owners-1``); ``n_items``: how many items they have in all.
     """
 
     def __init__(self, tables, order, rank, chunk_rows=None):
@@ -184,6 +184,7 @@ class ConsecutivePlan:
             self.n_owners += len(members)
         self.max_rows = max((len(rows) for *_, rows in self.chunks), default=0)
         self.max_members = max((stop - start for _, start, stop, _ in self.chunks), default=0)
+        self.n_items = sum(len(rows) for *_, rows in self.chunks)
 
     def to_plan_order(self, V, out=None):
         """``V: (n,w)`` rows in plan order (a copy)."""

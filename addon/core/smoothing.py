@@ -118,7 +118,7 @@ def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged
     w = movable_weights(topology, weights)[plan.order]
     of_neighbours = w / np.maximum(topology.valence, 1)[plan.order]
     coefficients = [((1.0 - s * w)[:, None], (s * of_neighbours)[:, None]) for s in steps]
-    parts = min(THREADS, len(part_slices(plan.n_owners * 6)))  # results do not depend on it
+    parts = min(THREADS, len(part_slices(plan.n_items)))  # results do not depend on it
     X = plan.to_plan_order(V)
     Y = np.empty_like(X)
     with np.errstate(over="ignore", invalid="ignore"):
