@@ -12,7 +12,7 @@ On leaving, new big blocks are ``mmap``'ed again, but the freed heap is *kept* f
 call until :func:`return_freed_memory` gives it back to the system. Returning it after
 every call made the next one fault its pages in again, and on this VM that was not only
 slow but erratic: numpy asks for huge pages, and refaulting them cost 0.1 s in one call and
-1.1–1.5 s of kernel time in the next (a 1M-vertex curvature call: 0.25 s or 1.2 s for the
+1–1.9 s of kernel time in another (a 1M-vertex curvature call: 0.25 s or 1.2 s for the
 same sums). The Blender layer returns the memory when a file loads, when Lapis is disabled
 and, in Blender's UI, after a short idle time.
 
