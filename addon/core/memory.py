@@ -9,11 +9,11 @@ million vertices the kernels make hundreds of such temporaries. Inside
 the next temporary.
 
 On leaving, new big blocks are ``mmap``'ed again, but the freed heap is *kept* for the next
-call until :func:`return_freed_memory` gives it back to the system. Returning it after
-every call made the next one fault its pages in again, and on this VM that was not only
-slow but erratic: numpy asks for huge pages, and refaulting them cost 0.1 s in one call and
-1–1.9 s of kernel time in another (a 1M-vertex curvature call: 0.25 s or 1.2 s for the
-same sums). The Blender layer returns the memory when a file loads, when Lapis is disabled
+call until :func:`return_freed_memory` gives it back to the system (meanwhile glibc does not
+trim the heap on its own either, for anyone's frees). Returning it after every call made the
+next one fault its pages in again, and on this VM that was not only slow but erratic: numpy
+asks for huge pages, and refaulting them cost 0.1 s in one call and 1–1.9 s of kernel time
+in another (a 1M-vertex curvature call: 0.25 s or 1.2 s for the same sums). The Blender layer returns the memory when a file loads, when Lapis is disabled
 and, in Blender's UI, after a short idle time.
 
 Other allocators (macOS, Windows, a Blender built with jemalloc, musl) are left alone.
