@@ -116,9 +116,10 @@ def warm_memory(megabytes):
 
 
 def measure(fn, repeat, before=None):
-    """Best wall time of ``repeat`` calls of ``fn()``, the peak memory (MB) above the process's
-    memory just before a call, and the first call's result. ``before()`` runs untimed before each."""
-    best, peak, result = float("inf"), None, None
+    """Best and median wall time of ``repeat`` calls of ``fn()``, the peak memory (MB) above the
+    process's memory just before a call, and the first call's result. ``before()`` runs untimed
+    before each."""
+    times, peak, result = [], None, None
     for r in range(repeat):
         if before is not None:
             before()
@@ -131,11 +132,11 @@ def measure(fn, repeat, before=None):
         top = _status_mb("VmHWM")
         if can_reset and base is not None and top is not None:
             peak = max(peak or 0.0, top - base)
-        best = min(best, elapsed)
+        times.append(elapsed)
         if r == 0:
             result = out
         del out
-    return best, peak, result
+    return min(times), float(np.median(times)), peak, result
 
 
 class Recorder:
@@ -146,8 +147,8 @@ class Recorder:
         self.rows, self.arrays, self.notes = [], {}, []
 
     def time(self, op, impl, fn, repeat, before=None, keep=None):
-        seconds, peak, result = measure(fn, repeat, before)
-        self.rows.append({"op": op, "impl": impl, "seconds": seconds, "peak_mb": peak})
+        seconds, median, peak, result = measure(fn, repeat, before)
+        self.rows.append({"op": op, "impl": impl, "seconds": seconds, "median_seconds": median, "peak_mb": peak})
         print(f"  [{self.name}] {OPERATIONS[op]:<36} {impl:<34} {seconds:8.3f} s", flush=True)
         if keep is not None and result is not None:
             for key, value in keep(result).items():
@@ -529,8 +530,8 @@ def print_size_table(size, rows):
     major, minor = torus_grid(size)
     n, m = major * minor, 2 * major * minor
     print(f"\n=== torus {n:,} vertices, {m:,} triangles ({major} x {minor}) ===")
-    header = (f"{'operation':<36} {'implementation':<62} {'time s':>8} {'peak MB':>8} "
-              f"{'op/this':>8}  target")
+    header = (f"{'operation':<36} {'implementation':<62} {'time s':>8} {'median':>8} {'peak MB':>8} "
+              f"{'op/this':>8}  target (median ratio)")
     print(header)
     print("-" * len(header))
     summary = {}
@@ -552,9 +553,13 @@ def print_size_table(size, rows):
             if op in TARGETS and TARGETS[op][0] == impl and "lapis_op" in by_impl:
                 limit = TARGETS[op][1]
                 target = f"<= {limit:.2f} {'met' if ratio <= limit else 'NOT MET'}"
+                medians = lapis.get("median_seconds"), r.get("median_seconds")
+                if None not in medians and medians[1] > 0:
+                    target += f" ({medians[0] / medians[1]:.2f})"
                 summary[op] = (ratio, limit)
             peak = f"{r['peak_mb']:8.0f}" if r["peak_mb"] is not None else "       -"
-            print(f"{title if i == 0 else '':<36} {label[:62]:<62} {fmt_seconds(r['seconds'])} {peak} "
+            print(f"{title if i == 0 else '':<36} {label[:62]:<62} {fmt_seconds(r['seconds'])} "
+                  f"{fmt_seconds(r.get('median_seconds'))} {peak} "
                   f"{(f'{ratio:8.2f}' if ratio is not None else '       -')}  {target}")
     lapis_peaks = [r["peak_mb"] for r in rows if r["impl"] == "lapis_op" and r["peak_mb"] is not None]
     if lapis_peaks:
@@ -646,7 +651,7 @@ def main(argv=None):
     sizes = [2_000] if args.quick else [parse_size(s) for s in args.sizes.split(",") if s.strip()]
     args.workers = [w.strip() for w in args.workers.split(",") if w.strip()]
     print(f"Lapis benchmark: {machine_description()}")
-    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best of {args.repeat}; "
+    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best (and median) of {args.repeat}; "
           f"smoothing {ITERATIONS} iterations, step 0.5")
     failed, per_size = 0, {}
     for size in sizes:
