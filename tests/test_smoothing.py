@@ -286,3 +286,16 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
     assert not defined[-1] and np.all(pull[:, -1] == 0.0)
     assert len({d for d, _, _ in laplace.neighbour_plan(t).chunks}) > 1 or mesh == "fandisk"
     np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())
+
+
+def test_uniform_a_vertex_without_neighbours_stays():
+    """A polygon that repeats one vertex gives it no edge: L_U = 0 there, so it never moves (even
+    on a plain MeshTopology, where it is not a fixed vertex)."""
+    V, F = icosphere(1)
+    V = np.vstack((V, [[5.0, 5.0, 5.0]]))
+    F = np.vstack((F, [[len(V) - 1] * 3]))
+    t = MeshTopology(len(V), F.reshape(-1), np.full(len(F), 3))
+    assert t.valence[-1] == 0 and not t.fixed_vertices[-1]
+    X = smooth_uniform(V, t, iterations=3)
+    np.testing.assert_array_equal(X[-1], V[-1])
+    assert np.abs(X[:-1] - V[:-1]).max() > 1e-3

@@ -115,8 +115,10 @@ def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged
     """
     V = check_finite(V)
     plan = uniform_plan(topology)
-    w = movable_weights(topology, weights)[plan.order]
-    of_neighbours = w / np.maximum(topology.valence, 1)[plan.order]
+    valence = topology.valence[plan.order]
+    # No neighbour (a polygon made of one repeated vertex): L_U = 0, so it does not move.
+    w = np.where(valence > 0, movable_weights(topology, weights)[plan.order], 0.0)
+    of_neighbours = w / np.maximum(valence, 1)
     coefficients = [((1.0 - s * w)[:, None], (s * of_neighbours)[:, None]) for s in steps]
     parts = min(THREADS, len(part_slices(plan.n_items)))  # results do not depend on it
     X = plan.to_plan_order(V)
