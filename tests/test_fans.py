@@ -30,10 +30,16 @@ MESHES = list(_meshes())
 IDS = [name for name, _ in MESHES]
 
 
-def _lists(plan, n):
+def _uniform_chunks(topology):
+    """:func:`laplace.uniform_plan`'s chunks in vertex ids, as a GatherPlan's: ``(d, members, rows)``."""
+    plan = laplace.uniform_plan(topology)
+    return [(d, plan.order[start:stop], plan.order[rows]) for d, start, stop, rows in plan.chunks]
+
+
+def _lists(chunks, n):
     """Each owner's items, sorted: a list of n tuples."""
     out = [()] * n
-    for d, members, rows in plan.chunks:
+    for d, members, rows in chunks:
         for j, v in enumerate(members.tolist()):
             out[v] = tuple(sorted(rows.reshape(d, len(members))[:, j].tolist()))
     return out
@@ -67,17 +73,17 @@ def test_corner_plan_lists_each_vertex_corners(name, topo):
     owners = topo.corners_by_triangle_corner.reshape(-1)
     n = topo.n_vertices
     expected = GatherPlan(np.bincount(owners, minlength=n), items_by_owner(owners, n))
-    assert _lists(laplace.corner_plan(topo), n) == _lists(expected, n)
+    assert _lists(laplace.corner_plan(topo).chunks, n) == _lists(expected.chunks, n)
 
 
 @pytest.mark.parametrize("name, topo", MESHES, ids=IDS)
-def test_neighbour_plan_lists_each_vertex_edge_neighbours(name, topo):
+def test_uniform_plan_lists_each_vertex_edge_neighbours(name, topo):
     n = topo.n_vertices
     expected = [set() for _ in range(n)]
     for a, b in topo.edges.tolist():
         expected[a].add(b)
         expected[b].add(a)
-    lists = _lists(laplace.neighbour_plan(topo), n)
+    lists = _lists(_uniform_chunks(topo), n)
     assert lists == [tuple(sorted(s)) for s in expected]
     assert [len(x) for x in lists] == topo.valence.tolist()
 
@@ -93,7 +99,7 @@ def test_a_torus_is_walked_whole_and_needs_no_sort_for_its_plans(monkeypatch):
     monkeypatch.setattr(laplace, "_neighbours_by_vertex", no_sort)
     assert fan_walk(topo).single.all()
     assert sum(len(m) for _, m, _ in laplace.corner_plan(topo).chunks) == len(V)
-    assert sum(len(m) for _, m, _ in laplace.neighbour_plan(topo).chunks) == len(V)
+    assert sum(len(m) for _, m, _ in _uniform_chunks(topo)) == len(V)
 
 
 @pytest.mark.parametrize("name, topo", [m for m in MESHES if m[0] in ("bunny", "torus with random holes")],
@@ -104,7 +110,7 @@ def test_walk_and_plans_do_not_depend_on_the_parts(name, topo, monkeypatch):
 
     def build(t):
         walk = fan_walk(t)
-        return walk, laplace.corner_plan(t), laplace.neighbour_plan(t)
+        return walk, laplace.corner_plan(t).chunks, _uniform_chunks(t)
 
     whole = build(MeshTopology(topo.n_vertices, topo.corner_verts, topo.face_sizes))
     monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 7)
@@ -117,8 +123,8 @@ def test_walk_and_plans_do_not_depend_on_the_parts(name, topo, monkeypatch):
         np.testing.assert_array_equal(m1, m2)
         np.testing.assert_array_equal(c1, c2)
     for p1, p2 in zip(parted[1:], whole[1:]):
-        assert len(p1.chunks) == len(p2.chunks)
-        for (d1, m1, r1), (d2, m2, r2) in zip(p1.chunks, p2.chunks):
+        assert len(p1) == len(p2)
+        for (d1, m1, r1), (d2, m2, r2) in zip(p1, p2):
             assert d1 == d2
             np.testing.assert_array_equal(m1, m2)
             np.testing.assert_array_equal(r1, r2)

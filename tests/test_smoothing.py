@@ -284,7 +284,7 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
     pull = pull.T
     np.testing.assert_array_equal(defined_pull, defined)
     assert not defined[-1] and np.all(pull[:, -1] == 0.0)
-    assert len({d for d, _, _ in laplace.neighbour_plan(t).chunks}) > 1 or mesh == "fandisk"
+    assert len({d for d, *_ in laplace.uniform_plan(t).chunks}) > 1 or mesh == "fandisk"
     np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())
 
 

@@ -345,15 +345,6 @@ def _neighbour_tables(topology):
     return walked, others
 
 
-def neighbour_plan(topology):
-    """:class:`~.gather.GatherPlan` of each vertex's edge neighbours, in vertex ids (built anew
-    each call; the evaluations and iterations use :func:`uniform_plan`)."""
-    walked, others = _neighbour_tables(topology)
-    cv, next_corner = topology.corner_verts, topology.next_corner
-    tables = [(members, _map_in_parts(lambda c: cv[next_corner[c]], corners)) for members, corners in walked]
-    return GatherPlan.from_tables(tables + others)
-
-
 def uniform_plan(topology):
     """The vertices' edge neighbours as a :class:`~.gather.ConsecutivePlan` (in plan order),
     cached with the topology: what the uniform Laplacian's evaluations and iterations run on."""
