@@ -71,8 +71,9 @@ def _read_corner_verts(mesh):
 
 
 def _read_face_sizes(mesh, corner_count):
-    """(f,) polygon sizes, or ``None`` when there are three corners per polygon: an all-triangle
-    mesh if valid (see :func:`_all_triangles`).
+    """``(sizes (f,), triangle_face (t,))``: the polygon sizes and Blender's loop triangles'
+    polygons (:func:`_loop_triangle_owners`), or ``(None, None)`` when there are three corners
+    per polygon: an all-triangle mesh if valid (see :func:`_all_triangles`).
 
     Counted from Blender's loop triangles (a polygon of ``s`` corners has ``s - 2``): reading
     the sizes themselves costs 54 ms per 1M polygons, the triangles' owners 13-23 ms. Only an
@@ -80,11 +81,12 @@ def _read_face_sizes(mesh, corner_count):
     """
     n_faces = len(mesh.polygons)
     if corner_count == 3 * n_faces:
-        return None
-    sizes = np.bincount(_loop_triangle_owners(mesh), minlength=n_faces) + 2
+        return None, None
+    triangle_face = _loop_triangle_owners(mesh)
+    sizes = np.bincount(triangle_face, minlength=n_faces) + 2
     if int(sizes.sum()) != corner_count:
-        return _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
-    return sizes
+        sizes = _foreach_get(mesh.polygons, "loop_total", np.int32, n_faces)
+    return sizes, triangle_face
 
 
 def _loop_triangle_owners(mesh):
@@ -191,31 +193,33 @@ def _quads_blender_flips(positions, corner_verts, face_sizes):
     return False
 
 
-def _blender_triangles(mesh, corner_verts):
-    """Blender's loop triangles: ``(triangles (t,3), triangle_face (t,))`` int32.
+def _blender_triangles(mesh, corner_verts, triangle_face):
+    """Blender's loop triangles as ``(t,3)`` int32 vertices, given their polygons
+    ``triangle_face`` (:func:`_loop_triangle_owners`, which computed them).
 
-    Read as corners and looked up in ``corner_verts``, and the polygons from
+    Read as corners and looked up in ``corner_verts``, the polygons from
     ``loop_triangle_polygons``: at 2M triangles 0.21-0.24 s instead of 0.37-0.48 s for the
     triangles' ``vertices`` and ``polygon_index``, which Blender gives element by element.
     """
-    triangle_face = _loop_triangle_owners(mesh)  # (computes the loop triangles)
     m = len(triangle_face)
     corners = _foreach_get(mesh.loop_triangles, "loops", np.int32, 3 * m)
-    return np.take(corner_verts, corners).reshape(m, 3), triangle_face
+    return np.take(corner_verts, corners).reshape(m, 3)
 
 
 def _topology(mesh, n_vertices, positions, owner, key=None):
     """The topology of ``mesh``, reused from the cache (under ``key``, by default the mesh's
     own pointer) when its polygons are unchanged. ``owner``: the object's name, for messages."""
     corner_verts = _read_corner_verts(mesh)
-    face_sizes = _read_face_sizes(mesh, len(corner_verts))
-    triangles = triangle_face = None
+    face_sizes, triangle_face = _read_face_sizes(mesh, len(corner_verts))
+    triangles = None
     if face_sizes is not None and len(face_sizes) and (
         face_sizes.max() > 4 or _quads_blender_flips(positions, corner_verts, face_sizes)
     ):
         # Fans match Blender for triangles and convex quads only; n-gons and concave quads use
         # Blender's own triangulation, which follows the geometry, so it is read every time.
-        triangles, triangle_face = _blender_triangles(mesh, corner_verts)
+        triangles = _blender_triangles(mesh, corner_verts, triangle_face)
+    else:
+        triangle_face = None  # the topology makes its own fans
     key = mesh.as_pointer() if key is None else key
     cached = _topology_cache.get(key)
     if (
