@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from addon.core.colormap import COLORMAPS, UNDEFINED_SRGB, color_range, map_colors, sparkline, srgb_to_linear
+from addon.core.colormap import (COLORMAPS, UNDEFINED_SRGB, color_range, map_colors, sorted_defined, sparkline,
+                                 srgb_to_linear)
 
 
 def test_percentile_range_is_the_exercise_clamp():
@@ -65,3 +66,29 @@ def test_lookup_table_matches_exact_srgb_interpolation(colormap):
     rgba = map_colors(t, None, 0.0, 1.0, colormap)
     assert np.abs(rgba[:, :3] - exact).max() < 1e-6
     np.testing.assert_array_equal(rgba[:, 3], 1.0)
+
+
+def test_map_colors_nan_gets_the_middle_and_infinities_the_ends():
+    rgba = map_colors(np.array([np.nan, np.inf, -np.inf, 0.5, 1.0, 0.0]), None, 0.0, 1.0, "coolwarm")
+    np.testing.assert_array_equal(rgba[0], rgba[3])  # NaN: the middle colour
+    np.testing.assert_array_equal(rgba[1], rgba[4])  # +inf clamps to the top
+    np.testing.assert_array_equal(rgba[2], rgba[5])  # -inf to the bottom
+    np.testing.assert_allclose(rgba[4, :3], srgb_to_linear(COLORMAPS["coolwarm"][-1]), rtol=1e-6)
+    assert np.isfinite(rgba).all() and (rgba[:, 3] == 1).all()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_presorted_values_give_the_same_range_and_histogram(seed):
+    rng = np.random.default_rng(seed)
+    values = np.round(rng.normal(0.0, 1.0, 5001), 1)  # many ties, some exactly on bin edges
+    defined = rng.random(len(values)) > 0.1
+    presorted = sorted_defined(values, defined)
+    np.testing.assert_array_equal(presorted, np.sort(values[defined]))
+    for percentile in (0.0, 5.0, 25.0):
+        for diverging in (False, True):
+            assert color_range(values, defined, percentile=percentile, diverging=diverging, presorted=presorted) \
+                == color_range(values, defined, percentile=percentile, diverging=diverging)
+    edges = (-1.2, 1.2)  # 24 bins of 0.1: the rounded values fall on their edges
+    for lo, hi in (edges, (-5.0, 5.0), (0.3, 0.30001), (1.0, 1.0)):
+        assert sparkline(values, defined, lo, hi, presorted=presorted) == sparkline(values, defined, lo, hi)
+    assert sparkline(values, np.zeros(len(values), bool), -1, 1, presorted=sorted_defined(values, [False] * len(values))) == ""

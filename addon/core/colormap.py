@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["COLORMAPS", "UNDEFINED_SRGB", "color_range", "map_colors", "srgb_to_linear", "sparkline"]
+__all__ = ["COLORMAPS", "UNDEFINED_SRGB", "color_range", "map_colors", "sorted_defined", "srgb_to_linear",
+           "sparkline"]
 
 # Control points in sRGB, evenly spaced on [0, 1].
 COLORMAPS = {
@@ -41,8 +42,20 @@ def srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
+def sorted_defined(values, defined=None):
+    """(k,) float64: the values where ``defined`` (all if None), sorted.
+
+    :func:`color_range` and :func:`sparkline` both accept it (``presorted=``): one sort
+    (10 ms at 1M values) serves the percentile range and the histogram, which otherwise
+    select and partition, and bin, the values each (37 ms together).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    picked = values if defined is None else values[np.asarray(defined, dtype=bool)]
+    return np.sort(picked)
+
+
 def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=(0.0, 1.0),
-                diverging=False, min_span=0.0):
+                diverging=False, min_span=0.0, presorted=None):
     """The value range ``(lo, hi)`` a colour map spans.
 
     ``mode='PERCENTILE'``: the ``percentile``-th to ``(100 - percentile)``-th
@@ -51,15 +64,17 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     range symmetric about zero so zero maps to the map's neutral middle.
     ``min_span``: a percentile range narrower than this (``hi - lo``, or the
     half-width when diverging) is widened to it, so rounding noise on a flat
-    region is not stretched over the whole colour map.
+    region is not stretched over the whole colour map. ``presorted``: :func:`sorted_defined`
+    of ``values, defined``, if the caller has it (the same range, faster).
     """
-    values = np.asarray(values, dtype=np.float64)
-    if defined is None:
-        defined = np.ones(len(values), dtype=bool)
     if mode == "MANUAL":
         lo, hi = float(manual[0]), float(manual[1])
     elif mode == "PERCENTILE":
-        picked = values[defined]
+        if presorted is not None:
+            picked = presorted  # np.percentile partitions a sorted array quickly
+        else:
+            values = np.asarray(values, dtype=np.float64)
+            picked = values if defined is None else values[np.asarray(defined, dtype=bool)]
         if len(picked) == 0:
             return (-1.0, 1.0) if diverging else (0.0, 1.0)
         p = min(max(float(percentile), 0.0), 49.9)
@@ -85,8 +100,9 @@ _luts = {}
 
 
 def _linear_lut(colormap):
-    """``(colours (3,L), steps (3,L-1))``: scene-linear colours of ``colormap`` sampled finely
-    (the control points exactly), one row per channel, and the differences of neighbours."""
+    """``(colours (L,4), steps (L,4))`` float32: scene-linear RGBA of ``colormap`` sampled finely
+    (the control points exactly; alpha 1), and each entry's difference to the next (alpha 0,
+    and 0 after the last entry)."""
     lut = _luts.get(colormap)
     if lut is None:
         points = COLORMAPS[colormap]
@@ -94,8 +110,12 @@ def _linear_lut(colormap):
         x = np.linspace(0.0, segments, segments * _LUT_STEPS + 1)
         i = np.minimum(x.astype(np.int64), segments - 1)
         f = (x - i)[:, None]
-        colours = np.ascontiguousarray(srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f).T)
-        lut = _luts[colormap] = (colours, np.ascontiguousarray(np.diff(colours, axis=1)))
+        linear = srgb_to_linear(points[i] * (1.0 - f) + points[i + 1] * f)
+        colours = np.ones((len(x), 4), dtype=np.float32)
+        colours[:, :3] = linear
+        steps = np.zeros((len(x), 4), dtype=np.float32)
+        steps[:-1, :3] = np.diff(linear, axis=0)
+        lut = _luts[colormap] = (colours, steps)
     return lut
 
 
@@ -103,40 +123,59 @@ def map_colors(values, defined, lo, hi, colormap="viridis"):
     """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``.
 
     The map is interpolated in sRGB between its control points, then converted to linear.
+    A NaN value, or an empty ``[lo, hi]``, gets the map's middle colour.
     """
     values = np.asarray(values, dtype=np.float64)
     colours, steps = _linear_lut(colormap)
-    top = colours.shape[1] - 1
+    top = len(colours) - 1
     span = hi - lo
     if span > 0 and np.isfinite(span):
-        x = np.clip((values - lo) * (top / span), 0.0, top)
+        x = np.subtract(values, lo)
+        x *= top / span
+        np.clip(x, 0.0, top, out=x)
+        np.nan_to_num(x, copy=False, nan=0.5 * top)
     else:
         x = np.full(len(values), 0.5 * top)
-    x = np.nan_to_num(x, nan=0.5 * top)
-    i = np.minimum(x.astype(np.int64), top - 1)
-    f = x - i
-    rgba = np.empty((len(values), 4), dtype=np.float32)
-    for c in range(3):  # channel by channel: gathers from a small contiguous row
-        rgba[:, c] = np.take(colours[c], i) + np.take(steps[c], i) * f
-    rgba[:, 3] = 1.0
+    i = x.astype(np.intp)
+    x -= i  # the fraction between entries i and i + 1 (0 at the top entry, whose step is 0)
+    fraction = x.astype(np.float32)[:, None]
+    # Whole RGBA rows of the table: two row gathers instead of six per-channel ones.
+    rgba = np.take(colours, i, axis=0, mode="clip")
+    rise = np.take(steps, i, axis=0, mode="clip")
+    rise *= fraction
+    rgba += rise
     if defined is not None:
-        rgba[~np.asarray(defined, dtype=bool), :3] = srgb_to_linear(UNDEFINED_SRGB)
+        undefined = ~np.asarray(defined, dtype=bool)
+        if undefined.any():
+            rgba[undefined] = (*srgb_to_linear(UNDEFINED_SRGB), 1.0)
     return rgba
 
 
 SPARK_BLOCKS = "▁▂▃▄▅▆▇█"
 
 
-def sparkline(values, defined, lo, hi, bins=24):
+def sparkline(values, defined, lo, hi, bins=24, presorted=None):
     """A histogram of the defined values on ``[lo, hi]`` (clamped) as a string of block characters.
 
-    Short enough for a panel label; empty when there is nothing to show.
+    Short enough for a panel label; empty when there is nothing to show. ``presorted``:
+    :func:`sorted_defined` of ``values, defined``, if the caller has it (the same counts).
     """
-    values = np.asarray(values, dtype=np.float64)
-    picked = values if defined is None else values[np.asarray(defined)]
-    if len(picked) == 0 or not hi > lo:
+    if not hi > lo:
         return ""
-    counts, _ = np.histogram(np.clip(picked, lo, hi), bins=bins, range=(lo, hi))
+    edges = np.linspace(lo, hi, bins + 1)  # the bins of np.histogram(..., bins, range=(lo, hi))
+    if presorted is not None:
+        # Bin k holds edges[k] <= v < edges[k+1] (the last bin also hi, and the clamped values
+        # beyond either end): counts from the sorted values' positions of the inner edges.
+        if len(presorted) == 0:
+            return ""
+        below = np.searchsorted(presorted, edges[1:-1], side="left")
+        counts = np.diff(np.concatenate(([0], below, [len(presorted)])))
+    else:
+        values = np.asarray(values, dtype=np.float64)
+        picked = values if defined is None else values[np.asarray(defined)]
+        if len(picked) == 0:
+            return ""
+        counts, _ = np.histogram(np.clip(picked, lo, hi), bins=bins, range=(lo, hi))
     top = counts.max()
     levels = np.ceil(counts / top * (len(SPARK_BLOCKS) - 1)).astype(int) if top else counts
     return "".join(SPARK_BLOCKS[k] for k in levels)

@@ -5,7 +5,7 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
 from ..blender.mesh_io import MeshData, read_point_attributes, read_positions, write_point_colors, write_point_values
-from ..core.colormap import color_range, map_colors, sparkline
+from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
 from .common import LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, target_objects, typed
@@ -29,8 +29,10 @@ def _linear_to_srgb(c):
     return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(np.maximum(c, 0.0), 1 / 2.4) - 0.055)
 
 
-def store_legend(scene, name, values, defined, lo, hi, colormap):
-    """Remember what the panel's legend shows: range, colour map, histogram, undefined count."""
+def store_legend(scene, name, values, defined, lo, hi, colormap, presorted=None):
+    """Remember what the panel's legend shows: range, colour map, histogram, undefined count.
+
+    ``presorted``: :func:`~..core.colormap.sorted_defined` of ``values, defined`` if known."""
     settings = getattr(scene, "lapis", None)
     if settings is None:
         return
@@ -39,7 +41,7 @@ def store_legend(scene, name, values, defined, lo, hi, colormap):
     settings.legend_max = hi
     settings.legend_colormap = colormap
     settings.legend_undefined = int((~defined).sum())
-    settings.legend_histogram = sparkline(values, defined, lo, hi)
+    settings.legend_histogram = sparkline(values, defined, lo, hi, presorted=presorted)
     swatches = map_colors(np.linspace(lo, hi, LEGEND_SWATCHES), None, lo, hi, colormap)
     for i, color in enumerate(_linear_to_srgb(swatches[:, :3]).tolist()):
         setattr(settings, f"legend_color_{i}", color)
@@ -78,12 +80,12 @@ class ColorRangeMixin:
         return publish_values(context, targets, name, results, colormap, self, fixed_range)
 
 
-def range_of(ranges, values, defined, diverging, min_span=0.0):
+def range_of(ranges, values, defined, diverging, min_span=0.0, presorted=None):
     """The colour range from an object with ``range_mode``, ``percentile``, ``range_min``, ``range_max``
     (the operator's own properties, or the scene settings)."""
     return color_range(values, defined, ranges.range_mode, typed(ranges.percentile),
                        (typed(ranges.range_min), typed(ranges.range_max)), diverging=diverging,
-                       min_span=min_span)
+                       min_span=min_span, presorted=presorted)
 
 
 #: Length dimension of each quantity (H_U is a length, H 1/length, K 1/length²).
@@ -117,14 +119,17 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
     fixed_range = fixed_range or FIXED_RANGES.get(name)
     for data, (v, defined) in zip(targets, results):
         positions = data.positions if data.positions is not None else read_positions(data.mesh)
+        # One sort serves the percentile range and the legend's histogram.
+        percentile = fixed_range is None and ranges.range_mode == "PERCENTILE"
+        presorted = sorted_defined(v, defined) if percentile or first is None else None
         lo, hi = fixed_range or range_of(ranges, v, defined, diverging=colormap != "viridis",
-                                         min_span=noise_floor(name, positions))
+                                         min_span=noise_floor(name, positions), presorted=presorted)
         if values:
             write_point_values(data, name, v)
         write_point_colors(data, name + COLOR_SUFFIX, map_colors(v, defined, lo, hi, colormap))
         if first is None:
             first = (v, defined, lo, hi)
-            store_legend(context.scene, name, v, defined, lo, hi, colormap)
+            store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted)
     show_vertex_colors(context)
     return first
 
