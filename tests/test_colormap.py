@@ -81,13 +81,17 @@ def test_map_colors_nan_gets_the_middle_and_infinities_the_ends():
 def test_presorted_values_give_the_same_range_and_histogram(seed):
     rng = np.random.default_rng(seed)
     values = np.round(rng.normal(0.0, 1.0, 5001), 1)  # many ties, some exactly on bin edges
+    values[:3] = (np.inf, -np.inf, np.nan)  # clamped to the ends; NaN counted nowhere
     defined = rng.random(len(values)) > 0.1
+    defined[:3] = True
     presorted = sorted_defined(values, defined)
-    np.testing.assert_array_equal(presorted, np.sort(values[defined]))
+    np.testing.assert_array_equal(presorted, np.sort(values[defined]))  # NaN last
+    finite = values[3:], defined[3:]  # (a NaN makes either percentile NaN)
     for percentile in (0.0, 5.0, 25.0):
         for diverging in (False, True):
-            assert color_range(values, defined, percentile=percentile, diverging=diverging, presorted=presorted) \
-                == color_range(values, defined, percentile=percentile, diverging=diverging)
+            assert color_range(*finite, percentile=percentile, diverging=diverging,
+                               presorted=sorted_defined(*finite)) \
+                == color_range(*finite, percentile=percentile, diverging=diverging)
     edges = (-1.2, 1.2)  # 24 bins of 0.1: the rounded values fall on their edges
     for lo, hi in (edges, (-5.0, 5.0), (0.3, 0.30001), (1.0, 1.0)):
         assert sparkline(values, defined, lo, hi, presorted=presorted) == sparkline(values, defined, lo, hi)

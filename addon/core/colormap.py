@@ -166,10 +166,12 @@ def sparkline(values, defined, lo, hi, bins=24, presorted=None):
     if presorted is not None:
         # Bin k holds edges[k] <= v < edges[k+1] (the last bin also hi, and the clamped values
         # beyond either end): counts from the sorted values' positions of the inner edges.
-        if len(presorted) == 0:
+        # NaN (sorted last) counts nowhere, as in np.histogram.
+        total = int(np.searchsorted(presorted, np.inf, side="right"))
+        if total == 0:
             return ""
         below = np.searchsorted(presorted, edges[1:-1], side="left")
-        counts = np.diff(np.concatenate(([0], below, [len(presorted)])))
+        counts = np.diff(np.concatenate(([0], below, [total])))
     else:
         values = np.asarray(values, dtype=np.float64)
         picked = values if defined is None else values[np.asarray(defined)]
