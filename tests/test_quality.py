@@ -94,3 +94,25 @@ def test_blocked_check_matches_the_direct_formula():
     expected = np.einsum("ij,ij->i", normals(V), normals(W)) < 0.0
     assert 0 < expected.sum() < len(F)
     np.testing.assert_array_equal(flipped_triangles(V, W, t), expected)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_flip_reference_gives_the_same_answers_as_two_states(seed):
+    from addon.core.quality import FlipReference
+
+    V, F = grid_plane(40, 30, jitter=0.3)  # 2,262 triangles: several blocks of the kernel
+    rng = np.random.default_rng(seed)
+    F = F[rng.permutation(len(F))]
+    V = V.astype(float)
+    V[F[0, 1]] = V[F[0, 0]]  # a triangle degenerate in the reference state
+    t = MeshTopology.from_triangles(len(V), F)
+    reference = FlipReference(V, t)
+    for scale in (0.0, 0.05, 0.3, 1.0):
+        W = V + rng.normal(scale=scale, size=V.shape)
+        W[F[1, 2]] = 0.5 * (W[F[1, 0]] + W[F[1, 1]])  # and one degenerate in the later state
+        expected = flipped_triangles(V, W, t)
+        assert scale < 1.0 or expected.sum() > 100  # not only the trivial answer
+        np.testing.assert_array_equal(reference.flipped_triangles(W), expected)
+        assert reference.count_flipped_triangles(W) == count_flipped_triangles(V, W, t)
+    V[0] += 1.0  # the reference keeps its own copy of the positions
+    np.testing.assert_array_equal(reference.flipped_triangles(W), expected)

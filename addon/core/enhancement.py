@@ -63,20 +63,21 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     per attempted round: ``flipped_after_enhance``, ``repair_iterations``,
     ``flipped_after_repair``, ``kept`` (bool).
     """
-    from .quality import count_flipped_triangles
+    from .quality import FlipReference
 
     X = check_finite(V)
     log = []
     for r in range(int(rounds)):
         Y = enhance(X, topology, method, iterations, alpha, step, weights)
-        flipped_enhanced = count_flipped_triangles(X, Y, topology)
+        start = FlipReference(X, topology)  # every check of this round compares with X
+        flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)
         used = int(repair_iterations)
-        flipped = count_flipped_triangles(X, Z, topology)
+        flipped = start.count_flipped_triangles(Z)
         while flipped and used < repair_iterations + max_extra_repair:
             Z = smooth(Z, topology, "UNIFORM", 1, step, weights)
             used += 1
-            flipped = count_flipped_triangles(X, Z, topology)
+            flipped = start.count_flipped_triangles(Z)
         kept = flipped == 0
         log.append({"round": r + 1, "flipped_after_enhance": flipped_enhanced, "repair_iterations": used,
                     "flipped_after_repair": flipped, "kept": kept})

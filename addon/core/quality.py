@@ -6,14 +6,15 @@ import numpy as np
 
 from .laplace import BLOCK_TRIANGLES, Workspace, _dot3, _take, triangle_geometry
 
-__all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals"]
+__all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
     """(m,) bool: triangle normal turned by more than 90° between two states.
 
     ``V_before, V_after: (n,3) float64`` with the same topology. Triangles
-    degenerate in either state are not counted.
+    degenerate in either state are not counted. (Several states against one
+    start: :class:`FlipReference` computes the start's normals once.)
     """
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
@@ -28,12 +29,57 @@ def flipped_triangles(V_before, V_after, topology):
         n1 = _triangle_normals_soa(X1, block, work1)
         cosine = work0.get("cosine", (stop - start,))
         np.less(_dot3(n0, n1, cosine, work1.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
+    return _without_degenerate(turned, T, V_before, V_after)
+
+
+def _without_degenerate(turned, T, V_before, V_after):
+    """``turned`` with the triangles degenerate in either state cleared (in place)."""
     candidates = np.flatnonzero(turned)
     if len(candidates):
         # The degeneracy test needs the full geometry: only for the (few) turned triangles.
         sub = T[:, candidates].T
         turned[candidates] = triangle_geometry(V_before, sub).valid & triangle_geometry(V_after, sub).valid
     return turned
+
+
+class FlipReference:
+    """The triangle normals of one state ``V: (n,3) float64``, to count flips of later states against it.
+
+    :func:`flipped_triangles` computes both states' normals each time; a loop that compares
+    state after state with the same start (the repair iterations of
+    :func:`~.enhancement.enhance_and_repair`) reads the start's from here instead, at
+    ``3 m`` float64 kept (48 MB at 2M triangles). The same answers as :func:`flipped_triangles`.
+    """
+
+    def __init__(self, V, topology):
+        self.V = np.array(V, dtype=np.float64, copy=True)
+        self.topology = topology
+        T = topology.corners_by_triangle_corner
+        X = np.ascontiguousarray(self.V.T)
+        self.normals = np.empty((3, T.shape[1]))
+        work = Workspace()
+        for start in range(0, T.shape[1], BLOCK_TRIANGLES):
+            stop = min(start + BLOCK_TRIANGLES, T.shape[1])
+            self.normals[:, start:stop] = _triangle_normals_soa(X, T[:, start:stop], work)
+
+    def flipped_triangles(self, V_after):
+        """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
+        T = self.topology.corners_by_triangle_corner
+        X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
+        m = T.shape[1]
+        turned = np.empty(m, dtype=bool)
+        work = Workspace()
+        for start in range(0, m, BLOCK_TRIANGLES):
+            stop = min(start + BLOCK_TRIANGLES, m)
+            n1 = _triangle_normals_soa(X1, T[:, start:stop], work)
+            cosine = work.get("cosine", (stop - start,))
+            np.less(_dot3(self.normals[:, start:stop], n1, cosine, work.get("tmp", (stop - start,))), 0.0,
+                    out=turned[start:stop])
+        return _without_degenerate(turned, T, self.V, V_after)
+
+    def count_flipped_triangles(self, V_after):
+        """Number of triangles whose normal turned by more than 90° from the reference state."""
+        return int(self.flipped_triangles(V_after).sum())
 
 
 def _triangle_normals_soa(X, T, work):
