@@ -18,18 +18,26 @@ def flipped_triangles(V_before, V_after, topology):
     """
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
+    work0 = Workspace()
+    turned = _turned(T, V_after, lambda start, stop: _triangle_normals_soa(X0, T[:, start:stop], work0))
+    return _without_degenerate(turned, T, V_before, V_after)
+
+
+def _turned(T, V_after, normals_before):
+    """(m,) bool: the normal at ``V_after`` points away from the one before (negative dot
+    product), block by block so the scratch arrays stay in cache. ``normals_before(start,
+    stop)``: the ``(3, stop - start)`` normals of triangles ``start:stop`` before."""
     X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
     m = T.shape[1]
     turned = np.empty(m, dtype=bool)
-    work0, work1 = Workspace(), Workspace()
-    for start in range(0, m, BLOCK_TRIANGLES):  # block by block: the scratch arrays stay in cache
+    work = Workspace()
+    for start in range(0, m, BLOCK_TRIANGLES):
         stop = min(start + BLOCK_TRIANGLES, m)
-        block = T[:, start:stop]
-        n0 = _triangle_normals_soa(X0, block, work0)
-        n1 = _triangle_normals_soa(X1, block, work1)
-        cosine = work0.get("cosine", (stop - start,))
-        np.less(_dot3(n0, n1, cosine, work1.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
-    return _without_degenerate(turned, T, V_before, V_after)
+        n0 = normals_before(start, stop)
+        n1 = _triangle_normals_soa(X1, T[:, start:stop], work)
+        cosine = work.get("cosine", (stop - start,))
+        np.less(_dot3(n0, n1, cosine, work.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
+    return turned
 
 
 def _without_degenerate(turned, T, V_before, V_after):
@@ -65,16 +73,7 @@ class FlipReference:
     def flipped_triangles(self, V_after):
         """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
         T = self.topology.corners_by_triangle_corner
-        X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
-        m = T.shape[1]
-        turned = np.empty(m, dtype=bool)
-        work = Workspace()
-        for start in range(0, m, BLOCK_TRIANGLES):
-            stop = min(start + BLOCK_TRIANGLES, m)
-            n1 = _triangle_normals_soa(X1, T[:, start:stop], work)
-            cosine = work.get("cosine", (stop - start,))
-            np.less(_dot3(self.normals[:, start:stop], n1, cosine, work.get("tmp", (stop - start,))), 0.0,
-                    out=turned[start:stop])
+        turned = _turned(T, V_after, lambda start, stop: self.normals[:, start:stop])
         return _without_degenerate(turned, T, self.V, V_after)
 
     def count_flipped_triangles(self, V_after):
