@@ -54,12 +54,16 @@ def _check_parameters(iterations, step):
     return iterations, step
 
 
+def _diverged(step, iterations):
+    """The ``(what, advice)`` of :func:`refuse_non_finite` for smoothing with one ``step``."""
+    return f"smoothing diverged (step {step:g}, {iterations} iterations)", "use a step between 0 and 1"
+
+
 def _iterate(V, topology, iterations, step, weights, progress, direction_of):
     """Jacobi iterations ``x += step · w · direction_of(x)`` (see :func:`_iterate_steps`)."""
     iterations, step = _check_parameters(iterations, step)
     return _iterate_steps(V, topology, iterations, (step,), weights, progress, direction_of,
-                          (f"smoothing diverged (step {step:g}, {iterations} iterations)",
-                           "use a step between 0 and 1"))
+                          _diverged(step, iterations))
 
 
 def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_of, diverged):
@@ -144,9 +148,7 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     """
 
     iterations, step = _check_parameters(iterations, step)
-    return _iterate_uniform(V, topology, iterations, (step,), weights, progress,
-                            (f"smoothing diverged (step {step:g}, {iterations} iterations)",
-                             "use a step between 0 and 1"))
+    return _iterate_uniform(V, topology, iterations, (step,), weights, progress, _diverged(step, iterations))
 
 
 def cotan_step_direction(X, topology):
