@@ -13,8 +13,9 @@ call until :func:`return_freed_memory` gives it back to the system (meanwhile gl
 trim the heap on its own either, for anyone's frees). Returning it after every call made the
 next one fault its pages in again, and on this VM that was not only slow but erratic: numpy
 asks for huge pages, and refaulting them cost 0.1 s in one call and 1–1.9 s of kernel time
-in another (a 1M-vertex curvature call: 0.25 s or 1.2 s for the same sums). The Blender layer returns the memory when a file loads, when Lapis is disabled
-and, in Blender's UI, after a short idle time.
+in another (a 1M-vertex curvature call: 0.25 s or 1.2 s for the same sums). The Blender
+layer returns the memory when a file loads, when Lapis is disabled and, in Blender's UI,
+after a short idle time.
 
 Other allocators (macOS, Windows, a Blender built with jemalloc, musl) are left alone.
 """
