@@ -1,5 +1,5 @@
 # Sourced by the other scripts: creates (once) and reuses the virtual environments.
-#   lapis_python 5.3|4.2   -> prints the path of a Python with that bpy, numpy and the test tools
+#   lapis_python 5.3|5.0|4.5|4.2   -> prints the path of a Python with that bpy, numpy and the test tools
 # Environments live in .venv/bpy-<version>; they are rebuilt when a requirements file changes.
 set -euo pipefail
 
@@ -10,10 +10,10 @@ _lapis_base_python() {
         5.3) if command -v pyenv >/dev/null 2>&1 && PYENV_VERSION=3.13.0 pyenv which python3.13 >/dev/null 2>&1; then
                  PYENV_VERSION=3.13.0 pyenv which python3.13
              else command -v python3.13; fi ;;
-        4.2) if command -v pyenv >/dev/null 2>&1 && PYENV_VERSION=3.11.7 pyenv which python3.11 >/dev/null 2>&1; then
+        4.2|4.5|5.0) if command -v pyenv >/dev/null 2>&1 && PYENV_VERSION=3.11.7 pyenv which python3.11 >/dev/null 2>&1; then
                  PYENV_VERSION=3.11.7 pyenv which python3.11
              else command -v python3.11; fi ;;
-        *) echo "unknown Blender version '$1' (use 5.3 or 4.2)" >&2; return 2 ;;
+        *) echo "unknown Blender version '$1' (use 5.3, 5.0, 4.5 or 4.2)" >&2; return 2 ;;
     esac
 }
 

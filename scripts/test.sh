@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Run the whole test suite against Blender 5.3 and the 4.2 LTS (the bpy modules from PyPI).
-#   bash scripts/test.sh            both versions (what CI runs)
-#   bash scripts/test.sh 5.3 -k smooth    one version, extra pytest arguments
+#   bash scripts/test.sh            the newest and the oldest supported version
+#   bash scripts/test.sh 5.3 -k smooth    one version (5.3, 5.0, 4.5 or 4.2), extra pytest arguments
+#   bash scripts/test.sh all        all four (CI runs the first command, then 5.0 and 4.5)
 # With BLENDER=/path/to/blender set, the suite runs inside that Blender instead.
 # Creates .venv/bpy-<version> on first use (about a minute each) and reuses it afterwards.
 set -euo pipefail
@@ -9,9 +10,11 @@ source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 cd "$LAPIS_ROOT"
 
 versions=(5.3 4.2)
-if [ $# -gt 0 ] && { [ "$1" = 5.3 ] || [ "$1" = 4.2 ] || [ "$1" = all ]; }; then
-    [ "$1" != all ] && versions=("$1")
-    shift
+if [ $# -gt 0 ]; then
+    case "$1" in
+        5.3|5.0|4.5|4.2) versions=("$1"); shift ;;
+        all) versions=(5.3 5.0 4.5 4.2); shift ;;
+    esac
 fi
 
 if [ -n "${BLENDER:-}" ]; then

@@ -169,21 +169,19 @@ def test_shared_mesh_is_processed_once(scene):
 
 def _edit_select(obj, mask):
     """Enter Edit Mode with exactly the vertices in ``mask`` selected (edges/faces follow)."""
-    bpy.ops.object.mode_set(mode="OBJECT")
-    me = obj.data
-    mask = np.asarray(mask, dtype=bool)
-    me.vertices.foreach_set("select", mask)
-    edge_verts = np.empty(len(me.edges) * 2, dtype=np.int64)
-    me.edges.foreach_get("vertices", edge_verts)
-    me.edges.foreach_set("select", mask[edge_verts.reshape(-1, 2)].all(axis=1))
-    corners = np.empty(len(me.loops), dtype=np.int64)
-    me.loops.foreach_get("vertex_index", corners)
-    starts = np.empty(len(me.polygons), dtype=np.int64)
-    me.polygons.foreach_get("loop_start", starts)
-    me.polygons.foreach_set("select", np.logical_and.reduceat(mask[corners], starts))
-    me.update()
+    import bmesh
+
     bpy.ops.object.mode_set(mode="EDIT")
     bpy.context.tool_settings.mesh_select_mode = (True, False, False)
+    # In the edit mesh: setting a mesh edge's "select" from Python crashes Blender 5.0.1 (the
+    # bpy module; 4.2, 4.5 and 5.3 are fine). Small test meshes: element by element.
+    bm = bmesh.from_edit_mesh(obj.data)
+    for element in (*bm.faces, *bm.edges):
+        element.select = False
+    for vertex, selected in zip(bm.verts, np.asarray(mask, dtype=bool).tolist()):
+        vertex.select = selected
+    bm.select_flush(True)
+    bmesh.update_edit_mesh(obj.data)
 
 
 @pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
