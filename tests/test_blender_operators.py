@@ -331,3 +331,27 @@ def test_missing_vertex_group_is_refused(scene):
     with pytest.raises(RuntimeError, match="no vertex group 'nope'"):
         bpy.ops.mesh.lapis_smooth(vertex_group="nope")
     np.testing.assert_array_equal(positions(obj), before)
+
+
+def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
+    """The half-edge sort serves to build the edge table and the fan walk's half-edges only: a kept
+    topology drops it, and later calls that need more of the mesh's tables still get them right."""
+    from addon.blender import mesh_io
+
+    obj = import_mesh("bunny.obj")
+    V, topo = positions(obj), topology(obj)
+
+    def kept_sorts():
+        return [t for t in mesh_io._topology_cache.values() if "half_edges_by_edge" in t._cache]
+
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    assert mesh_io._topology_cache and not kept_sorts()
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True) == {"FINISHED"}  # + the orientation check
+    expected, _ = core_curvature(V, topo, "MEAN", signed=True)
+    np.testing.assert_allclose(attribute(obj, "mean_curvature"), expected.astype(np.float32), rtol=1e-6, atol=0)
+    assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
+    expected, _ = core_curvature(V, topo, "UNIFORM_MEAN")
+    np.testing.assert_allclose(attribute(obj, "mean_curvature_uniform"), expected.astype(np.float32), rtol=1e-6, atol=0)
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}  # + the uniform plan
+    np.testing.assert_array_equal(positions(obj), smooth(V, topo, "UNIFORM", 2).astype(np.float32).astype(np.float64))
+    assert not kept_sorts()

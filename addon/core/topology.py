@@ -185,6 +185,11 @@ class MeshTopology:
                 self._cache[key] = build()
         return self._cache[key]
 
+    def forget_table(self, key):
+        """Drop the cached table ``key`` (one that only served to build others): it is built
+        again if asked for."""
+        self._cache.pop(key, None)
+
     @property
     def next_corner(self):
         """(c,) int64: the corner after each corner in its polygon (the last wraps to the first)."""

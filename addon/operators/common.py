@@ -110,6 +110,10 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
             tasks.append(lambda d=data: manifold.coincident_triangles(d.positions, d.topology))
         tasks.append(lambda t=topology: t.edge_face_count)  # waits for the sort
     run_concurrently(tasks)
+    for data in loaded:
+        # Its two tables (the edges, the walk's half-edges) exist now: no need to keep the sort
+        # they came from between calls (96 MB at 1M vertices).
+        data.topology.forget_table("half_edges_by_edge")
     # Then one after the other, each spreading its random gathers over the cores itself (from a
     # worker thread it could not): the fan walk, the checks that use it, the gather plans.
     for data in loaded:
