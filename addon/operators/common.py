@@ -112,7 +112,7 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
     run_concurrently(tasks)
     for data in loaded:
         # Its two tables (the edges, the walk's half-edges) exist now: no need to keep the sort
-        # they came from between calls (96 MB at 1M vertices).
+        # they came from between calls (its keys: 48 MB at 1M vertices).
         data.topology.forget_table("half_edges_by_edge")
     # Then one after the other, each spreading its random gathers over the cores itself (from a
     # worker thread it could not): the fan walk, the checks that use it, the gather plans.
@@ -123,6 +123,8 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
             manifold.inconsistent_edge_count(topology)
         for name in prepare:
             PREPARATIONS[name](data)
+        # Only tables built from it use it, and it takes 10 ms to make again (48 MB at 1M vertices).
+        topology.forget_table("next_corner")
     trim_kept_topologies()  # now that the new tables are built, with their sizes
 
 
