@@ -377,7 +377,8 @@ def test_kept_connectivity_is_rebuilt_when_the_polygons_change(scene):
 
 def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     """Besides the mesh in use, the others within the byte budget and the count; the one used
-    last is dropped last."""
+    last is dropped last, and over the budget the others first lose the tables that only serve
+    to build others."""
     from addon.blender import mesh_io
 
     V, F = icosphere(3)
@@ -406,7 +407,21 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     one = mesh_io._topology_cache[objects[0].data.as_pointer()].held_bytes()
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", int(1.5 * one))
     run_on(objects[1])
-    assert kept() == ["Sphere0", "Sphere1"]  # Sphere1 in use, and one other
+    # Over the budget, the other meshes first lose the tables that only build others (oldest
+    # first); three such are still too many here, so the oldest, Sphere5, goes.
+    others = list(mesh_io._topology_cache.values())[:-1]
+    shed = others[0].held_bytes()
+    assert kept() == ["Sphere0", "Sphere1", "Sphere2"]
+    assert all("lapis_fans_walk" not in t._cache for t in others) and shed < one
+    assert "lapis_fans_walk" in mesh_io._topology_cache[objects[1].data.as_pointer()]._cache  # in use
+    assert len(others) * shed <= int(1.5 * one) < (len(others) + 1) * shed  # none dropped that would have fitted
+    from addon.core.smoothing import smooth
+
+    before = positions(objects[2])
+    mesh_io._topology_cache[objects[2].data.as_pointer()].forget_table("uniform_plan")
+    run_on(objects[2])  # its walk and plan made again
+    expected = smooth(before, topology(objects[2]), "UNIFORM", 1).astype(np.float32).astype(np.float64)
+    np.testing.assert_array_equal(positions(objects[2]), expected)
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
     run_on(objects[3])
     assert kept() == ["Sphere3"]  # the mesh in use is always kept
@@ -417,7 +432,10 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     for obj in objects:
         obj.select_set(True)
     assert bpy.ops.mesh.lapis_smooth(iterations=1) == {"FINISHED"}
-    assert len(kept()) == 2
+    others = list(mesh_io._topology_cache.values())[:-1]
+    sizes = [t.held_bytes() for t in others]
+    assert sum(sizes) <= int(1.5 * one) < sum(sizes) + min(sizes)  # none dropped that would have fitted
+    assert all("lapis_fans_walk" not in t._cache for t in others)
 
 
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):

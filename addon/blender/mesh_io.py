@@ -21,6 +21,7 @@ import bmesh
 import bpy
 import numpy as np
 
+from ..core.fans import forget_fans
 from ..core.manifold import RobustTopology
 from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
@@ -129,10 +130,10 @@ def _keep_topology(key, topology):
 
 
 def _held_bytes(topology):
-    """``topology.held_bytes()``, remembered until its table count changes (walking every kept
+    """``topology.held_bytes()``, remembered until its set of tables changes (walking every kept
     topology's arrays at each new mesh would cost a multi-object call time quadratic in its
-    number of objects)."""
-    tables = len(topology._cache)
+    number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`)."""
+    tables = tuple(topology._cache)
     memo = getattr(topology, "_lapis_held", None)
     if memo is None or memo[0] != tables:
         memo = topology._lapis_held = (tables, topology.held_bytes())
@@ -140,13 +141,24 @@ def _held_bytes(topology):
 
 
 def trim_kept_topologies():
-    """Drop the oldest kept topologies while there are more than :data:`_TOPOLOGY_CACHE_SIZE`
-    or those besides the newest hold more than :data:`_TOPOLOGY_CACHE_BYTES`. Run when a mesh
-    is added, and after an operator has built its tables (they are most of the memory)."""
-    others = [_held_bytes(t) for t in list(_topology_cache.values())[:-1]]
-    while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE or sum(others) > _TOPOLOGY_CACHE_BYTES:
+    """While there are more than :data:`_TOPOLOGY_CACHE_SIZE` kept topologies, or those besides
+    the newest hold more than :data:`_TOPOLOGY_CACHE_BYTES`: first drop the oldest ones' tables
+    that only serve to build others (:func:`~..core.fans.forget_fans`, made again if needed),
+    then the oldest topologies. Run when a mesh is added, and after an operator has built its
+    tables (they are most of the memory)."""
+    while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
         _topology_cache.pop(next(iter(_topology_cache)))
-        others.pop(0)
+    others = list(_topology_cache.values())[:-1]
+    sizes = [_held_bytes(t) for t in others]
+    while sum(sizes) > _TOPOLOGY_CACHE_BYTES:
+        for i, topology in enumerate(others):
+            if forget_fans(topology):
+                sizes[i] = _held_bytes(topology)
+                break
+        else:
+            _topology_cache.pop(next(iter(_topology_cache)))
+            others.pop(0)
+            sizes.pop(0)
 
 
 #: Quads per block of :func:`_quads_blender_flips`: its scratch rows stay in the CPU cache.

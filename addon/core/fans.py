@@ -18,7 +18,7 @@ import numpy as np
 
 from .parallel import map_parts, part_slices
 
-__all__ = ["LOCKSTEP_DEGREES", "FanWalk", "half_edges", "fan_walk"]
+__all__ = ["LOCKSTEP_DEGREES", "FanWalk", "half_edges", "fan_walk", "forget_fans"]
 
 #: Vertices with at most this many corners are walked in lockstep, one corner count at a time.
 LOCKSTEP_DEGREES = 64
@@ -59,6 +59,18 @@ def half_edges(topology):
         return corner, head_corner, tail_vertex, same
 
     return _cached(topology, "half_edges", build)
+
+
+def forget_fans(topology):
+    """Drop the half-edges and the fan walk (at 1M vertices 207 of the 575 MB a mesh with every
+    operator's tables keeps): they serve to build the bow-tie and orientation checks and the
+    gather plans, which are kept on their own, and are made again should one still be built.
+    Returns whether there was anything to drop."""
+    cache = getattr(topology, "_cache", None)
+    if cache is None:
+        return False
+    dropped = [cache.pop("lapis_fans_" + key, None) is not None for key in ("half_edges", "walk")]
+    return any(dropped)
 
 
 @dataclass

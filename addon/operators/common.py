@@ -260,6 +260,11 @@ def stop_returning_memory():
         bpy.app.timers.unregister(_return_memory_if_idle)
 
 
+def _call_ended():
+    trim_kept_topologies()  # the call may have added tables after its preparation (valences ...)
+    _kept_memory_returned_when_idle()
+
+
 def reusing_memory(method):
     """Decorator for ``execute(self, context)`` / ``invoke(self, context, event)``: big temporaries
     reuse freed memory (:mod:`..core.memory`), kept for the next call until Lapis is idle
@@ -272,7 +277,7 @@ def reusing_memory(method):
                 with reuse_freed_memory():
                     return method(self, context, event)
             finally:
-                _kept_memory_returned_when_idle()
+                _call_ended()
 
         return invoke
 
@@ -282,7 +287,7 @@ def reusing_memory(method):
             with reuse_freed_memory():
                 return method(self, context)
         finally:
-            _kept_memory_returned_when_idle()
+            _call_ended()
 
     return execute
 
