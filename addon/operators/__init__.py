@@ -21,7 +21,7 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(clas
 @bpy.app.handlers.persistent
 def _forget_topologies_after_load(*_args):
     """A loaded file brings other meshes: the connectivity kept for the old ones only holds memory
-    (about 0.7 GB per million vertices; batch runs load one file after another)."""
+    (about 0.6 GB per million vertices; batch runs load one file after another)."""
     mesh_io.forget_topologies()
 
 
