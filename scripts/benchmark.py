@@ -1,14 +1,15 @@
 """Lapis against its peers on a torus of 10k, 100k and 1M vertices: side by side, numerically checked.
 
     bash scripts/benchmark.sh                       # creates .venv/bench-5.3 once, then every size
-    bash scripts/benchmark.sh --sizes 100k,1M --repeat 3
+    bash scripts/benchmark.sh --sizes 100k,1M --repeat 2 --rounds 3
     python scripts/benchmark.py --quick             # a few seconds: a tiny torus (the CI smoke run)
 
 Every implementation runs in its own worker process (this script with ``--worker NAME``) on the
 same float32-rounded torus (Blender stores float32 positions, so every tool starts from the same
-numbers). A worker times each operation ``--repeat`` times and keeps the best time, and measures
-the peak resident memory above what the process held just before the call (Linux
-``/proc/self/clear_refs`` resets the high-water mark). Results are written to a temporary folder
+numbers). A worker times each operation ``--repeat`` times, and measures the peak resident memory
+above what the process held just before the call (Linux ``/proc/self/clear_refs`` resets the
+high-water mark). ``--rounds N`` runs every worker N times, in turn, so that every implementation
+meets the machine's slow and fast spells alike; a row shows the best and the median of all its runs. Results are written to a temporary folder
 and compared here, where the definitions match, so a fast wrong answer cannot pass: the script
 exits 1 when a check that should agree does not.
 
@@ -116,9 +117,8 @@ def warm_memory(megabytes):
 
 
 def measure(fn, repeat, before=None):
-    """Best and median wall time of ``repeat`` calls of ``fn()``, the peak memory (MB) above the
-    process's memory just before a call, and the first call's result. ``before()`` runs untimed
-    before each."""
+    """The wall times of ``repeat`` calls of ``fn()``, the peak memory (MB) above the process's
+    memory just before a call, and the first call's result. ``before()`` runs untimed before each."""
     times, peak, result = [], None, None
     for r in range(repeat):
         if before is not None:
@@ -136,7 +136,7 @@ def measure(fn, repeat, before=None):
         if r == 0:
             result = out
         del out
-    return min(times), float(np.median(times)), peak, result
+    return times, peak, result
 
 
 class Recorder:
@@ -147,9 +147,9 @@ class Recorder:
         self.rows, self.arrays, self.notes = [], {}, []
 
     def time(self, op, impl, fn, repeat, before=None, keep=None):
-        seconds, median, peak, result = measure(fn, repeat, before)
-        self.rows.append({"op": op, "impl": impl, "seconds": seconds, "median_seconds": median, "peak_mb": peak})
-        print(f"  [{self.name}] {OPERATIONS[op]:<36} {impl:<34} {seconds:8.3f} s", flush=True)
+        times, peak, result = measure(fn, repeat, before)
+        self.rows.append({"op": op, "impl": impl, "times": times, "peak_mb": peak})
+        print(f"  [{self.name}] {OPERATIONS[op]:<36} {impl:<34} {min(times):8.3f} s", flush=True)
         if keep is not None and result is not None:
             for key, value in keep(result).items():
                 self.arrays[key] = np.asarray(value)
@@ -497,29 +497,53 @@ def relative_difference(a, b):
     return float(np.abs(a - b).max() / (scale or 1.0)) if b.size else 0.0
 
 
+def _merged_rows(rows):
+    """One row per (operation, implementation) from the rows of every round: the best and the
+    median of all their times, the highest peak."""
+    merged = {}
+    for row in rows:
+        key = (row["op"], row["impl"])
+        if key not in merged:
+            merged[key] = {"op": row["op"], "impl": row["impl"], "times": [], "peak_mb": None}
+        merged[key]["times"] += row["times"]
+        if row["peak_mb"] is not None:
+            merged[key]["peak_mb"] = max(merged[key]["peak_mb"] or 0.0, row["peak_mb"])
+    for row in merged.values():
+        row["seconds"], row["median_seconds"] = min(row["times"]), float(np.median(row["times"]))
+    return list(merged.values())
+
+
 def run_size(size, args, python):
-    """Run every worker on one torus; return (rows, arrays, skipped messages, notes, failures)."""
+    """Run every worker on one torus, ``args.rounds`` times in turn (so that each implementation
+    samples the machine's slow and fast spells alike); return (rows, arrays, skipped messages,
+    notes, failures)."""
     rows, arrays, skipped, notes, failures = [], {}, [], [], []
+    workers = list(args.workers)
     with tempfile.TemporaryDirectory(prefix="lapis-bench-") as outdir:
-        for name in args.workers:
-            cmd = [python if name != "lapis" else sys.executable, os.path.abspath(__file__),
-                   "--worker", name, "--size", str(size), "--repeat", str(args.repeat),
-                   "--outdir", outdir, "--warm-mb", str(args.warm_mb)]
-            proc = subprocess.run(cmd, cwd=REPO_ROOT)
-            result = os.path.join(outdir, f"{name}.json")
-            if proc.returncode != 0 or not os.path.exists(result):
-                failures.append(f"{name}: worker failed (exit {proc.returncode})")
-                continue
-            with open(result) as f:
-                report = json.load(f)
-            if report["skipped"]:
-                skipped.append(report["skipped"])
-                continue
-            rows += report["rows"]
-            notes += report["notes"]
-            with np.load(os.path.join(outdir, f"{name}.npz")) as data:
-                arrays.update({k: data[k] for k in data.files})
-    return rows, arrays, skipped, notes, failures
+        for _ in range(args.rounds):
+            for name in list(workers):
+                cmd = [python if name != "lapis" else sys.executable, os.path.abspath(__file__),
+                       "--worker", name, "--size", str(size), "--repeat", str(args.repeat),
+                       "--outdir", outdir, "--warm-mb", str(args.warm_mb)]
+                proc = subprocess.run(cmd, cwd=REPO_ROOT)
+                result = os.path.join(outdir, f"{name}.json")
+                if proc.returncode != 0 or not os.path.exists(result):
+                    failures.append(f"{name}: worker failed (exit {proc.returncode})")
+                    workers.remove(name)
+                    continue
+                with open(result) as f:
+                    report = json.load(f)
+                os.remove(result)
+                if report["skipped"]:
+                    skipped.append(report["skipped"])
+                    workers.remove(name)
+                    continue
+                rows += report["rows"]
+                notes += [note for note in report["notes"] if note not in notes]
+                with np.load(os.path.join(outdir, f"{name}.npz")) as data:
+                    for k in data.files:
+                        arrays.setdefault(k, data[k])  # the same numbers every round: the first kept
+    return _merged_rows(rows), arrays, skipped, notes, failures
 
 
 def fmt_seconds(s):
@@ -627,7 +651,10 @@ def machine_description():
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", default="10k,100k,1M", help="comma-separated vertex counts (10k,100k,1M)")
-    parser.add_argument("--repeat", type=int, default=None, help="timed runs per row, best kept (default 3)")
+    parser.add_argument("--repeat", type=int, default=None, help="timed runs per row and round (default 3)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run every worker this many times in turn (default 1); a row's best and median "
+                             "are of all its rounds' runs")
     parser.add_argument("--quick", action="store_true",
                         help="smoke mode for CI: one tiny torus (2k vertices), one run per row")
     parser.add_argument("--workers", default=",".join(WORKERS), help="subset of " + ",".join(WORKERS))
@@ -641,6 +668,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.repeat is None:
         args.repeat = 1 if args.quick else 3
+    if args.rounds < 1 or args.repeat < 1:
+        parser.error("--repeat and --rounds must be at least 1")
     if args.warm_mb is None:
         args.warm_mb = 0 if args.quick else 3072
     if args.worker:
@@ -651,7 +680,8 @@ def main(argv=None):
     sizes = [2_000] if args.quick else [parse_size(s) for s in args.sizes.split(",") if s.strip()]
     args.workers = [w.strip() for w in args.workers.split(",") if w.strip()]
     print(f"Lapis benchmark: {machine_description()}")
-    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best (and median) of {args.repeat}; "
+    rounds = f" in each of {args.rounds} rounds, the implementations in turn" if args.rounds > 1 else ""
+    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best (and median) of {args.repeat}{rounds}; "
           f"smoothing {ITERATIONS} iterations, step 0.5")
     failed, per_size = 0, {}
     for size in sizes:
