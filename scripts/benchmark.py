@@ -116,9 +116,14 @@ def warm_memory(megabytes):
         gc.collect()
 
 
-def measure(fn, repeat, before=None):
+def measure(fn, repeat, before=None, warmup=0):
     """The wall times of ``repeat`` calls of ``fn()``, the peak memory (MB) above the process's
-    memory just before a call, and the first call's result. ``before()`` runs untimed before each."""
+    memory just before a call, and the first call's result. ``before()`` runs untimed before each;
+    ``warmup`` more calls run first, untimed."""
+    for _ in range(warmup):
+        if before is not None:
+            before()
+        fn()
     times, peak, result = [], None, None
     for r in range(repeat):
         if before is not None:
@@ -142,12 +147,12 @@ def measure(fn, repeat, before=None):
 class Recorder:
     """Rows and arrays of one worker, saved for the orchestrator."""
 
-    def __init__(self, name, outdir):
-        self.name, self.outdir = name, outdir
+    def __init__(self, name, outdir, warmup=0):
+        self.name, self.outdir, self.warmup = name, outdir, warmup
         self.rows, self.arrays, self.notes = [], {}, []
 
     def time(self, op, impl, fn, repeat, before=None, keep=None):
-        times, peak, result = measure(fn, repeat, before)
+        times, peak, result = measure(fn, repeat, before, self.warmup)
         self.rows.append({"op": op, "impl": impl, "times": times, "peak_mb": peak})
         print(f"  [{self.name}] {OPERATIONS[op]:<36} {impl:<34} {min(times):8.3f} s", flush=True)
         if keep is not None and result is not None:
@@ -424,8 +429,8 @@ WORKER_FUNCTIONS = {
 }
 
 
-def run_worker(name, size, repeat, outdir, warm_mb):
-    rec = Recorder(name, outdir)
+def run_worker(name, size, repeat, outdir, warm_mb, warmup=0):
+    rec = Recorder(name, outdir, warmup)
     function, module = WORKER_FUNCTIONS[name]
     if module is not None:
         try:
@@ -524,7 +529,7 @@ def run_size(size, args, python):
             for name in list(workers):
                 cmd = [python if name != "lapis" else sys.executable, os.path.abspath(__file__),
                        "--worker", name, "--size", str(size), "--repeat", str(args.repeat),
-                       "--outdir", outdir, "--warm-mb", str(args.warm_mb)]
+                       "--outdir", outdir, "--warm-mb", str(args.warm_mb), "--warmup", str(args.warmup)]
                 proc = subprocess.run(cmd, cwd=REPO_ROOT)
                 result = os.path.join(outdir, f"{name}.json")
                 if proc.returncode != 0 or not os.path.exists(result):
@@ -662,18 +667,23 @@ def main(argv=None):
                         help="Python that runs the peers (e.g. a Python 3.11 venv); Lapis runs in this one")
     parser.add_argument("--warm-mb", type=int, default=None,
                         help="memory each worker touches once before timing (default 3072, quick 0)")
+    parser.add_argument("--warmup", type=int, default=None,
+                        help="untimed calls of every row before its timed ones, for every implementation "
+                             "(default 1, quick 0): a process's first calls pay for growing its heap")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--size", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--outdir", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.repeat is None:
         args.repeat = 1 if args.quick else 3
-    if args.rounds < 1 or args.repeat < 1:
-        parser.error("--repeat and --rounds must be at least 1")
+    if args.warmup is None:
+        args.warmup = 0 if args.quick else 1
+    if args.rounds < 1 or args.repeat < 1 or args.warmup < 0:
+        parser.error("--repeat and --rounds must be at least 1, --warmup at least 0")
     if args.warm_mb is None:
         args.warm_mb = 0 if args.quick else 3072
     if args.worker:
-        run_worker(args.worker, args.size, args.repeat, args.outdir, args.warm_mb)
+        run_worker(args.worker, args.size, args.repeat, args.outdir, args.warm_mb, args.warmup)
         sys.stdout.flush()
         os._exit(0)  # results are saved; skip interpreter teardown (bpy 4.2 can crash in it)
 
@@ -681,7 +691,8 @@ def main(argv=None):
     args.workers = [w.strip() for w in args.workers.split(",") if w.strip()]
     print(f"Lapis benchmark: {machine_description()}")
     rounds = f" in each of {args.rounds} rounds, the implementations in turn" if args.rounds > 1 else ""
-    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best (and median) of {args.repeat}{rounds}; "
+    warmup = f" after {args.warmup} untimed" if args.warmup else ""
+    print(f"sizes {', '.join(f'{s:,}' for s in sizes)}; best (and median) of {args.repeat}{warmup}{rounds}; "
           f"smoothing {ITERATIONS} iterations, step 0.5")
     failed, per_size = 0, {}
     for size in sizes:
