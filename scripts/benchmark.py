@@ -118,14 +118,11 @@ def warm_memory(megabytes):
 
 def measure(fn, repeat, before=None, warmup=0):
     """The wall times of ``repeat`` calls of ``fn()``, the peak memory (MB) above the process's
-    memory just before a call, and the first call's result. ``before()`` runs untimed before each;
-    ``warmup`` more calls run first, untimed."""
-    for _ in range(warmup):
-        if before is not None:
-            before()
-        fn()
+    memory just before a call, and the first timed call's result. ``before()`` runs untimed before
+    each; ``warmup`` more calls run first, untimed but counted in the peak (a first call in a fresh
+    process is the one that needs memory the process does not hold yet)."""
     times, peak, result = [], None, None
-    for r in range(repeat):
+    for r in range(warmup + repeat):
         if before is not None:
             before()
         gc.collect()
@@ -137,9 +134,10 @@ def measure(fn, repeat, before=None, warmup=0):
         top = _status_mb("VmHWM")
         if can_reset and base is not None and top is not None:
             peak = max(peak or 0.0, top - base)
-        times.append(elapsed)
-        if r == 0:
-            result = out
+        if r >= warmup:
+            times.append(elapsed)
+            if r == warmup:
+                result = out
         del out
     return times, peak, result
 
