@@ -1,7 +1,7 @@
 """Lapis against its peers on a torus of 10k, 100k and 1M vertices: side by side, numerically checked.
 
     bash scripts/benchmark.sh                       # creates .venv/bench-5.3 once, then every size
-    bash scripts/benchmark.sh --sizes 100k,1M --repeat 2 --rounds 3
+    bash scripts/benchmark.sh --sizes 1M --repeat 4 --rounds 2  # the implementations in turn
     python scripts/benchmark.py --quick             # a few seconds: a tiny torus (the CI smoke run)
 
 Every implementation runs in its own worker process (this script with ``--worker NAME``) on the
