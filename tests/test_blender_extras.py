@@ -424,7 +424,15 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     np.testing.assert_array_equal(positions(objects[2]), expected)
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
     run_on(objects[3])
-    assert kept() == ["Sphere3"]  # the mesh in use is always kept
+    assert kept() == ["Sphere3"]  # the mesh in use is always kept, but not its walk when it alone is over
+    in_use = mesh_io._topology_cache[objects[3].data.as_pointer()]
+    assert "lapis_fans_walk" not in in_use._cache and "uniform_plan" in in_use._cache
+    from addon.core.curvature import mean_curvature
+
+    before = positions(objects[3])
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}  # its corner plan from a new walk
+    np.testing.assert_allclose(attribute(objects[3], "mean_curvature"),
+                               mean_curvature(before, topology(objects[3]))[0].astype(np.float32), rtol=1e-6, atol=0)
     # One call on several meshes: the budget holds once their tables are built, not only as
     # each is read (when their tables are still small).
     mesh_io.forget_topologies()

@@ -145,8 +145,8 @@ def trim_kept_topologies():
     """While there are more than :data:`_TOPOLOGY_CACHE_SIZE` kept topologies, or those besides
     the newest hold more than :data:`_TOPOLOGY_CACHE_BYTES`: first drop the oldest ones' tables
     that only serve to build others (:func:`~..core.fans.forget_fans`, made again if needed),
-    then the oldest topologies. Run when a mesh is added, and after an operator has built its
-    tables (they are most of the memory)."""
+    then the oldest topologies. The newest loses those tables too when it alone holds more. Run
+    when a mesh is added, and after an operator has built its tables (they are most of the memory)."""
     while len(_topology_cache) > _TOPOLOGY_CACHE_SIZE:
         _topology_cache.pop(next(iter(_topology_cache)))
     others = list(_topology_cache.values())[:-1]
@@ -160,6 +160,12 @@ def trim_kept_topologies():
             _topology_cache.pop(next(iter(_topology_cache)))
             others.pop(0)
             sizes.pop(0)
+    # The mesh in use is kept whatever its size, but not more of it than needed (a scan of
+    # several million vertices).
+    if _topology_cache:
+        newest = next(reversed(_topology_cache.values()))
+        if _held_bytes(newest) > _TOPOLOGY_CACHE_BYTES:
+            forget_fans(newest)
 
 
 #: Quads per block of :func:`_quads_blender_flips`: its scratch rows stay in the CPU cache.
