@@ -116,3 +116,15 @@ def test_flip_reference_gives_the_same_answers_as_two_states(seed):
         assert reference.count_flipped_triangles(W) == count_flipped_triangles(V, W, t)
     V[0] += 1.0  # the reference keeps its own copy of the positions
     np.testing.assert_array_equal(reference.flipped_triangles(W), expected)
+
+
+def test_triangle_normals_are_the_geometrys_across_blocks(monkeypatch):
+    from addon.core import quality
+    from addon.core.laplace import triangle_geometry
+
+    monkeypatch.setattr(quality, "BLOCK_TRIANGLES", 100)  # 320 triangles: four blocks, the last partial
+    V, F = icosphere(2)
+    V = V + np.random.default_rng(3).normal(0.0, 0.01, V.shape)
+    t = MeshTopology.from_triangles(len(V), F)
+    normals = quality.triangle_normals(V, t.corners_by_triangle_corner)
+    np.testing.assert_array_equal(normals, triangle_geometry(V, t.triangles).normal.T)

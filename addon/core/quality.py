@@ -62,13 +62,7 @@ class FlipReference:
     def __init__(self, V, topology):
         self.V = np.array(V, dtype=np.float64, copy=True)
         self.topology = topology
-        T = topology.corners_by_triangle_corner
-        X = np.ascontiguousarray(self.V.T)
-        self.normals = np.empty((3, T.shape[1]))
-        work = Workspace()
-        for start in range(0, T.shape[1], BLOCK_TRIANGLES):
-            stop = min(start + BLOCK_TRIANGLES, T.shape[1])
-            self.normals[:, start:stop] = _triangle_normals_soa(X, T[:, start:stop], work)
+        self.normals = triangle_normals(self.V, topology.corners_by_triangle_corner)
 
     def flipped_triangles(self, V_after):
         """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
@@ -104,10 +98,18 @@ def _triangle_normals_soa(X, T, work):
 def triangle_normals(V, T):
     """(3,m) unnormalised normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
 
-    The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry.
+    The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry;
+    block by block, so the scratch arrays stay in cache.
     """
     X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-    return _triangle_normals_soa(X, np.asarray(T), Workspace()).copy()
+    T = np.asarray(T)
+    m = T.shape[1]
+    normals = np.empty((3, m))
+    work = Workspace()
+    for start in range(0, m, BLOCK_TRIANGLES):
+        stop = min(start + BLOCK_TRIANGLES, m)
+        normals[:, start:stop] = _triangle_normals_soa(X, T[:, start:stop], work)
+    return normals
 
 
 def count_flipped_triangles(V_before, V_after, topology):
