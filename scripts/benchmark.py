@@ -9,9 +9,9 @@ same float32-rounded torus (Blender stores float32 positions, so every tool star
 numbers). A worker times each operation ``--repeat`` times, and measures the peak resident memory
 above what the process held just before the call (Linux ``/proc/self/clear_refs`` resets the
 high-water mark). ``--rounds N`` runs every worker N times, in turn, so that every implementation
-meets the machine's slow and fast spells alike; a row shows the best and the median of all its runs. Results are written to a temporary folder
-and compared here, where the definitions match, so a fast wrong answer cannot pass: the script
-exits 1 when a check that should agree does not.
+meets the machine's slow and fast spells alike; a row shows the best and the median of all its
+runs. Results are written to a temporary folder and compared here, where the definitions match,
+so a fast wrong answer cannot pass: the script exits 1 when a check that should agree does not.
 
 Lapis is timed three ways: through its Blender operators on a Blender mesh (reading and writing
 the mesh included; "cold" = its connectivity cache cleared first, "cached" = a repeated call on

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from addon.core.colormap import (COLORMAPS, UNDEFINED_SRGB, color_range, map_colors, sorted_defined, sparkline,
-                                 srgb_to_linear)
+from addon.core.colormap import (COLORMAPS, SPARK_BLOCKS, UNDEFINED_SRGB, color_range, map_colors, sorted_defined,
+                                 sparkline, srgb_to_linear)
 
 
 def test_percentile_range_is_the_exercise_clamp():
@@ -77,6 +77,18 @@ def test_map_colors_nan_gets_the_middle_and_infinities_the_ends():
     assert np.isfinite(rgba).all() and (rgba[:, 3] == 1).all()
 
 
+def _histogram_line(values, defined, lo, hi, bins=24):
+    """The reference: np.histogram of the defined values clamped to [lo, hi], as block characters."""
+    if not hi > lo:
+        return ""
+    picked = np.asarray(values)[np.asarray(defined, dtype=bool)]
+    counts, _ = np.histogram(np.clip(picked, lo, hi), bins=bins, range=(lo, hi))
+    if not counts.sum():
+        return ""
+    levels = np.ceil(counts / counts.max() * (len(SPARK_BLOCKS) - 1)).astype(int)
+    return "".join(SPARK_BLOCKS[k] for k in levels)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_presorted_values_give_the_same_range_and_histogram(seed):
     rng = np.random.default_rng(seed)
@@ -94,5 +106,6 @@ def test_presorted_values_give_the_same_range_and_histogram(seed):
                 == color_range(*finite, percentile=percentile, diverging=diverging)
     edges = (-1.2, 1.2)  # 24 bins of 0.1: the rounded values fall on their edges
     for lo, hi in (edges, (-5.0, 5.0), (0.3, 0.30001), (1.0, 1.0)):
-        assert sparkline(values, defined, lo, hi, presorted=presorted) == sparkline(values, defined, lo, hi)
+        assert sparkline(values, defined, lo, hi, presorted=presorted) == _histogram_line(values, defined, lo, hi)
+        assert sparkline(values, defined, lo, hi) == _histogram_line(values, defined, lo, hi)
     assert sparkline(values, np.zeros(len(values), bool), -1, 1, presorted=sorted_defined(values, [False] * len(values))) == ""

@@ -158,26 +158,22 @@ def sparkline(values, defined, lo, hi, bins=24, presorted=None):
     """A histogram of the defined values on ``[lo, hi]`` (clamped) as a string of block characters.
 
     Short enough for a panel label; empty when there is nothing to show. ``presorted``:
-    :func:`sorted_defined` of ``values, defined``, if the caller has it (the same counts).
+    :func:`sorted_defined` of ``values, defined``, if the caller has it (else it is made here).
     """
     if not hi > lo:
         return ""
-    edges = np.linspace(lo, hi, bins + 1)  # the bins of np.histogram(..., bins, range=(lo, hi))
-    if presorted is not None:
-        # Bin k holds edges[k] <= v < edges[k+1] (the last bin also hi, and the clamped values
-        # beyond either end): counts from the sorted values' positions of the inner edges.
-        # NaN (sorted last) counts nowhere, as in np.histogram.
-        total = int(np.searchsorted(presorted, np.inf, side="right"))
-        if total == 0:
-            return ""
-        below = np.searchsorted(presorted, edges[1:-1], side="left")
-        counts = np.diff(np.concatenate(([0], below, [total])))
-    else:
-        values = np.asarray(values, dtype=np.float64)
-        picked = values if defined is None else values[np.asarray(defined)]
-        if len(picked) == 0:
-            return ""
-        counts, _ = np.histogram(np.clip(picked, lo, hi), bins=bins, range=(lo, hi))
+    if presorted is None:
+        presorted = sorted_defined(values, defined)
+    # The bins of np.histogram(clip(values, lo, hi), bins, range=(lo, hi)): bin k holds
+    # edges[k] <= v < edges[k+1] (the last bin also hi, and the clamped values beyond either
+    # end), counted from the sorted values' positions of the inner edges. NaN (sorted last)
+    # counts nowhere, as in np.histogram.
+    edges = np.linspace(lo, hi, bins + 1)
+    total = int(np.searchsorted(presorted, np.inf, side="right"))
+    if total == 0:
+        return ""
+    below = np.searchsorted(presorted, edges[1:-1], side="left")
+    counts = np.diff(np.concatenate(([0], below, [total])))
     top = counts.max()
     levels = np.ceil(counts / top * (len(SPARK_BLOCKS) - 1)).astype(int) if top else counts
     return "".join(SPARK_BLOCKS[k] for k in levels)
