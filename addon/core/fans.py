@@ -66,10 +66,9 @@ def forget_fans(topology):
     operator's tables keeps): they serve to build the bow-tie and orientation checks and the
     gather plans, which are kept on their own, and are made again should one still be built.
     Returns whether there was anything to drop."""
-    cache = getattr(topology, "_cache", None)
-    if cache is None:
+    if getattr(topology, "_cache", None) is None:
         return False
-    dropped = [cache.pop("lapis_fans_" + key, None) is not None for key in ("half_edges", "walk")]
+    dropped = [topology.forget_table("lapis_fans_" + key) for key in ("half_edges", "walk")]
     return any(dropped)
 
 

@@ -187,8 +187,8 @@ class MeshTopology:
 
     def forget_table(self, key):
         """Drop the cached table ``key`` (one that only served to build others): it is built
-        again if asked for."""
-        self._cache.pop(key, None)
+        again if asked for. Returns whether it was there."""
+        return self._cache.pop(key, None) is not None
 
     @property
     def next_corner(self):
