@@ -422,6 +422,12 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     run_on(objects[2])  # its walk and plan made again
     expected = smooth(before, topology(objects[2]), "UNIFORM", 1).astype(np.float32).astype(np.float64)
     np.testing.assert_array_equal(positions(objects[2]), expected)
+    before = positions(objects[0])
+    run_on(objects[0])  # its fans were dropped, its plan kept: nothing is made again
+    reused = mesh_io._topology_cache[objects[0].data.as_pointer()]
+    assert not {"lapis_fans_half_edges", "lapis_fans_walk", "half_edges_by_edge"} & reused._cache.keys()
+    expected = smooth(before, topology(objects[0]), "UNIFORM", 1).astype(np.float32).astype(np.float64)
+    np.testing.assert_array_equal(positions(objects[0]), expected)
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
     run_on(objects[3])
     assert kept() == ["Sphere3"]  # the mesh in use is always kept, but not its walk when it alone is over

@@ -335,8 +335,8 @@ def test_missing_vertex_group_is_refused(scene):
 
 def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
     """The half-edge sort serves to build the edge table and the fan walk's half-edges only, the
-    corners' successors to build tables: a kept topology drops both, and later calls that need
-    more of the mesh's tables still get them right."""
+    corners' successors to build tables, the walk's start corners the walk: a kept topology drops
+    them, and later calls that need more of the mesh's tables still get them right."""
     from addon.blender import mesh_io
 
     obj = import_mesh("bunny.obj")
@@ -344,7 +344,7 @@ def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
 
     def kept_sorts():
         return [t for t in mesh_io._topology_cache.values()
-                if "half_edges_by_edge" in t._cache or "next_corner" in t._cache]
+                if {"half_edges_by_edge", "next_corner", "lapis_fans_vertex_corners"} & t._cache.keys()]
 
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
     assert mesh_io._topology_cache and not kept_sorts()

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from addon.core import MeshTopology, laplace
-from addon.core.fans import fan_walk
+from addon.core.fans import fan_walk, vertex_corners
 from addon.core.gather import GatherPlan, items_by_owner
 from addon.core.primitives import grid_plane, torus
 from test_manifold import _fan_meshes
@@ -43,6 +43,21 @@ def _lists(chunks, n):
         for j, v in enumerate(members.tolist()):
             out[v] = tuple(sorted(rows.reshape(d, len(members))[:, j].tolist()))
     return out
+
+
+@pytest.mark.parametrize("name, topo", MESHES, ids=IDS)
+def test_vertex_corners_count_each_vertex_corners_and_name_one(name, topo):
+    # One vertex more than the polygons use: it has no corner.
+    topo = MeshTopology(topo.n_vertices + 1, topo.corner_verts, topo.face_sizes)
+    count, start = vertex_corners(topo)
+    corners_of = [[] for _ in range(topo.n_vertices)]
+    for corner, v in enumerate(topo.corner_verts.tolist()):
+        corners_of[v].append(corner)
+    assert count.tolist() == [len(c) for c in corners_of]
+    assert all(s in c for s, c in zip(start.tolist(), corners_of) if c)
+    assert start[-1] == -1 and count[-1] == 0
+    fan_walk(topo)
+    assert "lapis_fans_vertex_corners" not in topo._cache  # the walk used it up
 
 
 @pytest.mark.parametrize("name, topo", MESHES, ids=IDS)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .parallel import map_parts, part_slices
 
-__all__ = ["LOCKSTEP_DEGREES", "FanWalk", "half_edges", "fan_walk", "forget_fans"]
+__all__ = ["LOCKSTEP_DEGREES", "FanWalk", "half_edges", "vertex_corners", "fan_walk", "forget_fans"]
 
 #: Vertices with at most this many corners are walked in lockstep, one corner count at a time.
 LOCKSTEP_DEGREES = 64
@@ -59,6 +59,24 @@ def half_edges(topology):
         return corner, head_corner, tail_vertex, same
 
     return _cached(topology, "half_edges", build)
+
+
+def vertex_corners(topology):
+    """``(count (n,), start (n,))`` int64: how many polygon corners each vertex has, and one of
+    them (-1 for a vertex no polygon uses): where :func:`fan_walk` starts.
+
+    Needs no sort, so a new mesh's preparation makes it beside the half-edge sort (on the other
+    core); the walk uses it once and drops it.
+    """
+
+    def build():
+        cv = topology.corner_verts
+        n = topology.n_vertices
+        start = np.full(n, -1, dtype=np.int64)
+        start[cv] = np.arange(len(cv), dtype=np.int64)
+        return np.bincount(cv, minlength=n), start
+
+    return _cached(topology, "vertex_corners", build)
 
 
 def forget_fans(topology):
@@ -126,9 +144,9 @@ def _walk(topology):
         successor[tail_corner[i + 1]] = head_corner[i]
 
     map_parts(link, part_slices(len(pair)))
-    degree = np.bincount(cv, minlength=n)
-    start = np.full(n, -1, dtype=np.int64)
-    start[cv] = np.arange(c, dtype=np.int64)  # any corner of each vertex
+    degree, start = vertex_corners(topology)
+    if getattr(topology, "_cache", None) is not None:
+        topology.forget_table("lapis_fans_vertex_corners")  # only the walk uses it
     single = np.zeros(n, dtype=bool)
     tables = []
     # Vertices of one corner count d at a time, d steps each, in lockstep: no compaction and no

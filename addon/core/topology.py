@@ -185,6 +185,10 @@ class MeshTopology:
                 self._cache[key] = build()
         return self._cache[key]
 
+    def has_table(self, key):
+        """Whether the table ``key`` is built (and kept)."""
+        return key in self._cache
+
     def forget_table(self, key):
         """Drop the cached table ``key`` (one that only served to build others): it is built
         again if asked for. Returns whether it was there."""

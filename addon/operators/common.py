@@ -101,19 +101,26 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
     """Build the connectivity tables of new meshes on all cores: the defect checks and the
     ``prepare`` tables (names of :data:`PREPARATIONS`). Cached meshes cost nothing."""
     # First, side by side: the half-edge sort (then the edge table, and the half-edges the fan
-    # walk follows) and the coincident-vertex check, which needs no sort.
+    # walk follows), and what needs no sort: the coincident-vertex check, the walk's start corners.
+    # A mesh prepared before keeps its edge table: what else a call needs of it (tables another
+    # operator built, or ones dropped to save memory) is made when asked for.
+    new = [not data.topology.has_table("edges") for data in loaded]
     tasks = []
-    for data in loaded:
+    for data, is_new in zip(loaded, new):
         topology = data.topology
-        tasks.append(lambda t=topology: fans.half_edges(t))
-        if coincident:
+        if is_new:
+            tasks.append(lambda t=topology: fans.half_edges(t))
+        if coincident:  # every call: the positions may have changed
             tasks.append(lambda d=data: manifold.coincident_triangles(d.positions, d.topology))
-        tasks.append(lambda t=topology: t.edge_face_count)  # waits for the sort
+        if is_new:
+            tasks.append(lambda t=topology: fans.vertex_corners(t))  # the walk's start
+            tasks.append(lambda t=topology: t.edge_face_count)  # waits for the sort
     run_concurrently(tasks)
-    for data in loaded:
-        # Its two tables (the edges, the walk's half-edges) exist now: no need to keep the sort
-        # they came from between calls (its keys: 48 MB at 1M vertices).
-        data.topology.forget_table("half_edges_by_edge")
+    for data, is_new in zip(loaded, new):
+        if is_new:
+            # Its two tables (the edges, the walk's half-edges) exist now: no need to keep the sort
+            # they came from between calls (its keys: 48 MB at 1M vertices).
+            data.topology.forget_table("half_edges_by_edge")
     # Then one after the other, each spreading its random gathers over the cores itself (from a
     # worker thread it could not): the fan walk, the checks that use it, the gather plans.
     for data in loaded:
@@ -123,8 +130,10 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
             manifold.inconsistent_edge_count(topology)
         for name in prepare:
             PREPARATIONS[name](data)
-        # Only tables built from it use it, and it takes 10 ms to make again (48 MB at 1M vertices).
+        # Only tables built from them use them: the successors take 10 ms to make again, the sort
+        # (made again here if a mesh whose fans were dropped needed them) 0.1 s; 48 MB each at 1M.
         topology.forget_table("next_corner")
+        topology.forget_table("half_edges_by_edge")
     trim_kept_topologies()  # now that the new tables are built, with their sizes
 
 
