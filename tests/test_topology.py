@@ -174,3 +174,35 @@ def test_held_bytes_counts_every_kept_buffer_once():
             return sum(every_array(v, seen) for v in item)
         return every_array(vars(item), seen) if hasattr(item, "__dict__") else 0
     assert grown <= every_array(t._cache, set())
+
+
+@pytest.mark.parametrize("scattered", [True, False], ids=["scattered", "generated order"])
+@pytest.mark.parametrize("packed_bits, bucket_bits", [(63, 0), (30, 3), (25, 8), (22, 11)])
+def test_half_edge_keys_sort_whether_packed_bucketed_or_argsorted(monkeypatch, packed_bits, bucket_bits, scattered):
+    """Past 63 bits (meshes above about 1M vertices) the sort works in buckets, or argsorts:
+    the same sorted keys, and the same corners (ascending among equal keys), every way. Fewer
+    bits are allowed here so that a small mesh takes each way (11 bucket bits: more than its
+    10-bit vertex indices have, so it argsorts; a generated mesh's order argsorts too)."""
+    from addon.core import topology as topology_module
+    from addon.core.primitives import torus
+
+    V, F = torus(40, 25)  # 1000 vertices: 10-bit indices; 6000 corners: 13 bits
+    if scattered:  # as a scan's vertices and triangles may come
+        rng = np.random.default_rng(3)
+        F = rng.permutation(len(V))[F][rng.permutation(len(F))]
+    topo = MeshTopology.from_triangles(len(V), F)
+    a = topo.corner_verts
+    b = a[topo.next_corner]
+    keys = np.minimum(a, b) << topo._edge_key_bits | np.maximum(a, b)
+    descents = np.count_nonzero(keys[1:] < keys[:-1]) / len(keys)
+    assert descents > topology_module._ORDERED_DESCENTS if scattered else descents < topology_module._ORDERED_DESCENTS
+    order = np.lexsort((np.arange(len(keys)), keys))  # independent reference: by key, then corner
+    reference = MeshTopology.from_triangles(len(V), F)  # the packed sort
+    reference.edges  # noqa: B018
+    monkeypatch.setattr(topology_module, "_PACKED_BITS", packed_bits)
+    assert max(0, 2 * topo._edge_key_bits + int(len(keys)).bit_length() - packed_bits) == bucket_bits
+    sorted_keys, corner = topo.half_edges_by_edge
+    np.testing.assert_array_equal(sorted_keys, keys[order])
+    np.testing.assert_array_equal(corner, order)
+    np.testing.assert_array_equal(topo.edges, reference.edges)
+    np.testing.assert_array_equal(topo.edge_face_count, reference.edge_face_count)

@@ -60,6 +60,78 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     return triangles.astype(np.int64, copy=False), triangle_face
 
 
+#: Bits of an int64 a packed sort key may use (the sign bit stays clear).
+_PACKED_BITS = 63
+#: Up to 2^this many buckets are split off one pass each; more by a radix sort (0.1 s at 6.6M).
+_COMPRESSED_BUCKET_BITS = 3
+#: Keys with fewer descents than this per key are in the order of a generated mesh (one per
+#: triangle: 0.25-0.34 on Blender's grids, spheres and subdivisions), where a stable argsort
+#: runs along that order; a scan's scattered order has about 0.5.
+_ORDERED_DESCENTS = 0.45
+
+
+def _sort_edge_keys(low, high, key_bits):
+    """``(keys, index)``: ``low << key_bits | high`` sorted, and where each came from (ascending
+    among equal keys). ``low, high: (c,) int64`` vertex indices, ``low <= high``; both are reused.
+
+    Sorting ``(key, index)`` packed in one int64 is several times faster than an argsort, but
+    the two need ``2·key_bits + bits(c)`` bits: more than 63 from about 1M vertices (2^20).
+    Then the keys are either argsorted (stable: fast when they come in a generated mesh's
+    order) or, in a scattered order, split by their top bits into buckets in which what is
+    left of the key fits with the index. At 1.2M vertices (7.2M keys): argsort 73-200 ms in
+    Blender's orders, 0.26-0.88 s in scattered ones, where the buckets take 0.2 s.
+    """
+    c = len(low)
+    index_bits = max(int(c).bit_length(), 1)
+    index_mask = np.int64((1 << index_bits) - 1)
+    keys = low
+    keys <<= np.int64(key_bits)
+    keys |= high
+    out = high  # free now: the sorted keys are written into it
+    bucket_bits = max(0, 2 * int(key_bits) + index_bits - _PACKED_BITS)
+    if bucket_bits == 0:
+        packed = keys
+        packed <<= np.int64(index_bits)
+        packed |= np.arange(c, dtype=np.int64)
+        packed.sort()
+        np.right_shift(packed, np.int64(index_bits), out=out)
+        packed &= index_mask
+        return out, packed
+    step = max(1, c // (1 << 19))  # adjacent pairs sampled: a whole pass would cost 20 ms at 7M
+    pairs = (c - 1 + step - 1) // step
+    descents = np.count_nonzero(keys[1::step][:pairs] < keys[:-1:step][:pairs])
+    if bucket_bits > min(16, int(key_bits)) or descents < _ORDERED_DESCENTS * pairs:
+        order = np.argsort(keys, kind="stable")
+        return np.take(keys, order, out=out), order
+    top_shift = np.int64(2 * int(key_bits) - bucket_bits)
+    bucket = (keys >> top_shift).astype(np.uint8 if bucket_bits <= 8 else np.uint16)
+    bounds = np.cumsum(np.bincount(bucket, minlength=1 << bucket_bits)).tolist()
+    packed = keys
+    packed &= (np.int64(1) << top_shift) - 1
+    packed <<= np.int64(index_bits)
+    packed |= np.arange(c, dtype=np.int64)
+    if bucket_bits <= _COMPRESSED_BUCKET_BITS:  # one pass per bucket
+        whole, packed = packed, np.empty_like(packed)
+        in_bucket = np.empty(c, dtype=bool)
+        begin = 0
+        for value, end in enumerate(bounds):
+            np.equal(bucket, value, out=in_bucket)
+            np.compress(in_bucket, whole, out=packed[begin:end])
+            begin = end
+        del whole
+    else:
+        packed = packed[np.argsort(bucket, kind="stable")]  # a radix sort of small integers
+    begin = 0
+    for value, end in enumerate(bounds):
+        run = packed[begin:end]
+        run.sort()
+        np.right_shift(run, np.int64(index_bits), out=out[begin:end])
+        out[begin:end] |= np.int64(value) << top_shift
+        begin = end
+    packed &= index_mask
+    return out, packed
+
+
 class MeshTopology:
     """Connectivity of a polygon mesh, with derived arrays computed on demand.
 
@@ -217,8 +289,8 @@ class MeshTopology:
 
         Half-edge ``h`` leaves corner ``corner[h]`` for the next corner of its polygon;
         ``keys[h] = min(a,b) << B | max(a,b)`` (``B`` = :attr:`_edge_key_bits`) names its
-        undirected edge ``{a, b}`` and is sorted. One sort serves the edge table and the
-        manifold checks (:mod:`.manifold`).
+        undirected edge ``{a, b}`` and is sorted; half-edges of one edge are in corner order.
+        One sort serves the edge table and the manifold checks (:mod:`.manifold`).
         Zero-length half-edges (a polygon repeating a vertex) are included.
         """
 
@@ -226,23 +298,9 @@ class MeshTopology:
             a = self.corner_verts
             b = a[self.next_corner]
             # In place where possible: each fresh 48 MB array costs page faults at 1M vertices.
-            keys = np.minimum(a, b)
-            keys <<= np.int64(self._edge_key_bits)
+            low = np.minimum(a, b)
             np.maximum(a, b, out=b)
-            keys |= b
-            c = len(a)
-            bits = max(int(c).bit_length(), 1)
-            if 2 * self._edge_key_bits + bits <= 63:
-                # Sorting packed (edge key, corner) values is much faster than an argsort.
-                packed = keys
-                packed <<= np.int64(bits)
-                packed |= np.arange(c, dtype=np.int64)
-                packed.sort()
-                keys = packed >> np.int64(bits)
-                packed &= np.int64((1 << bits) - 1)
-                return keys, packed
-            order = np.argsort(keys, kind="stable")
-            return keys[order], order
+            return _sort_edge_keys(low, b, self._edge_key_bits)
 
         return self._cached("half_edges_by_edge", build)
 
