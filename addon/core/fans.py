@@ -30,6 +30,13 @@ def _cached(topology, key, build):
     return topology._cached("lapis_fans_" + key, build)
 
 
+def _forget(topology, key):
+    """Drop what :func:`_cached` kept under ``key``; whether it was there."""
+    if getattr(topology, "_cache", None) is None:
+        return False
+    return topology.forget_table("lapis_fans_" + key)
+
+
 def half_edges(topology):
     """Polygon half-edges grouped by undirected edge.
 
@@ -84,9 +91,7 @@ def forget_fans(topology):
     operator's tables keeps): they serve to build the bow-tie and orientation checks and the
     gather plans, which are kept on their own, and are made again should one still be built.
     Returns whether there was anything to drop."""
-    if getattr(topology, "_cache", None) is None:
-        return False
-    dropped = [topology.forget_table("lapis_fans_" + key) for key in ("half_edges", "walk")]
+    dropped = [_forget(topology, key) for key in ("half_edges", "walk")]
     return any(dropped)
 
 
@@ -145,8 +150,7 @@ def _walk(topology):
 
     map_parts(link, part_slices(len(pair)))
     degree, start = vertex_corners(topology)
-    if getattr(topology, "_cache", None) is not None:
-        topology.forget_table("lapis_fans_vertex_corners")  # only the walk uses it
+    _forget(topology, "vertex_corners")  # only the walk uses it
     single = np.zeros(n, dtype=bool)
     tables = []
     # Vertices of one corner count d at a time, d steps each, in lockstep: no compaction and no

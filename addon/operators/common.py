@@ -116,11 +116,10 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
             tasks.append(lambda t=topology: fans.vertex_corners(t))  # the walk's start
             tasks.append(lambda t=topology: t.edge_face_count)  # waits for the sort
     run_concurrently(tasks)
-    for data, is_new in zip(loaded, new):
-        if is_new:
-            # Its two tables (the edges, the walk's half-edges) exist now: no need to keep the sort
-            # they came from between calls (its keys: 48 MB at 1M vertices).
-            data.topology.forget_table("half_edges_by_edge")
+    for data in loaded:
+        # A new mesh's two tables (the edges, the walk's half-edges) exist now: no need to keep
+        # the sort they came from between calls (its keys: 48 MB at 1M vertices).
+        data.topology.forget_table("half_edges_by_edge")
     # Then one after the other, each spreading its random gathers over the cores itself (from a
     # worker thread it could not): the fan walk, the checks that use it, the gather plans.
     for data in loaded:
