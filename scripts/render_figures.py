@@ -567,14 +567,23 @@ def _curvature_figure(key, kind, label, title, filename, fig_title):
     values = point_values(ob, attr)
     lg = snap.legend
     paths = render_snapshots(ob, [snap], BUNNY_VIEW, key)
-    cap = f"colour range {lg['min']:.4g} … {lg['max']:.4g} (5th–95th percentile, clamped)"
+    # A diverging map's range is symmetric about zero: ±max(|5th|, |95th| percentile).
+    span = "5th–95th percentile" if lg["colormap"] == "viridis" else "±max |5th, 95th percentile|"
+    cap = f"colour range {lg['min']:.4g} … {lg['max']:.4g} ({span}, clamped)"
     compose(paths, [cap], filename, title=fig_title,
             colorbar={**lg, "label": label})
     MEASURE[key] = {"legend": lg, "min": float(values.min()), "max": float(values.max()),
                     "median": float(np.median(values))}
     record(key, filename, fig_title, [p], f"Values span {values.min():.4g} … {values.max():.4g}; "
-           f"the colours span the 5th–95th percentile {lg['min']:.4g} … {lg['max']:.4g} "
+           f"the colours span {_range_words(lg)} {lg['min']:.4g} … {lg['max']:.4g} "
            f"({lg['colormap']}), values outside are clamped.")
+
+
+def _range_words(legend):
+    """How the percentile colour range was made: a diverging map's is symmetric about zero."""
+    if legend["colormap"] == "viridis":
+        return "the 5th–95th percentile"
+    return "± the larger magnitude of the 5th and 95th percentiles,"
 
 
 @figure("fig1")
@@ -822,6 +831,7 @@ def drift():
                         "tangential_p95_uniform": hi,
                         "tangential_p95_cotan": float(np.percentile(tmag["COTAN"], 95))}
     record("drift", "drift_uniform_vs_cotan.png", "E · Tangential drift: uniform vs Laplace–Beltrami smoothing (irregular bunny)", params,
+           f"Each smoothing starts from the input mesh (two independent runs). "
            f"RMS tangential / RMS normal displacement after 10 iterations: uniform "
            f"{res['UNIFORM']['tangential_over_normal']:.2f}, Laplace–Beltrami "
            f"{res['COTAN']['tangential_over_normal']:.2f}.")
