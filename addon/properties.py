@@ -43,7 +43,8 @@ def step_property():
 
 def alpha_property():
     return FloatProperty(name="Alpha", description="Enhancement factor: x* = x_out + alpha (x_in - x_out); "
-                         "1 leaves the mesh unchanged, larger values exaggerate detail",
+                         "1 leaves the mesh unchanged, larger values exaggerate detail; below 1 (typed in, "
+                         "beyond the exercise's alpha >= 1) it blends towards the smoothed mesh",
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
 
 
