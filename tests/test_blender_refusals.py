@@ -108,3 +108,27 @@ def test_register_and_unregister_twice(scene):
     V, F = icosphere(1)
     add_mesh("Sphere", V, F)
     assert bpy.ops.mesh.lapis_curvature() == {"FINISHED"}
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+@pytest.mark.parametrize("op, props, group", [
+    ("lapis_curvature", dict(kind="MEAN"), "mean_curvature"),
+    ("lapis_curvature", dict(kind="GAUSSIAN"), "gaussian_curvature_color"),
+    ("lapis_principal_curvatures", dict(), "curvedness"),
+])
+def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, props, group):
+    # Vertex groups and attributes share one namespace: Blender would rename the attribute
+    # ("mean_curvature.001") or, in Edit Mode, not store it at all.
+    V, F = icosphere(2)
+    obj = add_mesh("Grouped", V, F)
+    obj.vertex_groups.new(name=group)
+    names = set(obj.data.attributes.keys())
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        _call_expecting_error(op, props, f"vertex group named '{group}'.*rename the vertex group")
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert set(obj.data.attributes.keys()) == names
+    obj.vertex_groups.clear()  # renamed: it works
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}

@@ -136,14 +136,26 @@ def prepare_topologies(loaded, orientation_matters=False, coincident=False, prep
     trim_kept_topologies()  # now that the new tables are built, with their sizes
 
 
+def _name_taken(obj, names):
+    """The first of the attribute ``names`` a vertex group of ``obj`` already uses, or None.
+
+    Blender keeps vertex groups and attributes in one namespace: it would store the attribute
+    under another name ("mean_curvature.001"), or not at all in Edit Mode.
+    """
+    groups = obj.vertex_groups
+    return next((name for name in names if groups.get(name) is not None), None)
+
+
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
-                 coincident=False, prepare=()):
+                 coincident=False, prepare=(), writes=()):
     """Read every target mesh; on any refusal report it and return None (nothing was changed).
 
     ``evaluated=True`` reads the meshes with their modifiers applied. Defects Lapis works
     around are reported as warnings (``orientation_matters``: inconsistent face orientation,
     for signed curvature; ``coincident``: triangles with coincident vertices, for curvature).
     ``prepare``: names of :data:`PREPARATIONS` to build with the defect checks, on all cores.
+    ``writes``: the point attributes the operator will write (refused where a vertex group has
+    one of those names).
     """
     targets = target_objects(context)
     if not targets:
@@ -152,6 +164,11 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     depsgraph = context.evaluated_depsgraph_get() if evaluated else None
     loaded = []
     for obj in targets:
+        taken = _name_taken(obj, writes)
+        if taken:
+            operator.report({"ERROR"}, f"'{obj.name}' has a vertex group named '{taken}', the attribute "
+                                       "Lapis writes: rename the vertex group (mesh left unchanged)")
+            return None
         try:
             data = read_mesh(obj, depsgraph)
         except ValueError as error:

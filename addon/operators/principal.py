@@ -9,7 +9,7 @@ from ..core.curvature import curvedness, principal_curvatures, shape_index
 from ..core.manifold import coincident_vertices
 from ..properties import AREA_ITEMS
 from .common import LapisOperatorMixin, describe, load_targets, reusing_memory
-from .curvature import ColorRangeMixin, summary
+from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary
 
 #: What each attribute holds; the colour attribute shows the one chosen in ``display``.
 QUANTITIES = (
@@ -45,7 +45,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
     def execute(self, context):
         start = self.clock()
         targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=True,
-                               coincident=True, prepare=("corner_plan",))
+                               coincident=True, prepare=("corner_plan",),
+                               writes=[name for name, _, _ in QUANTITIES] + [self.display + COLOR_SUFFIX])
         if targets is None:
             return {"CANCELLED"}
         shown = []
