@@ -132,3 +132,24 @@ def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, prop
     assert set(obj.data.attributes.keys()) == names
     obj.vertex_groups.clear()  # renamed: it works
     assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+
+
+def test_a_mesh_linked_from_a_library_is_refused(scene, tmp_path):
+    # Blender's own operators refuse linked data; writes into it would be lost on save.
+    V, F = icosphere(2)
+    source = add_mesh("Library", V, F)
+    library = str(tmp_path / "library.blend")
+    bpy.data.libraries.write(library, {source, source.data})
+    bpy.data.objects.remove(source)
+    with bpy.data.libraries.load(library, link=True) as (_, linked):
+        linked.objects = ["Library"]
+    obj = linked.objects[0]
+    scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    assert obj.data.library is not None
+    before, names = positions(obj), set(obj.data.attributes.keys())
+    for op, props in OPERATORS + [("lapis_principal_curvatures", {}), ("lapis_enhance_repair", {})]:
+        _call_expecting_error(op, props, "linked from .*library.blend, which Lapis cannot change")
+    np.testing.assert_array_equal(positions(obj), before)
+    assert set(obj.data.attributes.keys()) == names

@@ -164,6 +164,11 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     depsgraph = context.evaluated_depsgraph_get() if evaluated else None
     loaded = []
     for obj in targets:
+        if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
+            library = getattr(obj.data.library, "filepath", "") or "a library"
+            operator.report({"ERROR"}, f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, "
+                                       "which Lapis cannot change: make it local or a library override first")
+            return None
         taken = _name_taken(obj, writes)
         if taken:
             operator.report({"ERROR"}, f"'{obj.name}' has a vertex group named '{taken}', the attribute "
