@@ -193,6 +193,32 @@ def test_live_enhancement_session_blends_and_restores_exactly(scene):
     np.testing.assert_array_equal(positions(obj), original)
 
 
+def test_live_enhancement_restores_the_shape_keys_relative_to_the_basis_exactly(scene):
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.smoothing import smooth
+
+    obj = import_mesh("bunny.obj")
+    basis = obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    co = np.empty(3 * len(obj.data.vertices), dtype=np.float32)
+    basis.data.foreach_get("co", co)
+    bulge.data.foreach_set("co", co * np.float32(1.01) + np.float32(1e-3))
+    bulge.data.foreach_get("co", co)
+    bulge_before = co.copy()
+    data = read_mesh(obj)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 3, 0.5)])
+    for alpha in (1.7, 3.3, 2.9):  # float32 sums of offsets would not come back bit for bit
+        session.apply(alpha)
+        bulge.data.foreach_get("co", co)
+        after = positions(obj).astype(np.float32).reshape(-1)
+        np.testing.assert_allclose(co - after, bulge_before - data.positions.astype(np.float32).reshape(-1),
+                                   atol=1e-6)  # the offset from the basis is kept
+    session.restore()
+    bulge.data.foreach_get("co", co)
+    np.testing.assert_array_equal(co, bulge_before)
+
+
 def test_live_enhance_without_a_window_applies_once(scene):
     from addon.core.enhancement import enhance
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene  # noqa: F401
+from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene, topology  # noqa: F401
 import addon
 from addon.core.primitives import icosphere
 
@@ -153,3 +153,70 @@ def test_a_mesh_linked_from_a_library_is_refused(scene, tmp_path):
         _call_expecting_error(op, props, "linked from .*library.blend, which Lapis cannot change")
     np.testing.assert_array_equal(positions(obj), before)
     assert set(obj.data.attributes.keys()) == names
+
+
+def _key_positions(key):
+    co = np.empty(len(key.data) * 3, dtype=np.float32)
+    key.data.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
+def _keyed_sphere():
+    """A bumpy sphere with a Basis, 'Bulge' = Basis + (0.01, 0, 0) and 'Lift' = Bulge + (0, 0, 0.02)."""
+    V, F = icosphere(2)
+    V = V * (1 + 0.1 * np.sin(5 * V[:, :1]))
+    obj = add_mesh("Keyed", V, F)
+    basis = obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    bulge.data.foreach_set("co", (_key_positions(basis) + [0.01, 0, 0]).astype(np.float32).reshape(-1))
+    lift = obj.shape_key_add(name="Lift")
+    lift.relative_key = bulge
+    lift.data.foreach_set("co", (_key_positions(bulge) + [0, 0, 0.02]).astype(np.float32).reshape(-1))
+    return obj, _key_positions(basis), topology(obj)
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_smoothing_the_basis_keeps_the_offsets_of_the_keys_relative_to_it(scene, mode, capfd):
+    from addon.core import smooth
+
+    obj, P0, t = _keyed_sphere()
+    expected = smooth(P0, t, "UNIFORM", 3, 0.5)
+    obj.active_shape_key_index = 0
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    try:
+        assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=3) == {"FINISHED"}
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    keys = obj.data.shape_keys.key_blocks
+    basis, bulge, lift = (_key_positions(keys[name]) for name in ("Basis", "Bulge", "Lift"))
+    np.testing.assert_allclose(basis, expected, atol=1e-6)
+    np.testing.assert_allclose(positions(obj), basis, atol=1e-6)
+    np.testing.assert_allclose(bulge - basis, np.broadcast_to([0.01, 0, 0], P0.shape), atol=1e-6)
+    np.testing.assert_allclose(lift - bulge, np.broadcast_to([0, 0, 0.02], P0.shape), atol=1e-6)
+    if mode == "OBJECT":
+        assert "moved the keys relative to it with it" in capfd.readouterr().out
+
+
+def test_edit_mode_uses_and_changes_the_active_shape_key(scene, capfd):
+    from addon.core import curvature, smooth
+
+    obj, P0, t = _keyed_sphere()
+    keys = obj.data.shape_keys.key_blocks
+    obj.active_shape_key_index = list(keys.keys()).index("Lift")
+    lift0 = _key_positions(keys["Lift"])
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    try:
+        assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+        assert "Lapis used shape key 'Lift', the one Edit Mode shows" in capfd.readouterr().out
+        assert bpy.ops.mesh.lapis_smooth(method="COTAN", iterations=2) == {"FINISHED"}
+        assert "used and changed shape key 'Lift'" in capfd.readouterr().out
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    K, defined = curvature(lift0, t, "GAUSSIAN")
+    np.testing.assert_allclose(attribute(obj, "gaussian_curvature")[defined], K[defined], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(_key_positions(keys["Lift"]), smooth(lift0, t, "COTAN", 2, 0.5), atol=1e-6)
+    np.testing.assert_array_equal(_key_positions(keys["Basis"]), P0)  # the basis is not the shape edited
+    np.testing.assert_allclose(_key_positions(keys["Bulge"]) - P0, np.broadcast_to([0.01, 0, 0], P0.shape), atol=1e-6)

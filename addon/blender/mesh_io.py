@@ -40,6 +40,13 @@ class MeshData:
     topology: MeshTopology
     selected: np.ndarray
     edit_mode: bool
+    #: The shape key whose positions these are, when not the basis (Edit Mode shows and edits the
+    #: active key); None for the basis or a mesh without shape keys.
+    shape_key: object = None
+    #: ``(basis, {key name: positions})`` as float32 when first written (Object Mode with shape
+    #: keys): later writes (live enhancement) move the relative keys from these, so putting the
+    #: first positions back restores every key bit for bit.
+    shape_origins: tuple = None
 
     @property
     def n_vertices(self):
@@ -332,16 +339,45 @@ def read_mesh(obj, depsgraph=None):
         finally:
             evaluated.to_mesh_clear()
     elif edit_mode:
+        shape_key = _edited_shape_key(obj)
         with _synced_copy(mesh) as synced:
             source = mesh if synced is None else synced  # the synced mesh reads slowly, but right
-            positions = read_positions(source)
+            positions = read_positions(source) if shape_key is None else _read_shape_key(shape_key, n)
             topology = _topology(source, n, positions, obj.name, key=mesh.as_pointer())
             selected = _read_selection(source, n)
+        return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key)
     else:
         positions = read_positions(mesh)
         topology = _topology(mesh, n, positions, obj.name)
         selected = np.ones(n, dtype=bool)
     return MeshData(obj, mesh, positions, topology, selected, edit_mode)
+
+
+def _edited_shape_key(obj):
+    """The shape key Edit Mode shows and edits when it is not the basis, else None."""
+    keys = obj.data.shape_keys
+    key = obj.active_shape_key
+    if keys is None or key is None or key == keys.reference_key:
+        return None
+    return key
+
+
+def _read_shape_key(key, n):
+    """(n,3) float64 positions of shape key ``key`` (synced from Edit Mode by the caller)."""
+    return _foreach_get(key.data, "co", np.float32, 3 * n).reshape(n, 3).astype(np.float64)
+
+
+def _keys_relative_to(keys, basis):
+    """The shape keys whose positions are offsets from ``basis``, directly or through others."""
+    dependent = []
+    for key in keys.key_blocks:
+        seen, parent = {key.name}, key.relative_key
+        while parent is not None and parent != basis and parent.name not in seen:
+            seen.add(parent.name)
+            parent = parent.relative_key
+        if key != basis and parent == basis:
+            dependent.append(key)
+    return dependent
 
 
 def write_positions(data, positions, changed=None):
@@ -369,9 +405,24 @@ def write_positions(data, positions, changed=None):
         attr.data.foreach_set("vector", flat)
     else:
         mesh.vertices.foreach_set("co", flat)
-    if mesh.shape_keys is not None:
-        # The basis shape key is what the viewport shows; keep it in step with the positions.
-        mesh.shape_keys.reference_key.data.foreach_set("co", flat)
+    keys = mesh.shape_keys
+    if keys is not None:
+        # The basis shape key is what the viewport shows; keep it in step with the positions, and
+        # move the keys relative to it by as much, so they keep their offsets (as Blender does
+        # when the basis is edited in Edit Mode).
+        basis = keys.reference_key
+        if data.shape_origins is None:
+            n = 3 * len(positions)
+            data.shape_origins = (_foreach_get(basis.data, "co", np.float32, n),
+                                  {key.name: _foreach_get(key.data, "co", np.float32, n)
+                                   for key in _keys_relative_to(keys, basis)})
+        basis_origin, key_origins = data.shape_origins
+        moved = flat - basis_origin
+        basis.data.foreach_set("co", flat)
+        for name, origin in key_origins.items():
+            key = keys.key_blocks.get(name)
+            if key is not None:  # (unless renamed since, during a live enhancement)
+                key.data.foreach_set("co", origin + moved)
     mesh.update()
 
 

@@ -146,6 +146,16 @@ def _name_taken(obj, names):
     return next((name for name in names if groups.get(name) is not None), None)
 
 
+def _shape_key_note(data, changes):
+    """Which shape Lapis used (and, for the operators that move vertices, changed)."""
+    if data.shape_key is not None:
+        return (f"has shape keys: Lapis used {'and changed ' if changes else ''}shape key "
+                f"'{data.shape_key.name}', the one Edit Mode shows")
+    if not changes:
+        return "has shape keys: Lapis used the basis shape"
+    return "has shape keys: Lapis used and changed the basis shape, and moved the keys relative to it with it"
+
+
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
                  coincident=False, prepare=(), writes=()):
     """Read every target mesh; on any refusal report it and return None (nothing was changed).
@@ -191,7 +201,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     for data in loaded:
         notes = []
         if data.mesh.shape_keys is not None:
-            notes.append("has shape keys: Lapis used and changed the basis shape")
+            notes.append(_shape_key_note(data, changes=need_selection))
         if not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them")
         notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
