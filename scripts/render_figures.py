@@ -1626,7 +1626,7 @@ def write_beyond(x, settings):
           "|---|---|---|---|---|"] + logrows(a["log"]) + [
           "",
           "Each round enhances, then runs `repair_iterations` uniform smoothing iterations, and adds single "
-          "iterations (up to `max_extra_repair`) while triangles are still flipped relative to the round's start. "
+          "iterations (up to `max_extra_repair`) while triangles are still flipped relative to the round's start (not counting those the same uniform iterations flip on the round's start alone: on irregular meshes such as the bunny or a scan, uniform smoothing by itself turns a few slivers over, whatever α is). "
           "With the exercise's parameters every round is repaired by its 2 iterations, so the operator gives "
           "Figure 7's mesh (three times `mesh.lapis_enhance(method='COTAN', iterations=10, alpha=2)` then "
           "`mesh.lapis_smooth(method='UNIFORM', iterations=2)`; largest coordinate difference "

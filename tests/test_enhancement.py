@@ -127,3 +127,23 @@ def test_blend_identity_and_formula():
 def test_enhancement_commutes_with_scaling(bumpy, s):
     V, t = bumpy
     np.testing.assert_allclose(enhance(V * s, t, "COTAN", 5, 2.0) / s, enhance(V, t, "COTAN", 5, 2.0), atol=1e-12)
+
+
+def test_repair_does_not_blame_the_enhancement_for_what_smoothing_alone_flips(bunny_case):
+    from addon.core.enhancement import enhance_and_repair
+    from addon.core.quality import flipped_triangles
+
+    V, _, t, _ = bunny_case
+    X = np.asarray(V, dtype=np.float32).astype(np.float64)  # as Blender stores it
+    # On the bunny three uniform iterations alone turn a few slivers over: no enhancement needed.
+    alone = smooth(X, t, "UNIFORM", 3, 0.5)
+    assert flipped_triangles(X, alone, t).sum() > 0
+    # With α = 1 the enhancement is the identity: both rounds are kept, and they are exactly the
+    # uniform repair iterations.
+    out, log = enhance_and_repair(X, t, rounds=2, alpha=1.0, repair_iterations=3, max_extra_repair=0)
+    assert [entry["kept"] for entry in log] == [True, True]
+    assert log[0]["flipped_by_smoothing_alone"] > 0 and log[0]["flipped_after_repair"] == 0
+    np.testing.assert_array_equal(out, smooth(alone, t, "UNIFORM", 3, 0.5))
+    # The Figure 7 defaults work on it too.
+    out, log = enhance_and_repair(X, t)
+    assert all(entry["kept"] for entry in log) and np.abs(out - X).max() > 0

@@ -54,14 +54,19 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     """The exercise's Figure 7 workflow: ``rounds`` × (enhance, then uniform smoothing to repair).
 
     Each round enhances, then runs ``repair_iterations`` uniform smoothing
-    iterations; while triangles are still flipped with respect to the
-    round's start it adds single uniform iterations, up to
-    ``max_extra_repair``. A round that cannot be repaired is discarded and
-    the loop stops.
+    iterations; while the enhancement has left triangles flipped with respect to the
+    round's start it adds single uniform iterations, up to ``max_extra_repair``. A round
+    that cannot be repaired is discarded and the loop stops.
+
+    A triangle counts as left flipped by the enhancement when it is flipped after the repair
+    but not after the same uniform iterations on the round's start alone: on irregular meshes
+    (the bunny, scans) uniform smoothing itself turns a few slivers over, whatever α is, and
+    those are no fold the enhancement made.
 
     Returns ``(V_out (n,3) float64, log)`` where ``log`` is a list of dicts
     per attempted round: ``flipped_after_enhance``, ``repair_iterations``,
-    ``flipped_after_repair``, ``kept`` (bool).
+    ``flipped_after_repair`` (by the enhancement, as above), ``flipped_by_smoothing_alone``,
+    ``kept`` (bool).
     """
     from .quality import FlipReference
 
@@ -72,15 +77,25 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
         start = FlipReference(X, topology)  # every check of this round compares with X
         flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)
+        alone = smooth(X, topology, "UNIFORM", repair_iterations, step, weights)  # the repair without enhancing
         used = int(repair_iterations)
-        flipped = start.count_flipped_triangles(Z)
+
+        def left_flipped():
+            flipped = start.flipped_triangles(Z)
+            if not flipped.any():
+                return 0, 0
+            by_smoothing = start.flipped_triangles(alone)
+            return int((flipped & ~by_smoothing).sum()), int(by_smoothing.sum())
+
+        flipped, by_smoothing = left_flipped()
         while flipped and used < repair_iterations + max_extra_repair:
             Z = smooth(Z, topology, "UNIFORM", 1, step, weights)
+            alone = smooth(alone, topology, "UNIFORM", 1, step, weights)
             used += 1
-            flipped = start.count_flipped_triangles(Z)
+            flipped, by_smoothing = left_flipped()
         kept = flipped == 0
         log.append({"round": r + 1, "flipped_after_enhance": flipped_enhanced, "repair_iterations": used,
-                    "flipped_after_repair": flipped, "kept": kept})
+                    "flipped_after_repair": flipped, "flipped_by_smoothing_alone": by_smoothing, "kept": kept})
         if progress is not None:
             progress(r + 1, rounds)
         if not kept:
