@@ -138,6 +138,23 @@ def test_boundary_never_moves(scene):
     assert not np.array_equal(after[~boundary], before[~boundary])
 
 
+def test_the_report_and_legend_count_the_grey_vertices_of_every_mesh(scene, capfd):
+    V, F = icosphere(2)
+    closed = add_mesh("Closed", V * 2, F)
+    bpy.context.view_layer.objects.active = closed  # first: it has no grey vertex
+    opened = import_mesh("hemisphere.obj")
+    closed.select_set(True)
+    bpy.context.view_layer.objects.active = closed
+    boundary = int(topology(opened).boundary_vertices.sum())
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
+    report = capfd.readouterr().out
+    assert f"{boundary:,} vertices without a value (grey)" in report
+    assert scene.lapis.legend_undefined == boundary
+    K = np.concatenate([attribute(o, "gaussian_curvature") for o in (closed, opened)])
+    shown = K[K != 0]
+    assert f"{shown.min():.4g} to {shown.max():.4g}" in report  # the span of both meshes
+
+
 def test_every_selected_mesh_and_the_active_one(scene):
     V, F = icosphere(2)
     a = add_mesh("A", V, F)

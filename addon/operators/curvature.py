@@ -112,10 +112,12 @@ FIXED_RANGES = {"shape_index": (-1.0, 1.0)}
 def publish_values(context, targets, name, results, colormap, ranges, fixed_range=None, values=True):
     """Write ``results`` [(values, defined)] per target as ``name`` (if ``values``) and ``name_color``.
 
-    ``fixed_range=(lo, hi)`` overrides the colour range. Returns the first target's
-    ``(values, defined, lo, hi)`` for the report; the legend shows it.
+    ``fixed_range=(lo, hi)`` overrides the colour range. Returns ``(values, defined, lo, hi)``
+    for the report: the values of all targets, the first target's colour range (the legend shows
+    its range and histogram, and counts the vertices without a value on all of them).
     """
     first = None
+    undefined = 0
     fixed_range = fixed_range or FIXED_RANGES.get(name)
     for data, (v, defined) in zip(targets, results):
         positions = data.positions if data.positions is not None else read_positions(data.mesh)
@@ -130,7 +132,15 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
         if first is None:
             first = (v, defined, lo, hi)
             store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted)
+        undefined += int((~defined).sum())
+    settings = getattr(context.scene, "lapis", None)
+    if settings is not None and len(results) > 1:
+        settings.legend_undefined = undefined
     show_vertex_colors(context)
+    if len(results) > 1:
+        values = np.concatenate([v for v, _ in results])
+        defined = np.concatenate([d for _, d in results])
+        first = (values, defined) + first[2:]
     return first
 
 
@@ -178,11 +188,14 @@ def recompute_shown_curvature(context, targets, positions):
     publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings)
 
 
-def summary(values, defined, lo, hi):
+def summary(values, defined, lo, hi, targets=()):
+    """The report's numbers: the values' span and grey count over all ``targets``, and the colour
+    range (of the first target, which the legend shows, when there are several)."""
     shown = values[defined]
     span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
     undefined = int((~defined).sum())
-    return (f"{span}; colours {lo:.4g} to {hi:.4g}"
+    whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
+    return (f"{span}; colours {lo:.4g} to {hi:.4g}{whose}"
             + (f"; {undefined:,} vertices without a value (grey)" if undefined else ""))
 
 
@@ -231,5 +244,5 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         first = self.publish(context, targets, ATTRIBUTE_NAMES[self.kind], results,
                              colormap_for(self.kind, signed))
         self.report({"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
-                              f"{self.clock() - start:.2f} s: {summary(*first)}")
+                              f"{self.clock() - start:.2f} s: {summary(*first, targets)}")
         return {"FINISHED"}

@@ -69,5 +69,5 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
         colormap = "viridis" if self.display == "curvedness" else "coolwarm"
         first = self.publish(context, targets, self.display, shown, colormap)
         self.report({"INFO"}, f"Principal curvatures of {describe(targets)} in {self.clock() - start:.2f} s; "
-                              f"{self.display}: {summary(*first)}")
+                              f"{self.display}: {summary(*first, targets)}")
         return {"FINISHED"}
