@@ -120,7 +120,9 @@ outputs:
   as a float vertex property and the last colour map as red/green/blue/alpha; OBJ
   files carry the colour map as vertex colours.
   Positions are in Blender's world coordinates, as its exporters write them (an
-  OBJ is Y-up, so Blender turns it Z-up; its OBJ exporter turns it back).
+  OBJ is Y-up, so Blender turns it Z-up; its OBJ exporter turns it back).  A .blend
+  object's world scale (its own and its parents') is first applied to its mesh, so
+  the values describe the shape written; location and rotation stay on the object.
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
 
 all or nothing, or each input on its own:
@@ -750,6 +752,13 @@ def _blender_log_to_stdout():
         os.close(saved)
 
 
+def _ancestors(obj):
+    parent = obj.parent
+    while parent is not None:
+        yield parent
+        parent = parent.parent
+
+
 class Session:
     """Blender work for one process: load, run steps, write. Imports bpy only when created."""
 
@@ -805,7 +814,61 @@ class Session:
             obj.hide_set(False)
             obj.select_set(True)
         context.view_layer.objects.active = objects[0]
+        if ext == ".blend":
+            self.apply_scale(objects)
         return objects
+
+    def apply_scale(self, objects):
+        """Give each mesh the scale (and shear) of its object's world transform, keeping where it is.
+
+        The outputs hold world positions, so the values beside them must describe the world
+        shape: a curvature of a mesh scaled by 3 is a third. Only the symmetric factor ``P`` of
+        the polar decomposition ``M = R P`` of the world matrix's linear part changes anything
+        (curvature and smoothing ignore rotations, mirrors and translations): the mesh is
+        transformed by ``P`` and the object keeps ``R`` and its location. Objects that share a
+        mesh at different scales get their own copy of it.
+        """
+        import numpy as np
+        from mathutils import Matrix
+
+        factors = {}
+        for obj in objects:
+            linear = np.array(obj.matrix_world, dtype=np.float64)[:3, :3]
+            u, sigma, vt = np.linalg.svd(linear)
+            stretch = vt.T @ np.diag(sigma) @ vt  # P: symmetric, positive
+            if not np.allclose(stretch, np.eye(3), rtol=0.0, atol=1e-9):
+                factors[obj.name] = (stretch, u @ vt)
+        if not factors:
+            return
+        by_mesh = {}
+        for obj in objects:
+            by_mesh.setdefault(obj.data.name, []).append(obj)
+        world = {obj.name: np.array(obj.matrix_world, dtype=np.float64) for obj in objects}
+
+        def stretch_mesh(mesh, stretch):
+            transform = np.eye(4)
+            transform[:3, :3] = stretch
+            mesh.transform(Matrix(transform.tolist()))
+            mesh.update()
+
+        for users in by_mesh.values():
+            scaled = [o for o in users if o.name in factors]
+            if not scaled:
+                continue
+            first = factors[scaled[0].name][0]
+            if len(scaled) == len(users) and all(np.allclose(factors[o.name][0], first, atol=1e-9) for o in scaled):
+                stretch_mesh(scaled[0].data, first)  # one mesh, one scale: once
+                continue
+            for obj in scaled:  # shared at other scales: each object its own copy
+                obj.data = obj.data.copy()
+                stretch_mesh(obj.data, factors[obj.name][0])
+        # Parents first: a child's world matrix follows its parent's.
+        for obj in sorted(objects, key=lambda o: len(list(_ancestors(o)))):
+            if obj.name in factors:
+                kept = world[obj.name].copy()
+                kept[:3, :3] = factors[obj.name][1]
+                obj.matrix_world = Matrix(kept.tolist())
+        self.bpy.context.view_layer.update()
 
     # ---- steps
     def drop_stale(self, objects):

@@ -148,6 +148,19 @@ BLEND_FIXTURES = textwrap.dedent("""
     displace = bpy.context.object.modifiers.new("Displace", "DISPLACE")  # no texture: +1 along the normal
     displace.strength = 2.0
     bpy.ops.wm.save_as_mainfile(filepath=folder + "/displaced.blend")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+    big = bpy.context.object
+    big.name = "Big"
+    twin = big.copy()  # shares Big's mesh, at scale 1
+    twin.name = "Twin"
+    bpy.context.scene.collection.objects.link(twin)
+    bpy.ops.object.empty_add(location=(10.0, 0.0, 0.0))
+    holder = bpy.context.object
+    holder.scale = (3.0, 3.0, 3.0)
+    holder.rotation_euler = (0.0, 0.0, 0.5)
+    big.parent = holder  # world scale 3, from its parent
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/scaled.blend")
 """)
 
 
@@ -560,6 +573,26 @@ def test_end_to_end_blend_all_meshes_and_every_output_format(tmp_path, inputs):
     values = np.load(tmp_path / "again" / "scene.Box.mean_curvature_uniform.npy")
     csv = np.genfromtxt(out / "scene.Box.csv", delimiter=",", names=True)
     np.testing.assert_allclose(values, csv["mean_curvature_uniform"], rtol=1e-6)
+
+
+@needs_bpy
+def test_blend_objects_are_measured_at_their_world_scale(tmp_path, inputs):
+    # The outputs hold world positions: the values beside them describe that shape (a sphere of
+    # world radius 3 has H = 1/3), whatever parent, rotation or shared mesh made it so.
+    out = tmp_path / "scaled"
+    proc = run_batch(inputs / "scaled.blend", "--out", out, "--values", "csv", "--step", "curvature:mean",
+                     "--step", "smooth:iterations=2")
+    assert proc.returncode == 0, proc.stderr
+    out2 = tmp_path / "scaled_h"
+    assert run_batch(inputs / "scaled.blend", "--out", out2, "--step", "curvature:mean").returncode == 0
+    for name, radius, centre in (("Big", 3.0, (10.0, 0.0, 0.0)), ("Twin", 1.0, (0.0, 0.0, 0.0))):
+        ply = read_ply(out2 / f"scaled.{name}.ply")
+        xyz = np.column_stack([ply["x"], ply["y"], ply["z"]]).astype(np.float64)
+        np.testing.assert_allclose(np.linalg.norm(xyz - centre, axis=1), radius, rtol=1e-5)
+        np.testing.assert_allclose(np.median(ply["mean_curvature"]), 1.0 / radius, rtol=0.02)
+        smoothed = np.genfromtxt(out / f"scaled.{name}.csv", delimiter=",", names=True)
+        shrunk = np.linalg.norm(np.column_stack([smoothed["x"], smoothed["y"], smoothed["z"]]) - centre, axis=1)
+        assert (shrunk < radius).all() and (shrunk > 0.95 * radius).all()
 
 
 @needs_bpy
