@@ -727,12 +727,24 @@ def check_inputs(inputs):
 # --------------------------------------------------------------------------- Blender side
 
 def _blender_message(error):
-    """``RuntimeError("Error: why\\n")`` from an operator -> ``"why"``."""
+    """``RuntimeError("Error: why\\n")`` from an operator -> ``"why"``.
+
+    An exception inside an operator's Python code reaches the script as a RuntimeError whose
+    text is the whole traceback: its last line says what happened. A Ctrl-C or SIGTERM that
+    arrived meanwhile (Python raised KeyboardInterrupt in the operator) is raised again here.
+    """
     text = str(error).strip()
     for prefix in ("Error: ", "Warning: "):
         if text.startswith(prefix):
             text = text[len(prefix):]
-    return " ".join(text.split("\n")[0].split()) or type(error).__name__
+    lines = [line.strip() for line in text.split("\n") if line.strip()]
+    if lines and lines[-1].startswith("Location: "):  # where the operator was called from
+        lines.pop()
+    if lines and "Traceback (most recent call last)" in lines[0]:
+        if lines[-1].startswith("KeyboardInterrupt") or _signalled is not None:
+            raise KeyboardInterrupt
+        return lines[-1]
+    return " ".join(lines[0].split()) if lines else type(error).__name__
 
 
 @contextlib.contextmanager
@@ -888,7 +900,8 @@ class Session:
         op = getattr(self.bpy.ops.mesh, step.operator)
         start = time.perf_counter()
         try:
-            result = op(**step.params)
+            with _blender_log_to_stdout():  # (the traceback Blender prints when an operator fails)
+                result = op(**step.params)
         except RuntimeError as error:
             raise BatchError(f"{path}: step {index} ({step.describe()}) failed: {_blender_message(error)}") \
                 from None
@@ -1171,11 +1184,12 @@ class Outputs:
 
 def _test_crash_hook(name):
     """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
-    staging an output whose file name starts with the prefix, to test the parent's clean-up."""
+    staging an output whose file name starts with the prefix, to test the parent's clean-up;
+    LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job)."""
     prefix = os.environ.get("LAPIS_BATCH_TEST_CRASH")
     if prefix and name.startswith(prefix):
         sys.stdout.flush()
-        os.kill(os.getpid(), signal.SIGKILL)
+        os.kill(os.getpid(), signal.Signals["SIG" + os.environ.get("LAPIS_BATCH_TEST_SIGNAL", "KILL")])
 
 
 # --------------------------------------------------------------------------- runs
@@ -1462,6 +1476,16 @@ class WorkerPool:
 
 #: True in a --jobs worker process (see :meth:`Outputs.discard`).
 _IN_WORKER = False
+#: The signal that stopped the run (SIGTERM, SIGINT), once one has.
+_signalled = None
+
+
+def _stop_on(signum, frame):
+    """SIGTERM handler: stop like Ctrl-C does, so that staged files are discarded and --jobs
+    workers stopped (the default action would kill the process and leave both behind)."""
+    global _signalled
+    _signalled = signum
+    raise KeyboardInterrupt
 
 
 def worker_main(job_dir):
@@ -1470,7 +1494,6 @@ def worker_main(job_dir):
     _IN_WORKER = True
     with open(os.path.join(job_dir, "plan.json")) as handle:
         plan = Plan.from_json(json.load(handle))
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     log = _logger(plan)
     session = _open_session(plan, log)
     try:
@@ -1496,6 +1519,7 @@ def main(argv=None):
         from _lapis import script_args
 
         argv = script_args()
+    signal.signal(signal.SIGTERM, _stop_on)
     try:
         if argv[:1] == [WORKER_FLAG] and len(argv) == 2:
             return worker_main(argv[1])
@@ -1506,6 +1530,9 @@ def main(argv=None):
         print(f"lapis_batch: error: {error}", file=sys.stderr, flush=True)
         return error.code
     except KeyboardInterrupt:
+        if _signalled == signal.SIGTERM:
+            print("lapis_batch: terminated (nothing of the unfinished work was written)", file=sys.stderr, flush=True)
+            return 128 + signal.SIGTERM
         print("lapis_batch: interrupted", file=sys.stderr, flush=True)
         return 130
     except Exception as error:  # a bug: still one line, unless asked for the traceback

@@ -5,12 +5,15 @@ Blender runs the script in a subprocess with this same interpreter (``sys.execut
 so the file tests whichever bpy the suite runs under; it skips cleanly without bpy.
 """
 
+import glob
 import importlib.util
 import os
+import signal
 import struct
 import subprocess
 import sys
 import textwrap
+import time
 import warnings
 
 import numpy as np
@@ -778,3 +781,58 @@ def test_jobs_crash_leaves_no_folder_and_spares_the_others(tmp_path):
     assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
     assert listing(out) == [f"good{k}.obj" for k in range(3)]
     assert not (out / "deep").exists()
+
+
+@needs_bpy
+def test_sigterm_writes_nothing_and_says_so(tmp_path, inputs):
+    # A scheduler's SIGTERM (timeout, job cancelled) ends the run like Ctrl-C: the staged files go.
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv",
+                     "--step", "curvature", env={"LAPIS_BATCH_TEST_CRASH": "torus.", "LAPIS_BATCH_TEST_SIGNAL": "TERM"})
+    assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+    assert proc.stderr.strip().splitlines() == ["lapis_batch: terminated (nothing of the unfinished work was written)"]
+    assert listing(out) == []  # neither ball's finished outputs nor any temporary file
+
+
+@needs_bpy
+def test_sigterm_to_the_parent_stops_the_workers(tmp_path, inputs):
+    out, scratch = tmp_path / "out", tmp_path / "scratch"
+    scratch.mkdir()
+    proc = subprocess.Popen([sys.executable, SCRIPT, str(inputs / "ball.obj"), str(inputs / "noisy.ply"), "--jobs", "2",
+                             "--out", str(out), "--step", "smooth:iterations=100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, TMPDIR=str(scratch)))
+    deadline = time.monotonic() + 120
+    while len(glob.glob(str(scratch / "lapis-batch-*" / "worker-*.err"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    job_dir = glob.glob(str(scratch / "lapis-batch-*"))[0]
+    time.sleep(3)  # the workers are smoothing now
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + 15, err
+    assert "terminated" in err
+    workers = [pid for pid in os.listdir("/proc") if pid.isdigit() and _cmdline_has(pid, job_dir)]
+    assert workers == []  # none left running on its own (it would have written its outputs later)
+    assert not os.path.exists(job_dir)
+    assert listing(out) == []
+
+
+def _cmdline_has(pid, text):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as handle:
+            return text.encode() in handle.read()
+    except OSError:
+        return False
+
+
+def test_an_exception_inside_an_operator_is_reported_by_its_last_line():
+    traceback = ("Error: Python: Traceback (most recent call last):\n"
+                 '  File "/x/operators/smooth.py", line 3, in execute\n    raise ValueError("boom")\n'
+                 "ValueError: boom\nLocation: /x/scripts/lapis_batch.py:904\n")
+    assert lapis_batch._blender_message(RuntimeError(traceback)) == "ValueError: boom"
+    assert lapis_batch._blender_message(RuntimeError("Error: 'Ball' has no faces\n")) == "'Ball' has no faces"
+    # Ctrl-C while an operator's Python code ran: Blender hands it on as a RuntimeError.
+    interrupted = traceback.replace('raise ValueError("boom")\nValueError: boom', "time.sleep(1)\nKeyboardInterrupt")
+    assert "KeyboardInterrupt\nLocation" in interrupted
+    with pytest.raises(KeyboardInterrupt):
+        lapis_batch._blender_message(RuntimeError(interrupted))
