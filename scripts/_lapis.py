@@ -13,14 +13,21 @@ REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _state = {"registered": False, "atexit": False}
 
 
+def in_blender_binary():
+    """True when this script runs inside a Blender executable (``blender --python``), where
+    ``bpy`` is loaded before any script: ``sys.executable`` is then Blender's bundled Python."""
+    bpy = sys.modules.get("bpy")
+    return bool(bpy is not None and getattr(getattr(bpy, "app", None), "binary_path", ""))
+
+
 def script_args():
-    """The script's own arguments: after ``--`` under Blender, ``sys.argv[1:]`` otherwise."""
+    """The script's own arguments: after ``--`` inside Blender (none without one), ``sys.argv[1:]``
+    under plain Python (where a leading ``--`` is dropped, and a later one left to argparse)."""
     argv = sys.argv
-    if "--" in argv:
-        return argv[argv.index("--") + 1:]
-    if os.path.basename(sys.executable).lower().startswith("blender"):
-        return []
-    return argv[1:]
+    if in_blender_binary():
+        return argv[argv.index("--") + 1:] if "--" in argv else []
+    args = argv[1:]
+    return args[1:] if args[:1] == ["--"] else args
 
 
 def is_bpy_module():

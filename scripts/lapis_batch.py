@@ -112,7 +112,8 @@ outputs:
   pipeline (unless its last step is a save step), and DIR/<input name>.LABEL.*
   at each save:LABEL step.  A .blend input contributes every mesh object of its
   active view layer (hidden ones are unhidden); when it holds several, each gets
-  its own PLY and value files, <name>.<object>.*.  --values npy writes <name>.<attribute>.npy (float32, one
+  its own PLY and value files, <name>.<object>.* (objects whose names give the same file
+  name are numbered: <name>.Ball_A.*, <name>.Ball_A-2.*).  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
   <name>.csv with columns vertex,x,y,z,<value attributes>.  --out FILE.ply,
   FILE.obj or FILE.blend names the output file itself (one input only).
@@ -750,18 +751,28 @@ def _blender_message(error):
 @contextlib.contextmanager
 def _blender_log_to_stdout():
     """Send what Blender's C code writes to stderr meanwhile to stdout instead, so that stderr
-    holds only this script's one-line error message (the importers log their errors there too)."""
+    holds only this script's one-line error message (the importers log their errors there too);
+    with ``--quiet`` (:data:`_quiet`) both go nowhere: the importers' timings, operator reports."""
     sys.stdout.flush()
     sys.stderr.flush()
-    saved = os.dup(2)
+    saved = [os.dup(1), os.dup(2)]
+    devnull = os.open(os.devnull, os.O_WRONLY) if _quiet else None
     try:
+        if devnull is not None:
+            os.dup2(devnull, 1)
         os.dup2(1, 2)
         yield
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
-        os.dup2(saved, 2)
-        os.close(saved)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in saved + ([devnull] if devnull is not None else []):
+            os.close(fd)
+
+
+#: ``--quiet``: Blender's own output is dropped too (see :func:`_blender_log_to_stdout`).
+_quiet = False
 
 
 def _ancestors(obj):
@@ -888,7 +899,8 @@ class Session:
         dropped = set()
         for mesh in {o.data for o in objects}:
             for name in VALUE_ATTRIBUTES:
-                for attr_name in (name, name + "_color"):
+                # (a Lapis PLY read back has its colours as float properties, one per channel)
+                for attr_name in (name, name + "_color") + tuple(f"{name}_color_{c}" for c in "rgba"):
                     attr = mesh.attributes.get(attr_name)  # by name: 4.2 references go stale
                     if attr is not None:
                         mesh.attributes.remove(attr)
@@ -927,6 +939,7 @@ class Session:
         stem = plan.base_name(inp.path) + (f".{label}" if label else "")
         folder = plan.folder(inp)
         items = []
+        safe_names = _unique_safe_names([obj.name for obj in objects])
         if plan.out_file and label:
             ext = os.path.splitext(plan.out_file)[1]
             items.append((os.path.join(folder, stem + ext),
@@ -937,14 +950,14 @@ class Session:
         for fmt in ([] if plan.out_file else plan.formats):
             if fmt == "ply" and len(objects) > 1:
                 for obj in objects:
-                    items.append((os.path.join(folder, f"{stem}.{_safe(obj.name)}.ply"),
+                    items.append((os.path.join(folder, f"{stem}.{safe_names[obj.name]}.ply"),
                                   lambda tmp, o=obj: self.write_mesh("ply", tmp, [o])))
             else:
                 items.append((os.path.join(folder, f"{stem}.{fmt}"),
                               lambda tmp, f=fmt: self.write_mesh(f, tmp, objects)))
         if plan.values:
             for obj in objects:
-                base = stem if len(objects) == 1 else f"{stem}.{_safe(obj.name)}"
+                base = stem if len(objects) == 1 else f"{stem}.{safe_names[obj.name]}"
                 columns = self.value_columns(obj)
                 if "npy" in plan.values:
                     items.append((os.path.join(folder, f"{base}.positions.npy"),
@@ -1020,6 +1033,20 @@ def _is_point_float(mesh, name):
 def _safe(name):
     """An object name usable in a file name."""
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in name) or "object"
+
+
+def _unique_safe_names(names):
+    """``{name: file-name part}``, distinct even where :func:`_safe` makes two names alike
+    ("Ball A", "Ball_A" -> "Ball_A", "Ball_A-2"), compared without case (macOS, Windows)."""
+    parts, taken = {}, set()
+    for name in names:
+        part, k = _safe(name), 1
+        while (part if k == 1 else f"{part}-{k}").lower() in taken:
+            k += 1
+        part = part if k == 1 else f"{part}-{k}"
+        taken.add(part.lower())
+        parts[name] = part
+    return parts
 
 
 def _save_npy(tmp, array):
@@ -1136,12 +1163,17 @@ class Outputs:
                 writer(tmp)
             except OSError as error:
                 raise BatchError(f"cannot write {final}: {error.strerror or error}") from None
+            except BatchError as error:  # an exporter's message names the temporary file
+                raise BatchError(str(error).replace(tmp, final), error.code) from None
             if not os.path.isfile(tmp):
                 raise BatchError(f"cannot write {final}: the exporter wrote nothing")
             _test_crash_hook(name)
         return len(items)
 
     def commit(self, log):
+        for final, _ in self.staged:  # before any rename: all or nothing
+            if os.path.isdir(final):
+                raise BatchError(f"cannot write {final}: a folder of that name is in the way")
         written = []
         for final, tmp in self.staged:
             os.replace(tmp, final)
@@ -1195,6 +1227,8 @@ def _test_crash_hook(name):
 # --------------------------------------------------------------------------- runs
 
 def _logger(plan):
+    global _quiet
+    _quiet = plan.quiet
     return (lambda line: None) if plan.quiet else (lambda line: print(line, flush=True))
 
 
@@ -1516,9 +1550,13 @@ def worker_main(job_dir):
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     if argv is None:
-        from _lapis import script_args
+        from _lapis import in_blender_binary, script_args
 
         argv = script_args()
+        if not argv and in_blender_binary() and "--" not in sys.argv:
+            print("lapis_batch: error: put the script's arguments after '--': blender --background "
+                  "--python scripts/lapis_batch.py -- INPUT ... (see -- --help)", file=sys.stderr, flush=True)
+            return EXIT_USAGE
     signal.signal(signal.SIGTERM, _stop_on)
     try:
         if argv[:1] == [WORKER_FLAG] and len(argv) == 2:

@@ -164,6 +164,11 @@ BLEND_FIXTURES = textwrap.dedent("""
     holder.rotation_euler = (0.0, 0.0, 0.5)
     big.parent = holder  # world scale 3, from its parent
     bpy.ops.wm.save_as_mainfile(filepath=folder + "/scaled.blend")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    for name, x in (("Ball A", 0.0), ("Ball_A", 3.0), ("ball_a", 6.0)):  # one file name after _safe
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1, location=(x, 0.0, 0.0))
+        bpy.context.object.name = name
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/names.blend")
 """)
 
 
@@ -340,6 +345,32 @@ def test_main_usage_error_in_process(capsys, tmp_path):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("lapis_batch: error: --step: unknown step 'blur'")
     assert no_files(tmp_path / "o")
+
+
+@pytest.mark.parametrize("argv, inside_blender, expected", [
+    (["blender", "--background", "--python", "lapis_batch.py", "--", "a.obj", "-q"], True, ["a.obj", "-q"]),
+    (["blender", "--background", "--python", "lapis_batch.py"], True, []),
+    (["lapis_batch.py", "a.obj", "--", "b.obj"], False, ["a.obj", "--", "b.obj"]),  # argparse's "--"
+    (["lapis_batch.py", "--", "a.obj"], False, ["a.obj"]),
+])
+def test_script_arguments_inside_blender_and_under_python(monkeypatch, argv, inside_blender, expected):
+    import types
+
+    import _lapis
+
+    fake = types.SimpleNamespace(app=types.SimpleNamespace(binary_path="/opt/blender/blender" if inside_blender else ""))
+    monkeypatch.setitem(sys.modules, "bpy", fake)
+    monkeypatch.setattr(sys, "argv", argv)
+    assert _lapis.script_args() == expected
+
+
+def test_inside_blender_without_the_separator_says_where_the_arguments_go(monkeypatch, capsys):
+    import types
+
+    monkeypatch.setitem(sys.modules, "bpy", types.SimpleNamespace(app=types.SimpleNamespace(binary_path="/b/blender")))
+    monkeypatch.setattr(sys, "argv", ["blender", "-b", "--python", "scripts/lapis_batch.py"])
+    assert lapis_batch.main() == EXIT_USAGE
+    assert "put the script's arguments after '--'" in capsys.readouterr().err
 
 
 def test_help_documents_steps_examples_and_exit_codes(capsys):
@@ -836,3 +867,42 @@ def test_an_exception_inside_an_operator_is_reported_by_its_last_line():
     assert "KeyboardInterrupt\nLocation" in interrupted
     with pytest.raises(KeyboardInterrupt):
         lapis_batch._blender_message(RuntimeError(interrupted))
+
+
+@needs_bpy
+def test_object_names_alike_as_file_names_get_numbered(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "names.blend", "--out", out, "--values", "csv", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert listing(out) == sorted(f"names.{part}.{ext}" for part in ("Ball_A", "Ball_A-2", "ball_a-3")
+                                  for ext in ("ply", "csv"))
+    centres = sorted(float(np.genfromtxt(out / f"names.{part}.csv", delimiter=",", names=True)["x"].mean())
+                     for part in ("Ball_A", "Ball_A-2", "ball_a-3"))
+    np.testing.assert_allclose(centres, [0.0, 3.0, 6.0], atol=1e-6)  # three different objects
+
+
+@needs_bpy
+def test_a_folder_in_the_way_fails_before_anything_is_renamed(tmp_path, inputs):
+    out = tmp_path / "out"
+    (out / "torus.ply").mkdir(parents=True)
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--step", "curvature")
+    assert_failed(proc, EXIT_FAILED, f"cannot write {out / 'torus.ply'}: a folder of that name is in the way")
+    assert listing(out) == []  # ball.ply was not renamed into place either
+
+
+@needs_bpy
+def test_quiet_prints_nothing_and_a_lapis_ply_read_back_drops_its_stale_colours(tmp_path, inputs):
+    first = run_batch(inputs / "ball.obj", "--out", tmp_path / "a", "-q", "--step", "curvature:uniform",
+                      "--step", "curvature:mean")
+    # Only where the outputs went: no progress, no importer timings, no operator reports.
+    assert first.returncode == 0 and first.stderr == "", first.stderr
+    # (Blender's own start-up log, which environment variables may turn on, is not its to silence.)
+    assert first.stdout.splitlines()[-1:] == [f"Outputs in {tmp_path / 'a'}"], first.stdout
+    for noise in ("import of", "export of", "Info:", "lapis-tmp", "step 1"):
+        assert noise not in first.stdout, first.stdout
+    # The colours not shown (the first curvature's) go as float channels, read back as values.
+    assert "mean_curvature_uniform_color_r" in read_ply(tmp_path / "a" / "ball.ply").dtype.names
+    again = run_batch(tmp_path / "a" / "ball.ply", "--out", tmp_path / "b", "-q", "--step", "smooth")
+    assert again.returncode == 0, again.stderr
+    names = read_ply(tmp_path / "b" / "ball.ply").dtype.names
+    assert not any(name.startswith("mean_curvature") for name in names), names
