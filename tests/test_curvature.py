@@ -316,7 +316,11 @@ def degenerate_cases():
     a, b = t.edges[0]
     Vd = V.copy()
     Vd[b] = Vd[a]
-    cases["coincident vertices"] = (Vd, F, np.ones(n, bool))
+    # Mean and Gaussian curvature: the vertices of the triangles with that zero-length edge have
+    # meaningless angles and cotangents, so no value (uniform mean curvature has no angles).
+    dd = np.ones(n, bool)
+    dd[F[(F == a).any(1) & (F == b).any(1)].reshape(-1)] = False
+    cases["coincident vertices"] = (Vd, F, dd)
     # a vertex flattened onto the segment of two neighbours (collinear, zero-area triangle)
     Vc = V.copy()
     tri = F[0]
@@ -363,7 +367,11 @@ def test_collapsed_fan_vertex_is_undefined():
     for a in AREAS:
         assert not mean_curvature(V, t, a)[1][zero].any()
         assert not gaussian_curvature(V, t, a)[1][zero].any()
-        assert mean_curvature(V, t, a)[1][~zero].all()
+        # the rest is defined, but for the vertices of triangles with coincident vertices
+        from addon.core.manifold import coincident_vertices
+        welded = coincident_vertices(V, t)
+        assert welded[zero].all() and welded.sum() < len(V) // 2
+        assert mean_curvature(V, t, a)[1][~zero & ~welded].all()
 
 
 @pytest.mark.parametrize(
@@ -439,3 +447,63 @@ def test_second_kind_on_unchanged_positions_reuses_the_sums(area):
     # Signed mean curvature needs normals the unsigned pass did not sum: computed, not reused wrongly.
     Hs, _ = mean_curvature(moved, t, area=area, signed=True)
     np.testing.assert_array_equal(Hs, mean_curvature(moved, topo(V, F), area=area, signed=True)[0])
+
+
+def test_positions_must_match_the_topology():
+    # The kernels gather without bounds checks: a row count that does not match would read
+    # other rows (wrong values marked defined) or drop some, silently.
+    from addon.core import enhance, smooth
+    from addon.core.implicit_smoothing import enclosed_volume, smooth_implicit, time_scale
+    from addon.core.laplace import laplace_beltrami, uniform_laplacian
+    from addon.core.taubin import smooth_taubin
+    from addon.core.curvature import principal_curvatures, vertex_normals
+
+    V, F = icosphere(2)
+    t = topo(V, F)
+    calls = [lambda X: mean_curvature(X, t), lambda X: gaussian_curvature(X, t),
+             lambda X: uniform_mean_curvature(X, t), lambda X: principal_curvatures(X, t),
+             lambda X: smooth(X, t, "UNIFORM"), lambda X: smooth(X, t, "COTAN"), lambda X: enhance(X, t),
+             lambda X: smooth_taubin(X, t), lambda X: smooth_implicit(X, t), lambda X: laplace_beltrami(X, t),
+             lambda X: uniform_laplacian(X, t), lambda X: vertex_normals(X, t), lambda X: time_scale(X, t),
+             lambda X: enclosed_volume(X, t)]
+    for X in (V[:-3], np.vstack((V, V[:5]))):
+        for call in calls:
+            with pytest.raises(ValueError, match=rf"positions have {len(X)} rows but the topology has {len(V)} vertices"):
+                call(X)
+
+
+def test_a_polygon_repeating_a_vertex_leaves_its_vertices_without_curvature():
+    # Its zero-length edge made atan2(0, -0.0) = π: an angle sum off by π, K = -103 at a sphere
+    # vertex, marked defined.
+    V, F = icosphere(2)
+    a, b, c = F[0]
+    polygons = [list(f) for f in F[1:]] + [[a, b, b, c]]  # the same surface, one corner repeated
+    t = MeshTopology.from_polygons(len(V), polygons)
+    reference, _ = gaussian_curvature(V, topo(V, F))
+    for values, defined in (gaussian_curvature(V, t), mean_curvature(V, t)):
+        assert not defined[[a, b]].any()
+        assert defined.sum() >= len(V) - 3
+    K, defined = gaussian_curvature(V, t)
+    np.testing.assert_allclose(K[defined], reference[defined], rtol=1e-12)
+
+
+@pytest.mark.parametrize("scale", [1e80, 1e-90])
+def test_scales_beyond_float64s_reach_are_refused(scale):
+    # Areas square the cross products (length⁴): at 1e80 H was undefined everywhere and K = 0
+    # "defined"; at 1e-90 everything undefined, silently. 1e±60 still computes exactly.
+    V, F = icosphere(2)
+    t = topo(V, F)
+    with pytest.raises(ValueError, match="rescale the mesh first"):
+        mean_curvature(V * scale, t)
+    for ok in (1e60, 1e-60):
+        H, defined = mean_curvature(V * ok, t)
+        assert defined.all()
+        np.testing.assert_allclose(H * ok, mean_curvature(V, t)[0], rtol=1e-9)
+
+
+def test_shape_index_of_a_swapped_pair_is_the_same_shape():
+    from addon.core.curvature import shape_index
+
+    assert shape_index(1.0, 0.0) == pytest.approx(0.5)  # a ridge
+    assert shape_index(0.0, 1.0) == pytest.approx(0.5)  # not a cap
+    assert shape_index(-1.0, 0.0) == pytest.approx(-0.5)

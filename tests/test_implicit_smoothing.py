@@ -307,3 +307,17 @@ def test_non_finite_input_raises(noisy_sphere):
     V[3, 0] = np.inf
     with pytest.raises(ValueError, match="NaN or infinite"):
         smooth_implicit(V, t)
+
+
+def test_a_solve_stopped_by_the_iteration_cap_keeps_its_best_iterate():
+    # bunny_3485's slivers make the last steps' systems badly conditioned: CG stops at its cap,
+    # and its last iterate had 0.79 of the right-hand side's residual (the best one 0.008).
+    from conftest import data_path
+    from reference import read_obj
+
+    V, P = read_obj(data_path("bunny_3485.obj"))
+    t = MeshTopology.from_polygons(len(V), P)
+    X, info = smooth_implicit(V, t, iterations=5, time_step=10.0)
+    assert not info.converged and info.cg_iterations[-1] == 2000
+    assert info.residuals[-1] < 0.05
+    assert np.isfinite(X).all()

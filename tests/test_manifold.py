@@ -298,3 +298,16 @@ def test_fast_fan_count_agrees_with_connected_components(name, topo):
         assert fans[0] == 2 and (fans[1:] == 1).all()
     if name == "closed cone of 100 sides":
         assert (fans == 1).all()
+
+
+def test_robust_topology_is_public_and_pins_a_bow_tie():
+    from addon.core import RobustTopology, gaussian_curvature
+    from addon.core.primitives import icosphere
+
+    V, F = icosphere(1)
+    # two spheres touching at vertex 0: the second's copy of it welded to the first's
+    W = np.vstack((V, V[1:] * [1, 1, -1] + [0, 0, 2 * V[0, 2]]))
+    G = np.where(F == 0, 0, F + len(V) - 1)
+    t = RobustTopology.from_triangles(len(W), np.vstack((F, G[:, ::-1])))
+    K, defined = gaussian_curvature(W, t)
+    assert t.fixed_vertices[0] and not defined[0] and defined.sum() == len(W) - 1

@@ -206,3 +206,24 @@ def test_half_edge_keys_sort_whether_packed_bucketed_or_argsorted(monkeypatch, p
     np.testing.assert_array_equal(corner, order)
     np.testing.assert_array_equal(topo.edges, reference.edges)
     np.testing.assert_array_equal(topo.edge_face_count, reference.edge_face_count)
+
+
+@pytest.mark.parametrize("triangles, message", [
+    (np.arange(12).reshape(3, 4), r"shape \(m,3\), not \(3, 4\)"),   # quads: from_polygons
+    (np.arange(6).reshape(3, 2), r"shape \(m,3\), not \(3, 2\)"),
+    (np.arange(16).reshape(4, 4), r"shape \(m,3\), not \(4, 4\)"),
+    ([[0, 1.9, 2.9]], "whole vertex indices"),
+])
+def test_triangles_of_another_shape_or_not_whole_indices_are_refused(triangles, message):
+    # They were reshaped to (-1, 3) and truncated: unrelated triangles, silently.
+    with pytest.raises(ValueError, match=message):
+        MeshTopology.from_triangles(20, triangles)
+
+
+def test_whole_float_indices_and_empty_triangle_lists_still_work():
+    t = MeshTopology.from_triangles(3, np.array([[0.0, 1.0, 2.0]]))
+    np.testing.assert_array_equal(t.triangles, [[0, 1, 2]])
+    assert MeshTopology.from_triangles(3, []).n_triangles == 0
+    assert MeshTopology.from_triangles(3, np.zeros((0, 3), int)).n_triangles == 0
+    with pytest.raises(ValueError, match="whole vertex indices"):
+        MeshTopology.from_polygons(4, [[0, 1, 2, 3.5]])

@@ -12,6 +12,7 @@ smoothing with clamped weights), :mod:`.colormap` (value → colour),
 """
 
 from .topology import MeshTopology
+from .manifold import RobustTopology
 from .curvature import (
     curvature,
     curvedness,
@@ -29,6 +30,7 @@ from .quality import count_flipped_triangles
 
 __all__ = [
     "MeshTopology",
+    "RobustTopology",
     "curvature",
     "curvedness",
     "shape_index",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .manifold import coincident_vertices
 from .laplace import (
     VERTEX_SUMS,
     _laplace_beltrami_from_sums,
@@ -41,7 +42,7 @@ KINDS = ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")
 
 def uniform_mean_curvature(V, topology):
     """``H_U = ½ ‖L_U(v)‖`` (length units; depends on the triangulation, not only the shape)."""
-    V = check_finite(V)
+    V = check_finite(V, topology)
     L, defined = uniform_laplacian(V, topology)
     defined = defined & ~topology.fixed_vertices
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
@@ -93,6 +94,7 @@ def vertex_normals(V, topology, geometry=None):
     an outward normal). Vertices without area get a zero vector. ``geometry``
     (a :class:`~.laplace.TriangleGeometry` of ``V``) skips recomputing the triangle normals.
     """
+    V = check_finite(V, topology)
     T = topology.corners_by_triangle_corner
     n = len(V)
     if geometry is None:
@@ -107,15 +109,28 @@ def vertex_normals(V, topology, geometry=None):
     return np.divide(N, length[:, None], out=np.zeros_like(N), where=length[:, None] > 0)
 
 
+def _without_coincident(values, defined, V, topology):
+    """``(values, defined)`` with the vertices of triangles that have coincident vertices (an edge
+    of relative length ≤ 1e-12, :func:`~.manifold.coincident_triangles`) undefined: their angles
+    and cotangents are meaningless (``atan2(0, 0)``), and so would their curvature be."""
+    bad = coincident_vertices(V, topology)
+    if bad.any():
+        defined = defined & ~bad
+        values = np.where(defined, values, 0.0)
+    return values, defined
+
+
 def mean_curvature(V, topology, area="barycentric", signed=False):
     """Laplace–Beltrami mean curvature ``H = ½ ‖L_B(v)‖`` (1/length).
 
     ``signed=True`` gives it the sign of ``-L_B · n`` with ``n`` the vertex
     normal: positive where the surface is convex with respect to its
     outward normal (a sphere with outward normals has ``H = +1/r``).
+    Undefined (0): fixed vertices (boundary, non-manifold, unused), vertices without area, and
+    vertices of triangles with coincident vertices.
     """
-    sums = _curvature_sums(check_finite(V), topology, ("cotan", "area", "normal") if signed else ("cotan", "area"),
-                           area)
+    V = check_finite(V, topology)
+    sums = _curvature_sums(V, topology, ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -123,7 +138,7 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
         normal = sums["normal"]
         along = L[:, 0] * normal[0] + L[:, 1] * normal[1] + L[:, 2] * normal[2]
         H = np.where(along > 0.0, -H, H)
-    return np.where(defined, H, 0.0), defined
+    return _without_coincident(np.where(defined, H, 0.0), defined, V, topology)
 
 
 def gaussian_curvature(V, topology, area="barycentric"):
@@ -131,14 +146,15 @@ def gaussian_curvature(V, topology, area="barycentric"):
 
     ``θ_j`` are the angles at the vertex of its incident triangles, ``A`` the
     vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
-    zero on a plane, negative at saddles.
+    zero on a plane, negative at saddles. Undefined (0) where :func:`mean_curvature` is.
     """
-    sums = _curvature_sums(check_finite(V), topology, ("angle", "area"), area)
+    V = check_finite(V, topology)
+    sums = _curvature_sums(V, topology, ("angle", "area"), area)
     angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
     K = np.zeros(len(A))
     K[defined] = (2.0 * np.pi - angle_sum[defined]) / A[defined]
-    return K, defined
+    return _without_coincident(K, defined, V, topology)
 
 
 def principal_curvatures(V, topology, area="voronoi"):
@@ -165,7 +181,8 @@ def curvature(V, topology, kind, area="barycentric", signed=False):
 
 
 def shape_index(k1, k2, defined=None):
-    """Koenderink's shape index ``S = (2/π) atan((k1 + k2) / (k1 - k2))`` in [-1, 1], ``k1 ≥ k2``.
+    """Koenderink's shape index ``S = (2/π) atan((k1 + k2) / (k1 - k2))`` in [-1, 1], ``k1 ≥ k2``
+    (a pair given the other way round is swapped).
 
     +1 a convex cap (with outward normals), +0.5 a ridge, 0 a saddle,
     -0.5 a rut, -1 a concave cup. Umbilics (``k1 = k2``) get ±1 by the
@@ -173,6 +190,7 @@ def shape_index(k1, k2, defined=None):
     """
     k1 = np.asarray(k1, dtype=np.float64)
     k2 = np.asarray(k2, dtype=np.float64)
+    k1, k2 = np.maximum(k1, k2), np.minimum(k1, k2)  # a swapped pair is the same shape
     S = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
     # arctan2 maps umbilics (k1 - k2 = 0) to ±π/2 → ±1 and a plane (0, 0) to 0, as wanted.
     S = np.clip(S, -1.0, 1.0)

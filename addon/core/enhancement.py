@@ -42,7 +42,7 @@ def enhance(V, topology, method="COTAN", iterations=10, alpha=2.0, step=0.5, wei
     non-finite input coordinates, a non-finite ``alpha`` or ``step``, or an
     ``alpha`` so large that the result would overflow.
     """
-    V = check_finite(V)
+    V = check_finite(V, topology)
     if not np.isfinite(float(alpha)):
         raise ValueError(f"alpha must be a finite number, not {float(alpha)}")
     V_out = smooth(V, topology, method, iterations, step, weights, progress)
@@ -70,7 +70,7 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     """
     from .quality import FlipReference
 
-    X = check_finite(V)
+    X = check_finite(V, topology)
     log = []
     for r in range(int(rounds)):
         Y = enhance(X, topology, method, iterations, alpha, step, weights)

@@ -149,7 +149,7 @@ def enclosed_volume(V, topology):
     :func:`is_closed_oriented`); for open surfaces the value depends on the
     origin (it is the volume of the cone from the origin over the surface).
     """
-    X = np.asarray(V, dtype=np.float64)
+    X = check_finite(V, topology)
     T = topology.corners_by_triangle_corner
     p = [X[T[k]].T for k in range(3)]
     return float(_triple(p[0], p[1], p[2]).sum() / 6.0)
@@ -258,7 +258,7 @@ def time_scale(V, topology, time_unit="EDGE"):
     polygon-edge length; ``'AREA'`` → ``(area, √area)``, the total area of
     the non-degenerate triangles.
     """
-    X = np.asarray(V, dtype=np.float64)
+    X = check_finite(V, topology)
     if time_unit == "EDGE":
         e = topology.edges
         if len(e) == 0:
@@ -340,8 +340,15 @@ def _dot(a, b):
 
 
 def _cg(system, B, tol, max_iterations):
-    """Preconditioned CG for ``A D = B`` column-wise; ``B``: (3,n). Returns ``(D, its, residual, converged)``."""
+    """Preconditioned CG for ``A D = B`` column-wise; ``B``: (3,n). Returns ``(D, its, residual, converged)``.
+
+    A column that reaches ``max_iterations`` gets its iterate with the smallest residual, not
+    the last one: on badly conditioned systems (sliver triangles) the last can be worse than
+    not moving at all.
+    """
     D = np.zeros_like(B)
+    best = np.zeros_like(B)  # the iterate with the smallest residual so far, per column
+    best_rr = np.einsum("ij,ij->i", B, B)  # that of D = 0
     R = B.copy()
     Z = R * system.inv_diag
     P = Z.copy()
@@ -363,14 +370,20 @@ def _cg(system, B, tol, max_iterations):
             d += alpha * p
             q *= alpha
             r -= q
-            if _dot(r, r) <= (tol * b_norm[c]) ** 2:
+            rr = _dot(r, r)
+            if rr <= (tol * b_norm[c]) ** 2:
                 active[c] = False
                 continue
+            if rr < best_rr[c]:
+                best_rr[c] = rr
+                best[c] = d
             np.multiply(r, system.inv_diag, out=z)
             rz_new = _dot(r, z)
             p *= rz_new / rz[c]
             p += z
             rz[c] = rz_new
+    for c in np.flatnonzero(active):  # stopped by max_iterations
+        D[c] = best[c]
     # True residual, reported (the recurrence can drift from it).
     worst = 0.0
     for c in range(3):
@@ -446,7 +459,7 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     if cg_max_iterations < 1:
         raise ValueError(f"cg_max_iterations must be 1 or more, not {cg_max_iterations}")
 
-    V = check_finite(V)
+    V = check_finite(V, topology)
     X = np.ascontiguousarray(V.T)  # (3,n) coordinate rows; a copy, the input is not modified
     n = X.shape[1]
     info = ImplicitSmoothingInfo()

@@ -39,11 +39,23 @@ AREA_KINDS = ("barycentric", "voronoi")
 DEGENERATE_RELATIVE_AREA = 1e-12
 
 
-def check_finite(V):
-    """Raise ``ValueError`` naming how many vertices have NaN or infinite coordinates."""
+#: Coordinates Lapis computes with: areas square the cross products of edge vectors (length⁴),
+#: which must stay within float64 (1e±308); Blender's own float32 positions stop at 3e38.
+MAX_COORDINATE = 1e60
+MIN_COORDINATE = 1e-60
+
+
+def check_finite(V, topology=None):
+    """``V`` as contiguous ``(n,3) float64``; ``ValueError`` for another shape, for NaN or infinite
+    coordinates (naming how many vertices have them), for coordinates beyond
+    :data:`MAX_COORDINATE` (or all below :data:`MIN_COORDINATE`), and for a row count other than
+    the ``topology``'s vertex count (the kernels gather without bounds checks: a mismatch would
+    read or drop rows silently)."""
     V = np.asarray(V)
     if V.ndim != 2 or V.shape[1] != 3:
         raise ValueError(f"positions must have shape (n,3), not {V.shape}")
+    if topology is not None and len(V) != topology.n_vertices:
+        raise ValueError(f"positions have {len(V):,} rows but the topology has {topology.n_vertices:,} vertices")
     finite = np.isfinite(V)
     count = 0 if finite.all() else int((~finite.all(axis=1)).sum())  # (the count is slow: only when needed)
     if count:
@@ -52,6 +64,12 @@ def check_finite(V):
             f"{'have' if count != 1 else 'has'} NaN or infinite coordinates; "
             "fix or delete them first"
         )
+    if V.size and V.dtype.kind == "f":
+        largest = max(float(V.max()), -float(V.min()))
+        if largest > MAX_COORDINATE or 0.0 < largest < MIN_COORDINATE:
+            raise ValueError(f"coordinates up to {largest:.3g} in magnitude: beyond 1e{round(np.log10(MAX_COORDINATE))} "
+                             f"or below 1e{round(np.log10(MIN_COORDINATE))} the fourth powers of edge lengths in "
+                             "triangle areas leave float64's range; rescale the mesh first")
     return np.ascontiguousarray(V, dtype=np.float64)
 
 
@@ -440,10 +458,11 @@ def uniform_laplacian(V, topology):
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
     neighbours are undefined and get ``L = 0``.
     """
+    V = check_finite(V, topology)
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
     if "uniform_plan" in getattr(topology, "_cache", {}):
-        return uniform_laplacian_points(np.ascontiguousarray(V, dtype=np.float64), topology, Workspace())
-    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+        return uniform_laplacian_points(V, topology, Workspace())
+    X = np.ascontiguousarray(V.T)
     L, defined = _uniform_laplacian_soa(X, topology, Workspace())
     return L.T, defined
 
@@ -641,6 +660,7 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     positive. (Each valid triangle adds ``cot β + cot γ = sin α / (sin β sin γ) > 0``
     to the sum at its corner, so the last case only arises where the area is zero too.)
     """
+    V = check_finite(V, topology)
     T = topology.corners_by_triangle_corner
     g = geometry
     n = len(V)

@@ -225,8 +225,8 @@ def coincident_vertices(V, topology):
 
 
 def robust_curvature(V, topology, kind, area="barycentric", signed=False):
-    """:func:`~.curvature.curvature` with bow-tie vertices undefined, and for ``'MEAN'`` and
-    ``'GAUSSIAN'`` (which use angles) the vertices of triangles with coincident vertices too.
+    """:func:`~.curvature.curvature` with bow-tie vertices undefined too (for ``'MEAN'`` and
+    ``'GAUSSIAN'``, which use angles, those of triangles with coincident vertices already are).
 
     Returns ``(values (n,) float64, defined (n,) bool)``; undefined values are 0.0.
     """
@@ -234,8 +234,6 @@ def robust_curvature(V, topology, kind, area="barycentric", signed=False):
 
     values, defined = curvature(V, topology, kind, area=area, signed=signed)
     bad = bowtie_vertices(topology)
-    if kind != "UNIFORM_MEAN":
-        bad = bad | coincident_vertices(V, topology)
     if bad.any():
         defined = defined & ~bad
         values = np.where(defined, values, 0.0)

@@ -75,7 +75,7 @@ def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_
     arrays, so an iteration allocates almost nothing. ``diverged``: ``(what, advice)`` of the
     :func:`refuse_non_finite` message.
     """
-    V = check_finite(V)
+    V = check_finite(V, topology)
     X = np.ascontiguousarray(V.T)  # a copy: the input is not modified
     w = movable_weights(topology, weights)
     moving = w > 0.0
@@ -117,7 +117,7 @@ def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged
     adds them and writes its vertices' new rows while they are in the CPU cache. The same
     numbers up to rounding in the last bits; a vertex with ``w = 0`` keeps its exact position.
     """
-    V = check_finite(V)
+    V = check_finite(V, topology)
     plan = uniform_plan(topology)
     valence = topology.valence[plan.order]
     # No neighbour (a polygon made of one repeated vertex): L_U = 0, so it does not move.

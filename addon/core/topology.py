@@ -132,6 +132,16 @@ def _sort_edge_keys(low, high, key_bits):
     return out, packed
 
 
+def _index_array(indices, what):
+    """``indices`` as int64; ``ValueError`` for values that are not whole numbers (a float array
+    of indices would otherwise be truncated silently)."""
+    a = np.asarray(indices)
+    if a.size and a.dtype.kind not in "iub":
+        if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
+            raise ValueError(f"{what} must hold whole vertex indices, not values like {a.reshape(-1)[0]!r}")
+    return a.astype(np.int64, copy=False)
+
+
 class MeshTopology:
     """Connectivity of a polygon mesh, with derived arrays computed on demand.
 
@@ -171,7 +181,11 @@ class MeshTopology:
             )
             self.triangles_are_corners = len(self.triangles) * 3 == len(self.corner_verts)
         else:
-            self.triangles = np.ascontiguousarray(triangles, dtype=np.int64).reshape(-1, 3)
+            self.triangles = np.ascontiguousarray(_index_array(triangles, "triangles"))
+            if self.triangles.size == 0:
+                self.triangles = self.triangles.reshape(0, 3)
+            if self.triangles.ndim != 2 or self.triangles.shape[1] != 3:
+                raise ValueError(f"triangles must have shape (m,3), not {self.triangles.shape}")
             if triangle_face is None:
                 raise ValueError("triangle_face is required with triangles")
             self.triangle_face = np.ascontiguousarray(triangle_face, dtype=np.int64).reshape(-1)
@@ -187,8 +201,14 @@ class MeshTopology:
 
     @classmethod
     def from_triangles(cls, n_vertices, triangles):
-        """Topology of a pure triangle mesh. ``triangles: (m,3) int``."""
-        triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+        """Topology of a pure triangle mesh. ``triangles: (m,3) int`` (``ValueError`` otherwise:
+        quads go through :meth:`from_polygons`)."""
+        triangles = _index_array(triangles, "triangles")
+        if triangles.size == 0:
+            triangles = triangles.reshape(0, 3)
+        if triangles.ndim != 2 or triangles.shape[1] != 3:
+            raise ValueError(f"triangles must have shape (m,3), not {triangles.shape} "
+                             "(polygons of other sizes: MeshTopology.from_polygons)")
         return cls(n_vertices, triangles.reshape(-1), np.full(len(triangles), 3, dtype=np.int64))
 
     @classmethod
@@ -196,7 +216,7 @@ class MeshTopology:
         """Topology from a list of vertex-index sequences (any sizes)."""
         sizes = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
         corners = (
-            np.concatenate([np.asarray(p, dtype=np.int64) for p in polygons])
+            np.concatenate([_index_array(p, "polygons").reshape(-1) for p in polygons])
             if len(polygons)
             else np.zeros(0, dtype=np.int64)
         )
