@@ -94,7 +94,7 @@ steps (applied in the order given; each --step calls one Lapis operator):
       that repairs flipped triangles); a round that cannot be repaired is undone and
       the step stops there (Blender prints a warning).
       rounds      1..100                        (default 2)
-      method, iterations, alpha, step           the enhancement, as for enhance
+      method, iterations, alpha, step, clamp_weights   the enhancement, as for enhance
       repair_iterations 0..1000                 uniform iterations per round (default 3)
       max_extra_repair  0..1000                 more single iterations while flipped (default 20)
       vertex_group, invert_vertex_group         as for smooth
@@ -279,8 +279,8 @@ STEPS = {
         **_VERTEX_GROUP}),
     "enhance_repair": ("lapis_enhance_repair", "method", {
         "rounds": _number(int, 1, 100), "method": _METHOD, "iterations": _ITERATIONS, "alpha": _ALPHA,
-        "step": _STEP, "repair_iterations": _number(int, 0, 1000), "max_extra_repair": _number(int, 0, 1000),
-        **_VERTEX_GROUP}),
+        "step": _STEP, "clamp_weights": _bool, "repair_iterations": _number(int, 0, 1000),
+        "max_extra_repair": _number(int, 0, 1000), **_VERTEX_GROUP}),
     # Not operators: bookkeeping steps of the pipeline itself.
     "save": (None, "label", {"label": _label}),
     "reload": (None, None, {}),

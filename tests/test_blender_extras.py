@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions,  # noqa: F401
-                              scene, set_polygons, topology)
+                              run, scene, set_polygons, topology)
 from addon.core.curvature import principal_curvatures
 from addon.core.enhancement import enhance_and_repair
 from addon.core.primitives import icosphere, torus, torus_curvature
@@ -531,3 +531,141 @@ def test_export_and_recolour_in_edit_mode(scene, tmp_path, monkeypatch, copies):
     m = max(abs(lo), abs(hi))
     assert scene.lapis.legend_max == pytest.approx(m, rel=1e-5)
     assert len(refused) == (0 if copies else 3)  # curvature, export, recolour
+
+
+class _LiveLoop:
+    """The live operator's own methods on a plain object, driven by hand: the bpy module runs no
+    modal loop (``invoke`` minus ``modal_handler_add``, then timer and key events)."""
+
+    class Event:
+        def __init__(self, type="TIMER", value="NOTHING"):
+            self.type, self.value = type, value
+
+    def __init__(self, **props):
+        from addon.operators import enhance_live
+
+        op = enhance_live.MESH_OT_lapis_enhance_live
+        for name in ("_prepare", "_finish", "_stop", "_restore", "_modal", "modal", "cancel"):
+            setattr(self, name, getattr(op, name).__get__(self))
+        settings = bpy.context.scene.lapis
+        self.method, self.clamp_weights = props.get("method", "COTAN"), props.get("clamp_weights", False)
+        self.iterations, self.alpha, self.step = settings.iterations, settings.alpha, settings.step
+        self.vertex_group, self.invert_vertex_group = "", False
+        self.reports = []
+        self.session = self._prepare(bpy.context)
+        settings.live_request = "NONE"
+        self.last_alpha, self.recoloured = None, False
+        self.timer = bpy.context.window_manager.event_timer_add(1 / 30, window=bpy.context.window)
+        enhance_live._session["operator"] = self
+
+    def report(self, level, message):
+        self.reports.append((level, message))
+
+    def tick(self, alpha=None, event="TIMER"):
+        if alpha is not None:
+            bpy.context.scene.lapis.alpha = alpha
+        return self.modal(bpy.context, self.Event(event, "PRESS"))
+
+
+def test_live_enhancement_stops_cleanly_when_undo_replaces_the_mesh(scene):
+    from addon.operators.enhance_live import live_running
+
+    V, F = icosphere(3)
+    add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    bpy.ops.ed.undo_push(message="before")
+    assert run(bpy.ops.mesh.lapis_smooth, method="UNIFORM", iterations=1) == {"FINISHED"}  # an undo step
+    loop = _LiveLoop()
+    assert loop.tick(3.0) == {"PASS_THROUGH"}
+    bpy.ops.ed.undo()  # Ctrl+Z passes through the loop: the mesh it held is another one now
+    assert loop.tick(4.0) == {"CANCELLED"}  # (it raised ReferenceError: the session stayed "running")
+    assert not live_running()
+    assert "the mesh was replaced" in loop.reports[-1][1]
+    assert bpy.ops.mesh.lapis_smooth.poll()  # the other buttons are back
+
+
+@pytest.mark.parametrize("start_in_edit_mode", [False, True])
+def test_live_enhancement_cancel_restores_the_mesh_after_tab(scene, start_in_edit_mode):
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    original = positions(obj)
+    if start_in_edit_mode:
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    bpy.ops.object.mode_set(mode="OBJECT" if start_in_edit_mode else "EDIT")  # Tab
+    loop.tick(4.0)
+    assert not np.array_equal(_shown_positions(obj), original)
+    assert loop.tick(event="ESC") == {"CANCELLED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(positions(obj), original)
+
+
+def _shown_positions(obj):
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    return positions(obj)
+
+
+def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_buttons(scene):
+    obj = import_mesh("bunny.obj")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    before = attribute(obj, "mean_curvature").copy(), attribute(obj, "mean_curvature_color").copy()
+    settings = scene.lapis
+    settings.live_curvature = True
+    loop = _LiveLoop(clamp_weights=True)
+    loop.tick(5.0)
+    assert not np.allclose(attribute(obj, "mean_curvature"), before[0])  # the colours follow α
+    assert not bpy.ops.mesh.lapis_smooth.poll()  # whatever they did, Cancel would throw it away
+    assert not bpy.ops.mesh.lapis_curvature.poll()
+    loop.tick(event="ESC")
+    np.testing.assert_allclose(attribute(obj, "mean_curvature"), before[0], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(attribute(obj, "mean_curvature_color"), before[1], atol=1e-6)
+    assert bpy.ops.mesh.lapis_smooth.poll()
+
+
+def test_live_enhancement_honours_clamp_weights_like_enhance(scene):
+    for op in (bpy.ops.mesh.lapis_enhance_live, bpy.ops.mesh.lapis_enhance_repair):
+        assert "clamp_weights" in op.get_rna_type().properties.keys()
+    obj = import_mesh("bunny.obj")
+    original = positions(obj)
+
+    def enhanced_by(op, **props):
+        obj.data.vertices.foreach_set("co", original.astype(np.float32).reshape(-1))
+        obj.data.update()
+        # (every property given: Blender reuses an operator's last values for the others)
+        assert op(method="COTAN", alpha=1.3, iterations=10, step=0.5, vertex_group="", **props) == {"FINISHED"}
+        return positions(obj)
+
+    clamped = enhanced_by(bpy.ops.mesh.lapis_enhance, clamp_weights=True)
+    assert not np.array_equal(clamped, enhanced_by(bpy.ops.mesh.lapis_enhance))  # the bunny has obtuse slivers
+    np.testing.assert_array_equal(enhanced_by(bpy.ops.mesh.lapis_enhance_live, clamp_weights=True), clamped)
+    # One round with no repair iterations is one enhancement (alpha 1.3 flips nothing): the same mesh.
+    np.testing.assert_array_equal(enhanced_by(bpy.ops.mesh.lapis_enhance_repair, clamp_weights=True, rounds=1,
+                                      repair_iterations=0, max_extra_repair=0), clamped)
+
+
+def test_a_stale_mask_name_stays_visible_so_it_can_be_cleared(scene):
+    from addon.ui import draw_mask
+
+    class Layout:
+        def __init__(self, log):
+            self.log = log
+
+        def row(self, **_):
+            return self
+
+        def prop_search(self, owner, name, *_, **__):
+            self.log.append(name)
+
+        def prop(self, owner, name, **_):
+            self.log.append(name)
+
+    V, F = icosphere(1)
+    add_mesh("NoGroups", V, F)
+    shown = []
+    draw_mask(Layout(shown), scene.lapis, bpy.context)
+    assert shown == []  # nothing to pick from, nothing set: no row
+    scene.lapis.vertex_group = "Deleted"  # a group removed since (every button would refuse it)
+    draw_mask(Layout(shown), scene.lapis, bpy.context)
+    assert shown == ["vertex_group", "invert_vertex_group"]

@@ -50,7 +50,7 @@ def enhance(V, topology, method="COTAN", iterations=10, alpha=2.0, step=0.5, wei
 
 
 def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alpha=2.0, step=0.5,
-                       repair_iterations=3, max_extra_repair=20, weights=None, progress=None):
+                       repair_iterations=3, max_extra_repair=20, weights=None, progress=None, clamp_weights=False):
     """The exercise's Figure 7 workflow: ``rounds`` × (enhance, then uniform smoothing to repair).
 
     Each round enhances, then runs ``repair_iterations`` uniform smoothing
@@ -66,14 +66,19 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     Returns ``(V_out (n,3) float64, log)`` where ``log`` is a list of dicts
     per attempted round: ``flipped_after_enhance``, ``repair_iterations``,
     ``flipped_after_repair`` (by the enhancement, as above), ``flipped_by_smoothing_alone``,
-    ``kept`` (bool).
+    ``kept`` (bool). ``clamp_weights``: the enhancement's Laplace–Beltrami smoothing clamps
+    negative cotan weights to 0 (:mod:`.clamped`).
     """
+    from .clamped import smooth_clamped
     from .quality import FlipReference
 
     X = check_finite(V, topology)
     log = []
     for r in range(int(rounds)):
-        Y = enhance(X, topology, method, iterations, alpha, step, weights)
+        if clamp_weights:
+            Y = blend(X, smooth_clamped(X, topology, method, iterations, step, weights, clamp_weights=True), alpha)
+        else:
+            Y = enhance(X, topology, method, iterations, alpha, step, weights)
         start = FlipReference(X, topology)  # every check of this round compares with X
         flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)

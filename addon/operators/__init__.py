@@ -6,7 +6,7 @@ from ..blender import mesh_io
 from .common import stop_returning_memory
 from .curvature import MESH_OT_lapis_curvature
 from .enhance import MESH_OT_lapis_enhance
-from .enhance_live import MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop
+from .enhance_live import MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop, forget_live_session
 from .enhance_repair import MESH_OT_lapis_enhance_repair
 from .export import MESH_OT_lapis_export_values
 from .principal import MESH_OT_lapis_principal_curvatures
@@ -21,8 +21,10 @@ _register_classes, _unregister_classes = bpy.utils.register_classes_factory(clas
 @bpy.app.handlers.persistent
 def _forget_topologies_after_load(*_args):
     """A loaded file brings other meshes: the connectivity kept for the old ones only holds memory
-    (about 0.6 GB per million vertices; batch runs load one file after another)."""
+    (about 0.6 GB per million vertices; batch runs load one file after another). A live
+    enhancement of the old file's meshes has nothing left to follow."""
     mesh_io.forget_topologies()
+    forget_live_session()
 
 
 def register():

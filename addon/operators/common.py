@@ -45,6 +45,11 @@ def poll_targets(cls, context):
     if not target_objects(context):
         cls.poll_message_set("Select a mesh object")
         return False
+    from .enhance_live import live_running  # (it imports this module)
+
+    if live_running():  # what they changed, Cancel would throw away
+        cls.poll_message_set("A live enhancement is running: apply or cancel it first")
+        return False
     return True
 
 

@@ -11,8 +11,8 @@ import bpy
 from bpy.props import EnumProperty
 
 from ..blender.live import LiveEnhancement
-from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
-                          step_property, vertex_group_property)
+from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
+                          iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .curvature import recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
@@ -25,6 +25,11 @@ def live_running():
     return _session["operator"] is not None
 
 
+def forget_live_session():
+    """Drop the running session without touching any mesh (a new file replaced them all)."""
+    _session["operator"] = None
+
+
 class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     """Enhance interactively: drag Alpha in the Lapis panel; Enter applies, Esc cancels"""
 
@@ -35,6 +40,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()
+    clamp_weights: clamp_weights_property()
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
 
@@ -43,7 +49,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
                                prepare=SMOOTHING_PREPARATIONS.get(self.method, ()))
         if targets is None:
             return None
-        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step))
+        smoothed = smooth_targets(self, context, targets, self.method, self.iterations, typed(self.step),
+                                  self.clamp_weights)
         if smoothed is None:
             return None
         return LiveEnhancement(targets, smoothed)
@@ -82,6 +89,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
         settings = context.scene.lapis
         settings.live_request = "NONE"
         self.last_alpha = None
+        self.recoloured = False  # the shown curvature followed α: put it back on Cancel
         wm = context.window_manager
         self.timer = wm.event_timer_add(1.0 / 30.0, window=context.window)
         wm.modal_handler_add(self)
@@ -90,18 +98,44 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _stop(self, context):
-        context.window_manager.event_timer_remove(self.timer)
+        try:
+            context.window_manager.event_timer_remove(self.timer)
+        except (ReferenceError, ValueError):  # the window is gone
+            pass
         _session["operator"] = None
-        context.scene.lapis.live_request = "NONE"
+        try:
+            context.scene.lapis.live_request = "NONE"
+        except (AttributeError, ReferenceError):
+            pass
+
+    def _restore(self, context):
+        self.session.restore()
+        if self.recoloured:
+            recompute_shown_curvature(context, self.session.targets, [d.positions for d in self.session.targets])
+
+    def cancel(self, context):
+        # Blender ends the loop itself (a file is loaded, the window closes): its meshes are
+        # going away, so nothing is written back.
+        self._stop(context)
 
     def modal(self, context, event):
+        try:
+            return self._modal(context, event)
+        except ReferenceError:
+            # The meshes were replaced under the session (an undo step, a file loaded): the
+            # original positions no longer belong to anything; stop without writing.
+            self._stop(context)
+            self.report({"WARNING"}, "Live enhancement stopped: the mesh was replaced (undo or a loaded file)")
+            return {"CANCELLED"}
+
+    def _modal(self, context, event):
         settings = context.scene.lapis
         if event.type in {"RET", "NUMPAD_ENTER"} and event.value == "PRESS" or settings.live_request == "APPLY":
             self._stop(context)
             return self._finish(context, self.session, typed(settings.alpha))
         if event.type == "ESC" and event.value == "PRESS" or settings.live_request == "CANCEL":
             self._stop(context)
-            self.session.restore()
+            self._restore(context)
             self.report({"INFO"}, "Live enhancement cancelled: mesh restored")
             return {"CANCELLED"}
         if event.type == "TIMER" and settings.alpha != self.last_alpha:
@@ -109,6 +143,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
                 blended = self.session.apply(typed(settings.alpha))
                 if settings.live_curvature:
                     recompute_shown_curvature(context, self.session.targets, blended)
+                    self.recoloured = True
             except ValueError as error:
                 self.report({"WARNING"}, str(error))
             self.last_alpha = settings.alpha

@@ -4,8 +4,8 @@ import bpy
 from bpy.props import EnumProperty, IntProperty
 
 from ..core.enhancement import enhance_and_repair
-from ..properties import (METHOD_ITEMS, alpha_property, invert_vertex_group_property, iterations_property,
-                          step_property, vertex_group_property)
+from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
+                          iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
 from .smooth import draw_vertex_group, vertex_weights, write_all
 
@@ -22,6 +22,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()
+    clamp_weights: clamp_weights_property()
     repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,
                                    description="Uniform smoothing iterations after each enhancement")
     max_extra_repair: IntProperty(name="Extra Repair", default=20, min=0, max=1000,
@@ -35,6 +36,8 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         layout.use_property_split = True
         for name in ("rounds", "method", "iterations", "alpha", "step", "repair_iterations", "max_extra_repair"):
             layout.prop(self, name)
+        if self.method == "COTAN":
+            layout.prop(self, "clamp_weights")
         draw_vertex_group(layout, self, context)
 
     @reusing_memory
@@ -55,7 +58,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                     out, log = enhance_and_repair(
                         data.positions, data.topology, self.rounds, self.method, self.iterations,
                         typed(self.alpha), typed(self.step), self.repair_iterations, self.max_extra_repair, w,
-                        progress.callback(k * self.rounds))
+                        progress.callback(k * self.rounds), clamp_weights=self.clamp_weights)
                 except ValueError as error:
                     self.report({"ERROR"}, f"'{data.object.name}': {error} (mesh left unchanged)")
                     return {"CANCELLED"}

@@ -73,10 +73,12 @@ def smooth_targets(operator, context, targets, method, iterations, step, clamp_w
 def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_groups=False):
     """The mask row: ``owner.vertex_group`` searched in the active mesh's groups, and the invert toggle.
 
-    ``owner`` is an operator (redo panel) or the scene settings (sidebar).
+    ``owner`` is an operator (redo panel) or the scene settings (sidebar). ``only_if_groups``
+    hides it for a mesh without groups, unless a name is set (a group deleted since, or of
+    another mesh): the buttons would refuse that name, so it must stay visible to be cleared.
     """
     obj = context.active_object
-    if obj is None or obj.type != "MESH" or (only_if_groups and not obj.vertex_groups):
+    if obj is None or obj.type != "MESH" or (only_if_groups and not obj.vertex_groups and not owner.vertex_group):
         return
     row = layout.row(align=True)
     row.prop_search(owner, "vertex_group", obj, "vertex_groups", text=text)
