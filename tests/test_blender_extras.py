@@ -669,3 +669,20 @@ def test_a_stale_mask_name_stays_visible_so_it_can_be_cleared(scene):
     scene.lapis.vertex_group = "Deleted"  # a group removed since (every button would refuse it)
     draw_mask(Layout(shown), scene.lapis, bpy.context)
     assert shown == ["vertex_group", "invert_vertex_group"]
+
+
+def test_live_enhancement_applied_after_tab_writes_where_the_mesh_is(scene):
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.enhancement import enhance
+
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    data = read_mesh(obj)
+    expected = enhance(data.positions, data.topology, "COTAN", 10, 3.5).astype(np.float32)
+    loop = _LiveLoop()
+    loop.tick(2.0)
+    bpy.ops.object.mode_set(mode="EDIT")  # Tab, then Enter with α changed and no update since
+    bpy.context.scene.lapis.alpha = 3.5
+    assert loop.tick(event="RET") == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_allclose(positions(obj), expected, atol=1e-6)

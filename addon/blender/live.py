@@ -31,7 +31,7 @@ class LiveEnhancement:
         """Blended positions per target for ``alpha`` (ValueError if they would overflow)."""
         return [blend(d.positions, s, alpha) for d, s in zip(self.targets, self.smoothed)]
 
-    def _follow_modes(self):
+    def follow_modes(self):
         """Write where each mesh is now: Tab during the session moves it between its edit mesh and
         its own arrays (ReferenceError if the object is gone)."""
         for data in self.targets:
@@ -39,7 +39,7 @@ class LiveEnhancement:
 
     def apply(self, alpha):
         """Write the meshes for ``alpha``; returns the blended positions."""
-        self._follow_modes()
+        self.follow_modes()
         blended = self.positions(float(alpha))
         for data, X, moved in zip(self.targets, blended, self.moved):
             write_positions(data, X, changed=moved)
@@ -48,7 +48,7 @@ class LiveEnhancement:
 
     def restore(self):
         """Put the original positions back (bit-exact: they are the float32 values read)."""
-        self._follow_modes()
+        self.follow_modes()
         for data, moved in zip(self.targets, self.moved):
             write_positions(data, data.positions, changed=moved)
         self.alpha = None

@@ -57,6 +57,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
 
     def _finish(self, context, session, alpha):
         try:
+            session.follow_modes()  # (Tab since the last update)
             results = session.positions(alpha)
         except ValueError as error:
             session.restore()
