@@ -374,3 +374,26 @@ def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
     assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}  # + the uniform plan
     np.testing.assert_array_equal(positions(obj), smooth(V, topo, "UNIFORM", 2).astype(np.float32).astype(np.float64))
     assert not kept_sorts()
+
+
+def test_edit_mode_leaves_hidden_vertices_alone_even_if_flagged_selected(scene):
+    import bmesh
+
+    V, F = icosphere(3)
+    obj = add_mesh("Hidden", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    before = positions(obj)
+    hidden = np.zeros(len(V), dtype=bool)
+    hidden[::3] = True
+    bpy.ops.object.mode_set(mode="EDIT")
+    bm = bmesh.from_edit_mesh(obj.data)
+    for v, h in zip(bm.verts, hidden):  # a script's state: the UI deselects what it hides
+        v.select = True
+        v.hide = bool(h)
+    bmesh.update_edit_mesh(obj.data)
+    try:
+        assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=3, step=0.5, vertex_group="") == {"FINISHED"}
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    after = positions(obj)
+    np.testing.assert_array_equal(after[hidden], before[hidden])  # as Blender's own smoothing does
+    assert (after[~hidden] != before[~hidden]).any(axis=1).mean() > 0.9

@@ -303,11 +303,23 @@ def _synced_copy(mesh):
 
 
 def _read_selection(mesh, n):
-    """(n,) bool vertex selection of an Object-Mode mesh (none selected when the layer is absent)."""
-    attr = mesh.attributes.get(".select_vert")
+    """(n,) bool: the vertices selected and not hidden, of an Object-Mode mesh (none selected
+    when the layer is absent). Blender's own tools leave hidden vertices alone even when a script
+    left them flagged selected."""
+    selected = _read_point_flag(mesh, ".select_vert", "select", n)
+    hidden = _read_point_flag(mesh, ".hide_vert", "hide", n)
+    if hidden.any():
+        selected &= ~hidden
+    return selected
+
+
+def _read_point_flag(mesh, name, vertex_property, n):
+    attr = mesh.attributes.get(name)
     if attr is not None and attr.data_type == "BOOLEAN" and attr.domain == "POINT" and len(attr.data) == n:
         return _foreach_get(attr.data, "value", bool, n)
-    return _foreach_get(mesh.vertices, "select", bool, n)
+    if name == ".hide_vert" and attr is None:  # no layer: nothing hidden
+        return np.zeros(n, dtype=bool)
+    return _foreach_get(mesh.vertices, vertex_property, bool, n)
 
 
 def read_mesh(obj, depsgraph=None):
