@@ -376,8 +376,11 @@ def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
     assert not kept_sorts()
 
 
-def test_edit_mode_leaves_hidden_vertices_alone_even_if_flagged_selected(scene):
+@pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
+def test_edit_mode_leaves_hidden_vertices_alone_even_if_flagged_selected(scene, monkeypatch, copies):
     import bmesh
+
+    refused = [] if copies else forbid_mesh_copies(monkeypatch)
 
     V, F = icosphere(3)
     obj = add_mesh("Hidden", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
@@ -397,3 +400,4 @@ def test_edit_mode_leaves_hidden_vertices_alone_even_if_flagged_selected(scene):
     after = positions(obj)
     np.testing.assert_array_equal(after[hidden], before[hidden])  # as Blender's own smoothing does
     assert (after[~hidden] != before[~hidden]).any(axis=1).mean() > 0.9
+    assert refused == ([] if copies else ["Hidden"])

@@ -314,11 +314,11 @@ def _read_selection(mesh, n):
 
 
 def _read_point_flag(mesh, name, vertex_property, n):
+    """(n,) bool vertex flag: attribute ``name`` in one read, else the vertices' ``vertex_property``
+    (an edit mesh read without a synced copy has its flags there only)."""
     attr = mesh.attributes.get(name)
     if attr is not None and attr.data_type == "BOOLEAN" and attr.domain == "POINT" and len(attr.data) == n:
         return _foreach_get(attr.data, "value", bool, n)
-    if name == ".hide_vert" and attr is None:  # no layer: nothing hidden
-        return np.zeros(n, dtype=bool)
     return _foreach_get(mesh.vertices, vertex_property, bool, n)
 
 
