@@ -42,8 +42,7 @@ KINDS = ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")
 
 def uniform_mean_curvature(V, topology):
     """``H_U = ½ ‖L_U(v)‖`` (length units; depends on the triangulation, not only the shape)."""
-    V = check_finite(V, topology)
-    L, defined = uniform_laplacian(V, topology)
+    L, defined = uniform_laplacian(V, topology)  # (which checks V)
     defined = defined & ~topology.fixed_vertices
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     return np.where(defined, H, 0.0), defined

@@ -75,10 +75,8 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     X = check_finite(V, topology)
     log = []
     for r in range(int(rounds)):
-        if clamp_weights:
-            Y = blend(X, smooth_clamped(X, topology, method, iterations, step, weights, clamp_weights=True), alpha)
-        else:
-            Y = enhance(X, topology, method, iterations, alpha, step, weights)
+        Y = blend(X, smooth_clamped(X, topology, method, iterations, step, weights, clamp_weights=clamp_weights),
+                  alpha)  # = enhance(...) without clamping
         start = FlipReference(X, topology)  # every check of this round compares with X
         flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)

@@ -1,12 +1,10 @@
 """``mesh.lapis_principal_curvatures``: k1, k2, shape index and curvedness as attributes."""
 
 import bpy
-import numpy as np
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import write_point_values
 from ..core.curvature import curvedness, principal_curvatures, shape_index
-from ..core.manifold import coincident_vertices
 from ..properties import AREA_ITEMS
 from .common import LapisOperatorMixin, describe, load_targets, reusing_memory
 from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary
@@ -51,11 +49,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
             return {"CANCELLED"}
         shown = []
         for data in targets:
+            # (vertices of triangles with coincident vertices are undefined already: meaningless angles)
             k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
-            bad = coincident_vertices(data.positions, data.topology) & defined  # meaningless angle sums
-            if bad.any():
-                defined = defined & ~bad
-                k1, k2 = np.where(defined, k1, 0.0), np.where(defined, k2, 0.0)
             values = {
                 "principal_curvature_max": k1,
                 "principal_curvature_min": k2,
