@@ -829,8 +829,10 @@ def test_sigterm_writes_nothing_and_says_so(tmp_path, inputs):
 def test_sigterm_to_the_parent_stops_the_workers(tmp_path, inputs):
     out, scratch = tmp_path / "out", tmp_path / "scratch"
     scratch.mkdir()
+    # Work no machine finishes before the signal: a fast CI did 100,000 iterations on the ball in under 3 s.
+    endless = [arg for _ in range(50) for arg in ("--step", "smooth:iterations=100000")]
     proc = subprocess.Popen([sys.executable, SCRIPT, str(inputs / "ball.obj"), str(inputs / "noisy.ply"), "--jobs", "2",
-                             "--out", str(out), "--step", "smooth:iterations=100000"],
+                             "--out", str(out), *endless],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, TMPDIR=str(scratch)))
     deadline = time.monotonic() + 120
