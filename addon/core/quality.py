@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import BLOCK_TRIANGLES, Workspace, _dot3, _take, triangle_geometry
+from .laplace import BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, triangle_geometry
+from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "FlipReference"]
 
@@ -18,25 +19,32 @@ def flipped_triangles(V_before, V_after, topology):
     """
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
-    work0 = Workspace()
-    turned = _turned(T, V_after, lambda start, stop: _triangle_normals_soa(X0, T[:, start:stop], work0))
+    turned = _turned(T, V_after, lambda start, stop, work: _triangle_normals_soa(X0, T[:, start:stop],
+                                                                                 work.get_workspace("before")))
     return _without_degenerate(turned, T, V_before, V_after)
 
 
 def _turned(T, V_after, normals_before):
     """(m,) bool: the normal at ``V_after`` points away from the one before (negative dot
-    product), block by block so the scratch arrays stay in cache. ``normals_before(start,
-    stop)``: the ``(3, stop - start)`` normals of triangles ``start:stop`` before."""
+    product), block by block so the scratch arrays stay in cache, on all cores (0.10 -> 0.05 s
+    at 2M triangles on two). ``normals_before(start, stop, work)``: the ``(3, stop - start)``
+    normals of triangles ``start:stop`` before (``work``: the calling thread's workspace)."""
     X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
     m = T.shape[1]
     turned = np.empty(m, dtype=bool)
-    work = Workspace()
-    for start in range(0, m, BLOCK_TRIANGLES):
-        stop = min(start + BLOCK_TRIANGLES, m)
-        n0 = normals_before(start, stop)
-        n1 = _triangle_normals_soa(X1, T[:, start:stop], work)
-        cosine = work.get("cosine", (stop - start,))
-        np.less(_dot3(n0, n1, cosine, work.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
+    parts = part_slices(m)
+    block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
+
+    def run(part):
+        work = Workspace()
+        for start in range(part.start, part.stop, block):
+            stop = min(start + block, part.stop)
+            n0 = normals_before(start, stop, work)
+            n1 = _triangle_normals_soa(X1, T[:, start:stop], work)
+            cosine = work.get("cosine", (stop - start,))
+            np.less(_dot3(n0, n1, cosine, work.get("tmp", (stop - start,))), 0.0, out=turned[start:stop])
+
+    map_parts(run, parts)
     return turned
 
 
@@ -67,7 +75,7 @@ class FlipReference:
     def flipped_triangles(self, V_after):
         """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
         T = self.topology.corners_by_triangle_corner
-        turned = _turned(T, V_after, lambda start, stop: self.normals[:, start:stop])
+        turned = _turned(T, V_after, lambda start, stop, work: self.normals[:, start:stop])
         return _without_degenerate(turned, T, self.V, V_after)
 
     def count_flipped_triangles(self, V_after):
