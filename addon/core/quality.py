@@ -26,7 +26,7 @@ def flipped_triangles(V_before, V_after, topology):
 
 def _turned(T, V_after, normals_before):
     """(m,) bool: the normal at ``V_after`` points away from the one before (negative dot
-    product), block by block so the scratch arrays stay in cache, on all cores (0.10 -> 0.05 s
+    product), block by block so the scratch arrays stay in cache, on all cores (0.096 -> 0.07-0.08 s
     at 2M triangles on two). ``normals_before(start, stop, work)``: the ``(3, stop - start)``
     normals of triangles ``start:stop`` before (``work``: the calling thread's workspace)."""
     X1 = np.ascontiguousarray(np.asarray(V_after, dtype=np.float64).T)
