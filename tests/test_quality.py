@@ -128,3 +128,26 @@ def test_triangle_normals_are_the_geometrys_across_blocks(monkeypatch):
     t = MeshTopology.from_triangles(len(V), F)
     normals = quality.triangle_normals(V, t.corners_by_triangle_corner)
     np.testing.assert_array_equal(normals, triangle_geometry(V, t.triangles).normal.T)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_flip_check_in_parts_gives_the_direct_answer(monkeypatch, threads):
+    """Cut into parts of several blocks each (as at 1M triangles), on one thread or two: the same
+    triangles as the plain cross product, for two states and against a kept reference."""
+    from addon.core import parallel, quality
+
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 5_000)
+    monkeypatch.setattr(parallel, "THREADS", threads)
+    monkeypatch.setattr(quality, "THREADED_BLOCK_TRIANGLES", 1_000)  # 5,120 per part: the last block partial
+    V, F = icosphere(5)  # 20,480 triangles: four parts
+    assert len(parallel.part_slices(len(F))) == 4
+    t = MeshTopology.from_triangles(len(V), F)
+    W = V + np.random.default_rng(5).normal(scale=0.02, size=V.shape) * (V[:, :1] > 0.3)
+
+    def normals(X):
+        return np.cross(X[F[:, 1]] - X[F[:, 0]], X[F[:, 2]] - X[F[:, 0]])
+
+    expected = np.einsum("ij,ij->i", normals(V), normals(W)) < 0.0
+    assert 0 < expected.sum() < len(F)
+    np.testing.assert_array_equal(flipped_triangles(V, W, t), expected)
+    np.testing.assert_array_equal(quality.FlipReference(V, t).flipped_triangles(W), expected)
