@@ -261,6 +261,28 @@ def test_quad_mesh_that_becomes_concave_is_retriangulated(scene):
     assert not np.array_equal(first.triangles, second.triangles)
 
 
+def test_loop_triangles_follow_the_positions_lapis_writes(scene):
+    """After Lapis moves a mesh, Blender's own split of its quads and n-gons is the new positions'
+    (bpy 4.2 kept the old one after a write through the position attribute)."""
+    rng = np.random.default_rng(1)
+    nx = ny = 9
+    V = np.array([[x, y, 0.0] for y in range(ny) for x in range(nx)]) + [0.0, 0.0, 1.0] * rng.normal(0, 0.4, (nx * ny, 3))
+    F = [[y * nx + x, y * nx + x + 1, (y + 1) * nx + x + 1, (y + 1) * nx + x] for y in range(ny - 1) for x in range(nx - 1)]
+    obj = add_mesh("Bumpy quads", V, F)
+
+    def splits(mesh):
+        mesh.calc_loop_triangles()
+        return sorted(tuple(sorted(t.vertices)) for t in mesh.loop_triangles)
+
+    before = splits(obj.data)
+    assert bpy.ops.mesh.lapis_enhance(method="COTAN", iterations=10, alpha=3.0) == {"FINISHED"}
+    fresh = bpy.data.meshes.new("fresh")
+    fresh.from_pydata(positions(obj).tolist(), [], F)
+    fresh.update()
+    assert splits(fresh) != before  # the move changed how Blender splits some quads
+    assert splits(obj.data) == splits(fresh)
+
+
 def _may_flip_reference(P, quads):
     """The quad test with whole-array cross products: per quad, True if it may split along 2-4."""
     p1, p2, p3, p4 = (P[quads[:, k]] for k in range(4))

@@ -415,6 +415,13 @@ def write_positions(data, positions, changed=None):
     attr = mesh.attributes.get("position")
     if attr is not None and attr.data_type == "FLOAT_VECTOR" and len(attr.data) == len(positions):
         attr.data.foreach_set("vector", flat)
+        if len(positions):
+            # Blender 4.2 keeps the loop triangles (how quads and n-gons are split, for drawing and
+            # for Lapis' next call) of the old positions after a write through the attribute, even
+            # past mesh.update(); a vertex's own setter tags the positions as changed (5.3 needs
+            # none of this). The same value written again: nothing moves.
+            vertex = mesh.vertices[0]
+            vertex.co = vertex.co
     else:
         mesh.vertices.foreach_set("co", flat)
     keys = mesh.shape_keys
