@@ -285,7 +285,7 @@ def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
     np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), values)  # values untouched
     assert not np.array_equal(after, before)
     np.testing.assert_array_equal(after[grey], before[grey])
-    assert (scene.lapis.legend_min, scene.lapis.legend_max) == (pytest.approx(-1.1), pytest.approx(1.1))
+    assert (scene.lapis.legend_min, scene.lapis.legend_max) == (pytest.approx(0.9), pytest.approx(1.1))  # as typed
     # Same colours as computing with that range in the first place (up to the float32 values used).
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", range_mode="MANUAL", range_min=0.9, range_max=1.1)
     np.testing.assert_allclose(attribute(obj, "gaussian_curvature_color"), after, atol=1e-5)

@@ -23,6 +23,13 @@ def test_diverging_range_is_symmetric_about_zero():
     assert color_range(values, mode="MANUAL", manual=(2.0, -1.0)) == (-1.0, 2.0)
 
 
+def test_a_manual_range_is_used_as_given_on_a_diverging_map():
+    # "Clamp to a fixed minimum and maximum": the Min typed in is not replaced by -Max.
+    values = np.linspace(-1.0, 3.0, 401)
+    assert color_range(values, mode="MANUAL", manual=(0.9, 1.1), diverging=True) == (0.9, 1.1)
+    assert color_range(values, mode="MANUAL", manual=(1.1, 0.9), diverging=True) == (0.9, 1.1)
+
+
 def test_noise_floor_widens_only_narrow_percentile_ranges():
     noise = np.random.default_rng(0).normal(0, 1e-13, 1000)
     assert color_range(noise, diverging=True, min_span=1e-8) == (-1e-8, 1e-8)

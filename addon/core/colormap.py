@@ -60,8 +60,9 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
 
     ``mode='PERCENTILE'``: the ``percentile``-th to ``(100 - percentile)``-th
     percentile of the defined values (5 → the exercise's 5 %–95 % clamp; 0 →
-    full range). ``mode='MANUAL'``: ``manual``. ``diverging=True`` makes the
-    range symmetric about zero so zero maps to the map's neutral middle.
+    full range). ``mode='MANUAL'``: ``manual``, as given (swapped if reversed), for every map.
+    ``diverging=True`` makes a percentile range symmetric about zero so zero maps to the map's
+    neutral middle (a manual range is the user's: ``(0.9, 1.1)`` on a Gaussian map stays that).
     ``min_span``: a percentile range narrower than this (``hi - lo``, or the
     half-width when diverging) is widened to it, so rounding noise on a flat
     region is not stretched over the whole colour map. ``presorted``: :func:`sorted_defined`
@@ -83,12 +84,12 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
         raise ValueError(f"mode must be 'PERCENTILE' or 'MANUAL', not {mode!r}")
     if lo > hi:
         lo, hi = hi, lo
+    if mode == "MANUAL":
+        return lo, hi
     if diverging:
-        m = max(abs(lo), abs(hi))
-        if mode == "PERCENTILE":
-            m = max(m, min_span)
+        m = max(abs(lo), abs(hi), min_span)
         lo, hi = -m, m
-    elif mode == "PERCENTILE" and hi - lo < min_span:
+    elif hi - lo < min_span:
         hi = lo + min_span
     return lo, hi
 
