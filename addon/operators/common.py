@@ -182,7 +182,15 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
             library = getattr(obj.data.library, "filepath", "") or "a library"
             operator.report({"ERROR"}, f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, "
-                                       "which Lapis cannot change: make it local or a library override first")
+                                       "which Lapis cannot change: make it local first (Object > Relations > "
+                                       "Make Local)")
+            return None
+        if getattr(obj.data, "override_library", None) is not None:
+            # Editable, but Blender keeps no geometry edits on an overridden mesh: positions written
+            # are ignored, attributes dropped on save (Blender's own Edit Mode refuses it too).
+            operator.report({"ERROR"}, f"'{obj.name}' uses mesh '{obj.data.name}', a library override, whose "
+                                       "geometry Blender does not let Lapis change: make it local first "
+                                       "(Object > Relations > Make Local)")
             return None
         taken = _name_taken(obj, writes)
         if taken:
