@@ -85,6 +85,34 @@ def test_export_needs_values_and_a_writable_place(scene, tmp_path):
     assert obj.name in bpy.data.objects
 
 
+def test_export_takes_the_format_from_the_name_and_refuses_a_folder(scene, tmp_path):
+    V, F = icosphere(1)
+    add_mesh("Ball", V, F)
+    bpy.ops.mesh.lapis_curvature()
+    # The format menu says NPY (as a last call may have left it), the name says CSV: one CSV file.
+    assert bpy.ops.mesh.lapis_export_values(filepath=str(tmp_path / "v.csv"), file_format="NPY") == {"FINISHED"}
+    assert sorted(os.listdir(tmp_path)) == ["v.csv"]
+    assert np.genfromtxt(tmp_path / "v.csv", delimiter=",", names=True).dtype.names[:4] == ("vertex", "x", "y", "z")
+    for folder in (str(tmp_path), str(tmp_path) + os.sep, ""):
+        with pytest.raises(RuntimeError, match="Choose a file name"):
+            bpy.ops.mesh.lapis_export_values(filepath=folder, file_format="NPY")
+    assert sorted(os.listdir(tmp_path)) == ["v.csv"]  # nothing written beside the folder or in it
+
+
+def test_exported_files_get_the_usual_permissions(scene, tmp_path):
+    V, F = icosphere(1)
+    add_mesh("Ball", V, F)
+    bpy.ops.mesh.lapis_curvature()
+    old = os.umask(0o022)
+    try:
+        bpy.ops.mesh.lapis_export_values(filepath=str(tmp_path / "v.npy"), file_format="NPY")
+        bpy.ops.mesh.lapis_export_values(filepath=str(tmp_path / "v.csv"), file_format="CSV")
+    finally:
+        os.umask(old)
+    modes = {name: os.stat(tmp_path / name).st_mode & 0o777 for name in os.listdir(tmp_path)}
+    assert len(modes) == 3 and set(modes.values()) == {0o644}, modes  # not mkstemp's private 0600
+
+
 def test_curvature_with_modifiers(scene):
     V, F = icosphere(3)
     obj = add_mesh("Sphere", V, F)

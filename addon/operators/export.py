@@ -55,13 +55,18 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         if not columns:
             self.report({"ERROR"}, f"'{obj.name}' has no Lapis values yet: compute a curvature first")
             return {"CANCELLED"}
+        path = bpy.path.abspath(self.filepath)
+        if not os.path.basename(path) or os.path.isdir(path):
+            self.report({"ERROR"}, f"Choose a file name to export to ('{self.filepath}' is a folder)")
+            return {"CANCELLED"}
+        # The name's extension decides (the format menu may hold the last call's choice).
+        file_format = {".csv": "CSV", ".npy": "NPY"}.get(os.path.splitext(path)[1].lower(), self.file_format)
         positions = read_positions(obj.data)
         try:
-            if self.file_format == "CSV":
-                written = write_values_csv(self.filepath, positions, columns)
+            if file_format == "CSV":
+                written = write_values_csv(path, positions, columns)
             else:
-                base = self.filepath[:-4] if self.filepath.lower().endswith(".npy") else self.filepath
-                written = write_values_npy(base, positions, columns)
+                written = write_values_npy(path[:-4] if path.lower().endswith(".npy") else path, positions, columns)
         except OSError as error:
             self.report({"ERROR"}, f"Could not write {self.filepath}: {error.strerror or error}")
             return {"CANCELLED"}
