@@ -113,6 +113,20 @@ def test_exported_files_get_the_usual_permissions(scene, tmp_path):
     assert len(modes) == 3 and set(modes.values()) == {0o644}, modes  # not mkstemp's private 0600
 
 
+def test_taubin_refuses_an_unstable_step_and_warns_of_a_boosting_pass_band(scene, capfd):
+    V, F = icosphere(3)
+    obj = add_mesh("Noisy", V * (1 + 0.03 * np.random.default_rng(5).standard_normal((len(V), 1))), F)
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match="unstable: the finest detail grows .*mesh left unchanged"):
+        bpy.ops.mesh.lapis_smooth(method="TAUBIN", iterations=50, step=1.0, pass_band=0.1)
+    np.testing.assert_array_equal(positions(obj), before)
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_smooth(method="TAUBIN", iterations=50, step=0.5, pass_band=0.99) == {"FINISHED"}
+    assert "pass band 0.99 with step 0.5 boosts some frequencies up to 306x over 50 iterations" in capfd.readouterr().out
+    assert bpy.ops.mesh.lapis_smooth(method="TAUBIN", iterations=10, step=0.5, pass_band=0.1) == {"FINISHED"}
+    assert "boosts" not in capfd.readouterr().out  # the defaults' x1.007: no warning
+
+
 def test_curvature_with_modifiers(scene):
     V, F = icosphere(3)
     obj = add_mesh("Sphere", V, F)

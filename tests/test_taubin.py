@@ -181,5 +181,32 @@ def test_non_finite_input_raises(noisy_sphere):
 
 def test_divergence_is_refused(noisy_sphere):
     V, F, t = noisy_sphere
-    with pytest.raises(ValueError, match="diverged"):
+    with pytest.raises(ValueError, match="unstable"):  # refused before it starts: see below
         smooth_taubin(V, t, iterations=200, lam=1e150, mu=-2e150)
+
+
+def test_gains_are_the_transfer_functions_extremes():
+    from addon.core.taubin import taubin_gains, taubin_mu
+
+    k = np.linspace(0.0, 2.0, 200_001)
+    for lam, pass_band in [(0.5, 0.1), (0.5, 0.99), (0.33, 0.05), (0.69, 0.1), (1.0, 0.1)]:
+        mu = taubin_mu(lam, pass_band)
+        f = (1 - lam * k) * (1 - mu * k)
+        peak, finest = taubin_gains(lam, mu)
+        assert peak == pytest.approx(f.max(), rel=1e-9) and finest == pytest.approx(abs(f[-1]), rel=1e-12)
+    # The defaults' boost, in closed form: 1 + (λ + μ)² / (4 λ |μ|).
+    mu = taubin_mu(0.5, 0.1)
+    assert taubin_gains(0.5, mu)[0] == pytest.approx(1 + (0.5 + mu) ** 2 / (4 * 0.5 * -mu), rel=1e-12)
+
+
+@pytest.mark.parametrize("lam, stable", [(0.5, True), (0.69, True), (0.71, False), (1.0, False)])
+def test_a_step_that_would_grow_the_finest_detail_is_refused(noisy_sphere, lam, stable):
+    # With k_PB = 0.1, |f(2)| = |(1 - 2λ)(1 - 2μ)| passes 1 near λ = 0.7: beyond it the finest
+    # detail grows every iteration (λ = 1: x3.2), and 50 iterations blew a mesh up 100-fold.
+    V, F, t = noisy_sphere
+    if stable:
+        X = smooth_taubin(V, t, iterations=50, lam=lam, pass_band=0.1)
+        assert np.ptp(X, axis=0).max() < 1.01 * np.ptp(V, axis=0).max()
+    else:
+        with pytest.raises(ValueError, match="unstable: the finest detail grows .*use a smaller step"):
+            smooth_taubin(V, t, iterations=50, lam=lam, pass_band=0.1)

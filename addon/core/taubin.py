@@ -31,7 +31,7 @@ import numpy as np
 from .laplace import cotan_direction_pull
 from .smoothing import _iterate_steps, _iterate_uniform
 
-__all__ = ["METHODS", "taubin_mu", "smooth_taubin"]
+__all__ = ["METHODS", "taubin_mu", "taubin_gains", "smooth_taubin"]
 
 #: Laplacian directions by their Blender enum identifiers (as in :mod:`.smoothing`).
 METHODS = ("UNIFORM", "COTAN")
@@ -53,6 +53,21 @@ def taubin_mu(lam=0.5, pass_band=0.1):
             f"pass band must be between 0 and 1/lambda = {1.0 / lam:g} (exclusive), not {pass_band}"
         )
     return 1.0 / (pass_band - 1.0 / lam)
+
+
+def taubin_gains(lam, mu):
+    """``(pass_band_peak, finest)``: the largest factor ``f(k) = (1 − λk)(1 − μk)`` one iteration
+    applies to a frequency ``k`` in ``[0, 2]`` (at ``k* = (λ + μ) / 2λμ``, Taubin's slight boost
+    of the pass band: 1.0006 at the defaults), and ``|f(2)|``, the finest detail's factor.
+
+    ``finest > 1`` is unstable: the finest detail grows by that factor every iteration
+    (:func:`smooth_taubin` refuses it). ``pass_band_peak ** iterations`` is how much the boosted
+    frequencies grow over a whole run: ×1.006 for 10 default iterations, ×290 for 50 with
+    ``k_PB = 0.99``.
+    """
+    f = lambda k: (1.0 - lam * k) * (1.0 - mu * k)  # noqa: E731
+    peak_at = (lam + mu) / (2.0 * lam * mu)
+    return max(1.0, f(min(max(peak_at, 0.0), 2.0))), abs(f(2.0))
 
 
 def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_band=0.1,
@@ -91,7 +106,8 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
     Raises
     ------
     ValueError
-        Non-finite coordinates, negative ``iterations``, invalid λ/k_PB/μ,
+        Non-finite coordinates, negative ``iterations``, invalid λ/k_PB/μ, an
+        unstable pair (the finest detail would grow, :func:`taubin_gains`),
         unknown ``method``, or factors so large that positions would overflow.
     """
     if method not in METHODS:
@@ -109,6 +125,10 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         if not (np.isfinite(mu) and mu < -lam):
             raise ValueError(f"mu must be a finite number below -lambda = {-lam:g}, not {mu}")
 
+    finest = taubin_gains(lam, mu)[1]
+    if finest > 1.0 + 1e-12:
+        raise ValueError(f"Taubin smoothing with lambda {lam:g} and mu {mu:g} is unstable: the finest detail "
+                         f"grows {finest:.3g}x every iteration; use a smaller step (or pass band)")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
                 "use lambda ≤ 1 and a small pass band")
     if method == "UNIFORM":

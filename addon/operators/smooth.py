@@ -8,7 +8,7 @@ from ..blender.mesh_io import read_vertex_group, write_positions
 from ..core.quality import count_flipped_triangles
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
-from ..core.taubin import smooth_taubin
+from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
 from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
                           invert_vertex_group_property, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
@@ -85,8 +85,9 @@ def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_group
     row.prop(owner, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
-def write_all(operator, targets, results):
-    """Write every result once, or nothing if any would not fit Blender's float32 positions.
+def write_all(operator, targets, results, advice="use a smaller alpha"):
+    """Write every result once, or nothing if any would not fit Blender's float32 positions
+    (``advice`` says what to change then).
 
     Returns the number of flipped triangles, or None when refused.
     """
@@ -94,7 +95,7 @@ def write_all(operator, targets, results):
     for data, after in zip(targets, results):
         if not (np.isfinite(after).all() and np.abs(after).max(initial=0.0) < limit):
             operator.report({"ERROR"}, f"'{data.object.name}': the result would overflow Blender's "
-                                       "coordinates; use a smaller alpha (mesh left unchanged)")
+                                       f"coordinates; {advice} (mesh left unchanged)")
             return None
     flipped = 0
     for data, after in zip(targets, results):
@@ -201,6 +202,17 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             return implicit
         return explicit_smoother(self.method, self.clamp_weights)
 
+    def taubin_growth_note(self):
+        """A warning when Taubin's pass-band boost grew some frequencies noticeably over the run, else ""."""
+        if self.method != "TAUBIN":
+            return ""
+        step, pass_band = typed(self.step), typed(self.pass_band)
+        growth = taubin_gains(step, taubin_mu(step, pass_band))[0] ** self.iterations  # (ran: both valid)
+        if growth < 1.1:
+            return ""
+        return (f"; pass band {pass_band:g} with step {step:g} boosts some frequencies up to {growth:.3g}x over "
+                f"{plural(self.iterations, 'iteration')}: the mesh may have grown (use a pass band of 0.01-0.1)")
+
     @reusing_memory
     def execute(self, context):
         start = self.clock()
@@ -213,10 +225,11 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                                  smoother=self.smoother())
         if results is None:
             return {"CANCELLED"}
-        flipped = write_all(self, targets, results)
+        flipped = write_all(self, targets, results, advice="use a smaller step" + (
+            " or pass band" if self.method == "TAUBIN" else " or time step" if self.method == "IMPLICIT" else ""))
         if flipped is None:
             return {"CANCELLED"}
-        stuck = fixed_advice(targets)
+        stuck = fixed_advice(targets) + self.taubin_growth_note()
         notes = getattr(self, "implicit_notes", None)
         if notes:
             stuck += "; " + "; ".join(dict.fromkeys(notes))
