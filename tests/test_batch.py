@@ -520,7 +520,7 @@ def test_unknown_step_and_unsupported_or_directory_input(tmp_path, inputs):
                                         "'loose' has no faces"),
     ("scene.blend", ["--step", "enhance:vertex_group=Nope"], "'Ball' has no vertex group 'Nope'"),
     ("nan.blend", ["--step", "save:before", "--step", "curvature:gaussian"],
-     "step 2 (curvature kind=GAUSSIAN area=BARYCENTRIC) failed: 'Icosphere' has 1 vertices with NaN"),
+     "step 2 (curvature kind=GAUSSIAN area=BARYCENTRIC) failed: 'Icosphere' has 1 vertex with NaN"),
 ])
 def test_processing_errors(tmp_path, inputs, name, args, fragment):
     out = tmp_path / "deep" / "out"

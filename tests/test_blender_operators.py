@@ -201,6 +201,21 @@ def _edit_select(obj, mask):
     bmesh.update_edit_mesh(obj.data)
 
 
+def test_edit_mode_reports_count_the_selected_vertices(scene, capfd):
+    V, F = grid_plane(12, 12, jitter=0.3, seed=1)
+    obj = add_mesh("Grid", V, F)
+    mask = V[:, 0] < 0.5
+    _edit_select(obj, mask)
+    capfd.readouterr()
+    for op, props in [("lapis_smooth", {"method": "UNIFORM"}), ("lapis_enhance", {"method": "UNIFORM"})]:
+        assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+        assert f"{int(mask.sum()):,} selected of {len(V):,} vertices of 'Grid'" in capfd.readouterr().out
+    bpy.ops.mesh.select_all(action="SELECT")
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM") == {"FINISHED"}
+    assert f"Smoothed {len(V):,} vertices of 'Grid'" in capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
 @pytest.mark.parametrize("copies", [True, False], ids=["copy", "no-copy"])
 def test_edit_mode_moves_selected_vertices_only(scene, monkeypatch, copies):
     refused = [] if copies else forbid_mesh_copies(monkeypatch)

@@ -63,7 +63,7 @@ def _problem(data):
     finite = np.isfinite(data.positions)
     bad = 0 if finite.all() else int((~finite.all(axis=1)).sum())  # (the count is slow: only when needed)
     if bad:
-        return (f"'{name}' has {bad:,} vertices with NaN or infinite coordinates: "
+        return (f"'{name}' has {bad:,} {'vertex' if bad == 1 else 'vertices'} with NaN or infinite coordinates: "
                 "delete or fix them first (mesh left unchanged)")
     return None
 
@@ -264,10 +264,15 @@ class Progress:
             self.wm.progress_end()
 
 
-def describe(targets):
-    """"34,835 vertices of 'Bunny'" or "70,000 vertices of 2 objects"."""
+def describe(targets, selection=False):
+    """"34,835 vertices of 'Bunny'" or "70,000 vertices of 2 objects"; with ``selection``, an Edit-Mode
+    selection of part of them as "909 selected of 34,835 vertices of 'Bunny'" (what could move)."""
     total = sum(d.n_vertices for d in targets)
     what = f"'{targets[0].object.name}'" if len(targets) == 1 else f"{len(targets)} objects"
+    if selection and any(d.edit_mode for d in targets):
+        chosen = sum(int(np.count_nonzero(d.selected)) for d in targets)
+        if chosen < total:
+            return f"{chosen:,} selected of {total:,} vertices of {what}"
     return f"{total:,} vertices of {what}"
 
 

@@ -56,7 +56,7 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         stuck = fixed_advice(targets)
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
-        self.report(level, f"Enhanced {describe(targets)} in {self.clock() - start:.2f} s "
+        self.report(level, f"Enhanced {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                            f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')}, "
                            f"alpha {self.alpha:g})" + flip_advice(flipped) + stuck + stale_values_note(targets))
         return {"FINISHED"}

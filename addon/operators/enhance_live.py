@@ -69,7 +69,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             return {"CANCELLED"}
         self.alpha = alpha
         self.report({"WARNING"} if flipped else {"INFO"},
-                    f"Enhanced {describe(session.targets)} (alpha {alpha:g})" + flip_advice(flipped))
+                    f"Enhanced {describe(session.targets, selection=True)} (alpha {alpha:g})" + flip_advice(flipped))
         return {"FINISHED"}
 
     @reusing_memory

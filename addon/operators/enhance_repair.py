@@ -72,7 +72,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             progress.end()
         if write_all(self, targets, results) is None:
             return {"CANCELLED"}
-        message = (f"Enhanced and repaired {describe(targets)} in {self.clock() - start:.2f} s "
+        message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                    f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
         if stops:
             self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops)

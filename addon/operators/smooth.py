@@ -235,7 +235,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             stuck += "; " + "; ".join(dict.fromkeys(notes))
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
-        self.report(level, f"Smoothed {describe(targets)} in {self.clock() - start:.2f} s "
+        self.report(level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                            f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')})"
                     + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck + stale_values_note(targets))
         return {"FINISHED"}
