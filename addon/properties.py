@@ -106,6 +106,8 @@ class LapisSettings(bpy.types.PropertyGroup):
     time_step: time_step_property()
     preserve_volume: preserve_volume_property()
     taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",
+                         description="Live Enhance and Enhance and Repair: the smoothing they enhance against")
     rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,
                         description="Enhance and Repair: how many times to enhance and repair")
     repair_iterations: IntProperty(name="Repair Iterations", default=3, min=0, max=1000,

@@ -131,7 +131,9 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         layout.prop(settings, "iterations")
         layout.prop(settings, "alpha")
         draw_mask(layout, settings, context)
+        layout.prop(settings, "clamp_weights")  # (Laplace-Beltrami; shared with the Smooth panel)
         box = layout.box()
+        box.prop(settings, "method")  # the buttons above choose their own
         if live_running():
             box.label(text="Live: drag Alpha above", icon="REC")
             row = box.row(align=True)

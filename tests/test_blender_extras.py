@@ -196,6 +196,7 @@ def test_panels_draw_every_button(scene, mode):
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
     if mode == "EDIT":
         bpy.ops.object.mode_set(mode="EDIT")
+    bpy.context.scene.lapis.method = "UNIFORM"
     log = []
     for name in ("VIEW3D_PT_lapis", "VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance"):
         panel_type = getattr(bpy.types, name)
@@ -215,6 +216,13 @@ def test_panels_draw_every_button(scene, mode):
         assert ("set", idname, "iterations", settings.iterations) in log
     assert ("set", "mesh.lapis_curvature", "kind", "GAUSSIAN") in log
     assert ("set", "mesh.lapis_smooth", "method", "TAUBIN") in log
+    # Live Enhance and Enhance and Repair take the panel's Method (not the operator's last one); the
+    # Uniform and Laplace-Beltrami buttons their own. Clamp Weights shows where it acts: both panels.
+    for idname in ("mesh.lapis_enhance_live", "mesh.lapis_enhance_repair"):
+        assert ("set", idname, "method", "UNIFORM") in log
+    assert ("set", "mesh.lapis_enhance", "method", "UNIFORM") in log and ("set", "mesh.lapis_enhance", "method", "COTAN") in log
+    assert log.count(("prop", "clamp_weights")) == 2 and ("prop", "method") in log
+    bpy.context.scene.lapis.method = "COTAN"
 
 
 def test_live_enhancement_session_blends_and_restores_exactly(scene):
