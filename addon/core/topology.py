@@ -9,11 +9,13 @@ Conventions
   corner vertex indices ``corner_verts: (c,) int`` and the polygon sizes
   ``face_sizes: (f,) int`` (polygon ``p`` owns corners
   ``offsets[p] : offsets[p] + face_sizes[p]``).
-- Polygons are triangulated for cotan weights, angles and areas the way
-  Blender's loop triangles do it for triangles and quads (a quad
-  ``(0,1,2,3)`` becomes ``(0,1,2), (0,2,3)``). N-gons are fanned from
-  their first corner unless the caller passes Blender's own triangulation
-  (``triangles=``), which the Blender layer does.
+- Polygons are triangulated for cotan weights, angles and areas as fans
+  from their first corner (a quad ``(0,1,2,3)`` becomes ``(0,1,2), (0,2,3)``),
+  unless the caller passes a triangulation (``triangles=``). Blender's loop
+  triangles are those fans for triangles and for most quads, but Blender
+  splits a quad along ``1-3`` where ``0-2`` would fold it (concave or
+  strongly bent quads), and n-gons by ear clipping: the Blender layer passes
+  Blender's own triangles for such meshes, read at the start of each call.
 - Edges are the polygons' own edges, never the triangulation's diagonals:
   the uniform Laplacian sees a quad's four neighbours, not five.
 - A *boundary edge* has exactly one incident polygon; a *non-manifold edge*
@@ -44,7 +46,7 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     """Triangulate polygons as fans from their first corner.
 
     Returns ``(triangles (m,3) int64, triangle_face (m,) int64)``. For
-    triangles and quads this matches Blender's loop triangles exactly.
+    triangles and convex, nearly flat quads this is Blender's loop triangulation.
     """
     if len(face_sizes) and face_sizes.min() == 3 and face_sizes.max() == 3:  # all triangles already
         return corner_verts.reshape(-1, 3), np.arange(len(face_sizes), dtype=np.int64)  # a view: both read-only
@@ -213,7 +215,8 @@ class MeshTopology:
 
     @classmethod
     def from_polygons(cls, n_vertices, polygons):
-        """Topology from a list of vertex-index sequences (any sizes)."""
+        """Topology from a list of vertex-index sequences (any sizes), fanned from each polygon's first
+        corner (a concave quad or n-gon needs its own ``triangles=``, see the module notes)."""
         sizes = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
         corners = (
             np.concatenate([_index_array(p, "polygons").reshape(-1) for p in polygons])
