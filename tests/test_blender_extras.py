@@ -32,6 +32,16 @@ def test_principal_curvatures_shape_index_and_curvedness_on_a_torus(scene):
     np.testing.assert_allclose(attribute(obj, "principal_curvature_max"), k1c.astype(np.float32), rtol=1e-6)
 
 
+def test_shape_index_of_a_rotated_plane_is_flat(scene):
+    # A grid rotated and applied (float32 positions): rounding noise coloured as cups and caps before.
+    bpy.ops.mesh.primitive_grid_add(x_subdivisions=20, y_subdivisions=20, size=2, rotation=(0.7, 0.4, 0.2))
+    bpy.ops.object.transform_apply(rotation=True)
+    obj = bpy.context.object
+    assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
+    assert 0 < attribute(obj, "curvedness").max() < 1e-3
+    np.testing.assert_array_equal(attribute(obj, "shape_index"), 0.0)
+
+
 def test_enhance_and_repair_equals_the_core(scene):
     obj = import_mesh("max_nice.obj")
     V, topo = positions(obj), topology(obj)

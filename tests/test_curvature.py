@@ -507,3 +507,32 @@ def test_shape_index_of_a_swapped_pair_is_the_same_shape():
     assert shape_index(1.0, 0.0) == pytest.approx(0.5)  # a ridge
     assert shape_index(0.0, 1.0) == pytest.approx(0.5)  # not a cap
     assert shape_index(-1.0, 0.0) == pytest.approx(-0.5)
+
+
+def test_shape_index_of_a_plane_in_float32_is_flat_not_noise():
+    """A tilted plane rounded to float32 (as Blender stores it) has curvedness ~1e-5 of rounding
+    noise, whose k1 : k2 ratio picked shapes from cups to caps; below flat_curvedness it is 0."""
+    from addon.core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
+
+    V, F = grid_plane(20, 20, jitter=0.2, seed=3)
+    a, b = 0.7, 0.4  # tilted about two axes, then stored as float32
+    Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    Ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    V = (V @ (Rx @ Ry).T).astype(np.float32).astype(np.float64)
+    t = topo(V, F)
+    k1, k2, defined = principal_curvatures(V, t)
+    C = curvedness(k1, k2, defined)
+    assert 0 < C.max() < flat_curvedness(V, t)  # noise (here a tenth of the floor)
+    assert np.abs(shape_index(k1, k2, defined)).max() > 0.5  # which alone picks shapes
+    np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=flat_curvedness(V, t)), 0.0)
+
+
+@pytest.mark.parametrize("mesh", ["sphere", "torus"])
+def test_the_flat_floor_leaves_curved_meshes_alone(mesh):
+    from addon.core.curvature import flat_curvedness, principal_curvatures, shape_index
+
+    V, F = icosphere(4) if mesh == "sphere" else torus(96, 32)
+    t = topo(V, F)
+    k1, k2, defined = principal_curvatures(V, t)
+    np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=flat_curvedness(V, t)),
+                                  shape_index(k1, k2, defined))

@@ -32,6 +32,7 @@ __all__ = [
     "principal_curvatures",
     "shape_index",
     "curvedness",
+    "flat_curvedness",
     "vertex_normals",
     "curvature",
 ]
@@ -179,13 +180,34 @@ def curvature(V, topology, kind, area="barycentric", signed=False):
     raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
 
 
-def shape_index(k1, k2, defined=None):
+#: Curvedness below this times ``L / h̄²`` (``L`` the bounding-box diagonal, ``h̄`` the mean edge
+#: length) is what rounding the positions to float32 (as Blender stores them) makes of a plane:
+#: about 16 float32 ulps of the mesh's size over an edge length squared. A rotated plane's
+#: float32 noise has 1e-7-1e-6 of it; the 1% flattest vertices of the bunny and Max Planck 1e-4.
+FLAT_CURVEDNESS = 1e-6
+
+
+def flat_curvedness(V, topology):
+    """The curvedness (1/length) below which a vertex of ``V: (n,3)`` counts as flat for
+    :func:`shape_index`: ``FLAT_CURVEDNESS · L / h̄²`` (0 for a mesh without edges or extent)."""
+    V = check_finite(V, topology)
+    e = topology.edges
+    if len(e) == 0:
+        return 0.0
+    h = float(np.mean(np.sqrt(np.einsum("ij,ij->i", V[e[:, 1]] - V[e[:, 0]], V[e[:, 1]] - V[e[:, 0]]))))
+    diagonal = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    return FLAT_CURVEDNESS * diagonal / (h * h) if h > 0 else 0.0
+
+
+def shape_index(k1, k2, defined=None, flat_below=0.0):
     """Koenderink's shape index ``S = (2/π) atan((k1 + k2) / (k1 - k2))`` in [-1, 1], ``k1 ≥ k2``
     (a pair given the other way round is swapped).
 
     +1 a convex cap (with outward normals), +0.5 a ridge, 0 a saddle,
     -0.5 a rut, -1 a concave cup. Umbilics (``k1 = k2``) get ±1 by the
-    sign of the curvature, and 0 on a plane. Dimensionless.
+    sign of the curvature, and 0 on a plane: also where the curvedness is
+    below ``flat_below`` (1/length; :func:`flat_curvedness`), where the ratio of
+    two rounding errors would otherwise pick any shape. Dimensionless.
     """
     k1 = np.asarray(k1, dtype=np.float64)
     k2 = np.asarray(k2, dtype=np.float64)
@@ -193,6 +215,8 @@ def shape_index(k1, k2, defined=None):
     S = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
     # arctan2 maps umbilics (k1 - k2 = 0) to ±π/2 → ±1 and a plane (0, 0) to 0, as wanted.
     S = np.clip(S, -1.0, 1.0)
+    if flat_below > 0.0:
+        S = np.where(curvedness(k1, k2) < flat_below, 0.0, S)
     return S if defined is None else np.where(defined, S, 0.0)
 
 

@@ -4,7 +4,7 @@ import bpy
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import write_point_values
-from ..core.curvature import curvedness, principal_curvatures, shape_index
+from ..core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
 from ..properties import AREA_ITEMS
 from .common import LapisOperatorMixin, describe, load_targets, reusing_memory
 from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary
@@ -54,7 +54,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
             values = {
                 "principal_curvature_max": k1,
                 "principal_curvature_min": k2,
-                "shape_index": shape_index(k1, k2, defined),
+                # Flat within rounding (a plane stored in float32): 0, not a shape drawn from noise.
+                "shape_index": shape_index(k1, k2, defined, flat_below=flat_curvedness(data.positions, data.topology)),
                 "curvedness": curvedness(k1, k2, defined),
             }
             for name, v in values.items():
