@@ -643,6 +643,41 @@ def test_live_enhancement_stops_cleanly_when_undo_replaces_the_mesh(scene):
     assert bpy.ops.mesh.lapis_smooth.poll()  # the other buttons are back
 
 
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_live_enhancement_stops_when_a_blender_tool_changes_the_mesh(scene, mode):
+    # Lapis' own buttons wait during a session, Blender's do not: deleting vertices meanwhile made
+    # the next alpha write the cached positions onto the wrong vertices (or raise IndexError in
+    # Edit Mode, leaving every Lapis button disabled).
+    import bmesh
+
+    from addon.operators.enhance_live import live_running
+
+    obj = import_mesh("bunny_3485.obj")
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    loop = _LiveLoop()
+    loop.tick(2.5)
+    if mode == "EDIT":
+        bm = bmesh.from_edit_mesh(obj.data)
+        bmesh.ops.delete(bm, geom=list(bm.verts)[:100], context="VERTS")
+        bmesh.update_edit_mesh(obj.data)
+        obj.update_from_editmode()
+    else:
+        bm = bmesh.new()
+        bm.from_mesh(obj.data)
+        bmesh.ops.delete(bm, geom=list(bm.verts)[:100], context="VERTS")
+        bm.to_mesh(obj.data)
+        bm.free()
+    changed = positions(obj)
+    assert loop.tick(3.0) == {"CANCELLED"}
+    assert not live_running() and bpy.ops.mesh.lapis_smooth.poll()
+    assert "'bunny_3485' gained or lost vertices, edges or faces meanwhile" in loop.reports[-1][1]
+    if mode == "EDIT":
+        obj.update_from_editmode()
+    np.testing.assert_array_equal(positions(obj), changed)  # nothing written over it
+
+
 @pytest.mark.parametrize("start_in_edit_mode", [False, True])
 def test_live_enhancement_cancel_restores_the_mesh_after_tab(scene, start_in_edit_mode):
     V, F = icosphere(3)

@@ -5,12 +5,27 @@ session, so dragging α costs O(n) numpy work and one ``foreach_set`` per
 update instead of a new smoothing run.
 """
 
+import bmesh
 import numpy as np
 
 from ..core.enhancement import blend
 from .mesh_io import write_positions
 
-__all__ = ["LiveEnhancement"]
+__all__ = ["LiveEnhancement", "MeshChanged"]
+
+
+class MeshChanged(Exception):
+    """A mesh of the session gained or lost vertices, edges or faces (a Blender tool, while the
+    session ran): its cached positions no longer belong to its vertices."""
+
+
+def _element_counts(data):
+    """(vertices, edges, faces) of the mesh as Blender shows it now (its edit mesh in Edit Mode)."""
+    if data.object.mode == "EDIT":
+        bm = bmesh.from_edit_mesh(data.mesh)
+        return len(bm.verts), len(bm.edges), len(bm.faces)
+    mesh = data.mesh
+    return len(mesh.vertices), len(mesh.edges), len(mesh.polygons)
 
 
 class LiveEnhancement:
@@ -25,6 +40,7 @@ class LiveEnhancement:
         self.smoothed = list(smoothed)
         # Only vertices that smoothing moved can change: Edit-Mode writes touch just those.
         self.moved = [(s != d.positions).any(axis=1) for d, s in zip(self.targets, self.smoothed)]
+        self.counts = [_element_counts(d) for d in self.targets]
         self.alpha = None
 
     def positions(self, alpha):
@@ -33,9 +49,12 @@ class LiveEnhancement:
 
     def follow_modes(self):
         """Write where each mesh is now: Tab during the session moves it between its edit mesh and
-        its own arrays (ReferenceError if the object is gone)."""
-        for data in self.targets:
+        its own arrays (ReferenceError if the object is gone; :class:`MeshChanged` if a Blender
+        tool added or removed elements meanwhile, when writing would scramble the mesh)."""
+        for data, counts in zip(self.targets, self.counts):
             data.edit_mode = data.object.mode == "EDIT"
+            if _element_counts(data) != counts:
+                raise MeshChanged(f"'{data.object.name}' gained or lost vertices, edges or faces")
 
     def apply(self, alpha):
         """Write the meshes for ``alpha``; returns the blended positions."""

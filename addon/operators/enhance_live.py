@@ -10,7 +10,7 @@ applies the given α once, like ``mesh.lapis_enhance``.
 import bpy
 from bpy.props import EnumProperty
 
-from ..blender.live import LiveEnhancement
+from ..blender.live import LiveEnhancement, MeshChanged
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
@@ -127,6 +127,17 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             # original positions no longer belong to anything; stop without writing.
             self._stop(context)
             self.report({"WARNING"}, "Live enhancement stopped: the mesh was replaced (undo or a loaded file)")
+            return {"CANCELLED"}
+        except MeshChanged as error:
+            # A Blender tool (delete, subdivide, a modifier applied) changed the mesh meanwhile: the
+            # cached positions no longer match its vertices; stop without writing anything more.
+            self._stop(context)
+            self.report({"WARNING"}, f"Live enhancement stopped: {error} meanwhile; the mesh is left as it is "
+                                     "now (Ctrl+Z steps back through those changes)")
+            return {"CANCELLED"}
+        except Exception as error:  # never leave the session "running" with every Lapis button disabled
+            self._stop(context)
+            self.report({"ERROR"}, f"Live enhancement stopped: {type(error).__name__}: {error}")
             return {"CANCELLED"}
 
     def _modal(self, context, event):
