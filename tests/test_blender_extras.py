@@ -152,6 +152,44 @@ def test_curvature_with_modifiers(scene):
         bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
 
 
+def test_with_modifiers_keeps_one_connectivity_per_mesh(scene):
+    # Each call's evaluated mesh is new: its connectivity was kept under that mesh's pointer, so
+    # every call built it again and added an entry (168 MB at 300k vertices) until the cache's cap.
+    from addon.blender import mesh_io
+
+    V, F = icosphere(3)
+    obj = add_mesh("Sphere", V, F)
+    smooth = obj.modifiers.new("Smooth", "SMOOTH")
+    mesh_io._topology_cache.clear()
+    kept = []
+    for factor in (0.1, 0.2, 0.3, 0.4):
+        smooth.factor = factor
+        assert bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True) == {"FINISHED"}
+        kept.append(next(iter(mesh_io._topology_cache.values())))
+    assert len(mesh_io._topology_cache) == 1 and all(t is kept[0] for t in kept)  # built once, reused
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}  # the base mesh: an entry of its own
+    assert len(mesh_io._topology_cache) == 2
+
+
+def test_deleted_meshes_connectivity_is_dropped(scene):
+    from addon.blender import mesh_io
+
+    V, F = icosphere(3)
+    mesh_io._topology_cache.clear()
+    first = add_mesh("First", V, F)
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM") == {"FINISHED"}
+    pointer = first.data.as_pointer()
+    assert pointer in mesh_io._topology_cache
+    mesh = first.data
+    bpy.data.objects.remove(first)
+    bpy.data.meshes.remove(mesh)
+    add_mesh("Second", V, F)
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM") == {"FINISHED"}
+    assert len(mesh_io._topology_cache) == 1  # only the second mesh's
+    mesh_io.forget_deleted_meshes()
+    assert len(mesh_io._topology_cache) == 1
+
+
 def test_histogram_in_the_legend(scene):
     obj = import_mesh("bunny.obj")
     bpy.ops.mesh.lapis_curvature(kind="MEAN")

@@ -130,8 +130,22 @@ def forget_topologies():
     return_freed_memory()
 
 
+def _mesh_pointer(key):
+    return key[1] if isinstance(key, tuple) else key
+
+
+def forget_deleted_meshes():
+    """Drop what is kept for meshes no longer in ``bpy.data`` (deleted objects' meshes)."""
+    alive = {mesh.as_pointer() for mesh in bpy.data.meshes}
+    for key in [k for k in _topology_cache if _mesh_pointer(k) not in alive]:
+        del _topology_cache[key]
+
+
 def _keep_topology(key, topology):
-    """Remember ``topology`` as the newest entry (see :func:`trim_kept_topologies`)."""
+    """Remember ``topology`` as the newest entry (see :func:`trim_kept_topologies`), first
+    forgetting deleted meshes' (a freed mesh's pointer may come back for a new one: entries are
+    checked against the mesh's arrays before reuse anyway)."""
+    forget_deleted_meshes()
     _topology_cache.pop(key, None)
     _topology_cache[key] = topology
     trim_kept_topologies()
@@ -346,7 +360,9 @@ def read_mesh(obj, depsgraph=None):
                     f"{len(source.vertices):,}); apply them first, or use the base mesh"
                 )
             positions = read_positions(source)
-            topology = _topology(source, n, positions, obj.name)
+            # Kept under the base mesh (the evaluated one is new at every call: each call added an
+            # entry, 168 MB at 300k vertices, until the cache's cap), apart from its own topology.
+            topology = _topology(source, n, positions, obj.name, key=("evaluated", mesh.as_pointer()))
             selected = _read_selection(mesh, n) if edit_mode else np.ones(n, dtype=bool)
         finally:
             evaluated.to_mesh_clear()

@@ -6,7 +6,7 @@ import time
 import bpy
 import numpy as np
 
-from ..blender.mesh_io import read_mesh, trim_kept_topologies
+from ..blender.mesh_io import forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
@@ -295,6 +295,7 @@ def _return_memory_if_idle():
     idle = time.monotonic() - _last_call
     if idle < RETURN_MEMORY_WHEN_IDLE:
         return RETURN_MEMORY_WHEN_IDLE - idle
+    forget_deleted_meshes()  # objects deleted since: their connectivity goes too
     return_freed_memory()
     return None
 
