@@ -359,7 +359,10 @@ def parse_step(text):
     Raises ValueError with a message for the user. Keys and enum values of an operator step that
     the static table does not know are kept in ``step.deferred`` for :func:`resolve_steps`.
     """
-    name, _, rest = text.strip().partition(":")
+    # The name ends at the first ':' or ',': "enhance,alpha=2" is "enhance" with no METHOD, as the help writes it.
+    text = text.strip()
+    end = min((i for i in (text.find(":"), text.find(",")) if i >= 0), default=len(text))
+    name, rest = text[:end], text[end + 1:]
     name = name.strip().lower().replace("-", "_")
     name = STEP_ALIASES.get(name, name)
     if name not in STEPS:

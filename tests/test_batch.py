@@ -225,6 +225,11 @@ def inputs(tmp_path_factory):
      {"method": "UNIFORM", "rounds": 3, "alpha": 1.5, "repair_iterations": 4, "max_extra_repair": 0}),
     ("save:smoothed", "save", {"label": "smoothed"}),
     ("reload", "reload", {}),
+    # The help's "enhance[:METHOD][,key=value...]" without a METHOD:
+    ("enhance,alpha=2", "enhance", {"alpha": 2.0}),
+    ("smooth,iterations=2", "smooth", {"iterations": 2}),
+    ("curvature,signed=1", "curvature", {"signed": True}),
+    ("save,label=smoothed", "save", {"label": "smoothed"}),
 ])
 def test_parse_step(text, name, params):
     step = parse_step(text)
