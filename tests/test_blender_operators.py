@@ -330,7 +330,7 @@ def test_panel_and_poll(scene):
 
 @pytest.mark.parametrize("invert", [False, True])
 @pytest.mark.parametrize("op", ["lapis_smooth", "lapis_enhance"])
-def test_vertex_group_weights_scale_the_step(scene, op, invert):
+def test_vertex_group_weights_scale_the_step(scene, op, invert, capfd):
     V, F = icosphere(3)
     V = V * (1 + 0.05 * np.sin(9 * V[:, :1]))
     obj = add_mesh("Masked", V, F)
@@ -344,10 +344,12 @@ def test_vertex_group_weights_scale_the_step(scene, op, invert):
     weights[ones], weights[halves] = 1.0, 0.5
     if invert:
         weights = 1.0 - weights
+    capfd.readouterr()
     assert getattr(bpy.ops.mesh, op)(vertex_group="mask", invert_vertex_group=invert, iterations=3) == {"FINISHED"}
     after = positions(obj)
     pinned = weights == 0
     assert pinned.any() and (~pinned).any()
+    assert f" {int((~pinned).sum()):,} of {len(V):,} vertices of 'Masked'" in capfd.readouterr().out  # not all
     np.testing.assert_array_equal(after[pinned], before[pinned])
     if op == "lapis_smooth":
         expected = smooth(before, topo, "UNIFORM", 3, 0.5, weights=weights)

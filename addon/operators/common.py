@@ -265,14 +265,16 @@ class Progress:
 
 
 def describe(targets, selection=False):
-    """"34,835 vertices of 'Bunny'" or "70,000 vertices of 2 objects"; with ``selection``, an Edit-Mode
-    selection of part of them as "909 selected of 34,835 vertices of 'Bunny'" (what could move)."""
+    """"34,835 vertices of 'Bunny'" or "70,000 vertices of 2 objects"; with ``selection``, what could
+    move when that is fewer: "909 selected of 34,835 vertices of 'Bunny'" in Edit Mode, "909 of ..."
+    where a vertex group pins the rest (``selected`` then excludes weight 0, :func:`.smooth.vertex_weights`)."""
     total = sum(d.n_vertices for d in targets)
     what = f"'{targets[0].object.name}'" if len(targets) == 1 else f"{len(targets)} objects"
-    if selection and any(d.edit_mode for d in targets):
+    if selection:
         chosen = sum(int(np.count_nonzero(d.selected)) for d in targets)
-        if chosen < total:
-            return f"{chosen:,} selected of {total:,} vertices of {what}"
+        if chosen < total:  # Edit Mode, or a vertex group that pins some (weight 0)
+            word = " selected" if any(d.edit_mode for d in targets) else ""
+            return f"{chosen:,}{word} of {total:,} vertices of {what}"
     return f"{total:,} vertices of {what}"
 
 

@@ -31,6 +31,7 @@ def vertex_weights(operator, data):
             return False
         group = read_vertex_group(data.object, name, operator.invert_vertex_group)
         weights = group if weights is None else weights * group
+        data.selected = data.selected & (group > 0)  # what may move, for the report
     return weights
 
 
@@ -123,7 +124,7 @@ def fixed_advice(targets):
     if any((~d.topology.fixed_vertices & d.selected).any() for d in targets):
         return ""
     return ("; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie "
-            "(or not selected), and those never move")
+            "(or not selected, or of weight 0 in the vertex group), and those never move")
 
 
 def draw_method(layout, operator):
