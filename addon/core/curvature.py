@@ -194,7 +194,8 @@ def flat_curvedness(V, topology):
     e = topology.edges
     if len(e) == 0:
         return 0.0
-    h = float(np.mean(np.sqrt(np.einsum("ij,ij->i", V[e[:, 1]] - V[e[:, 0]], V[e[:, 1]] - V[e[:, 0]]))))
+    d = V[e[:, 1]] - V[e[:, 0]]
+    h = float(np.mean(np.sqrt(np.einsum("ij,ij->i", d, d))))
     diagonal = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     return FLAT_CURVEDNESS * diagonal / (h * h) if h > 0 else 0.0
 

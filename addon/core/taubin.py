@@ -130,7 +130,7 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         raise ValueError(f"Taubin smoothing with lambda {lam:g} and mu {mu:g} is unstable: the finest detail "
                          f"grows {finest:.3g}x every iteration; use a smaller step (or pass band)")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
-                "use lambda ≤ 1 and a small pass band")
+                "use a smaller step and pass band")
     if method == "UNIFORM":
         return _iterate_uniform(V, topology, iterations, (lam, mu), weights, progress, diverged)
 
