@@ -104,6 +104,9 @@ class LapisSettings(bpy.types.PropertyGroup):
     clamp_weights: clamp_weights_property()
     pass_band: pass_band_property()
     time_step: time_step_property()
+    implicit_steps: IntProperty(name="Steps", default=2, min=1, soft_max=20, max=1000,
+                                description="Implicit smoothing: how many steps of Time Step (each a linear "
+                                            "solve, seconds at a million vertices)")
     preserve_volume: preserve_volume_property()
     taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",

@@ -103,7 +103,9 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
                         (("TAUBIN", "Taubin"), ("IMPLICIT", "Implicit"))):
             row = col.row(align=True)
             for method, text in methods:
-                button(row, "mesh.lapis_smooth", settings, text, method=method)
+                # Implicit steps are solves, not iterations: its own count (10 took 55 s at 460k vertices).
+                steps = {"iterations": settings.implicit_steps} if method == "IMPLICIT" else {}
+                button(row, "mesh.lapis_smooth", settings, text, method=method, **steps)
         layout.use_property_split = True
         layout.prop(settings, "iterations")
         layout.prop(settings, "step")
@@ -114,6 +116,7 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
         sub.prop(settings, "pass_band")
         sub = layout.column(heading="Implicit")
         sub.prop(settings, "time_step")
+        sub.prop(settings, "implicit_steps")
         sub.prop(settings, "preserve_volume")
 
 

@@ -270,6 +270,10 @@ def test_panels_draw_every_button(scene, mode):
         assert ("set", idname, "method", "UNIFORM") in log
     assert ("set", "mesh.lapis_enhance", "method", "UNIFORM") in log and ("set", "mesh.lapis_enhance", "method", "COTAN") in log
     assert log.count(("prop", "clamp_weights")) == 2 and ("prop", "method") in log
+    # Implicit smoothing's steps are solves: the button takes its own Steps, not the Iterations.
+    implicit = log.index(("set", "mesh.lapis_smooth", "method", "IMPLICIT"))
+    assert ("set", "mesh.lapis_smooth", "iterations", settings.implicit_steps) == log[implicit + 1]
+    assert settings.implicit_steps == 2 and settings.iterations == 10
     bpy.context.scene.lapis.method = "COTAN"
 
 
