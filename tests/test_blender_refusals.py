@@ -134,8 +134,9 @@ def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, prop
     assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
 
 
-def test_a_mesh_linked_from_a_library_is_refused(scene, tmp_path):
-    # Blender's own operators refuse linked data; writes into it would be lost on save.
+def _linked_sphere(scene, tmp_path, override=False):
+    """An icosphere object linked from a library file in ``tmp_path`` (or a library override of
+    it and its mesh), made active and the only one selected."""
     V, F = icosphere(2)
     source = add_mesh("Library", V, F)
     library = str(tmp_path / "library.blend")
@@ -145,40 +146,38 @@ def test_a_mesh_linked_from_a_library_is_refused(scene, tmp_path):
         linked.objects = ["Library"]
     obj = linked.objects[0]
     scene.collection.objects.link(obj)
+    if override:
+        obj = obj.override_create(remap_local_usages=True)
+        obj.data.override_create(remap_local_usages=True)
+        obj = bpy.data.objects["Library"] if bpy.data.objects["Library"].override_library else obj
+    for other in bpy.context.view_layer.objects:
+        other.select_set(False)
     bpy.context.view_layer.objects.active = obj
     obj.select_set(True)
-    assert obj.data.library is not None
+    return obj
+
+
+def _refused_by_every_operator(obj, message):
     before, names = positions(obj), set(obj.data.attributes.keys())
     for op, props in OPERATORS + [("lapis_principal_curvatures", {}), ("lapis_enhance_repair", {})]:
-        _call_expecting_error(op, props, "linked from .*library.blend, which Lapis cannot change: make it local first")
+        _call_expecting_error(op, props, message)
     np.testing.assert_array_equal(positions(obj), before)
     assert set(obj.data.attributes.keys()) == names
+
+
+def test_a_mesh_linked_from_a_library_is_refused(scene, tmp_path):
+    # Blender's own operators refuse linked data; writes into it would be lost on save.
+    obj = _linked_sphere(scene, tmp_path)
+    assert obj.data.library is not None
+    _refused_by_every_operator(obj, "linked from .*library.blend, which Lapis cannot change: make it local first")
 
 
 def test_a_library_override_mesh_is_refused(scene, tmp_path):
     # An overridden mesh passes is_editable, but Blender ignores position writes into it and drops
     # its new attributes on save: the operators reported success and changed nothing.
-    V, F = icosphere(2)
-    source = add_mesh("Library", V, F)
-    library = str(tmp_path / "library.blend")
-    bpy.data.libraries.write(library, {source, source.data})
-    bpy.data.objects.remove(source)
-    with bpy.data.libraries.load(library, link=True) as (_, linked):
-        linked.objects = ["Library"]
-    scene.collection.objects.link(linked.objects[0])
-    obj = linked.objects[0].override_create(remap_local_usages=True)
-    obj.data.override_create(remap_local_usages=True)
-    obj = bpy.data.objects["Library"] if bpy.data.objects["Library"].override_library else obj
-    for other in bpy.context.view_layer.objects:
-        other.select_set(False)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
+    obj = _linked_sphere(scene, tmp_path, override=True)
     assert obj.data.override_library is not None and obj.data.is_editable
-    before, names = positions(obj), set(obj.data.attributes.keys())
-    for op, props in OPERATORS + [("lapis_principal_curvatures", {}), ("lapis_enhance_repair", {})]:
-        _call_expecting_error(op, props, "a library override, whose geometry Blender does not let Lapis change")
-    np.testing.assert_array_equal(positions(obj), before)
-    assert set(obj.data.attributes.keys()) == names
+    _refused_by_every_operator(obj, "a library override, whose geometry Blender does not let Lapis change")
 
 
 def _key_positions(key):
