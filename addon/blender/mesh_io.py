@@ -135,17 +135,18 @@ def _mesh_pointer(key):
 
 
 def forget_deleted_meshes():
-    """Drop what is kept for meshes no longer in ``bpy.data`` (deleted objects' meshes)."""
+    """Drop what is kept for meshes no longer in ``bpy.data`` (deleted objects' meshes): once per
+    operator call, and when Lapis is idle. (A freed mesh's pointer may come back for a new mesh:
+    entries are checked against the mesh's arrays before reuse anyway.)"""
+    if not _topology_cache:
+        return
     alive = {mesh.as_pointer() for mesh in bpy.data.meshes}
     for key in [k for k in _topology_cache if _mesh_pointer(k) not in alive]:
         del _topology_cache[key]
 
 
 def _keep_topology(key, topology):
-    """Remember ``topology`` as the newest entry (see :func:`trim_kept_topologies`), first
-    forgetting deleted meshes' (a freed mesh's pointer may come back for a new one: entries are
-    checked against the mesh's arrays before reuse anyway)."""
-    forget_deleted_meshes()
+    """Remember ``topology`` as the newest entry (see :func:`trim_kept_topologies`)."""
     _topology_cache.pop(key, None)
     _topology_cache[key] = topology
     trim_kept_topologies()

@@ -177,6 +177,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         operator.report({"ERROR"}, "No mesh object selected")
         return None
     depsgraph = context.evaluated_depsgraph_get() if evaluated else None
+    forget_deleted_meshes()  # (their connectivity would otherwise stay until a file loads)
     loaded = []
     for obj in targets:
         if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
