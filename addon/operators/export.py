@@ -57,7 +57,8 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
         path = bpy.path.abspath(self.filepath)
         if not os.path.basename(path) or os.path.isdir(path):
-            self.report({"ERROR"}, f"Choose a file name to export to ('{self.filepath}' is a folder)")
+            self.report({"ERROR"}, "Choose a file name to export to "
+                                   + (f"('{self.filepath}' is a folder)" if self.filepath else "(none given)"))
             return {"CANCELLED"}
         # The name's extension decides (the format menu may hold the last call's choice).
         file_format = {".csv": "CSV", ".npy": "NPY"}.get(os.path.splitext(path)[1].lower(), self.file_format)
