@@ -137,6 +137,20 @@ def test_taubin_refuses_an_unstable_step_and_warns_of_a_boosting_pass_band(scene
     assert "boosts" not in capfd.readouterr().out  # the defaults' x1.007: no warning
 
 
+def test_an_implicit_solve_that_stops_early_says_what_to_change(scene, capfd, monkeypatch):
+    from addon.core import implicit_smoothing
+
+    # A CG cap of 3 iterations: no step converges (as a huge time step on a badly shaped scan).
+    monkeypatch.setattr(implicit_smoothing.smooth_implicit, "__defaults__",
+                        implicit_smoothing.smooth_implicit.__defaults__[:-1] + (3,))
+    V, F = icosphere(3)
+    add_mesh("Noisy", V * (1 + 0.05 * np.random.default_rng(2).standard_normal((len(V), 1))), F)
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=50.0) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "stopped before converging: use a smaller time step, and more steps for as much smoothing" in out
+
+
 def test_curvature_with_modifiers(scene):
     V, F = icosphere(3)
     obj = add_mesh("Sphere", V, F)

@@ -195,7 +195,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                 X, info = smooth_implicit(V, topology, iterations, time_step, weights, preserve_volume, progress)
                 if not info.converged:
                     self.implicit_notes.append("the implicit solver stopped before converging: "
-                                               "use a smaller time step or more iterations")
+                                               "use a smaller time step, and more steps for as much smoothing")
                 if preserve_volume and not info.volume_preserved and info.message:
                     self.implicit_notes.append(info.message)
                 return X
