@@ -509,22 +509,25 @@ def test_shape_index_of_a_swapped_pair_is_the_same_shape():
     assert shape_index(-1.0, 0.0) == pytest.approx(-0.5)
 
 
-def test_shape_index_of_a_plane_in_float32_is_flat_not_noise():
-    """A tilted plane rounded to float32 (as Blender stores it) has curvedness ~1e-5 of rounding
-    noise, whose k1 : k2 ratio picked shapes from cups to caps; below flat_curvedness it is 0."""
+@pytest.mark.parametrize("offset", [(0, 0, 0), (100, 50, 0)])
+def test_shape_index_of_a_plane_in_float32_is_flat_not_noise(offset):
+    """A tilted plane rounded to float32 (as Blender stores it) has rounding noise for curvature,
+    whose k1 : k2 ratio picked shapes from cups to caps; below flat_curvedness it is 0. Far from
+    the origin the rounding, and the noise, are larger."""
     from addon.core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
 
     V, F = grid_plane(20, 20, jitter=0.2, seed=3)
     a, b = 0.7, 0.4  # tilted about two axes, then stored as float32
     Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
     Ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
-    V = (V @ (Rx @ Ry).T).astype(np.float32).astype(np.float64)
+    V = (V @ (Rx @ Ry).T + offset).astype(np.float32).astype(np.float64)
     t = topo(V, F)
     k1, k2, defined = principal_curvatures(V, t)
     C = curvedness(k1, k2, defined)
-    assert 0 < C.max() < flat_curvedness(V, t)  # noise (here a tenth of the floor)
+    floor = flat_curvedness(V, t)
+    assert C.max() > 0 and (C < floor).all()  # noise, all of it below the floor
     assert np.abs(shape_index(k1, k2, defined)).max() > 0.5  # which alone picks shapes
-    np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=flat_curvedness(V, t)), 0.0)
+    np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=floor), 0.0)
 
 
 @pytest.mark.parametrize("mesh", ["sphere", "torus"])
@@ -536,3 +539,21 @@ def test_the_flat_floor_leaves_curved_meshes_alone(mesh):
     k1, k2, defined = principal_curvatures(V, t)
     np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=flat_curvedness(V, t)),
                                   shape_index(k1, k2, defined))
+
+
+def test_the_flat_floor_leaves_a_dense_bowl_alone():
+    # A floor growing with the density (1e-6 L / h^2 before) rose above real curvature: this bowl's
+    # curvedness 0.5 against 0.52, and every vertex got S = 0 (now 0.04-0.05).
+    from addon.core.curvature import flat_curvedness, principal_curvatures, shape_index
+
+    V, F = grid_plane(700, 700)
+    V = V / np.ptp(V[:, 0]) - [0.5, 0.5, 0.0]
+    R = 2.0
+    V[:, 2] = R - np.sqrt(R * R - V[:, 0] ** 2 - V[:, 1] ** 2)  # a bowl resting on the origin
+    V = V.astype(np.float32).astype(np.float64)
+    t = topo(V, F)
+    k1, k2, defined = principal_curvatures(V, t)
+    floor = flat_curvedness(V, t)
+    assert floor[defined].max() < 0.2 * 0.5
+    S = shape_index(k1, k2, defined, flat_below=floor)
+    assert (S[defined] < -0.9).mean() > 0.99  # a cup (normals up, into the bowl), not flat

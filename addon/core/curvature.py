@@ -180,24 +180,36 @@ def curvature(V, topology, kind, area="barycentric", signed=False):
     raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
 
 
-#: Curvedness below this times ``L / h̄²`` (``L`` the bounding-box diagonal, ``h̄`` the mean edge
-#: length) is what rounding the positions to float32 (as Blender stores them) makes of a plane:
-#: about 16 float32 ulps of the mesh's size over an edge length squared. A rotated plane's
-#: float32 noise has 1e-7-1e-6 of it; the 1% flattest vertices of the bunny and Max Planck 1e-4.
-FLAT_CURVEDNESS = 1e-6
+#: Rounding positions to float32 (as Blender stores them) moves each coordinate by up to
+#: ``2^-24 · |x|``, which a vertex's curvature sees divided by its edge length squared: a
+#: tilted plane's rounding noise reached 2.3 times ``2^-24 · max|x| / h²`` (h the mean length of
+#: the vertex's edges). A vertex is flat below this many times that.
+FLAT_ROUNDING = 4.0
 
 
 def flat_curvedness(V, topology):
-    """The curvedness (1/length) below which a vertex of ``V: (n,3)`` counts as flat for
-    :func:`shape_index`: ``FLAT_CURVEDNESS · L / h̄²`` (0 for a mesh without edges or extent)."""
+    """(n,) float64: per vertex, the curvedness (1/length) below which it counts as flat for
+    :func:`shape_index`, ``FLAT_ROUNDING · 2^-24 · max|V| / h_v²`` with ``h_v`` the mean
+    length of the vertex's polygon edges (0 for a vertex without edges).
+
+    What float32 rounding of the positions makes of a plane, wherever the mesh sits (the
+    rounding grows with the coordinates, not with the mesh's size), and however dense it is
+    (real curvature is measured apart from it: a sphere cap of radius 2 on a 700 × 700 grid
+    has curvedness 0.5 and a floor of 0.04-0.05).
+    """
     V = check_finite(V, topology)
+    n = len(V)
     e = topology.edges
-    if len(e) == 0:
-        return 0.0
+    if len(e) == 0 or n == 0:
+        return np.zeros(n)
     d = V[e[:, 1]] - V[e[:, 0]]
-    h = float(np.mean(np.sqrt(np.einsum("ij,ij->i", d, d))))
-    diagonal = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
-    return FLAT_CURVEDNESS * diagonal / (h * h) if h > 0 else 0.0
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    ends = e.reshape(-1)
+    total = np.bincount(ends, weights=np.repeat(length, 2), minlength=n)
+    count = np.bincount(ends, minlength=n)
+    h = np.divide(total, count, out=np.zeros(n), where=count > 0)
+    rounding = FLAT_ROUNDING * 2.0 ** -24 * float(np.abs(V).max())
+    return np.divide(rounding, h * h, out=np.zeros(n), where=h > 0)
 
 
 def shape_index(k1, k2, defined=None, flat_below=0.0):
@@ -207,8 +219,8 @@ def shape_index(k1, k2, defined=None, flat_below=0.0):
     +1 a convex cap (with outward normals), +0.5 a ridge, 0 a saddle,
     -0.5 a rut, -1 a concave cup. Umbilics (``k1 = k2``) get ±1 by the
     sign of the curvature, and 0 on a plane: also where the curvedness is
-    below ``flat_below`` (1/length; :func:`flat_curvedness`), where the ratio of
-    two rounding errors would otherwise pick any shape. Dimensionless.
+    below ``flat_below`` (1/length, a number or one per vertex; :func:`flat_curvedness`),
+    where the ratio of two rounding errors would otherwise pick any shape. Dimensionless.
     """
     k1 = np.asarray(k1, dtype=np.float64)
     k2 = np.asarray(k2, dtype=np.float64)
@@ -216,7 +228,7 @@ def shape_index(k1, k2, defined=None, flat_below=0.0):
     S = (2.0 / np.pi) * np.arctan2(k1 + k2, k1 - k2)
     # arctan2 maps umbilics (k1 - k2 = 0) to ±π/2 → ±1 and a plane (0, 0) to 0, as wanted.
     S = np.clip(S, -1.0, 1.0)
-    if flat_below > 0.0:
+    if np.any(np.asarray(flat_below) > 0.0):
         S = np.where(curvedness(k1, k2) < flat_below, 0.0, S)
     return S if defined is None else np.where(defined, S, 0.0)
 
