@@ -185,7 +185,8 @@ def test_with_modifiers_keeps_one_connectivity_per_mesh(scene):
     assert len(mesh_io._topology_cache) == 2
 
 
-def test_deleted_meshes_connectivity_is_dropped(scene):
+@pytest.mark.parametrize("how", ["remove", "delete"])
+def test_deleted_meshes_connectivity_is_dropped(scene, how):
     from addon.blender import mesh_io
 
     V, F = icosphere(3)
@@ -195,8 +196,12 @@ def test_deleted_meshes_connectivity_is_dropped(scene):
     pointer = first.data.as_pointer()
     assert pointer in mesh_io._topology_cache
     mesh = first.data
-    bpy.data.objects.remove(first)
-    bpy.data.meshes.remove(mesh)
+    if how == "remove":  # a script: the object and its mesh gone
+        bpy.data.objects.remove(first)
+        bpy.data.meshes.remove(mesh)
+    else:  # X / Delete: the mesh stays in bpy.data, an orphan without users, until the file reloads
+        bpy.ops.object.delete()
+        assert mesh.users == 0 and mesh.name in bpy.data.meshes
     add_mesh("Second", V, F)
     assert bpy.ops.mesh.lapis_smooth(method="UNIFORM") == {"FINISHED"}
     assert len(mesh_io._topology_cache) == 1  # only the second mesh's

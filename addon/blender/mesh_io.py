@@ -135,12 +135,13 @@ def _mesh_pointer(key):
 
 
 def forget_deleted_meshes():
-    """Drop what is kept for meshes no longer in ``bpy.data`` (deleted objects' meshes): once per
-    operator call, and when Lapis is idle. (A freed mesh's pointer may come back for a new mesh:
-    entries are checked against the mesh's arrays before reuse anyway.)"""
+    """Drop what is kept for meshes no longer in ``bpy.data``, or left there without users
+    (Delete leaves an object's mesh as an orphan until the file is saved and opened again): once
+    per operator call, and when Lapis is idle. (A freed mesh's pointer may come back for a new
+    mesh: entries are checked against the mesh's arrays before reuse anyway.)"""
     if not _topology_cache:
         return
-    alive = {mesh.as_pointer() for mesh in bpy.data.meshes}
+    alive = {mesh.as_pointer() for mesh in bpy.data.meshes if mesh.users > 0}
     for key in [k for k in _topology_cache if _mesh_pointer(k) not in alive]:
         del _topology_cache[key]
 
