@@ -62,7 +62,7 @@ def taubin_gains(lam, mu):
 
     ``finest > 1`` is unstable: the finest detail grows by that factor every iteration
     (:func:`smooth_taubin` refuses it). ``pass_band_peak ** iterations`` is how much the boosted
-    frequencies grow over a whole run: ×1.006 for 10 default iterations, ×290 for 50 with
+    frequencies grow over a whole run: ×1.007 for 10 default iterations, ×306 for 50 with
     ``k_PB = 0.99``.
     """
     f = lambda k: (1.0 - lam * k) * (1.0 - mu * k)  # noqa: E731
@@ -128,7 +128,7 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
     finest = taubin_gains(lam, mu)[1]
     if finest > 1.0 + 1e-12:
         raise ValueError(f"Taubin smoothing with lambda {lam:g} and mu {mu:g} is unstable: the finest detail "
-                         f"grows {finest:.3g}x every iteration; use a smaller step (or pass band)")
+                         f"grows {finest:.4g}x every iteration; use a smaller step (or pass band)")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
                 "use a smaller step and pass band")
     if method == "UNIFORM":

@@ -11,6 +11,15 @@ __all__ = ["write_values_csv", "write_values_npy"]
 
 
 def _umask():
+    """The process's umask: read from /proc where there is one (setting it to read it back, the
+    fallback, would for an instant give files that other threads create the wrong mode)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
