@@ -58,9 +58,11 @@ def main():
     obj.select_set(True)
     if args.curvature or args.colour_range:
         bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    rng = np.random.default_rng(0)  # a noisy torus, so that smoothing moves every vertex
+    noisy = V + rng.normal(0, 1e-3, V.shape)
+    mesh.vertices.foreach_set("co", noisy.astype(np.float32).ravel())
+    mesh.update()
     data = read_mesh(obj)
-    rng = np.random.default_rng(0)
-    data.positions += rng.normal(0, 1e-3, data.positions.shape)
     start = time.perf_counter()
     session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5)])
     setup = time.perf_counter() - start

@@ -739,6 +739,38 @@ def test_live_enhancement_stops_when_a_blender_tool_changes_the_mesh(scene, mode
     np.testing.assert_array_equal(positions(obj), changed)  # nothing written over it
 
 
+@pytest.mark.parametrize("edit", ["sort", "move"])
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_live_enhancement_stops_when_vertices_are_moved_or_reordered_meanwhile(scene, mode, edit):
+    # The same counts, but other positions at each index: Enter or Esc wrote the session's cached
+    # positions over them (0.6 of the diagonal off after Sort Mesh Elements > Randomize).
+    from addon.operators.enhance_live import live_running
+
+    obj = import_mesh("bunny_3485.obj")
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    loop = _LiveLoop()
+    loop.tick(2.5)
+    if edit == "sort":
+        if mode == "OBJECT":
+            bpy.ops.object.mode_set(mode="EDIT")
+            bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT"})
+        if mode == "OBJECT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+    elif mode == "EDIT":
+        bpy.ops.transform.translate(value=(0.0, 0.0, 0.01))  # G Z: every selected vertex
+    else:
+        obj.data.vertices.foreach_set("co", (positions(obj) + [0.0, 0.0, 0.01]).astype(np.float32).reshape(-1))
+        obj.data.update()
+    edited = _shown_positions(obj)
+    assert loop.tick(event="ESC") == {"CANCELLED"}
+    assert not live_running() and bpy.ops.mesh.lapis_smooth.poll()
+    assert "'bunny_3485' had vertices moved or reordered meanwhile" in loop.reports[-1][1]
+    np.testing.assert_array_equal(_shown_positions(obj), edited)  # the edit kept, nothing written over it
+
+
 @pytest.mark.parametrize("start_in_edit_mode", [False, True])
 def test_live_enhancement_cancel_restores_the_mesh_after_tab(scene, start_in_edit_mode):
     V, F = icosphere(3)
