@@ -704,46 +704,50 @@ def test_live_enhancement_stops_cleanly_when_undo_replaces_the_mesh(scene):
     assert bpy.ops.mesh.lapis_smooth.poll()  # the other buttons are back
 
 
-@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
-def test_live_enhancement_stops_when_a_blender_tool_changes_the_mesh(scene, mode):
-    # Lapis' own buttons wait during a session, Blender's do not: deleting vertices meanwhile made
-    # the next alpha write the cached positions onto the wrong vertices (or raise IndexError in
-    # Edit Mode, leaving every Lapis button disabled).
+def _delete_vertices(obj, count=100):
     import bmesh
 
-    from addon.operators.enhance_live import live_running
-
-    obj = import_mesh("bunny_3485.obj")
-    if mode == "EDIT":
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-    loop = _LiveLoop()
-    loop.tick(2.5)
-    if mode == "EDIT":
+    if obj.mode == "EDIT":
         bm = bmesh.from_edit_mesh(obj.data)
-        bmesh.ops.delete(bm, geom=list(bm.verts)[:100], context="VERTS")
+        bmesh.ops.delete(bm, geom=list(bm.verts)[:count], context="VERTS")
         bmesh.update_edit_mesh(obj.data)
-        obj.update_from_editmode()
-    else:
-        bm = bmesh.new()
-        bm.from_mesh(obj.data)
-        bmesh.ops.delete(bm, geom=list(bm.verts)[:100], context="VERTS")
-        bm.to_mesh(obj.data)
-        bm.free()
-    changed = positions(obj)
-    assert loop.tick(3.0) == {"CANCELLED"}
-    assert not live_running() and bpy.ops.mesh.lapis_smooth.poll()
-    assert "'bunny_3485' gained or lost vertices, edges or faces meanwhile" in loop.reports[-1][1]
-    if mode == "EDIT":
-        obj.update_from_editmode()
-    np.testing.assert_array_equal(positions(obj), changed)  # nothing written over it
+        return
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bmesh.ops.delete(bm, geom=list(bm.verts)[:count], context="VERTS")
+    bm.to_mesh(obj.data)
+    bm.free()
 
 
-@pytest.mark.parametrize("edit", ["sort", "move"])
+def _sort_vertices_randomly(obj):
+    was = obj.mode
+    if was != "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT"})
+    if was != "EDIT":
+        bpy.ops.object.mode_set(mode=was)
+
+
+def _move_vertices(obj):
+    if obj.mode == "EDIT":
+        bpy.ops.transform.translate(value=(0.0, 0.0, 0.01))  # G Z: every selected vertex
+        return
+    obj.data.vertices.foreach_set("co", (positions(obj) + [0.0, 0.0, 0.01]).astype(np.float32).reshape(-1))
+    obj.data.update()
+
+
+@pytest.mark.parametrize("edit, event, message", [
+    # Lapis' own buttons wait during a session, Blender's do not. Deleting vertices made the next
+    # alpha write the cached positions onto the wrong vertices (or raise IndexError in Edit Mode,
+    # leaving every Lapis button disabled); with the same counts but other positions at each index,
+    # Enter or Esc wrote them over the edit (0.6 of the diagonal off after a random sort).
+    (_delete_vertices, "TIMER", "gained or lost vertices, edges or faces"),
+    (_sort_vertices_randomly, "ESC", "had vertices moved or reordered"),
+    (_move_vertices, "RET", "had vertices moved or reordered"),
+], ids=["delete", "sort", "move"])
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
-def test_live_enhancement_stops_when_vertices_are_moved_or_reordered_meanwhile(scene, mode, edit):
-    # The same counts, but other positions at each index: Enter or Esc wrote the session's cached
-    # positions over them (0.6 of the diagonal off after Sort Mesh Elements > Randomize).
+def test_live_enhancement_stops_when_a_blender_tool_edits_the_mesh(scene, mode, edit, event, message):
     from addon.operators.enhance_live import live_running
 
     obj = import_mesh("bunny_3485.obj")
@@ -752,22 +756,11 @@ def test_live_enhancement_stops_when_vertices_are_moved_or_reordered_meanwhile(s
         bpy.ops.mesh.select_all(action="SELECT")
     loop = _LiveLoop()
     loop.tick(2.5)
-    if edit == "sort":
-        if mode == "OBJECT":
-            bpy.ops.object.mode_set(mode="EDIT")
-            bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT"})
-        if mode == "OBJECT":
-            bpy.ops.object.mode_set(mode="OBJECT")
-    elif mode == "EDIT":
-        bpy.ops.transform.translate(value=(0.0, 0.0, 0.01))  # G Z: every selected vertex
-    else:
-        obj.data.vertices.foreach_set("co", (positions(obj) + [0.0, 0.0, 0.01]).astype(np.float32).reshape(-1))
-        obj.data.update()
+    edit(obj)
     edited = _shown_positions(obj)
-    assert loop.tick(event="ESC") == {"CANCELLED"}
+    assert loop.tick(3.0, event=event) == {"CANCELLED"}  # (a new alpha, Esc, Enter)
     assert not live_running() and bpy.ops.mesh.lapis_smooth.poll()
-    assert "'bunny_3485' had vertices moved or reordered meanwhile" in loop.reports[-1][1]
+    assert f"'bunny_3485' {message} meanwhile" in loop.reports[-1][1]
     np.testing.assert_array_equal(_shown_positions(obj), edited)  # the edit kept, nothing written over it
 
 
