@@ -76,6 +76,13 @@ def positions(obj):
     return buf.reshape(-1, 3).astype(np.float64)
 
 
+def key_positions(key):
+    """(n,3) float64 positions of shape key ``key`` (float32 as stored)."""
+    co = np.empty(len(key.data) * 3, dtype=np.float32)
+    key.data.foreach_get("co", co)
+    return co.reshape(-1, 3).astype(np.float64)
+
+
 def topology(obj):
     """The core's topology of ``obj``'s mesh, read independently of Lapis' mesh_io."""
     me = obj.data

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions,  # noqa: F401
+from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, key_positions, positions,  # noqa: F401
                               run, scene, set_polygons, topology)
 from addon.core.curvature import principal_curvatures
 from addon.core.enhancement import enhance_and_repair
@@ -762,6 +762,34 @@ def test_live_enhancement_stops_when_a_blender_tool_edits_the_mesh(scene, mode, 
     assert not live_running() and bpy.ops.mesh.lapis_smooth.poll()
     assert f"'bunny_3485' {message} meanwhile" in loop.reports[-1][1]
     np.testing.assert_array_equal(_shown_positions(obj), edited)  # the edit kept, nothing written over it
+
+
+def test_live_enhancement_of_a_shape_key_follows_it_through_tab(scene):
+    # Started in Edit Mode on a non-basis key; after Tab the writes went into the basis (and the
+    # position check then stopped the session as if the mesh had been edited).
+    from addon.blender.mesh_io import read_mesh
+    from addon.core.enhancement import enhance
+
+    V, F = icosphere(3)
+    obj = add_mesh("Keyed", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    basis = obj.shape_key_add(name="Basis")
+    bulge = obj.shape_key_add(name="Bulge")
+    bulge.data.foreach_set("co", (key_positions(basis) + [0.05, 0, 0]).astype(np.float32).reshape(-1))
+    obj.active_shape_key_index = 1
+    original_basis, original_bulge = key_positions(basis), key_positions(bulge)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    data = read_mesh(obj)
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    bpy.ops.object.mode_set(mode="OBJECT")  # Tab
+    assert loop.tick(3.5) == {"PASS_THROUGH"}
+    expected = enhance(original_bulge, data.topology, "COTAN", 10, 3.5).astype(np.float32)
+    np.testing.assert_allclose(key_positions(bulge), expected, atol=1e-6)
+    np.testing.assert_array_equal(key_positions(basis), original_basis)
+    assert loop.tick(event="ESC") == {"CANCELLED"}
+    np.testing.assert_array_equal(key_positions(bulge), original_bulge)
+    np.testing.assert_array_equal(key_positions(basis), original_basis)
 
 
 @pytest.mark.parametrize("start_in_edit_mode", [False, True])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from blender_fixtures import add_mesh, attribute, bpy, positions, run, scene, topology  # noqa: F401
+from blender_fixtures import add_mesh, attribute, bpy, key_positions, positions, run, scene, topology  # noqa: F401
 import addon
 from addon.core.primitives import icosphere
 
@@ -180,12 +180,6 @@ def test_a_library_override_mesh_is_refused(scene, tmp_path):
     _refused_by_every_operator(obj, "a library override, whose geometry Blender does not let Lapis change")
 
 
-def _key_positions(key):
-    co = np.empty(len(key.data) * 3, dtype=np.float32)
-    key.data.foreach_get("co", co)
-    return co.reshape(-1, 3).astype(np.float64)
-
-
 def _keyed_sphere():
     """A bumpy sphere with a Basis, 'Bulge' = Basis + (0.01, 0, 0) and 'Lift' = Bulge + (0, 0, 0.02)."""
     V, F = icosphere(2)
@@ -193,11 +187,11 @@ def _keyed_sphere():
     obj = add_mesh("Keyed", V, F)
     basis = obj.shape_key_add(name="Basis")
     bulge = obj.shape_key_add(name="Bulge")
-    bulge.data.foreach_set("co", (_key_positions(basis) + [0.01, 0, 0]).astype(np.float32).reshape(-1))
+    bulge.data.foreach_set("co", (key_positions(basis) + [0.01, 0, 0]).astype(np.float32).reshape(-1))
     lift = obj.shape_key_add(name="Lift")
     lift.relative_key = bulge
-    lift.data.foreach_set("co", (_key_positions(bulge) + [0, 0, 0.02]).astype(np.float32).reshape(-1))
-    return obj, _key_positions(basis), topology(obj)
+    lift.data.foreach_set("co", (key_positions(bulge) + [0, 0, 0.02]).astype(np.float32).reshape(-1))
+    return obj, key_positions(basis), topology(obj)
 
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
@@ -215,7 +209,7 @@ def test_smoothing_the_basis_keeps_the_offsets_of_the_keys_relative_to_it(scene,
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
     keys = obj.data.shape_keys.key_blocks
-    basis, bulge, lift = (_key_positions(keys[name]) for name in ("Basis", "Bulge", "Lift"))
+    basis, bulge, lift = (key_positions(keys[name]) for name in ("Basis", "Bulge", "Lift"))
     np.testing.assert_allclose(basis, expected, atol=1e-6)
     np.testing.assert_allclose(positions(obj), basis, atol=1e-6)
     np.testing.assert_allclose(bulge - basis, np.broadcast_to([0.01, 0, 0], P0.shape), atol=1e-6)
@@ -230,7 +224,7 @@ def test_edit_mode_uses_and_changes_the_active_shape_key(scene, capfd):
     obj, P0, t = _keyed_sphere()
     keys = obj.data.shape_keys.key_blocks
     obj.active_shape_key_index = list(keys.keys()).index("Lift")
-    lift0 = _key_positions(keys["Lift"])
+    lift0 = key_positions(keys["Lift"])
     bpy.ops.object.mode_set(mode="EDIT")
     bpy.ops.mesh.select_all(action="SELECT")
     try:
@@ -242,6 +236,6 @@ def test_edit_mode_uses_and_changes_the_active_shape_key(scene, capfd):
         bpy.ops.object.mode_set(mode="OBJECT")
     K, defined = curvature(lift0, t, "GAUSSIAN")
     np.testing.assert_allclose(attribute(obj, "gaussian_curvature")[defined], K[defined], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(_key_positions(keys["Lift"]), smooth(lift0, t, "COTAN", 2, 0.5), atol=1e-6)
-    np.testing.assert_array_equal(_key_positions(keys["Basis"]), P0)  # the basis is not the shape edited
-    np.testing.assert_allclose(_key_positions(keys["Bulge"]) - P0, np.broadcast_to([0.01, 0, 0], P0.shape), atol=1e-6)
+    np.testing.assert_allclose(key_positions(keys["Lift"]), smooth(lift0, t, "COTAN", 2, 0.5), atol=1e-6)
+    np.testing.assert_array_equal(key_positions(keys["Basis"]), P0)  # the basis is not the shape edited
+    np.testing.assert_allclose(key_positions(keys["Bulge"]) - P0, np.broadcast_to([0.01, 0, 0], P0.shape), atol=1e-6)

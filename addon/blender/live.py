@@ -38,8 +38,8 @@ def _positions_of(data, index):
     if data.object.mode == "EDIT":
         verts = bmesh.from_edit_mesh(data.mesh).verts
         verts.ensure_lookup_table()
-    else:
-        verts = data.mesh.vertices
+    else:  # (the shape key the session works on, if Edit Mode showed one)
+        verts = data.mesh.vertices if data.shape_key is None else data.shape_key.data
     return np.array([verts[i].co[:] for i in index.tolist()], dtype=np.float32).reshape(-1, 3)
 
 

@@ -430,6 +430,12 @@ def write_positions(data, positions, changed=None):
         bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=False)
         return
     flat = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1)
+    if data.shape_key is not None:
+        # Positions read from the shape key Edit Mode showed, written in Object Mode (Tab during a
+        # live enhancement): they belong to that key, not to the basis.
+        data.shape_key.data.foreach_set("co", flat)
+        mesh.update()
+        return
     attr = mesh.attributes.get("position")
     if attr is not None and attr.data_type == "FLOAT_VECTOR" and len(attr.data) == len(positions):
         attr.data.foreach_set("vector", flat)
