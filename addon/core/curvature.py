@@ -204,9 +204,8 @@ def flat_curvedness(V, topology):
         return np.zeros(n)
     d = V[e[:, 1]] - V[e[:, 0]]
     length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    ends = e.reshape(-1)
-    total = np.bincount(ends, weights=np.repeat(length, 2), minlength=n)
-    count = np.bincount(ends, minlength=n)
+    total = np.bincount(e.reshape(-1), weights=np.repeat(length, 2), minlength=n)
+    count = topology.valence  # (its edges, each once)
     h = np.divide(total, count, out=np.zeros(n), where=count > 0)
     rounding = FLAT_ROUNDING * 2.0 ** -24 * float(np.abs(V).max())
     return np.divide(rounding, h * h, out=np.zeros(n), where=h > 0)
