@@ -117,7 +117,6 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
     its range and histogram, and counts the vertices without a value on all of them).
     """
     first = None
-    undefined = 0
     fixed_range = fixed_range or FIXED_RANGES.get(name)
     for data, (v, defined) in zip(targets, results):
         positions = data.positions if data.positions is not None else read_positions(data.mesh)
@@ -132,15 +131,14 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
         if first is None:
             first = (v, defined, lo, hi)
             store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted)
-        undefined += int((~defined).sum())
-    settings = getattr(context.scene, "lapis", None)
-    if settings is not None and len(results) > 1:
-        settings.legend_undefined = undefined
     show_vertex_colors(context)
     if len(results) > 1:
         values = np.concatenate([v for v, _ in results])
         defined = np.concatenate([d for _, d in results])
         first = (values, defined) + first[2:]
+        settings = getattr(context.scene, "lapis", None)
+        if settings is not None:
+            settings.legend_undefined = int((~defined).sum())
     return first
 
 
