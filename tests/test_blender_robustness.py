@@ -96,6 +96,24 @@ def test_zero_area_and_collinear_triangles(scene, op, props):
     _run_all_finite(add_mesh("Flat", V, F), op, props)
 
 
+def test_collinear_triangle_leaves_its_vertices_without_mean_curvature(scene, capfd):
+    V, F = _bumpy()
+    a, b, c = F[0]
+    V[c] = 0.5 * (V[a] + V[b])  # c on the segment a-b: zero area, no coincident corners
+    obj = add_mesh("Collinear", V, F)
+    _run_all_finite(obj, "lapis_curvature", dict(kind="MEAN"))
+    H = _values(obj, dict(kind="MEAN"))
+    assert (H[[a, b, c]] == 0.0).all() and np.count_nonzero(H) == len(V) - 3
+    out = capfd.readouterr().out
+    assert "'Collinear' has 1 triangle of zero area (collinear corners)" in out and "coincident" not in out
+    _run_all_finite(obj, "lapis_curvature", dict(kind="GAUSSIAN"))  # its angle sum is right
+    assert np.count_nonzero(_values(obj, dict(kind="GAUSSIAN"))) == len(V)
+    assert "zero area" not in capfd.readouterr().out
+    assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
+    assert "1 triangle of zero area" in capfd.readouterr().out
+    assert (attribute(obj, "principal_curvature_max")[[a, b, c]] == 0.0).all()
+
+
 def test_duplicate_vertices_get_no_curvature_and_a_warning(scene, capfd):
     V, F = _bumpy()
     n = len(V)

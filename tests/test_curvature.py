@@ -321,11 +321,15 @@ def degenerate_cases():
     dd = np.ones(n, bool)
     dd[F[(F == a).any(1) & (F == b).any(1)].reshape(-1)] = False
     cases["coincident vertices"] = (Vd, F, dd)
-    # a vertex flattened onto the segment of two neighbours (collinear, zero-area triangle)
+    # a vertex flattened onto the segment of two neighbours (collinear, zero-area triangle): its
+    # cotangents are infinite, so mean curvature leaves its corners undefined; the angle sum
+    # (0, 0, π are the limits) keeps Gaussian curvature right.
     Vc = V.copy()
     tri = F[0]
     Vc[tri[0]] = 0.5 * (V[tri[1]] + V[tri[2]])
-    cases["collinear in closed mesh"] = (Vc, F, np.ones(n, bool))
+    dc = np.ones(n, bool)
+    dc[tri] = False
+    cases["collinear in closed mesh"] = (Vc, F, {"H": dc, "K": np.ones(n, bool)})
     # a closed mesh with one face duplicated: its three edges become non-manifold
     Fn = np.vstack((F, F[:1]))
     dn = np.ones(n, bool)
@@ -351,8 +355,41 @@ def test_degenerate_input_finite_and_masked(name):
         assert np.isfinite(val).all(), (name, qname)
         assert np.all(val[~d] == 0.0), (name, qname)  # undefined → 0.0, never NaN
         assert not d[t.fixed_vertices].any(), (name, qname)
-        if expected_defined is not None and qname != "H_U":
-            np.testing.assert_array_equal(d, expected_defined, err_msg=f"{name} {qname}")
+        expected = expected_defined
+        if isinstance(expected, dict):  # per quantity: K, or every other (mean, principal)
+            expected = expected["K" if qname.startswith("K") else "H"]
+        if expected is not None and qname != "H_U":
+            np.testing.assert_array_equal(d, expected, err_msg=f"{name} {qname}")
+
+
+def t_junction(offset=0.0):
+    """A flat sheet with a T-junction: quad (a, v, b, c) has v on its edge a-b (a knife cut next
+    door), split from its first corner into the zero-area (a, v, b) and (a, b, c). Returns
+    ``(V, polygons, v)``; ``offset`` moves v off the segment by that much, away from the quad
+    (where (a, v, b) is a proper thin triangle, not folded over (a, b, c))."""
+    V = np.array([[0, 0, 0], [1, -offset, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0], [1, -1, 0], [0, -1, 0],
+                  [2, -1, 0]], float)
+    a, v, b, c, d, x, p, q = range(8)
+    return V, [[a, v, b, c], [a, c, d], [a, x, v], [v, x, b], [a, p, x], [x, q, b]], v
+
+
+def test_t_junction_vertex_has_no_false_mean_curvature():
+    # The plane's exact answer is H = 0 at v. Dropping the zero-area triangle's terms (they are
+    # ∞·0) left L_B = |b - a| / 2A at v: H = 1.5 reported as a value.
+    V, P, v = t_junction()
+    t = topo(V, P)
+    assert not t.fixed_vertices[v]
+    for a in AREAS:
+        H, d = mean_curvature(V, t, area=a)
+        assert not d[v] and H[v] == 0.0
+        from addon.core.curvature import zero_area_triangles
+        np.testing.assert_array_equal(zero_area_triangles(V, t, a), [0])
+        K, dK = gaussian_curvature(V, t, area=a)
+        assert dK[v] and abs(K[v]) < 1e-12  # flat: angle sum 2π, zero-area triangle adds π
+    # Lifted off the segment (a proper, thin triangle) v keeps a value, and the plane's 0.
+    V1, P1, v1 = t_junction(1e-6)
+    H1, d1 = mean_curvature(V1, topo(V1, P1))
+    assert d1[v1] and abs(H1[v1]) < 1e-6
 
 
 def test_collapsed_fan_vertex_is_undefined():

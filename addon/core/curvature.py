@@ -7,7 +7,10 @@ and unused vertices, zero-area vertices) the value is 0.0 — never NaN — and
 callers should show it distinctly.
 
 Units: ``H_U`` is a length (it grows with the mesh), ``H`` is 1/length,
-``K`` is 1/length². A sphere of radius r gives ``H = 1/r`` and ``K = 1/r²``.
+``K`` is 1/length². On a sphere of radius r, ``H`` tends to ``1/r`` and ``K`` to ``1/r²`` as
+the mesh is refined with the mixed Voronoi area (``area='voronoi'``) at every vertex. With the
+barycentric reference area they do on regular meshes (a UV sphere, a torus), but not pointwise
+at irregular vertices: an icosphere's valence-5 vertices keep ``H ≈ 1.15/r`` at any level.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ __all__ = [
     "shape_index",
     "curvedness",
     "flat_curvedness",
+    "zero_area_triangles",
     "vertex_normals",
     "curvature",
 ]
@@ -127,7 +131,9 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     normal: positive where the surface is convex with respect to its
     outward normal (a sphere with outward normals has ``H = +1/r``).
     Undefined (0): fixed vertices (boundary, non-manifold, unused), vertices without area, and
-    vertices of triangles with coincident vertices.
+    vertices of degenerate triangles (zero area: coincident or collinear corners; see
+    :func:`zero_area_triangles`). Such a triangle's cotangents are infinite: dropping its
+    terms would leave a finite but false ``L_B`` (a flat T-junction vertex would get ``H > 0``).
     """
     V = check_finite(V, topology)
     sums = _curvature_sums(V, topology, ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
@@ -138,7 +144,19 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
         normal = sums["normal"]
         along = L[:, 0] * normal[0] + L[:, 1] * normal[1] + L[:, 2] * normal[2]
         H = np.where(along > 0.0, -H, H)
+    degenerate = sums["degenerate"]
+    if len(degenerate):
+        defined = defined.copy()
+        defined[topology.triangles[degenerate].reshape(-1)] = False
     return _without_coincident(np.where(defined, H, 0.0), defined, V, topology)
+
+
+def zero_area_triangles(V, topology, area="barycentric"):
+    """(k,) int64 ascending: the triangles of zero area at ``V: (n,3)`` (relative area ≤
+    :data:`~.laplace.DEGENERATE_RELATIVE_AREA`), whose vertices :func:`mean_curvature` leaves
+    undefined. Cached with the mean curvature's sums: free right after it."""
+    V = check_finite(V, topology)
+    return _curvature_sums(V, topology, ("angle",), area)["degenerate"]
 
 
 def gaussian_curvature(V, topology, area="barycentric"):
@@ -146,7 +164,9 @@ def gaussian_curvature(V, topology, area="barycentric"):
 
     ``θ_j`` are the angles at the vertex of its incident triangles, ``A`` the
     vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
-    zero on a plane, negative at saddles. Undefined (0) where :func:`mean_curvature` is.
+    zero on a plane, negative at saddles. Undefined (0) where :func:`mean_curvature` is, except
+    next to collinear triangles: their angles (0, 0 and π) and zero area are their limits, so
+    the angle sum stays right. Triangles with coincident corners (``atan2(0, 0)``) undefine it.
     """
     V = check_finite(V, topology)
     sums = _curvature_sums(V, topology, ("angle", "area"), area)

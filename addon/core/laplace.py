@@ -137,13 +137,14 @@ class TriangleGeometry:
         edge_vectors: (3,3,m) float64, ``edge_vectors[k, c]`` is coordinate ``c`` of ``e_k``, the
             edge opposite corner ``k`` (``e_0 = p2 - p1``, ``e_1 = p0 - p2``, ``e_2 = p1 - p0``)
         raw_double_area: (m,) float64, ``|e1 × e2|`` also on degenerate triangles
+        all_valid: bool, no triangle is degenerate (``valid.all()``)
 
     The (m,3) arrays are transposed views of (3,m) arrays: the kernels work
     coordinate by coordinate on contiguous rows.
     """
 
     __slots__ = ("double_area", "cot", "sq_len", "valid", "normal", "dot", "edge_vectors",
-                 "raw_double_area")
+                 "raw_double_area", "all_valid")
 
 
 def _triangles_soa(triangles):
@@ -207,7 +208,8 @@ def _triangle_geometry_soa(X, T, work, lengths=True):
     threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
     valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
     cot = work.get("cot", (3, m))
-    if valid.all():  # the usual case: plain (unmasked) arithmetic is several times faster
+    all_valid = bool(valid.all())
+    if all_valid:  # the usual case: plain (unmasked) arithmetic is several times faster
         double_area = raw_double_area
         np.divide(dot, raw_double_area, out=cot)
     else:
@@ -223,6 +225,7 @@ def _triangle_geometry_soa(X, T, work, lengths=True):
     g.dot = dot.T
     g.edge_vectors = e
     g.raw_double_area = raw_double_area
+    g.all_valid = all_valid
     return g
 
 
@@ -547,7 +550,9 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     - ``"normal"``: a list of three (n,) rows, the sum of the (unnormalised) normals of the
       valid triangles.
 
-    Returns a dict of those. The same numbers as the whole-mesh functions up to rounding;
+    Returns a dict of those, and under ``"degenerate"`` the (k,) int64 ascending indices of the
+    degenerate triangles (relative area ≤ :data:`DEGENERATE_RELATIVE_AREA`: collinear or
+    coincident corners), which add nothing to any sum. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
     ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
     ``plan``: the topology's :func:`corner_plan`: the corners' values are then gathered per
@@ -568,6 +573,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     lengths = "area" in rows and area == "voronoi"
 
     table = work.get("corner_table", (n_rows, 3, m)) if plan is not None else None
+    degenerate = []  # index arrays, appended by the parts' threads
 
     def part_sums(p):
         part = parts[p]
@@ -582,6 +588,8 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
             else:  # straight into the table's rows
                 out = table[:, :, start:stop]
             g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths)
+            if not g.all_valid:
+                degenerate.append(np.flatnonzero(~g.valid) + start)
             if "cotan" in rows:
                 _cotan_corner_values(g, out[rows["cotan"]], block_work.get("f", (3, stop - start)))
             if "area" in rows:
@@ -610,7 +618,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
         total = list(pulled)
     else:
         total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
-    result = {}
+    result = {"degenerate": np.sort(np.concatenate(degenerate)) if degenerate else np.zeros(0, dtype=np.int64)}
     for q, r in rows.items():
         if q == "cotan":  # coordinate rows as a list, not stacked: a (3,n) copy cost 0.1 s at 1M
             result[q] = (total[r.start:r.start + 3], total[r.start + 3])

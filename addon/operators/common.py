@@ -8,6 +8,7 @@ import numpy as np
 
 from ..blender.mesh_io import forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
+from ..core.curvature import zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -90,6 +91,23 @@ def defect_notes(data, orientation_matters=False, coincident=False):
             notes.append(f"{count:,} triangle{'s' if count != 1 else ''} with coincident vertices: their vertices "
                          "get no curvature (Mesh > Clean Up > Merge by Distance)")
     return notes
+
+
+def report_zero_area(operator, data, defined, area):
+    """Warn about triangles of zero area whose corners are not coincident (collinear: a
+    T-junction, a vertex on an edge), which leave their vertices without a mean curvature
+    (``defined``: what it left defined). Triangles with coincident corners were reported when
+    the mesh was read. Costs nothing when every vertex has a value."""
+    if defined.all():
+        return
+    zero = zero_area_triangles(data.positions, data.topology, area)
+    if not len(zero):
+        return
+    count = int(np.count_nonzero(~manifold.coincident_triangles(data.positions, data.topology)[zero]))
+    if count:
+        operator.report({"WARNING"}, f"'{data.object.name}' has {count:,} triangle{'s' if count != 1 else ''} of zero "
+                                     "area (collinear corners): their vertices get no mean curvature (Mesh > Clean "
+                                     "Up > Degenerate Dissolve, then Face > Triangulate Faces)")
 
 
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).
