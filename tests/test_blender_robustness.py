@@ -207,6 +207,30 @@ def test_inconsistent_orientation_warns_only_where_it_matters(scene, capfd):
     assert "3 edges between faces of opposite orientation" in capfd.readouterr().out
 
 
+def test_closed_mesh_wound_inward_warns_for_signed_curvature(scene, capfd):
+    V, F = _bumpy()
+    outward = add_mesh("Outward", V, F)
+    _run_all_finite(outward, "lapis_curvature", dict(kind="MEAN", signed=True))
+    assert np.mean(_values(outward, dict(kind="MEAN")) > 0) > 0.75  # (some bumps are dents)
+    assert "wound inward" not in capfd.readouterr().out
+    outward.select_set(False)
+    inward = add_mesh("Inward", V, F[:, ::-1])
+    _run_all_finite(inward, "lapis_curvature", dict(kind="MEAN", signed=True))
+    assert np.mean(_values(inward, dict(kind="MEAN")) < 0) > 0.75  # the sign follows the winding, as documented
+    assert "'Inward' has faces wound inward" in capfd.readouterr().out
+    assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
+    assert "wound inward" in capfd.readouterr().out
+    _run_all_finite(inward, "lapis_curvature", dict(kind="MEAN", signed=False))  # unsigned: no matter
+    assert "wound inward" not in capfd.readouterr().out
+    # An open surface has no inside: the winding is the user's choice, no warning.
+    inward.select_set(False)
+    V, F = _bumpy()
+    keep = V[F].mean(axis=1)[:, 2] < 0.5  # the cap above z = 0.5 cut away
+    add_mesh("OpenInward", V, F[keep][:, ::-1])
+    _run_all_finite(bpy.context.active_object, "lapis_curvature", dict(kind="MEAN", signed=True))
+    assert "wound inward" not in capfd.readouterr().out
+
+
 # -- isolated/unreferenced vertices, holes, disconnected parts ------------------------------------------
 
 

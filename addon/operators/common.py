@@ -9,6 +9,7 @@ import numpy as np
 from ..blender.mesh_io import forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
 from ..core.curvature import zero_area_triangles
+from ..core.implicit_smoothing import enclosed_volume
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -70,7 +71,8 @@ def _problem(data):
 
 
 def defect_notes(data, orientation_matters=False, coincident=False):
-    """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation, coincident vertices."""
+    """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation (mixed, or
+    a closed surface wound inward throughout), coincident vertices."""
     topology = data.topology
     notes = []
     nonmanifold = int((topology.edge_face_count >= 3).sum())
@@ -85,6 +87,11 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         if flipped:
             notes.append(f"{flipped:,} edge{'s' if flipped != 1 else ''} between faces of opposite orientation: "
                          "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
+        elif (topology.edge_face_count == 2).all() and enclosed_volume(data.positions, topology) < 0.0:
+            # Closed and consistently wound: the sign of the volume says which way. (A mesh of
+            # several closed parts is judged by their total.)
+            notes.append("faces wound inward (its closed surface encloses a negative volume): signed curvature is "
+                         "negative where it bulges out (Mesh > Normals > Recalculate Outside)")
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
