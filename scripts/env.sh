@@ -5,16 +5,25 @@ set -euo pipefail
 
 LAPIS_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 
+_lapis_pyenv_python() {
+    # The newest pyenv-installed CPython of this minor version (3.13 -> 3.13.x), if pyenv has one.
+    command -v pyenv >/dev/null 2>&1 || return 1
+    local version
+    version="$(pyenv versions --bare 2>/dev/null | grep -E "^${1//./\\.}\.[0-9]+$" | sort -V | tail -n 1)"
+    [ -n "$version" ] && PYENV_VERSION="$version" pyenv which "python$1" 2>/dev/null
+}
+
 _lapis_base_python() {
+    local minor
     case "$1" in
-        5.3) if command -v pyenv >/dev/null 2>&1 && PYENV_VERSION=3.13.0 pyenv which python3.13 >/dev/null 2>&1; then
-                 PYENV_VERSION=3.13.0 pyenv which python3.13
-             else command -v python3.13; fi ;;
-        4.2|4.5|5.0) if command -v pyenv >/dev/null 2>&1 && PYENV_VERSION=3.11.7 pyenv which python3.11 >/dev/null 2>&1; then
-                 PYENV_VERSION=3.11.7 pyenv which python3.11
-             else command -v python3.11; fi ;;
+        5.3) minor=3.13 ;;
+        4.2|4.5|5.0) minor=3.11 ;;
         *) echo "unknown Blender version '$1' (use 5.3, 5.0, 4.5 or 4.2)" >&2; return 2 ;;
     esac
+    _lapis_pyenv_python "$minor" || command -v "python$minor" || {
+        echo "bpy $1 needs Python $minor: install it (pyenv install $minor) or put python$minor on PATH" >&2
+        return 1
+    }
 }
 
 lapis_python() {

@@ -40,4 +40,14 @@ def main(paths):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or [os.path.join(ROOT, "data", "bunny.obj")])
+    args = sys.argv[1:]
+    if "-h" in args or "--help" in args:
+        print(__doc__.strip())
+        sys.exit(0)
+    options = [a for a in args if a.startswith("-")]
+    missing = [a for a in args if not a.startswith("-") and not os.path.isfile(a)]
+    if options or missing:
+        print(f"measure_clamp_weights.py: error: {'unknown option ' + options[0] if options else 'no such file ' + missing[0]}"
+              " (arguments: OBJ files)", file=sys.stderr)
+        sys.exit(2)
+    main(args or [os.path.join(ROOT, "data", "bunny.obj")])

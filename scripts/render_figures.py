@@ -34,6 +34,17 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 from _lapis import REPO_ROOT, ensure_lapis, script_args  # noqa: E402
 
+ARGS = script_args()
+if "-h" in ARGS or "--help" in ARGS:
+    print(__doc__.strip())
+    sys.exit(0)
+_VALUED, _FLAGS = ("--only", "--res", "--samples"), ("--quick",)
+for _i, _a in enumerate(ARGS):  # (before any work: a typo must not start a long render)
+    if _a in _FLAGS or (_a in _VALUED and _i + 1 < len(ARGS)) or (_i > 0 and ARGS[_i - 1] in _VALUED):
+        continue
+    print(f"render_figures.py: error: unexpected argument {_a!r} (see --help)", file=sys.stderr)
+    sys.exit(2)
+
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -44,7 +55,6 @@ OUT = os.path.join(REPO_ROOT, "docs", "figures")
 DATA = os.path.join(REPO_ROOT, "data")
 TMP = tempfile.mkdtemp(prefix="lapis_figures_")
 
-ARGS = script_args()
 QUICK = "--quick" in ARGS
 
 
