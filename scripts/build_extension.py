@@ -34,10 +34,16 @@ def _bundled_extension_tool():
     return None
 
 
-def stage(directory):
-    """Copy the package and the manifest into ``directory`` (the zip's root)."""
-    shutil.copytree(PACKAGE, directory, dirs_exist_ok=True,
-                    ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".*"))
+def _not_python(folder, names):
+    """Everything but the package's Python modules (it has nothing else): no caches, and no
+    stray editor or merge files (``core.py.orig``) that a copy of the folder would ship."""
+    return [name for name in names if name.startswith(".") or name == "__pycache__"
+            or (not name.endswith(".py") and not os.path.isdir(os.path.join(folder, name)))]
+
+
+def stage(directory, package=PACKAGE):
+    """Copy the package's modules and the manifest into ``directory`` (the zip's root)."""
+    shutil.copytree(package, directory, dirs_exist_ok=True, ignore=_not_python)
     shutil.copy2(MANIFEST, os.path.join(directory, "blender_manifest.toml"))
 
 

@@ -816,6 +816,23 @@ def _shown_positions(obj):
     return positions(obj)
 
 
+def test_disabling_lapis_during_a_live_enhancement_restores_the_mesh(scene):
+    import addon
+    from addon.operators.enhance_live import live_running
+
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    before = positions(obj)
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    assert not np.allclose(positions(obj), before)
+    addon.unregister()  # Blender drops the modal handler of an unregistered operator, cancel() unsaid
+    np.testing.assert_array_equal(positions(obj), before)
+    assert not live_running()
+    addon.register()
+    assert bpy.ops.mesh.lapis_smooth.poll()  # not disabled by a session nothing drives
+
+
 def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_buttons(scene):
     obj = import_mesh("bunny.obj")
     bpy.ops.mesh.lapis_curvature(kind="MEAN")

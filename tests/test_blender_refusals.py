@@ -69,6 +69,31 @@ def test_non_mesh_objects_disable_the_buttons(scene):
         assert not getattr(bpy.ops.mesh, op).poll()
 
 
+@pytest.mark.parametrize("hide", ["hide_set", "hide_viewport", "hidden collection"])
+def test_a_hidden_active_object_is_left_alone(scene, hide):
+    # H on the active object, then a box select of another: the hidden one stays active.
+    V, F = icosphere(2)
+    hidden, shown = add_mesh("Hidden", V, F), add_mesh("Shown", V + 3.0, F, select=False)
+    if hide == "hide_set":
+        hidden.hide_set(True)
+    elif hide == "hide_viewport":
+        hidden.hide_viewport = True
+    else:
+        scene.collection.objects.unlink(hidden)
+        collection = bpy.data.collections.new("Away")
+        scene.collection.children.link(collection)
+        collection.objects.link(hidden)
+        bpy.context.view_layer.layer_collection.children["Away"].hide_viewport = True  # its eye icon
+    bpy.context.view_layer.objects.active = hidden
+    shown.select_set(True)
+    before = positions(hidden)
+    assert run(bpy.ops.mesh.lapis_smooth, method="UNIFORM") == {"FINISHED"}
+    np.testing.assert_array_equal(positions(hidden), before)
+    assert not np.array_equal(positions(shown), V + 3.0)
+    shown.select_set(False)
+    assert not bpy.ops.mesh.lapis_smooth.poll()  # only the hidden one: nothing to act on
+
+
 def test_huge_alpha_and_iterations_stay_finite(scene, capfd):
     V, F = icosphere(2)
     obj = add_mesh("Sphere", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
@@ -108,6 +133,22 @@ def test_register_and_unregister_twice(scene):
     V, F = icosphere(1)
     add_mesh("Sphere", V, F)
     assert bpy.ops.mesh.lapis_curvature() == {"FINISHED"}
+
+
+def test_unregister_stops_the_worker_threads(scene):
+    import threading
+
+    from addon.core import parallel
+
+    V, F = icosphere(6)  # 41k vertices, 82k triangles: a first call prepares on several threads
+    add_mesh("Sphere", V, F)
+    assert bpy.ops.mesh.lapis_curvature() == {"FINISHED"}
+    if parallel.THREADS > 1:
+        assert any(t.name.startswith("lapis") for t in threading.enumerate())
+    addon.unregister()
+    assert not any(t.name.startswith("lapis") for t in threading.enumerate())
+    addon.register()
+    assert bpy.ops.mesh.lapis_smooth() == {"FINISHED"}  # and they start again
 
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])

@@ -55,3 +55,20 @@ def test_zip_installs_runs_and_uninstalls(tmp_path):
     result = subprocess.run([sys.executable, str(script), zip_path], capture_output=True, text=True,
                             env=env, cwd=tmp_path, timeout=300)
     assert "ZIP-INSTALL-OK" in result.stdout, result.stdout[-3000:] + result.stderr[-3000:]
+
+
+def test_only_the_package_modules_are_staged(tmp_path):
+    sys.path.insert(0, os.path.join(REPO_ROOT, "scripts"))
+    try:
+        import build_extension
+    finally:
+        sys.path.pop(0)
+    package = tmp_path / "addon"
+    (package / "core" / "__pycache__").mkdir(parents=True)
+    for name in ("__init__.py", "core/__init__.py", "core/curvature.py", "core/curvature.py.orig",
+                 "core/.curvature.py.swp", "core/__pycache__/curvature.cpython-313.pyc", "notes.txt"):
+        (package / name).write_text("#")
+    out = tmp_path / "stage"
+    build_extension.stage(str(out), package=str(package))
+    staged = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert staged == ["__init__.py", "blender_manifest.toml", "core/__init__.py", "core/curvature.py"]

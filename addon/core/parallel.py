@@ -18,7 +18,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["THREADS", "part_slices", "map_parts", "sum_parts", "run_concurrently"]
+__all__ = ["THREADS", "part_slices", "map_parts", "sum_parts", "run_concurrently", "stop_workers"]
 
 #: Items (triangles, directed edges) per part at least; fewer items make one part.
 MIN_PART_ITEMS = 200_000
@@ -45,8 +45,23 @@ def _executor():
     with _pool_lock:
         if _pool is None:
             _pool = ThreadPoolExecutor(max_workers=THREADS, thread_name_prefix="lapis")
-            atexit.register(_pool.shutdown, wait=False)
         return _pool
+
+
+@atexit.register
+def _shutdown_at_exit():
+    pool = _pool
+    if pool is not None:
+        pool.shutdown(wait=False)
+
+
+def stop_workers():
+    """Shut the worker threads down (Lapis disabled); the next parallel call starts them again."""
+    global _pool
+    with _pool_lock:
+        pool, _pool = _pool, None
+    if pool is not None:
+        pool.shutdown(wait=True)
 
 
 def _in_worker():

@@ -3,10 +3,12 @@
 import bpy
 
 from ..blender import mesh_io
+from ..core.parallel import stop_workers
 from .common import stop_returning_memory
 from .curvature import MESH_OT_lapis_curvature
 from .enhance import MESH_OT_lapis_enhance
-from .enhance_live import MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop, forget_live_session
+from .enhance_live import (MESH_OT_lapis_enhance_live, MESH_OT_lapis_enhance_live_stop, cancel_live_session,
+                           forget_live_session)
 from .enhance_repair import MESH_OT_lapis_enhance_repair
 from .export import MESH_OT_lapis_export_values
 from .principal import MESH_OT_lapis_principal_curvatures
@@ -34,8 +36,10 @@ def register():
 
 
 def unregister():
+    cancel_live_session()  # (before its operator class goes)
     if _forget_topologies_after_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_forget_topologies_after_load)
     stop_returning_memory()
     mesh_io.forget_topologies()  # and the memory kept for the next call
     _unregister_classes()
+    stop_workers()  # (started again on the next big mesh after enabling)

@@ -21,7 +21,9 @@ def target_objects(context):
     """Mesh objects to act on, one per mesh data-block.
 
     Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh
-    object and the active one.
+    object and the active one, if they are visible: a hidden object (H, the eye or monitor icon,
+    a hidden collection) stays the active one after a box select of others, and is not
+    changed unseen.
     """
     if context.mode == "EDIT_MESH":
         objects = list(getattr(context, "objects_in_mode_unique_data", None) or [context.edit_object])
@@ -30,6 +32,8 @@ def target_objects(context):
         active = context.active_object
         if active is not None and active not in objects:
             objects.append(active)
+        view_layer = getattr(context, "view_layer", None)
+        objects = [obj for obj in objects if obj is not None and obj.visible_get(view_layer=view_layer)]
     seen, targets = set(), []
     for obj in objects:
         if obj is None or obj.type != "MESH" or obj.data in seen:

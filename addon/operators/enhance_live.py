@@ -30,6 +30,23 @@ def forget_live_session():
     _session["operator"] = None
 
 
+def cancel_live_session():
+    """Lapis is being disabled: end a running session as Esc would (mesh restored, timer removed).
+    Blender frees the modal handler of an unregistered operator without calling its ``cancel``,
+    which would leave the mesh at the last α without an undo step and, after enabling Lapis
+    again, every button disabled by a session nothing drives."""
+    operator = _session["operator"]
+    if operator is None:
+        return
+    try:
+        operator._stop(bpy.context)
+        operator._restore(bpy.context)
+    except Exception:  # (its meshes or window gone): nothing left to restore
+        pass
+    finally:
+        _session["operator"] = None
+
+
 class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     """Enhance interactively: drag Alpha in the Lapis panel; Enter applies, Esc cancels"""
 

@@ -18,6 +18,10 @@ def lapis_values(obj):
     return {name: values for name, values in zip(VALUE_ATTRIBUTES, read) if values is not None}
 
 
+def _is_point_float(attribute):
+    return attribute is not None and attribute.domain == "POINT" and attribute.data_type == "FLOAT"
+
+
 class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
     """Save the active mesh's Lapis values (curvatures, shape index...) with the vertex positions"""
 
@@ -38,7 +42,9 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         if obj is None or obj.type != "MESH":
             cls.poll_message_set("Select a mesh object")
             return False
-        if obj.mode != "EDIT" and not lapis_values(obj):
+        # (by name and type only: poll runs at every redraw of the legend, and reading the values
+        # costs ~1 ms per 500k vertices and attribute)
+        if obj.mode != "EDIT" and not any(_is_point_float(obj.data.attributes.get(name)) for name in VALUE_ATTRIBUTES):
             cls.poll_message_set("Compute a curvature first")
             return False
         return True
