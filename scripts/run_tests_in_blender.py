@@ -19,16 +19,6 @@ def main():
         print("\nARGS go to pytest (e.g. -k smooth). With the bpy module instead of a Blender binary: "
               "bash scripts/test.sh")
         sys.exit(0)
-    try:
-        import bpy
-
-        binary = bool(bpy.app.binary_path)
-    except ImportError:
-        binary = False
-    if not binary:  # plain Python (or the bpy module): this is Blender's runner, not the module's
-        print("run_tests_in_blender.py: error: run it inside Blender (blender --background --python "
-              "scripts/run_tests_in_blender.py -- ARGS); with the bpy module: bash scripts/test.sh", file=sys.stderr)
-        sys.exit(2)
     args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
     site = os.path.join(REPO_ROOT, ".venv", "blender-site-%d.%d" % sys.version_info[:2])
     sys.path.insert(0, site)
