@@ -14,7 +14,9 @@ import contextlib
 import glob
 import json
 import os
+import re
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -45,10 +47,13 @@ EPILOG = """\
 inputs:
   Files (.obj .ply .stl .blend), folders (their mesh files; with --recursive also
   those of every subfolder, skipping hidden ones) and glob patterns, expanded by
-  the script itself (quote them: 'scans/*.ply', 'scans/**/*.obj').  Files found in
-  subfolders of a folder or glob keep their relative folder under --out
-  (scans/a/x.obj -> OUT/a/x.ply).  Two inputs that would write the same names are
-  a usage error.
+  the script itself (quote them: 'scans/*.ply', 'scans/**/*.obj'), before or after
+  the options.  Files found in subfolders of a folder or glob keep their relative
+  folder under --out (scans/a/x.obj -> OUT/a/x.ply).  A folder or glob leaves out
+  the files in the output folder when that is below it (". -r" and ./out: an
+  earlier run's outputs are not read back).  Two inputs that would write the same
+  names, or an output that would overwrite an input (--out the inputs' own
+  folder), are a usage error.
 
 steps (applied in the order given; each --step calls one Lapis operator):
   curvature[:KIND][,key=value...]   mesh.lapis_curvature
@@ -136,15 +141,22 @@ all or nothing, or each input on its own:
   worker process crashes), and the inputs that succeeded keep theirs.  --jobs N
   runs up to N worker processes, each its own Blender (the same bpy module, or the
   same Blender binary run as blender --background --factory-startup), that take
-  the next input as soon as they are done; --jobs 0 uses one per CPU.  These runs
-  end with a summary table: input, ok or FAILED, vertices, time, and the files
-  written or the one-line error; each failure is also one line on stderr.
+  the next input as soon as they are done; --jobs 0 uses one per CPU (those this
+  process may use) and is independent also when that is one.  These runs end with
+  a summary table: input, ok or FAILED, vertices, time, and the files written or
+  the one-line error; each failure is also one line on stderr, which names the
+  files an earlier run left in the output folder under the failed input's name
+  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-PID-K.EXT) of
+  a run that was killed are removed by the next run that writes to their folder.
+  A closed stdout (| head) stops the progress lines, not the run.
 
 exit codes:
   0  success (every input)
   1  an input is missing, unreadable or has no mesh, an operator refused a mesh
      (for example empty, no faces, NaN coordinates), or an output failed; with
-     --keep-going / --jobs: at least one input failed (the others were written)
+     --keep-going / --jobs: at least one input failed (the others were written).
+     OBJ, PLY and STL files are checked for NaN and infinite coordinates before
+     Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
 
 examples:
@@ -473,13 +485,26 @@ def _step_arg(text):
 
 
 def _jobs_arg(text):
+    """``--jobs N``, kept as given: 0 ("one per CPU") is resolved in :func:`parse_args`, after it
+    has made the run independent whatever the count (see :func:`cpu_count`)."""
     try:
         jobs = int(text)
     except ValueError:
         jobs = -1
     if jobs < 0:
         raise argparse.ArgumentTypeError(f"'{text}' should be a number of processes (0: one per CPU)")
-    return jobs or max(os.cpu_count() or 1, 1)
+    return jobs
+
+
+def cpu_count():
+    """The CPUs this process may run on: its affinity mask (taskset, a container's cpuset) where
+    the system has one, which can be fewer than the machine's (``os.cpu_count``)."""
+    if hasattr(os, "process_cpu_count"):  # Python 3.13: the affinity mask, or PYTHON_CPU_COUNT
+        return max(os.process_cpu_count() or 1, 1)
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):  # no affinity masks here (macOS, Windows)
+        return max(os.cpu_count() or 1, 1)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -543,16 +568,46 @@ def _is_mesh_file(path):
     return os.path.splitext(path)[1].lower() in INPUT_FORMATS and os.path.isfile(path)
 
 
-def _folder_meshes(folder, recursive):
-    """Mesh files in ``folder`` (and its subfolders), sorted, hidden files and folders skipped."""
+def _folder_meshes(folder, recursive, skip=None, skipped=None):
+    """Mesh files in ``folder`` (and its subfolders), sorted, hidden files and folders skipped,
+    and those ``skip(path)`` is true for (added to the list ``skipped``)."""
     found = []
     for root, dirs, files in os.walk(folder):
         dirs[:] = sorted(d for d in dirs if not d.startswith("."))
-        found += [os.path.join(root, f) for f in sorted(files)
-                  if not f.startswith(".") and _is_mesh_file(os.path.join(root, f))]
+        for path in (os.path.join(root, f) for f in sorted(files) if not f.startswith(".")):
+            if not _is_mesh_file(path):
+                continue
+            if skip is not None and skip(path):
+                if skipped is not None:
+                    skipped.append(path)
+                continue
+            found.append(path)
         if not recursive:
             break
     return found
+
+
+def _is_below(path, folder):
+    """True when the real path ``path`` is inside the real path ``folder`` (not ``folder`` itself)."""
+    try:
+        return path != folder and os.path.commonpath([path, folder]) == folder
+    except ValueError:  # another drive (Windows)
+        return False
+
+
+def _output_folder_test(root, out_dir):
+    """For a folder or glob pattern expanded from ``root``: a test true for the files inside the
+    output folder when it is below ``root`` (``lapis_batch.py . -r`` and the default ./out): those
+    are an earlier run's outputs, which a second run would read back as inputs (writing
+    out/out/...). None when the output folder is ``root`` itself or elsewhere: writing beside the
+    inputs is a choice, their files stay inputs, and an output that would overwrite one of them is
+    refused (:func:`planned_mesh_outputs`)."""
+    if out_dir is None:
+        return None
+    out, root = os.path.realpath(out_dir), os.path.realpath(root)
+    if not _is_below(out, root):
+        return None
+    return lambda path: _is_below(os.path.realpath(path), out)
 
 
 def _has_magic(text):
@@ -575,18 +630,26 @@ def _subdir(path, base):
     return "" if rel in ("", ".") or rel.startswith("..") else rel
 
 
-def expand_inputs(items, recursive=False):
+def expand_inputs(items, recursive=False, out_dir=None, skipped=None):
     """Command-line inputs -> [:class:`Input`]: files as given, folders and glob patterns expanded
     (the script's own expansion: no shell needed). Every problem it can see without Blender
     (missing, not a file, unsupported format, unreadable, no match, no mesh file) is recorded
-    in ``Input.problem``; duplicates (the same file twice) are dropped."""
+    in ``Input.problem``; duplicates (the same file twice) are dropped. Folders and patterns
+    leave out the files inside the output folder ``out_dir`` when it is below them (see
+    :func:`_output_folder_test`); those go to the list ``skipped``."""
     expanded = []
+    skipped = [] if skipped is None else skipped
     for item in items:
         if os.path.isdir(item):
-            found = _folder_meshes(item, recursive)
+            in_output = _output_folder_test(item, out_dir)
+            before = len(skipped)
+            found = _folder_meshes(item, recursive, in_output, skipped)
             if not found:
                 hint = ""
-                if not recursive and _folder_meshes(item, True):
+                if len(skipped) > before:
+                    hint = (f"; {len(skipped) - before} in the output folder {out_dir} were left out "
+                            "(an earlier run's outputs): name them to read them")
+                elif not recursive and _folder_meshes(item, True, in_output):
                     hint = "; its subfolders have some: add --recursive"
                 expanded.append(Input(item, "", f"{item}: no mesh files ({' '.join(INPUT_FORMATS)}) in the "
                                                 f"folder{' or its subfolders' if recursive else ''}{hint}"))
@@ -594,15 +657,24 @@ def expand_inputs(items, recursive=False):
         elif _has_magic(item) and not os.path.exists(item):
             matches = sorted(glob.glob(item, recursive=True))
             base = _glob_base(item)
+            in_output = _output_folder_test(base, out_dir)
+            before = len(skipped)
             found = []
             for match in matches:
                 if os.path.isdir(match):
-                    found += _folder_meshes(match, recursive)
+                    found += _folder_meshes(match, recursive, in_output, skipped)
                 elif _is_mesh_file(match) and not os.path.basename(match).startswith("."):
-                    found.append(match)
+                    if in_output is not None and in_output(match):
+                        skipped.append(match)
+                    else:
+                        found.append(match)
             if not found:
-                expanded.append(Input(item, "", f"{item}: no mesh file matches" + (
-                    f" ({len(matches)} other file{'s' if len(matches) != 1 else ''} do)" if matches else "")))
+                if len(skipped) > before:
+                    others = (f" except {len(skipped) - before} in the output folder {out_dir} (an earlier run's "
+                              "outputs): name them to read them")
+                else:
+                    others = f" ({len(matches)} other file{'s' if len(matches) != 1 else ''} do)" if matches else ""
+                expanded.append(Input(item, "", f"{item}: no mesh file matches{others}"))
             expanded += [Input(path, _subdir(path, base)) for path in found]
         else:
             expanded.append(Input(item, "", _file_problem(item)))
@@ -645,6 +717,7 @@ class Plan:
         self.quiet = quiet
         self.jobs = jobs
         self.keep_going = keep_going
+        self.skipped = []         # files of the output folder the expansion left out
 
     @property
     def independent(self):
@@ -679,14 +752,47 @@ def _flatten(lists):
     return seen
 
 
+def _parse_command_line(argv):
+    """Options and inputs in any order ("--out o a.obj --step smooth b.obj"): argparse's
+    parse_intermixed_args. Everything after "--" is an input, also a name starting with "-",
+    which intermixed parsing would take for an option: it is parsed as "./-name" (the same file)
+    and given its own name back."""
+    argv, tail = list(argv), []
+    if "--" in argv:
+        cut = argv.index("--")
+        argv, tail = argv[:cut], argv[cut + 1:]
+    args = build_parser().parse_intermixed_args(
+        argv + [os.path.join(".", item) if item.startswith("-") else item for item in tail])
+    if tail:  # the inputs keep the command line's order: those after "--" come last
+        args.inputs[-len(tail):] = tail
+    return args
+
+
+def planned_mesh_outputs(plan, inp):
+    """The mesh files the run would write for ``inp``, as far as they are known before reading it:
+    <stem>.<label>.<fmt> at each save step and <stem>.<fmt> at the end (or the --out file).
+    (A .blend input with several objects also writes <stem>.<object>.ply.)"""
+    stem, folder = plan.base_name(inp.path), plan.folder(inp)
+    labels = [step.params["label"] for step in plan.steps if step.name == "save"]
+    at_end = not plan.steps or plan.steps[-1].name != "save"
+    if plan.out_file:
+        ext = os.path.splitext(plan.out_file)[1]
+        return [os.path.join(folder, f"{stem}.{label}{ext}") for label in labels] + \
+            ([plan.out_file] if at_end else [])
+    stems = [f"{stem}.{label}" for label in labels] + ([stem] if at_end else [])
+    return [os.path.join(folder, f"{name}.{fmt}") for name in stems for fmt in plan.formats]
+
+
 def parse_args(argv):
     """Command line -> :class:`Plan`. Raises BatchError(code=2) on usage errors."""
-    args = build_parser().parse_args(argv)
+    args = _parse_command_line(argv)
     formats = _flatten(args.formats or [])
     values = _flatten(args.values)
-    inputs = expand_inputs(args.inputs, args.recursive)
     out = args.out
     out_ext = os.path.splitext(out)[1].lower().lstrip(".")
+    # Folders and patterns leave out an earlier run's outputs in the output folder (a folder only).
+    skipped = []
+    inputs = expand_inputs(args.inputs, args.recursive, None if out_ext in OUTPUT_FORMATS else out, skipped)
     out_file = None
     if out_ext in OUTPUT_FORMATS:
         if len(inputs) > 1:
@@ -702,21 +808,35 @@ def parse_args(argv):
                          EXIT_USAGE)
     else:
         out_dir = out
+    # --jobs 0 is "one per CPU", and each input on its own like any --jobs other than 1, also on
+    # a machine (or in a CPU set) of one CPU, where the count alone would say all or nothing.
+    jobs = args.jobs or cpu_count()
     plan = Plan(inputs, args.steps, out_dir, out_file, formats or ["ply"], values, args.quiet,
-                args.jobs, args.keep_going)
+                jobs, args.keep_going or args.jobs != 1)
+    plan.skipped = skipped
     labels = [step.params["label"] for step in plan.steps if step.name == "save"]
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:
         raise BatchError(f"save label '{twice[0]}' used twice", EXIT_USAGE)
     stems = {}
     for inp in plan.inputs:
-        if inp.problem and (_has_magic(inp.path) or os.path.isdir(inp.path)):
-            continue  # a pattern or folder without files: reported, writes nothing
+        if inp.problem:
+            continue  # missing, unreadable, a pattern without files...: it writes nothing, and its
+            # own problem is what to report, not a clash with an input of the same name
         stem = os.path.join(inp.subdir, plan.base_name(inp.path))
         if stem in stems:
             raise BatchError(f"inputs {stems[stem]} and {inp.path} would both write '{stem}.*' to {out_dir}",
                              EXIT_USAGE)
         stems[stem] = inp.path
+    # An output written over an input would lose the original (e.g. --out the inputs' own folder).
+    inputs_by_path = {os.path.realpath(inp.path): inp.path for inp in plan.inputs if not inp.problem}
+    for inp in plan.inputs:
+        for output in [] if inp.problem else planned_mesh_outputs(plan, inp):
+            victim = inputs_by_path.get(os.path.realpath(output))
+            if victim is not None:
+                raise BatchError(f"--out {out} would overwrite the input {victim}"
+                                 + (f" (with {output})" if output != victim else "")
+                                 + f": give another --out {'file' if out_file else 'folder'}", EXIT_USAGE)
     return plan
 
 
@@ -726,6 +846,183 @@ def check_inputs(inputs):
     for inp in inputs:
         if inp.problem:
             raise BatchError(inp.problem)
+
+
+# --------------------------------------------------------------------------- NaN and infinity in mesh files
+
+#: Bytes one of which every non-finite number's text has: each spelling of NaN and infinity
+#: ("nan", "inf", "Infinity", any case) an n, a value too large for float32 (1e39) an exponent.
+_SUSPECT_BYTES = (b"n", b"N", b"e", b"E")
+_SUSPECT = re.compile(rb"[nNeE]")
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def nonfinite_vertices(path):
+    """How many vertices of the OBJ, PLY or STL file ``path`` have a NaN or infinite coordinate
+    (or one too large for Blender's float32), or None when this reader cannot tell (a layout it
+    does not know: the file is then imported unchecked, as before).
+
+    Blender's importers read such coordinates as 0 (5.3 moves the whole vertex to the origin,
+    4.2 zeroes the component), and the operators would then measure the corrupted mesh without
+    a word; a .blend keeps them, and the operators refuse them. Reads only the coordinates,
+    with numpy; at a million vertices (2 million triangles) on the test machine: binary PLY
+    0.02 s, binary STL 0.15 s, ASCII PLY 0.15 s, OBJ 0.25 s (0.65 s written with exponents),
+    ASCII STL (300 MB) 1.4 s, against 0.6-3 s for Blender's import. Text is parsed only where a
+    number could be non-finite.
+    """
+    reader = {".obj": _obj_nonfinite, ".ply": _ply_nonfinite, ".stl": _stl_nonfinite}.get(
+        os.path.splitext(path)[1].lower())
+    if reader is None:
+        return None
+    try:
+        with open(path, "rb") as handle:
+            return reader(handle)
+    except (OSError, ValueError, DeprecationWarning):  # unreadable or malformed: the importer says so
+        return None
+
+
+def _count_nonfinite(xyz, distinct=False):
+    """Rows of ``xyz`` (n x 3) with a coordinate that is not finite in float32; ``distinct``:
+    count equal rows once (STL repeats a vertex in each of its triangles, Blender welds them)."""
+    import numpy as np
+
+    with np.errstate(over="ignore"):  # a float64 1e39 is inf in float32, as Blender reads it
+        xyz = np.ascontiguousarray(xyz, dtype=np.float32)
+    bad = xyz[~np.isfinite(xyz).all(axis=1)]
+    if distinct and len(bad):
+        return len(np.unique(bad.view(np.dtype((np.void, bad.itemsize * 3)))))
+    return len(bad)
+
+
+def _text_nonfinite(rows, distinct=False):
+    """:func:`_count_nonfinite` of texts "x y z ..." (one per vertex); only the rows that could
+    hold a non-finite number (:data:`_SUSPECT`) are parsed, usually none."""
+    import numpy as np
+
+    joined = b"\n".join(rows)
+    if not any(byte in joined for byte in _SUSPECT_BYTES):
+        return 0
+    if joined.count(b"e") + joined.count(b"E") > len(rows):  # written with exponents ("%e"): parse all
+        values = _numbers(joined)  # at once, in the usual case of exactly x, y, z on each row
+        if values is not None and values.size == 3 * len(rows):
+            return _count_nonfinite(values.reshape(-1, 3), distinct)
+    suspects = [row.split()[:3] for row in rows if _SUSPECT.search(row)]
+    if not suspects:
+        return 0
+    xyz = np.array(suspects, dtype=bytes)  # (a row of fewer numbers: ValueError, "cannot tell")
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError("not three coordinates per vertex")
+    return _count_nonfinite(xyz.astype(np.float64), distinct)
+
+
+def _mapped(handle):
+    """The file as a read-only buffer (no copy in memory), or b"" when it is empty."""
+    import mmap
+
+    if os.fstat(handle.fileno()).st_size == 0:
+        return b""
+    return mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
+
+
+def _obj_nonfinite(handle):
+    """OBJ: the "v x y z [w]" lines (not vn, vt, vp)."""
+    data = _mapped(handle)
+    # A pattern that starts with a literal newline is searched fast; the first line on its own.
+    rows = re.findall(rb"\nv[ \t]([^\n]*)", data)
+    first = re.match(rb"v[ \t]([^\n]*)", data)
+    return _text_nonfinite(([first.group(1)] if first else []) + rows)
+
+
+def _ply_nonfinite(handle):
+    """PLY, ASCII or binary: the x, y, z properties of the vertex element. Binary files only when
+    the elements before it (if any) have no list properties, whose size is not known in advance."""
+    import numpy as np
+
+    if handle.readline().strip() != b"ply":
+        return None
+    fmt, elements = None, []  # elements: [name, count, [(property, numpy type or None for a list)]]
+    for line in iter(handle.readline, b""):
+        words = line.decode("ascii", "replace").split()
+        if words[:1] == ["format"] and len(words) > 1:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[:1] == ["property"] and elements and len(words) >= 3:
+            elements[-1][2].append((words[-1], None if words[1] == "list" else _PLY_TYPES.get(words[1])))
+        elif words[:1] == ["end_header"]:
+            break
+    else:
+        return None
+    names = [element[0] for element in elements]
+    if "vertex" not in names:
+        return None
+    k = names.index("vertex")
+    count, properties = elements[k][1], elements[k][2]
+    columns = [name for name, _ in properties]
+    if any(kind is None for _, kind in properties) or not {"x", "y", "z"} <= set(columns):
+        return None
+    if fmt == "ascii":  # one line per element: skip those of the elements before the vertices
+        return _ply_ascii_nonfinite(handle.read(), sum(element[1] for element in elements[:k]), count, columns)
+    endian = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
+    before = [kind for element in elements[:k] for _, kind in element[2]]
+    if endian is None or None in before:
+        return None
+    handle.seek(sum(element[1] * np.dtype([(f"p{i}", kind) for i, (_, kind) in enumerate(element[2])]).itemsize
+                    for element in elements[:k]), os.SEEK_CUR)
+    table = np.fromfile(handle, dtype=np.dtype([(name, endian + kind) for name, kind in properties]), count=count)
+    if len(table) < count:
+        return None
+    return _count_nonfinite(np.column_stack([table["x"], table["y"], table["z"]]))
+
+
+def _numbers(text):
+    """The whitespace-separated numbers of ``text`` as float64, or None if one does not parse."""
+    import warnings
+
+    import numpy as np
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)  # numpy 1.x: text it could not read
+            return np.fromstring(text, sep=" ")
+    except (ValueError, DeprecationWarning):
+        return None
+
+
+def _ply_ascii_nonfinite(data, skip, count, columns):
+    import numpy as np
+
+    ends = np.flatnonzero(np.frombuffer(data, np.uint8) == ord("\n"))
+    if not data.endswith(b"\n"):
+        ends = np.append(ends, len(data))
+    if len(ends) < skip + count or count == 0:
+        return None if count else 0
+    block = data[ends[skip - 1] + 1 if skip else 0:ends[skip + count - 1]]
+    if not any(byte in block for byte in _SUSPECT_BYTES):
+        return 0
+    values = _numbers(block)
+    if values is None or values.size != count * len(columns):
+        return None
+    table = values.reshape(count, len(columns))
+    return _count_nonfinite(table[:, [columns.index(axis) for axis in ("x", "y", "z")]])
+
+
+def _stl_nonfinite(handle):
+    """STL, binary (80-byte header, triangle count, 50-byte triangles) or ASCII ("vertex x y z")."""
+    import numpy as np
+
+    head = handle.read(84)
+    size = os.fstat(handle.fileno()).st_size
+    if len(head) == 84 and 84 + 50 * int.from_bytes(head[80:84], "little") == size:  # binary, even if it
+        # starts with "solid" as some exporters' headers do
+        record = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attributes", "<u2")])
+        triangles = np.fromfile(handle, dtype=record)
+        return _count_nonfinite(triangles["corners"].reshape(-1, 3), distinct=True)
+    if not head.lstrip().lower().startswith(b"solid"):
+        return None
+    return _text_nonfinite(re.findall(rb"vertex[ \t]+([^\n]*)", _mapped(handle)), distinct=True)
 
 
 # --------------------------------------------------------------------------- Blender side
@@ -811,6 +1108,10 @@ class Session:
         """Replace the scene by ``path``'s content; return its mesh objects (selected, first active)."""
         bpy = self.bpy
         ext = os.path.splitext(path)[1].lower()
+        bad = None if ext == ".blend" else nonfinite_vertices(path)
+        if bad:  # (the importer would make them 0: refused like NaN in a .blend, by the operators)
+            raise BatchError(f"{path}: {bad:,} {'vertex' if bad == 1 else 'vertices'} with NaN or infinite "
+                             "coordinates (Blender's importer would read them as 0): fix them first")
         try:
             with _blender_log_to_stdout():
                 if ext == ".blend":
@@ -1159,6 +1460,7 @@ class Outputs:
             if any(os.path.abspath(done) == os.path.abspath(final) for done, _ in self.staged):
                 raise BatchError(f"two outputs would be written to {final}", EXIT_USAGE)
             self._make_folder(folder)
+            remove_dead_temporaries(folder)
             stem, ext = os.path.splitext(name)
             tmp = os.path.join(folder, f".{stem}.lapis-tmp-{os.getpid()}-{len(self.staged)}{ext}")
             self.staged.append((final, tmp))
@@ -1217,6 +1519,47 @@ class Outputs:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
 
 
+#: The name of a staged file, ``.<stem>.lapis-tmp-<pid>-<k><ext>`` (see :class:`Outputs`).
+_TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")
+#: Folders :func:`remove_dead_temporaries` has cleaned in this process.
+_swept = set()
+
+
+def remove_dead_temporaries(folder):
+    """Remove the staged files in ``folder`` of processes that no longer run.
+
+    A --jobs worker that dies is cleaned up after by its parent, but a single process that is
+    killed (SIGKILL, the OOM killer, a power cut) leaves its hidden temporary files behind for
+    good. Their names carry the pid: a file whose process is gone (``os.kill(pid, 0)`` finds no
+    such process) is such a leftover; one of a running process (another run writing here now,
+    or a pid reused since) is left alone. Once per folder and process; POSIX only (on Windows
+    ``os.kill`` would terminate the process instead of probing it).
+    """
+    if os.name != "posix" or folder in _swept:
+        return
+    _swept.add(folder)
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    for name in names:
+        match = _TEMPORARY.fullmatch(name)
+        if match is None or _process_runs(int(match["pid"])):
+            continue
+        with contextlib.suppress(OSError):  # (gone already: another run cleaned it meanwhile)
+            os.remove(os.path.join(folder, name))
+
+
+def _process_runs(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (OSError, OverflowError):  # another user's process (PermissionError), or not a pid we can ask about
+        return True
+    return True
+
+
 def _test_crash_hook(name):
     """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
     staging an output whose file name starts with the prefix, to test the parent's clean-up;
@@ -1245,6 +1588,10 @@ def _open_session(plan, log):
 
 def run(plan):
     """Run the plan; returns the exit code (raises BatchError for a failed all-or-nothing run)."""
+    if plan.skipped:
+        n = len(plan.skipped)
+        _logger(plan)(f"lapis: left out {n} mesh file{'s' if n != 1 else ''} in the output folder {plan.out_dir} "
+                      "(an earlier run's outputs; name them to read them)")
     if plan.independent:
         return run_independent(plan)
     return run_transaction(plan)
@@ -1304,6 +1651,9 @@ def run_independent(plan):
                 _report_done(log, i, records, len(records))
         finally:
             session.close()
+    for inp, record in zip(plan.inputs, records):
+        if record["status"] != "ok":
+            record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp)
     failed = [r for r in records if r["status"] != "ok"]
     print(summary_table(records, plan.out_dir), flush=True)
     print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
@@ -1313,6 +1663,40 @@ def run_independent(plan):
     for record in failed:
         print(f"lapis_batch: error: {record['error']}", file=sys.stderr, flush=True)
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def earlier_outputs(plan, inp):
+    """Files in the output folder named as ``inp``'s outputs are (<stem>.*, .ply .obj .blend .npy
+    .csv) for a failed input: this run wrote none for it, so they are an earlier run's.
+
+    Not those of another input of this run whose stem extends this one's (<stem>.x.ply is input
+    <stem>.x's). They are listed, not removed: they may be wanted (a good result of yesterday).
+    """
+    if _has_magic(inp.path) or os.path.isdir(inp.path):
+        return []  # a pattern or folder without mesh files: no outputs of its own
+    folder, stem = plan.folder(inp), plan.base_name(inp.path)
+    others = [plan.base_name(other.path) + "." for other in plan.inputs
+              if other is not inp and plan.folder(other) == folder and not _has_magic(other.path)
+              and plan.base_name(other.path).startswith(stem + ".")]
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return []
+    extensions = {f".{ext}" for ext in OUTPUT_FORMATS + VALUE_FORMATS}
+    return sorted(name for name in names
+                  if name.startswith(stem + ".") and os.path.splitext(name)[1].lower() in extensions
+                  and not any(name.startswith(other) for other in others)
+                  and os.path.isfile(os.path.join(folder, name)))
+
+
+def _earlier_outputs_note(plan, inp):
+    """" (an earlier run's b.ply, b.csv are still in out/)", or "" (see :func:`earlier_outputs`)."""
+    names = earlier_outputs(plan, inp)
+    if not names:
+        return ""
+    shown = ", ".join(names) if len(names) <= 4 else f"{', '.join(names[:3])} and {len(names) - 3} more"
+    where = os.path.join(plan.folder(inp), "")  # "out/"
+    return f" (an earlier run's {shown} {'is' if len(names) == 1 else 'are'} still in {where})"
 
 
 def _report_done(log, i, records, total):
@@ -1550,6 +1934,68 @@ def worker_main(job_dir):
 
 # --------------------------------------------------------------------------- main
 
+#: The relay between this process (and its --jobs workers) and a stdout pipe (see _relay_stdout).
+_RELAY = """\
+import os, signal
+signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C and SIGTERM are for the run, which still has
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # lines to send: the relay ends when the run closes the pipe
+reader_gone = False
+while True:
+    data = os.read(0, 65536)
+    if not data:
+        break
+    while data and not reader_gone:
+        try:
+            data = data[os.write(1, data):]
+        except BrokenPipeError:
+            reader_gone = True  # (from now on only drain)
+raise SystemExit(3 if reader_gone else 0)
+"""
+
+
+def _relay_stdout():
+    """When stdout is a pipe, put a relay process between it and this process; returns the relay or None.
+
+    A reader that goes away (``lapis_batch.py ... | head -1``) must stop the printing, not the run.
+    Python would raise BrokenPipeError at the next progress line, and Blender 5's importers and
+    exporters, which print with C++ ``fmt``, abort the whole process (SIGABRT, nothing written).
+    The relay copies everything written to file descriptor 1 (this script's lines, Blender's, the
+    workers') to the real stdout; once that fails it just drains, so no writer here ever sees the
+    closed pipe. Errors go to stderr as always, and the exit code is the run's.
+    """
+    try:
+        mode = os.fstat(1).st_mode
+        if not (stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode)):
+            return None  # a terminal or a file: nothing can close under us
+        if not os.path.basename(sys.executable).lower().startswith("python"):
+            return None  # (a relay that cannot start would close the pipe itself)
+        sys.stdout.flush()
+        relay = subprocess.Popen([sys.executable, "-I", "-S", "-c", _RELAY], stdin=subprocess.PIPE,
+                                 stderr=subprocess.DEVNULL)
+    except (OSError, ValueError):
+        return None  # (no relay: printing to a closed pipe fails as it did before)
+    relay.real_stdout = os.dup(1)
+    os.dup2(relay.stdin.fileno(), 1)
+    relay.stdin.close()
+    return relay
+
+
+def _end_relay(relay):
+    """Let the relay pass on the rest and finish, then give this process its stdout back (or
+    /dev/null once the reader has gone: Blender's own messages at exit could abort it there)."""
+    sys.stdout.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)  # this process's last end of the relay's pipe: the relay reads to the end
+    os.close(devnull)
+    try:
+        reader_gone = relay.wait(60) != 0
+    except subprocess.TimeoutExpired:  # a reader that does not read (a paused pager): it goes on alone
+        reader_gone = True
+    if not reader_gone:
+        os.dup2(relay.real_stdout, 1)
+    os.close(relay.real_stdout)
+
+
 def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     if argv is None:
@@ -1585,8 +2031,11 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    relay = None if WORKER_FLAG in sys.argv else _relay_stdout()  # (a worker writes to its parent's)
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()
+    if relay is not None:
+        _end_relay(relay)
     if code:
         sys.exit(code)

@@ -8,6 +8,7 @@ so the file tests whichever bpy the suite runs under; it skips cleanly without b
 import glob
 import importlib.util
 import os
+import shutil
 import signal
 import struct
 import subprocess
@@ -102,6 +103,36 @@ def write_stl(path, V, F):
         f.write(b"\0" * 80 + struct.pack("<I", len(F)))
         for tri in F:
             f.write(struct.pack("<12fH", 0, 0, 0, *V[tri].reshape(-1), 0))
+
+
+def write_ply_binary(path, V, F, endian="<", before=()):
+    """A binary PLY; ``before``: (name, rows) elements of one float property ahead of the vertices."""
+    kind = {"<": "little", ">": "big"}[endian]
+    with open(path, "wb") as f:
+        f.write(f"ply\nformat binary_{kind}_endian 1.0\ncomment made by test_batch\n".encode())
+        for name, rows in before:
+            f.write(f"element {name} {len(rows)}\nproperty double value\n".encode())
+        f.write(f"element vertex {len(V)}\nproperty float x\nproperty float y\nproperty float z\n"
+                f"property uchar flags\nelement face {len(F)}\nproperty list uchar int vertex_indices\n"
+                "end_header\n".encode())
+        for _, rows in before:
+            f.write(np.asarray(rows, dtype=endian + "f8").tobytes())
+        table = np.zeros(len(V), dtype=[("xyz", endian + "f4", 3), ("flags", "u1")])
+        table["xyz"] = V
+        f.write(table.tobytes())
+        faces = np.zeros(len(F), dtype=[("n", "u1"), ("corners", endian + "i4", 3)])
+        faces["n"], faces["corners"] = 3, F
+        f.write(faces.tobytes())
+
+
+def write_stl_ascii(path, V, F):
+    with open(path, "w") as f:
+        f.write("solid test\n")
+        for tri in F:
+            f.write("  facet normal 0 0 0\n    outer loop\n")
+            f.writelines(f"      vertex {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in V[tri])
+            f.write("    endloop\n  endfacet\n")
+        f.write("endsolid test\n")
 
 
 def read_ply(path):
@@ -334,7 +365,6 @@ def test_parse_outputs():
     (["a.obj", "--out", "x.ply", "--format", "obj"], "is a .ply file but --format asks for obj"),
     (["a.obj", "--out", "x.stl"], "cannot write .stl"),
     (["a.obj", "--step", "save:x", "--step", "save:x"], "save label 'x' used twice"),
-    (["a/m.obj", "b/m.ply"], "would both write 'm.*'"),
     (["a.obj", "--jobs", "-1"], "--jobs: '-1' should be a number of processes"),
     (["a.obj", "--jobs", "many"], "--jobs: 'many' should be"),
 ])
@@ -343,6 +373,110 @@ def test_parse_args_errors(argv, fragment):
         parse_args(argv)
     assert error.value.code == EXIT_USAGE
     assert fragment in str(error.value)
+
+
+def test_inputs_that_would_write_the_same_names(tmp_path):
+    for rel in ("a/m.obj", "b/m.ply", "good.obj"):
+        (tmp_path / rel).parent.mkdir(exist_ok=True)
+        (tmp_path / rel).write_text("x")
+    with pytest.raises(BatchError, match="would both write 'm.*'") as error:
+        parse_args([str(tmp_path / "a" / "m.obj"), str(tmp_path / "b" / "m.ply")])
+    assert error.value.code == EXIT_USAGE
+    # An input with a problem writes nothing: its problem is reported, not a clash with its namesake.
+    plan = parse_args([str(tmp_path / "good.obj"), str(tmp_path / "good.ply")])
+    assert [i.problem for i in plan.inputs] == [None, f"{tmp_path / 'good.ply'}: no such file"]
+
+
+def test_a_missing_file_is_reported_as_missing_not_as_a_name_clash(tmp_path, inputs):
+    (tmp_path / "good.obj").write_text((inputs / "ball.obj").read_text())
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "good.obj", tmp_path / "good.ply", "--out", out, "--step", "curvature")
+    assert_failed(proc, EXIT_FAILED, f"{tmp_path / 'good.ply'}: no such file")
+    assert no_files(out)
+
+
+def test_inputs_may_come_after_options():
+    plan = parse_args(["--out", "o", "good.obj", "--step", "smooth", "other.obj", "-k", "third.ply"])
+    assert [i.path for i in plan.inputs] == ["good.obj", "other.obj", "third.ply"]
+    assert ([s.name for s in plan.steps], plan.out_dir, plan.keep_going) == (["smooth"], "o", True)
+    # After "--" every argument is an input, also one that looks like an option.
+    plan = parse_args(["a.obj", "--step", "smooth", "--", "-b.obj", "--out"])
+    assert [i.path for i in plan.inputs] == ["a.obj", "-b.obj", "--out"] and plan.out_dir == "out"
+    assert plan.inputs[1].problem == "-b.obj: no such file"
+    with pytest.raises(BatchError, match="the following arguments are required: INPUT"):
+        parse_args(["--step", "smooth"])
+    with pytest.raises(BatchError, match="unrecognized arguments: --bogus"):
+        parse_args(["a.obj", "--bogus", "b.obj"])
+
+
+def test_jobs_0_keeps_going_on_one_cpu_too(monkeypatch):
+    """--jobs 0 is "one per CPU" and each input on its own, also where that is one CPU (it was all
+    or nothing there, as the count alone said); the count is the CPUs this process may use."""
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    monkeypatch.setattr(os, "process_cpu_count", lambda: 1, raising=False)
+    plan = parse_args(["a.obj", "b.obj", "--jobs", "0"])
+    assert (plan.jobs, plan.independent) == (1, True)
+    assert not parse_args(["a.obj", "b.obj", "--jobs", "1"]).independent
+    # A CPU set of 3 on a machine of 64 (taskset, a container): 3 workers, not 64.
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {4, 5, 6}, raising=False)
+    monkeypatch.delattr(os, "process_cpu_count", raising=False)  # (Python 3.13 has it; 3.11 does not)
+    assert parse_args(["a.obj", "--jobs", "0"]).jobs == 3
+
+
+def test_folders_and_globs_leave_out_the_output_folder_below_them(tmp_path, monkeypatch):
+    for rel in ("a.obj", "sub/b.ply", "out/a.ply", "out/sub/b.ply", "res/c.ply"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("x")
+    monkeypatch.chdir(tmp_path)
+    paths = lambda plan: [i.path for i in plan.inputs]  # noqa: E731
+    plan = parse_args([".", "-r"])  # the default --out ./out, as a second run finds it
+    assert paths(plan) == ["./a.obj", "./res/c.ply", "./sub/b.ply"]
+    assert plan.skipped == ["./out/a.ply", "./out/sub/b.ply"]
+    assert paths(parse_args(["**/*.ply"])) == ["res/c.ply", "sub/b.ply"]
+    assert paths(parse_args(["**/*.ply", "--out", str(tmp_path / "res")])) == ["out/a.ply", "out/sub/b.ply",
+                                                                              "sub/b.ply"]
+    [only] = parse_args(["out", "-r", "--out", "out/sub"]).inputs
+    assert only.problem is None and only.path == "out/a.ply"
+    # Named files are read wherever they are. An output folder that is the folder itself (or above
+    # it) holds no earlier run's outputs of it: its files are inputs (and an output that would
+    # overwrite one is refused, see below).
+    assert paths(parse_args(["out/a.ply", "-o", "elsewhere"])) == ["out/a.ply"]
+    assert paths(parse_args(["res", "--out", "res", "--format", "obj"])) == ["res/c.ply"]
+    assert paths(parse_args(["out/sub", "--out", "out"])) == ["out/sub/b.ply"]
+    # Nothing else there: the problem says what was left out.
+    (tmp_path / "out" / "sub" / "b.ply").unlink()
+    (tmp_path / "out" / "a.ply").rename(tmp_path / "out" / "sub" / "a.ply")
+    [folder] = parse_args(["out", "-r", "--out", "out/sub"]).inputs
+    assert folder.problem == ("out: no mesh files (.obj .ply .stl .blend) in the folder or its subfolders; 1 in "
+                              "the output folder out/sub were left out (an earlier run's outputs): name them to "
+                              "read them")
+    [pattern] = parse_args(["out/**/*.ply", "--out", "out/sub"]).inputs
+    assert pattern.problem == ("out/**/*.ply: no mesh file matches except 1 in the output folder out/sub (an "
+                               "earlier run's outputs): name them to read them")
+
+
+@pytest.mark.parametrize("argv, victim", [
+    (["{d}", "--out", "{d}"], "{d}/a.ply"),                                     # the folder itself
+    (["{d}/a.ply", "--out", "{d}/a.ply"], "{d}/a.ply"),                          # --out FILE
+    (["{d}/b.obj", "--out", "{d}", "--step", "smooth", "--format", "ply,obj"], "{d}/b.obj"),
+    (["{d}/b.obj", "{d}/b.x.ply", "--out", "{d}", "--step", "smooth", "--step", "save:x"],
+     "{d}/b.x.ply"),                                                             # b.obj's save:x
+    (["{d}/b.obj", "--out", "{d}/b.obj.ply"], None),                             # not the input itself
+])
+def test_an_output_that_would_overwrite_an_input_is_refused(tmp_path, argv, victim):
+    for name in ("a.ply", "b.obj", "b.x.ply"):
+        (tmp_path / name).write_text("x")
+    argv = [a.format(d=tmp_path) for a in argv]
+    if victim is None:
+        assert parse_args(argv).out_file == str(tmp_path / "b.obj.ply")
+        return
+    with pytest.raises(BatchError) as error:
+        parse_args(argv)
+    assert error.value.code == EXIT_USAGE
+    assert f"would overwrite the input {victim.format(d=tmp_path)}" in str(error.value)
+    assert "give another --out" in str(error.value)
 
 
 def test_main_usage_error_in_process(capsys, tmp_path):
@@ -913,3 +1047,206 @@ def test_quiet_prints_nothing_and_a_lapis_ply_read_back_drops_its_stale_colours(
     assert again.returncode == 0, again.stderr
     names = read_ply(tmp_path / "b" / "ball.ply").dtype.names
     assert not any(name.startswith("mean_curvature") for name in names), names
+
+
+# --------------------------------------------------------------------------- reruns, overwrites, pipes, NaN in files
+
+@needs_bpy
+def test_a_second_run_does_not_read_the_first_runs_outputs(tmp_path, inputs):
+    """cd d; lapis_batch.py . -r, twice: the second run reads a.obj, not ./out/a.ply as well."""
+    (tmp_path / "a.obj").write_text((inputs / "ball.obj").read_text())
+    for run in (1, 2):
+        proc = run_batch(".", "-r", "--step", "curvature", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+    assert listing(tmp_path / "out") == ["a.ply"]  # no out/out/a.ply
+    assert "lapis: left out 1 mesh file in the output folder out (an earlier run's outputs; " in proc.stdout
+
+
+@needs_bpy
+def test_an_input_is_not_overwritten_by_its_result(tmp_path, inputs):
+    folder = tmp_path / "inplace"
+    folder.mkdir()
+    original = (inputs / "ball.ply").read_bytes()
+    (folder / "a.ply").write_bytes(original)
+    proc = run_batch(folder, "--out", folder, "--step", "smooth")
+    assert_failed(proc, EXIT_USAGE, f"--out {folder} would overwrite the input {folder / 'a.ply'}: "
+                                    "give another --out folder")
+    assert os.listdir(folder) == ["a.ply"] and (folder / "a.ply").read_bytes() == original
+
+
+@needs_bpy
+@pytest.mark.skipif(not shutil.which("taskset"), reason="no taskset")
+def test_jobs_0_on_one_cpu_keeps_going(tmp_path, inputs):
+    """One CPU, as a machine (PYTHON_CPU_COUNT, Python 3.13) or a CPU set (taskset) has it."""
+    out = tmp_path / "out"
+    proc = subprocess.run(["taskset", "-c", "0", sys.executable, SCRIPT, str(inputs / "nothing.obj"),
+                           str(inputs / "ball.obj"), "--jobs", "0", "--out", str(out), "--step", "curvature"],
+                          capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHON_CPU_COUNT="1"))
+    assert proc.returncode == EXIT_FAILED, proc.stderr
+    assert os.listdir(out) == ["ball.ply"]  # not all or nothing
+    assert "lapis: 1 ok, 1 FAILED, 1 files written in " in proc.stdout and "(1 process)" in proc.stdout
+
+
+def run_batch_without_reader(*args):
+    """run_batch with a stdout pipe nobody reads (closed before the run starts): every write fails."""
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run([sys.executable, SCRIPT, *map(str, args)], stdout=write, stderr=subprocess.PIPE,
+                              text=True, timeout=300)
+    finally:
+        os.close(write)
+    proc.stdout = ""
+    return proc
+
+
+@needs_bpy
+@pytest.mark.parametrize("options", [[], ["--jobs", "2"]], ids=["one process", "jobs"])
+def test_a_closed_stdout_stops_the_printing_not_the_run(tmp_path, inputs, options):
+    """lapis_batch.py a.obj b.obj ... | head -1: once the reader is gone, the progress and summary
+    go nowhere (Python raised BrokenPipeError, Blender 5's importers aborted the process); the files
+    are written, errors still reach stderr, the exit code is the run's."""
+    out = tmp_path / "out"
+    proc = run_batch_without_reader(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv",
+                                    "--format", "ply,obj", *options, "--step", "smooth:iterations=1",
+                                    "--step", "curvature")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert listing(out) == ["ball.csv", "ball.obj", "ball.ply", "torus.csv", "torus.obj", "torus.ply"]
+    proc = run_batch_without_reader(inputs / "ball.obj", inputs / "loose.obj", "--out", tmp_path / "out2", *options,
+                                    "--step", "smooth")
+    assert_failed(proc, EXIT_FAILED, "'loose' has no faces")
+
+
+@needs_bpy
+def test_keep_going_names_the_files_an_earlier_run_left_for_a_failed_input(tmp_path, inputs):
+    src, out = tmp_path / "src", tmp_path / "out"
+    src.mkdir()
+    out.mkdir()
+    for name in ("a.obj", "b.x.obj"):
+        (src / name).write_text((inputs / "ball.obj").read_text())
+    (src / "b.obj").write_text("# no geometry: fails this time\n")
+    earlier = ["b.ply", "b.csv", "b.before.ply", "b.x.ply", "b.x.csv", "a.ply", "b.notes.txt", "bb.ply"]
+    for name in earlier:
+        (out / name).write_text("an earlier run's")
+    proc = run_batch(src / "a.obj", src / "b.obj", src / "b.x.obj", "-k", "--out", out, "--values", "csv",
+                     "--step", "curvature")
+    assert proc.returncode == EXIT_FAILED, proc.stderr
+    # b.x.* are input b.x's (written again now), b.notes.txt and bb.ply no output of b's.
+    note = f"(an earlier run's b.before.ply, b.csv, b.ply are still in {out}{os.sep})"
+    assert_failed(proc, EXIT_FAILED, f"{src / 'b.obj'}: no mesh object {note}")
+    row = next(line for line in proc.stdout.splitlines() if line.startswith(f"  {src / 'b.obj'} "))
+    assert "FAILED" in row and row.endswith(note)
+    assert all((out / name).exists() for name in earlier)  # listed, not removed
+    assert (out / "b.ply").read_text() == "an earlier run's"
+
+
+@needs_bpy
+def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "ball.obj", "--out", out, "--values", "csv", "--step", "curvature",
+                     env={"LAPIS_BATCH_TEST_CRASH": "ball.csv"})
+    assert proc.returncode == -signal.SIGKILL
+    [ply, csv] = sorted(os.listdir(out), key=lambda name: name.endswith(".csv"))
+    assert ply.startswith(".ball.lapis-tmp-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
+    dead = ply.split("-")[2]
+    (out / "sub").mkdir()
+    others = [f".ball.lapis-tmp-{os.getpid()}-0.ply",  # a run that is still writing (this process)
+              f"ball.lapis-tmp-{dead}-0.ply", f".ball.lapis-tmp-{dead}-x.ply", f".ball.lapis-tmp-{dead}.ply",
+              f".ball.lapis-tmp-{dead}-0.ply.keep", "sub/" + ply]  # other names, another folder
+    for name in others:
+        (out / name).write_text("x")
+    proc = run_batch(inputs / "ball.obj", "--out", out, "--values", "csv", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert listing(out) == sorted(["ball.csv", "ball.ply"] + others)
+
+
+NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"
+
+
+def broken_sphere():
+    """The sphere with one NaN and one infinite coordinate, in two vertices."""
+    V, F = sphere()
+    V[5, 0], V[9, 2] = np.nan, np.inf
+    return V, F
+
+
+NONFINITE_WRITERS = {
+    "obj": lambda p, V, F: write_obj(p, V, F),
+    "ply ascii": lambda p, V, F: write_ply_ascii(p, V, F),
+    "ply little-endian": lambda p, V, F: write_ply_binary(p, V, F, "<"),
+    "ply big-endian": lambda p, V, F: write_ply_binary(p, V, F, ">"),
+    "stl binary": lambda p, V, F: write_stl(p, V, F),
+    "stl ascii": lambda p, V, F: write_stl_ascii(p, V, F),
+}
+
+
+@pytest.mark.parametrize("kind", NONFINITE_WRITERS)
+def test_nonfinite_vertices_in_each_format(tmp_path, kind):
+    path = tmp_path / f"mesh.{kind.split()[0]}"
+    NONFINITE_WRITERS[kind](path, *sphere())
+    assert lapis_batch.nonfinite_vertices(str(path)) == 0
+    NONFINITE_WRITERS[kind](path, *broken_sphere())
+    assert lapis_batch.nonfinite_vertices(str(path)) == 2  # (STL: each once, not once per triangle)
+
+
+def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
+    V, F = sphere()
+    scan = lambda name: lapis_batch.nonfinite_vertices(str(tmp_path / name))  # noqa: E731
+    lines = ["v 1 2 3", "vn nan 0 1", "vt inf 0", "# inf nan", "o nan_and_infinity", "v NaN 0 0", "v 0 -Infinity 0",
+             "v 1e39 0 0", "v 0 0 -1E+400", "v 3.4e38 1e-300 -2.5e3", "v 1 2 3 nan", "f 1 2 3"]
+    (tmp_path / "spellings.obj").write_text("\n".join(lines) + "\n")
+    assert scan("spellings.obj") == 4  # too large for float32 is infinite too; a 4th number (w) is no coordinate
+    (tmp_path / "first.obj").write_text("v nan 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nf 1 2 3\r\n")
+    assert scan("first.obj") == 1
+    exponents = V.copy()
+    exponents[7] = np.nan
+    with open(tmp_path / "exponents.obj", "w") as f:
+        f.writelines(f"v {x:.6e} {y:.6e} {z:.6e}\n" for x, y, z in exponents)
+    assert scan("exponents.obj") == 1
+    # Fixed-size elements ahead of the vertices are skipped over.
+    write_ply_binary(tmp_path / "before.ply", *broken_sphere(), before=[("camera", [1.0, np.nan]), ("tag", [2.0])])
+    assert scan("before.ply") == 2
+    ascii_before = (tmp_path / "ball.ply")
+    write_ply_ascii(ascii_before, *broken_sphere())
+    text = ascii_before.read_text().replace("element vertex", "element camera 1\nproperty float nan\nelement vertex")
+    (tmp_path / "before_ascii.ply").write_text(text.replace("end_header\n", "end_header\nnan\n"))
+    assert scan("before_ascii.ply") == 2
+    # Layouts this reader does not know: no answer (the import goes ahead unchecked), never a false alarm.
+    header = "ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list uchar int vertex_indices\n"
+    (tmp_path / "list_first.ply").write_bytes((header + "element vertex 1\nproperty float x\nproperty float y\n"
+                                              "property float z\nend_header\n").encode() + bytes(25))
+    assert scan("list_first.ply") is None
+    (tmp_path / "no_z.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n"
+                                       "property float y\nend_header\nnan 0\n")
+    assert scan("no_z.ply") is None
+    (tmp_path / "short.ply").write_bytes(b"ply\nformat binary_big_endian 1.0\nelement vertex 9\nproperty float x\n"
+                                         b"property float y\nproperty float z\nend_header\n" + bytes(12))
+    assert scan("short.ply") is None
+    (tmp_path / "garbage.ply").write_bytes(b"not a ply file\n" + bytes(range(256)))
+    assert scan("garbage.ply") is None
+    (tmp_path / "odd.stl").write_bytes(b"\0" * 80 + struct.pack("<I", 5) + bytes(10))
+    assert scan("odd.stl") is None
+    (tmp_path / "empty.obj").write_text("")
+    assert scan("empty.obj") == 0
+
+
+def test_nonfinite_vertices_no_false_alarm_on_the_data_files():
+    for path in sorted(glob.glob(os.path.join(REPO_ROOT, "data", "*"))):
+        if path.endswith((".obj", ".ply", ".stl")):
+            assert lapis_batch.nonfinite_vertices(path) == 0, path
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind", NONFINITE_WRITERS)
+def test_nan_coordinates_in_a_mesh_file_are_refused(tmp_path, inputs, kind):
+    """Blender's importers would make them 0, and the run would measure a corrupted mesh."""
+    path = tmp_path / f"broken.{kind.split()[0]}"
+    NONFINITE_WRITERS[kind](path, *broken_sphere())
+    out = tmp_path / "out"
+    proc = run_batch(path, "--out", out, "--step", "curvature")
+    assert_failed(proc, EXIT_FAILED, f"{path}: {NONFINITE}")
+    assert no_files(out)
+    if kind == "obj":  # with --keep-going: FAILED, and the others are written
+        proc = run_batch(inputs / "ball.ply", path, "-k", "--out", out, "--step", "curvature")
+        assert_failed(proc, EXIT_FAILED, f"{path}: {NONFINITE}")
+        assert os.listdir(out) == ["ball.ply"] and "lapis: 1 ok, 1 FAILED" in proc.stdout
