@@ -172,12 +172,14 @@ examples:
       --step reload --step enhance:cotan,iterations=10,alpha=2 --step curvature:mean \\
       --step save:enhanced
 
-  # Figure 7: enhance, smooth 3x uniform, enhance, then the mean curvature
+  # Figure 7 as pictured: 3 x (enhance, then 2 uniform iterations), then the mean curvature
   python scripts/lapis_batch.py data/max_nice.obj --out out/fig7 --format ply,blend \\
-      --step enhance --step smooth:uniform,iterations=3 --step enhance --step curvature:mean
+      --step enhance --step smooth:uniform,iterations=2 --step enhance \\
+      --step smooth:uniform,iterations=2 --step enhance --step smooth:uniform,iterations=2 \\
+      --step curvature:mean
   # ... or as one step that also checks the repair, then the shape index
   python scripts/lapis_batch.py data/max_nice.obj --out out/fig7 \\
-      --step repair:rounds=2,alpha=2,repair_iterations=3 --step principal:shape_index
+      --step repair:rounds=3,alpha=2,repair_iterations=2 --step principal:shape_index
 
   # Figure 5: 10 Laplace-Beltrami iterations on the open face scan, written as one OBJ
   python scripts/lapis_batch.py data/face_scan_neutral.ply --out out/face_smooth.obj \\
