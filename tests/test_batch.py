@@ -518,7 +518,8 @@ def test_help_documents_steps_examples_and_exit_codes(capsys):
     for fragment in ("curvature[:KIND]", "smooth[:METHOD]", "enhance[:METHOD]", "save:LABEL", "reload",
                      "principal[:DISPLAY]", "enhance_repair[:METHOD]", "use_evaluated", "--jobs N", "--recursive",
                      "--keep-going", "all or nothing, or each input on its own:", "summary table", "glob",
-                     "exit codes:", "examples:", "--step enhance --step smooth:uniform,iterations=3 --step enhance",
+                     "exit codes:", "examples:", "--step enhance --step smooth:uniform,iterations=2 --step enhance",
+                     "--step repair:rounds=3,alpha=2,repair_iterations=2",
                      "blender --background --python scripts/lapis_batch.py --"):
         assert fragment in text
 
