@@ -116,7 +116,8 @@ outputs:
   --out DIR writes DIR/<input name>.<format> for each --format at the end of the
   pipeline (unless its last step is a save step), and DIR/<input name>.LABEL.*
   at each save:LABEL step.  A .blend input contributes every mesh object of its
-  active view layer (hidden ones are unhidden); when it holds several, each gets
+  active view layer (hidden ones, and hidden collections, are shown; excluded
+  collections stay out); when it holds several, each gets
   its own PLY and value files, <name>.<object>.* (objects whose names give the same file
   name are numbered: <name>.Ball_A.*, <name>.Ball_A-2.*).  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
@@ -1084,6 +1085,18 @@ def _ancestors(obj):
         parent = parent.parent
 
 
+def _show_collections(layer_collection):
+    """Show every collection of a view layer (its eye and monitor icons): a hidden collection's
+    objects are neither visible nor selectable, so the operators would not see them. Excluded
+    collections stay excluded (their objects are not in the view layer)."""
+    layer_collection.hide_viewport = False
+    layer_collection.collection.hide_viewport = False
+    layer_collection.collection.hide_select = False
+    for child in layer_collection.children:
+        if not child.exclude:
+            _show_collections(child)
+
+
 class Session:
     """Blender work for one process: load, run steps, write. Imports bpy only when created."""
 
@@ -1138,8 +1151,10 @@ class Session:
             raise BatchError(f"{path}: the mesh is empty (no vertices)")
         for obj in context.view_layer.objects:
             obj.select_set(False)
+        _show_collections(context.view_layer.layer_collection)  # (their objects cannot be selected)
         for obj in objects:
             obj.hide_viewport = False
+            obj.hide_select = False
             obj.hide_set(False)
             obj.select_set(True)
         context.view_layer.objects.active = objects[0]

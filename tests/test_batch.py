@@ -200,6 +200,19 @@ BLEND_FIXTURES = textwrap.dedent("""
         bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1, location=(x, 0.0, 0.0))
         bpy.context.object.name = name
     bpy.ops.wm.save_as_mainfile(filepath=folder + "/names.blend")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0)
+    bpy.context.object.name = "Shown"
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0, location=(4.0, 0.0, 0.0))
+    away = bpy.context.object
+    away.name = "InHiddenCollection"
+    collection = bpy.data.collections.new("Hidden")
+    bpy.context.scene.collection.children.link(collection)
+    for owner in list(away.users_collection):
+        owner.objects.unlink(away)
+    collection.objects.link(away)
+    bpy.context.view_layer.layer_collection.children["Hidden"].hide_viewport = True  # its eye icon
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/collections.blend")
 """)
 
 
@@ -747,6 +760,18 @@ def test_end_to_end_blend_all_meshes_and_every_output_format(tmp_path, inputs):
     values = np.load(tmp_path / "again" / "scene.Box.mean_curvature_uniform.npy")
     csv = np.genfromtxt(out / "scene.Box.csv", delimiter=",", names=True)
     np.testing.assert_allclose(values, csv["mean_curvature_uniform"], rtol=1e-6)
+
+
+@needs_bpy
+def test_blend_objects_of_a_hidden_collection_are_processed_too(tmp_path, inputs):
+    # The script selects every mesh of the file: shown or not, each is meant.
+    out = tmp_path / "collections"
+    proc = run_batch(inputs / "collections.blend", "--out", out, "--step", "smooth:uniform,iterations=5")
+    assert proc.returncode == 0, proc.stderr
+    for name, centre in (("Shown", 0.0), ("InHiddenCollection", 4.0)):
+        ply = read_ply(out / f"collections.{name}.ply")
+        radius = np.linalg.norm(np.column_stack([ply["x"] - centre, ply["y"], ply["z"]]), axis=1)
+        assert radius.max() < 0.99, name  # smoothed inwards
 
 
 @needs_bpy

@@ -92,6 +92,11 @@ def test_a_hidden_active_object_is_left_alone(scene, hide):
     assert not np.array_equal(positions(shown), V + 3.0)
     shown.select_set(False)
     assert not bpy.ops.mesh.lapis_smooth.poll()  # only the hidden one: nothing to act on
+    # Selected, it is meant, shown or not (a script's selection, a batch run over a .blend's hidden
+    # collections, a context override).
+    with bpy.context.temp_override(active_object=hidden, selected_objects=[hidden]):
+        assert run(bpy.ops.mesh.lapis_smooth, method="UNIFORM") == {"FINISHED"}
+    assert not np.array_equal(positions(hidden), before)
 
 
 def test_huge_alpha_and_iterations_stay_finite(scene, capfd):

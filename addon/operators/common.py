@@ -20,20 +20,19 @@ __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARAT
 def target_objects(context):
     """Mesh objects to act on, one per mesh data-block.
 
-    Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh
-    object and the active one, if they are visible: a hidden object (H, the eye or monitor icon,
-    a hidden collection) stays the active one after a box select of others, and is not
-    changed unseen.
+    Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh object, and the active
+    one when it is visible: hiding an object (H, the eye or monitor icon, a hidden collection)
+    deselects it but leaves it active after a box select of others, and it is not changed unseen.
+    Selected objects count whether shown or not (a script's selection, a context override, a
+    batch run over a file's hidden collections).
     """
     if context.mode == "EDIT_MESH":
         objects = list(getattr(context, "objects_in_mode_unique_data", None) or [context.edit_object])
     else:
         objects = list(getattr(context, "selected_objects", None) or [])
         active = context.active_object
-        if active is not None and active not in objects:
+        if active is not None and active not in objects and _shown(active, context):
             objects.append(active)
-        view_layer = getattr(context, "view_layer", None)
-        objects = [obj for obj in objects if obj is not None and obj.visible_get(view_layer=view_layer)]
     seen, targets = set(), []
     for obj in objects:
         if obj is None or obj.type != "MESH" or obj.data in seen:
@@ -41,6 +40,14 @@ def target_objects(context):
         seen.add(obj.data)
         targets.append(obj)
     return targets
+
+
+def _shown(obj, context):
+    view_layer = getattr(context, "view_layer", None)
+    try:
+        return obj.visible_get(view_layer=view_layer) if view_layer is not None else obj.visible_get()
+    except RuntimeError:  # (not in that view layer)
+        return False
 
 
 def poll_targets(cls, context):
