@@ -12,10 +12,12 @@ parallel worker processes (--jobs N).  Run with --help for the step syntax and e
 import argparse
 import contextlib
 import glob
+import hashlib
 import json
 import os
 import re
 import signal
+import socket
 import stat
 import subprocess
 import sys
@@ -147,8 +149,9 @@ all or nothing, or each input on its own:
   a summary table: input, ok or FAILED, vertices, time, and the files written or
   the one-line error; each failure is also one line on stderr, which names the
   files an earlier run left in the output folder under the failed input's name
-  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-PID-K.EXT) of
-  a run that was killed are removed by the next run that writes to their folder.
+  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT) of
+  a run that was killed are removed by the next run on the same machine (and in the
+  same container) that writes to their folder.
   A closed stdout (| head) stops the progress lines, not the run.
 
 exit codes:
@@ -1463,8 +1466,9 @@ class Outputs:
     (``discard``).
 
     A failed transaction leaves no output file, partial or complete, and no temporary file.
-    Temporary names are ``.<stem>.lapis-tmp-<pid>-<k><ext>``: if the process dies, the
-    parent of a worker removes them by its pid.
+    Temporary names are ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (``tag``: :data:`PROCESS_TAG`):
+    if the process dies, the parent of a worker removes them by its pid, and a killed single
+    process's are removed by the next run (:func:`remove_dead_temporaries`).
     """
 
     def __init__(self):
@@ -1479,7 +1483,7 @@ class Outputs:
             self._make_folder(folder)
             remove_dead_temporaries(folder)
             stem, ext = os.path.splitext(name)
-            tmp = os.path.join(folder, f".{stem}.lapis-tmp-{os.getpid()}-{len(self.staged)}{ext}")
+            tmp = os.path.join(folder, f".{stem}.{_temporary_mark(os.getpid())}-{len(self.staged)}{ext}")
             self.staged.append((final, tmp))
             try:
                 writer(tmp)
@@ -1498,7 +1502,11 @@ class Outputs:
                 raise BatchError(f"cannot write {final}: a folder of that name is in the way")
         written = []
         for final, tmp in self.staged:
-            os.replace(tmp, final)
+            try:
+                os.replace(tmp, final)
+            except FileNotFoundError:
+                raise BatchError(f"cannot write {final}: its temporary file {os.path.basename(tmp)} was "
+                                 "removed meanwhile (by another program)") from None
             written.append(final)
             log(f"  wrote {final}")
         self.staged, self.created = [], []
@@ -1536,8 +1544,28 @@ class Outputs:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
 
 
-#: The name of a staged file, ``.<stem>.lapis-tmp-<pid>-<k><ext>`` (see :class:`Outputs`).
-_TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")
+def _process_tag():
+    """8 hex digits naming the host and the pid namespace this process runs in: a pid means a
+    process only there (a container, another machine writing to the same NFS folder have their
+    own). Without /proc (not Linux), the host alone."""
+    try:
+        namespace = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        namespace = ""
+    return hashlib.sha1(f"{socket.gethostname()}|{namespace}".encode()).hexdigest()[:8]
+
+
+#: See :func:`_process_tag`.
+PROCESS_TAG = _process_tag()
+
+
+def _temporary_mark(pid):
+    """What a staged file's name holds after its stem: ``lapis-tmp-<tag>-<pid>``."""
+    return f"lapis-tmp-{PROCESS_TAG}-{pid}"
+
+
+#: The name of a staged file, ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (see :class:`Outputs`).
+_TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")
 #: Folders :func:`remove_dead_temporaries` has cleaned in this process.
 _swept = set()
 
@@ -1547,10 +1575,12 @@ def remove_dead_temporaries(folder):
 
     A --jobs worker that dies is cleaned up after by its parent, but a single process that is
     killed (SIGKILL, the OOM killer, a power cut) leaves its hidden temporary files behind for
-    good. Their names carry the pid: a file whose process is gone (``os.kill(pid, 0)`` finds no
-    such process) is such a leftover; one of a running process (another run writing here now,
-    or a pid reused since) is left alone. Once per folder and process; POSIX only (on Windows
-    ``os.kill`` would terminate the process instead of probing it).
+    good. Their names carry the pid and :data:`PROCESS_TAG`: a file of this host and pid
+    namespace whose process is gone (``os.kill(pid, 0)`` finds no such process) is such a
+    leftover; one of a running process (another run writing here now, or a pid reused since), or
+    of another host or container (whose pids mean other processes), is left alone. Once per
+    folder and process; POSIX only (on Windows ``os.kill`` would terminate the process instead of
+    probing it).
     """
     if os.name != "posix" or folder in _swept:
         return
@@ -1561,7 +1591,7 @@ def remove_dead_temporaries(folder):
         return
     for name in names:
         match = _TEMPORARY.fullmatch(name)
-        if match is None or _process_runs(int(match["pid"])):
+        if match is None or match["tag"] != PROCESS_TAG or _process_runs(int(match["pid"])):
             continue
         with contextlib.suppress(OSError):  # (gone already: another run cleaned it meanwhile)
             os.remove(os.path.join(folder, name))
@@ -1700,10 +1730,13 @@ def earlier_outputs(plan, inp):
     except OSError:
         return []
     extensions = {f".{ext}" for ext in OUTPUT_FORMATS + VALUE_FORMATS}
+    # (--out the inputs' own folder: an input itself, part.obj or part.blend, is no one's output)
+    inputs = {os.path.realpath(other.path) for other in plan.inputs if not other.problem or other is inp}
     return sorted(name for name in names
                   if name.startswith(stem + ".") and os.path.splitext(name)[1].lower() in extensions
                   and not any(name.startswith(other) for other in others)
-                  and os.path.isfile(os.path.join(folder, name)))
+                  and os.path.isfile(os.path.join(folder, name))
+                  and os.path.realpath(os.path.join(folder, name)) not in inputs)
 
 
 def _earlier_outputs_note(plan, inp):
@@ -1896,7 +1929,7 @@ class WorkerPool:
         """Remove what the dead worker staged for ``inp``. The folders it made are removed at the
         end of the run if still empty (now, another worker may be about to write into them)."""
         folder = os.path.abspath(self.plan.folder(inp))
-        for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.lapis-tmp-{pid}-*")):
+        for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.{_temporary_mark(pid)}-*")):
             with contextlib.suppress(OSError):
                 os.remove(tmp)
 
@@ -1992,6 +2025,15 @@ def _relay_stdout():
     except (OSError, ValueError):
         return None  # (no relay: printing to a closed pipe fails as it did before)
     relay.real_stdout = os.dup(1)
+    relay.real_stderr = None
+    try:
+        same = os.path.samestat(os.fstat(1), os.fstat(2))
+    except OSError:
+        same = False
+    if same:  # 2>&1: errors through the relay too, or they would overtake the lines before them
+        sys.stderr.flush()
+        relay.real_stderr = os.dup(2)
+        os.dup2(relay.stdin.fileno(), 2)
     os.dup2(relay.stdin.fileno(), 1)
     relay.stdin.close()
     return relay
@@ -2001,6 +2043,10 @@ def _end_relay(relay):
     """Let the relay pass on the rest and finish, then give this process its stdout back (or
     /dev/null once the reader has gone: Blender's own messages at exit could abort it there)."""
     sys.stdout.flush()
+    if relay.real_stderr is not None:
+        sys.stderr.flush()
+        os.dup2(relay.real_stderr, 2)
+        os.close(relay.real_stderr)
     devnull = os.open(os.devnull, os.O_WRONLY)
     os.dup2(devnull, 1)  # this process's last end of the relay's pipe: the relay reads to the end
     os.close(devnull)
@@ -2010,6 +2056,10 @@ def _end_relay(relay):
         reader_gone = True
     if not reader_gone:
         os.dup2(relay.real_stdout, 1)
+    elif relay.real_stderr is not None:  # the same closed pipe: whatever exits print goes nowhere
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
+        os.close(devnull)
     os.close(relay.real_stdout)
 
 

@@ -1144,6 +1144,21 @@ def test_a_closed_stdout_stops_the_printing_not_the_run(tmp_path, inputs, option
 
 
 @needs_bpy
+@pytest.mark.parametrize("options", [["-k"], ["--jobs", "2"]], ids=["one process", "jobs"])
+def test_errors_and_progress_into_one_pipe_keep_their_lines_and_order(tmp_path, inputs, options):
+    # 2>&1 | tee log: stderr goes through the same relay as stdout, so no error line lands in the
+    # middle of a progress line (it did, now and then, when it went out beside the relay).
+    proc = subprocess.run([sys.executable, SCRIPT, str(inputs / "loose.obj"), str(inputs / "ball.obj"),
+                           str(inputs / "nothing.obj"), "--out", str(tmp_path / "out"), *options, "--step", "smooth"],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=300)
+    assert proc.returncode == EXIT_FAILED
+    lines = proc.stdout.splitlines()
+    errors = [i for i, line in enumerate(lines) if "lapis_batch: error:" in line]
+    assert len(errors) == 2 and all(lines[i].startswith("lapis_batch: error: ") for i in errors), proc.stdout
+    assert errors[0] > next(i for i, line in enumerate(lines) if line.startswith("Outputs in "))  # after it
+
+
+@needs_bpy
 def test_keep_going_names_the_files_an_earlier_run_left_for_a_failed_input(tmp_path, inputs):
     src, out = tmp_path / "src", tmp_path / "out"
     src.mkdir()
@@ -1167,23 +1182,49 @@ def test_keep_going_names_the_files_an_earlier_run_left_for_a_failed_input(tmp_p
 
 
 @needs_bpy
+def test_a_failed_input_in_the_output_folder_is_not_called_an_earlier_output(tmp_path, inputs):
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "part.obj").write_text("# no geometry\n")
+    (scans / "part.ply").write_text("an earlier run's")
+    proc = run_batch(scans / "part.obj", "--out", scans, "-k", "--step", "smooth")
+    assert proc.returncode == EXIT_FAILED
+    assert f"(an earlier run's part.ply is still in {scans}{os.sep})" in proc.stderr  # not part.obj
+
+
+@needs_bpy
 def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
     out = tmp_path / "out"
     proc = run_batch(inputs / "ball.obj", "--out", out, "--values", "csv", "--step", "curvature",
                      env={"LAPIS_BATCH_TEST_CRASH": "ball.csv"})
     assert proc.returncode == -signal.SIGKILL
     [ply, csv] = sorted(os.listdir(out), key=lambda name: name.endswith(".csv"))
-    assert ply.startswith(".ball.lapis-tmp-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
-    dead = ply.split("-")[2]
+    tag = lapis_batch.PROCESS_TAG
+    assert ply.startswith(f".ball.lapis-tmp-{tag}-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
+    dead = ply.split("-")[3]
     (out / "sub").mkdir()
-    others = [f".ball.lapis-tmp-{os.getpid()}-0.ply",  # a run that is still writing (this process)
-              f"ball.lapis-tmp-{dead}-0.ply", f".ball.lapis-tmp-{dead}-x.ply", f".ball.lapis-tmp-{dead}.ply",
-              f".ball.lapis-tmp-{dead}-0.ply.keep", "sub/" + ply]  # other names, another folder
+    others = [f".ball.lapis-tmp-{tag}-{os.getpid()}-0.ply",  # a run that is still writing (this process)
+              f".ball.lapis-tmp-0badc0de-{dead}-0.ply",  # another host's or container's: its pid means nothing here
+              f".ball.lapis-tmp-{dead}-0.ply",  # no tag
+              f"ball.lapis-tmp-{tag}-{dead}-0.ply", f".ball.lapis-tmp-{tag}-{dead}-x.ply",
+              f".ball.lapis-tmp-{tag}-{dead}.ply", f".ball.lapis-tmp-{tag}-{dead}-0.ply.keep",
+              "sub/" + ply]  # other names, another folder
     for name in others:
         (out / name).write_text("x")
     proc = run_batch(inputs / "ball.obj", "--out", out, "--values", "csv", "--step", "curvature")
     assert proc.returncode == 0, proc.stderr
     assert listing(out) == sorted(["ball.csv", "ball.ply"] + others)
+
+
+def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
+    outputs = lapis_batch.Outputs()
+    outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())])
+    [(_, tmp)] = outputs.staged
+    os.remove(tmp)  # (a program that took it for a leftover)
+    with pytest.raises(lapis_batch.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
+        outputs.commit(lambda line: None)
+    outputs.discard()
+    assert not (tmp_path / "a.ply").exists()
 
 
 NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"
