@@ -594,3 +594,25 @@ def test_the_flat_floor_leaves_a_dense_bowl_alone():
     assert floor[defined].max() < 0.2 * 0.5
     S = shape_index(k1, k2, defined, flat_below=floor)
     assert (S[defined] < -0.9).mean() > 0.99  # a cup (normals up, into the bowl), not flat
+
+
+def test_wound_inward_tells_a_closed_surface_whose_normals_point_in():
+    from addon.core.curvature import wound_inward
+    from addon.core.implicit_smoothing import enclosed_volume
+
+    V, F = icosphere(3)
+    F = np.asarray(F)
+    for offset in (0.0, 1e4):  # (the sum is taken about the mean position: no cancellation far away)
+        W = V + offset
+        out, inside = topo(W, F), topo(W, F[:, ::-1])
+        assert not wound_inward(W, out) and wound_inward(W, inside)
+        assert enclosed_volume(W, inside) < 0 < enclosed_volume(W, out)  # the same sign as the direct sum
+    # Open: no inside, whichever way it is wound.
+    keep = V[F].mean(axis=1)[:, 2] < 0.5
+    assert not wound_inward(V, topo(V, F[keep][:, ::-1]))
+    # Two closed parts: judged by their total volume (documented), here the big outward one.
+    small = 0.3 * V + 3.0
+    both = np.vstack((V, small))
+    parts = np.vstack((F, F[:, ::-1] + len(V)))
+    assert not wound_inward(both, topo(both, parts))
+

@@ -37,6 +37,7 @@ __all__ = [
     "curvedness",
     "flat_curvedness",
     "zero_area_triangles",
+    "wound_inward",
     "vertex_normals",
     "curvature",
 ]
@@ -149,6 +150,26 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
         defined = defined.copy()
         defined[topology.triangles[degenerate].reshape(-1)] = False
     return _without_coincident(np.where(defined, H, 0.0), defined, V, topology)
+
+
+def wound_inward(V, topology, area="barycentric"):
+    """True when the surface is closed (every edge has two polygons) and encloses a negative
+    volume: consistently wound, but with every normal pointing in, so signed curvature is
+    negative where it bulges out. ``V: (n,3)``. A mesh of several closed parts is judged by
+    their total volume; an open surface has no inside (False).
+
+    The volume is ``(1/18) Σ_v (x_v - c) · N_v`` with ``N_v`` the vertex's sum of triangle normals
+    (each triangle's ``N · x`` is the same at its three corners, and ``Σ N = 0`` on a closed
+    surface makes ``c``, the mean position, free to choose: it keeps the sum away from rounding).
+    The normal sums are those signed mean curvature computes: free right after it.
+    """
+    if topology.n_triangles == 0 or not (topology.edge_face_count == 2).all():
+        return False
+    V = check_finite(V, topology)
+    normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
+    centre = V.mean(axis=0)
+    volume = sum(float(np.dot(V[:, c] - centre[c], normal[c])) for c in range(3))
+    return volume < 0.0
 
 
 def zero_area_triangles(V, topology, area="barycentric"):

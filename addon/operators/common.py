@@ -8,8 +8,7 @@ import numpy as np
 
 from ..blender.mesh_io import forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
-from ..core.curvature import zero_area_triangles
-from ..core.implicit_smoothing import enclosed_volume
+from ..core.curvature import wound_inward, zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -82,8 +81,8 @@ def _problem(data):
 
 
 def defect_notes(data, orientation_matters=False, coincident=False):
-    """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation (mixed, or
-    a closed surface wound inward throughout), coincident vertices."""
+    """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation, coincident
+    vertices (and, once the curvature is known, :func:`report_zero_area`, :func:`report_wound_inward`)."""
     topology = data.topology
     notes = []
     nonmanifold = int((topology.edge_face_count >= 3).sum())
@@ -98,11 +97,7 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         if flipped:
             notes.append(f"{flipped:,} edge{'s' if flipped != 1 else ''} between faces of opposite orientation: "
                          "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
-        elif (topology.edge_face_count == 2).all() and enclosed_volume(data.positions, topology) < 0.0:
-            # Closed and consistently wound: the sign of the volume says which way. (A mesh of
-            # several closed parts is judged by their total.)
-            notes.append("faces wound inward (its closed surface encloses a negative volume): signed curvature is "
-                         "negative where it bulges out (Mesh > Normals > Recalculate Outside)")
+
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
@@ -126,6 +121,16 @@ def report_zero_area(operator, data, defined, area):
         operator.report({"WARNING"}, f"'{data.object.name}' has {count:,} triangle{'s' if count != 1 else ''} of zero "
                                      "area (collinear corners): their vertices get no mean curvature (Mesh > Clean "
                                      "Up > Degenerate Dissolve, then Face > Triangulate Faces)")
+
+
+def report_wound_inward(operator, data, area):
+    """Warn when a closed, consistently wound mesh has every normal pointing in (signed curvature:
+    negative where it bulges out). Meshes with faces of opposite orientation were warned about
+    when read. Costs a few passes over the vertices after signed mean curvature."""
+    if manifold.inconsistent_edge_count(data.topology) == 0 and wound_inward(data.positions, data.topology, area):
+        operator.report({"WARNING"}, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
+                                     "negative volume): signed curvature is negative where it bulges out (Mesh > "
+                                     "Normals > Recalculate Outside)")
 
 
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).

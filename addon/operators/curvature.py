@@ -8,8 +8,8 @@ from ..blender.mesh_io import MeshData, read_point_attributes, read_positions, w
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
-from .common import (LapisOperatorMixin, Progress, describe, load_targets, report_zero_area, reusing_memory,
-                     target_objects, typed)
+from .common import (LapisOperatorMixin, Progress, describe, load_targets, report_wound_inward, report_zero_area,
+                     reusing_memory, target_objects, typed)
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -239,6 +239,8 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
                                                 area=self.area.lower(), signed=signed))
                 if self.kind == "MEAN":
                     report_zero_area(self, data, results[-1][1], self.area.lower())
+                if signed:
+                    report_wound_inward(self, data, self.area.lower())
                 progress.advance()
         finally:
             progress.end()
