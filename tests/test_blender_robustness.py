@@ -105,13 +105,26 @@ def test_collinear_triangle_leaves_its_vertices_without_mean_curvature(scene, ca
     H = _values(obj, dict(kind="MEAN"))
     assert (H[[a, b, c]] == 0.0).all() and np.count_nonzero(H) == len(V) - 3
     out = capfd.readouterr().out
-    assert "'Collinear' has 1 triangle of zero area (collinear corners)" in out and "coincident" not in out
+    assert "'Collinear' has 1 triangle of zero area (collinear corners" in out and "coincident" not in out
     _run_all_finite(obj, "lapis_curvature", dict(kind="GAUSSIAN"))  # its angle sum is right
     assert np.count_nonzero(_values(obj, dict(kind="GAUSSIAN"))) == len(V)
     assert "zero area" not in capfd.readouterr().out
     assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
     assert "1 triangle of zero area" in capfd.readouterr().out
     assert (attribute(obj, "principal_curvature_max")[[a, b, c]] == 0.0).all()
+
+
+def test_a_t_junction_anywhere_gets_no_false_mean_curvature(scene, capfd):
+    # The flat T-junction sheet turned and moved: in float32 its middle vertex is off the line by
+    # the rounding, and got H = 4.6 with no warning (0 is right).
+    from test_curvature import t_junction
+
+    V, P, v = t_junction()
+    Q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))
+    obj = add_mesh("Knife", 0.37 * V @ Q.T + [1.7, -2.2, 3.1], P)
+    _run_all_finite(obj, "lapis_curvature", dict(kind="MEAN"))
+    assert _values(obj, dict(kind="MEAN"))[v] == 0.0
+    assert "'Knife' has 1 triangle of zero area (collinear corners, to the rounding" in capfd.readouterr().out
 
 
 def test_duplicate_vertices_get_no_curvature_and_a_warning(scene, capfd):

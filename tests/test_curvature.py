@@ -392,6 +392,28 @@ def test_t_junction_vertex_has_no_false_mean_curvature():
     assert d1[v1] and abs(H1[v1]) < 1e-6
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_t_junction_moved_and_stored_in_float32_has_no_false_mean_curvature(seed):
+    # Rotated, scaled and moved, then rounded to float32 as Blender stores it: v lands off the
+    # segment by the rounding (1e-8 of its coordinates), the zero-area test alone (1e-12) passed
+    # it, and its cotangents of ~1e8 gave H = 4.6 at v on a flat sheet.
+    from addon.core.curvature import rounding_height, zero_area_triangles
+
+    V, P, v = t_junction()
+    rng = np.random.default_rng(seed)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    W = (0.37 * V @ Q.T + rng.uniform(-5, 5, 3)).astype(np.float32).astype(np.float64)
+    t = topo(W, P)
+    H, d = mean_curvature(W, t)
+    assert not d[v] and H[v] == 0.0
+    np.testing.assert_array_equal(zero_area_triangles(W, t), [0])  # (v is the sheet's one inner vertex)
+    # A thin triangle well above the rounding keeps its value (the sheet's 0).
+    V1, P1, v1 = t_junction(1e3 * rounding_height(W) / 0.37)
+    W1 = (0.37 * V1 @ Q.T + rng.uniform(-5, 5, 3)).astype(np.float32).astype(np.float64)
+    H1, d1 = mean_curvature(W1, topo(W1, P1))
+    assert d1[v1] and abs(H1[v1]) < 1e-2
+
+
 def test_collapsed_fan_vertex_is_undefined():
     V, P, _ = CASES["collapsed fan"]
     t = topo(V, P)

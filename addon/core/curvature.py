@@ -37,6 +37,7 @@ __all__ = [
     "curvedness",
     "flat_curvedness",
     "zero_area_triangles",
+    "rounding_height",
     "wound_inward",
     "vertex_normals",
     "curvature",
@@ -86,10 +87,18 @@ def _curvature_sums(V, topology, quantities, area):
         wanted.update(_FREE_WITH.get(q, ()))
     X = np.ascontiguousarray(V.T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
-                       area, **_summing(topology))
+                       area, thin_height=rounding_height(V), **_summing(topology))
     if cache is not None:
         cache[key] = (V.copy(), sums)  # V: float64 from check_finite
     return sums
+
+
+def rounding_height(V):
+    """The height (a length) below which a triangle at positions ``V: (n,3)`` is flat to the
+    rounding of its coordinates in float32, as Blender stores them: ``FLAT_ROUNDING · 2^-24 ·
+    max|V|`` (0 for no vertices). Rounding moves a corner by up to ``2^-24 · |x|`` per coordinate,
+    so whether such a triangle is a sliver, a fold or flat is decided by rounding."""
+    return FLAT_ROUNDING * 2.0 ** -24 * float(np.abs(V).max()) if len(V) else 0.0
 
 
 def vertex_normals(V, topology, geometry=None):
@@ -132,9 +141,11 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     normal: positive where the surface is convex with respect to its
     outward normal (a sphere with outward normals has ``H = +1/r``).
     Undefined (0): fixed vertices (boundary, non-manifold, unused), vertices without area, and
-    vertices of degenerate triangles (zero area: coincident or collinear corners; see
-    :func:`zero_area_triangles`). Such a triangle's cotangents are infinite: dropping its
-    terms would leave a finite but false ``L_B`` (a flat T-junction vertex would get ``H > 0``).
+    vertices of triangles of zero area (:func:`zero_area_triangles`: coincident or collinear
+    corners, to the float32 rounding of the positions). Such a triangle's cotangents are infinite,
+    or as large as the rounding makes them: dropping its terms would leave a finite but false
+    ``L_B``, keeping them a value the rounding decides (a flat T-junction vertex got ``H = 1.5``
+    and, rotated so that rounding moves it off the line, 4.6, instead of 0).
     """
     V = check_finite(V, topology)
     sums = _curvature_sums(V, topology, ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
@@ -173,9 +184,10 @@ def wound_inward(V, topology, area="barycentric"):
 
 
 def zero_area_triangles(V, topology, area="barycentric"):
-    """(k,) int64 ascending: the triangles of zero area at ``V: (n,3)`` (relative area ≤
-    :data:`~.laplace.DEGENERATE_RELATIVE_AREA`), whose vertices :func:`mean_curvature` leaves
-    undefined. Cached with the mean curvature's sums: free right after it."""
+    """(k,) int64 ascending: the triangles of zero area at ``V: (n,3)``, whose vertices
+    :func:`mean_curvature` leaves undefined: relative area ≤ :data:`~.laplace.DEGENERATE_RELATIVE_AREA`,
+    or no higher over their longest edge than the rounding of the positions in float32
+    (:func:`rounding_height`). Cached with the mean curvature's sums: free right after it."""
     V = check_finite(V, topology)
     return _curvature_sums(V, topology, ("angle",), area)["degenerate"]
 
@@ -248,8 +260,7 @@ def flat_curvedness(V, topology):
     total = np.bincount(e.reshape(-1), weights=np.repeat(length, 2), minlength=n)
     count = topology.valence  # (its edges, each once)
     h = np.divide(total, count, out=np.zeros(n), where=count > 0)
-    rounding = FLAT_ROUNDING * 2.0 ** -24 * float(np.abs(V).max())
-    return np.divide(rounding, h * h, out=np.zeros(n), where=h > 0)
+    return np.divide(rounding_height(V), h * h, out=np.zeros(n), where=h > 0)
 
 
 def shape_index(k1, k2, defined=None, flat_below=0.0):

@@ -138,13 +138,14 @@ class TriangleGeometry:
             edge opposite corner ``k`` (``e_0 = p2 - p1``, ``e_1 = p0 - p2``, ``e_2 = p1 - p0``)
         raw_double_area: (m,) float64, ``|e1 × e2|`` also on degenerate triangles
         all_valid: bool, no triangle is degenerate (``valid.all()``)
+        thin: (m,) bool, triangles no higher than a given height over their longest edge, or None
 
     The (m,3) arrays are transposed views of (3,m) arrays: the kernels work
     coordinate by coordinate on contiguous rows.
     """
 
     __slots__ = ("double_area", "cot", "sq_len", "valid", "normal", "dot", "edge_vectors",
-                 "raw_double_area", "all_valid")
+                 "raw_double_area", "all_valid", "thin")
 
 
 def _triangles_soa(triangles):
@@ -162,12 +163,14 @@ def triangle_geometry(V, triangles, workspace=None):
     return _triangle_geometry_soa(X, _triangles_soa(triangles), workspace or Workspace())
 
 
-def _triangle_geometry_soa(X, T, work, lengths=True):
+def _triangle_geometry_soa(X, T, work, lengths=True, thin_height=None):
     """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners.
 
     ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out and
     takes the degeneracy threshold's longest edge from the corner dot products instead
     (``|e_k|² = dot_{k+1} + dot_{k+2}`` since the edges add up to zero): 11 fewer array passes.
+    ``thin_height`` (a length): also mark, as ``thin`` (m,) bool, the triangles whose height
+    over their longest edge is at most that (else ``thin`` is None). They stay ``valid``.
     """
     m = T.shape[1]
     p = work.get("corner_coordinate", (3, m))
@@ -195,8 +198,7 @@ def _triangle_geometry_soa(X, T, work, lengths=True):
         np.multiply(e1[a], e2[b], out=normal[c])
         np.multiply(e1[b], e2[a], out=tmp)
         normal[c] -= tmp
-    raw_double_area = _dot3(normal, normal, work.get("raw_double_area", (m,)), tmp)
-    np.sqrt(raw_double_area, out=raw_double_area)
+    raw_double_area = _dot3(normal, normal, work.get("raw_double_area", (m,)), tmp)  # (squared so far)
     if lengths:
         threshold = np.maximum(sq[0], sq[1], out=tmp)
         np.maximum(threshold, sq[2], out=threshold)
@@ -205,6 +207,14 @@ def _triangle_geometry_soa(X, T, work, lengths=True):
         np.minimum(threshold, dot[2], out=threshold)
         np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
         threshold = np.add(tmp, dot[2], out=tmp)
+    thin = None
+    h2 = None if thin_height is None else float(thin_height) ** 2
+    # height = |e1 × e2| / longest: thin where |e1 × e2|² ≤ h² · longest². Two reductions first
+    # say whether any triangle of the block can be (almost never: then no mask is made).
+    if h2 is not None and m and raw_double_area.min() <= h2 * threshold.max():
+        limit = np.multiply(threshold, h2, out=p[1])
+        thin = np.less_equal(raw_double_area, limit, out=work.get("thin", (m,), bool))
+    np.sqrt(raw_double_area, out=raw_double_area)
     threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
     valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
     cot = work.get("cot", (3, m))
@@ -226,6 +236,7 @@ def _triangle_geometry_soa(X, T, work, lengths=True):
     g.edge_vectors = e
     g.raw_double_area = raw_double_area
     g.all_valid = all_valid
+    g.thin = thin
     return g
 
 
@@ -538,7 +549,7 @@ def cotan_direction_pull(X, topology, work):
 VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
 
 
-def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None):
+def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None, thin_height=None):
     """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
 
     ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
@@ -552,7 +563,8 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     Returns a dict of those, and under ``"degenerate"`` the (k,) int64 ascending indices of the
     degenerate triangles (relative area ≤ :data:`DEGENERATE_RELATIVE_AREA`: collinear or
-    coincident corners), which add nothing to any sum. The same numbers as the whole-mesh functions up to rounding;
+    coincident corners), which add nothing to any sum, and of those no higher than
+    ``thin_height`` (a length) over their longest edge, if given, which do. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
     ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
     ``plan``: the topology's :func:`corner_plan`: the corners' values are then gathered per
@@ -587,9 +599,11 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
                 out = values[:, :, start - part.start:stop - part.start]
             else:  # straight into the table's rows
                 out = table[:, :, start:stop]
-            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths)
-            if not g.all_valid:
-                degenerate.append(np.flatnonzero(~g.valid) + start)
+            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths, thin_height=thin_height)
+            thin = g.thin is not None and bool(g.thin.any())
+            if not g.all_valid or thin:
+                bad = np.logical_or(~g.valid, g.thin) if thin else ~g.valid
+                degenerate.append(np.flatnonzero(bad) + start)
             if "cotan" in rows:
                 _cotan_corner_values(g, out[rows["cotan"]], block_work.get("f", (3, stop - start)))
             if "area" in rows:

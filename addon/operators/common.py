@@ -107,8 +107,9 @@ def defect_notes(data, orientation_matters=False, coincident=False):
 
 
 def report_zero_area(operator, data, defined, area):
-    """Warn about triangles of zero area whose corners are not coincident (collinear: a
-    T-junction, a vertex on an edge), which leave their vertices without a mean curvature
+    """Warn about triangles of zero area whose corners are not coincident (collinear, to the float32
+    rounding of the positions: a T-junction, a vertex on an edge), which leave their vertices
+    without a mean curvature
     (``defined``: what it left defined). Triangles with coincident corners were reported when
     the mesh was read. Costs nothing when every vertex has a value."""
     if defined.all():
@@ -119,8 +120,9 @@ def report_zero_area(operator, data, defined, area):
     count = int(np.count_nonzero(~manifold.coincident_triangles(data.positions, data.topology)[zero]))
     if count:
         operator.report({"WARNING"}, f"'{data.object.name}' has {count:,} triangle{'s' if count != 1 else ''} of zero "
-                                     "area (collinear corners): their vertices get no mean curvature (Mesh > Clean "
-                                     "Up > Degenerate Dissolve, then Face > Triangulate Faces)")
+                                     "area (collinear corners, to the rounding of the positions): their vertices get "
+                                     "no mean curvature (Mesh > Clean Up > Degenerate Dissolve, then Face > "
+                                     "Triangulate Faces)")
 
 
 def report_wound_inward(operator, data, area):
