@@ -98,7 +98,10 @@ def rounding_height(V):
     rounding of its coordinates in float32, as Blender stores them: ``FLAT_ROUNDING · 2^-24 ·
     max|V|`` (0 for no vertices). Rounding moves a corner by up to ``2^-24 · |x|`` per coordinate,
     so whether such a triangle is a sliver, a fold or flat is decided by rounding."""
-    return FLAT_ROUNDING * 2.0 ** -24 * float(np.abs(V).max()) if len(V) else 0.0
+    if not len(V):
+        return 0.0
+    largest = max(float(V.max()), -float(V.min()))  # (max |V| without a (n,3) temporary)
+    return FLAT_ROUNDING * 2.0 ** -24 * largest
 
 
 def vertex_normals(V, topology, geometry=None):
