@@ -124,7 +124,15 @@ def test_a_t_junction_anywhere_gets_no_false_mean_curvature(scene, capfd):
     obj = add_mesh("Knife", 0.37 * V @ Q.T + [1.7, -2.2, 3.1], P)
     _run_all_finite(obj, "lapis_curvature", dict(kind="MEAN"))
     assert _values(obj, dict(kind="MEAN"))[v] == 0.0
-    assert "'Knife' has 1 triangle of zero area (collinear corners, to the rounding" in capfd.readouterr().out
+    out = capfd.readouterr().out
+    assert "'Knife' has 1 triangle of zero area (collinear corners, to the rounding" in out
+    # A far loose vertex: the one vertex without a value, and no triangle made "thin" by it.
+    obj.select_set(False)
+    V, F = _bumpy()
+    add_mesh("Loose", np.vstack((V, [[1e4, 0.0, 0.0]])), F)
+    _run_all_finite(bpy.context.active_object, "lapis_curvature", dict(kind="MEAN"))
+    out = capfd.readouterr().out
+    assert "; 1 vertex without a value (grey)" in out and "zero area" not in out
 
 
 def test_duplicate_vertices_get_no_curvature_and_a_warning(scene, capfd):

@@ -414,6 +414,19 @@ def test_t_junction_moved_and_stored_in_float32_has_no_false_mean_curvature(seed
     assert d1[v1] and abs(H1[v1]) < 1e-2
 
 
+def test_a_far_loose_vertex_does_not_make_other_triangles_thin():
+    # The rounding is each triangle's own: a vertex (or a part) far away, stored as coarsely as
+    # its coordinates make it, says nothing about the triangles near the origin.
+    from addon.core.curvature import zero_area_triangles
+
+    V, P, v = t_junction(1e-5)  # a thin, proper triangle: 1e-5 high, far above its rounding
+    for far in (None, 1e4):
+        W = V if far is None else np.vstack((V, [[far, 0.0, 0.0]]))
+        t = topo(W, P)
+        H, d = mean_curvature(W, t)
+        assert d[v] and abs(H[v]) < 1e-3 and len(zero_area_triangles(W, t)) == 0
+
+
 def test_collapsed_fan_vertex_is_undefined():
     V, P, _ = CASES["collapsed fan"]
     t = topo(V, P)

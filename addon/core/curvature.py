@@ -87,17 +87,16 @@ def _curvature_sums(V, topology, quantities, area):
         wanted.update(_FREE_WITH.get(q, ()))
     X = np.ascontiguousarray(V.T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
-                       area, thin_height=rounding_height(V), **_summing(topology))
+                       area, thin_rounding=FLAT_ROUNDING * 2.0 ** -24, **_summing(topology))
     if cache is not None:
         cache[key] = (V.copy(), sums)  # V: float64 from check_finite
     return sums
 
 
 def rounding_height(V):
-    """The height (a length) below which a triangle at positions ``V: (n,3)`` is flat to the
-    rounding of its coordinates in float32, as Blender stores them: ``FLAT_ROUNDING · 2^-24 ·
-    max|V|`` (0 for no vertices). Rounding moves a corner by up to ``2^-24 · |x|`` per coordinate,
-    so whether such a triangle is a sliver, a fold or flat is decided by rounding."""
+    """The float32 rounding of positions ``V: (n,3)`` as a length (Blender stores them so):
+    ``FLAT_ROUNDING · 2^-24 · max|V|`` (0 for no vertices). Rounding moves a vertex by up to
+    ``2^-24 · |x|`` per coordinate: shapes below this size are decided by rounding."""
     if not len(V):
         return 0.0
     largest = max(float(V.max()), -float(V.min()))  # (max |V| without a (n,3) temporary)
@@ -189,8 +188,9 @@ def wound_inward(V, topology, area="barycentric"):
 def zero_area_triangles(V, topology, area="barycentric"):
     """(k,) int64 ascending: the triangles of zero area at ``V: (n,3)``, whose vertices
     :func:`mean_curvature` leaves undefined: relative area ≤ :data:`~.laplace.DEGENERATE_RELATIVE_AREA`,
-    or no higher over their longest edge than the rounding of the positions in float32
-    (:func:`rounding_height`). Cached with the mean curvature's sums: free right after it."""
+    or no higher over their longest edge than the float32 rounding of their own corners,
+    ``FLAT_ROUNDING · 2^-24 · max |corner coordinate|`` (a loose vertex or a part far away does
+    not change another triangle's). Cached with the mean curvature's sums: free right after it."""
     V = check_finite(V, topology)
     return _curvature_sums(V, topology, ("angle",), area)["degenerate"]
 

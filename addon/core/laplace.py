@@ -138,7 +138,8 @@ class TriangleGeometry:
             edge opposite corner ``k`` (``e_0 = p2 - p1``, ``e_1 = p0 - p2``, ``e_2 = p1 - p0``)
         raw_double_area: (m,) float64, ``|e1 × e2|`` also on degenerate triangles
         all_valid: bool, no triangle is degenerate (``valid.all()``)
-        thin: (m,) bool, triangles no higher than a given height over their longest edge, or None
+        thin: (m,) bool, triangles no higher over their longest edge than the rounding of their
+            corners' coordinates, or None (see ``_triangle_geometry_soa``)
 
     The (m,3) arrays are transposed views of (3,m) arrays: the kernels work
     coordinate by coordinate on contiguous rows.
@@ -163,14 +164,16 @@ def triangle_geometry(V, triangles, workspace=None):
     return _triangle_geometry_soa(X, _triangles_soa(triangles), workspace or Workspace())
 
 
-def _triangle_geometry_soa(X, T, work, lengths=True, thin_height=None):
+def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bound=None):
     """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners.
 
     ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out and
     takes the degeneracy threshold's longest edge from the corner dot products instead
     (``|e_k|² = dot_{k+1} + dot_{k+2}`` since the edges add up to zero): 11 fewer array passes.
-    ``thin_height`` (a length): also mark, as ``thin`` (m,) bool, the triangles whose height
-    over their longest edge is at most that (else ``thin`` is None). They stay ``valid``.
+    ``thin_rounding`` (relative, e.g. ``4 · 2^-24``): also mark, as ``thin`` (m,) bool, the
+    triangles whose height over their longest edge is at most that times their largest corner
+    coordinate (the rounding of their own corners; else ``thin`` is None). They stay ``valid``.
+    ``thin_bound``: a length no triangle's such height exceeds (``thin_rounding · max|X|``).
     """
     m = T.shape[1]
     p = work.get("corner_coordinate", (3, m))
@@ -208,12 +211,18 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_height=None):
         np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
         threshold = np.add(tmp, dot[2], out=tmp)
     thin = None
-    h2 = None if thin_height is None else float(thin_height) ** 2
-    # height = |e1 × e2| / longest: thin where |e1 × e2|² ≤ h² · longest². Two reductions first
-    # say whether any triangle of the block can be (almost never: then no mask is made).
-    if h2 is not None and m and raw_double_area.min() <= h2 * threshold.max():
-        limit = np.multiply(threshold, h2, out=p[1])
+    # height = |e1 × e2| / longest: thin where |e1 × e2|² ≤ h² · longest². Two reductions say
+    # whether any triangle of the block can be, by the bound (almost never: then no mask is
+    # made); the few that can are judged by their own corners' rounding.
+    if thin_rounding is not None and m and raw_double_area.min() <= float(thin_bound) ** 2 * threshold.max():
+        limit = np.multiply(threshold, float(thin_bound) ** 2, out=p[1])
         thin = np.less_equal(raw_double_area, limit, out=work.get("thin", (m,), bool))
+        maybe = np.flatnonzero(thin)
+        if len(maybe):
+            corners = T[:, maybe]
+            largest = np.max([np.abs(X[c][corners]).max(axis=0) for c in range(3)], axis=0)
+            own = (thin_rounding * largest) ** 2 * threshold[maybe]
+            thin[maybe] = raw_double_area[maybe] <= own
     np.sqrt(raw_double_area, out=raw_double_area)
     threshold *= 2.0 * DEGENERATE_RELATIVE_AREA
     valid = np.greater(raw_double_area, threshold, out=work.get("valid", (m,), bool))
@@ -549,7 +558,7 @@ def cotan_direction_pull(X, topology, work):
 VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
 
 
-def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None, thin_height=None):
+def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None, thin_rounding=None):
     """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
 
     ``X: (3,n)`` positions, ``T: (3,m)`` triangle corners. ``quantities`` names what to sum:
@@ -563,8 +572,9 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     Returns a dict of those, and under ``"degenerate"`` the (k,) int64 ascending indices of the
     degenerate triangles (relative area ≤ :data:`DEGENERATE_RELATIVE_AREA`: collinear or
-    coincident corners), which add nothing to any sum, and of those no higher than
-    ``thin_height`` (a length) over their longest edge, if given, which do. The same numbers as the whole-mesh functions up to rounding;
+    coincident corners), which add nothing to any sum, and, if ``thin_rounding`` (relative) is
+    given, of those no higher over their longest edge than that times their largest corner
+    coordinate, which do. The same numbers as the whole-mesh functions up to rounding;
     each block's scratch arrays stay in the CPU cache (at 1M vertices 3-4x faster).
     ``corner_parts``: :attr:`MeshTopology.corner_index_by_part` (else made from ``T``).
     ``plan``: the topology's :func:`corner_plan`: the corners' values are then gathered per
@@ -586,6 +596,9 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     table = work.get("corner_table", (n_rows, 3, m)) if plan is not None else None
     degenerate = []  # index arrays, appended by the parts' threads
+    thin_bound = None
+    if thin_rounding is not None and X.size:
+        thin_bound = thin_rounding * max(float(X.max()), -float(X.min()))
 
     def part_sums(p):
         part = parts[p]
@@ -599,7 +612,8 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
                 out = values[:, :, start - part.start:stop - part.start]
             else:  # straight into the table's rows
                 out = table[:, :, start:stop]
-            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths, thin_height=thin_height)
+            g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths,
+                                       thin_rounding=thin_rounding, thin_bound=thin_bound)
             thin = g.thin is not None and bool(g.thin.any())
             if not g.all_valid or thin:
                 bad = np.logical_or(~g.valid, g.thin) if thin else ~g.valid

@@ -195,7 +195,8 @@ def summary(values, defined, lo, hi, targets=()):
     undefined = int((~defined).sum())
     whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
     return (f"{span}; colours {lo:.4g} to {hi:.4g}{whose}"
-            + (f"; {undefined:,} vertices without a value (grey)" if undefined else ""))
+            + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (grey)"
+               if undefined else ""))
 
 
 class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Operator):
