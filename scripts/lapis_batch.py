@@ -118,8 +118,8 @@ outputs:
   --out DIR writes DIR/<input name>.<format> for each --format at the end of the
   pipeline (unless its last step is a save step), and DIR/<input name>.LABEL.*
   at each save:LABEL step.  A .blend input contributes every mesh object of its
-  active view layer (hidden ones, and hidden collections, are shown; excluded
-  collections stay out); when it holds several, each gets
+  active view layer (hidden ones and those of hidden collections too, which .blend
+  outputs keep hidden; excluded collections stay out); when it holds several, each gets
   its own PLY and value files, <name>.<object>.* (objects whose names give the same file
   name are numbered: <name>.Ball_A.*, <name>.Ball_A-2.*).  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
@@ -1088,16 +1088,46 @@ def _ancestors(obj):
         parent = parent.parent
 
 
-def _show_collections(layer_collection):
-    """Show every collection of a view layer (its eye and monitor icons): a hidden collection's
-    objects are neither visible nor selectable, so the operators would not see them. Excluded
-    collections stay excluded (their objects are not in the view layer)."""
-    layer_collection.hide_viewport = False
-    layer_collection.collection.hide_viewport = False
-    layer_collection.collection.hide_select = False
-    for child in layer_collection.children:
-        if not child.exclude:
-            _show_collections(child)
+class _Shown:
+    """Visibility flags the script cleared so the operators see every mesh of a .blend (hidden
+    objects and collections are neither visible nor selectable), to put back in its .blend
+    outputs: they keep the file's visibility."""
+
+    def __init__(self):
+        self.changed = []  # (owner, flag, the file's value)
+
+    def clear(self, owner, flag):
+        old = owner.hide_get() if flag == "hide" else getattr(owner, flag)
+        if old:
+            self._set(owner, flag, False)
+            self.changed.append((owner, flag, old))
+
+    def collections(self, layer_collection):
+        """Every collection of a view layer (eye and monitor icons, selectability); excluded ones
+        stay excluded (their objects are not in the view layer)."""
+        self.clear(layer_collection, "hide_viewport")
+        self.clear(layer_collection.collection, "hide_viewport")
+        self.clear(layer_collection.collection, "hide_select")
+        for child in layer_collection.children:
+            if not child.exclude:
+                self.collections(child)
+
+    @staticmethod
+    def _set(owner, flag, value):
+        if flag == "hide":
+            owner.hide_set(value)
+        else:
+            setattr(owner, flag, value)
+
+    @contextlib.contextmanager
+    def as_in_the_file(self):
+        for owner, flag, old in self.changed:
+            self._set(owner, flag, old)
+        try:
+            yield
+        finally:
+            for owner, flag, _ in self.changed:
+                self._set(owner, flag, False)
 
 
 class Session:
@@ -1154,11 +1184,11 @@ class Session:
             raise BatchError(f"{path}: the mesh is empty (no vertices)")
         for obj in context.view_layer.objects:
             obj.select_set(False)
-        _show_collections(context.view_layer.layer_collection)  # (their objects cannot be selected)
+        self.shown = _Shown()
+        self.shown.collections(context.view_layer.layer_collection)
         for obj in objects:
-            obj.hide_viewport = False
-            obj.hide_select = False
-            obj.hide_set(False)
+            for flag in ("hide_viewport", "hide_select", "hide"):
+                self.shown.clear(obj, flag)
             obj.select_set(True)
         context.view_layer.objects.active = objects[0]
         if ext == ".blend":
@@ -1337,7 +1367,8 @@ class Session:
             ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
                            export_colors=True, export_materials=False)
         elif fmt == "blend":
-            ops.save_as_mainfile(filepath=tmp, copy=True, check_existing=False)
+            with self.shown.as_in_the_file():  # (hidden objects and collections stay hidden there)
+                ops.save_as_mainfile(filepath=tmp, copy=True, check_existing=False)
 
 
 def point_values(mesh, name):

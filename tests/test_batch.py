@@ -772,6 +772,18 @@ def test_blend_objects_of_a_hidden_collection_are_processed_too(tmp_path, inputs
         ply = read_ply(out / f"collections.{name}.ply")
         radius = np.linalg.norm(np.column_stack([ply["x"] - centre, ply["y"], ply["z"]]), axis=1)
         assert radius.max() < 0.99, name  # smoothed inwards
+    # A .blend output keeps the file's visibility: the collection hidden, its object smoothed.
+    proc = run_batch(inputs / "collections.blend", "--out", out, "--format", "blend", "--step", "smooth")
+    assert proc.returncode == 0, proc.stderr
+    probe = subprocess.run([sys.executable, "-c", textwrap.dedent(f"""
+        import bpy, numpy as np
+        bpy.ops.wm.open_mainfile(filepath={str(out / 'collections.blend')!r})
+        away = bpy.data.objects['InHiddenCollection']
+        co = np.array([v.co[:] for v in away.data.vertices])
+        print(bpy.context.view_layer.layer_collection.children['Hidden'].hide_viewport,
+              away.visible_get(), float(np.linalg.norm(co, axis=1).max()) < 0.99)
+    """)], capture_output=True, text=True, timeout=120)
+    assert probe.stdout.split()[-3:] == ["True", "False", "True"], probe.stdout + probe.stderr
 
 
 @needs_bpy
