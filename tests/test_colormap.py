@@ -116,3 +116,17 @@ def test_presorted_values_give_the_same_range_and_histogram(seed):
         assert sparkline(values, defined, lo, hi, presorted=presorted) == _histogram_line(values, defined, lo, hi)
         assert sparkline(values, defined, lo, hi) == _histogram_line(values, defined, lo, hi)
     assert sparkline(values, np.zeros(len(values), bool), -1, 1, presorted=sorted_defined(values, [False] * len(values))) == ""
+
+
+def test_sorted_percentiles_equal_numpys_to_the_last_bit():
+    from addon.core.colormap import sorted_percentiles
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        n = int(rng.integers(1, 3000))
+        a = np.sort(rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8))
+        percents = [0.0, 5.0, 95.0, 100.0, 49.9, 50.1, float(rng.uniform(0, 100))]
+        assert sorted_percentiles(a, percents) == np.percentile(a, percents).tolist()
+    ties = np.sort(rng.integers(0, 3, 101).astype(float))  # equal neighbours, integers
+    assert sorted_percentiles(ties, [5.0, 95.0]) == np.percentile(ties, [5.0, 95.0]).tolist()
+

@@ -270,7 +270,7 @@ def _topology(mesh, n_vertices, positions, owner, key=None):
         # All triangles on both: equal corner arrays say the rest (no 2M-entry sizes compared).
         and cached.all_triangles == (face_sizes is None)
         and (face_sizes is None or np.array_equal(cached.face_sizes, face_sizes))
-        and np.array_equal(cached.corner_verts, corner_verts)
+        and np.array_equal(cached.corners_as_read, corner_verts)
         and (triangles is None) == (not getattr(cached, "blender_triangles", False))
         and (triangles is None or np.array_equal(cached.triangles, triangles))
     ):
@@ -289,6 +289,9 @@ def _topology(mesh, n_vertices, positions, owner, key=None):
                          "repairs it; Lapis left it unchanged)") from None
     topology.blender_triangles = triangles is not None
     topology.all_triangles = all_triangles
+    # The corners as Blender gave them (int32), for the next call's check: comparing like with like
+    # takes 2 of the 6.5 ms against the topology's int64 copy at 1M (for 24 MB kept).
+    topology.corners_as_read = corner_verts
     _keep_topology(key, topology)
     return topology
 

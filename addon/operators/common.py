@@ -85,8 +85,9 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     vertices (and, once the curvature is known, :func:`report_zero_area`, :func:`report_wound_inward`)."""
     topology = data.topology
     notes = []
-    nonmanifold = int((topology.edge_face_count >= 3).sum())
-    bowties = int(manifold.bowtie_vertices(topology).sum())
+    # Counts of the connectivity alone: kept with it (a recount at each call: 3-4 ms at 1M).
+    nonmanifold = topology._cached("lapis_nonmanifold_edge_count", lambda: int((topology.edge_face_count >= 3).sum()))
+    bowties = topology._cached("lapis_bowtie_count", lambda: int(manifold.bowtie_vertices(topology).sum()))
     if nonmanifold or bowties:
         parts = [f"{nonmanifold:,} non-manifold edge{'s' if nonmanifold != 1 else ''}" if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
