@@ -50,7 +50,9 @@ def sorted_defined(values, defined=None):
     select and partition, and bin, the values each (37 ms together).
     """
     values = np.asarray(values, dtype=np.float64)
-    picked = values if defined is None else values[np.asarray(defined, dtype=bool)]
+    if defined is not None:
+        defined = np.asarray(defined, dtype=bool)
+    picked = values if defined is None or defined.all() else values[defined]
     return np.sort(picked)
 
 
@@ -156,7 +158,9 @@ def map_colors(values, defined, lo, hi, colormap="viridis"):
         x = np.subtract(values, lo)
         x *= top / span
         np.clip(x, 0.0, top, out=x)
-        np.nan_to_num(x, copy=False, nan=0.5 * top)
+        nan = np.isnan(x)  # (what clip left: one test, where nan_to_num makes three passes)
+        if nan.any():
+            x[nan] = 0.5 * top
     else:
         x = np.full(len(values), 0.5 * top)
     i = x.astype(np.intp)

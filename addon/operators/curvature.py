@@ -190,9 +190,9 @@ def recompute_shown_curvature(context, targets, positions):
 def summary(values, defined, lo, hi, targets=()):
     """The report's numbers: the values' span and grey count over all ``targets``, and the colour
     range (of the first target, which the legend shows, when there are several)."""
-    shown = values[defined]
+    undefined = len(defined) - int(np.count_nonzero(defined))
+    shown = values if not undefined else values[defined]
     span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
-    undefined = int((~defined).sum())
     whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
     return (f"{span}; colours {lo:.4g} to {hi:.4g}{whose}"
             + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (grey)"
