@@ -102,7 +102,10 @@ def noise_floor(name, positions):
     power = LENGTH_POWER.get(name)
     if power is None or positions is None or len(positions) == 0:
         return 0.0
-    diagonal = float(np.linalg.norm([np.ptp(positions[:, c]) for c in range(3)]))  # (axis=0: 9x slower)
+    # The mesh's scale, not its exact box: from at most ~65k vertices spread over it (the three
+    # strided columns of all of them cost 5 ms at 1M, per call).
+    sample = positions[::max(1, len(positions) // 65536)]
+    diagonal = float(np.linalg.norm([np.ptp(sample[:, c]) for c in range(3)]))
     return NOISE_FLOOR * diagonal ** power if diagonal > 0 else 0.0
 
 
