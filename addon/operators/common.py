@@ -98,7 +98,6 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         if flipped:
             notes.append(f"{flipped:,} edge{'s' if flipped != 1 else ''} between faces of opposite orientation: "
                          "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
-
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
