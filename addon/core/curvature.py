@@ -128,7 +128,8 @@ def vertex_normals(V, topology, geometry=None):
 def _without_coincident(values, defined, V, topology):
     """``(values, defined)`` with the vertices of triangles that have coincident vertices (an edge
     of relative length ≤ 1e-12, :func:`~.manifold.coincident_triangles`) undefined: their angles
-    and cotangents are meaningless (``atan2(0, 0)``), and so would their curvature be."""
+    are meaningless (``atan2(0, 0)``), and so would the angle sum be. (Mean curvature needs no such
+    step: these triangles are among its zero-area ones.)"""
     bad = coincident_vertices(V, topology)
     if bad.any():
         defined = defined & ~bad
@@ -158,11 +159,12 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
         normal = sums["normal"]
         along = L[:, 0] * normal[0] + L[:, 1] * normal[1] + L[:, 2] * normal[2]
         H = np.where(along > 0.0, -H, H)
+    # (Triangles with coincident corners are among them: an edge ≤ 1e-12 of the longest bounds
+    # the double area by 1e-12 · longest², half the zero-area threshold. No second check.)
     degenerate = sums["degenerate"]
     if len(degenerate):
-        defined = defined.copy()
         defined[topology.triangles[degenerate].reshape(-1)] = False
-    return _without_coincident(np.where(defined, H, 0.0), defined, V, topology)
+    return np.where(defined, H, 0.0), defined
 
 
 def wound_inward(V, topology, area="barycentric"):
