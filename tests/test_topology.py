@@ -110,6 +110,17 @@ def test_nonmanifold_and_unreferenced():
     assert all(isinstance(v, int) for v in s.values())
 
 
+def test_is_closed_only_when_every_edge_has_two_polygons(hemisphere):
+    tetrahedron = [[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]]
+    assert MeshTopology.from_triangles(4, tetrahedron).is_closed
+    assert not MeshTopology.from_triangles(4, tetrahedron[:3]).is_closed  # a boundary
+    V, P = hemisphere
+    assert not MeshTopology.from_polygons(len(V), P).is_closed
+    fin = tetrahedron + [[0, 1, 4]]  # a third polygon on edge (0, 1)
+    assert not MeshTopology.from_triangles(5, fin).is_closed
+    assert not MeshTopology.from_polygons(4, []).is_closed
+
+
 def test_repeated_vertex_in_polygon_gives_no_self_edge():
     t = MeshTopology.from_polygons(4, [[0, 1, 1, 2], [0, 2, 3]])
     assert np.all(t.edges[:, 0] != t.edges[:, 1])

@@ -23,6 +23,7 @@ from .laplace import (
     _laplace_beltrami_from_sums,
     check_finite,
     corner_plan,
+    largest_magnitude,
     uniform_laplacian,
     vertex_sums,
 )
@@ -87,7 +88,7 @@ def _curvature_sums(V, topology, quantities, area):
         wanted.update(_FREE_WITH.get(q, ()))
     X = np.ascontiguousarray(V.T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
-                       area, thin_rounding=FLAT_ROUNDING * 2.0 ** -24, **_summing(topology))
+                       area, thin_rounding=RELATIVE_ROUNDING, **_summing(topology))
     if cache is not None:
         cache[key] = (V.copy(), sums)  # V: float64 from check_finite
     return sums
@@ -97,10 +98,7 @@ def rounding_height(V):
     """The float32 rounding of positions ``V: (n,3)`` as a length (Blender stores them so):
     ``FLAT_ROUNDING · 2^-24 · max|V|`` (0 for no vertices). Rounding moves a vertex by up to
     ``2^-24 · |x|`` per coordinate: shapes below this size are decided by rounding."""
-    if not len(V):
-        return 0.0
-    largest = max(float(V.max()), -float(V.min()))  # (max |V| without a (n,3) temporary)
-    return FLAT_ROUNDING * 2.0 ** -24 * largest
+    return RELATIVE_ROUNDING * largest_magnitude(V)
 
 
 def vertex_normals(V, topology, geometry=None):
@@ -171,14 +169,16 @@ def wound_inward(V, topology, area="barycentric"):
     """True when the surface is closed (every edge has two polygons) and encloses a negative
     volume: consistently wound, but with every normal pointing in, so signed curvature is
     negative where it bulges out. ``V: (n,3)``. A mesh of several closed parts is judged by
-    their total volume; an open surface has no inside (False).
+    their total volume, as a solid: a hollow shell's inner wall, rightly wound into its cavity,
+    does not make it inward (an inside-out part beside larger right ones is not found). An open
+    surface has no inside (False).
 
     The volume is ``(1/18) Σ_v (x_v - c) · N_v`` with ``N_v`` the vertex's sum of triangle normals
     (each triangle's ``N · x`` is the same at its three corners, and ``Σ N = 0`` on a closed
     surface makes ``c``, the mean position, free to choose: it keeps the sum away from rounding).
     The normal sums are those signed mean curvature computes: free right after it.
     """
-    if topology.n_triangles == 0 or not (topology.edge_face_count == 2).all():
+    if topology.n_triangles == 0 or not topology.is_closed:
         return False
     V = check_finite(V, topology)
     normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
@@ -247,6 +247,9 @@ def curvature(V, topology, kind, area="barycentric", signed=False):
 #: tilted plane's rounding noise reached 2.3 times ``2^-24 · max|x| / h²`` (h the mean length of
 #: the vertex's edges). A vertex is flat below this many times that.
 FLAT_ROUNDING = 4.0
+#: ``FLAT_ROUNDING · 2^-24``: times a coordinate's magnitude, the length below which float32
+#: rounding decides a shape (zero-area triangles, flat vertices).
+RELATIVE_ROUNDING = FLAT_ROUNDING * 2.0 ** -24
 
 
 def flat_curvedness(V, topology):

@@ -558,6 +558,14 @@ def cotan_direction_pull(X, topology, work):
 VERTEX_SUMS = {"cotan": 4, "area": 1, "angle": 1, "normal": 3}
 
 
+def largest_magnitude(X):
+    """``max |x|`` over every coordinate of ``X`` (any shape; 0.0 when empty), without an
+    ``abs`` temporary the size of ``X``."""
+    if not X.size:
+        return 0.0
+    return max(float(X.max()), -float(X.min()))
+
+
 def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=None, plan=None, thin_rounding=None):
     """Per-vertex sums over the incident triangles, in one blocked pass on all cores.
 
@@ -596,9 +604,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
 
     table = work.get("corner_table", (n_rows, 3, m)) if plan is not None else None
     degenerate = []  # index arrays, appended by the parts' threads
-    thin_bound = None
-    if thin_rounding is not None and X.size:
-        thin_bound = thin_rounding * max(float(X.max()), -float(X.min()))
+    thin_bound = None if thin_rounding is None else thin_rounding * largest_magnitude(X)
 
     def part_sums(p):
         part = parts[p]

@@ -357,6 +357,12 @@ class MeshTopology:
         """(e,) int64 number of polygons using each edge (1 = boundary, ≥3 = non-manifold)."""
         return self._cached("edges", self._edge_tables)[1]
 
+    @property
+    def is_closed(self):
+        """True when the mesh has polygons and every edge has exactly two (no boundary, no
+        non-manifold edge)."""
+        return self._cached("closed", lambda: bool(self.n_faces and (self.edge_face_count == 2).all()))
+
     def _vertices_on_edges(self, edge_mask):
         marked = np.zeros(self.n_vertices, dtype=bool)
         marked[self.edges[edge_mask].reshape(-1)] = True
