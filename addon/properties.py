@@ -41,8 +41,8 @@ def step_property():
                          default=0.5, min=0.0, max=1.0)
 
 
-def alpha_property():
-    return FloatProperty(name="Alpha", description="Enhancement factor: x* = x_out + alpha (x_in - x_out); "
+def alpha_property(name="Alpha"):
+    return FloatProperty(name=name, description="Enhancement factor: x* = x_out + alpha (x_in - x_out); "
                          "1 leaves the mesh unchanged, larger values exaggerate detail; below 1 (typed in, "
                          "beyond the exercise's alpha >= 1) it blends towards the smoothed mesh",
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
@@ -139,6 +139,8 @@ class LapisSettings(bpy.types.PropertyGroup):
     legend_colormap: StringProperty(name="Colour Map", default="")
     legend_undefined: IntProperty(name="Undefined", default=0)
     legend_histogram: StringProperty(name="Histogram", default="")
+    legend_area: StringProperty(name="Area", default="",
+                                description="The vertex area the shown curvature was computed with")
 
 
 # Colour swatches of the legend, low to high: one colour property each so the panel can draw them.
@@ -167,6 +169,9 @@ def _resubscribe_after_load(*_args):
 def register():
     _register()
     bpy.types.Scene.lapis = bpy.props.PointerProperty(type=LapisSettings)
+    # The α a live enhancement follows: on the window manager, whose edits Blender does not put
+    # in the undo history (each drag of a Scene property would add a step holding that α's mesh).
+    bpy.types.WindowManager.lapis_live_alpha = alpha_property("Live Alpha")
     _subscribe()
     bpy.app.handlers.load_post.append(_resubscribe_after_load)
 
@@ -175,5 +180,6 @@ def unregister():
     if _resubscribe_after_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_resubscribe_after_load)
     bpy.msgbus.clear_by_owner(_RECOLOR_OWNER)
+    del bpy.types.WindowManager.lapis_live_alpha
     del bpy.types.Scene.lapis
     _unregister()

@@ -2,6 +2,7 @@
 
 import bpy
 
+from .operators.common import no_targets_reason, target_objects
 from .operators.enhance_live import live_running
 from .operators.smooth import draw_vertex_group
 from .properties import LEGEND_SWATCHES
@@ -43,13 +44,15 @@ class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        obj = context.active_object
-        if obj is None or obj.type != "MESH":
-            layout.label(text="Select a mesh object", icon="INFO")
-        elif context.mode == "EDIT_MESH":
-            layout.label(text="Edit Mode: selected vertices only", icon="VERTEXSEL")
-        else:
-            layout.label(text=f"{len(obj.data.vertices):,} vertices", icon="MESH_DATA")
+        targets = target_objects(context)
+        if not targets:
+            layout.label(text=no_targets_reason(context), icon="INFO")
+            return
+        vertices = sum(len(obj.data.vertices) for obj in targets)
+        whose = f" of {len(targets)} objects" if len(targets) > 1 else ""
+        layout.label(text=f"{vertices:,} vertices{whose}", icon="MESH_DATA")
+        if context.mode == "EDIT_MESH":
+            layout.label(text="Smooth, Enhance: selected vertices only", icon="VERTEXSEL")
 
 
 class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
@@ -132,13 +135,17 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
             button(row, "mesh.lapis_enhance", settings, text, method=method)
         layout.use_property_split = True
         layout.prop(settings, "iterations")
-        layout.prop(settings, "alpha")
+        if live_running():  # (not undoable: dragging it adds no undo steps)
+            layout.prop(context.window_manager, "lapis_live_alpha")
+        else:
+            layout.prop(settings, "alpha")
+        layout.prop(settings, "step")  # (shared with the Smooth panel)
         draw_mask(layout, settings, context)
         layout.prop(settings, "clamp_weights")  # (Laplace-Beltrami; shared with the Smooth panel)
         box = layout.box()
         box.prop(settings, "method")  # the buttons above choose their own
         if live_running():
-            box.label(text="Live: drag Alpha above", icon="REC")
+            box.label(text="Live: drag Live Alpha above", icon="REC")
             row = box.row(align=True)
             row.operator("mesh.lapis_enhance_live_stop", text="Apply").action = "APPLY"
             row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"

@@ -275,7 +275,10 @@ def test_panels_draw_every_button(scene, mode):
                          "mesh.lapis_enhance", "mesh.lapis_enhance_repair", "mesh.lapis_export_values",
                          "mesh.lapis_enhance_live"}
     assert ("label", "gaussian_curvature (coolwarm)") in log
+    assert ("label", "162 vertices") in log  # the header counts what the buttons act on
+    assert (("label", "Smooth, Enhance: selected vertices only") in log) == (mode == "EDIT")
     assert ("prop", "alpha") in log and ("prop", "iterations") in log
+    assert log.count(("prop", "step")) == 2  # the Enhance panel shows the λ its buttons pass on
     # The buttons carry the sidebar's settings: iterations and alpha reach every enhancement.
     settings = bpy.context.scene.lapis
     for idname in ("mesh.lapis_enhance", "mesh.lapis_enhance_live", "mesh.lapis_enhance_repair"):
@@ -666,25 +669,21 @@ class _LiveLoop:
         from addon.operators import enhance_live
 
         op = enhance_live.MESH_OT_lapis_enhance_live
-        for name in ("_prepare", "_finish", "_stop", "_restore", "_modal", "modal", "cancel"):
+        for name in ("_prepare", "_begin", "_finish", "_stop", "_restore", "_modal", "modal", "cancel"):
             setattr(self, name, getattr(op, name).__get__(self))
         settings = bpy.context.scene.lapis
         self.method, self.clamp_weights = props.get("method", "COTAN"), props.get("clamp_weights", False)
         self.iterations, self.alpha, self.step = settings.iterations, settings.alpha, settings.step
         self.vertex_group, self.invert_vertex_group = "", False
         self.reports = []
-        self.session = self._prepare(bpy.context)
-        settings.live_request = "NONE"
-        self.last_alpha, self.recoloured = None, False
-        self.timer = bpy.context.window_manager.event_timer_add(1 / 30, window=bpy.context.window)
-        enhance_live._session["operator"] = self
+        assert self._begin(bpy.context)
 
     def report(self, level, message):
         self.reports.append((level, message))
 
     def tick(self, alpha=None, event="TIMER"):
         if alpha is not None:
-            bpy.context.scene.lapis.alpha = alpha
+            bpy.context.window_manager.lapis_live_alpha = alpha
         return self.modal(bpy.context, self.Event(event, "PRESS"))
 
 
@@ -810,6 +809,21 @@ def test_live_enhancement_cancel_restores_the_mesh_after_tab(scene, start_in_edi
     np.testing.assert_array_equal(positions(obj), original)
 
 
+def shown(obj, name):
+    """A FLOAT or FLOAT_COLOR POINT attribute as Blender shows it now (in Edit Mode, the edit
+    mesh's layer: the mesh's own attribute arrays are empty there)."""
+    if obj.mode != "EDIT":
+        return attribute(obj, name)
+    import bmesh
+
+    bm = bmesh.from_edit_mesh(obj.data)
+    layer = bm.verts.layers.float.get(name)
+    if layer is not None:
+        return np.array([v[layer] for v in bm.verts], dtype=np.float32)
+    layer = bm.verts.layers.float_color[name]
+    return np.array([tuple(v[layer]) for v in bm.verts], dtype=np.float32)
+
+
 def _shown_positions(obj):
     if obj.mode == "EDIT":
         obj.update_from_editmode()
@@ -833,21 +847,38 @@ def test_disabling_lapis_during_a_live_enhancement_restores_the_mesh(scene):
     assert bpy.ops.mesh.lapis_smooth.poll()  # not disabled by a session nothing drives
 
 
-def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_buttons(scene):
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_buttons(scene, mode):
+    """Cancel puts back the values, colours and legend computed before, bit for bit, also when
+    they were computed with other options than the sidebar's (the redo panel's area and range);
+    while the session runs the colours follow α with the area they were computed with."""
     obj = import_mesh("bunny.obj")
-    bpy.ops.mesh.lapis_curvature(kind="MEAN")
-    before = attribute(obj, "mean_curvature").copy(), attribute(obj, "mean_curvature_color").copy()
     settings = scene.lapis
+    settings.area = "BARYCENTRIC"
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI", percentile=0.0)
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    before = shown(obj, "mean_curvature").copy(), shown(obj, "mean_curvature_color").copy()
+    legend = (settings.legend_min, settings.legend_max, settings.legend_histogram, tuple(settings.legend_color_3))
     settings.live_curvature = True
     loop = _LiveLoop(clamp_weights=True)
     loop.tick(5.0)
-    assert not np.allclose(attribute(obj, "mean_curvature"), before[0])  # the colours follow α
+    assert not np.allclose(shown(obj, "mean_curvature"), before[0])  # the colours follow α
+    from addon.core.manifold import robust_curvature
+
+    H, _ = robust_curvature(_shown_positions(obj), loop.session.targets[0].topology, "MEAN", area="voronoi")
+    np.testing.assert_allclose(shown(obj, "mean_curvature"), H.astype(np.float32), rtol=1e-5, atol=1e-5)
     assert not bpy.ops.mesh.lapis_smooth.poll()  # whatever they did, Cancel would throw it away
     assert not bpy.ops.mesh.lapis_curvature.poll()
-    loop.tick(event="ESC")
-    np.testing.assert_allclose(attribute(obj, "mean_curvature"), before[0], rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(attribute(obj, "mean_curvature_color"), before[1], atol=1e-6)
+    assert loop.tick(event="ESC") == {"CANCELLED"}
+    assert loop.reports[-1] == ({"INFO"}, "Live enhancement cancelled: mesh restored")
+    np.testing.assert_array_equal(shown(obj, "mean_curvature"), before[0])
+    np.testing.assert_array_equal(shown(obj, "mean_curvature_color"), before[1])
+    assert (settings.legend_min, settings.legend_max, settings.legend_histogram,
+            tuple(settings.legend_color_3)) == legend
     assert bpy.ops.mesh.lapis_smooth.poll()
+    bpy.ops.object.mode_set(mode="OBJECT")
 
 
 def test_live_enhancement_honours_clamp_weights_like_enhance(scene):
@@ -908,7 +939,53 @@ def test_live_enhancement_applied_after_tab_writes_where_the_mesh_is(scene):
     loop = _LiveLoop()
     loop.tick(2.0)
     bpy.ops.object.mode_set(mode="EDIT")  # Tab, then Enter with α changed and no update since
-    bpy.context.scene.lapis.alpha = 3.5
+    bpy.context.window_manager.lapis_live_alpha = 3.5
     assert loop.tick(event="RET") == {"FINISHED"}
     bpy.ops.object.mode_set(mode="OBJECT")
     np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
+    assert bpy.context.scene.lapis.alpha == pytest.approx(3.5)  # the next Enhance starts there
+
+
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_live_enhancement_applied_at_alpha_one_before_an_update_restores_the_shape(scene, mode):
+    """Apply with an α not shown yet writes every vertex smoothing moved, not only those whose
+    result differs from the positions read: α = 1 is the original, while the mesh holds α = 3."""
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    original = positions(obj)
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    bpy.context.window_manager.lapis_live_alpha = 1.0
+    assert loop.tick(event="RET") == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(positions(obj), original)
+
+
+def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until_apply(scene):
+    """Dragging a Scene property adds an undo step holding that α's mesh (Ctrl+Z after Cancel
+    brought an enhanced mesh back): the live α is a window-manager property, which Blender's
+    undo does not record. The panel shows it in the session, and the scene's α otherwise."""
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    original = positions(obj)
+    settings = bpy.context.scene.lapis
+    settings.alpha = 2.0
+    loop = _LiveLoop()
+    assert bpy.context.window_manager.lapis_live_alpha == pytest.approx(2.0)  # starts from the scene's
+    log = []
+    fake = type("FakePanel", (), {"layout": _Recorder(log)})()
+    bpy.types.VIEW3D_PT_lapis_enhance.draw(fake, bpy.context)
+    assert ("prop", "lapis_live_alpha") in log and ("prop", "alpha") not in log
+    for alpha in (2.5, 3.0):
+        loop.tick(alpha)
+    assert settings.alpha == pytest.approx(2.0)
+    assert not np.array_equal(positions(obj), original)
+    loop.tick(event="ESC")
+    np.testing.assert_array_equal(positions(obj), original)
+    assert settings.alpha == pytest.approx(2.0)  # cancelled: the scene keeps its α
+    log.clear()
+    bpy.types.VIEW3D_PT_lapis_enhance.draw(fake, bpy.context)
+    assert ("prop", "alpha") in log and ("prop", "lapis_live_alpha") not in log

@@ -155,7 +155,7 @@ def test_the_report_and_legend_count_the_grey_vertices_of_every_mesh(scene, capf
     assert f"{shown.min():.4g} to {shown.max():.4g}" in report  # the span of both meshes
 
 
-def test_every_selected_mesh_and_the_active_one(scene):
+def test_every_selected_mesh_and_not_an_unselected_active_one(scene):
     V, F = icosphere(2)
     a = add_mesh("A", V, F)
     b = add_mesh("B", V * 2, F)
@@ -164,12 +164,26 @@ def test_every_selected_mesh_and_the_active_one(scene):
     bpy.context.view_layer.objects.active = c
     before = {o.name: positions(o) for o in (a, b, c, d)}
     bpy.ops.mesh.lapis_smooth(iterations=2)
-    for o in (a, b, c):
+    for o in (a, b):
         assert not np.array_equal(positions(o), before[o.name]), o.name
-    np.testing.assert_array_equal(positions(d), before["D"])
+    for o in (c, d):  # as Blender's own Object-Mode tools: the selection, not the active object
+        np.testing.assert_array_equal(positions(o), before[o.name])
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
-    assert all("gaussian_curvature" in o.data.attributes for o in (a, b, c))
-    assert "gaussian_curvature" not in d.data.attributes
+    assert all("gaussian_curvature" in o.data.attributes for o in (a, b))
+    assert not any("gaussian_curvature" in o.data.attributes for o in (c, d))
+
+
+def test_select_none_leaves_the_active_object_alone_and_says_why(scene):
+    V, F = icosphere(2)
+    obj = add_mesh("A", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    bpy.ops.object.select_all(action="DESELECT")
+    assert bpy.context.active_object == obj
+    before = positions(obj)
+    assert not bpy.ops.mesh.lapis_smooth.poll()
+    from addon.operators.common import no_targets_reason
+
+    assert no_targets_reason(bpy.context) == "Select a mesh object ('A' is active but not selected)"
+    np.testing.assert_array_equal(positions(obj), before)
 
 
 def test_shared_mesh_is_processed_once(scene):

@@ -481,7 +481,9 @@ def test_no_selection_disables_the_buttons(scene):
     bpy.context.view_layer.objects.active = None
     for op, _ in OPERATORS:
         assert not getattr(bpy.ops.mesh, op).poll()
-    bpy.context.view_layer.objects.active = obj  # active but unselected counts (Blender's convention)
+    bpy.context.view_layer.objects.active = obj  # active but unselected: the selection decides
+    assert not bpy.ops.mesh.lapis_smooth.poll()
+    obj.select_set(True)
     assert bpy.ops.mesh.lapis_smooth.poll()
 
 

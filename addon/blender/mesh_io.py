@@ -27,7 +27,7 @@ from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
-           "write_positions", "write_point_values", "write_point_colors"]
+           "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute"]
 
 
 @dataclass
@@ -507,6 +507,21 @@ def _write_point_attribute(data, name, data_type, values):
     for v, value in zip(bm.verts, values.tolist()):
         v[layer] = value
     bmesh.update_edit_mesh(mesh, loop_triangles=False, destructive=False)
+
+
+def remove_point_attribute(data, name):
+    """Remove the POINT attribute ``name`` (FLOAT or FLOAT_COLOR) if the mesh has it."""
+    if data.edit_mode:
+        bm = bmesh.from_edit_mesh(data.mesh)
+        for layers in (bm.verts.layers.float, bm.verts.layers.float_color):
+            layer = layers.get(name)
+            if layer is not None:
+                layers.remove(layer)
+        bmesh.update_edit_mesh(data.mesh, loop_triangles=False, destructive=False)
+        return
+    attr = data.mesh.attributes.get(name)
+    if attr is not None and attr.domain == "POINT":
+        data.mesh.attributes.remove(attr)
 
 
 def write_point_values(data, name, values):

@@ -19,19 +19,15 @@ __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARAT
 def target_objects(context):
     """Mesh objects to act on, one per mesh data-block.
 
-    Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh object, and the active
-    one when it is visible: hiding an object (H, the eye or monitor icon, a hidden collection)
-    deselects it but leaves it active after a box select of others, and it is not changed unseen.
-    Selected objects count whether shown or not (a script's selection, a context override, a
-    batch run over a file's hidden collections).
+    Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh object, as Blender's
+    own Object-Mode tools do (the active object only when it is selected too: after Select None
+    nothing is changed). Selected objects count whether shown or not (a script's selection, a
+    context override, a batch run over a file's hidden collections).
     """
     if context.mode == "EDIT_MESH":
         objects = list(getattr(context, "objects_in_mode_unique_data", None) or [context.edit_object])
     else:
         objects = list(getattr(context, "selected_objects", None) or [])
-        active = context.active_object
-        if active is not None and active not in objects and _shown(active, context):
-            objects.append(active)
     seen, targets = set(), []
     for obj in objects:
         if obj is None or obj.type != "MESH" or obj.data in seen:
@@ -41,12 +37,12 @@ def target_objects(context):
     return targets
 
 
-def _shown(obj, context):
-    view_layer = getattr(context, "view_layer", None)
-    try:
-        return obj.visible_get(view_layer=view_layer) if view_layer is not None else obj.visible_get()
-    except RuntimeError:  # (not in that view layer)
-        return False
+def no_targets_reason(context):
+    """Why :func:`target_objects` is empty, for a disabled button's tooltip and the panel."""
+    active = getattr(context, "active_object", None)
+    if context.mode != "EDIT_MESH" and active is not None and active.type == "MESH" and not active.select_get():
+        return f"Select a mesh object ('{active.name}' is active but not selected)"
+    return "Select a mesh object"
 
 
 def poll_targets(cls, context):
@@ -55,7 +51,7 @@ def poll_targets(cls, context):
         cls.poll_message_set("Switch to Object Mode or Edit Mode")
         return False
     if not target_objects(context):
-        cls.poll_message_set("Select a mesh object")
+        cls.poll_message_set(no_targets_reason(context))
         return False
     from .enhance_live import live_running  # (it imports this module)
 

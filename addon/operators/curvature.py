@@ -4,7 +4,8 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
-from ..blender.mesh_io import MeshData, read_point_attributes, read_positions, write_point_colors, write_point_values
+from ..blender.mesh_io import (MeshData, read_point_attributes, read_positions, remove_point_attribute,
+                               write_point_colors, write_point_values)
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
@@ -174,7 +175,8 @@ def recolor_from_settings(context):
 
 
 def recompute_shown_curvature(context, targets, positions):
-    """Recompute the legend's curvature (if it is one of the three kinds) at new ``positions``.
+    """Recompute the legend's curvature (if it is one of the three kinds) at new ``positions``,
+    with the vertex area it was computed with and the sidebar's colour range.
 
     Live enhancement calls this after each α so the colours follow the mesh.
     """
@@ -183,11 +185,45 @@ def recompute_shown_curvature(context, targets, positions):
     if kind is None:
         return
     signed = kind == "MEAN" and settings.legend_colormap == "coolwarm"
+    area = (settings.legend_area or settings.area).lower()
     # On the positions as Blender stores them (float32), so the colours describe the mesh shown.
     results = [robust_curvature(np.asarray(P, dtype=np.float32).astype(np.float64), d.topology, kind,
-                                area=settings.area.lower(), signed=signed)
+                                area=area, signed=signed)
                for d, P in zip(targets, positions)]
     publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings)
+
+
+#: The legend's settings, besides its swatches.
+LEGEND_SETTINGS = ("legend_attribute", "legend_min", "legend_max", "legend_colormap", "legend_undefined",
+                   "legend_histogram", "legend_area")
+
+
+class ShownCurvature:
+    """The legend and its attribute's values and colours on ``targets`` as they are now, to be
+    put back exactly (a cancelled live enhancement whose colours followed α)."""
+
+    def __init__(self, context, targets):
+        settings = context.scene.lapis
+        names = LEGEND_SETTINGS + tuple(f"legend_color_{i}" for i in range(LEGEND_SWATCHES))
+        self.legend = {key: getattr(settings, key) for key in names}
+        self.legend.update({key: tuple(value) for key, value in self.legend.items() if key.startswith("legend_color_")})
+        name = settings.legend_attribute
+        recomputed = name in ATTRIBUTE_NAMES.values()  # (what recompute_shown_curvature rewrites)
+        self.requests = [(name, "FLOAT"), (name + COLOR_SUFFIX, "FLOAT_COLOR")] if recomputed else []
+        self.arrays = [read_point_attributes(data, self.requests) for data in targets]
+
+    def restore(self, context, targets):
+        for data, arrays in zip(targets, self.arrays):
+            for (name, data_type), array in zip(self.requests, arrays):
+                if array is None:  # made by the recolouring: not there before
+                    remove_point_attribute(data, name)
+                elif data_type == "FLOAT":
+                    write_point_values(data, name, array)
+                else:
+                    write_point_colors(data, name, array)
+        settings = context.scene.lapis
+        for key, value in self.legend.items():
+            setattr(settings, key, value)
 
 
 def summary(values, defined, lo, hi, targets=()):
@@ -250,6 +286,9 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
             progress.end()
         first = self.publish(context, targets, ATTRIBUTE_NAMES[self.kind], results,
                              colormap_for(self.kind, signed))
+        settings = getattr(context.scene, "lapis", None)
+        if settings is not None:  # (what Live Curvature Colours recomputes with)
+            settings.legend_area = self.area
         self.report({"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
                               f"{self.clock() - start:.2f} s: {summary(*first, targets)}")
         return {"FINISHED"}

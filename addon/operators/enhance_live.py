@@ -1,9 +1,10 @@
 """``mesh.lapis_enhance_live``: drag α in the sidebar and watch the enhancement follow.
 
 Smooths once, then a modal loop re-blends ``x_out + α (x_in − x_out)``
-whenever the scene's α changes (about 30 checks per second). Enter or the
-panel's Apply button keeps the result as one undo step; Esc or Cancel puts
-the mesh back exactly as it was. Called with EXEC_DEFAULT (scripts), it
+whenever the panel's Live Alpha changes (about 30 checks per second). Live Alpha
+is a window-manager property: dragging it adds nothing to the undo history.
+Enter or the panel's Apply button keeps the result as one undo step (and sets
+the scene's α to it); Esc or Cancel puts the mesh back exactly as it was. Called with EXEC_DEFAULT (scripts), it
 applies the given α once, like ``mesh.lapis_enhance``.
 """
 
@@ -14,7 +15,7 @@ from ..blender.live import LiveEnhancement, MeshChanged
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
-from .curvature import recompute_shown_curvature
+from .curvature import ShownCurvature, recompute_shown_curvature
 from .smooth import flip_advice, smooth_targets, write_all
 
 #: The running session (one at a time), so the panel can show it and ask it to stop.
@@ -48,7 +49,7 @@ def cancel_live_session():
 
 
 class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
-    """Enhance interactively: drag Alpha in the Lapis panel; Enter applies, Esc cancels"""
+    """Enhance interactively: drag Live Alpha in the Lapis panel; Enter applies, Esc cancels"""
 
     bl_idname = "mesh.lapis_enhance_live"
     bl_label = "Lapis Live Enhance"
@@ -80,7 +81,9 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             session.restore()
             self.report({"ERROR"}, f"{error} (mesh left unchanged)")
             return {"CANCELLED"}
-        flipped = write_all(self, session.targets, results)
+        # The mesh shows the last α the timer saw, not the positions read: write every vertex
+        # smoothing moved (an α of 1 would otherwise write nothing and leave that last α).
+        flipped = write_all(self, session.targets, results, changed=session.moved)
         if flipped is None:
             session.restore()
             return {"CANCELLED"}
@@ -101,19 +104,25 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
         if live_running():
             self.report({"ERROR"}, "A live enhancement is already running: apply or cancel it first")
             return {"CANCELLED"}
+        if not self._begin(context):
+            return {"CANCELLED"}
+        context.window_manager.modal_handler_add(self)
+        self.report({"INFO"}, "Live enhancement: drag Live Alpha in the Lapis panel; Enter applies, Esc cancels")
+        return {"RUNNING_MODAL"}
+
+    def _begin(self, context):
+        """Smooth, start the timer and take the session's place; False when refused."""
         self.session = self._prepare(context)
         if self.session is None:
-            return {"CANCELLED"}
-        settings = context.scene.lapis
-        settings.live_request = "NONE"
-        self.last_alpha = None
-        self.recoloured = False  # the shown curvature followed α: put it back on Cancel
+            return False
+        context.scene.lapis.live_request = "NONE"
         wm = context.window_manager
+        wm.lapis_live_alpha = self.alpha
+        self.last_alpha = None
+        self.recoloured = None  # the shown curvature before it followed α: put back on Cancel
         self.timer = wm.event_timer_add(1.0 / 30.0, window=context.window)
-        wm.modal_handler_add(self)
         _session["operator"] = self
-        self.report({"INFO"}, "Live enhancement: drag Alpha in the Lapis panel; Enter applies, Esc cancels")
-        return {"RUNNING_MODAL"}
+        return True
 
     def _stop(self, context):
         try:
@@ -128,8 +137,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
 
     def _restore(self, context):
         self.session.restore()
-        if self.recoloured:
-            recompute_shown_curvature(context, self.session.targets, [d.positions for d in self.session.targets])
+        if self.recoloured is not None:
+            self.recoloured.restore(context, self.session.targets)
 
     def cancel(self, context):
         # Blender ends the loop itself (a file is loaded, the window closes): its meshes are
@@ -159,23 +168,28 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
 
     def _modal(self, context, event):
         settings = context.scene.lapis
+        alpha = context.window_manager.lapis_live_alpha
         if event.type in {"RET", "NUMPAD_ENTER"} and event.value == "PRESS" or settings.live_request == "APPLY":
             self._stop(context)
-            return self._finish(context, self.session, typed(settings.alpha))
+            result = self._finish(context, self.session, typed(alpha))
+            if result == {"FINISHED"}:
+                settings.alpha = alpha  # the next Enhance starts from the α found here (in this undo step)
+            return result
         if event.type == "ESC" and event.value == "PRESS" or settings.live_request == "CANCEL":
             self._stop(context)
             self._restore(context)
             self.report({"INFO"}, "Live enhancement cancelled: mesh restored")
             return {"CANCELLED"}
-        if event.type == "TIMER" and settings.alpha != self.last_alpha:
+        if event.type == "TIMER" and alpha != self.last_alpha:
             try:
-                blended = self.session.apply(typed(settings.alpha))
+                blended = self.session.apply(typed(alpha))
                 if settings.live_curvature:
+                    if self.recoloured is None:
+                        self.recoloured = ShownCurvature(context, self.session.targets)
                     recompute_shown_curvature(context, self.session.targets, blended)
-                    self.recoloured = True
             except ValueError as error:
                 self.report({"WARNING"}, str(error))
-            self.last_alpha = settings.alpha
+            self.last_alpha = alpha
             for area in context.screen.areas if context.screen else ():
                 if area.type == "VIEW_3D":
                     area.tag_redraw()

@@ -86,9 +86,11 @@ def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_group
     row.prop(owner, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
-def write_all(operator, targets, results, advice="use a smaller alpha"):
+def write_all(operator, targets, results, advice="use a smaller alpha", changed=None):
     """Write every result once, or nothing if any would not fit Blender's float32 positions
-    (``advice`` says what to change then).
+    (``advice`` says what to change then). ``changed``: per target, the (n,) bool vertices to
+    write, when the mesh no longer holds the positions read (a live session's last α); else
+    those whose result differs from them.
 
     Returns the number of flipped triangles, or None when refused.
     """
@@ -99,10 +101,13 @@ def write_all(operator, targets, results, advice="use a smaller alpha"):
                                        f"coordinates; {advice} (mesh left unchanged)")
             return None
     flipped = 0
-    for data, after in zip(targets, results):
+    for k, (data, after) in enumerate(zip(targets, results)):
         before = data.positions
-        differs = after != before
-        write_positions(data, after, changed=differs[:, 0] | differs[:, 1] | differs[:, 2])  # (any(axis=1): slow)
+        if changed is None:
+            differs = after != before
+            write_positions(data, after, changed=differs[:, 0] | differs[:, 1] | differs[:, 2])  # (any(axis=1): slow)
+        else:
+            write_positions(data, after, changed=changed[k])
         flipped += count_flipped_triangles(before, after, data.topology)
     return flipped
 
