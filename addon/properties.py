@@ -139,6 +139,8 @@ class LapisSettings(bpy.types.PropertyGroup):
     legend_colormap: StringProperty(name="Colour Map", default="")
     legend_undefined: IntProperty(name="Undefined", default=0)
     legend_histogram: StringProperty(name="Histogram", default="")
+    legend_stale: BoolProperty(name="Stale", default=False,
+                               description="A Lapis smoothing or enhancement moved the mesh after these values")
     legend_area: StringProperty(name="Area", default="",
                                 description="The vertex area the shown curvature was computed with")
 

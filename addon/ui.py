@@ -90,6 +90,8 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
                 box.label(text=settings.legend_histogram)
             if settings.legend_undefined:
                 box.label(text=f"{settings.legend_undefined:,} without value: grey")
+            if settings.legend_stale:
+                box.label(text="Smoothed or enhanced since: compute again", icon="ERROR")
             box.operator("mesh.lapis_export_values", text="Export Values…", icon="EXPORT")
         layout.prop(settings, "use_evaluated")
 

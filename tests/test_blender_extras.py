@@ -385,9 +385,72 @@ def test_reports_say_when_curvature_values_are_stale(scene, capfd):
     assert "Smoothed 162 vertices of 'Sphere'" in first and "(uniform, 1 iteration)" in first
     assert "compute them again" not in first
     bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    assert not scene.lapis.legend_stale
+    bpy.ops.mesh.lapis_enhance(iterations=0)  # nothing moves: nothing is stale
+    out = capfd.readouterr().out
+    assert "nothing moved with these settings" in out and "compute them again" not in out
+    assert not scene.lapis.legend_stale
     bpy.ops.mesh.lapis_enhance(iterations=2)
     out = capfd.readouterr().out
     assert "2 iterations" in out and "still describe the mesh before this change" in out
+    assert "nothing moved" not in out
+    assert scene.lapis.legend_stale  # the legend says so too
+    log = []
+    fake = type("FakePanel", (), {"layout": _Recorder(log)})()
+    bpy.types.VIEW3D_PT_lapis_curvature.draw(fake, bpy.context)
+    assert ("label", "Smoothed or enhanced since: compute again") in log
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    assert not scene.lapis.legend_stale
+    bpy.ops.mesh.lapis_enhance_repair(rounds=1)
+    assert "compute them again" in capfd.readouterr().out and scene.lapis.legend_stale
+
+
+def _export_report(tmp_path, capfd):
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_export_values(filepath=str(tmp_path / "values.csv")) == {"FINISHED"}
+    return capfd.readouterr().out
+
+
+def test_export_warns_when_the_values_no_longer_describe_the_positions(scene, capfd, tmp_path):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    bpy.ops.ed.undo_push(message="initial")
+    run(bpy.ops.mesh.lapis_curvature, kind="MEAN")
+    run(bpy.ops.mesh.lapis_principal_curvatures, display="shape_index")
+    out = _export_report(tmp_path, capfd)
+    assert "Info: Wrote 5 values of 162 vertices" in out and "computed before" not in out
+    run(bpy.ops.mesh.lapis_smooth, iterations=1)
+    out = _export_report(tmp_path, capfd)
+    assert "Warning: Wrote 5 values" in out  # written all the same, and said
+    assert ("mean_curvature, principal_curvature_max, principal_curvature_min, shape_index, curvedness were "
+            "computed before the mesh last moved") in out
+    bpy.ops.ed.undo()  # back where they were computed
+    assert "computed before" not in _export_report(tmp_path, capfd)
+    assert not bpy.context.scene.lapis.legend_stale  # (Object-Mode undo restores the scene too)
+    obj = bpy.context.scene.objects["Sphere"]
+    moved = positions(obj)
+    moved[0] += 0.01  # a Blender tool moves one vertex
+    obj.data.vertices.foreach_set("co", moved.astype(np.float32).reshape(-1))
+    assert "mean_curvature, principal_curvature_max" in _export_report(tmp_path, capfd)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    out = _export_report(tmp_path, capfd)
+    assert "Warning" in out and "mean_curvature" not in out.split(";", 1)[1]  # the others still stale
+
+
+def test_edit_mode_undo_of_a_smoothing_makes_the_legend_current_again(scene):
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.select_all(action="SELECT")
+    bpy.ops.ed.undo_push(message="edit")
+    run(bpy.ops.mesh.lapis_curvature, kind="MEAN")
+    run(bpy.ops.mesh.lapis_smooth, iterations=2)
+    assert scene.lapis.legend_stale
+    bpy.ops.ed.undo()  # the smoothing: the edit mesh is back, the scene's flag is not restored
+    assert not bpy.context.scene.lapis.legend_stale
+    bpy.ops.ed.redo()
+    assert bpy.context.scene.lapis.legend_stale
+    bpy.ops.object.mode_set(mode="OBJECT")
 
 
 def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):

@@ -31,6 +31,24 @@ def test_curvature_attribute_equals_core(scene, kind, area):
     assert obj.data.attributes[ATTRS[kind] + "_color"].data_type == "FLOAT_COLOR"
 
 
+def test_a_scans_own_colours_stay_the_rendered_and_exported_ones(scene):
+    """Curvature colours become the active (shown) colour attribute; the render colour, which
+    renders and PLY exports use, moves only from none or another Lapis colour."""
+    V, F = icosphere(2)
+    obj = add_mesh("Scan", V, F)
+    colors = obj.data.color_attributes
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # no colours before: it is rendered too
+    assert colors[colors.render_color_index].name == "mean_curvature_color"
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")  # in place of another Lapis colour
+    assert colors[colors.render_color_index].name == "gaussian_curvature_color"
+    scan = colors.new("Col", "FLOAT_COLOR", "POINT")
+    colors.active_color = scan
+    colors.render_color_index = colors.active_color_index
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    assert colors.active_color.name == "mean_curvature_color"
+    assert colors[colors.render_color_index].name == "Col"
+
+
 def test_gaussian_after_mean_reuses_nothing_stale(scene):
     """Mean then Gaussian shares one pass over the triangles: the same values as Gaussian alone,
     and after the mesh moves, the values of the new positions."""

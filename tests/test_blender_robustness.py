@@ -502,6 +502,29 @@ def test_edit_mode_with_nothing_selected_is_refused_untouched(scene, op, props):
     bpy.ops.object.mode_set(mode="OBJECT")
 
 
+def test_loose_edges_beside_faces_are_named_and_make_no_neighbours(scene, capfd):
+    from addon.core import MeshTopology, uniform_mean_curvature
+
+    V, F = _bumpy()
+    mesh = bpy.data.meshes.new("Wire")
+    far = len(V) // 2
+    mesh.from_pydata(V.tolist(), [(0, far)], F.tolist())  # one wire edge between two face vertices
+    obj = bpy.data.objects.new("Wire", mesh)
+    scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "'Wire' has 1 loose edge (in no face): Lapis uses the faces' edges only" in out
+    expected, _ = uniform_mean_curvature(positions(obj), MeshTopology.from_triangles(len(V), F))
+    np.testing.assert_allclose(attribute(obj, "mean_curvature_uniform"), expected.astype(np.float32), rtol=1e-6)
+    plain = add_mesh("Plain", V, F)
+    bpy.ops.object.select_all(action="DESELECT")
+    plain.select_set(True)
+    bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN")
+    assert "loose edge" not in capfd.readouterr().out
+
+
 def test_modifiers_and_shape_keys_warn(scene, capfd):
     V, F = _bumpy()
     obj = add_mesh("Mod", V, F)
@@ -509,7 +532,10 @@ def test_modifiers_and_shape_keys_warn(scene, capfd):
     obj.shape_key_add(name="Basis")
     _run_all_finite(obj, "lapis_smooth", {})
     out = capfd.readouterr().out
-    assert "has shape keys" in out and "has modifiers: Lapis used the mesh without them" in out
+    assert "has shape keys" in out and "has modifiers" not in out  # (the cage moves, as Blender's tools)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    out = capfd.readouterr().out
+    assert "has modifiers: Lapis used the mesh without them (With Modifiers uses them)" in out
 
 
 def test_refusal_in_one_object_is_bit_exact_with_undo_stack(scene):

@@ -15,6 +15,7 @@ vertices Lapis does not move are written back bit-exactly.
 from __future__ import annotations
 
 import contextlib
+import zlib
 from dataclasses import dataclass
 
 import bmesh
@@ -27,7 +28,8 @@ from ..core.memory import return_freed_memory
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
-           "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute"]
+           "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute",
+           "note_values_computed", "stale_values", "positions_fingerprint"]
 
 
 @dataclass
@@ -47,6 +49,10 @@ class MeshData:
     #: keys): later writes (live enhancement) move the relative keys from these, so putting the
     #: first positions back restores every key bit for bit.
     shape_origins: tuple = None
+    #: The positions are the evaluated mesh's (modifiers applied), not the base mesh's.
+    evaluated: bool = False
+    #: Set by a write: whether any vertex moved.
+    moved: bool = False
 
     @property
     def n_vertices(self):
@@ -321,6 +327,13 @@ def _synced_copy(mesh):
         bpy.data.meshes.remove(copy)
 
 
+def read_synced_positions(mesh):
+    """(n,3) float64 positions of a mesh in Edit Mode just synced (``update_from_editmode``),
+    through a copy where Blender allows one (its arrays read at once); else of ``mesh`` itself."""
+    with _synced_copy(mesh) as synced:
+        return read_positions(mesh if synced is None else synced)
+
+
 def _read_selection(mesh, n):
     """(n,) bool: the vertices selected and not hidden, of an Object-Mode mesh (none selected
     when the layer is absent). Blender's own tools leave hidden vertices alone even when a script
@@ -383,7 +396,44 @@ def read_mesh(obj, depsgraph=None):
         positions = read_positions(mesh)
         topology = _topology(mesh, n, positions, obj.name)
         selected = np.ones(n, dtype=bool)
-    return MeshData(obj, mesh, positions, topology, selected, edit_mode)
+    return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=depsgraph is not None)
+
+
+#: Mesh custom property: per Lapis value attribute, the fingerprint of the positions it was
+#: computed at (hidden in Blender's UI by its leading underscore).
+VALUES_POSITIONS = "_lapis_values_positions"
+
+
+def positions_fingerprint(positions):
+    """A hex string that changes when any coordinate of ``positions: (n,3)`` (as float32, as
+    Blender stores them) or their count does: CRC-32, 12 ms at 1M vertices."""
+    stored = np.ascontiguousarray(positions, dtype=np.float32)
+    return f"{len(stored):x}-{zlib.crc32(stored):08x}"
+
+
+def note_values_computed(data, names):
+    """Remember that the values ``names`` on ``data``'s mesh describe its base positions now
+    (forgotten when they were computed on other positions: modifiers, an edited shape key)."""
+    mesh = data.mesh
+    stored = mesh.get(VALUES_POSITIONS)
+    known = stored.to_dict() if hasattr(stored, "to_dict") else {}
+    if data.evaluated or data.shape_key is not None or data.positions is None:
+        for name in names:
+            known.pop(name, None)
+    else:
+        fingerprint = positions_fingerprint(data.positions)
+        known.update({name: fingerprint for name in names})
+    mesh[VALUES_POSITIONS] = known
+
+
+def stale_values(mesh, names, positions):
+    """Of ``names``, those computed at other positions than ``positions: (n,3)`` (values without
+    a record, from older versions or other tools, are not judged)."""
+    known = mesh.get(VALUES_POSITIONS, {})
+    if not any(name in known for name in names):
+        return []
+    now = positions_fingerprint(positions)
+    return [name for name in names if name in known and known[name] != now]
 
 
 def _edited_shape_key(obj):
@@ -577,19 +627,29 @@ def _remove_mismatched_edit_attribute(mesh, name, data_type):
         mesh.attributes.remove(attr)
 
 
+#: Per-vertex values Lapis writes (FLOAT, POINT); each shown through ``name + "_color"``.
+VALUE_ATTRIBUTES = ("mean_curvature_uniform", "mean_curvature", "gaussian_curvature", "principal_curvature_max",
+                    "principal_curvature_min", "shape_index", "curvedness")
+LAPIS_COLORS = frozenset(name + "_color" for name in VALUE_ATTRIBUTES)
+
+
 def write_point_colors(data, name, rgba):
     """Store ``rgba: (n,4)`` (scene-linear) as a FLOAT_COLOR POINT colour attribute.
 
-    Makes it the active and the render colour attribute, so Solid shading in
-    Attribute mode shows it at once.
+    Makes it the active colour attribute, so Solid shading in Attribute mode shows it at once.
+    It becomes the render colour (what renders and PLY/OBJ exports use) only in place of none
+    or of another Lapis colour: a scan's own colours stay the ones rendered and exported.
     """
     _write_point_attribute(data, name, "FLOAT_COLOR", rgba)
     mesh = data.mesh
     colors = mesh.color_attributes
     attr = colors.get(name)
     if attr is not None:
+        render = colors.render_color_index
+        rendered = colors[render].name if 0 <= render < len(colors) else None
         colors.active_color = attr
-        colors.render_color_index = colors.active_color_index
+        if rendered is None or rendered in LAPIS_COLORS or rendered == name:
+            colors.render_color_index = colors.active_color_index
     mesh.update()
 
 

@@ -89,6 +89,12 @@ def defect_notes(data, orientation_matters=False, coincident=False):
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
         notes.append(" and ".join(p for p in parts if p) + ": those vertices are not moved and get no curvature "
                      "(Select > Select All by Trait > Non Manifold shows them)")
+    if not data.evaluated:  # (the base mesh's edges against its own faces')
+        loose = len(data.mesh.edges) - len(topology.edges)
+        if loose > 0:
+            notes.append(f"{loose:,} loose edge{'s' if loose != 1 else ''} (in no face): Lapis uses the faces' "
+                         "edges only, so a loose edge makes no neighbours (Select > Select All by Trait > Loose "
+                         "Geometry shows them)")
     if orientation_matters:
         flipped = manifold.inconsistent_edge_count(topology)
         if flipped:
@@ -255,8 +261,10 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         notes = []
         if data.mesh.shape_keys is not None:
             notes.append(_shape_key_note(data, changes=need_selection))
-        if not evaluated and any(m.show_viewport for m in data.object.modifiers):
-            notes.append("has modifiers: Lapis used the mesh without them")
+        # (Curvature only, which offers With Modifiers: smoothing moves the base mesh, the cage,
+        # as Blender's own vertex tools do, and a warning there could only be ignored.)
+        if not need_selection and not evaluated and any(m.show_viewport for m in data.object.modifiers):
+            notes.append("has modifiers: Lapis used the mesh without them (With Modifiers uses them)")
         notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
         if notes:
             operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))

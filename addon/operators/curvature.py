@@ -4,7 +4,8 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
-from ..blender.mesh_io import (MeshData, read_point_attributes, read_positions, remove_point_attribute,
+from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed, read_point_attributes,
+                               read_positions, read_synced_positions, remove_point_attribute, stale_values,
                                write_point_colors, write_point_values)
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
@@ -31,13 +32,16 @@ def _linear_to_srgb(c):
     return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(np.maximum(c, 0.0), 1 / 2.4) - 0.055)
 
 
-def store_legend(scene, name, values, defined, lo, hi, colormap, presorted=None):
+def store_legend(scene, name, values, defined, lo, hi, colormap, presorted=None, current=None):
     """Remember what the panel's legend shows: range, colour map, histogram, undefined count.
 
-    ``presorted``: :func:`~..core.colormap.sorted_defined` of ``values, defined`` if known."""
+    ``presorted``: :func:`~..core.colormap.sorted_defined` of ``values, defined`` if known.
+    ``current=True``: the values were just computed (no longer stale); None leaves that as it was."""
     settings = getattr(scene, "lapis", None)
     if settings is None:
         return
+    if current:
+        settings.legend_stale = False
     settings.legend_attribute = name
     settings.legend_min = lo
     settings.legend_max = hi
@@ -132,10 +136,11 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
                                          min_span=noise_floor(name, positions), presorted=presorted)
         if values:
             write_point_values(data, name, v)
+            note_values_computed(data, [name])
         write_point_colors(data, name + COLOR_SUFFIX, map_colors(v, defined, lo, hi, colormap))
         if first is None:
             first = (v, defined, lo, hi)
-            store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted)
+            store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted, current=values or None)
     show_vertex_colors(context)
     if len(results) > 1:
         values = np.concatenate([v for v, _ in results])
@@ -193,9 +198,29 @@ def recompute_shown_curvature(context, targets, positions):
     publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings)
 
 
+def recheck_stale_legend(context):
+    """After an undo or redo in Edit Mode, which restores the edit mesh but not the scene's
+    settings: the legend is stale only if its meshes are no longer where its values were
+    computed (Object-Mode undo restores the flag with the rest of the scene)."""
+    settings = getattr(context.scene, "lapis", None)
+    if settings is None or not settings.legend_stale or context.mode != "EDIT_MESH":
+        return
+    name = settings.legend_attribute
+    objects = [obj for obj in target_objects(context) if obj.data.get(VALUES_POSITIONS, {}).get(name)]
+    if not objects:
+        return
+    for obj in objects:
+        if obj.active_shape_key is not None and obj.active_shape_key != obj.data.shape_keys.reference_key:
+            return  # (not recorded there: leave the flag)
+        obj.update_from_editmode()
+        if stale_values(obj.data, [name], read_synced_positions(obj.data)):
+            return
+    settings.legend_stale = False
+
+
 #: The legend's settings, besides its swatches.
 LEGEND_SETTINGS = ("legend_attribute", "legend_min", "legend_max", "legend_colormap", "legend_undefined",
-                   "legend_histogram", "legend_area")
+                   "legend_histogram", "legend_area", "legend_stale")
 
 
 class ShownCurvature:
@@ -219,6 +244,7 @@ class ShownCurvature:
                     remove_point_attribute(data, name)
                 elif data_type == "FLOAT":
                     write_point_values(data, name, array)
+                    note_values_computed(data, [name])  # (back at the positions they describe)
                 else:
                     write_point_colors(data, name, array)
         settings = context.scene.lapis

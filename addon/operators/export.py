@@ -6,9 +6,8 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-from ..blender.mesh_io import MeshData, read_point_attributes, read_positions
+from ..blender.mesh_io import VALUE_ATTRIBUTES, MeshData, read_point_attributes, read_positions, stale_values
 from ..core.value_export import write_values_csv, write_values_npy
-from .smooth import VALUE_ATTRIBUTES
 
 
 def lapis_values(obj):
@@ -77,6 +76,13 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         except OSError as error:
             self.report({"ERROR"}, f"Could not write {self.filepath}: {error.strerror or error}")
             return {"CANCELLED"}
-        self.report({"INFO"}, f"Wrote {len(columns)} value{'s' if len(columns) != 1 else ''} of "
-                              f"{len(positions):,} vertices to {', '.join(os.path.basename(p) for p in written)}")
+        message = (f"Wrote {len(columns)} value{'s' if len(columns) != 1 else ''} of "
+                   f"{len(positions):,} vertices to {', '.join(os.path.basename(p) for p in written)}")
+        stale = stale_values(obj.data, list(columns), positions)
+        if stale:  # (written all the same: the file says what the mesh holds)
+            self.report({"WARNING"}, message + f"; {', '.join(stale)} {'was' if len(stale) == 1 else 'were'} computed "
+                                               "before the mesh last moved, not at these positions: compute again "
+                                               "and export again")
+        else:
+            self.report({"INFO"}, message)
         return {"FINISHED"}

@@ -3,7 +3,7 @@
 import bpy
 from bpy.props import EnumProperty
 
-from ..blender.mesh_io import write_point_values
+from ..blender.mesh_io import note_values_computed, write_point_values
 from ..core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
 from ..properties import AREA_ITEMS
 from .common import LapisOperatorMixin, describe, load_targets, report_wound_inward, report_zero_area, reusing_memory
@@ -63,6 +63,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
             for name, v in values.items():
                 if name != self.display:
                     write_point_values(data, name, v)
+            note_values_computed(data, [name for name in values if name != self.display])
             shown.append((values[self.display], defined))
         colormap = "viridis" if self.display == "curvedness" else "coolwarm"
         first = self.publish(context, targets, self.display, shown, colormap)

@@ -4,7 +4,7 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty
 
-from ..blender.mesh_io import read_vertex_group, write_positions
+from ..blender.mesh_io import VALUE_ATTRIBUTES, read_vertex_group, write_positions
 from ..core.quality import count_flipped_triangles
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
@@ -103,25 +103,34 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     flipped = 0
     for k, (data, after) in enumerate(zip(targets, results)):
         before = data.positions
-        if changed is None:
-            differs = after != before
-            write_positions(data, after, changed=differs[:, 0] | differs[:, 1] | differs[:, 2])  # (any(axis=1): slow)
-        else:
-            write_positions(data, after, changed=changed[k])
+        differs = after != before
+        moved = differs[:, 0] | differs[:, 1] | differs[:, 2]  # (any(axis=1): slow)
+        write_positions(data, after, changed=moved if changed is None else changed[k])
+        data.moved = bool(moved.any())
         flipped += count_flipped_triangles(before, after, data.topology)
     return flipped
 
 
-#: Per-vertex values Lapis writes; they describe the mesh as it was when computed.
-VALUE_ATTRIBUTES = ("mean_curvature_uniform", "mean_curvature", "gaussian_curvature", "principal_curvature_max",
-                    "principal_curvature_min", "shape_index", "curvedness")
 
 
-def stale_values_note(targets):
-    """A reminder when moved meshes carry curvature values computed before the move, else ""."""
-    if any(name in d.mesh.attributes for d in targets for name in VALUE_ATTRIBUTES):
-        return "; curvature values and colours still describe the mesh before this change: compute them again"
-    return ""
+def stale_values_note(context, targets):
+    """After :func:`write_all`: a reminder when meshes that moved carry curvature values computed
+    before the move, else "". Marks the legend stale when its attribute is on one of them."""
+    moved = [d for d in targets if d.moved]
+    if not any(name in d.mesh.attributes for d in moved for name in VALUE_ATTRIBUTES):
+        return ""
+    settings = getattr(context.scene, "lapis", None)
+    if settings is not None and any(settings.legend_attribute in d.mesh.attributes for d in moved):
+        settings.legend_stale = True
+    return "; curvature values and colours still describe the mesh before this change: compute them again"
+
+
+def unmoved_note(targets, fixed_note):
+    """After :func:`write_all`: "; nothing moved" when no vertex did for another reason than
+    :func:`fixed_advice`'s (0 iterations, a step of 0, α = 1), else ""."""
+    if fixed_note or any(d.moved for d in targets):
+        return ""
+    return "; nothing moved with these settings"
 
 
 def fixed_advice(targets):
@@ -178,7 +187,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         layout = self.layout
         layout.use_property_split = True
         draw_method(layout, self)
-        layout.prop(self, "iterations")
+        # (Implicit smoothing's iterations are its steps, as the sidebar calls them.)
+        layout.prop(self, "iterations", text="Steps" if self.method == "IMPLICIT" else "Iterations")
         if self.method != "IMPLICIT":
             layout.prop(self, "step")
         draw_vertex_group(layout, self, context)
@@ -242,6 +252,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         self.report(level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')})"
-                    + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck + stale_values_note(targets))
+                           f"({METHOD_LABEL[self.method]}{clamp}, "
+                           f"{plural(self.iterations, 'step' if self.method == 'IMPLICIT' else 'iteration')})"
+                    + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck
+                    + unmoved_note(targets, stuck) + stale_values_note(context, targets))
         return {"FINISHED"}
