@@ -66,7 +66,9 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
         for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
                            ("GAUSSIAN", "Gaussian")):
             button(col, "mesh.lapis_curvature", settings, text, kind=kind)
-        button(col, "mesh.lapis_principal_curvatures", settings, "Principal / Shape Index")
+        # (The operator's own mixed Voronoi area, as F3 and scripts get it: with the barycentric
+        # reference an icosphere's valence-5 vertices keep H = 1.15/r; the redo panel changes it.)
+        button(col, "mesh.lapis_principal_curvatures", settings, "Principal / Shape Index", area="VORONOI")
         layout.use_property_split = True
         layout.prop(settings, "area")
         layout.prop(settings, "signed")

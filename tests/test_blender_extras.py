@@ -285,6 +285,9 @@ def test_panels_draw_every_button(scene, mode):
         assert ("set", idname, "alpha", settings.alpha) in log
         assert ("set", idname, "iterations", settings.iterations) in log
     assert ("set", "mesh.lapis_curvature", "kind", "GAUSSIAN") in log
+    # Principal curvatures: the operator's own default area, not the sidebar's (Laplace-Beltrami's)
+    assert ("set", "mesh.lapis_principal_curvatures", "area", "VORONOI") in log
+    assert ("set", "mesh.lapis_principal_curvatures", "area", settings.area) not in log or settings.area == "VORONOI"
     assert ("set", "mesh.lapis_smooth", "method", "TAUBIN") in log
     # Live Enhance and Enhance and Repair take the panel's Method (not the operator's last one); the
     # Uniform and Laplace-Beltrami buttons their own. Clamp Weights shows where it acts: both panels.

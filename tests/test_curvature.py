@@ -651,3 +651,22 @@ def test_wound_inward_tells_a_closed_surface_whose_normals_point_in():
     parts = np.vstack((F, F[:, ::-1] + len(V)))
     assert not wound_inward(both, topo(both, parts))
 
+
+
+def test_flat_curvedness_of_edges_far_below_the_rounding_is_huge_without_warnings():
+    """``r / h²`` with ``h²`` underflowing to 0 (edges below 1e-154) divided by zero: now
+    ``(r / h) / h``, which is as large as float64 goes there, and says so silently: such a
+    vertex is flat to any curvature."""
+    import warnings
+
+    from addon.core.curvature import flat_curvedness
+
+    V, F = icosphere(2)
+    speck = np.array([[0.0, 0.0, 0.0], [1e-158, 0.0, 0.0], [0.0, 1e-158, 0.0]])  # edges of 1e-158
+    t = MeshTopology.from_triangles(len(V) + 3, np.vstack([F, [[len(V), len(V) + 1, len(V) + 2]]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        floor = flat_curvedness(np.vstack([V, speck]), t)
+    assert (floor[len(V):] > 1e300).all()
+    alone = flat_curvedness(V, MeshTopology.from_triangles(len(V), F))
+    np.testing.assert_array_equal(floor[:len(V)], alone)  # (the speck changes no other vertex's)

@@ -321,3 +321,14 @@ def test_a_solve_stopped_by_the_iteration_cap_keeps_its_best_iterate():
     assert not info.converged and info.cg_iterations[-1] == 2000
     assert info.residuals[-1] < 0.05
     assert np.isfinite(X).all()
+
+
+def test_the_solver_structure_is_kept_with_the_topology_and_counted():
+    """Kept in the topology's tables, the memory budget of the kept connectivity counts it and
+    dropping the topology drops it (it was in a module-level table, 16.9 MB uncounted at 80k)."""
+    V, F = icosphere(3)
+    topology = MeshTopology.from_triangles(len(V), F)
+    before = topology.held_bytes()
+    smooth_implicit(V, topology, time_step=1.0, iterations=1)
+    assert "lapis_implicit_structure" in topology._cache
+    assert topology.held_bytes() > before

@@ -121,6 +121,32 @@ def test_is_closed_only_when_every_edge_has_two_polygons(hemisphere):
     assert not MeshTopology.from_polygons(4, []).is_closed
 
 
+@pytest.mark.parametrize("build", ["triangles", "polygons", "explicit"])
+def test_the_topology_keeps_its_own_read_only_arrays(build):
+    """A caller editing its face array afterwards must not change a built topology (and the
+    tables cached from it) unseen; and the topology's arrays cannot be edited."""
+    F = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]], dtype=np.int64)
+    if build == "triangles":
+        t = MeshTopology.from_triangles(4, F)
+    elif build == "polygons":
+        t = MeshTopology(4, F.reshape(-1), np.full(4, 3, dtype=np.int64))
+    else:
+        t = MeshTopology(4, F.reshape(-1), np.full(4, 3), triangles=F, triangle_face=np.arange(4))
+    edges = t.edges.copy()
+    F[0] = [3, 2, 1]
+    assert t.triangles[0].tolist() == [0, 1, 2] and t.corner_verts[:3].tolist() == [0, 1, 2]
+    np.testing.assert_array_equal(t.edges, edges)
+    for table in (t.triangles, t.corner_verts, t.face_sizes, t.triangle_face):
+        with pytest.raises(ValueError, match="read-only"):
+            table[0] = 0
+
+
+def test_whole_float_face_sizes_work_and_fractional_ones_are_refused():
+    assert MeshTopology(3, [0, 1, 2], np.array([3.0])).n_triangles == 1
+    with pytest.raises(ValueError, match="whole"):
+        MeshTopology(3, [0, 1, 2], np.array([2.5]))
+
+
 def test_repeated_vertex_in_polygon_gives_no_self_edge():
     t = MeshTopology.from_polygons(4, [[0, 1, 1, 2], [0, 2, 3]])
     assert np.all(t.edges[:, 0] != t.edges[:, 1])

@@ -160,10 +160,11 @@ def _keep_topology(key, topology):
 
 
 def _held_bytes(topology):
-    """``topology.held_bytes()``, remembered until its set of tables changes (walking every kept
+    """``topology.held_bytes()``, remembered until its tables change (walking every kept
     topology's arrays at each new mesh would cost a multi-object call time quadratic in its
-    number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`)."""
-    tables = tuple(topology._cache)
+    number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`);
+    and an entry replaced under the same name (the curvature sums, signed after unsigned) counts."""
+    tables = tuple((name, id(table)) for name, table in topology._cache.items())
     memo = getattr(topology, "_lapis_held", None)
     if memo is None or memo[0] != tables:
         memo = topology._lapis_held = (tables, topology.held_bytes())
@@ -256,7 +257,11 @@ def _blender_triangles(mesh, corner_verts, triangle_face):
 
 def _topology(mesh, n_vertices, positions, owner, key=None):
     """The topology of ``mesh``, reused from the cache (under ``key``, by default the mesh's
-    own pointer) when its polygons are unchanged. ``owner``: the object's name, for messages."""
+    own pointer) when its polygons are unchanged. ``owner``: the object's name, for messages.
+
+    With three corners per polygon the corners alone decide (all triangles, for a valid mesh):
+    a script that re-sizes polygons over the same corners, which only an invalid mesh can (a
+    2-gon beside a quad), is not noticed until the cache lets the topology go."""
     corner_verts = _read_corner_verts(mesh)
     face_sizes, triangle_face = _read_face_sizes(mesh, len(corner_verts))
     triangles = None
@@ -355,7 +360,8 @@ def _read_point_flag(mesh, name, vertex_property, n):
 
 
 def read_mesh(obj, depsgraph=None):
-    """Arrays of ``obj``'s base mesh (modifiers and shape keys not applied).
+    """Arrays of ``obj``'s base mesh (modifiers not applied; the basis shape, or in Edit Mode the
+    shape key Edit Mode shows when it is not the basis).
 
     In Edit Mode the edit mesh is synced first, and ``selected`` is the
     vertex selection; in Object Mode every vertex counts as selected.

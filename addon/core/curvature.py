@@ -272,7 +272,10 @@ def flat_curvedness(V, topology):
     total = np.bincount(e.reshape(-1), weights=np.repeat(length, 2), minlength=n)
     count = topology.valence  # (its edges, each once)
     h = np.divide(total, count, out=np.zeros(n), where=count > 0)
-    return np.divide(rounding_height(V), h * h, out=np.zeros(n), where=h > 0)
+    # (r / h) / h: h * h underflows to 0 for h below 1e-154, where r / h² is still finite
+    with np.errstate(over="ignore"):  # (beyond float64, edges far below the rounding: all flat)
+        per_length = np.divide(rounding_height(V), h, out=np.zeros(n), where=h > 0)
+        return np.divide(per_length, h, out=per_length, where=h > 0)
 
 
 def shape_index(k1, k2, defined=None, flat_below=0.0):

@@ -85,9 +85,7 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
 
         def left_flipped():
             flipped = start.flipped_triangles(Z)
-            if not flipped.any():
-                return 0, 0
-            by_smoothing = start.flipped_triangles(alone)
+            by_smoothing = start.flipped_triangles(alone)  # (counted even when none is left: the log says it)
             return int((flipped & ~by_smoothing).sum()), int(by_smoothing.sum())
 
         flipped, by_smoothing = left_flipped()

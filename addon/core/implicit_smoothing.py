@@ -72,7 +72,6 @@ so (``volume_preserved=False`` with a message). Pure numpy, no bpy.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -228,14 +227,13 @@ class _Structure:
         return self._closed_oriented
 
 
-_STRUCTURES = weakref.WeakKeyDictionary()
-
-
 def _structure(topology):
-    s = _STRUCTURES.get(topology)
-    if s is None:
-        s = _STRUCTURES[topology] = _Structure(topology)
-    return s
+    """The solver's structure, kept with the topology's other tables (so the cache's memory
+    budget counts it and can drop it)."""
+    cached = getattr(topology, "_cached", None)
+    if cached is None:  # (a topology-like object of a test)
+        return _Structure(topology)
+    return cached("lapis_implicit_structure", lambda: _Structure(topology))
 
 
 def is_closed_oriented(topology):

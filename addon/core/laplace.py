@@ -73,16 +73,6 @@ def check_finite(V, topology=None):
     return np.ascontiguousarray(V, dtype=np.float64)
 
 
-def scatter_add(index, values, n):
-    """Sum ``values`` rows into ``n`` bins. ``index: (k,)``, ``values: (k,)`` or ``(k,d)``."""
-    if values.ndim == 1:
-        return np.bincount(index, weights=values, minlength=n)
-    out = np.empty((n, values.shape[1]), dtype=np.float64)
-    for c in range(values.shape[1]):
-        out[:, c] = np.bincount(index, weights=values[:, c], minlength=n)
-    return out
-
-
 class Workspace:
     """Named scratch arrays, reused across calls (smoothing iterations).
 

@@ -49,7 +49,7 @@ def _fan_triangles(corner_verts, face_sizes, offsets):
     triangles and convex, nearly flat quads this is Blender's loop triangulation.
     """
     if len(face_sizes) and face_sizes.min() == 3 and face_sizes.max() == 3:  # all triangles already
-        return corner_verts.reshape(-1, 3), np.arange(len(face_sizes), dtype=np.int64)  # a view: both read-only
+        return corner_verts.reshape(-1, 3), np.arange(len(face_sizes), dtype=np.int64)  # (a view of the corners)
     tris_per_face = np.maximum(face_sizes - 2, 0)
     triangle_face = np.repeat(np.arange(len(face_sizes), dtype=np.int64), tris_per_face)
     # k-th triangle of its face uses corners (0, k+1, k+2) of that face.
@@ -144,6 +144,16 @@ def _index_array(indices, what):
     return a.astype(np.int64, copy=False)
 
 
+def _own(array, given, flat=True):
+    """``array`` (int64, from ``given``) contiguous and not sharing memory with ``given``: the
+    topology makes its tables read-only, and a caller editing its own array afterwards must not
+    change them unseen (one copy, only when ``given`` was already int64)."""
+    out = np.ascontiguousarray(array)
+    if isinstance(given, np.ndarray) and np.shares_memory(out, given):
+        out = out.copy()
+    return out.reshape(-1) if flat else out
+
+
 class MeshTopology:
     """Connectivity of a polygon mesh, with derived arrays computed on demand.
 
@@ -161,8 +171,8 @@ class MeshTopology:
 
     def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
         self.n_vertices = int(n_vertices)
-        self.corner_verts = np.ascontiguousarray(corner_verts, dtype=np.int64).reshape(-1)
-        self.face_sizes = np.ascontiguousarray(face_sizes, dtype=np.int64).reshape(-1)
+        self.corner_verts = _own(_index_array(corner_verts, "corner vertices"), corner_verts)
+        self.face_sizes = _own(_index_array(face_sizes, "face sizes"), face_sizes)
         if np.any(self.face_sizes < 3):
             raise ValueError("every polygon needs at least 3 corners")
         if int(self.face_sizes.sum()) != len(self.corner_verts):
@@ -183,18 +193,20 @@ class MeshTopology:
             )
             self.triangles_are_corners = len(self.triangles) * 3 == len(self.corner_verts)
         else:
-            self.triangles = np.ascontiguousarray(_index_array(triangles, "triangles"))
+            self.triangles = _own(_index_array(triangles, "triangles"), triangles, flat=False)
             if self.triangles.size == 0:
                 self.triangles = self.triangles.reshape(0, 3)
             if self.triangles.ndim != 2 or self.triangles.shape[1] != 3:
                 raise ValueError(f"triangles must have shape (m,3), not {self.triangles.shape}")
             if triangle_face is None:
                 raise ValueError("triangle_face is required with triangles")
-            self.triangle_face = np.ascontiguousarray(triangle_face, dtype=np.int64).reshape(-1)
+            self.triangle_face = _own(_index_array(triangle_face, "triangle faces"), triangle_face)
             if len(self.triangles) and (
                 self.triangles.min() < 0 or self.triangles.max() >= self.n_vertices
             ):
                 raise ValueError("a triangle refers to a vertex index outside the vertex array")
+        for table in (self.corner_verts, self.face_sizes, self.triangles, self.triangle_face, self.face_offsets):
+            table.flags.writeable = False  # every cached table is derived from these
         self._cache = {}
         self._locks = {}
         self._locks_guard = threading.Lock()
