@@ -53,6 +53,9 @@ class MeshData:
     evaluated: bool = False
     #: Set by a write: whether any vertex moved.
     moved: bool = False
+    #: ``positions`` as read, (n,3) float32 (None for an evaluated mesh or a shape key): what
+    #: :func:`note_values_computed` fingerprints without converting back (5 vs 14 ms at 1M).
+    stored_positions: np.ndarray = None
 
     @property
     def n_vertices(self):
@@ -67,13 +70,18 @@ def _foreach_get(collection, prop, dtype, count):
 
 def read_positions(mesh):
     """(n,3) float64 vertex positions of an Object-Mode mesh."""
+    return _stored_positions(mesh).astype(np.float64)
+
+
+def _stored_positions(mesh):
+    """(n,3) float32 vertex positions of an Object-Mode mesh, as Blender stores them."""
     n = len(mesh.vertices)
     attr = mesh.attributes.get("position")
     if attr is not None and attr.data_type == "FLOAT_VECTOR" and len(attr.data) == n:
         flat = _foreach_get(attr.data, "vector", np.float32, 3 * n)
     else:
         flat = _foreach_get(mesh.vertices, "co", np.float32, 3 * n)
-    return flat.reshape(n, 3).astype(np.float64)
+    return flat.reshape(n, 3)
 
 
 def _read_corner_verts(mesh):
@@ -394,15 +402,18 @@ def read_mesh(obj, depsgraph=None):
         shape_key = _edited_shape_key(obj)
         with _synced_copy(mesh) as synced:
             source = mesh if synced is None else synced  # the synced mesh reads slowly, but right
-            positions = read_positions(source) if shape_key is None else _read_shape_key(shape_key, n)
+            stored = _stored_positions(source) if shape_key is None else None
+            positions = stored.astype(np.float64) if shape_key is None else _read_shape_key(shape_key, n)
             topology = _topology(source, n, positions, obj.name, key=mesh.as_pointer())
             selected = _read_selection(source, n)
-        return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key)
+        return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key, stored_positions=stored)
     else:
-        positions = read_positions(mesh)
+        stored = _stored_positions(mesh)
+        positions = stored.astype(np.float64)
         topology = _topology(mesh, n, positions, obj.name)
         selected = np.ones(n, dtype=bool)
-    return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=depsgraph is not None)
+        return MeshData(obj, mesh, positions, topology, selected, edit_mode, stored_positions=stored)
+    return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=True)
 
 
 #: Mesh custom property: per Lapis value attribute, the fingerprint of the positions it was
@@ -427,7 +438,7 @@ def note_values_computed(data, names):
         for name in names:
             known.pop(name, None)
     else:
-        fingerprint = positions_fingerprint(data.positions)
+        fingerprint = positions_fingerprint(data.positions if data.stored_positions is None else data.stored_positions)
         known.update({name: fingerprint for name in names})
     mesh[VALUES_POSITIONS] = known
 
