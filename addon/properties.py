@@ -141,6 +141,8 @@ class LapisSettings(bpy.types.PropertyGroup):
     legend_histogram: StringProperty(name="Histogram", default="")
     legend_stale: BoolProperty(name="Stale", default=False,
                                description="A Lapis smoothing or enhancement moved the mesh after these values")
+    legend_meshes: StringProperty(name="Meshes", default="", options={"HIDDEN"},
+                                  description="The meshes the legend's values were computed on, one per line")
     legend_area: StringProperty(name="Area", default="",
                                 description="The vertex area the shown curvature was computed with")
 

@@ -1,5 +1,6 @@
 """The "Lapis" tab of the 3D Viewport's sidebar, mirroring the exercise's menu."""
 
+import bmesh
 import bpy
 
 from .operators.common import no_targets_reason, target_objects
@@ -48,7 +49,9 @@ class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
         if not targets:
             layout.label(text=no_targets_reason(context), icon="INFO")
             return
-        vertices = sum(len(obj.data.vertices) for obj in targets)
+        # (In Edit Mode the edit mesh's count: the mesh's own is from entering it.)
+        vertices = sum(len(bmesh.from_edit_mesh(obj.data).verts) if obj.mode == "EDIT" else len(obj.data.vertices)
+                       for obj in targets)
         whose = f" of {len(targets)} objects" if len(targets) > 1 else ""
         layout.label(text=f"{vertices:,} vertices{whose}", icon="MESH_DATA")
         if context.mode == "EDIT_MESH":
@@ -105,6 +108,7 @@ class VIEW3D_PT_lapis_smooth(LapisPanelMixin, bpy.types.Panel):
     def draw(self, context):
         settings = context.scene.lapis
         layout = self.layout
+        layout.enabled = not live_running()  # (its buttons wait anyway; its settings would add undo steps)
         col = layout.column(align=True)
         for methods in ((("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")),
                         (("TAUBIN", "Taubin"), ("IMPLICIT", "Implicit"))):
@@ -134,27 +138,29 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
     def draw(self, context):
         settings = context.scene.lapis
         layout = self.layout
+        if live_running():
+            # Only what acts on the session: every other setting edited now would add an undo
+            # step holding the enhanced mesh, and change nothing the session shows.
+            box = layout.box()
+            box.label(text="Live: drag Live Alpha, then Apply or Cancel", icon="REC")
+            box.use_property_split = True
+            box.prop(context.window_manager, "lapis_live_alpha")  # (no undo steps while dragged)
+            row = box.row(align=True)
+            row.operator("mesh.lapis_enhance_live_stop", text="Apply").action = "APPLY"
+            row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"
+            return
         row = layout.row(align=True)
         for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
             button(row, "mesh.lapis_enhance", settings, text, method=method)
         layout.use_property_split = True
         layout.prop(settings, "iterations")
-        if live_running():  # (not undoable: dragging it adds no undo steps)
-            layout.prop(context.window_manager, "lapis_live_alpha")
-        else:
-            layout.prop(settings, "alpha")
+        layout.prop(settings, "alpha")
         layout.prop(settings, "step")  # (shared with the Smooth panel)
         draw_mask(layout, settings, context)
         layout.prop(settings, "clamp_weights")  # (Laplace-Beltrami; shared with the Smooth panel)
         box = layout.box()
         box.prop(settings, "method")  # the buttons above choose their own
-        if live_running():
-            box.label(text="Live: drag Live Alpha above", icon="REC")
-            row = box.row(align=True)
-            row.operator("mesh.lapis_enhance_live_stop", text="Apply").action = "APPLY"
-            row.operator("mesh.lapis_enhance_live_stop", text="Cancel").action = "CANCEL"
-        else:
-            button(box, "mesh.lapis_enhance_live", settings, "Live Enhance", icon="PLAY")
+        button(box, "mesh.lapis_enhance_live", settings, "Live Enhance", icon="PLAY")
         box.prop(settings, "live_curvature")
         box = layout.box()
         box.label(text="Enhance and Repair (Figure 7)")

@@ -426,7 +426,7 @@ def test_export_warns_when_the_values_no_longer_describe_the_positions(scene, ca
     out = _export_report(tmp_path, capfd)
     assert "Warning: Wrote 5 values" in out  # written all the same, and said
     assert ("mean_curvature, principal_curvature_max, principal_curvature_min, shape_index, curvedness were "
-            "computed before the mesh last moved") in out
+            "computed at other positions than these") in out
     bpy.ops.ed.undo()  # back where they were computed
     assert "computed before" not in _export_report(tmp_path, capfd)
     assert not bpy.context.scene.lapis.legend_stale  # (Object-Mode undo restores the scene too)
@@ -438,6 +438,79 @@ def test_export_warns_when_the_values_no_longer_describe_the_positions(scene, ca
     bpy.ops.mesh.lapis_curvature(kind="MEAN")
     out = _export_report(tmp_path, capfd)
     assert "Warning" in out and "mean_curvature" not in out.split(";", 1)[1]  # the others still stale
+
+
+def test_the_legend_goes_stale_only_when_a_mesh_it_shows_moves(scene):
+    V, F = icosphere(2)
+    a = add_mesh("A", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # older values on A
+    c = add_mesh("C", V * 2, F)
+    bpy.ops.object.select_all(action="DESELECT")
+    c.select_set(True)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # the legend shows C's
+    bpy.ops.object.select_all(action="DESELECT")
+    a.select_set(True)
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    assert not scene.lapis.legend_stale
+    c.select_set(True)
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    assert scene.lapis.legend_stale
+
+
+def test_values_of_an_edited_shape_key_are_not_exported_as_the_basis_ones(scene, capfd, tmp_path):
+    V, F = icosphere(2)
+    obj = add_mesh("Keyed", V, F)
+    obj.shape_key_add(name="Basis")
+    smile = obj.shape_key_add(name="Smile")
+    smile.data.foreach_set("co", (V * (1 + 0.2 * V[:, 2:])).astype(np.float32).reshape(-1))
+    obj.active_shape_key_index = 1
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # on Smile, as Edit Mode shows it
+    bpy.ops.object.mode_set(mode="OBJECT")
+    assert "computed at other positions than these" in _export_report(tmp_path, capfd)  # basis positions
+
+
+def test_live_colours_stay_current_through_apply_and_stale_through_cancel(scene, capfd, tmp_path):
+    V, F = icosphere(3)
+    obj = add_mesh("Live", V * (1 + 0.05 * np.sin(9 * V[:, :1])), F)
+    settings = scene.lapis
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")
+    settings.live_curvature = True
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    bpy.context.window_manager.lapis_live_alpha = 2.5  # applied before the timer shows it
+    assert loop.tick(event="RET") == {"FINISHED"}
+    assert "still describe the mesh before" not in loop.reports[-1][1] and not settings.legend_stale
+    from addon.core.manifold import robust_curvature
+
+    H, _ = robust_curvature(positions(obj), loop.session.targets[0].topology, "MEAN")
+    np.testing.assert_allclose(attribute(obj, "mean_curvature"), H.astype(np.float32), rtol=1e-5, atol=1e-6)
+    assert "computed at other positions" not in _export_report(tmp_path, capfd)
+    # Stale before a session, stale after its Cancel (the colours it showed are gone again).
+    bpy.ops.mesh.lapis_smooth(iterations=1)
+    assert settings.legend_stale
+    loop = _LiveLoop()
+    loop.tick(3.0)
+    assert loop.tick(event="ESC") == {"CANCELLED"}
+    assert settings.legend_stale
+    assert "computed at other positions than these" in _export_report(tmp_path, capfd)
+    settings.live_curvature = False
+
+
+def test_edit_mode_header_counts_the_edit_mesh(scene):
+    import bmesh
+
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V, F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bm = bmesh.from_edit_mesh(obj.data)
+    bmesh.ops.subdivide_edges(bm, edges=bm.edges[:], cuts=1, use_grid_fill=True)
+    bmesh.update_edit_mesh(obj.data)
+    log = []
+    fake = type("FakePanel", (), {"layout": _Recorder(log)})()
+    bpy.types.VIEW3D_PT_lapis.draw(fake, bpy.context)
+    assert ("label", f"{len(bm.verts):,} vertices") in log and len(bm.verts) > 162
+    bpy.ops.object.mode_set(mode="OBJECT")
 
 
 def test_edit_mode_undo_of_a_smoothing_makes_the_legend_current_again(scene):
@@ -1045,6 +1118,8 @@ def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until
     fake = type("FakePanel", (), {"layout": _Recorder(log)})()
     bpy.types.VIEW3D_PT_lapis_enhance.draw(fake, bpy.context)
     assert ("prop", "lapis_live_alpha") in log and ("prop", "alpha") not in log
+    # Only what acts on the session: any other setting edited would add an undo step
+    assert {entry[1] for entry in log if entry[0] == "prop"} == {"lapis_live_alpha"}
     for alpha in (2.5, 3.0):
         loop.tick(alpha)
     assert settings.alpha == pytest.approx(2.0)

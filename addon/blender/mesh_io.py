@@ -29,7 +29,8 @@ from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
            "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute",
-           "note_values_computed", "stale_values", "positions_fingerprint"]
+           "note_values_computed", "stale_values", "positions_fingerprint", "values_records",
+           "restore_values_records"]
 
 
 @dataclass
@@ -428,19 +429,28 @@ def positions_fingerprint(positions):
     return f"{len(stored):x}-{zlib.crc32(stored):08x}"
 
 
-def note_values_computed(data, names):
-    """Remember that the values ``names`` on ``data``'s mesh describe its base positions now
-    (forgotten when they were computed on other positions: modifiers, an edited shape key)."""
+def note_values_computed(data, names, positions=None):
+    """Remember that the values ``names`` on ``data``'s mesh were computed at ``positions``
+    (default: the positions read). Where those are not the base mesh's (modifiers applied, an
+    edited shape key) Export finds them different from what it writes, and says so."""
     mesh = data.mesh
-    stored = mesh.get(VALUES_POSITIONS)
-    known = stored.to_dict() if hasattr(stored, "to_dict") else {}
-    if data.evaluated or data.shape_key is not None or data.positions is None:
-        for name in names:
-            known.pop(name, None)
-    else:
-        fingerprint = positions_fingerprint(data.positions if data.stored_positions is None else data.stored_positions)
-        known.update({name: fingerprint for name in names})
+    if positions is None:
+        positions = data.positions if data.stored_positions is None else data.stored_positions
+    known = values_records(mesh)
+    fingerprint = positions_fingerprint(positions)
+    known.update({name: fingerprint for name in names})
     mesh[VALUES_POSITIONS] = known
+
+
+def values_records(mesh):
+    """{value name: fingerprint} kept on ``mesh`` (a copy; :func:`note_values_computed`)."""
+    stored = mesh.get(VALUES_POSITIONS)
+    return stored.to_dict() if hasattr(stored, "to_dict") else {}
+
+
+def restore_values_records(mesh, records):
+    """Put back what :func:`values_records` returned."""
+    mesh[VALUES_POSITIONS] = records
 
 
 def stale_values(mesh, names, positions):
@@ -653,9 +663,10 @@ LAPIS_COLORS = frozenset(name + "_color" for name in VALUE_ATTRIBUTES)
 def write_point_colors(data, name, rgba):
     """Store ``rgba: (n,4)`` (scene-linear) as a FLOAT_COLOR POINT colour attribute.
 
-    Makes it the active colour attribute, so Solid shading in Attribute mode shows it at once.
-    It becomes the render colour (what renders and PLY/OBJ exports use) only in place of none
-    or of another Lapis colour: a scan's own colours stay the ones rendered and exported.
+    Makes it the active colour attribute, so Solid shading in Attribute mode shows it at once
+    (exporters that write the active colour, PLY and OBJ, then write it too). It becomes the
+    render colour (what renders use) only in place of none or of another Lapis colour: a scan's
+    own colours stay the rendered ones.
     """
     _write_point_attribute(data, name, "FLOAT_COLOR", rgba)
     mesh = data.mesh

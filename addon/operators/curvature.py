@@ -5,8 +5,9 @@ import numpy as np
 from bpy.props import BoolProperty, EnumProperty, FloatProperty
 
 from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed, read_point_attributes,
-                               read_positions, read_synced_positions, remove_point_attribute, stale_values,
-                               write_point_colors, write_point_values)
+                               read_positions, read_synced_positions, remove_point_attribute,
+                               restore_values_records, stale_values, values_records, write_point_colors,
+                               write_point_values)
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
@@ -118,8 +119,9 @@ def noise_floor(name, positions):
 FIXED_RANGES = {"shape_index": (-1.0, 1.0)}
 
 
-def publish_values(context, targets, name, results, colormap, ranges, fixed_range=None, values=True):
+def publish_values(context, targets, name, results, colormap, ranges, fixed_range=None, values=True, at=None):
     """Write ``results`` [(values, defined)] per target as ``name`` (if ``values``) and ``name_color``.
+    ``at``: per target, the positions the values were computed at, if not those read.
 
     ``fixed_range=(lo, hi)`` overrides the colour range. Returns ``(values, defined, lo, hi)``
     for the report: the values of all targets, the first target's colour range (the legend shows
@@ -127,7 +129,7 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
     """
     first = None
     fixed_range = fixed_range or FIXED_RANGES.get(name)
-    for data, (v, defined) in zip(targets, results):
+    for k, (data, (v, defined)) in enumerate(zip(targets, results)):
         positions = data.positions if data.positions is not None else read_positions(data.mesh)
         # One sort serves the percentile range and the legend's histogram.
         percentile = fixed_range is None and ranges.range_mode == "PERCENTILE"
@@ -136,11 +138,14 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
                                          min_span=noise_floor(name, positions), presorted=presorted)
         if values:
             write_point_values(data, name, v)
-            note_values_computed(data, [name])
+            note_values_computed(data, [name], None if at is None else at[k])
         write_point_colors(data, name + COLOR_SUFFIX, map_colors(v, defined, lo, hi, colormap))
         if first is None:
             first = (v, defined, lo, hi)
             store_legend(context.scene, name, v, defined, lo, hi, colormap, presorted, current=values or None)
+            settings = getattr(context.scene, "lapis", None)
+            if settings is not None and values:  # (which meshes a later move makes it stale for)
+                settings.legend_meshes = "\n".join(d.mesh.name for d in targets)
     show_vertex_colors(context)
     if len(results) > 1:
         values = np.concatenate([v for v, _ in results])
@@ -192,10 +197,10 @@ def recompute_shown_curvature(context, targets, positions):
     signed = kind == "MEAN" and settings.legend_colormap == "coolwarm"
     area = (settings.legend_area or settings.area).lower()
     # On the positions as Blender stores them (float32), so the colours describe the mesh shown.
-    results = [robust_curvature(np.asarray(P, dtype=np.float32).astype(np.float64), d.topology, kind,
-                                area=area, signed=signed)
-               for d, P in zip(targets, positions)]
-    publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings)
+    stored = [np.asarray(P, dtype=np.float32) for P in positions]
+    results = [robust_curvature(P.astype(np.float64), d.topology, kind, area=area, signed=signed)
+               for d, P in zip(targets, stored)]
+    publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings, at=stored)
 
 
 def recheck_stale_legend(context):
@@ -220,7 +225,7 @@ def recheck_stale_legend(context):
 
 #: The legend's settings, besides its swatches.
 LEGEND_SETTINGS = ("legend_attribute", "legend_min", "legend_max", "legend_colormap", "legend_undefined",
-                   "legend_histogram", "legend_area", "legend_stale")
+                   "legend_histogram", "legend_area", "legend_stale", "legend_meshes")
 
 
 class ShownCurvature:
@@ -236,15 +241,16 @@ class ShownCurvature:
         recomputed = name in ATTRIBUTE_NAMES.values()  # (what recompute_shown_curvature rewrites)
         self.requests = [(name, "FLOAT"), (name + COLOR_SUFFIX, "FLOAT_COLOR")] if recomputed else []
         self.arrays = [read_point_attributes(data, self.requests) for data in targets]
+        self.records = [values_records(data.mesh) for data in targets]
 
     def restore(self, context, targets):
-        for data, arrays in zip(targets, self.arrays):
+        for data, arrays, records in zip(targets, self.arrays, self.records):
+            restore_values_records(data.mesh, records)  # (stale before stays stale)
             for (name, data_type), array in zip(self.requests, arrays):
                 if array is None:  # made by the recolouring: not there before
                     remove_point_attribute(data, name)
                 elif data_type == "FLOAT":
                     write_point_values(data, name, array)
-                    note_values_computed(data, [name])  # (back at the positions they describe)
                 else:
                     write_point_colors(data, name, array)
         settings = context.scene.lapis

@@ -88,9 +88,13 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             session.restore()
             return {"CANCELLED"}
         self.alpha = alpha
+        current = ()
+        if getattr(self, "recoloured", None) is not None:  # the shown curvature followed α: at this one too
+            recompute_shown_curvature(context, session.targets, results)
+            current = (context.scene.lapis.legend_attribute,)
         self.report({"WARNING"} if flipped else {"INFO"},
                     f"Enhanced {describe(session.targets, selection=True)} (alpha {alpha:g})" + flip_advice(flipped)
-                    + stale_values_note(context, session.targets))
+                    + stale_values_note(context, session.targets, current))
         return {"FINISHED"}
 
     @reusing_memory

@@ -81,8 +81,8 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         stale = stale_values(obj.data, list(columns), positions)
         if stale:  # (written all the same: the file says what the mesh holds)
             self.report({"WARNING"}, message + f"; {', '.join(stale)} {'was' if len(stale) == 1 else 'were'} computed "
-                                               "before the mesh last moved, not at these positions: compute again "
-                                               "and export again")
+                                               "at other positions than these (before the mesh last moved, or with "
+                                               "modifiers or on a shape key): compute again and export again")
         else:
             self.report({"INFO"}, message)
         return {"FINISHED"}

@@ -113,15 +113,19 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
 
 
 
-def stale_values_note(context, targets):
+def stale_values_note(context, targets, current=()):
     """After :func:`write_all`: a reminder when meshes that moved carry curvature values computed
-    before the move, else "". Marks the legend stale when its attribute is on one of them."""
+    before the move (other than ``current``, just computed again), else "". Marks the legend
+    stale when one of the meshes it was computed on moved."""
     moved = [d for d in targets if d.moved]
-    if not any(name in d.mesh.attributes for d in moved for name in VALUE_ATTRIBUTES):
+    names = [name for name in VALUE_ATTRIBUTES if name not in current]
+    if not any(name in d.mesh.attributes for d in moved for name in names):
         return ""
     settings = getattr(context.scene, "lapis", None)
-    if settings is not None and any(settings.legend_attribute in d.mesh.attributes for d in moved):
-        settings.legend_stale = True
+    if settings is not None and settings.legend_attribute not in current:
+        shown_on = set(settings.legend_meshes.split("\n"))
+        if any(d.mesh.name in shown_on and settings.legend_attribute in d.mesh.attributes for d in moved):
+            settings.legend_stale = True
     return "; curvature values and colours still describe the mesh before this change: compute them again"
 
 
