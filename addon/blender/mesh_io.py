@@ -424,7 +424,8 @@ VALUES_POSITIONS = "_lapis_values_positions"
 
 def positions_fingerprint(positions):
     """A hex string that changes when any coordinate of ``positions: (n,3)`` (as float32, as
-    Blender stores them) or their count does: CRC-32, 12 ms at 1M vertices."""
+    Blender stores them) or their count does: CRC-32, 5 ms at 1M vertices. It depends on the
+    vertex order too: values of a mesh whose vertices were re-sorted since count as stale."""
     stored = np.ascontiguousarray(positions, dtype=np.float32)
     return f"{len(stored):x}-{zlib.crc32(stored):08x}"
 
