@@ -171,12 +171,9 @@ def _keep_topology(key, topology):
 def _held_bytes(topology):
     """``topology.held_bytes()``, remembered until its tables change (walking every kept
     topology's arrays at each new mesh would cost a multi-object call time quadratic in its
-    number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`).
-    By name only: an entry replaced under its name at every call (the coincident check, the
-    curvature sums at new positions) would otherwise mean a walk per call (30-50 ms at 1M), and
-    the few that change size (the sums, signed after unsigned: 24 MB of ~580 MB at 1M) leave the
-    budget approximate."""
-    tables = tuple(topology._cache)
+    number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`);
+    and an entry replaced under the same name (the curvature sums, signed after unsigned) counts."""
+    tables = tuple((name, id(table)) for name, table in topology._cache.items())
     memo = getattr(topology, "_lapis_held", None)
     if memo is None or memo[0] != tables:
         memo = topology._lapis_held = (tables, topology.held_bytes())
