@@ -211,7 +211,9 @@ def recheck_stale_legend(context):
     if settings is None or not settings.legend_stale or context.mode != "EDIT_MESH":
         return
     name = settings.legend_attribute
-    objects = [obj for obj in target_objects(context) if obj.data.get(VALUES_POSITIONS, {}).get(name)]
+    shown_on = set(settings.legend_meshes.split("\n"))
+    objects = [obj for obj in target_objects(context)
+               if obj.data.name in shown_on and obj.data.get(VALUES_POSITIONS, {}).get(name)]
     if not objects:
         return
     for obj in objects:

@@ -4,8 +4,9 @@ Smooths once, then a modal loop re-blends ``x_out + α (x_in − x_out)``
 whenever the panel's Live Alpha changes (about 30 checks per second). Live Alpha
 is a window-manager property: dragging it adds nothing to the undo history.
 Enter or the panel's Apply button keeps the result as one undo step (and sets
-the scene's α to it); Esc or Cancel puts the mesh back exactly as it was. Called with EXEC_DEFAULT (scripts), it
-applies the given α once, like ``mesh.lapis_enhance``.
+the scene's α to it); Esc or Cancel puts the mesh back exactly as it was.
+Called with EXEC_DEFAULT (scripts), it applies the given α once, like
+``mesh.lapis_enhance``.
 """
 
 import bpy

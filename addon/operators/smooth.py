@@ -111,8 +111,6 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     return flipped
 
 
-
-
 def stale_values_note(context, targets, current=()):
     """After :func:`write_all`: a reminder when meshes that moved carry curvature values computed
     before the move (other than ``current``, just computed again), else "". Marks the legend
