@@ -166,6 +166,23 @@ def test_curvature_with_modifiers(scene):
         bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
 
 
+def test_with_modifiers_in_edit_mode_names_the_modifiers_edit_mode_leaves_out(scene, capfd):
+    V, F = icosphere(3)
+    obj = add_mesh("Sphere", V, F)
+    mod = obj.modifiers.new("Grow", "DISPLACE")
+    mod.strength, mod.mid_level = 1.0, 0.0
+    mod.show_in_editmode = False
+    bpy.ops.object.mode_set(mode="EDIT")
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI", use_evaluated=True) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "has modifier 'Grow' off in Edit Mode: With Modifiers used the mesh as Edit Mode shows it" in out
+    mod.show_in_editmode = True
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", area="VORONOI", use_evaluated=True) == {"FINISHED"}
+    assert "off in Edit Mode" not in capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_allclose(np.median(attribute(obj, "mean_curvature")), 0.5, rtol=1e-3)  # radius 2
+
+
 def test_with_modifiers_keeps_one_connectivity_per_mesh(scene):
     # Each call's evaluated mesh is new: its connectivity was kept under that mesh's pointer, so
     # every call built it again and added an entry (168 MB at 300k vertices) until the cache's cap.

@@ -265,6 +265,13 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         # as Blender's own vertex tools do, and a warning there could only be ignored.)
         if not need_selection and not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them (With Modifiers uses them)")
+        if evaluated and data.edit_mode:  # Blender evaluates Edit Mode without these
+            hidden = [m.name for m in data.object.modifiers if m.show_viewport and not m.show_in_editmode]
+            if hidden:
+                notes.append(f"has modifier{'s' if len(hidden) != 1 else ''} "
+                             f"{', '.join(repr(name) for name in hidden)} off in Edit Mode: With Modifiers used "
+                             "the mesh as Edit Mode shows it, without them (Object Mode, or their Edit Mode "
+                             "display, includes them)")
         notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
         if notes:
             operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))
