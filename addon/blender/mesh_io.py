@@ -57,6 +57,8 @@ class MeshData:
     #: ``positions`` as read, (n,3) float32 (None for an evaluated mesh or a shape key): what
     #: :func:`note_values_computed` fingerprints without converting back (5 vs 14 ms at 1M).
     stored_positions: np.ndarray = None
+    #: :func:`positions_fingerprint` of the positions read, once asked for.
+    fingerprint: str = None
 
     @property
     def n_vertices(self):
@@ -435,10 +437,14 @@ def note_values_computed(data, names, positions=None):
     (default: the positions read). Where those are not the base mesh's (modifiers applied, an
     edited shape key) Export finds them different from what it writes, and says so."""
     mesh = data.mesh
-    if positions is None:
-        positions = data.positions if data.stored_positions is None else data.stored_positions
+    if positions is not None:
+        fingerprint = positions_fingerprint(positions)
+    else:  # (once per read: principal curvatures note four values in two steps)
+        if data.fingerprint is None:
+            data.fingerprint = positions_fingerprint(data.positions if data.stored_positions is None
+                                                     else data.stored_positions)
+        fingerprint = data.fingerprint
     known = values_records(mesh)
-    fingerprint = positions_fingerprint(positions)
     known.update({name: fingerprint for name in names})
     mesh[VALUES_POSITIONS] = known
 
