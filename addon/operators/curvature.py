@@ -203,6 +203,11 @@ def recompute_shown_curvature(context, targets, positions):
     publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings, at=stored)
 
 
+def legend_mesh_names(settings):
+    """The names of the meshes the legend's values were computed on (:func:`publish_values`)."""
+    return set(settings.legend_meshes.split("\n")) if settings.legend_meshes else set()
+
+
 def recheck_stale_legend(context):
     """After an undo or redo in Edit Mode, which restores the edit mesh but not the scene's
     settings: the legend is stale only if its meshes are no longer where its values were
@@ -211,7 +216,7 @@ def recheck_stale_legend(context):
     if settings is None or not settings.legend_stale or context.mode != "EDIT_MESH":
         return
     name = settings.legend_attribute
-    shown_on = set(settings.legend_meshes.split("\n"))
+    shown_on = legend_mesh_names(settings)
     objects = [obj for obj in target_objects(context)
                if obj.data.name in shown_on and obj.data.get(VALUES_POSITIONS, {}).get(name)]
     if not objects:

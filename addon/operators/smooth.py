@@ -13,6 +13,7 @@ from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_wei
                           invert_vertex_group_property, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
+from .curvature import legend_mesh_names
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
 
@@ -121,7 +122,7 @@ def stale_values_note(context, targets, current=()):
         return ""
     settings = getattr(context.scene, "lapis", None)
     if settings is not None and settings.legend_attribute not in current:
-        shown_on = set(settings.legend_meshes.split("\n"))
+        shown_on = legend_mesh_names(settings)
         if any(d.mesh.name in shown_on and settings.legend_attribute in d.mesh.attributes for d in moved):
             settings.legend_stale = True
     return "; curvature values and colours still describe the mesh before this change: compute them again"
