@@ -74,6 +74,23 @@ def time_step_property():
                                      "(scale-independent; about 8 explicit iterations per unit)")
 
 
+def range_mode_property():
+    return EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+
+
+def percentile_property():
+    return FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
+                         description="Percent of values clamped at each end of the colour range")
+
+
+def range_min_property():
+    return FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map")
+
+
+def range_max_property():
+    return FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map")
+
+
 def preserve_volume_property():
     return BoolProperty(name="Preserve Volume", default=False,
                         description="Implicit smoothing: rescale about the centroid to keep the enclosed "
@@ -124,11 +141,10 @@ class LapisSettings(bpy.types.PropertyGroup):
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
                          description="Signed mean curvature: positive where convex w.r.t. the outward normal")
-    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
-    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                              description="Percent of values clamped at each end of the colour range")
-    range_min: FloatProperty(name="Min", default=0.0, description="Value shown at the low end of the map")
-    range_max: FloatProperty(name="Max", default=1.0, description="Value shown at the high end of the map")
+    range_mode: range_mode_property()
+    percentile: percentile_property()
+    range_min: range_min_property()
+    range_max: range_max_property()
     live_curvature: BoolProperty(name="Live Curvature Colours", default=False,
                                  description="Live enhancement: recompute the shown curvature at every alpha "
                                              "(slower on big meshes)")

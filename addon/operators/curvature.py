@@ -2,7 +2,7 @@
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, FloatProperty
+from bpy.props import BoolProperty, EnumProperty
 
 from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed, read_point_attributes,
                                read_positions, read_synced_positions, remove_point_attribute,
@@ -10,7 +10,8 @@ from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed,
                                write_point_values)
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
-from ..properties import AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, RANGE_ITEMS
+from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, percentile_property, range_max_property,
+                          range_min_property, range_mode_property)
 from .common import (LapisOperatorMixin, Progress, describe, load_targets, report_wound_inward, report_zero_area,
                      reusing_memory, target_objects, typed)
 
@@ -64,11 +65,10 @@ def show_vertex_colors(context):
 class ColorRangeMixin:
     """Colour-range properties shared by the curvature operators."""
 
-    range_mode: EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
-    percentile: FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                              description="Percent of values clamped at each end of the colour range")
-    range_min: FloatProperty(name="Min", default=0.0)
-    range_max: FloatProperty(name="Max", default=1.0)
+    range_mode: range_mode_property()
+    percentile: percentile_property()
+    range_min: range_min_property()
+    range_max: range_max_property()
     use_evaluated: BoolProperty(name="With Modifiers", default=False,
                                 description="Compute on the mesh with its modifiers applied (the vertex count "
                                             "must not change); the values are stored on the base mesh")
