@@ -30,6 +30,10 @@ def button(layout, idname, settings, text, icon="NONE", **fixed):
     return op
 
 
+#: Modes the operators work in (their poll says so in the others).
+MODES = {"OBJECT", "EDIT_MESH"}
+
+
 class LapisPanelMixin:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
@@ -37,14 +41,21 @@ class LapisPanelMixin:
 
     @classmethod
     def poll(cls, context):
-        return context.mode in {"OBJECT", "EDIT_MESH"}
+        return context.mode in MODES
 
 
 class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
     bl_label = "Lapis"
 
+    @classmethod
+    def poll(cls, context):
+        return True  # (in Sculpt or Weight Paint mode it says why its buttons are gone)
+
     def draw(self, context):
         layout = self.layout
+        if context.mode not in MODES:
+            layout.label(text="Switch to Object Mode or Edit Mode", icon="INFO")
+            return
         targets = target_objects(context)
         if not targets:
             layout.label(text=no_targets_reason(context), icon="INFO")
@@ -65,6 +76,7 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
     def draw(self, context):
         settings = context.scene.lapis
         layout = self.layout
+        layout.enabled = not live_running()  # (as the Smooth panel: its settings would add undo steps)
         col = layout.column(align=True)
         for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
                            ("GAUSSIAN", "Gaussian")):
@@ -74,6 +86,8 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
         button(col, "mesh.lapis_principal_curvatures", settings, "Principal / Shape Index", area="VORONOI")
         layout.use_property_split = True
         layout.prop(settings, "area")
+        if settings.area != "VORONOI":
+            layout.label(text="Principal / Shape Index: mixed Voronoi", icon="INFO")
         layout.prop(settings, "signed")
         layout.prop(settings, "range_mode")
         if settings.range_mode == "PERCENTILE":
@@ -169,5 +183,53 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         button(box, "mesh.lapis_enhance_repair", settings, "Enhance and Repair")
 
 
-classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance)
-register, unregister = bpy.utils.register_classes_factory(classes)
+class VIEW3D_MT_lapis(bpy.types.Menu):
+    """Every Lapis operator with its defaults, in the Object and Mesh menus (so F3 finds them);
+    the redo panel adjusts them."""
+
+    bl_label = "Lapis"
+
+    def draw(self, context):
+        layout = self.layout
+        for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
+                           ("GAUSSIAN", "Gaussian")):
+            layout.operator("mesh.lapis_curvature", text=f"Curvature: {text}").kind = kind
+        layout.operator("mesh.lapis_principal_curvatures", text="Curvature: Principal / Shape Index")
+        layout.operator("mesh.lapis_export_values", text="Export Curvature Values…")
+        layout.separator()
+        for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami"), ("TAUBIN", "Taubin"),
+                             ("IMPLICIT", "Implicit")):
+            op = layout.operator("mesh.lapis_smooth", text=f"Smooth: {text}")
+            op.method = method
+            if method == "IMPLICIT":  # (steps are solves: the sidebar's own default, not 10)
+                op.iterations = context.scene.lapis.implicit_steps
+        layout.separator()
+        for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
+            layout.operator("mesh.lapis_enhance", text=f"Enhance: {text}").method = method
+        layout.operator("mesh.lapis_enhance_live", text="Live Enhance")
+        layout.operator("mesh.lapis_enhance_repair", text="Enhance and Repair")
+
+
+def draw_menu_entry(self, context):
+    self.layout.separator()
+    self.layout.menu(VIEW3D_MT_lapis.__name__)
+
+
+#: Where the Lapis menu is added: the 3D Viewport's Object menu and, in Edit Mode, its Mesh menu.
+PARENT_MENUS = ("VIEW3D_MT_object", "VIEW3D_MT_edit_mesh")
+
+classes = (VIEW3D_PT_lapis, VIEW3D_PT_lapis_curvature, VIEW3D_PT_lapis_smooth, VIEW3D_PT_lapis_enhance,
+           VIEW3D_MT_lapis)
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register_classes()
+    for name in PARENT_MENUS:
+        getattr(bpy.types, name).append(draw_menu_entry)
+
+
+def unregister():
+    for name in PARENT_MENUS:
+        getattr(bpy.types, name).remove(draw_menu_entry)
+    _unregister_classes()

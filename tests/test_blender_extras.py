@@ -246,6 +246,13 @@ class _Recorder:
 
     row = column = box = split = _child
 
+    def separator(self, **kwargs):
+        pass
+
+    def menu(self, idname, **kwargs):
+        assert hasattr(bpy.types, idname), idname
+        self.log.append(("menu", idname))
+
     def label(self, text="", **kwargs):
         self.log.append(("label", text))
 
@@ -1137,6 +1144,11 @@ def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until
     assert ("prop", "lapis_live_alpha") in log and ("prop", "alpha") not in log
     # Only what acts on the session: any other setting edited would add an undo step
     assert {entry[1] for entry in log if entry[0] == "prop"} == {"lapis_live_alpha"}
+    # The Curvature and Smooth panels are greyed out: their settings are Scene properties too.
+    for name in ("VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth"):
+        panel = type("FakePanel", (), {"layout": _Recorder([])})()
+        getattr(bpy.types, name).draw(panel, bpy.context)
+        assert panel.layout.enabled is False, name
     for alpha in (2.5, 3.0):
         loop.tick(alpha)
     assert settings.alpha == pytest.approx(2.0)
@@ -1147,3 +1159,59 @@ def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until
     log.clear()
     bpy.types.VIEW3D_PT_lapis_enhance.draw(fake, bpy.context)
     assert ("prop", "alpha") in log and ("prop", "lapis_live_alpha") not in log
+
+
+def test_the_lapis_menu_in_the_object_and_mesh_menus_lists_every_operator(scene):
+    """F3 searches menus: an operator in no menu is found only with Developer Extras on."""
+    import addon
+    from addon.ui import PARENT_MENUS, draw_menu_entry
+
+    add_mesh("Sphere", *icosphere(2))
+    for name in PARENT_MENUS:
+        assert draw_menu_entry in getattr(bpy.types, name)._dyn_ui_initialize()
+    log = []
+    bpy.types.VIEW3D_MT_lapis.draw(type("FakeMenu", (), {"layout": _Recorder(log)})(), bpy.context)
+    operators = {entry[1] for entry in log if entry[0] == "operator"}
+    assert operators == {"mesh.lapis_curvature", "mesh.lapis_principal_curvatures", "mesh.lapis_export_values",
+                         "mesh.lapis_smooth", "mesh.lapis_enhance", "mesh.lapis_enhance_live",
+                         "mesh.lapis_enhance_repair"}
+    settings = {(entry[1], entry[2], entry[3]) for entry in log if entry[0] == "set"}
+    for kind in ("UNIFORM_MEAN", "MEAN", "GAUSSIAN"):
+        assert ("mesh.lapis_curvature", "kind", kind) in settings
+    for method in ("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT"):
+        assert ("mesh.lapis_smooth", "method", method) in settings
+    # Implicit steps are solves: the sidebar's own count, not the explicit iterations' 10.
+    assert ("mesh.lapis_smooth", "iterations", bpy.context.scene.lapis.implicit_steps) in settings
+    addon.unregister()
+    try:
+        for name in PARENT_MENUS:
+            assert draw_menu_entry not in getattr(bpy.types, name)._dyn_ui_initialize()
+        assert not hasattr(bpy.types, "VIEW3D_MT_lapis")
+    finally:
+        addon.register()
+
+
+@pytest.mark.parametrize("mode", ["SCULPT", "WEIGHT_PAINT"])
+def test_in_sculpt_or_weight_paint_mode_the_tab_says_why_its_buttons_are_gone(scene, mode):
+    add_mesh("Sphere", *icosphere(2))
+    bpy.ops.object.mode_set(mode=mode)
+    try:
+        assert bpy.types.VIEW3D_PT_lapis.poll(bpy.context)
+        for name in ("VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance"):
+            assert not getattr(bpy.types, name).poll(bpy.context)
+        log = []
+        bpy.types.VIEW3D_PT_lapis.draw(type("FakePanel", (), {"layout": _Recorder(log)})(), bpy.context)
+        assert log == [("label", "Switch to Object Mode or Edit Mode")]
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_the_principal_button_says_it_uses_the_voronoi_area_when_the_sidebar_says_barycentric(scene):
+    add_mesh("Sphere", *icosphere(2))
+    note = ("label", "Principal / Shape Index: mixed Voronoi")
+    for area, shown in (("BARYCENTRIC", True), ("VORONOI", False)):
+        bpy.context.scene.lapis.area = area
+        log = []
+        bpy.types.VIEW3D_PT_lapis_curvature.draw(type("FakePanel", (), {"layout": _Recorder(log)})(), bpy.context)
+        assert (note in log) == shown
+        assert ("set", "mesh.lapis_principal_curvatures", "area", "VORONOI") in log

@@ -13,7 +13,7 @@ from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
 __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARATIONS", "reusing_memory",
-           "target_objects", "load_targets", "poll_targets", "typed"]
+           "target_objects", "load_targets", "locked_reason", "poll_targets", "typed"]
 
 
 def target_objects(context):
@@ -45,14 +45,34 @@ def no_targets_reason(context):
     return "Select a mesh object"
 
 
+def locked_reason(obj):
+    """Why Lapis cannot change ``obj``'s mesh (linked from a library, or a library override), or None."""
+    if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
+        library = getattr(obj.data.library, "filepath", "") or "a library"
+        return (f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, which Lapis cannot change: "
+                "make it local first (Object > Relations > Make Local)")
+    if getattr(obj.data, "override_library", None) is not None:
+        # Editable, but Blender keeps no geometry edits on an overridden mesh: positions written
+        # are ignored, attributes dropped on save (Blender's own Edit Mode refuses it too).
+        return (f"'{obj.name}' uses mesh '{obj.data.name}', a library override, whose geometry Blender does "
+                "not let Lapis change: make it local first (Object > Relations > Make Local)")
+    return None
+
+
 def poll_targets(cls, context):
     """Shared ``poll``: explains in the tooltip why a button is disabled."""
     if context.mode not in {"OBJECT", "EDIT_MESH"}:
         cls.poll_message_set("Switch to Object Mode or Edit Mode")
         return False
-    if not target_objects(context):
+    targets = target_objects(context)
+    if not targets:
         cls.poll_message_set(no_targets_reason(context))
         return False
+    for obj in targets:  # (each refuses the whole call: say so before the click)
+        locked = locked_reason(obj)
+        if locked:
+            cls.poll_message_set(locked)
+            return False
     from .enhance_live import live_running  # (it imports this module)
 
     if live_running():  # what they changed, Cancel would throw away
@@ -225,18 +245,9 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     forget_deleted_meshes()  # (their connectivity would otherwise stay until a file loads)
     loaded = []
     for obj in targets:
-        if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
-            library = getattr(obj.data.library, "filepath", "") or "a library"
-            operator.report({"ERROR"}, f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, "
-                                       "which Lapis cannot change: make it local first (Object > Relations > "
-                                       "Make Local)")
-            return None
-        if getattr(obj.data, "override_library", None) is not None:
-            # Editable, but Blender keeps no geometry edits on an overridden mesh: positions written
-            # are ignored, attributes dropped on save (Blender's own Edit Mode refuses it too).
-            operator.report({"ERROR"}, f"'{obj.name}' uses mesh '{obj.data.name}', a library override, whose "
-                                       "geometry Blender does not let Lapis change: make it local first "
-                                       "(Object > Relations > Make Local)")
+        locked = locked_reason(obj)
+        if locked:
+            operator.report({"ERROR"}, locked)
             return None
         taken = _name_taken(obj, writes)
         if taken:
