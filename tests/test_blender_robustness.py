@@ -228,19 +228,37 @@ def test_inconsistent_orientation_warns_only_where_it_matters(scene, capfd):
     assert "3 edges between faces of opposite orientation" in capfd.readouterr().out
 
 
-def test_closed_mesh_wound_inward_warns_for_signed_curvature(scene, capfd):
+def test_closed_mesh_wound_inward_warns_and_its_signed_curvature_is_taken_towards_the_outside(scene, capfd):
+    # SPEC 1.2: signed H is positive where the surface is convex w.r.t. its outward normal (a sphere
+    # has H = +1/r), whichever way the faces happen to be wound.
     V, F = _bumpy()
     outward = add_mesh("Outward", V, F)
     _run_all_finite(outward, "lapis_curvature", dict(kind="MEAN", signed=True))
-    assert np.mean(_values(outward, dict(kind="MEAN")) > 0) > 0.75  # (some bumps are dents)
+    right = _values(outward, dict(kind="MEAN"))
+    assert np.mean(right > 0) > 0.75  # (some bumps are dents)
     assert "wound inward" not in capfd.readouterr().out
+    assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
+    principal = {name: attribute(outward, name) for name in ("principal_curvature_max", "principal_curvature_min",
+                                                             "shape_index", "curvedness")}
     outward.select_set(False)
     inward = add_mesh("Inward", V, F[:, ::-1])
     _run_all_finite(inward, "lapis_curvature", dict(kind="MEAN", signed=True))
-    assert np.mean(_values(inward, dict(kind="MEAN")) < 0) > 0.75  # the sign follows the winding, as documented
+    np.testing.assert_allclose(_values(inward, dict(kind="MEAN")), right, rtol=1e-6, atol=1e-6 * np.abs(right).max())
     assert "'Inward' has faces wound inward" in capfd.readouterr().out
     assert bpy.ops.mesh.lapis_principal_curvatures() == {"FINISHED"}
-    assert "wound inward" in capfd.readouterr().out
+    assert "towards its outside" in capfd.readouterr().out
+    for name, expected in principal.items():  # max and min swap back: the same as the outward mesh's
+        np.testing.assert_allclose(attribute(inward, name), expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max(),
+                                   err_msg=name)
+    # Live curvature colours recompute the shown values the same way.
+    from addon.blender.mesh_io import read_mesh
+    from addon.operators.curvature import recompute_shown_curvature
+
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True) == {"FINISHED"}
+    data = read_mesh(inward)
+    recompute_shown_curvature(bpy.context, [data], [data.positions])
+    np.testing.assert_allclose(_values(inward, dict(kind="MEAN")), right, rtol=1e-6, atol=1e-6 * np.abs(right).max())
+    capfd.readouterr()
     _run_all_finite(inward, "lapis_curvature", dict(kind="MEAN", signed=False))  # unsigned: no matter
     assert "wound inward" not in capfd.readouterr().out
     # An open surface has no inside: the winding is the user's choice, no warning.

@@ -13,7 +13,8 @@ from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
 __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARATIONS", "reusing_memory",
-           "target_objects", "load_targets", "locked_reason", "poll_targets", "typed"]
+           "target_objects", "load_targets", "locked_reason", "outward", "poll_targets", "report_wound_inward",
+           "typed", "wound_inward_throughout"]
 
 
 def target_objects(context):
@@ -147,14 +148,31 @@ def report_zero_area(operator, data, defined, area):
                                      "Triangulate Faces)")
 
 
+def wound_inward_throughout(data, area, positions=None):
+    """True when ``data``'s surface is closed, consistently wound and encloses a negative volume
+    (at ``positions``, default its own): every normal points in, so signed curvature taken along
+    the normals would be negative where it bulges out. Costs a few passes over the vertices
+    after signed mean curvature at the same positions (its normal sums are reused)."""
+    V = data.positions if positions is None else positions
+    return manifold.inconsistent_edge_count(data.topology) == 0 and wound_inward(V, data.topology, area)
+
+
 def report_wound_inward(operator, data, area):
-    """Warn when a closed, consistently wound mesh has every normal pointing in (signed curvature:
-    negative where it bulges out). Meshes with faces of opposite orientation were warned about
-    when read. Costs a few passes over the vertices after signed mean curvature."""
-    if manifold.inconsistent_edge_count(data.topology) == 0 and wound_inward(data.positions, data.topology, area):
+    """Warn when :func:`wound_inward_throughout`, and say so: the caller then negates the signed
+    values, so that they are positive where the surface is convex towards its outside (SPEC 1.2:
+    a sphere has H = +1/r), whichever way its faces are wound. Meshes with faces of opposite
+    orientation were warned about when read."""
+    inward = wound_inward_throughout(data, area)
+    if inward:
         operator.report({"WARNING"}, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
-                                     "negative volume): signed curvature is negative where it bulges out (Mesh > "
-                                     "Normals > Recalculate Outside)")
+                                     "negative volume): signed curvature is taken towards its outside, against its "
+                                     "normals (Mesh > Normals > Recalculate Outside fixes them)")
+    return inward
+
+
+def outward(values, defined):
+    """Signed ``values`` of a surface wound inward, turned to its outside (undefined stay 0.0)."""
+    return np.where(defined, -values, 0.0)
 
 
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).

@@ -12,8 +12,8 @@ from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.manifold import robust_curvature
 from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, percentile_property, range_max_property,
                           range_min_property, range_mode_property)
-from .common import (LapisOperatorMixin, Progress, describe, load_targets, report_wound_inward, report_zero_area,
-                     reusing_memory, target_objects, typed)
+from .common import (LapisOperatorMixin, Progress, describe, load_targets, outward, report_wound_inward,
+                     report_zero_area, reusing_memory, target_objects, typed, wound_inward_throughout)
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -198,8 +198,13 @@ def recompute_shown_curvature(context, targets, positions):
     area = (settings.legend_area or settings.area).lower()
     # On the positions as Blender stores them (float32), so the colours describe the mesh shown.
     stored = [np.asarray(P, dtype=np.float32) for P in positions]
-    results = [robust_curvature(P.astype(np.float64), d.topology, kind, area=area, signed=signed)
-               for d, P in zip(targets, stored)]
+    results = []
+    for d, P in zip(targets, stored):
+        X = P.astype(np.float64)
+        values, defined = robust_curvature(X, d.topology, kind, area=area, signed=signed)
+        if signed and wound_inward_throughout(d, area, X):  # (as the operator turned them)
+            values = outward(values, defined)
+        results.append((values, defined))
     publish_values(context, targets, ATTRIBUTE_NAMES[kind], results, colormap_for(kind, signed), settings, at=stored)
 
 
@@ -314,12 +319,13 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
             results = []
             for data in targets:
                 # bow-tie vertices and vertices of triangles with coincident vertices: undefined
-                results.append(robust_curvature(data.positions, data.topology, self.kind,
-                                                area=self.area.lower(), signed=signed))
+                values, defined = robust_curvature(data.positions, data.topology, self.kind,
+                                                   area=self.area.lower(), signed=signed)
                 if self.kind == "MEAN":
-                    report_zero_area(self, data, results[-1][1], self.area.lower())
-                if signed:
-                    report_wound_inward(self, data, self.area.lower())
+                    report_zero_area(self, data, defined, self.area.lower())
+                if signed and report_wound_inward(self, data, self.area.lower()):
+                    values = outward(values, defined)
+                results.append((values, defined))
                 progress.advance()
         finally:
             progress.end()

@@ -6,7 +6,8 @@ from bpy.props import EnumProperty
 from ..blender.mesh_io import note_values_computed, write_point_values
 from ..core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
 from ..properties import AREA_ITEMS
-from .common import LapisOperatorMixin, describe, load_targets, report_wound_inward, report_zero_area, reusing_memory
+from .common import (LapisOperatorMixin, describe, load_targets, outward, report_wound_inward, report_zero_area,
+                     reusing_memory)
 from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary
 
 #: What each attribute holds; the colour attribute shows the one chosen in ``display``.
@@ -52,7 +53,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
             # (vertices of triangles with coincident vertices are undefined already: meaningless angles)
             k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
             report_zero_area(self, data, defined, self.area.lower())
-            report_wound_inward(self, data, self.area.lower())
+            if report_wound_inward(self, data, self.area.lower()):  # towards the outside: max and min swap
+                k1, k2 = outward(k2, defined), outward(k1, defined)
             values = {
                 "principal_curvature_max": k1,
                 "principal_curvature_min": k2,
