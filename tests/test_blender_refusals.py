@@ -180,6 +180,43 @@ def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, prop
     assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
 
 
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+@pytest.mark.parametrize("op, props, name, data_type, domain", [
+    ("lapis_curvature", dict(kind="MEAN"), "mean_curvature", "INT", "FACE"),
+    ("lapis_curvature", dict(kind="MEAN"), "mean_curvature", "FLOAT", "EDGE"),
+    ("lapis_curvature", dict(kind="GAUSSIAN"), "gaussian_curvature_color", "BYTE_COLOR", "CORNER"),
+    ("lapis_curvature", dict(kind="UNIFORM_MEAN"), "mean_curvature_uniform_color", "FLOAT", "POINT"),
+    ("lapis_principal_curvatures", dict(), "curvedness", "INT", "POINT"),
+])
+def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refused(scene, mode, op, props, name,
+                                                                                  data_type, domain):
+    # Replacing it would delete the user's data (an undo brought it back, nothing said it went).
+    V, F = icosphere(2)
+    obj = add_mesh("Owned", V, F)
+    attr = obj.data.attributes.new(name, data_type, domain)
+    key = {"INT": "value", "FLOAT": "value", "BYTE_COLOR": "color"}[data_type]
+    size = len(attr.data) * (4 if key == "color" else 1)
+    mine = (np.arange(size) % 7).astype(np.float32) / (7 if key == "color" else 1)
+    attr.data.foreach_set(key, mine.astype(np.int32) if data_type == "INT" else mine)
+    stored = np.empty(size, dtype=np.int32 if data_type == "INT" else np.float32)
+    attr.data.foreach_get(key, stored)  # (bytes: what 8 bits keep of it)
+    names = set(obj.data.attributes.keys())
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        _call_expecting_error(op, props, f"already has an attribute '{name}' \\({data_type} on .*rename or remove it first")
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert set(obj.data.attributes.keys()) == names
+    attr = obj.data.attributes[name]
+    assert (attr.data_type, attr.domain) == (data_type, domain)
+    kept = np.empty_like(stored)
+    attr.data.foreach_get(key, kept)
+    np.testing.assert_array_equal(kept, stored)
+    obj.data.attributes.remove(attr)  # removed: it works
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+
+
 def _linked_sphere(scene, tmp_path, override=False):
     """An icosphere object linked from a library file in ``tmp_path`` (or a library override of
     it and its mesh), made active and the only one selected."""

@@ -6,7 +6,7 @@ import time
 import bpy
 import numpy as np
 
-from ..blender.mesh_io import forget_deleted_meshes, read_mesh, trim_kept_topologies
+from ..blender.mesh_io import LAPIS_COLORS, forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
 from ..core.curvature import wound_inward, zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
@@ -234,6 +234,26 @@ def _name_taken(obj, names):
     return next((name for name in names if groups.get(name) is not None), None)
 
 
+#: How the refusals name an attribute's domain.
+DOMAIN_WORDS = {"POINT": "vertices", "EDGE": "edges", "FACE": "faces", "CORNER": "face corners"}
+
+
+def _attribute_in_the_way(obj, names):
+    """A refusal naming the first of the attribute ``names`` that ``obj``'s mesh already has as
+    another type or on another domain than Lapis writes (FLOAT_COLOR for ``*_color``, else
+    FLOAT, on vertices), or None. Such an attribute is the user's own (an INT ``mean_curvature``
+    on faces, a byte colour): replacing it would delete its data."""
+    attributes = obj.data.attributes
+    for name in names:
+        attr = attributes.get(name)
+        wanted = "FLOAT_COLOR" if name in LAPIS_COLORS else "FLOAT"
+        if attr is not None and (attr.data_type != wanted or attr.domain != "POINT"):
+            where = DOMAIN_WORDS.get(attr.domain, attr.domain.lower())
+            return (f"'{obj.name}' already has an attribute '{name}' ({attr.data_type} on {where}) where Lapis writes "
+                    f"{wanted} values on vertices: rename or remove it first (mesh left unchanged)")
+    return None
+
+
 def _shape_key_note(data, changes):
     """Which shape Lapis used (and, for the operators that move vertices, changed)."""
     if data.shape_key is not None:
@@ -271,6 +291,10 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         if taken:
             operator.report({"ERROR"}, f"'{obj.name}' has a vertex group named '{taken}', the attribute "
                                        "Lapis writes: rename the vertex group (mesh left unchanged)")
+            return None
+        in_the_way = _attribute_in_the_way(obj, writes)
+        if in_the_way:
+            operator.report({"ERROR"}, in_the_way)
             return None
         try:
             data = read_mesh(obj, depsgraph)
