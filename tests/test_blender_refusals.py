@@ -187,6 +187,7 @@ def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, prop
     ("lapis_curvature", dict(kind="GAUSSIAN"), "gaussian_curvature_color", "BYTE_COLOR", "CORNER"),
     ("lapis_curvature", dict(kind="UNIFORM_MEAN"), "mean_curvature_uniform_color", "FLOAT", "POINT"),
     ("lapis_principal_curvatures", dict(), "curvedness", "INT", "POINT"),
+    ("lapis_curvature", dict(kind="MEAN"), "mean_curvature_color", "FLOAT2", "CORNER"),  # a UV map
 ])
 def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refused(scene, mode, op, props, name,
                                                                                   data_type, domain):
@@ -194,20 +195,24 @@ def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refus
     V, F = icosphere(2)
     obj = add_mesh("Owned", V, F)
     attr = obj.data.attributes.new(name, data_type, domain)
-    key = {"INT": "value", "FLOAT": "value", "BYTE_COLOR": "color"}[data_type]
-    size = len(attr.data) * (4 if key == "color" else 1)
+    key, width = {"INT": ("value", 1), "FLOAT": ("value", 1), "BYTE_COLOR": ("color", 4),
+                  "FLOAT2": ("vector", 2)}[data_type]
+    size = len(attr.data) * width
     mine = (np.arange(size) % 7).astype(np.float32) / (7 if key == "color" else 1)
     attr.data.foreach_set(key, mine.astype(np.int32) if data_type == "INT" else mine)
     stored = np.empty(size, dtype=np.int32 if data_type == "INT" else np.float32)
     attr.data.foreach_get(key, stored)  # (bytes: what 8 bits keep of it)
-    names = set(obj.data.attributes.keys())
+    def names_now():  # (Blender 5.3's Edit Mode adds a UV map's .uv_select_* layers itself)
+        return {name for name in obj.data.attributes.keys() if not name.startswith(".uv_select")}
+
+    names = names_now()
     if mode == "EDIT":
         bpy.ops.object.mode_set(mode="EDIT")
     try:
         _call_expecting_error(op, props, f"already has an attribute '{name}' \\({data_type} on .*rename or remove it first")
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
-    assert set(obj.data.attributes.keys()) == names
+    assert names_now() == names
     attr = obj.data.attributes[name]
     assert (attr.data_type, attr.domain) == (data_type, domain)
     kept = np.empty_like(stored)

@@ -469,6 +469,31 @@ def test_extreme_scales(scene, scale):
     assert 0 < np.abs(after - before).max() < 0.5 * scale
 
 
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+@pytest.mark.parametrize("scale, op, props, what", [
+    (1e-20, "lapis_curvature", dict(kind="GAUSSIAN"), "gaussian curvature"),  # K ~ 1/length²: 1e40
+    (1e-39, "lapis_curvature", dict(kind="MEAN"), "mean curvature"),  # (float32 subnormal corners)
+    (1e-39, "lapis_principal_curvatures", dict(), "principal curvature"),
+])
+def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mode, scale, op, props, what):
+    V, F = _bumpy()
+    obj = add_mesh("Tiny", V * scale, F)
+    names = set(obj.data.attributes.keys())
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        with pytest.raises(RuntimeError, match=f"'Tiny': {what} reaches .*beyond the 3.4e\\+38 a float attribute "
+                                               "holds .*scale it up first; nothing written"):
+            getattr(bpy.ops.mesh, op)(**props)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert set(obj.data.attributes.keys()) == names
+    # A hundred times larger, every value fits (K ~ 1e37, mean and principal ~ 1e37).
+    obj.data.vertices.foreach_set("co", (positions(obj) * 1e2).reshape(-1))
+    obj.data.update()
+    _run_all_finite(obj, op, props)
+
+
 def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd):
     V, F = _bumpy()
     V = V + 0.03 * np.random.default_rng(3).standard_normal(V.shape)

@@ -115,6 +115,21 @@ def noise_floor(name, positions):
     return NOISE_FLOOR * diagonal ** power if diagonal > 0 else 0.0
 
 
+#: The largest magnitude a FLOAT attribute holds (float32); beyond it Blender would store inf.
+FLOAT_ATTRIBUTE_MAX = float(np.finfo(np.float32).max)
+
+
+def too_large_for_attributes(targets, results, label):
+    """A refusal when any of ``results`` [(values, defined)] would not fit a FLOAT attribute
+    (tiny meshes: K scales as 1/length², so coordinates of 1e-20 give 1e40), else None."""
+    for data, (v, _) in zip(targets, results):
+        largest = float(np.abs(v).max(initial=0.0))
+        if not largest <= FLOAT_ATTRIBUTE_MAX:
+            return (f"'{data.object.name}': {label} reaches {largest:.3g}, beyond the {FLOAT_ATTRIBUTE_MAX:.3g} a float "
+                    "attribute holds (the mesh is tiny: scale it up first; nothing written)")
+    return None
+
+
 #: Quantities with a fixed meaning on a fixed scale: never rescaled.
 FIXED_RANGES = {"shape_index": (-1.0, 1.0)}
 
@@ -329,6 +344,10 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
                 progress.advance()
         finally:
             progress.end()
+        too_large = too_large_for_attributes(targets, results, KIND_LABEL[self.kind].lower())
+        if too_large:
+            self.report({"ERROR"}, too_large)
+            return {"CANCELLED"}
         first = self.publish(context, targets, ATTRIBUTE_NAMES[self.kind], results,
                              colormap_for(self.kind, signed))
         settings = getattr(context.scene, "lapis", None)

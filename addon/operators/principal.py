@@ -1,6 +1,7 @@
 """``mesh.lapis_principal_curvatures``: k1, k2, shape index and curvedness as attributes."""
 
 import bpy
+import numpy as np
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import note_values_computed, write_point_values
@@ -8,7 +9,7 @@ from ..core.curvature import curvedness, flat_curvedness, principal_curvatures, 
 from ..properties import AREA_ITEMS
 from .common import (LapisOperatorMixin, describe, load_targets, outward, report_wound_inward, report_zero_area,
                      reusing_memory)
-from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary
+from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary, too_large_for_attributes
 
 #: What each attribute holds; the colour attribute shows the one chosen in ``display``.
 QUANTITIES = (
@@ -48,7 +49,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
                                writes=[name for name, _, _ in QUANTITIES] + [self.display + COLOR_SUFFIX])
         if targets is None:
             return {"CANCELLED"}
-        shown = []
+        computed = []
         for data in targets:
             # (vertices of triangles with coincident vertices are undefined already: meaningless angles)
             k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
@@ -62,6 +63,16 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
                 "shape_index": shape_index(k1, k2, defined, flat_below=flat_curvedness(data.positions, data.topology)),
                 "curvedness": curvedness(k1, k2, defined),
             }
+            computed.append((values, defined))
+        # (the larger |k| of the two decides: curvedness is at most that, the shape index at most 1)
+        largest = [(np.maximum(np.abs(values["principal_curvature_max"]), np.abs(values["principal_curvature_min"])),
+                    defined) for values, defined in computed]
+        too_large = too_large_for_attributes(targets, largest, "principal curvature")
+        if too_large:
+            self.report({"ERROR"}, too_large)
+            return {"CANCELLED"}
+        shown = []
+        for data, (values, defined) in zip(targets, computed):
             for name, v in values.items():
                 if name != self.display:
                     write_point_values(data, name, v)
