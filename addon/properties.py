@@ -71,7 +71,8 @@ def pass_band_property():
 def time_step_property():
     return FloatProperty(name="Time Step", default=1.0, min=1e-6, soft_max=100.0, max=1e6,
                          description="Implicit smoothing time step in units of the squared mean edge length "
-                                     "(scale-independent; about 8 explicit iterations per unit)")
+                                     "(scale-independent; at first about 8 explicit iterations per unit, "
+                                     "faster as the mesh shrinks)")
 
 
 def range_mode_property():

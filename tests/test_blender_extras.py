@@ -404,6 +404,25 @@ def test_taubin_and_implicit_smoothing_equal_the_core(scene):
     assert radius.std() < np.linalg.norm(before, axis=1).std() / 2  # the noise is smoothed away
 
 
+def test_implicit_smoothing_keeps_separate_parts_in_place_and_refuses_a_step_that_spreads_them(scene):
+    V, F = icosphere(2)
+    V = V * (1 + 0.05 * np.random.default_rng(0).standard_normal((len(V), 1)))
+    n = len(V)
+    obj = add_mesh("Eyes", np.vstack([V - [3.0, 0, 0], V + [3.0, 0, 0]]), np.vstack([F, F + n]))
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, preserve_volume=True) == {"FINISHED"}
+    after = positions(obj)
+    np.testing.assert_allclose(after[:n].mean(axis=0), [-3.0, 0, 0], atol=0.02)  # (was -16.7 with one rescale)
+    np.testing.assert_allclose(after[n:].mean(axis=0), [3.0, 0, 0], atol=0.02)
+    obj.select_set(False)
+    T, TF = torus(48, 24)
+    ring = add_mesh("Ring", T + 0.01 * np.random.default_rng(5).standard_normal(T.shape), TF)
+    before = positions(ring)
+    with pytest.raises(RuntimeError, match="'Ring': implicit smoothing went unstable at this time step: .*spread "
+                                           r"out .* times .*use a smaller Time Step \(mesh left unchanged\)"):
+        bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=10, time_step=1.0, preserve_volume=True)
+    np.testing.assert_array_equal(positions(ring), before)
+
+
 def test_reports_say_when_curvature_values_are_stale(scene, capfd):
     V, F = icosphere(2)
     add_mesh("Sphere", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)

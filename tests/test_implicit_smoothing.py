@@ -147,19 +147,70 @@ def test_volume_preserved_exactly_closed_mesh():
     t = topo(V, F)
     assert is_closed_oriented(t)
     v0 = enclosed_volume(V, t)
-    X, info = smooth_implicit(V, t, iterations=3, time_step=4.0)
+    X, info = smooth_implicit(V, t, iterations=2, time_step=1.0)
     assert enclosed_volume(X, t) < v0 * 0.995  # it shrinks without preservation
-    X, info = smooth_implicit(V, t, iterations=3, time_step=4.0, preserve_volume=True)
+    X, info = smooth_implicit(V, t, iterations=2, time_step=1.0, preserve_volume=True)
     assert info.volume_preserved and info.message == ""
     assert abs(enclosed_volume(X, t) / v0 - 1.0) < 1e-9
     assert info.volume_before == v0 and abs(info.volume_after / v0 - 1.0) < 1e-9
     # with pinned vertices (which stay put) and fractional weights
     w = rng.random(len(V))
     w[::7] = 0.0
-    X, info = smooth_implicit(V, t, iterations=2, time_step=4.0, weights=w, preserve_volume=True)
+    X, info = smooth_implicit(V, t, iterations=2, time_step=1.0, weights=w, preserve_volume=True)
     assert info.volume_preserved
     assert abs(enclosed_volume(X, t) / v0 - 1.0) < 1e-9
     np.testing.assert_array_equal(X[::7], V[::7])
+
+
+def test_separate_parts_are_smoothed_as_if_alone():
+    """One time unit and one volume rescale for the whole mesh pushed two spheres apart
+    (centres ±3 → ±16.7) and let a larger part change a smaller one's result."""
+    from addon.core.implicit_smoothing import part_time_scales
+
+    V, F = icosphere(2)
+    V = V * (1 + 0.05 * np.random.default_rng(0).standard_normal((len(V), 1)))
+    n = len(V)
+    big = 10.0 * V + [1000.0, 0.0, 0.0]
+    both = np.vstack([V - [3.0, 0.0, 0.0], big])
+    t_both = topo(both, np.vstack([F, F + n]))
+    factors, lengths = part_time_scales(both, t_both)
+    assert len(factors) == 2 and lengths[1] == pytest.approx(10.0 * lengths[0])
+    for preserve in (False, True):
+        X, info = smooth_implicit(both, t_both, iterations=2, preserve_volume=preserve)
+        alone, _ = smooth_implicit(V - [3.0, 0.0, 0.0], topo(V, F), iterations=2, preserve_volume=preserve)
+        big_alone, _ = smooth_implicit(big, topo(V, F), iterations=2, preserve_volume=preserve)
+        np.testing.assert_allclose(X[:n], alone, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(X[n:], big_alone, rtol=0, atol=1e-9 * 1000)
+        if preserve:
+            assert info.volume_preserved
+            np.testing.assert_allclose(X[:n].mean(axis=0), (V - [3.0, 0, 0]).mean(axis=0), atol=0.02)
+
+
+@pytest.mark.parametrize("case", ["torus_preserving_volume", "unconverged_solve"])
+def test_a_step_that_spreads_the_mesh_out_is_refused(case, monkeypatch):
+    """Volume preservation by rescaling inflated a torus whose tube thinned (10 steps of 1.0: 18x
+    its size), and an unconverged solve (a time step of 1e6 on a mesh at 1e34) came out 122x
+    larger: smoothing draws a mesh together, so a step that spreads it out more than twice is
+    refused, not returned."""
+    from addon.core import implicit_smoothing
+
+    if case == "torus_preserving_volume":
+        V, F = torus(48, 24)
+        V = V + 0.01 * np.random.default_rng(5).standard_normal(V.shape)
+        kwargs = dict(iterations=10, time_step=1.0, preserve_volume=True)
+    else:  # (which steps a real unconverged solve spreads out depends on the rounding: a stand-in)
+        V, F = icosphere(2)
+        solve = implicit_smoothing._cg
+
+        def spreading_solve(system, B, tol, max_iterations):
+            D, its, residual, _ = solve(system, B, tol, 3)
+            return D * -400.0, its, residual, False
+
+        monkeypatch.setattr(implicit_smoothing, "_cg", spreading_solve)
+        kwargs = dict(iterations=3, time_step=1.0)
+    with pytest.raises(ValueError, match="implicit smoothing went unstable at this time step: after step "
+                                         r"\d+ the mesh spread out .* times .*use a smaller Time Step"):
+        smooth_implicit(V, topo(V, F), **kwargs)
 
 
 def test_enclosed_volume_sphere_and_translation():

@@ -29,7 +29,13 @@ Time step, scale independent. The user gives a dimensionless ``t̃``
 (``time_step``); Lapis uses ``t = t̃ · h̄²`` with ``h̄`` the mean length of the
 input's polygon edges (``time_unit='EDGE'``, the default), or
 ``t = t̃ · area`` with the input's total surface area (``time_unit='AREA'``).
-Both are measured once, on the input, and kept for all iterations. Scaling
+Both are measured once, on the input, and kept for all iterations; each
+edge-connected part gets its own (``part_time_scales``), so a part is smoothed
+as if alone, as by the explicit smoothers. The time stays fixed while the
+mesh shrinks, so the flow speeds up as it goes (mean curvature flow: a sphere
+of radius r vanishes after a total time of about r²/4); a step that leaves a
+part more than :data:`MAX_SPREAD_GROWTH` times as spread out is refused
+(``ValueError``), as an unstable solve or rescale. Scaling
 the mesh by ``s`` scales ``M`` and ``t`` by ``s²`` and leaves ``L`` alone, so
 the result scales by ``s`` exactly (up to round-off). ``'EDGE'`` ties the
 step to the sampling: on a regular triangulation ``t̃ = 1/8`` is about one
@@ -59,11 +65,12 @@ coordinate (relative, default 1e-10), or after ``cg_max_iterations``. No
 scipy at run time.
 
 Volume preservation (``preserve_volume=True``): after every step the free
-vertices are scaled about the centroid of the enclosed solid so that the
-enclosed volume (:func:`enclosed_volume`) equals the input's. Vertex ``i``
-moves to ``x_i + (s − 1) w_i (x_i − c)`` (pinned vertices stay, weights
-blend as above); the volume is then a cubic polynomial in ``s``, solved
-exactly. Only done when the triangulated surface is closed and consistently
+vertices of each edge-connected part are scaled about the centroid of that
+part's solid so that its enclosed volume equals the input's (one scale for the
+whole mesh would push separate parts apart). Vertex ``i`` moves to
+``x_i + (s − 1) w_i (x_i − c)`` (pinned vertices stay, weights blend as
+above); the volume is then a cubic polynomial in ``s``, solved by Newton's
+method to rounding. Only done when the triangulated surface is closed and consistently
 oriented (every edge is used as often in one direction as in the other, so
 the volume does not depend on the origin); otherwise (open meshes, holes,
 inconsistent winding) the rescaling is skipped and the result's info says
@@ -86,6 +93,7 @@ __all__ = [
     "enclosed_volume",
     "is_closed_oriented",
     "time_scale",
+    "part_time_scales",
 ]
 
 #: How the dimensionless ``time_step`` is made a time (length²): mean edge length² or area.
@@ -152,17 +160,6 @@ def enclosed_volume(V, topology):
     T = topology.corners_by_triangle_corner
     p = [X[T[k]].T for k in range(3)]
     return float(_triple(p[0], p[1], p[2]).sum() / 6.0)
-
-
-def _volume_and_centroid(X, T):
-    """Enclosed volume and centroid of the solid, from ``X: (3,n)``, ``T: (3,m)``."""
-    p = [X[:, T[k]] for k in range(3)]
-    det = _triple(p[0], p[1], p[2])
-    six_volume = det.sum()
-    if six_volume == 0.0:
-        return 0.0, X.mean(axis=1)
-    centroid = ((p[0] + p[1] + p[2]) * det).sum(axis=1) / (4.0 * six_volume)
-    return six_volume / 6.0, centroid
 
 
 # -- cached sparsity structure ------------------------------------------------------------
@@ -275,11 +272,56 @@ def time_scale(V, topology, time_unit="EDGE"):
     raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
 
 
+def part_time_scales(V, topology, time_unit="EDGE"):
+    """:func:`time_scale` of each edge-connected part (:func:`~.manifold.connected_parts`), so
+    that each part is smoothed as if alone: ``(factor (count,), length (count,))``, 0 for a
+    part without edges (or triangles, for ``'AREA'``)."""
+    from .manifold import connected_parts
+
+    X = check_finite(V, topology)
+    part, count = connected_parts(topology)
+    if time_unit == "EDGE":
+        e = topology.edges
+        sq = np.zeros(len(e))
+        for c in range(3):
+            d = X[e[:, 1], c] - X[e[:, 0], c]
+            d *= d
+            sq += d
+        edge_part = part[e[:, 0]]
+        edges_per_part = np.bincount(edge_part, minlength=count)
+        total = np.bincount(edge_part, weights=np.sqrt(sq, out=sq), minlength=count)
+        length = np.divide(total, edges_per_part, out=np.zeros(count), where=edges_per_part > 0)
+        return length * length, length
+    if time_unit == "AREA":
+        double_area = triangle_geometry(X, topology.triangles).double_area
+        area = np.bincount(part[topology.triangles[:, 0]], weights=0.5 * double_area, minlength=count)
+        return area, np.sqrt(area)
+    raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
+
+
+def _part_spread(X, part, count):
+    """(count,) root-mean-square distance of each part's vertices from their mean, ``X: (3,n)``."""
+    size = np.maximum(np.bincount(part, minlength=count), 1)
+    spread = np.zeros(count)
+    for c in range(3):
+        mean = np.bincount(part, weights=X[c], minlength=count) / size
+        d = X[c] - mean[part]
+        spread += np.bincount(part, weights=d * d, minlength=count)
+    return np.sqrt(spread / size)
+
+
+#: A step that leaves a part more than this many times as spread out as the input is refused:
+#: diffusion only contracts, and volume-preserving smoothing rounds a shape, which brings its
+#: vertices closer to their centre; a growth means a solve or a rescale went wrong.
+MAX_SPREAD_GROWTH = 2.0
+
+
 # -- the solve ----------------------------------------------------------------------------
 
 
 class _System:
-    """``A = diag − t W`` restricted to the free vertices, applied coordinate by coordinate."""
+    """``A = diag − t W`` restricted to the free vertices, applied coordinate by coordinate
+    (``t: (n,)``, each part's time step at its vertices)."""
 
     def __init__(self, structure, half_cot, area, t, free):
         s = structure
@@ -293,8 +335,8 @@ class _System:
         self.structure = s
         self.w = wd  # ½ w_ij
         self.degree = degree
-        self.t = t
-        self.tw = t * wd
+        self.t = t  # (n,) per vertex: each part's own, constant over the part (A stays symmetric)
+        self.tw = t[s.source] * wd
         self.diag = area + t * degree
         self.free = free & (self.diag > 0.0)
         self.free_f = self.free.astype(np.float64)
@@ -461,27 +503,36 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     X = np.ascontiguousarray(V.T)  # (3,n) coordinate rows; a copy, the input is not modified
     n = X.shape[1]
     info = ImplicitSmoothingInfo()
-    factor, info.length_scale = time_scale(V, topology, time_unit)
-    t = time_step * factor
-    info.time = t
+    from .manifold import connected_parts
+
+    part, count = connected_parts(topology)
+    factors, lengths = part_time_scales(V, topology, time_unit)
+    t = time_step * factors[part]  # (n,): each part smoothed as if alone
+    largest = int(np.argmax(np.bincount(part, minlength=count))) if count else 0
+    info.time = float(time_step * factors[largest]) if count else 0.0
+    info.length_scale = float(lengths[largest]) if count else 0.0
     w = movable_weights(topology, weights)
     free = w > 0.0
     T = topology.corners_by_triangle_corner
     structure = _structure(topology)
 
-    target_volume = None
+    target_volumes = None
+    triangle_part = part[T[0]]
     if preserve_volume:
         info.volume_before = enclosed_volume(V, topology)
+        volumes = _part_volumes_and_centroids(X, T, triangle_part, count)[0]
+        solid = np.bincount(triangle_part, minlength=count) > 0  # (parts with triangles)
         if not structure.closed_oriented:
             info.message = ("volume not preserved: the mesh is not closed (or its faces are not "
                             "consistently oriented), so it encloses no volume")
-        elif not info.volume_before != 0.0:
-            info.message = "volume not preserved: the mesh encloses zero volume"
+        elif not np.all(volumes[solid] != 0.0):
+            info.message = "volume not preserved: a part of the mesh encloses zero volume"
         else:
-            target_volume = info.volume_before
+            target_volumes = volumes
 
-    nothing_moves = t == 0.0 or not free.any() or structure.n_edges == 0
+    nothing_moves = not np.any(t > 0.0) or not free.any() or structure.n_edges == 0
     iterations_to_run = 0 if nothing_moves else iterations
+    spread_before = _part_spread(X, part, count) if iterations_to_run else None
 
     work = Workspace()
     B = np.empty((3, n))
@@ -499,11 +550,16 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         info.converged = info.converged and converged
         D *= w  # fractional weights blend x + w (x' − x); w = 0 ⇒ D = 0 exactly
         X += D
-        if target_volume is not None:
-            ok, msg = _rescale_volume(X, T, w, target_volume)
+        if target_volumes is not None:
+            ok, msg = _rescale_volumes(X, T, w, part, triangle_part, count, target_volumes)
             if not ok:
                 info.message = msg
-                target_volume = None
+                target_volumes = None
+        growth = float(np.max(_part_spread(X, part, count) / np.maximum(spread_before, np.finfo(float).tiny)))
+        if not growth <= MAX_SPREAD_GROWTH:
+            raise ValueError(f"implicit smoothing went unstable at this time step: after step {i + 1} the mesh "
+                             f"spread out {growth:.3g} times (smoothing only draws it together); use a smaller "
+                             "Time Step")
         if progress is not None:
             progress(i + 1, iterations)
     if iterations_to_run == 0 and progress is not None:
@@ -513,41 +569,60 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     out = np.ascontiguousarray(X.T)
     if preserve_volume:
         info.volume_after = enclosed_volume(out, topology)
-        info.volume_preserved = target_volume is not None  # (nothing moved: the input's volume)
+        info.volume_preserved = target_volumes is not None  # (nothing moved: the input's volume)
     return out, info
 
 
-def _rescale_volume(X, T, w, target):
-    """Scale free vertices about the solid's centroid so the volume is ``target``; in place.
+def _part_volumes_and_centroids(X, T, triangle_part, count):
+    """(count,) enclosed volume and (3,count) centroid of each part's solid, ``X: (3,n)``."""
+    p = [X[:, T[k]] for k in range(3)]
+    det = _triple(p[0], p[1], p[2])
+    six_volume = np.bincount(triangle_part, weights=det, minlength=count)
+    centroid = np.empty((3, count))
+    for c in range(3):
+        moment = np.bincount(triangle_part, weights=(p[0][c] + p[1][c] + p[2][c]) * det, minlength=count)
+        np.divide(moment, 4.0 * six_volume, out=centroid[c], where=six_volume != 0.0)
+        centroid[c][six_volume == 0.0] = 0.0
+    return six_volume / 6.0, centroid
+
+
+def _rescale_volumes(X, T, w, part, triangle_part, count, targets):
+    """Scale each part's free vertices about its solid's centroid so that its volume is its
+    ``targets`` entry; in place. Parts without triangles stay.
 
     Vertex ``i`` moves to ``a_i + s b_i`` with ``b_i = w_i (x_i − c)``, ``a_i = x_i − b_i``;
-    the volume is a cubic in ``s``, solved for the positive root nearest to ``(target/V)^⅓``.
-    Returns ``(ok, message)``.
+    each part's volume is a cubic in its ``s``, solved by Newton's method from ``(target/V)^⅓``
+    (the root when nothing is pinned). Returns ``(ok, message)``; on failure ``X`` is unchanged.
     """
-    volume, c = _volume_and_centroid(X, T)
-    if not volume * target > 0.0:
-        return False, "volume not preserved: smoothing turned the mesh inside out or flat"
-    Bv = (X - c[:, None]) * w
+    volume, centre = _part_volumes_and_centroids(X, T, triangle_part, count)
+    solid = np.bincount(triangle_part, minlength=count) > 0
+    if not np.all(volume[solid] * targets[solid] > 0.0):
+        return False, "volume not preserved: smoothing turned the mesh (or a part of it) inside out or flat"
+    Bv = (X - centre[:, part]) * w
     Av = X - Bv
     a = [Av[:, T[k]] for k in range(3)]
     b = [Bv[:, T[k]] for k in range(3)]
-    c0 = _triple(a[0], a[1], a[2]).sum()
-    c1 = (_triple(b[0], a[1], a[2]) + _triple(a[0], b[1], a[2]) + _triple(a[0], a[1], b[2])).sum()
-    c2 = (_triple(a[0], b[1], b[2]) + _triple(b[0], a[1], b[2]) + _triple(b[0], b[1], a[2])).sum()
-    c3 = _triple(b[0], b[1], b[2]).sum()
-    poly = np.array([c3, c2, c1, c0 - 6.0 * target])
-    guess = np.cbrt(target / volume)
-    roots = np.roots(poly) if np.any(poly[:3]) else np.zeros(0)
-    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real
-    real = real[real > 0.0]
-    if len(real) == 0:
-        return False, "volume not preserved: no scale factor restores the volume (too many pinned vertices)"
-    s = float(real[np.argmin(np.abs(real - guess))])
-    for _ in range(3):  # Newton polish of the root
-        f = ((c3 * s + c2) * s + c1) * s + c0 - 6.0 * target
+
+    def per_part(values):
+        return np.bincount(triangle_part, weights=values, minlength=count)
+
+    c0 = per_part(_triple(a[0], a[1], a[2]))
+    c1 = per_part(_triple(b[0], a[1], a[2]) + _triple(a[0], b[1], a[2]) + _triple(a[0], a[1], b[2]))
+    c2 = per_part(_triple(a[0], b[1], b[2]) + _triple(b[0], a[1], b[2]) + _triple(b[0], b[1], a[2]))
+    c3 = per_part(_triple(b[0], b[1], b[2]))
+    goal = 6.0 * targets
+    s = np.ones(count)
+    s[solid] = np.cbrt(targets[solid] / volume[solid])
+    for _ in range(50):
+        f = ((c3 * s + c2) * s + c1) * s + c0 - goal
         df = (3.0 * c3 * s + 2.0 * c2) * s + c1
-        if df == 0.0:
+        step = np.divide(f, df, out=np.zeros(count), where=solid & (df != 0.0))
+        s -= step
+        if not np.any(np.abs(step) > 1e-15 * np.abs(s)):
             break
-        s -= f / df
-    X[:] = Av + s * Bv
+    f = ((c3 * s + c2) * s + c1) * s + c0 - goal
+    if not np.all((np.abs(f) <= 1e-9 * np.abs(goal))[solid] & (s[solid] > 0.0)):
+        return False, "volume not preserved: no scale factor restores the volume (too many pinned vertices)"
+    s[~solid] = 1.0
+    X[:] = Av + s[part] * Bv
     return True, ""

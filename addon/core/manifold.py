@@ -36,6 +36,7 @@ from .topology import MeshTopology
 
 __all__ = [
     "RobustTopology",
+    "connected_parts",
     "fans_per_vertex",
     "bowtie_vertices",
     "fixed_vertex_mask",
@@ -56,6 +57,20 @@ def _cached(topology, key, build):
     if getattr(topology, "_cache", None) is None:
         return build()
     return topology._cached("lapis_manifold_" + key, build)
+
+
+def connected_parts(topology):
+    """The surface's edge-connected parts: ``(part (n,) int64, count)``, parts numbered
+    ``0 … count-1`` in the order of their smallest vertex; a vertex no edge uses is a part of its
+    own. Kept with the topology (0.16–0.39 s at 1M vertices)."""
+
+    def build():
+        edges = topology.edges
+        label = _components(topology.n_vertices, edges[:, 0], edges[:, 1])
+        roots, part = np.unique(label, return_inverse=True)
+        return part.reshape(-1).astype(np.int64, copy=False), len(roots)
+
+    return _cached(topology, "parts", build)
 
 
 def _components(n_items, u, w):
