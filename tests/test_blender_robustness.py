@@ -568,6 +568,24 @@ def test_loose_edges_beside_faces_are_named_and_make_no_neighbours(scene, capfd)
     assert "loose edge" not in capfd.readouterr().out
 
 
+@pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
+def test_a_face_using_a_vertex_twice_is_no_loose_edge(scene, capfd, mode):
+    # Its a-a edge is counted by Blender but is no edge of Lapis' faces: that difference was
+    # reported as "1 loose edge", which Select Loose does not find.
+    V, F = _bumpy()
+    F = F.copy()
+    F[0, 1] = F[0, 0]
+    obj = _raw_mesh("Repeated", V, F.reshape(-1), [3] * len(F))
+    obj.data.update(calc_edges=True)
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        assert bpy.ops.mesh.lapis_smooth() == {"FINISHED"}
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    assert "loose edge" not in capfd.readouterr().out
+
+
 def test_modifiers_and_shape_keys_warn(scene, capfd):
     V, F = _bumpy()
     obj = add_mesh("Mod", V, F)

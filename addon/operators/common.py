@@ -97,6 +97,15 @@ def _problem(data):
     return None
 
 
+def _loose_edge_count(mesh):
+    """Edges of ``mesh`` that no face corner uses (what Select All by Trait > Loose Geometry selects)."""
+    corner_edges = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("edge_index", corner_edges)
+    used = np.zeros(len(mesh.edges), dtype=bool)
+    used[corner_edges[(corner_edges >= 0) & (corner_edges < len(used))]] = True
+    return int(len(used) - used.sum())
+
+
 def defect_notes(data, orientation_matters=False, coincident=False):
     """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation, coincident
     vertices (and, once the curvature is known, :func:`report_zero_area`, :func:`report_wound_inward`)."""
@@ -112,6 +121,8 @@ def defect_notes(data, orientation_matters=False, coincident=False):
                      "(Select > Select All by Trait > Non Manifold shows them)")
     if not data.evaluated:  # (the base mesh's edges against its own faces')
         loose = len(data.mesh.edges) - len(topology.edges)
+        if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
+            loose = _loose_edge_count(data.mesh)
         if loose > 0:
             notes.append(f"{loose:,} loose edge{'s' if loose != 1 else ''} (in no face): Lapis uses the faces' "
                          "edges only, so a loose edge makes no neighbours (Select > Select All by Trait > Loose "
