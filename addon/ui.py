@@ -54,7 +54,7 @@ class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         if context.mode not in MODES:
-            layout.label(text="Switch to Object Mode or Edit Mode", icon="INFO")
+            layout.label(text="Switch to Object Mode or mesh Edit Mode", icon="INFO")
             return
         targets = target_objects(context)
         if not targets:
@@ -184,30 +184,31 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
 
 
 class VIEW3D_MT_lapis(bpy.types.Menu):
-    """Every Lapis operator with its defaults, in the Object and Mesh menus (so F3 finds them);
-    the redo panel adjusts them."""
+    """Every Lapis operator with the sidebar's settings, as its buttons pass them, in the Object and
+    Mesh menus (so F3 finds them); the redo panel adjusts each call. (Left unset, a property would
+    take the operator's last-used value: 2 iterations after an Implicit call, another mesh's mask.)"""
 
     bl_label = "Lapis"
 
     def draw(self, context):
         layout = self.layout
+        settings = context.scene.lapis
         for kind, text in (("UNIFORM_MEAN", "Uniform Laplacian"), ("MEAN", "Laplace-Beltrami"),
                            ("GAUSSIAN", "Gaussian")):
-            layout.operator("mesh.lapis_curvature", text=f"Curvature: {text}").kind = kind
-        layout.operator("mesh.lapis_principal_curvatures", text="Curvature: Principal / Shape Index")
+            button(layout, "mesh.lapis_curvature", settings, f"Curvature: {text}", kind=kind)
+        button(layout, "mesh.lapis_principal_curvatures", settings, "Curvature: Principal / Shape Index",
+               area="VORONOI")  # (as the sidebar's button)
         layout.operator("mesh.lapis_export_values", text="Export Curvature Values…")
         layout.separator()
         for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami"), ("TAUBIN", "Taubin"),
                              ("IMPLICIT", "Implicit")):
-            op = layout.operator("mesh.lapis_smooth", text=f"Smooth: {text}")
-            op.method = method
-            if method == "IMPLICIT":  # (steps are solves: the sidebar's own default, not 10)
-                op.iterations = context.scene.lapis.implicit_steps
+            steps = {"iterations": settings.implicit_steps} if method == "IMPLICIT" else {}
+            button(layout, "mesh.lapis_smooth", settings, f"Smooth: {text}", method=method, **steps)
         layout.separator()
         for method, text in (("UNIFORM", "Uniform"), ("COTAN", "Laplace-Beltrami")):
-            layout.operator("mesh.lapis_enhance", text=f"Enhance: {text}").method = method
-        layout.operator("mesh.lapis_enhance_live", text="Live Enhance")
-        layout.operator("mesh.lapis_enhance_repair", text="Enhance and Repair")
+            button(layout, "mesh.lapis_enhance", settings, f"Enhance: {text}", method=method)
+        button(layout, "mesh.lapis_enhance_live", settings, "Live Enhance")
+        button(layout, "mesh.lapis_enhance_repair", settings, "Enhance and Repair")
 
 
 def draw_menu_entry(self, context):

@@ -1199,8 +1199,15 @@ def test_the_lapis_menu_in_the_object_and_mesh_menus_lists_every_operator(scene)
         assert ("mesh.lapis_curvature", "kind", kind) in settings
     for method in ("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT"):
         assert ("mesh.lapis_smooth", "method", method) in settings
-    # Implicit steps are solves: the sidebar's own count, not the explicit iterations' 10.
-    assert ("mesh.lapis_smooth", "iterations", bpy.context.scene.lapis.implicit_steps) in settings
+    # Every entry carries the sidebar's settings, as its buttons do: left unset, a property takes the
+    # operator's last-used value (2 iterations after an Implicit call, another mesh's mask).
+    sidebar = bpy.context.scene.lapis
+    assert ("mesh.lapis_smooth", "iterations", sidebar.implicit_steps) in settings  # (Implicit: its steps)
+    assert ("mesh.lapis_smooth", "iterations", sidebar.iterations) in settings
+    assert ("mesh.lapis_enhance", "alpha", sidebar.alpha) in settings
+    assert ("mesh.lapis_smooth", "vertex_group", sidebar.vertex_group) in settings
+    assert ("mesh.lapis_curvature", "percentile", sidebar.percentile) in settings
+    assert ("mesh.lapis_principal_curvatures", "area", "VORONOI") in settings
     addon.unregister()
     try:
         for name in PARENT_MENUS:
@@ -1220,7 +1227,7 @@ def test_in_sculpt_or_weight_paint_mode_the_tab_says_why_its_buttons_are_gone(sc
             assert not getattr(bpy.types, name).poll(bpy.context)
         log = []
         bpy.types.VIEW3D_PT_lapis.draw(type("FakePanel", (), {"layout": _Recorder(log)})(), bpy.context)
-        assert log == [("label", "Switch to Object Mode or Edit Mode")]
+        assert log == [("label", "Switch to Object Mode or mesh Edit Mode")]
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
 

@@ -63,7 +63,7 @@ def locked_reason(obj):
 def poll_targets(cls, context):
     """Shared ``poll``: explains in the tooltip why a button is disabled."""
     if context.mode not in {"OBJECT", "EDIT_MESH"}:
-        cls.poll_message_set("Switch to Object Mode or Edit Mode")
+        cls.poll_message_set("Switch to Object Mode or mesh Edit Mode")
         return False
     targets = target_objects(context)
     if not targets:
@@ -100,7 +100,11 @@ def _problem(data):
 def _loose_edge_count(mesh):
     """Edges of ``mesh`` that no face corner uses (what Select All by Trait > Loose Geometry selects)."""
     corner_edges = np.empty(len(mesh.loops), dtype=np.int32)
-    mesh.loops.foreach_get("edge_index", corner_edges)
+    stored = mesh.attributes.get(".corner_edge") if not mesh.is_editmode else None
+    if stored is not None and stored.domain == "CORNER" and len(stored.data) == len(corner_edges):
+        stored.data.foreach_get("value", corner_edges)  # (9 ms at 1M; the loops' edge_index 0.8 s)
+    else:
+        mesh.loops.foreach_get("edge_index", corner_edges)
     used = np.zeros(len(mesh.edges), dtype=bool)
     used[corner_edges[(corner_edges >= 0) & (corner_edges < len(used))]] = True
     return int(len(used) - used.sum())
