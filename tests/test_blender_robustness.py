@@ -261,6 +261,20 @@ def test_closed_mesh_wound_inward_warns_and_its_signed_curvature_is_taken_toward
     capfd.readouterr()
     _run_all_finite(inward, "lapis_curvature", dict(kind="MEAN", signed=False))  # unsigned: no matter
     assert "wound inward" not in capfd.readouterr().out
+    # Parts wound both ways (a large one inside out, a small one right): neither is flipped, and the
+    # warning says so (flipping the whole by its total volume turned the right part's sign).
+    inward.select_set(False)
+    small = 0.3 * V + [3.0, 0.0, 0.0]
+    mixed = add_mesh("Mixed", np.vstack([V, small]), np.vstack([F[:, ::-1], F + len(V)]))
+    _run_all_finite(mixed, "lapis_curvature", dict(kind="MEAN", signed=True))
+    values = _values(mixed, dict(kind="MEAN"))
+    np.testing.assert_allclose(values[:len(V)], -right, rtol=1e-6, atol=1e-6 * np.abs(right).max())
+    assert np.mean(values[len(V):] > 0) > 0.75
+    out = capfd.readouterr().out
+    assert "'Mixed' encloses a negative volume, but its closed parts are wound both ways" in out
+    mixed.select_set(False)
+    inward.select_set(True)
+    assert "wound inward" not in capfd.readouterr().out
     # An open surface has no inside: the winding is the user's choice, no warning.
     inward.select_set(False)
     V, F = _bumpy()

@@ -40,6 +40,7 @@ __all__ = [
     "zero_area_triangles",
     "rounding_height",
     "wound_inward",
+    "part_volumes",
     "vertex_normals",
     "curvature",
 ]
@@ -185,6 +186,25 @@ def wound_inward(V, topology, area="barycentric"):
     centre = V.mean(axis=0)
     volume = sum(float(np.dot(V[:, c] - centre[c], normal[c])) for c in range(3))
     return volume < 0.0
+
+
+def part_volumes(V, topology, area="barycentric"):
+    """(count,) signed volume enclosed by each edge-connected part
+    (:func:`~.manifold.connected_parts`), as :func:`wound_inward` measures the whole: negative
+    for a part wound inward (or a cavity's wall), 0 for a part without triangles, meaningful for
+    closed parts only. ``V: (n,3)``. Free after signed mean curvature, but for the parts (kept
+    with the topology)."""
+    from .manifold import connected_parts
+
+    V = check_finite(V, topology)
+    part, count = connected_parts(topology)
+    normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
+    size = np.maximum(np.bincount(part, minlength=count), 1)
+    volume = np.zeros(count)
+    for c in range(3):
+        centre = np.bincount(part, weights=V[:, c], minlength=count) / size
+        volume += np.bincount(part, weights=(V[:, c] - centre[part]) * normal[c], minlength=count)
+    return volume / 18.0
 
 
 def zero_area_triangles(V, topology, area="barycentric"):

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..blender.mesh_io import LAPIS_COLORS, forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
-from ..core.curvature import wound_inward, zero_area_triangles
+from ..core.curvature import part_volumes, wound_inward, zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -163,26 +163,39 @@ def report_zero_area(operator, data, defined, area):
                                      "Triangulate Faces)")
 
 
-def wound_inward_throughout(data, area, positions=None):
-    """True when ``data``'s surface is closed, consistently wound and encloses a negative volume
-    (at ``positions``, default its own): every normal points in, so signed curvature taken along
-    the normals would be negative where it bulges out. Costs a few passes over the vertices
-    after signed mean curvature at the same positions (its normal sums are reused)."""
+def _winding(data, area, positions=None):
+    """``'inward'`` when ``data``'s surface is closed, consistently wound and every closed part of
+    it encloses a negative volume (at ``positions``, default its own): every normal points in.
+    ``'mixed'`` when the whole encloses a negative volume but some parts a positive one (inside
+    out, or cavities: which, only a part's place could tell). Else None. A few passes over the
+    vertices after signed mean curvature at the same positions (its normal sums are reused)."""
     V = data.positions if positions is None else positions
-    return manifold.inconsistent_edge_count(data.topology) == 0 and wound_inward(V, data.topology, area)
+    if manifold.inconsistent_edge_count(data.topology) or not wound_inward(V, data.topology, area):
+        return None
+    volumes = part_volumes(V, data.topology, area)
+    return "inward" if np.all(volumes[volumes != 0.0] < 0.0) else "mixed"
+
+
+def wound_inward_throughout(data, area, positions=None):
+    """True when every closed part of ``data``'s surface is wound inward (:func:`_winding`)."""
+    return _winding(data, area, positions) == "inward"
 
 
 def report_wound_inward(operator, data, area):
     """Warn when :func:`wound_inward_throughout`, and say so: the caller then negates the signed
     values, so that they are positive where the surface is convex towards its outside (SPEC 1.2:
-    a sphere has H = +1/r), whichever way its faces are wound. Meshes with faces of opposite
-    orientation were warned about when read."""
-    inward = wound_inward_throughout(data, area)
-    if inward:
+    a sphere has H = +1/r), whichever way its faces are wound. Parts wound both ways are named
+    and left as wound. Meshes with faces of opposite orientation were warned about when read."""
+    winding = _winding(data, area)
+    if winding == "inward":
         operator.report({"WARNING"}, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
                                      "negative volume): signed curvature is taken towards its outside, against its "
                                      "normals (Mesh > Normals > Recalculate Outside fixes them)")
-    return inward
+    elif winding == "mixed":
+        operator.report({"WARNING"}, f"'{data.object.name}' encloses a negative volume, but its closed parts are "
+                                     "wound both ways: signed curvature follows each part's normals, and is negative "
+                                     "where an inside-out part bulges out (Mesh > Normals > Recalculate Outside)")
+    return winding == "inward"
 
 
 def outward(values, defined):
