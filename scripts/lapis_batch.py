@@ -16,6 +16,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import stat
@@ -55,7 +56,10 @@ inputs:
   the files in the output folder when that is below it (". -r" and ./out: an
   earlier run's outputs are not read back).  Two inputs that would write the same
   names, or an output that would overwrite an input (--out the inputs' own
-  folder), are a usage error.
+  folder), are a usage error.  Names known only once a file is read (the
+  <name>.<object>.* of an OBJ or .blend with several objects) are checked as its
+  outputs are written: an input whose file another input of the run writes fails
+  (exit 1, none of its files written); nothing is overwritten.
 
 steps (applied in the order given; each --step calls one Lapis operator):
   curvature[:KIND][,key=value...]   mesh.lapis_curvature
@@ -159,6 +163,7 @@ exit codes:
   1  an input is missing, unreadable or has no mesh, an operator refused a mesh
      (for example empty, no faces, NaN coordinates), or an output failed; with
      --keep-going / --jobs: at least one input failed (the others were written).
+     Also an input whose output file another input of the run writes.
      OBJ, PLY and STL files are checked for NaN and infinite coordinates before
      Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
@@ -824,7 +829,7 @@ def parse_args(argv):
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:
         raise BatchError(f"save label '{twice[0]}' used twice", EXIT_USAGE)
-    stems = {}
+    stems, planned = {}, {}
     for inp in plan.inputs:
         if inp.problem:
             continue  # missing, unreadable, a pattern without files...: it writes nothing, and its
@@ -834,6 +839,13 @@ def parse_args(argv):
             raise BatchError(f"inputs {stems[stem]} and {inp.path} would both write '{stem}.*' to {out_dir}",
                              EXIT_USAGE)
         stems[stem] = inp.path
+        # Different stems can still meet: save:A of two.obj and the input two.A.stl both write two.A.ply.
+        for output in planned_mesh_outputs(plan, inp):
+            if output.endswith(".ply") and os.path.splitext(inp.path)[1].lower() in (".obj", ".blend"):
+                continue  # one PLY per object if it holds several: the names are known once it is read
+            other = planned.setdefault(os.path.normcase(os.path.abspath(output)), inp.path)
+            if other != inp.path:
+                raise BatchError(f"inputs {other} and {inp.path} would both write {output}", EXIT_USAGE)
     # An output written over an input would lose the original (e.g. --out the inputs' own folder).
     inputs_by_path = {os.path.realpath(inp.path): inp.path for inp in plan.inputs if not inp.problem}
     for inp in plan.inputs:
@@ -1450,7 +1462,7 @@ def run_input(session, plan, inp, outputs, log, stats=None):
         head = f"[{index}/{len(plan.steps)}] {step.describe()}"
         start = time.perf_counter()
         if step.name == "save":
-            staged = outputs.stage(session.outputs(inp, objects, step.params["label"]))
+            staged = outputs.stage(session.outputs(inp, objects, step.params["label"]), path)
             log(f"{head}: {time.perf_counter() - start:.2f} s ({staged} file{'s' if staged != 1 else ''})")
             continue
         if step.name == "reload":
@@ -1464,13 +1476,14 @@ def run_input(session, plan, inp, outputs, log, stats=None):
             log(f"  note: removed {', '.join(dropped)}: step {index} moves the vertices, so the values "
                 "would be stale (compute curvature after it, or add a save step before it)")
     if not plan.steps or plan.steps[-1].name != "save":
-        outputs.stage(session.outputs(inp, objects))
+        outputs.stage(session.outputs(inp, objects), path)
 
 
-def process_one(session, plan, inp, log):
+def process_one(session, plan, inp, log, claims):
     """One input as its own transaction: ``{status, vertices, seconds, outputs, error}``.
-    Its outputs are renamed into place only when everything succeeded; never raises a BatchError."""
-    outputs = Outputs()
+    Its outputs are renamed into place only when everything succeeded; never raises a BatchError.
+    ``claims``: the run's :class:`Claims`, shared by all its inputs."""
+    outputs = Outputs(claims)
     stats = {}
     start = time.perf_counter()
     record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [], "error": None}
@@ -1502,15 +1515,18 @@ class Outputs:
     process's are removed by the next run (:func:`remove_dead_temporaries`).
     """
 
-    def __init__(self):
+    def __init__(self, claims=None):
         self.staged = []   # (final path, temporary path)
         self.created = []  # folders this run made, deepest first
+        self.claims = claims if claims is not None else Claims()
 
-    def stage(self, items):
+    def stage(self, items, owner):
+        """Write ``items`` [(final path, writer)] of the input ``owner`` as temporary files."""
         for final, writer in items:
             folder, name = os.path.split(os.path.abspath(final))
+            self.claims.claim(final, owner)
             if any(os.path.abspath(done) == os.path.abspath(final) for done, _ in self.staged):
-                raise BatchError(f"two outputs would be written to {final}", EXIT_USAGE)
+                raise BatchError(f"{owner}: two of its outputs would be written to {final}")
             self._make_folder(folder)
             remove_dead_temporaries(folder)
             stem, ext = os.path.splitext(name)
@@ -1573,6 +1589,50 @@ class Outputs:
                 self.created.insert(0, path)
         except OSError as error:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
+
+
+class Claims:
+    """Which input of the run each output file belongs to, so that no input overwrites another's.
+
+    Names that depend on the file's content (<stem>.<object>.ply of an OBJ or .blend with several
+    objects) are known only once it is read, after :func:`parse_args` compared what it could: an
+    output is claimed when it is staged, and an input whose output another input claimed first
+    fails, none of its files written. With ``folder`` (a --jobs run's job folder) the claims are
+    files there, shared by the worker processes: ``os.link`` of a finished file makes a claim
+    atomically, so two workers cannot both get the same name.
+    """
+
+    def __init__(self, folder=None):
+        self.folder = folder
+        self.owners = {}  # normalised final path -> input
+
+    def claim(self, final, owner):
+        key = os.path.normcase(os.path.abspath(final))
+        other = self.owners.get(key)
+        if other is None and self.folder is not None:
+            other = self._claim_file(key, owner)
+        if other is None:
+            other = owner
+        self.owners[key] = other
+        if other != owner:
+            raise BatchError(f"{owner}: its output {final} would also be {other}'s output in this run "
+                             "(rename one of them, or give them different --out folders)")
+
+    def _claim_file(self, key, owner):
+        """The input owning ``key`` after trying to claim it for ``owner`` (shared claims)."""
+        os.makedirs(self.folder, exist_ok=True)
+        name = os.path.join(self.folder, hashlib.sha1(key.encode("utf-8", "surrogateescape")).hexdigest())
+        draft = f"{name}.{os.getpid()}"
+        with open(draft, "w", encoding="utf-8", errors="surrogateescape") as handle:
+            handle.write(owner)
+        try:
+            os.link(draft, name)  # fails if another worker claimed it first
+        except FileExistsError:
+            pass
+        finally:
+            os.remove(draft)
+        with open(name, encoding="utf-8", errors="surrogateescape") as handle:
+            return handle.read()
 
 
 def _process_tag():
@@ -1723,9 +1783,10 @@ def run_independent(plan):
         WorkerPool(plan, workers, log).run(todo, records)
     elif todo:
         session = _open_session(plan, log)
+        claims = Claims()
         try:
             for i in todo:
-                records[i] = process_one(session, plan, plan.inputs[i], log)
+                records[i] = process_one(session, plan, plan.inputs[i], log, claims)
                 _report_done(log, i, records, len(records))
         finally:
             session.close()
@@ -1884,9 +1945,7 @@ class WorkerPool:
             raise
         finally:  # no worker runs any more
             self._remove_empty_new_folders(todo)
-            for name in os.listdir(self.job_dir):
-                os.remove(os.path.join(self.job_dir, name))
-            os.rmdir(self.job_dir)
+            shutil.rmtree(self.job_dir, ignore_errors=True)  # (plan, results, the workers' claims)
 
     def _next(self):
         with self.lock:
@@ -1998,12 +2057,13 @@ def worker_main(job_dir):
         plan = Plan.from_json(json.load(handle))
     log = _logger(plan)
     session = _open_session(plan, log)
+    claims = Claims(os.path.join(job_dir, "claims"))  # (shared with the other workers)
     try:
         for line in sys.stdin:
             if not line.strip():
                 continue
             task = json.loads(line)
-            record = process_one(session, plan, Input(task["path"], task["subdir"]), log)
+            record = process_one(session, plan, Input(task["path"], task["subdir"]), log, claims)
             path = os.path.join(job_dir, f"result-{task['index']}.json")
             with open(path + ".tmp", "w") as handle:
                 json.dump(record, handle)

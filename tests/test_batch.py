@@ -1230,7 +1230,7 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
 
 def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
     outputs = lapis_batch.Outputs()
-    outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())])
+    outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
     [(_, tmp)] = outputs.staged
     os.remove(tmp)  # (a program that took it for a leftover)
     with pytest.raises(lapis_batch.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
@@ -1329,3 +1329,41 @@ def test_nan_coordinates_in_a_mesh_file_are_refused(tmp_path, inputs, kind):
         proc = run_batch(inputs / "ball.ply", path, "-k", "--out", out, "--step", "curvature")
         assert_failed(proc, EXIT_FAILED, f"{path}: {NONFINITE}")
         assert os.listdir(out) == ["ball.ply"] and "lapis: 1 ok, 1 FAILED" in proc.stdout
+
+
+# --------------------------------------------------------------------------- outputs of two inputs under one name
+
+TWO_TETRAHEDRA = "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n" \
+                 "o B\nv 3 0 0\nv 4 0 0\nv 3 1 0\nv 3 0 1\nf 5 7 6\nf 5 6 8\nf 5 8 7\nf 6 7 8\n"
+
+
+def test_a_save_label_that_makes_another_inputs_name_is_a_usage_error(tmp_path):
+    for name in ("two.ply", "two.A.stl"):
+        (tmp_path / name).write_text("x")
+    with pytest.raises(BatchError, match=r"inputs .*two.ply and .*two.A.stl would both write .*two.A.ply") as error:
+        parse_args([str(tmp_path / "two.ply"), str(tmp_path / "two.A.stl"), "--out", str(tmp_path / "o"),
+                    "--step", "save:A", "--step", "smooth"])
+    assert error.value.code == EXIT_USAGE
+    # An OBJ may hold several objects, each its own PLY: two.A.ply is then not its name.
+    (tmp_path / "two.obj").write_text("x")
+    parse_args([str(tmp_path / "two.obj"), str(tmp_path / "two.A.stl"), "--out", str(tmp_path / "o"),
+                "--step", "save:A", "--step", "smooth"])
+
+
+@needs_bpy
+@pytest.mark.parametrize("options", [[], ["-k"], ["--jobs", "2"]])
+def test_an_objects_output_never_overwrites_another_inputs(tmp_path, inputs, options):
+    coll = tmp_path / "coll"
+    coll.mkdir()
+    (coll / "two.obj").write_text(TWO_TETRAHEDRA)
+    shutil.copy(inputs / "ball.stl", coll / "two.A.stl")  # its result is two.A.ply, as two.obj's object A
+    out = tmp_path / "o24"
+    proc = run_batch(coll, "--out", out, *options, "--step", "curvature")
+    message = f"{coll / 'two.obj'}: its output {out / 'two.A.ply'} would also be {coll / 'two.A.stl'}'s output"
+    assert_failed(proc, EXIT_FAILED, message)
+    if not options:
+        assert no_files(out)  # all or nothing
+        return
+    assert listing(out) == ["two.A.ply"]  # the STL's (the input read first), nothing of two.obj
+    assert len(read_ply(out / "two.A.ply")) == len(sphere()[0])
+    assert "two.A.ply, two.A.ply" not in proc.stdout
