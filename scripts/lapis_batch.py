@@ -132,8 +132,10 @@ outputs:
   PLY files carry each curvature, principal curvature, shape index and curvedness
   as a float vertex property and the last colour map as red/green/blue/alpha; OBJ
   files carry the colour map as vertex colours.
-  Positions are in Blender's world coordinates, as its exporters write them (an
-  OBJ is Y-up, so Blender turns it Z-up; its OBJ exporter turns it back).  A .blend
+  Positions are in Blender's world coordinates: an OBJ input is Y-up, so Blender
+  turns it Z-up (x, y, z -> x, -z, y, exactly) and its PLY, .npy and .csv are Z-up;
+  an OBJ output turns it back.  An OBJ output of any other input (PLY, STL, .blend)
+  has that input's coordinates, unturned, as its .npy and .csv.  A .blend
   object's world scale (its own and its parents') is first applied to its mesh, so
   the values describe the shape written; location and rotation stay on the object.
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
@@ -1184,6 +1186,9 @@ class Session:
         except RuntimeError as error:
             raise BatchError(f"{path}: cannot read: {_blender_message(error)}") from None
         self.ensure_lapis()  # a factory reset may drop add-ons registered earlier
+        self.source_format = ext
+        if ext == ".obj":
+            _exact_obj_rotation(bpy)
         context = bpy.context
         if context.object is not None and context.object.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
@@ -1368,7 +1373,11 @@ class Session:
                 obj.select_set(True)
 
     def _export(self, fmt, tmp, objects):
-        """Blender's exporter for ``fmt``, on the selected ``objects``, without modifiers."""
+        """Blender's exporter for ``fmt``, on the selected ``objects``, without modifiers.
+
+        The OBJ exporter turns Blender's Z-up into OBJ's Y-up by default, which undoes the
+        importer's turn for an OBJ input; any other input is Z-up as read, and is written as it is
+        (an STL or PLY scan keeps its coordinates, as its CSV has them)."""
         ops = self.bpy.ops.wm
         if fmt == "ply":
             ops.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
@@ -1376,11 +1385,33 @@ class Session:
                            export_colors="SRGB", export_triangulated_mesh=False)
             _check_ply(tmp, objects)
         elif fmt == "obj":
+            axes = {} if self.source_format == ".obj" else {"forward_axis": "Y", "up_axis": "Z"}
             ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
-                           export_colors=True, export_materials=False)
+                           export_colors=True, export_materials=False, **axes)
         elif fmt == "blend":
             with self.shown.as_in_the_file():  # (hidden objects and collections stay hidden there)
                 ops.save_as_mainfile(filepath=tmp, copy=True, check_existing=False)
+
+
+#: Blender's OBJ import turn, OBJ (x, y, z) -> Blender (x, -z, y), as exact numbers.
+_OBJ_TO_BLENDER = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+
+
+def _exact_obj_rotation(bpy):
+    """Move the OBJ importer's turn from each mesh object's rotation into its vertices, exactly.
+
+    The importer leaves the file's coordinates in the mesh and rotates the object by 90 degrees,
+    a matrix whose cos(90) is 4e-8, not 0: the world positions the outputs hold got that noise
+    (``v 0 0 1`` became ``0, -1, 7.5e-08``). A permutation with signs rounds nothing."""
+    import numpy as np
+    from mathutils import Matrix
+
+    turn = np.array(_OBJ_TO_BLENDER)
+    for obj in bpy.context.scene.objects:
+        if obj.type == "MESH" and obj.parent is None and                 np.allclose(np.array(obj.matrix_world, dtype=np.float64), turn, rtol=0.0, atol=1e-6):
+            obj.data.transform(Matrix(_OBJ_TO_BLENDER))
+            obj.matrix_world = Matrix.Identity(4)
+    bpy.context.view_layer.update()
 
 
 def point_values(mesh, name):

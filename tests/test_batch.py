@@ -1367,3 +1367,40 @@ def test_an_objects_output_never_overwrites_another_inputs(tmp_path, inputs, opt
     assert listing(out) == ["two.A.ply"]  # the STL's (the input read first), nothing of two.obj
     assert len(read_ply(out / "two.A.ply")) == len(sphere()[0])
     assert "two.A.ply, two.A.ply" not in proc.stdout
+
+
+# --------------------------------------------------------------------------- coordinates through OBJ outputs
+
+def obj_vertices(path):
+    with open(path) as f:
+        return np.array([[float(x) for x in line.split()[1:4]] for line in f if line.startswith("v ")])
+
+
+@needs_bpy
+@pytest.mark.parametrize("fmt", ["ply", "stl"])
+def test_an_obj_output_of_a_ply_or_stl_input_keeps_its_coordinates(tmp_path, inputs, fmt):
+    out = tmp_path / "o"
+    proc = run_batch(inputs / f"ball.{fmt}", "--out", out / "ball.obj", "--values", "csv")
+    assert proc.returncode == 0, proc.stderr
+    V = sphere()[0]
+    written = obj_vertices(out / "ball.obj")
+    assert len(written) == len(V)
+    # (the STL importer welds and reorders: each written point is an input point, to OBJ's 6 decimals)
+    nearest = np.linalg.norm(written[:, None, :] - V[None, :, :], axis=2).min(axis=1)
+    assert nearest.max() < 2e-6
+    csv = np.genfromtxt(out / "ball.csv", delimiter=",", names=True)
+    np.testing.assert_allclose(np.column_stack([csv["x"], csv["y"], csv["z"]]), written, atol=1e-6)
+
+
+@needs_bpy
+def test_an_obj_input_is_turned_z_up_exactly_and_back_in_an_obj_output(tmp_path):
+    (tmp_path / "t.obj").write_text("v 0 0 1\nv 1 0 0\nv 0 1 0\nv 0.1 0.2 0.3\nf 1 2 3\nf 1 2 4\n")
+    proc = run_batch(tmp_path / "t.obj", "--out", tmp_path / "o" / "t.obj", "--values", "csv")
+    assert proc.returncode == 0, proc.stderr
+    np.testing.assert_array_equal(obj_vertices(tmp_path / "o" / "t.obj"),
+                                  [[0, 0, 1], [1, 0, 0], [0, 1, 0], [0.1, 0.2, 0.3]])
+    csv = np.genfromtxt(tmp_path / "o" / "t.csv", delimiter=",", names=True)
+    xyz = np.column_stack([csv["x"], csv["y"], csv["z"]])
+    # Z-up (x, -z, y) with no rounding noise: the 90-degree turn used to leave 7.5e-08 for 0.
+    np.testing.assert_array_equal(xyz[:3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    np.testing.assert_allclose(xyz[3], [0.1, -0.3, 0.2], rtol=1e-7)
