@@ -131,7 +131,11 @@ outputs:
   FILE.obj or FILE.blend names the output file itself (one input only).
   PLY files carry each curvature, principal curvature, shape index and curvedness
   as a float vertex property and the last colour map as red/green/blue/alpha; OBJ
-  files carry the colour map as vertex colours.
+  files carry the colour map as vertex colours.  PLY, .npy and .csv keep the float32
+  positions exactly; an OBJ keeps 6 decimals of each coordinate (Blender's exporter
+  has no precision option), so curvature recomputed from an OBJ output can differ
+  from the values written beside it (by percent on a fine scan): feed PLY to the
+  next stage.
   Positions are in Blender's world coordinates: an OBJ input is Y-up, so Blender
   turns it Z-up (x, y, z -> x, -z, y, exactly) and its PLY, .npy and .csv are Z-up;
   an OBJ output turns it back.  An OBJ output of any other input (PLY, STL, .blend)
@@ -1761,6 +1765,10 @@ def run(plan):
         n = len(plan.skipped)
         _logger(plan)(f"lapis: left out {n} mesh file{'s' if n != 1 else ''} in the output folder {plan.out_dir} "
                       "(an earlier run's outputs; name them to read them)")
+    if "obj" in plan.formats and any(step.operator for step in plan.steps):
+        # (progress, not a warning: the OBJ is as Blender writes it, but the next stage may assume more)
+        _logger(plan)("lapis: note: OBJ outputs keep 6 decimals per coordinate, the values beside them "
+                      "describe the float32 positions (PLY keeps those exactly)")
     if plan.independent:
         return run_independent(plan)
     return run_transaction(plan)

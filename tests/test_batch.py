@@ -1404,3 +1404,20 @@ def test_an_obj_input_is_turned_z_up_exactly_and_back_in_an_obj_output(tmp_path)
     # Z-up (x, -z, y) with no rounding noise: the 90-degree turn used to leave 7.5e-08 for 0.
     np.testing.assert_array_equal(xyz[:3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
     np.testing.assert_allclose(xyz[3], [0.1, -0.3, 0.2], rtol=1e-7)
+
+
+def test_help_and_a_note_say_an_obj_keeps_6_decimals(capsys, tmp_path, monkeypatch):
+    assert lapis_batch.main(["--help"]) == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "an OBJ keeps 6 decimals of each coordinate" in help_text
+    assert "PLY, .npy and .csv keep the float32 positions exactly" in help_text
+    lines = []
+    monkeypatch.setattr(lapis_batch, "run_transaction", lambda plan: 0)
+    monkeypatch.setattr(lapis_batch, "_logger", lambda plan: lines.append)
+    (tmp_path / "a.ply").write_text("x")
+    lapis_batch.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "a.obj"), "--step", "smooth"]))
+    assert lines == ["lapis: note: OBJ outputs keep 6 decimals per coordinate, the values beside them "
+                     "describe the float32 positions (PLY keeps those exactly)"]
+    lines.clear()
+    lapis_batch.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
+    assert lines == []
