@@ -72,7 +72,11 @@ steps (applied in the order given; each --step calls one Lapis operator):
       percentile  0..49                         percent clamped at each end (default 5)
       range_min, range_max                      colour range for range_mode=manual
       use_evaluated 0 | 1                       on the mesh with its modifiers ("With
-                                                Modifiers"; .blend inputs; same vertex count)
+                                                Modifiers"; .blend inputs; same vertex count);
+                                                the PLY/OBJ and the positions in .npy/.csv are
+                                                then the mesh with its modifiers too (a .blend
+                                                keeps them as modifiers); values of both kinds
+                                                in one output: a warning, the base mesh written
   principal[:DISPLAY][,key=value...] mesh.lapis_principal_curvatures
       writes principal_curvature_max, principal_curvature_min (k1 >= k2, signed),
       shape_index (-1 cup .. 0 saddle .. 1 cap) and curvedness, all four at once
@@ -1191,6 +1195,7 @@ class Session:
             raise BatchError(f"{path}: cannot read: {_blender_message(error)}") from None
         self.ensure_lapis()  # a factory reset may drop add-ons registered earlier
         self.source_format = ext
+        self.with_modifiers = {}  # value attribute -> computed with use_evaluated (see outputs)
         if ext == ".obj":
             _exact_obj_rotation(bpy)
         context = bpy.context
@@ -1281,6 +1286,8 @@ class Session:
                         mesh.attributes.remove(attr)
                         if attr_name == name:
                             dropped.add(name)
+        for name in dropped:
+            self.with_modifiers.pop(name, None)
         return sorted(dropped)
 
     def run_step(self, index, step, path, objects):
@@ -1297,6 +1304,10 @@ class Session:
         if "FINISHED" not in result:
             raise BatchError(f"{path}: step {index} ({step.describe()}) did not finish: {sorted(result)}")
         seconds = time.perf_counter() - start
+        if step.measures:
+            written = PRINCIPAL_ATTRIBUTES if step.name == "principal" else (step.value_attribute(),)
+            for name in written:
+                self.with_modifiers[name] = bool(step.params.get("use_evaluated"))
         n = sum(len(o.data.vertices) for o in {o.data: o for o in objects}.values())
         detail = f"{n:,} vertices"
         name = step.value_attribute()
@@ -1315,25 +1326,26 @@ class Session:
         folder = plan.folder(inp)
         items = []
         safe_names = _unique_safe_names([obj.name for obj in objects])
+        evaluated = self.describes_modifiers(inp.path, objects)
         if plan.out_file and label:
             ext = os.path.splitext(plan.out_file)[1]
             items.append((os.path.join(folder, stem + ext),
-                          lambda tmp, f=plan.formats[0]: self.write_mesh(f, tmp, objects)))
+                          lambda tmp, f=plan.formats[0]: self.write_mesh(f, tmp, objects, evaluated)))
         elif plan.out_file:
             fmt = plan.formats[0]
-            items.append((plan.out_file, lambda tmp, f=fmt: self.write_mesh(f, tmp, objects)))
+            items.append((plan.out_file, lambda tmp, f=fmt: self.write_mesh(f, tmp, objects, evaluated)))
         for fmt in ([] if plan.out_file else plan.formats):
             if fmt == "ply" and len(objects) > 1:
                 for obj in objects:
                     items.append((os.path.join(folder, f"{stem}.{safe_names[obj.name]}.ply"),
-                                  lambda tmp, o=obj: self.write_mesh("ply", tmp, [o])))
+                                  lambda tmp, o=obj: self.write_mesh("ply", tmp, [o], evaluated)))
             else:
                 items.append((os.path.join(folder, f"{stem}.{fmt}"),
-                              lambda tmp, f=fmt: self.write_mesh(f, tmp, objects)))
+                              lambda tmp, f=fmt: self.write_mesh(f, tmp, objects, evaluated)))
         if plan.values:
             for obj in objects:
                 base = stem if len(objects) == 1 else f"{stem}.{safe_names[obj.name]}"
-                columns = self.value_columns(obj)
+                columns = self.value_columns(obj, evaluated)
                 if "npy" in plan.values:
                     items.append((os.path.join(folder, f"{base}.positions.npy"),
                                   lambda tmp, c=columns: _save_npy(tmp, c["positions"])))
@@ -1345,19 +1357,48 @@ class Session:
                                   lambda tmp, c=columns: _save_csv(tmp, c)))
         return items
 
-    def value_columns(self, obj):
+    def describes_modifiers(self, path, objects):
+        """True when the outputs should be the meshes with their modifiers: every value on them
+        was computed with use_evaluated=1, so the positions beside them must be those it measured.
+        Values of both kinds in one output cannot both match: warned, the base mesh is written."""
+        if not any(len(obj.modifiers) for obj in objects):
+            return False  # (with modifiers or without is the same mesh)
+        present = [name for name in VALUE_ATTRIBUTES if any(_is_point_float(o.data, name) for o in objects)]
+        with_them = [name for name in present if self.with_modifiers.get(name)]
+        if with_them and len(with_them) < len(present):
+            without = [name for name in present if name not in with_them]
+            _warn(f"{path}: {', '.join(with_them)} describe the mesh with its modifiers (use_evaluated=1) but "
+                  f"{', '.join(without)} the mesh without them; the positions written are the mesh's without "
+                  "them (compute all with the same use_evaluated, or save between them)")
+        return bool(with_them) and len(with_them) == len(present)
+
+    def value_columns(self, obj, evaluated=False):
+        """Positions (world, float32) and the value attributes of ``obj``; ``evaluated``: the
+        positions of the mesh with its modifiers (use_evaluated kept the vertex count)."""
         import numpy as np
 
         mesh = obj.data
         n = len(mesh.vertices)
         co = np.empty(3 * n, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
+        if evaluated:
+            shown = obj.evaluated_get(self.bpy.context.evaluated_depsgraph_get())
+            with_modifiers = shown.to_mesh()
+            try:
+                if len(with_modifiers.vertices) != n:
+                    raise BatchError(f"'{obj.name}': its modifiers change the vertex count "
+                                     f"({n:,} -> {len(with_modifiers.vertices):,}): the values have no "
+                                     "positions to go with")
+                with_modifiers.vertices.foreach_get("co", co)
+            finally:
+                shown.to_mesh_clear()
+        else:
+            mesh.vertices.foreach_get("co", co)
         matrix = np.array(obj.matrix_world, dtype=np.float64)
         world = co.reshape(n, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
         values = {name: point_values(mesh, name) for name in VALUE_ATTRIBUTES if _is_point_float(mesh, name)}
         return {"positions": world.astype(np.float32), "values": values}
 
-    def write_mesh(self, fmt, tmp, objects):
+    def write_mesh(self, fmt, tmp, objects, evaluated=False):
         bpy = self.bpy
         view_layer = bpy.context.view_layer
         selected = [o for o in view_layer.objects if o.select_get()]
@@ -1367,7 +1408,7 @@ class Session:
             obj.select_set(True)
         try:
             with _blender_log_to_stdout():
-                self._export(fmt, tmp, objects)
+                self._export(fmt, tmp, objects, evaluated)
         except RuntimeError as error:
             raise BatchError(f"cannot write {fmt.upper()}: {_blender_message(error)}") from None
         finally:
@@ -1376,21 +1417,22 @@ class Session:
             for obj in selected:
                 obj.select_set(True)
 
-    def _export(self, fmt, tmp, objects):
-        """Blender's exporter for ``fmt``, on the selected ``objects``, without modifiers.
+    def _export(self, fmt, tmp, objects, evaluated=False):
+        """Blender's exporter for ``fmt``, on the selected ``objects``, without modifiers unless
+        ``evaluated`` (the values describe the meshes with them: :meth:`describes_modifiers`).
 
         The OBJ exporter turns Blender's Z-up into OBJ's Y-up by default, which undoes the
         importer's turn for an OBJ input; any other input is Z-up as read, and is written as it is
         (an STL or PLY scan keeps its coordinates, as its CSV has them)."""
         ops = self.bpy.ops.wm
         if fmt == "ply":
-            ops.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
+            ops.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=evaluated,
                            export_uv=False, export_normals=False, export_attributes=True,
                            export_colors="SRGB", export_triangulated_mesh=False)
             _check_ply(tmp, objects)
         elif fmt == "obj":
             axes = {} if self.source_format == ".obj" else {"forward_axis": "Y", "up_axis": "Z"}
-            ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=False,
+            ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=evaluated,
                            export_colors=True, export_materials=False, **axes)
         elif fmt == "blend":
             with self.shown.as_in_the_file():  # (hidden objects and collections stay hidden there)
@@ -1416,6 +1458,11 @@ def _exact_obj_rotation(bpy):
             obj.data.transform(Matrix(_OBJ_TO_BLENDER))
             obj.matrix_world = Matrix.Identity(4)
     bpy.context.view_layer.update()
+
+
+def _warn(message):
+    """A result that is written but degraded, or not all the user asked for: one line on stderr."""
+    print(f"lapis_batch: warning: {message}", file=sys.stderr, flush=True)
 
 
 def point_values(mesh, name):

@@ -1421,3 +1421,31 @@ def test_help_and_a_note_say_an_obj_keeps_6_decimals(capsys, tmp_path, monkeypat
     lines.clear()
     lapis_batch.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
     assert lines == []
+
+
+@needs_bpy
+def test_values_with_modifiers_are_written_beside_the_positions_with_modifiers(tmp_path, inputs):
+    # Displace moves the radius-2 sphere out to radius 3: values measured there go with those positions.
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "displaced.blend", "--out", out, "--format", "ply,obj", "--values", "npy,csv",
+                     "--step", "curvature:mean,use_evaluated=1", "--step", "principal:use_evaluated=1")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    radius = {
+        "ply": np.linalg.norm(np.column_stack([read_ply(out / "displaced.ply")[c] for c in "xyz"]), axis=1),
+        "obj": np.linalg.norm(obj_vertices(out / "displaced.obj"), axis=1),
+        "npy": np.linalg.norm(np.load(out / "displaced.positions.npy"), axis=1),
+    }
+    for kind, r in radius.items():
+        np.testing.assert_allclose(r, 3.0, rtol=3e-5, err_msg=kind)  # (vertex normals are nearly radial)
+    np.testing.assert_array_equal(radius["ply"], radius["npy"])
+    assert np.median(np.load(out / "displaced.mean_curvature.npy")) == pytest.approx(1 / 3, rel=0.03)
+    # Values of both kinds in one output: said on stderr, the base mesh written.
+    out2 = tmp_path / "mixed"
+    proc = run_batch(inputs / "displaced.blend", "--out", out2, "--values", "npy",
+                     "--step", "curvature:mean,use_evaluated=1", "--step", "curvature:gaussian")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"lapis_batch: warning: {inputs / 'displaced.blend'}: mean_curvature describe the mesh with its modifiers "
+        "(use_evaluated=1) but gaussian_curvature the mesh without them; the positions written are the mesh's "
+        "without them (compute all with the same use_evaluated, or save between them)"]
+    np.testing.assert_allclose(np.linalg.norm(np.load(out2 / "displaced.positions.npy"), axis=1), 2.0, rtol=1e-5)
