@@ -145,7 +145,9 @@ outputs:
   an OBJ output turns it back.  An OBJ output of any other input (PLY, STL, .blend)
   has that input's coordinates, unturned, as its .npy and .csv.  A .blend
   object's world scale (its own and its parents') is first applied to its mesh, so
-  the values describe the shape written; location and rotation stay on the object.
+  the values describe the shape written; location and rotation stay on the object,
+  and its children (empties, curves, ...) keep their world transforms.  An animated
+  scale (keyframes, drivers; its own or a parent's) is left unapplied, with a warning.
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
 
 all or nothing, or each input on its own:
@@ -1110,6 +1112,23 @@ def _ancestors(obj):
         parent = parent.parent
 
 
+def _scale_is_animated(obj):
+    """True when keyframes (its action, NLA strips) or drivers set ``obj``'s scale."""
+    data = obj.animation_data
+    if data is None:
+        return False
+    paths = {driver.data_path for driver in data.drivers}
+    actions = [data.action] + [strip.action for track in data.nla_tracks for strip in track.strips]
+    for action in filter(None, actions):
+        curves = list(getattr(action, "fcurves", None) or ())  # up to Blender 4.x
+        for layer in getattr(action, "layers", ()):  # slotted actions (4.4+, the only kind in 5.x)
+            for strip in layer.strips:
+                for bag in getattr(strip, "channelbags", ()):
+                    curves += list(bag.fcurves)
+        paths.update(curve.data_path for curve in curves)
+    return bool(paths & {"scale", "delta_scale"})
+
+
 class _Shown:
     """Visibility flags the script cleared so the operators see every mesh of a .blend (hidden
     objects and collections are neither visible nor selectable), to put back in its .blend
@@ -1218,10 +1237,10 @@ class Session:
             obj.select_set(True)
         context.view_layer.objects.active = objects[0]
         if ext == ".blend":
-            self.apply_scale(objects)
+            self.apply_scale(objects, path)
         return objects
 
-    def apply_scale(self, objects):
+    def apply_scale(self, objects, path=""):
         """Give each mesh the scale (and shear) of its object's world transform, keeping where it is.
 
         The outputs hold world positions, so the values beside them must describe the world
@@ -1230,6 +1249,11 @@ class Session:
         (curvature and smoothing ignore rotations, mirrors and translations): the mesh is
         transformed by ``P`` and the object keeps ``R`` and its location. Objects that share a
         mesh at different scales get their own copy of it.
+
+        Children keep their world transforms, as with Blender's Apply Scale: their parent inverse
+        takes up their parent's change. A scale that is animated (keyframes, drivers, NLA, its
+        own or a parent's) is left alone with a warning: applied, the animation would scale the
+        mesh a second time.
         """
         import numpy as np
         from mathutils import Matrix
@@ -1239,8 +1263,15 @@ class Session:
             linear = np.array(obj.matrix_world, dtype=np.float64)[:3, :3]
             u, sigma, vt = np.linalg.svd(linear)
             stretch = vt.T @ np.diag(sigma) @ vt  # P: symmetric, positive
-            if not np.allclose(stretch, np.eye(3), rtol=0.0, atol=1e-9):
-                factors[obj.name] = (stretch, u @ vt)
+            if np.allclose(stretch, np.eye(3), rtol=0.0, atol=1e-9):
+                continue
+            animated = next((o for o in (obj, *_ancestors(obj)) if _scale_is_animated(o)), None)
+            if animated is not None:
+                whose = "its" if animated is obj else f"its parent '{animated.name}''s"
+                _warn(f"{path}: '{obj.name}': {whose} scale is animated, so it is not applied to the mesh: "
+                      "its values describe the mesh at scale 1, its outputs are at its world scale")
+                continue
+            factors[obj.name] = (stretch, u @ vt)
         if not factors:
             return
         by_mesh = {}
@@ -1265,13 +1296,21 @@ class Session:
             for obj in scaled:  # shared at other scales: each object its own copy
                 obj.data = obj.data.copy()
                 stretch_mesh(obj.data, factors[obj.name][0])
-        # Parents first: a child's world matrix follows its parent's.
-        for obj in sorted(objects, key=lambda o: len(list(_ancestors(o)))):
-            if obj.name in factors:
+        # Parents first, one generation at a time: setting a child's world matrix reads its
+        # parent's, which the view layer's update brings up to date.
+        def depth(obj):
+            return len(list(_ancestors(obj)))
+
+        changed = [obj for obj in objects if obj.name in factors]
+        for level in sorted({depth(obj) for obj in changed}):
+            for obj in (o for o in changed if depth(o) == level):
                 kept = world[obj.name].copy()
                 kept[:3, :3] = factors[obj.name][1]
                 obj.matrix_world = Matrix(kept.tolist())
-        self.bpy.context.view_layer.update()
+                shift = Matrix((np.linalg.inv(kept) @ world[obj.name]).tolist())
+                for child in obj.children:  # (meshes, empties, curves, ...: each stays where it was)
+                    child.matrix_parent_inverse = shift @ child.matrix_parent_inverse
+            self.bpy.context.view_layer.update()
 
     # ---- steps
     def drop_stale(self, objects):

@@ -1449,3 +1449,77 @@ def test_values_with_modifiers_are_written_beside_the_positions_with_modifiers(t
         "(use_evaluated=1) but gaussian_curvature the mesh without them; the positions written are the mesh's "
         "without them (compute all with the same use_evaluated, or save between them)"]
     np.testing.assert_allclose(np.linalg.norm(np.load(out2 / "displaced.positions.npy"), axis=1), 2.0, rtol=1e-5)
+
+
+# --------------------------------------------------------------------------- apply scale: children, animation
+
+SCALE_FIXTURES = textwrap.dedent("""
+    import sys
+    import bpy
+    folder = sys.argv[1]
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0)
+    ball = bpy.context.object
+    ball.name = "Ball"
+    ball.scale = (2.0, 2.0, 2.0)
+    bpy.ops.object.empty_add(location=(0.0, 0.0, 0.0))
+    empty = bpy.context.object
+    empty.name = "Marker"
+    empty.parent = ball
+    empty.location = (1.0, 0.0, 0.0)  # world (2, 0, 0)
+    bpy.ops.curve.primitive_bezier_curve_add()
+    curve = bpy.context.object
+    curve.name = "Path"
+    curve.parent = ball  # world scale 2
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/children.blend")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0)
+    ball = bpy.context.object
+    ball.name = "Pulse"
+    ball.scale = (2.0, 2.0, 2.0)
+    ball.keyframe_insert("scale", frame=1)
+    bpy.ops.wm.save_as_mainfile(filepath=folder + "/animated.blend")
+""")
+
+PROBE_WORLD = textwrap.dedent("""
+    import sys
+    import bpy
+    import numpy as np
+    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+    bpy.context.scene.frame_set(1)
+    for name in sys.argv[2:]:
+        obj = bpy.data.objects[name]
+        w = obj.matrix_world
+        co = np.array([w @ v.co for v in obj.data.vertices]) if obj.type == "MESH" else np.zeros((1, 3))
+        print(name, *np.round(w.translation, 6), *np.round(w.to_scale(), 6),
+              round(float(np.linalg.norm(co, axis=1).max()), 5))
+""")
+
+
+@needs_bpy
+def test_apply_scale_keeps_children_in_place_and_leaves_an_animated_scale(tmp_path):
+    fixtures = subprocess.run([sys.executable, "-c", SCALE_FIXTURES, str(tmp_path)], capture_output=True,
+                              text=True, timeout=120)
+    assert fixtures.returncode == 0, fixtures.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "children.blend", "--out", out, "--format", "blend", "--values", "npy",
+                     "--step", "curvature:mean")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert np.median(np.load(out / "children.mean_curvature.npy")) == pytest.approx(0.5, rel=0.05)  # radius 2
+    probe = subprocess.run([sys.executable, "-c", PROBE_WORLD, str(out / "children.blend"), "Ball", "Marker", "Path"],
+                           capture_output=True, text=True, timeout=120)
+    rows = {line.split()[0]: [float(x) for x in line.split()[1:]] for line in probe.stdout.splitlines()
+            if line.split()[:1] in (["Ball"], ["Marker"], ["Path"])}
+    assert rows["Ball"][:6] == [0, 0, 0, 1, 1, 1] and rows["Ball"][6] == pytest.approx(2.0, rel=1e-5)
+    assert rows["Marker"][:3] == [2, 0, 0], probe.stdout + probe.stderr  # was (1, 0, 0)
+    assert rows["Path"][3:6] == [2, 2, 2], probe.stdout + probe.stderr   # was 1
+    # An animated scale is not baked into the mesh (the animation would scale it again: radius 4).
+    proc = run_batch(tmp_path / "animated.blend", "--out", out, "--format", "blend", "--step", "curvature:mean")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"lapis_batch: warning: {tmp_path / 'animated.blend'}: 'Pulse': its scale is animated, so it is not "
+        "applied to the mesh: its values describe the mesh at scale 1, its outputs are at its world scale"]
+    probe = subprocess.run([sys.executable, "-c", PROBE_WORLD, str(out / "animated.blend"), "Pulse"],
+                           capture_output=True, text=True, timeout=120)
+    row = [line for line in probe.stdout.splitlines() if line.startswith("Pulse ")]
+    assert row and float(row[0].split()[-1]) == pytest.approx(2.0, rel=1e-5), probe.stdout + probe.stderr
