@@ -179,6 +179,10 @@ exit codes:
      OBJ, PLY and STL files are checked for NaN and infinite coordinates before
      Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
+  A run that succeeds with degraded results (an operator's warning: modifiers left
+  out, bow-tie vertices, flipped triangles, a solver that stopped early) exits 0 and
+  prints each warning as a line "lapis_batch: warning: INPUT: ..." on stderr, also
+  with --quiet: check stderr to catch them.
 
 examples:
   # the three curvatures of the bunny, with values for numpy and a spreadsheet
@@ -566,7 +570,8 @@ def build_parser():
     parser.add_argument("-k", "--keep-going", action="store_true",
                         help="each input on its own: a failing input does not stop the others, and only "
                              "its own outputs are withheld (default: all inputs or nothing)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress lines (warnings and errors still go to stderr)")
     return parser
 
 
@@ -1079,29 +1084,55 @@ def _blender_message(error):
 
 
 @contextlib.contextmanager
-def _blender_log_to_stdout():
-    """Send what Blender's C code writes to stderr meanwhile to stdout instead, so that stderr
-    holds only this script's one-line error message (the importers log their errors there too);
-    with ``--quiet`` (:data:`_quiet`) both go nowhere: the importers' timings, operator reports."""
+def _blender_output(where=None):
+    """Collect what Blender's C code and the operators print meanwhile (both to stdout and to
+    stderr: the importers log their errors there), then sort it: its ``Warning:`` lines (Lapis'
+    reports of degraded results: modifiers left out, bow-tie vertices, flipped triangles, a solver
+    that stopped early) are warnings on stderr, named after ``where`` (the input), also with
+    ``--quiet``; an ``Error:`` report of a call that still succeeded too; the rest is progress on
+    stdout, dropped with ``--quiet`` (:data:`_quiet`). An ``Error:`` of a call that failed, and
+    anything printed while a signal stops the run (the KeyboardInterrupt traceback of the
+    operator it hit), are left out: the one-line message of the script says what happened."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
-    devnull = os.open(os.devnull, os.O_WRONLY) if _quiet else None
+    log = tempfile.TemporaryFile()
+    failed = False
     try:
-        if devnull is not None:
-            os.dup2(devnull, 1)
-        os.dup2(1, 2)
-        yield
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        except BaseException:
+            failed = True
+            raise
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
-        for fd in saved + ([devnull] if devnull is not None else []):
+        for fd in saved:
             os.close(fd)
+        log.seek(0)
+        text = log.read().decode("utf-8", "replace")
+        log.close()
+        if _signalled is None and not (failed and "KeyboardInterrupt" in text):
+            _pass_on(text, where, failed)
 
 
-#: ``--quiet``: Blender's own output is dropped too (see :func:`_blender_log_to_stdout`).
+def _pass_on(text, where, failed):
+    """Blender's output, sorted as :func:`_blender_output` says."""
+    named = f"{where}: " if where else ""
+    for line in text.splitlines():
+        if line.startswith("Warning: "):
+            _warn(named + line[len("Warning: "):].strip())
+        elif line.startswith("Error: ") and not failed:
+            _warn(named + line[len("Error: "):].strip())
+        elif not _quiet and line.strip():
+            _echo(line)
+
+
+#: ``--quiet``: Blender's own output is dropped too (see :func:`_blender_output`).
 _quiet = False
 
 
@@ -1202,7 +1233,7 @@ class Session:
             raise BatchError(f"{path}: {bad:,} {'vertex' if bad == 1 else 'vertices'} with NaN or infinite "
                              "coordinates (Blender's importer would read them as 0): fix them first")
         try:
-            with _blender_log_to_stdout():
+            with _blender_output(path):
                 if ext == ".blend":
                     bpy.ops.wm.open_mainfile(filepath=os.path.abspath(path), load_ui=False)
                 else:
@@ -1214,6 +1245,7 @@ class Session:
             raise BatchError(f"{path}: cannot read: {_blender_message(error)}") from None
         self.ensure_lapis()  # a factory reset may drop add-ons registered earlier
         self.source_format = ext
+        self.current_input = path
         self.with_modifiers = {}  # value attribute -> computed with use_evaluated (see outputs)
         if ext == ".obj":
             _exact_obj_rotation(bpy)
@@ -1333,7 +1365,7 @@ class Session:
         op = getattr(self.bpy.ops.mesh, step.operator)
         start = time.perf_counter()
         try:
-            with _blender_log_to_stdout():  # (the traceback Blender prints when an operator fails)
+            with _blender_output(path):  # (the traceback Blender prints when an operator fails)
                 result = op(**step.params)
         except RuntimeError as error:
             raise BatchError(f"{path}: step {index} ({step.describe()}) failed: {_blender_message(error)}") \
@@ -1446,7 +1478,7 @@ class Session:
         for obj in objects:
             obj.select_set(True)
         try:
-            with _blender_log_to_stdout():
+            with _blender_output(self.current_input):
                 self._export(fmt, tmp, objects, evaluated)
         except RuntimeError as error:
             raise BatchError(f"cannot write {fmt.upper()}: {_blender_message(error)}") from None
@@ -1500,8 +1532,23 @@ def _exact_obj_rotation(bpy):
 
 
 def _warn(message):
-    """A result that is written but degraded, or not all the user asked for: one line on stderr."""
-    print(f"lapis_batch: warning: {message}", file=sys.stderr, flush=True)
+    """A result that is written but degraded, or not all the user asked for: one line on stderr
+    (also with --quiet: a pipeline must be able to see it). A --jobs worker's stderr is its
+    crash log, so there they go into the input's record (:data:`_warnings`), for the parent."""
+    line = f"lapis_batch: warning: {message}"
+    if _warnings is not None:
+        _warnings.append(line)
+    else:
+        print(line, file=sys.stderr, flush=True)
+
+
+#: In a --jobs worker: the warnings of the input it is on (see :func:`_warn`), else None.
+_warnings = None
+
+
+def _echo(line):
+    """A progress line on stdout (see :func:`_logger`)."""
+    print(line, flush=True)
 
 
 def point_values(mesh, name):
@@ -2114,6 +2161,8 @@ class WorkerPool:
                 proc.lapis_err.close()
                 proc = None
             with self.lock:
+                for warning in record.get("warnings", ()):
+                    print(warning, file=sys.stderr, flush=True)
                 self.records[i] = record
                 _report_done(self.log, i, self.records, len(self.records))
         if proc is not None:
@@ -2176,7 +2225,7 @@ def _stop_on(signum, frame):
 
 def worker_main(job_dir):
     """A worker: read the plan, then process the inputs it is sent on stdin, one JSON line each."""
-    global _IN_WORKER
+    global _IN_WORKER, _warnings
     _IN_WORKER = True
     with open(os.path.join(job_dir, "plan.json")) as handle:
         plan = Plan.from_json(json.load(handle))
@@ -2188,7 +2237,9 @@ def worker_main(job_dir):
             if not line.strip():
                 continue
             task = json.loads(line)
+            _warnings = []
             record = process_one(session, plan, Input(task["path"], task["subdir"]), log, claims)
+            record["warnings"], _warnings = _warnings, None
             path = os.path.join(job_dir, f"result-{task['index']}.json")
             with open(path + ".tmp", "w") as handle:
                 json.dump(record, handle)

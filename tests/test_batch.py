@@ -1444,7 +1444,7 @@ def test_values_with_modifiers_are_written_beside_the_positions_with_modifiers(t
     proc = run_batch(inputs / "displaced.blend", "--out", out2, "--values", "npy",
                      "--step", "curvature:mean,use_evaluated=1", "--step", "curvature:gaussian")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stderr.strip().splitlines() == [
+    assert proc.stderr.strip().splitlines()[-1:] == [  # (after the operator's 'has modifiers' for gaussian)
         f"lapis_batch: warning: {inputs / 'displaced.blend'}: mean_curvature describe the mesh with its modifiers "
         "(use_evaluated=1) but gaussian_curvature the mesh without them; the positions written are the mesh's "
         "without them (compute all with the same use_evaluated, or save between them)"]
@@ -1523,3 +1523,18 @@ def test_apply_scale_keeps_children_in_place_and_leaves_an_animated_scale(tmp_pa
                            capture_output=True, text=True, timeout=120)
     row = [line for line in probe.stdout.splitlines() if line.startswith("Pulse ")]
     assert row and float(row[0].split()[-1]) == pytest.approx(2.0, rel=1e-5), probe.stdout + probe.stderr
+
+
+# --------------------------------------------------------------------------- warnings on stderr
+
+@needs_bpy
+@pytest.mark.parametrize("options", [["-q"], ["-q", "--jobs", "2"], []])
+def test_operator_warnings_go_to_stderr_also_with_quiet(tmp_path, inputs, options):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "displaced.blend", inputs / "ball.obj", "--out", out, *options, "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"lapis_batch: warning: {inputs / 'displaced.blend'}: 'Icosphere' has modifiers: Lapis used the mesh "
+        "without them (With Modifiers uses them)"]
+    assert "has modifiers" not in proc.stdout
+    assert sorted(os.listdir(out)) == ["ball.ply", "displaced.ply"]
