@@ -127,7 +127,8 @@ outputs:
   pipeline (unless its last step is a save step), and DIR/<input name>.LABEL.*
   at each save:LABEL step.  A .blend input contributes every mesh object of its
   active view layer (hidden ones and those of hidden collections too, which .blend
-  outputs keep hidden; excluded collections stay out); when it holds several, each gets
+  outputs keep hidden; excluded collections stay out; empty ones, without vertices,
+  are skipped with a warning); when it holds several, each gets
   its own PLY and value files, <name>.<object>.* (objects whose names give the same file
   name are numbered: <name>.Ball_A.*, <name>.Ball_A-2.*).  --values npy writes <name>.<attribute>.npy (float32, one
   value per vertex) and <name>.positions.npy (n x 3); --values csv writes
@@ -1259,6 +1260,11 @@ class Session:
                              + (f" in the active view layer ({elsewhere} elsewhere in the file)" if elsewhere else ""))
         if not any(len(o.data.vertices) for o in objects):
             raise BatchError(f"{path}: the mesh is empty (no vertices)")
+        empty = [o.name for o in objects if not len(o.data.vertices)]
+        if empty:  # (the operators refuse an empty mesh, and with it the file's other meshes)
+            _warn(f"{path}: skipped {len(empty)} empty mesh object{'s' if len(empty) != 1 else ''} "
+                  f"(no vertices): {', '.join(repr(name) for name in empty)}")
+            objects = [o for o in objects if len(o.data.vertices)]
         for obj in context.view_layer.objects:
             obj.select_set(False)
         self.shown = _Shown()

@@ -1538,3 +1538,29 @@ def test_operator_warnings_go_to_stderr_also_with_quiet(tmp_path, inputs, option
         "without them (With Modifiers uses them)"]
     assert "has modifiers" not in proc.stdout
     assert sorted(os.listdir(out)) == ["ball.ply", "displaced.ply"]
+
+
+@needs_bpy
+def test_an_empty_mesh_object_in_a_blend_is_skipped_with_a_warning(tmp_path):
+    make = textwrap.dedent("""
+        import sys
+        import bpy
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2)
+        bpy.context.object.name = "Ball"
+        bpy.context.scene.collection.objects.link(bpy.data.objects.new("EmptyMesh", bpy.data.meshes.new("Nothing")))
+        bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1] + "/some_empty.blend")
+        bpy.data.objects.remove(bpy.data.objects["Ball"])
+        bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1] + "/all_empty.blend")
+    """)
+    made = subprocess.run([sys.executable, "-c", make, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "some_empty.blend", "--out", out, "-q", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"lapis_batch: warning: {tmp_path / 'some_empty.blend'}: skipped 1 empty mesh object (no vertices): "
+        "'EmptyMesh'"]
+    assert os.listdir(out) == ["some_empty.ply"] and "mean_curvature" in read_ply(out / "some_empty.ply").dtype.names
+    proc = run_batch(tmp_path / "all_empty.blend", "--out", tmp_path / "out2", "--step", "curvature")
+    assert_failed(proc, EXIT_FAILED, "all_empty.blend: the mesh is empty (no vertices)")
