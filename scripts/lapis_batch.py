@@ -67,10 +67,10 @@ steps (applied in the order given; each --step calls one Lapis operator):
                   uniform -> attribute mean_curvature_uniform, mean -> mean_curvature
                   (Laplace-Beltrami), gaussian -> gaussian_curvature
       area        barycentric | voronoi         (default barycentric)
-      signed      0 | 1                         (mean only; default 0)
+      signed      0 | 1                         (kind mean only, refused with the others; default 0)
       range_mode  percentile | manual           colour range (default percentile)
       percentile  0..49                         percent clamped at each end (default 5)
-      range_min, range_max                      colour range for range_mode=manual
+      range_min, range_max                      colour range for range_mode=manual (min <= max)
       use_evaluated 0 | 1                       on the mesh with its modifiers ("With
                                                 Modifiers"; .blend inputs; same vertex count);
                                                 the PLY/OBJ and the positions in .npy/.csv are
@@ -431,6 +431,13 @@ def parse_step(text):
             params[key] = convert(value)
         except ValueError as error:
             raise ValueError(f"{name}: {key}={value.strip()!r} should be {error}") from None
+    # (the operator would swap a reversed range, and ignore signed for other kinds, without a word)
+    if params.get("range_min", 0.0) > params.get("range_max", float("inf")):
+        raise ValueError(f"{name}: range_min={_show(params['range_min'])} is above "
+                         f"range_max={_show(params['range_max'])}")
+    if name == "curvature" and params.get("signed") and params.get("kind", "MEAN") != "MEAN":
+        raise ValueError(f"{name}: signed=1 is for kind=mean only (the Laplace-Beltrami mean curvature), "
+                         f"not kind={params['kind'].lower()}")
     if name == "save" and "label" not in params:
         raise ValueError("save needs a label, e.g. save:smoothed (it names the files <input>.<label>.*)")
     return Step(name, params, deferred)

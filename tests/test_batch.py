@@ -1564,3 +1564,17 @@ def test_an_empty_mesh_object_in_a_blend_is_skipped_with_a_warning(tmp_path):
     assert os.listdir(out) == ["some_empty.ply"] and "mean_curvature" in read_ply(out / "some_empty.ply").dtype.names
     proc = run_batch(tmp_path / "all_empty.blend", "--out", tmp_path / "out2", "--step", "curvature")
     assert_failed(proc, EXIT_FAILED, "all_empty.blend: the mesh is empty (no vertices)")
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("curvature:range_mode=manual,range_min=2,range_max=1", "curvature: range_min=2 is above range_max=1"),
+    ("principal:range_min=0.5,range_max=-0.5", "principal: range_min=0.5 is above range_max=-0.5"),
+    ("curvature:gaussian,signed=1", "curvature: signed=1 is for kind=mean only"),
+    ("curvature:uniform,signed=1", "not kind=uniform_mean"),
+])
+def test_a_reversed_range_and_signed_for_another_kind_are_usage_errors(text, fragment):
+    with pytest.raises(BatchError) as error:
+        parse_args(["a.obj", "--step", text])
+    assert error.value.code == EXIT_USAGE and fragment in str(error.value)
+    parse_step("curvature:range_min=1,range_max=1")  # (a range of one value is the user's to ask for)
+    parse_step("curvature:mean,signed=1")
