@@ -1578,3 +1578,23 @@ def test_a_reversed_range_and_signed_for_another_kind_are_usage_errors(text, fra
     assert error.value.code == EXIT_USAGE and fragment in str(error.value)
     parse_step("curvature:range_min=1,range_max=1")  # (a range of one value is the user's to ask for)
     parse_step("curvature:mean,signed=1")
+
+
+@needs_bpy
+def test_sigterm_during_an_operator_prints_one_line_and_no_traceback(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, SCRIPT, inputs / "ball.obj", "--out", out,
+                             "--step", "smooth:cotan,iterations=100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = ""
+    while "read in" not in line:  # "lapis: ...: 1 mesh object, ... read in": the operator runs next
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+    time.sleep(1.5)  # (100,000 iterations take longer than this anywhere)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + 15, (stdout, stderr)
+    assert stderr.strip().splitlines() == ["lapis_batch: terminated (nothing of the unfinished work was written)"]
+    assert "Traceback" not in stdout and "KeyboardInterrupt" not in stdout, stdout
+    assert no_files(out)
+
