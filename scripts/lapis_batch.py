@@ -162,7 +162,9 @@ all or nothing, or each input on its own:
   runs up to N worker processes, each its own Blender (the same bpy module, or the
   same Blender binary run as blender --background --factory-startup), that take
   the next input as soon as they are done; --jobs 0 uses one per CPU (those this
-  process may use) and is independent also when that is one.  These runs end with
+  process may use) and is independent also when that is one; with several worker
+  processes each progress line starts with its input's name ("scans/a.obj: [1/2] ...":
+  the workers' lines interleave).  These runs end with
   a summary table: input, ok or FAILED, vertices, time, and the files written or
   the one-line error; each failure is also one line on stderr, which names the
   files an earlier run left in the output folder under the failed input's name
@@ -1560,8 +1562,13 @@ _warnings = None
 
 
 def _echo(line):
-    """A progress line on stdout (see :func:`_logger`)."""
-    print(line, flush=True)
+    """A progress line on stdout (see :func:`_logger`), named after its input in a --jobs worker,
+    whose lines interleave with the other workers' (:data:`_line_prefix`)."""
+    print(_line_prefix + line, flush=True)
+
+
+#: In a --jobs worker: "INPUT: " for the input it is on, put before each of its progress lines.
+_line_prefix = ""
 
 
 def point_values(mesh, name):
@@ -1894,7 +1901,7 @@ def _test_crash_hook(name):
 def _logger(plan):
     global _quiet
     _quiet = plan.quiet
-    return (lambda line: None) if plan.quiet else (lambda line: print(line, flush=True))
+    return (lambda line: None) if plan.quiet else _echo
 
 
 def _open_session(plan, log):
@@ -2238,7 +2245,7 @@ def _stop_on(signum, frame):
 
 def worker_main(job_dir):
     """A worker: read the plan, then process the inputs it is sent on stdin, one JSON line each."""
-    global _IN_WORKER, _warnings
+    global _IN_WORKER, _warnings, _line_prefix
     _IN_WORKER = True
     with open(os.path.join(job_dir, "plan.json")) as handle:
         plan = Plan.from_json(json.load(handle))
@@ -2250,9 +2257,9 @@ def worker_main(job_dir):
             if not line.strip():
                 continue
             task = json.loads(line)
-            _warnings = []
+            _warnings, _line_prefix = [], f"{task['path']}: "
             record = process_one(session, plan, Input(task["path"], task["subdir"]), log, claims)
-            record["warnings"], _warnings = _warnings, None
+            record["warnings"], _warnings, _line_prefix = _warnings, None, ""
             path = os.path.join(job_dir, f"result-{task['index']}.json")
             with open(path + ".tmp", "w") as handle:
                 json.dump(record, handle)

@@ -1598,3 +1598,16 @@ def test_sigterm_during_an_operator_prints_one_line_and_no_traceback(tmp_path, i
     assert "Traceback" not in stdout and "KeyboardInterrupt" not in stdout, stdout
     assert no_files(out)
 
+
+@needs_bpy
+def test_jobs_progress_lines_name_their_input(tmp_path, inputs):
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--jobs", "2", "--out", tmp_path / "out",
+                     "--step", "smooth", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    names = (f"{inputs / 'ball.obj'}: ", f"{inputs / 'torus.ply'}: ")
+    steps = [line for line in proc.stdout.splitlines() if "[1/2] smooth" in line or "[2/2] curvature" in line
+             or "  wrote " in line or line.startswith(tuple(n + "Info: " for n in names))]
+    assert len(steps) >= 6, proc.stdout
+    for name in names:
+        assert sum(line.startswith(name + "[") for line in steps) == 2, proc.stdout
+    assert all(line.startswith(names) for line in steps), proc.stdout
