@@ -59,7 +59,8 @@ inputs:
   folder), are a usage error.  Names known only once a file is read (the
   <name>.<object>.* of an OBJ or .blend with several objects) are checked as its
   outputs are written: an input whose file another input of the run writes fails
-  (exit 1, none of its files written); nothing is overwritten.
+  (exit 1, none of its files written; with --jobs the input that gets there first
+  keeps it); nothing is overwritten.
 
 steps (applied in the order given; each --step calls one Lapis operator):
   curvature[:KIND][,key=value...]   mesh.lapis_curvature
@@ -1982,9 +1983,11 @@ def run_independent(plan):
                 _report_done(log, i, records, len(records))
         finally:
             session.close()
+    # (an input that failed on another's output name: that file is this run's, not an earlier run's)
+    written = {os.path.abspath(path) for record in records for path in record["outputs"]}
     for inp, record in zip(plan.inputs, records):
         if record["status"] != "ok":
-            record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp)
+            record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
     failed = [r for r in records if r["status"] != "ok"]
     print(summary_table(records, plan.out_dir), flush=True)
     print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
@@ -2023,9 +2026,10 @@ def earlier_outputs(plan, inp):
                   and os.path.realpath(os.path.join(folder, name)) not in inputs)
 
 
-def _earlier_outputs_note(plan, inp):
+def _earlier_outputs_note(plan, inp, written=()):
     """" (an earlier run's b.ply, b.csv are still in out/)", or "" (see :func:`earlier_outputs`)."""
-    names = earlier_outputs(plan, inp)
+    names = [name for name in earlier_outputs(plan, inp)
+             if os.path.abspath(os.path.join(plan.folder(inp), name)) not in written]
     if not names:
         return ""
     shown = ", ".join(names) if len(names) <= 4 else f"{', '.join(names[:3])} and {len(names) - 3} more"

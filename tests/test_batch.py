@@ -1359,13 +1359,18 @@ def test_an_objects_output_never_overwrites_another_inputs(tmp_path, inputs, opt
     shutil.copy(inputs / "ball.stl", coll / "two.A.stl")  # its result is two.A.ply, as two.obj's object A
     out = tmp_path / "o24"
     proc = run_batch(coll, "--out", out, *options, "--step", "curvature")
-    message = f"{coll / 'two.obj'}: its output {out / 'two.A.ply'} would also be {coll / 'two.A.stl'}'s output"
+    first, later = coll / "two.A.stl", coll / "two.obj"
+    if "--jobs" in options and "two.obj: its output" not in proc.stderr:
+        first, later = later, first  # (two workers: the input that writes it first keeps it)
+    message = f"{later}: its output {out / 'two.A.ply'} would also be {first}'s output"
     assert_failed(proc, EXIT_FAILED, message)
+    assert "earlier run" not in proc.stderr  # (the file is this run's)
     if not options:
         assert no_files(out)  # all or nothing
         return
-    assert listing(out) == ["two.A.ply"]  # the STL's (the input read first), nothing of two.obj
-    assert len(read_ply(out / "two.A.ply")) == len(sphere()[0])
+    # One input's file, nothing of the other.
+    assert listing(out) == (["two.A.ply"] if first.suffix == ".stl" else ["two.A.ply", "two.B.ply"])
+    assert len(read_ply(out / "two.A.ply")) == (len(sphere()[0]) if first.suffix == ".stl" else 4)
     assert "two.A.ply, two.A.ply" not in proc.stdout
 
 
