@@ -1094,6 +1094,10 @@ def _blender_message(error):
     return " ".join(lines[0].split()) if lines else type(error).__name__
 
 
+#: The add-on's background progress lines (``operators.common.Progress``): passed on at once.
+_PROGRESS_LINE = re.compile(r"^Lapis .*: [\d,]+ of [\d,]+ done, [\d.]+ s$")
+
+
 @contextlib.contextmanager
 def _blender_output(where=None):
     """Collect what Blender's C code and the operators print meanwhile (both to stdout and to
@@ -1103,15 +1107,33 @@ def _blender_output(where=None):
     ``--quiet``; an ``Error:`` report of a call that still succeeded too; the rest is progress on
     stdout, dropped with ``--quiet`` (:data:`_quiet`). An ``Error:`` of a call that failed, and
     anything printed while a signal stops the run (the KeyboardInterrupt traceback of the
-    operator it hit), are left out: the one-line message of the script says what happened."""
+    operator it hit), are left out: the one-line message of the script says what happened.
+    The add-on's own progress lines of a long call (:data:`_PROGRESS_LINE`) are passed on as
+    they come, through a pipe read by a thread: held back to the call's end, they would say
+    nothing about a step that runs for minutes."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = [os.dup(1), os.dup(2)]
-    log = tempfile.TemporaryFile()
+    read_end, write_end = os.pipe()
+    collected = []
+
+    def relay():
+        with os.fdopen(read_end, "rb") as pipe:
+            for raw in pipe:
+                line = raw.decode("utf-8", "replace").rstrip("\r\n")
+                if _PROGRESS_LINE.match(line):
+                    if not _quiet and _signalled is None:
+                        os.write(saved[0], (_line_prefix + line + "\n").encode("utf-8"))
+                else:
+                    collected.append(line)
+
+    reader = threading.Thread(target=relay, name="lapis_batch_output", daemon=True)
+    reader.start()
     failed = False
     try:
-        os.dup2(log.fileno(), 1)
-        os.dup2(log.fileno(), 2)
+        os.dup2(write_end, 1)
+        os.dup2(write_end, 2)
+        os.close(write_end)  # (fds 1 and 2 hold the pipe now; restoring them ends the reader)
         try:
             yield
         except BaseException:
@@ -1122,11 +1144,10 @@ def _blender_output(where=None):
         sys.stderr.flush()
         os.dup2(saved[0], 1)
         os.dup2(saved[1], 2)
+        reader.join()
         for fd in saved:
             os.close(fd)
-        log.seek(0)
-        text = log.read().decode("utf-8", "replace")
-        log.close()
+        text = "\n".join(collected)
         if _signalled is None and not (failed and "KeyboardInterrupt" in text):
             _pass_on(text, where, failed)
 

@@ -1616,3 +1616,27 @@ def test_jobs_progress_lines_name_their_input(tmp_path, inputs):
     for name in names:
         assert sum(line.startswith(name + "[") for line in steps) == 2, proc.stdout
     assert all(line.startswith(names) for line in steps), proc.stdout
+
+
+def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_end(capfd):
+    """Blender's output is collected around each call, to sort its warnings onto stderr; the
+    add-on's progress lines of a step that runs for minutes must not wait for its end."""
+    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    capfd.readouterr()
+    seen = ""
+    with batch._blender_output("scan.ply"):
+        # (to the file descriptors, as Blender's C code and the operators' reports write)
+        os.write(1, b"Lapis cotan smoothing (iterations): 170 of 200 done, 12.3 s\n")
+        os.write(1, b"Warning: 'Scan' has 2 bow-tie vertices\n")
+        os.write(2, b"Info: Smoothed 5 vertices\n")
+        deadline = time.monotonic() + 10.0
+        while "170 of 200" not in seen and time.monotonic() < deadline:
+            time.sleep(0.05)
+            seen += capfd.readouterr().out
+        assert "Lapis cotan smoothing (iterations): 170 of 200 done, 12.3 s" in seen  # while the call runs
+        assert "bow-tie" not in seen and "Smoothed" not in seen  # (sorted at its end)
+    out, err = capfd.readouterr()
+    assert "lapis_batch: warning: scan.ply: 'Scan' has 2 bow-tie vertices" in err
+    assert "Info: Smoothed 5 vertices" in out
