@@ -583,6 +583,11 @@ def build_parser():
                              "its own outputs are withheld (default: all inputs or nothing)")
     parser.add_argument("-q", "--quiet", action="store_true",
                         help="no progress lines (warnings and errors still go to stderr)")
+    parser.add_argument("--report", metavar="FILE.json",
+                        help="also write what the run did as JSON: the exit code, the files written, "
+                             "each input's status, vertices, seconds, outputs and error, and every "
+                             "warning and error line (written whatever the outcome, once the command "
+                             "line is understood)")
     return parser
 
 
@@ -757,6 +762,7 @@ class Plan:
         self.jobs = jobs
         self.keep_going = keep_going
         self.skipped = []         # files of the output folder the expansion left out
+        self.report = None        # --report FILE.json (the parent writes it; workers need not know)
 
     @property
     def independent(self):
@@ -853,6 +859,7 @@ def parse_args(argv):
     plan = Plan(inputs, args.steps, out_dir, out_file, formats or ["ply"], values, args.quiet,
                 jobs, args.keep_going or args.jobs != 1)
     plan.skipped = skipped
+    plan.report = args.report
     labels = [step.params["label"] for step in plan.steps if step.name == "save"]
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:
@@ -1576,7 +1583,37 @@ def _warn(message):
     if _warnings is not None:
         _warnings.append(line)
     else:
-        print(line, file=sys.stderr, flush=True)
+        _stderr_line(line)
+
+
+def _stderr_line(line):
+    """A warning or error line on stderr, kept for --report too."""
+    if _report is not None:
+        _report["warnings" if line.startswith("lapis_batch: warning: ") else "errors"].append(line)
+    print(line, file=sys.stderr, flush=True)
+
+
+#: --report: what the run did, filled as it goes (see :func:`write_report`), else None.
+_report = None
+
+
+def write_report(path, code):
+    """Write --report's JSON (atomically: a reader never sees half of it)."""
+    report = dict(_report, exit_code=code)
+    # (a --jobs worker's warnings came with its record: they are in the run's list already)
+    report["inputs"] = [{k: v for k, v in r.items() if k != "warnings"} for r in report["inputs"] if r]
+    if not report.pop("committed", True):  # all or nothing, and not all: none of it was written
+        report["inputs"] = [dict(r, status="withheld", outputs=[]) if r["status"] == "ok" else r
+                            for r in report["inputs"]]
+    report["written"] = sorted({os.path.abspath(f) for r in report["inputs"] if r.get("status") == "ok"
+                                for f in r.get("outputs", ())})
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.lapis-tmp-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as handle:
+        json.dump(report, handle, indent=1, default=str)
+        handle.write("\n")
+    os.replace(tmp, path)
 
 
 #: In a --jobs worker: the warnings of the input it is on (see :func:`_warn`), else None.
@@ -1957,14 +1994,23 @@ def run_transaction(plan):
     total = time.perf_counter()
     outputs = Outputs()
     records = []
+    if _report is not None:  # (all or nothing: written only once every input is done)
+        _report.update(inputs=records, committed=False)
     try:
         for inp in plan.inputs:
             start, stats, before = time.perf_counter(), {}, len(outputs.staged)
-            run_input(session, plan, inp, outputs, log, stats)
+            try:
+                run_input(session, plan, inp, outputs, log, stats)
+            except BatchError as error:
+                records.append({"input": inp.path, "status": "FAILED", "vertices": stats.get("vertices"),
+                                "seconds": time.perf_counter() - start, "outputs": [], "error": str(error)})
+                raise
             records.append({"input": inp.path, "status": "ok", "vertices": stats.get("vertices"),
                             "seconds": time.perf_counter() - start,
                             "outputs": [final for final, _ in outputs.staged[before:]]})
         written = outputs.commit(log)
+        if _report is not None:
+            _report["committed"] = True
     finally:
         outputs.discard()
         session.close()
@@ -2010,13 +2056,15 @@ def run_independent(plan):
         if record["status"] != "ok":
             record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
     failed = [r for r in records if r["status"] != "ok"]
+    if _report is not None:
+        _report["inputs"] = records
     print(summary_table(records, plan.out_dir), flush=True)
     print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
           f"{sum(len(r['outputs']) for r in records)} files written in {time.perf_counter() - total:.2f} s "
           f"({workers if workers > 1 else 1} process{'es' if workers > 1 else ''})", flush=True)
     print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
     for record in failed:
-        print(f"lapis_batch: error: {record['error']}", file=sys.stderr, flush=True)
+        _stderr_line(f"lapis_batch: error: {record['error']}")
     return EXIT_FAILED if failed else EXIT_OK
 
 
@@ -2207,7 +2255,7 @@ class WorkerPool:
                 proc = None
             with self.lock:
                 for warning in record.get("warnings", ()):
-                    print(warning, file=sys.stderr, flush=True)
+                    _stderr_line(warning)
                 self.records[i] = record
                 _report_done(self.log, i, self.records, len(self.records))
         if proc is not None:
@@ -2386,27 +2434,43 @@ def main(argv=None):
                   "--python scripts/lapis_batch.py -- INPUT ... (see -- --help)", file=sys.stderr, flush=True)
             return EXIT_USAGE
     signal.signal(signal.SIGTERM, _stop_on)
+    if argv[:1] == [WORKER_FLAG] and len(argv) == 2:
+        return worker_main(argv[1])
+    global _report
+    report_path = None
+    code = EXIT_FAILED
     try:
-        if argv[:1] == [WORKER_FLAG] and len(argv) == 2:
-            return worker_main(argv[1])
-        return run(parse_args(argv))
+        plan = parse_args(argv)
+        report_path = plan.report
+        if report_path:
+            _report = {"warnings": [], "errors": [], "inputs": []}
+        code = run(plan)
     except SystemExit as done:  # --help
-        return done.code if isinstance(done.code, int) else EXIT_OK
+        code = done.code if isinstance(done.code, int) else EXIT_OK
     except BatchError as error:
-        print(f"lapis_batch: error: {error}", file=sys.stderr, flush=True)
-        return error.code
+        _stderr_line(f"lapis_batch: error: {error}")
+        code = error.code
     except KeyboardInterrupt:
         if _signalled == signal.SIGTERM:
-            print("lapis_batch: terminated (nothing of the unfinished work was written)", file=sys.stderr, flush=True)
-            return 128 + signal.SIGTERM
-        print("lapis_batch: interrupted", file=sys.stderr, flush=True)
-        return 130
+            _stderr_line("lapis_batch: terminated (nothing of the unfinished work was written)")
+            code = 128 + signal.SIGTERM
+        else:
+            _stderr_line("lapis_batch: interrupted")
+            code = 130
     except Exception as error:  # a bug: still one line, unless asked for the traceback
         if os.environ.get("LAPIS_DEBUG"):
             raise
-        print(f"lapis_batch: internal error: {type(error).__name__}: {error} "
-              "(set LAPIS_DEBUG=1 for the traceback)", file=sys.stderr, flush=True)
-        return EXIT_FAILED
+        _stderr_line(f"lapis_batch: internal error: {type(error).__name__}: {error} "
+                     "(set LAPIS_DEBUG=1 for the traceback)")
+        code = EXIT_FAILED
+    if report_path and _report is not None:
+        try:
+            write_report(report_path, code)
+        except OSError as error:
+            print(f"lapis_batch: error: cannot write the report {report_path}: {error.strerror or error}",
+                  file=sys.stderr, flush=True)
+            code = code or EXIT_FAILED
+    return code
 
 
 if __name__ == "__main__":

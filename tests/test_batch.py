@@ -1640,3 +1640,35 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
     out, err = capfd.readouterr()
     assert "lapis_batch: warning: scan.ply: 'Scan' has 2 bow-tie vertices" in err
     assert "Info: Smoothed 5 vertices" in out
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-k"], ["-j", "2"]], ids=["all-or-nothing", "keep-going", "jobs"])
+def test_report_says_in_json_what_the_run_did(inputs, tmp_path, mode):
+    """A pipeline reads --report instead of parsing the progress lines: the exit code, the files
+    written, each input's status and error, and every warning and error line."""
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "logs" / "run.json"  # (its folder is made)
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--step", "curvature",
+                     "--step", "smooth:implicit,iterations=1,preserve_volume=1", "--report", report, "-q", *mode)
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == 0 and data["errors"] == []
+    assert data["written"] == sorted(str(out / name) for name in ("ball.ply", "torus.ply"))
+    assert [(r["input"], r["status"]) for r in data["inputs"]] == [(str(inputs / "ball.obj"), "ok"),
+                                                                  (str(inputs / "torus.ply"), "ok")]
+    assert all(r["vertices"] > 0 and r["seconds"] >= 0 for r in data["inputs"])
+    assert data["warnings"] == [line for line in proc.stderr.splitlines() if "warning" in line]
+    # A failing input: all or nothing writes nothing, and says which input failed and why.
+    proc = run_batch(inputs / "ball.obj", inputs / "garbage.ply", "--out", tmp_path / "out2", "--report", report,
+                     "-q", *mode)
+    assert proc.returncode == EXIT_FAILED
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == EXIT_FAILED
+    statuses = {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}
+    assert statuses["garbage.ply"] == "FAILED"
+    assert statuses["ball.obj"] == ("withheld" if not mode else "ok")
+    assert data["written"] == ([] if not mode else [str(tmp_path / "out2" / "ball.ply")])
+    assert data["errors"] and all(line in proc.stderr for line in data["errors"])
+    assert any("garbage.ply" in line for line in data["errors"])
