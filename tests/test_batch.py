@@ -1621,12 +1621,9 @@ def test_jobs_progress_lines_name_their_input(tmp_path, inputs):
 def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_end(capfd):
     """Blender's output is collected around each call, to sort its warnings onto stderr; the
     add-on's progress lines of a step that runs for minutes must not wait for its end."""
-    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
     capfd.readouterr()
     seen = ""
-    with batch._blender_output("scan.ply"):
+    with lapis_batch._blender_output("scan.ply"):
         # (to the file descriptors, as Blender's C code and the operators' reports write)
         os.write(1, b"Lapis cotan smoothing (iterations): 170 of 200 done, 12.3 s\n")
         os.write(1, b"Warning: 'Scan' has 2 bow-tie vertices\n")
