@@ -1295,19 +1295,8 @@ def x6():
     op("enhance", method="COTAN", iterations=10, alpha=2.0, step=0.5)
     diff = float(np.abs(positions(ob) - snaps[2].V).max())
     set_positions(ob, data.positions)
-    code, stdout, stderr = _run_script(os.path.join(HERE, "benchmark_live.py"), ["--vertices", "100000",
-                                                                                  "--updates", "60"])
-    line = next((s for s in stdout.splitlines() if "updates/s" in s), "")
-    m = re.search(r"([\d,]+) vertices: setup .*? ([\d.]+) s; (\d+) updates in ([\d.]+) s = (\d+) updates/s "
-                  r"\(([\d.]+) ms each", line)
-    bench = {"command": "python scripts/benchmark_live.py --vertices 100000 --updates 60", "output": line,
-             "exit_code": code}
-    if m:
-        bench.update(vertices=int(m.group(1).replace(",", "")), setup_seconds=float(m.group(2)),
-                     updates=int(m.group(3)), seconds=float(m.group(4)), updates_per_second=int(m.group(5)),
-                     ms_per_update=float(m.group(6)))
-    else:
-        print("x6: benchmark_live.py output not understood:", stdout[-500:], stderr[-500:], flush=True)
+    bench = _live_benchmark(["--vertices", "100000", "--updates", "60"])
+    bench_curvature = _live_benchmark(["--vertices", "100000", "--updates", "20", "--curvature"])
     rate = bench.get("updates_per_second")
     paths = render_snapshots(ob, snaps, MAX_VIEW, "x6")
     compose_bars(paths, [f"α = {a:g}" + (" (the input)" if a == 1 else "") + f"\n{v:.1f} ms: blend, write, depsgraph update"
@@ -1320,7 +1309,24 @@ def x6():
                       f"{bench.get('vertices', 100000):,} vertices (target ≥ 20).")
     EXTRAS["x6"] = {"mesh": "max_nice.obj", "vertices": len(data.positions), "smoothing": "COTAN, 10 iterations, λ = 0.5",
                     "setup_seconds": setup, "alphas": list(alphas), "ms_per_update_here": ms,
-                    "max_difference_alpha2_vs_lapis_enhance": diff, "benchmark_100k": bench}
+                    "max_difference_alpha2_vs_lapis_enhance": diff, "benchmark_100k": bench,
+                    "benchmark_100k_curvature": bench_curvature}
+
+
+def _live_benchmark(args):
+    """``scripts/benchmark_live.py ARGS``: its output line and the numbers in it."""
+    code, stdout, stderr = _run_script(os.path.join(HERE, "benchmark_live.py"), args)
+    line = next((s for s in stdout.splitlines() if "updates/s" in s), "")
+    m = re.search(r"([\d,]+) vertices: setup .*? ([\d.]+) s; (\d+) updates in ([\d.]+) s = (\d+) updates/s "
+                  r"\(([\d.]+) ms each", line)
+    bench = {"command": "python scripts/benchmark_live.py " + " ".join(args), "output": line, "exit_code": code}
+    if m:
+        bench.update(vertices=int(m.group(1).replace(",", "")), setup_seconds=float(m.group(2)),
+                     updates=int(m.group(3)), seconds=float(m.group(4)), updates_per_second=int(m.group(5)),
+                     ms_per_update=float(m.group(6)))
+    else:
+        print("x6: benchmark_live.py output not understood:", stdout[-500:], stderr[-500:], flush=True)
+    return bench
 
 
 @figure("x7")
@@ -1545,7 +1551,8 @@ def write_beyond(x, settings):
          "meshes in `data/`; the numbers are measured by the same run and stored under `\"extras\"` in "
          "[figures/measurements.json](figures/measurements.json) "
          f"({settings['resolution']} px per panel, {settings['samples']} samples, Blender {settings['blender']}). "
-         "This page is written by the script, so the text and the numbers always come from the same run.", ""]
+         "This page is written by the script, so the text and the numbers always come from the same run "
+         "(edit `write_beyond` in `scripts/render_figures.py`, not this page).", ""]
 
     # X1
     r = x1["runs"]
@@ -1582,7 +1589,16 @@ def write_beyond(x, settings):
           f"gives the volume back (×{r['implicit_pv']['volume_ratio']:.4f}), but not the shape: the ears stay thinner "
           "and the body is pushed out instead (red), so the RMS distance does not improve "
           f"({r['implicit_pv']['rms_distance_to_clean_over_diagonal'] * 100:.3f} %). Use Taubin to denoise without "
-          "losing size, implicit smoothing for large, stable steps (any t̃ converges) and fairing.", ""]
+          "losing size, implicit smoothing for large, stable steps and fairing (any t̃ is stable; a very large one "
+          "flattens the mesh towards a point and may need more solver work than the iteration cap allows, which "
+          "the report says; a step that spreads a part out more than twice, as Preserve Volume does to a torus "
+          "whose tube thins, is refused).", "",
+          "Taubin is stable only while one iteration's factor `f(k) = (1 − λk)(1 − μk)` stays within ±1 at the "
+          "finest frequency `k = 2`: with k_PB = 0.1 that holds up to λ ≈ 0.7. A larger step is refused "
+          "(\"unstable: the finest detail grows 3.222x every iteration\" at λ = 1, which blew bunny_3485 up more "
+          "than 100-fold in 50 iterations). Its pass band is boosted slightly, by the peak of `f` (×1.0007 per "
+          "iteration at the defaults); when the boost adds up to more than ×1.1 over the run (k_PB = 0.99, "
+          "50 iterations: ×306) the report warns that the mesh may have grown.", ""]
 
     # X2
     f = x2["shape_index_fraction_by_class"]
@@ -1605,6 +1621,11 @@ def write_beyond(x, settings):
           "[−0.25, 0.25), [0.25, 0.75), [0.75, 1]): "
           + ", ".join(f"{k} {v * 100:.0f} %" for k, v in f.items())
           + f"; the {x2['boundary_vertices']} boundary vertices have no value (grey). "
+          "Where a vertex is flat within the rounding of float32 positions (curvedness below 4 · 2⁻²⁴ · max|x| / h², "
+          "the noise that rounding coordinates of magnitude up to max|x| leaves on a vertex whose edges have mean "
+          "length h), S is 0, as on an exact plane: a tilted plane's rounding noise otherwise showed cups, ridges "
+          "and caps at random. None of Max Planck's vertices is that flat (its floor stays below 0.4 % of its "
+          "median curvedness); 177 of the fandisk's 766, its flat faces, are. "
           "`use_evaluated=True` computes all of this on the mesh with its modifiers applied.", ""]
 
     # X3
@@ -1680,7 +1701,8 @@ def write_beyond(x, settings):
     bench = x6["benchmark_100k"]
     L += ["## Live enhancement", "", "![X6](figures/x6_live_enhancement.png)", "",
           "`mesh.lapis_enhance_live` (sidebar: Live Enhance; Enter/Apply keeps it as one undo step, Esc/Cancel "
-          "restores the mesh) smooths once and caches `x_out`; every change of the sidebar's α is then "
+          "restores the mesh) smooths once and caches `x_out`; every change of the sidebar's Live Alpha (a "
+          "window-manager property: no undo step per drag) is then "
           "`x_out + α (x_in − x_out)` and one position write. The strip is four `LiveEnhancement.apply(α)` "
           f"calls (`addon/blender/live.py`) on one cache of {x6['vertices']:,} vertices ({x6['smoothing']}, "
           f"{x6['setup_seconds']:.2f} s once), each followed by a depsgraph update: "
@@ -1691,7 +1713,11 @@ def write_beyond(x, settings):
           f"Speed at 100k vertices (`{bench['command']}`, a torus of {bench.get('vertices', 0):,} vertices with "
           "noise; one update = blend, write, depsgraph update):", "",
           f"    {bench['output']}", "",
-          f"{bench.get('updates_per_second', '?')} updates per second, well above the target of 20.", ""]
+          f"{bench.get('updates_per_second', '?')} updates per second, well above the target of 20 (this VM's "
+          "rate moves between runs: 310–424 over the thirteenth session's seven, 763 in an earlier session's)."
+          + (f" With `--curvature` (Live Curvature Colours: the mean curvature recomputed and recoloured at "
+             f"every update) {x6['benchmark_100k_curvature']['updates_per_second']} updates/s."
+             if x6.get("benchmark_100k_curvature", {}).get("updates_per_second") else ""), ""]
 
     # X7
     L += ["## Batch at scale", "",
