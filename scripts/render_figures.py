@@ -1763,6 +1763,12 @@ def write_snippet():
 
 
 def main():
+    known = {key for key, _ in FIGURES} | {"measure", "extras", "beyond"}
+    unknown = sorted(ONLY - known)
+    if unknown:  # (it would render nothing and still rewrite the settings)
+        print(f"render_figures: unknown --only {','.join(unknown)} (use {', '.join(sorted(known))})",
+              file=sys.stderr, flush=True)
+        sys.exit(2)
     os.makedirs(OUT, exist_ok=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ensure_lapis()
@@ -1788,7 +1794,8 @@ def main():
         t = time.perf_counter()
         old.update(measure_all())
         print(f"[{total}/{total}] measure {time.perf_counter() - t:6.1f} s", flush=True)
-    old["settings"] = {"resolution": RES, "samples": SAMPLES, "blender": bpy.app.version_string}
+    if jobs or not old.get("settings"):  # (--only beyond renders nothing: the pictures' settings stay)
+        old["settings"] = {"resolution": RES, "samples": SAMPLES, "blender": bpy.app.version_string}
     with open(mpath, "w") as fh:
         json.dump(old, fh, indent=1)
     if not ONLY:

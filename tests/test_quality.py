@@ -151,3 +151,19 @@ def test_flip_check_in_parts_gives_the_direct_answer(monkeypatch, threads):
     assert 0 < expected.sum() < len(F)
     np.testing.assert_array_equal(flipped_triangles(V, W, t), expected)
     np.testing.assert_array_equal(quality.FlipReference(V, t).flipped_triangles(W), expected)
+
+
+def test_states_with_another_row_count_are_refused():
+    # The gathers clip their indices: three rows short, a count of 2 came back (6 with all rows).
+    from addon.core.primitives import icosphere
+    from addon.core.quality import FlipReference, count_flipped_triangles
+
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    W = V * [1.0, 1.0, -1.0]
+    assert count_flipped_triangles(V, W, t) > 0
+    for before, after in ((V, W[:-3]), (V[:-3], W), (V, W[:, :2])):
+        with pytest.raises(ValueError, match=r"positions of shape .* for a topology of 162 vertices"):
+            count_flipped_triangles(before, after, t)
+    with pytest.raises(ValueError, match="for a topology of 162 vertices"):
+        FlipReference(V, t).flipped_triangles(W[:-3])

@@ -264,3 +264,8 @@ def test_whole_float_indices_and_empty_triangle_lists_still_work():
     assert MeshTopology.from_triangles(3, np.zeros((0, 3), int)).n_triangles == 0
     with pytest.raises(ValueError, match="whole vertex indices"):
         MeshTopology.from_polygons(4, [[0, 1, 2, 3.5]])
+
+
+def test_a_fractional_index_is_named_in_the_refusal():
+    with pytest.raises(ValueError, match=r"not values like np.float64\(2.5\)|not values like 2.5"):
+        MeshTopology.from_triangles(5, [[0, 1, 2.5]])

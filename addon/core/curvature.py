@@ -1,8 +1,10 @@
 """Per-vertex discrete curvature: uniform mean, Laplace–Beltrami mean, Gaussian.
 
-Every function takes ``V: (n,3) float64`` positions and a
-:class:`~.topology.MeshTopology`, and returns ``(values (n,) float64,
-defined (n,) bool)``. Where ``defined`` is False (boundary, non-manifold
+The curvatures take ``V: (n,3) float64`` positions and a
+:class:`~.topology.MeshTopology`, and return ``(values (n,) float64,
+defined (n,) bool)`` (:func:`principal_curvatures`: ``(k1, k2, defined)``;
+:func:`shape_index` and :func:`curvedness` take ``k1, k2`` and return one
+``(n,)`` array). Where ``defined`` is False (boundary, non-manifold
 and unused vertices, zero-area vertices) the value is 0.0 — never NaN — and
 callers should show it distinctly.
 
@@ -50,7 +52,10 @@ KINDS = ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")
 
 
 def uniform_mean_curvature(V, topology):
-    """``H_U = ½ ‖L_U(v)‖`` (length units; depends on the triangulation, not only the shape)."""
+    """``H_U = ½ ‖L_U(v)‖`` (length units; depends on the triangulation, not only the shape), ≥ 0.
+
+    ``V: (n,3)``. Returns ``(H_U (n,) float64, defined (n,) bool)``; 0.0 where not defined
+    (fixed vertices: boundary, non-manifold, unused)."""
     L, defined = uniform_laplacian(V, topology)  # (which checks V)
     defined = defined & ~topology.fixed_vertices
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
@@ -137,7 +142,8 @@ def _without_coincident(values, defined, V, topology):
 
 
 def mean_curvature(V, topology, area="barycentric", signed=False):
-    """Laplace–Beltrami mean curvature ``H = ½ ‖L_B(v)‖`` (1/length).
+    """Laplace–Beltrami mean curvature ``H = ½ ‖L_B(v)‖`` (1/length): ``V: (n,3)``, returns
+    ``(H (n,) float64, defined (n,) bool)``; ``area`` ``'barycentric'`` (SPEC 1.2) or ``'voronoi'``.
 
     ``signed=True`` gives it the sign of ``-L_B · n`` with ``n`` the vertex
     normal: positive where the surface is convex with respect to its
@@ -218,7 +224,8 @@ def zero_area_triangles(V, topology, area="barycentric"):
 
 
 def gaussian_curvature(V, topology, area="barycentric"):
-    """Angle-deficit Gaussian curvature ``K = (2π - Σ_j θ_j) / A`` (1/length²).
+    """Angle-deficit Gaussian curvature ``K = (2π - Σ_j θ_j) / A`` (1/length²): ``V: (n,3)``,
+    returns ``(K (n,) float64, defined (n,) bool)``.
 
     ``θ_j`` are the angles at the vertex of its incident triangles, ``A`` the
     vertex area (``'barycentric'`` or ``'voronoi'``). Positive on a sphere,
@@ -240,9 +247,11 @@ def gaussian_curvature(V, topology, area="barycentric"):
 
 
 def principal_curvatures(V, topology, area="voronoi"):
-    """``k1, k2 = H ± sqrt(max(H² - K, 0))`` from signed ``H`` and ``K``.
+    """``k1, k2 = H ± sqrt(max(H² - K, 0))`` (1/length) from signed ``H`` and ``K``.
 
-    Returns ``(k1 (n,), k2 (n,), defined (n,))`` with ``k1 ≥ k2``.
+    ``V: (n,3)``. Returns ``(k1 (n,) float64, k2 (n,) float64, defined (n,) bool)`` with
+    ``k1 ≥ k2``, 0.0 where not defined; signs follow the winding, as signed ``H`` does (a sphere
+    with outward normals: ``k1 = k2 = +1/r``).
     """
     H, defined_h = mean_curvature(V, topology, area=area, signed=True)
     K, defined_k = gaussian_curvature(V, topology, area=area)
@@ -252,7 +261,9 @@ def principal_curvatures(V, topology, area="voronoi"):
 
 
 def curvature(V, topology, kind, area="barycentric", signed=False):
-    """Dispatch by Blender enum ``kind`` in :data:`KINDS`. Returns ``(values, defined)``."""
+    """Dispatch by Blender enum ``kind`` in :data:`KINDS` (``'UNIFORM_MEAN'``: length,
+    ``'MEAN'``: 1/length, ``'GAUSSIAN'``: 1/length²). ``V: (n,3)``; returns
+    ``(values (n,) float64, defined (n,) bool)``."""
     if kind == "UNIFORM_MEAN":
         return uniform_mean_curvature(V, topology)
     if kind == "MEAN":
@@ -307,6 +318,7 @@ def shape_index(k1, k2, defined=None, flat_below=0.0):
     sign of the curvature, and 0 on a plane: also where the curvedness is
     below ``flat_below`` (1/length, a number or one per vertex; :func:`flat_curvedness`),
     where the ratio of two rounding errors would otherwise pick any shape. Dimensionless.
+    ``k1, k2: (n,)``; returns ``S (n,) float64``, 0.0 where ``defined`` (n,) bool is False.
     """
     k1 = np.asarray(k1, dtype=np.float64)
     k2 = np.asarray(k2, dtype=np.float64)
@@ -320,6 +332,7 @@ def shape_index(k1, k2, defined=None, flat_below=0.0):
 
 
 def curvedness(k1, k2, defined=None):
-    """Koenderink's curvedness ``C = sqrt((k1² + k2²) / 2)`` (1/length): how strongly curved, whatever the shape."""
+    """Koenderink's curvedness ``C = sqrt((k1² + k2²) / 2)`` (1/length): how strongly curved, whatever the
+    shape. ``k1, k2: (n,)``; returns ``C (n,) float64``, 0.0 where ``defined`` (n,) bool is False."""
     C = np.sqrt(0.5 * (np.asarray(k1, dtype=np.float64) ** 2 + np.asarray(k2, dtype=np.float64) ** 2))
     return C if defined is None else np.where(defined, C, 0.0)

@@ -279,6 +279,8 @@ class RobustTopology(MeshTopology):
 
     @property
     def fixed_vertices(self):
+        """(n,) bool: the vertices smoothing never moves and curvature leaves undefined: those of
+        :class:`~.topology.MeshTopology` (boundary, non-manifold edges, unused) and bow-ties."""
         return _cached(self, "robust_fixed", lambda: MeshTopology.fixed_vertices.fget(self)
                        | bowtie_vertices(self))
 

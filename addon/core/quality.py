@@ -13,15 +13,27 @@ __all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "
 def flipped_triangles(V_before, V_after, topology):
     """(m,) bool: triangle normal turned by more than 90° between two states.
 
-    ``V_before, V_after: (n,3) float64`` with the same topology. Triangles
-    degenerate in either state are not counted. (Several states against one
-    start: :class:`FlipReference` computes the start's normals once.)
+    ``V_before, V_after: (n,3) float64`` with the same topology (``ValueError`` for another row
+    count: the gathers do not check their indices). Triangles degenerate in either state are not
+    counted. (Several states against one start: :class:`FlipReference` computes the start's
+    normals once.)
     """
+    _check_rows(topology, V_before, V_after)
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
     turned = _turned(T, V_after, lambda start, stop, work: _triangle_normals_soa(X0, T[:, start:stop],
                                                                                  work.get_workspace("before")))
     return _without_degenerate(turned, T, V_before, V_after)
+
+
+def _check_rows(topology, *states):
+    """``ValueError`` unless every state has ``(n_vertices, 3)`` rows (only the shape: the
+    smoothers' own results are finite, and a finiteness pass would cost 5 ms per state at 1M)."""
+    for V in states:
+        shape = np.shape(V)
+        if len(shape) != 2 or shape[1] != 3 or shape[0] != topology.n_vertices:
+            raise ValueError(f"positions of shape {shape} for a topology of {topology.n_vertices:,} vertices: "
+                             f"they must be ({topology.n_vertices:,}, 3)")
 
 
 def _turned(T, V_after, normals_before):
@@ -68,12 +80,14 @@ class FlipReference:
     """
 
     def __init__(self, V, topology):
+        _check_rows(topology, V)
         self.V = np.array(V, dtype=np.float64, copy=True)
         self.topology = topology
         self.normals = triangle_normals(self.V, topology.corners_by_triangle_corner)
 
     def flipped_triangles(self, V_after):
         """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
+        _check_rows(self.topology, V_after)
         T = self.topology.corners_by_triangle_corner
         turned = _turned(T, V_after, lambda start, stop, work: self.normals[:, start:stop])
         return _without_degenerate(turned, T, self.V, V_after)
@@ -121,5 +135,6 @@ def triangle_normals(V, T):
 
 
 def count_flipped_triangles(V_before, V_after, topology):
-    """Number of triangles whose normal turned by more than 90°."""
+    """Number of triangles whose normal turned by more than 90° (:func:`flipped_triangles`;
+    ``V_before, V_after: (n,3)``)."""
     return int(flipped_triangles(V_before, V_after, topology).sum())

@@ -144,7 +144,10 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
 
     Moves vertices along the surface as well as across it (the result
     depends on the triangulation); it tends to regularise triangle shapes.
-    ``progress(i, iterations)`` is called after each iteration.
+    ``V: (n,3)`` (not modified); returns the smoothed ``(n,3) float64``. All vertices move at
+    once from the previous iteration's positions (Jacobi); fixed vertices (boundary,
+    non-manifold, bow-tie, unused) never move. ``weights: (n,)`` in [0, 1], optional, scales
+    each vertex's step (0 pins it). ``progress(i, iterations)`` is called after each iteration.
     """
 
     iterations, step = _check_parameters(iterations, step)
@@ -164,6 +167,10 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
     triangulation's shape is kept. Weights are recomputed every iteration;
     a vertex whose cotan weight sum is not positive does not move in that
     iteration.
+    ``V: (n,3)`` (not modified); returns the smoothed ``(n,3) float64``. All vertices move at
+    once from the previous iteration's positions (Jacobi); fixed vertices (boundary,
+    non-manifold, bow-tie, unused) never move. ``weights: (n,)`` in [0, 1], optional, scales
+    each vertex's step (0 pins it). ``progress(i, iterations)`` is called after each iteration.
     """
 
     def direction_of(X, work):
@@ -173,7 +180,8 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
 
 
 def smooth(V, topology, method="UNIFORM", iterations=10, step=0.5, weights=None, progress=None):
-    """Dispatch by Blender enum ``method`` in :data:`METHODS`."""
+    """Dispatch by Blender enum ``method`` in :data:`METHODS` (``'UNIFORM'``: :func:`smooth_uniform`,
+    ``'COTAN'``: :func:`smooth_cotan`); ``V: (n,3)``, returns ``(n,3) float64``."""
     if method == "UNIFORM":
         return smooth_uniform(V, topology, iterations, step, weights, progress)
     if method == "COTAN":

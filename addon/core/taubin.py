@@ -58,7 +58,7 @@ def taubin_mu(lam=0.5, pass_band=0.1):
 def taubin_gains(lam, mu):
     """``(pass_band_peak, finest)``: the largest factor ``f(k) = (1 − λk)(1 − μk)`` one iteration
     applies to a frequency ``k`` in ``[0, 2]`` (at ``k* = (λ + μ) / 2λμ``, Taubin's slight boost
-    of the pass band: 1.0006 at the defaults), and ``|f(2)|``, the finest detail's factor.
+    of the pass band: 1.0007 at the defaults), and ``|f(2)|``, the finest detail's factor.
 
     ``finest > 1`` is unstable: the finest detail grows by that factor every iteration
     (:func:`smooth_taubin` refuses it). ``pass_band_peak ** iterations`` is how much the boosted

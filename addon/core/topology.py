@@ -139,8 +139,10 @@ def _index_array(indices, what):
     of indices would otherwise be truncated silently)."""
     a = np.asarray(indices)
     if a.size and a.dtype.kind not in "iub":
-        if a.dtype.kind != "f" or not np.all(np.isfinite(a)) or not np.all(a == np.round(a)):
-            raise ValueError(f"{what} must hold whole vertex indices, not values like {a.reshape(-1)[0]!r}")
+        flat = a.reshape(-1)
+        bad = (flat != np.round(flat)) | ~np.isfinite(flat) if a.dtype.kind == "f" else np.ones(len(flat), bool)
+        if bad.any():
+            raise ValueError(f"{what} must hold whole vertex indices, not values like {flat[np.argmax(bad)]!r}")
     return a.astype(np.int64, copy=False)
 
 
