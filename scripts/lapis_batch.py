@@ -71,7 +71,8 @@ steps (applied in the order given; each --step calls one Lapis operator):
       signed      0 | 1                         (kind mean only, refused with the others; default 0)
       range_mode  percentile | manual           colour range (default percentile)
       percentile  0..49                         percent clamped at each end (default 5)
-      range_min, range_max                      colour range for range_mode=manual (min <= max)
+      range_min, range_max                      colour range for range_mode=manual (min <= max;
+                                                defaults 0 and 1: range_min=5 alone is refused)
       use_evaluated 0 | 1                       on the mesh with its modifiers ("With
                                                 Modifiers"; .blend inputs; same vertex count);
                                                 the PLY/OBJ and the positions in .npy/.csv are
@@ -435,15 +436,39 @@ def parse_step(text):
         except ValueError as error:
             raise ValueError(f"{name}: {key}={value.strip()!r} should be {error}") from None
     # (the operator would swap a reversed range, and ignore signed for other kinds, without a word)
-    if params.get("range_min", 0.0) > params.get("range_max", float("inf")):
-        raise ValueError(f"{name}: range_min={_show(params['range_min'])} is above "
-                         f"range_max={_show(params['range_max'])}")
+    reversed_range = _reversed_range(name, params, RANGE_DEFAULTS)
+    if reversed_range:
+        raise ValueError(reversed_range)
     if name == "curvature" and params.get("signed") and params.get("kind", "MEAN") != "MEAN":
         raise ValueError(f"{name}: signed=1 is for kind=mean only (the Laplace-Beltrami mean curvature), "
                          f"not kind={params['kind'].lower()}")
     if name == "save" and "label" not in params:
         raise ValueError("save needs a label, e.g. save:smoothed (it names the files <input>.<label>.*)")
     return Step(name, params, deferred)
+
+
+#: The operators' colour range defaults (properties.range_min_property, range_max_property), for
+#: a range given by one end only; :func:`resolve_steps` checks again with the operator's RNA.
+RANGE_DEFAULTS = {"range_min": 0.0, "range_max": 1.0}
+
+
+def _reversed_range(name, params, defaults):
+    """The message for a colour range whose low end is above its high end, or None. An end not
+    given is the operator's default: range_min=5 alone is 5 to 1."""
+    if "range_min" not in params and "range_max" not in params:
+        return None
+    low = params.get("range_min", defaults["range_min"])
+    high = params.get("range_max", defaults["range_max"])
+    if low <= high:
+        return None
+    shown = {key: _show(params[key]) if key in params else f"{_show(defaults[key])} (the default)"
+             for key in ("range_min", "range_max")}
+    return f"{name}: range_min={shown['range_min']} is above range_max={shown['range_max']}"
+
+
+def _one_ended_range(step):
+    """True for an operator step given one end of its colour range: the other is the operator's."""
+    return bool(step.operator) and ("range_min" in step.params) != ("range_max" in step.params)
 
 
 def operator_properties(bpy, operator):
@@ -478,6 +503,13 @@ def resolve_steps(steps, bpy):
     Raises BatchError(code=2) for parameters or values the operator does not have either.
     """
     for step in steps:
+        if _one_ended_range(step):
+            props = operator_properties(bpy, step.operator)
+            defaults = {key: props[key].default if key in props else value
+                        for key, value in RANGE_DEFAULTS.items()}
+            reversed_range = _reversed_range(step.name, step.params, defaults)
+            if reversed_range:
+                raise BatchError(f"--step: {reversed_range} (see --help)", EXIT_USAGE)
         if not step.deferred:
             continue
         props = operator_properties(bpy, step.operator)
@@ -2034,8 +2066,8 @@ def run_independent(plan):
     todo = [i for i, record in enumerate(records) if record is None]
     workers = min(plan.jobs, len(todo))
     if workers > 1:
-        if any(step.deferred for step in plan.steps):  # a usage error must stop the run before any work
-            import bpy  # noqa: F401  (only for parameters the table does not know)
+        if any(step.deferred or _one_ended_range(step) for step in plan.steps):  # a usage error must
+            import bpy  # noqa: F401  (stop the run before any work; only for what the table cannot say)
             from _lapis import ensure_lapis
 
             ensure_lapis()

@@ -1574,6 +1574,9 @@ def test_an_empty_mesh_object_in_a_blend_is_skipped_with_a_warning(tmp_path):
 @pytest.mark.parametrize("text, fragment", [
     ("curvature:range_mode=manual,range_min=2,range_max=1", "curvature: range_min=2 is above range_max=1"),
     ("principal:range_min=0.5,range_max=-0.5", "principal: range_min=0.5 is above range_max=-0.5"),
+    # One end given: the other is the operator's default (0 to 1), not "anything goes" (a KeyError).
+    ("curvature,range_mode=manual,range_max=-1", "curvature: range_min=0 (the default) is above range_max=-1"),
+    ("curvature:range_min=5", "curvature: range_min=5 is above range_max=1 (the default)"),
     ("curvature:gaussian,signed=1", "curvature: signed=1 is for kind=mean only"),
     ("curvature:uniform,signed=1", "not kind=uniform_mean"),
 ])
@@ -1582,7 +1585,25 @@ def test_a_reversed_range_and_signed_for_another_kind_are_usage_errors(text, fra
         parse_args(["a.obj", "--step", text])
     assert error.value.code == EXIT_USAGE and fragment in str(error.value)
     parse_step("curvature:range_min=1,range_max=1")  # (a range of one value is the user's to ask for)
+    parse_step("curvature:range_min=0.5")
+    parse_step("curvature:range_max=0")
     parse_step("curvature:mean,signed=1")
+
+
+@needs_bpy
+def test_one_end_of_a_range_is_checked_against_the_operators_own_default(monkeypatch):
+    import bpy
+    from _lapis import ensure_lapis
+
+    ensure_lapis()
+    assert {key: lapis_batch.operator_properties(bpy, "lapis_curvature")[key].default
+            for key in ("range_min", "range_max")} == lapis_batch.RANGE_DEFAULTS
+    # (as if the operator's default were not the table's: the RNA has the last word)
+    monkeypatch.setitem(lapis_batch.RANGE_DEFAULTS, "range_max", 100.0)
+    step = parse_step("curvature:range_min=5")
+    with pytest.raises(BatchError, match=r"curvature: range_min=5 is above range_max=1 \(the default\)") as error:
+        resolve_steps([step], bpy)
+    assert error.value.code == EXIT_USAGE
 
 
 @needs_bpy
