@@ -60,7 +60,8 @@ inputs:
   <name>.<object>.* of an OBJ or .blend with several objects) are checked as its
   outputs are written: an input whose file another input of the run writes fails
   (exit 1, none of its files written; with --jobs the input that gets there first
-  keeps it); nothing is overwritten.
+  keeps it); nothing is overwritten.  An input that fails keeps none of its names:
+  another input may write them.
 
 steps (applied in the order given; each --step calls one Lapis operator):
   curvature[:KIND][,key=value...]   mesh.lapis_curvature
@@ -1798,12 +1799,14 @@ class Outputs:
         self.staged = []   # (final path, temporary path)
         self.created = []  # folders this run made, deepest first
         self.claims = claims if claims is not None else Claims()
+        self.claimed = []  # (final path, input): given back if the transaction fails
 
     def stage(self, items, owner):
         """Write ``items`` [(final path, writer)] of the input ``owner`` as temporary files."""
         for final, writer in items:
             folder, name = os.path.split(os.path.abspath(final))
             self.claims.claim(final, owner)
+            self.claimed.append((final, owner))
             if any(os.path.abspath(done) == os.path.abspath(final) for done, _ in self.staged):
                 raise BatchError(f"{owner}: two of its outputs would be written to {final}")
             self._make_folder(folder)
@@ -1835,13 +1838,18 @@ class Outputs:
                                  "removed meanwhile (by another program)") from None
             written.append(final)
             log(f"  wrote {final}")
-        self.staged, self.created = [], []
+        self.staged, self.created, self.claimed = [], [], []
         return written
 
     def discard(self):
         for _, tmp in self.staged:
             if os.path.exists(tmp):
                 os.remove(tmp)
+        # A failed input writes none of its files: holding their names would fail another input
+        # that writes one of them for nothing.
+        for final, owner in self.claimed:
+            self.claims.release(final, owner)
+        self.claimed = []
         # A --jobs worker leaves the folders: another worker may be about to write into them
         # (the parent removes the empty ones at the end of the run).
         for folder in self.created if not _IN_WORKER else ():
@@ -1892,26 +1900,52 @@ class Claims:
             other = self._claim_file(key, owner)
         if other is None:
             other = owner
-        self.owners[key] = other
+        if other == owner or self.folder is None:  # (a worker's claim file can be released meanwhile)
+            self.owners[key] = other
         if other != owner:
             raise BatchError(f"{owner}: its output {final} would also be {other}'s output in this run "
                              "(rename one of them, or give them different --out folders)")
 
+    def release(self, final, owner):
+        """Give up ``owner``'s claim of ``final`` (its input failed: the file is not written)."""
+        key = os.path.normcase(os.path.abspath(final))
+        if self.owners.get(key) != owner:
+            return
+        del self.owners[key]
+        if self.folder is not None:
+            name = self._claim_name(key)
+            # (no other worker replaces a claim file that exists: what it holds is still ours)
+            with contextlib.suppress(OSError):
+                if self._read_claim(name) == owner:
+                    os.remove(name)
+
+    def _claim_name(self, key):
+        return os.path.join(self.folder, hashlib.sha1(key.encode("utf-8", "surrogateescape")).hexdigest())
+
+    @staticmethod
+    def _read_claim(name):
+        with open(name, encoding="utf-8", errors="surrogateescape") as handle:
+            return handle.read()
+
     def _claim_file(self, key, owner):
         """The input owning ``key`` after trying to claim it for ``owner`` (shared claims)."""
         os.makedirs(self.folder, exist_ok=True)
-        name = os.path.join(self.folder, hashlib.sha1(key.encode("utf-8", "surrogateescape")).hexdigest())
+        name = self._claim_name(key)
         draft = f"{name}.{os.getpid()}"
         with open(draft, "w", encoding="utf-8", errors="surrogateescape") as handle:
             handle.write(owner)
         try:
-            os.link(draft, name)  # fails if another worker claimed it first
-        except FileExistsError:
-            pass
+            while True:
+                try:
+                    os.link(draft, name)  # fails if another worker claimed it first
+                except FileExistsError:
+                    pass
+                try:
+                    return self._read_claim(name)
+                except FileNotFoundError:  # released meanwhile (its input failed): try again
+                    continue
         finally:
             os.remove(draft)
-        with open(name, encoding="utf-8", errors="surrogateescape") as handle:
-            return handle.read()
 
 
 def _process_tag():
@@ -2321,6 +2355,11 @@ class WorkerPool:
         for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.{_temporary_mark(pid)}-*")):
             with contextlib.suppress(OSError):
                 os.remove(tmp)
+        claims = os.path.join(self.job_dir, "claims")  # (none of its files was written)
+        for name in glob.glob(os.path.join(glob.escape(claims), "*")):
+            with contextlib.suppress(OSError):
+                if "." not in os.path.basename(name) and Claims._read_claim(name) == inp.path:
+                    os.remove(name)
 
     def _remove_empty_new_folders(self, todo):
         """Once no worker runs: the output folders this run made that stayed empty (failed inputs)."""

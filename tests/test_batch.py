@@ -1374,6 +1374,55 @@ def test_an_objects_output_never_overwrites_another_inputs(tmp_path, inputs, opt
     assert "two.A.ply, two.A.ply" not in proc.stdout
 
 
+#: two.obj: object A a tetrahedron, object B loose edges (the operators refuse it: no faces).
+TETRAHEDRON_AND_EDGES = "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n" \
+                        "o B\nv 5 0 0\nv 6 0 0\nv 5 1 0\nl 5 6\nl 6 7\n"
+
+
+@needs_bpy
+def test_a_failed_input_gives_back_the_names_of_its_outputs(tmp_path, inputs):
+    # two.obj stages two.s.A.ply at save:s, then fails at step 2; two.s.A.stl writes two.s.A.ply.
+    coll = tmp_path / "coll"
+    coll.mkdir()
+    (coll / "two.obj").write_text(TETRAHEDRON_AND_EDGES)
+    shutil.copy(inputs / "ball.stl", coll / "two.s.A.stl")
+    out = tmp_path / "o"
+    proc = run_batch(coll / "two.obj", coll / "two.s.A.stl", "--out", out, "-k", "-s", "save:s", "-s", "curvature")
+    assert_failed(proc, EXIT_FAILED, f"{coll / 'two.obj'}: step 2 (curvature", "'B' has no faces")
+    assert listing(out) == ["two.s.A.ply", "two.s.A.s.ply"]  # (two.s.A.stl failed too, for nothing)
+    assert len(read_ply(out / "two.s.A.ply")) == len(sphere()[0])
+
+
+def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
+    """--jobs workers share their claims as files: two Claims on one folder are two workers."""
+    folder = str(tmp_path / "claims")
+    first, second = lapis_batch.Claims(folder), lapis_batch.Claims(folder)
+    target = str(tmp_path / "o" / "two.s.A.ply")
+    outputs = lapis_batch.Outputs(first)
+    outputs.stage([(target, lambda tmp: open(tmp, "w").close())], "two.obj")
+    with pytest.raises(BatchError, match="would also be two.obj's output"):
+        second.claim(target, "two.s.A.stl")
+    outputs.discard()  # two.obj failed
+    assert os.listdir(folder) == []
+    second.claim(target, "two.s.A.stl")
+    with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
+        first.claim(target, "other.obj")
+    outputs = lapis_batch.Outputs(second)  # a committed input keeps its claims
+    outputs.stage([(target + ".csv", lambda tmp: open(tmp, "w").close())], "two.s.A.stl")
+    outputs.commit(lambda line: None)
+    outputs.discard()
+    with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
+        first.claim(target + ".csv", "other.obj")
+    # A worker that dies holding claims: the parent gives them back with its temporary files.
+    dead = lapis_batch.Claims(folder)
+    dead.claim(str(tmp_path / "o" / "crash.ply"), "crash.obj")
+    pool = lapis_batch.WorkerPool(parse_args([str(tmp_path / "crash.obj"), "--out", str(tmp_path / "o")]), 2, None)
+    pool.job_dir = str(tmp_path)
+    pool._clean_after_crash(999999999, Input("crash.obj"))
+    first.claim(str(tmp_path / "o" / "crash.ply"), "other.obj")
+    assert len(os.listdir(folder)) == 3  # two.s.A.ply, its .csv, crash.ply (now other.obj's)
+
+
 # --------------------------------------------------------------------------- coordinates through OBJ outputs
 
 def obj_vertices(path):
