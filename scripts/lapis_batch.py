@@ -1360,12 +1360,12 @@ class Session:
         mesh at different scales get their own copy of it.
 
         Children keep their world transforms, as with Blender's Apply Scale: their parent inverse
-        takes up their parent's change. A scale that is animated (keyframes, drivers, NLA, its
+        takes up the change of the matrix their parent gives them (an OBJECT or VERTEX_3 parent's
+        loses its scale; a VERTEX parent's, its vertex's world position, stays). A scale that is animated (keyframes, drivers, NLA, its
         own or a parent's) is left alone with a warning: applied, the animation would scale the
         mesh a second time.
         """
         import numpy as np
-        from mathutils import Matrix
 
         factors = {}
         for obj in objects:
@@ -1383,6 +1383,47 @@ class Session:
             factors[obj.name] = (stretch, u @ vt)
         if not factors:
             return
+        changed = [obj for obj in objects if obj.name in factors]
+        placed = {obj.name: obj for obj in changed if obj.parent is not None}
+        placed.update((child.name, child) for obj in changed for child in obj.children)
+        probes = self._parent_probes(list(placed.values()))
+        try:
+            self._apply_factors(objects, changed, factors, probes)
+        finally:
+            for probe, _ in probes.values():
+                self.bpy.data.objects.remove(probe)
+
+    def _parent_probes(self, objects):
+        """``{object name: (probe, parent matrix now)}``: an empty parented as each child is (same
+        parent, type, vertices, bone) at the identity, whose world matrix is the matrix the child's
+        parent gives it. Blender computes that matrix differently per parent type: an OBJECT
+        parent gives its world matrix, a VERTEX parent only its vertex's world position, a
+        VERTEX_3 parent its world matrix turned to its triangle; a probe reads it for each."""
+        import numpy as np
+
+        bpy = self.bpy
+        probes = {}
+        for child in objects:
+            probe = bpy.data.objects.new(".lapis parent probe", None)
+            bpy.context.scene.collection.objects.link(probe)
+            probe.parent = child.parent
+            try:
+                probe.parent_type = child.parent_type
+            except TypeError:  # (a type this parent cannot have, from an old file: Blender uses OBJECT)
+                pass
+            if child.parent_type in ("VERTEX", "VERTEX_3"):
+                probe.parent_vertices = child.parent_vertices
+            if child.parent_type == "BONE":
+                probe.parent_bone = child.parent_bone
+            probes[child.name] = (probe, None)
+        bpy.context.view_layer.update()
+        return {name: (probe, np.array(probe.matrix_world, dtype=np.float64))
+                for name, (probe, _) in probes.items()}
+
+    def _apply_factors(self, objects, changed, factors, probes):
+        import numpy as np
+        from mathutils import Matrix
+
         by_mesh = {}
         for obj in objects:
             by_mesh.setdefault(obj.data.name, []).append(obj)
@@ -1410,16 +1451,31 @@ class Session:
         def depth(obj):
             return len(list(_ancestors(obj)))
 
-        changed = [obj for obj in objects if obj.name in factors]
+        view_layer = self.bpy.context.view_layer
         for level in sorted({depth(obj) for obj in changed}):
-            for obj in (o for o in changed if depth(o) == level):
+            at_level = [o for o in changed if depth(o) == level]
+            for obj in at_level:
                 kept = world[obj.name].copy()
                 kept[:3, :3] = factors[obj.name][1]
-                obj.matrix_world = Matrix(kept.tolist())
-                shift = Matrix((np.linalg.inv(kept) @ world[obj.name]).tolist())
-                for child in obj.children:  # (meshes, empties, curves, ...: each stays where it was)
+                # (Blender's matrix_world setter reads a vertex parent's position from an evaluated
+                # mesh it may not have at hand, and takes it as 0: the child's place doubled)
+                parent = np.array(probes[obj.name][0].matrix_world, dtype=np.float64) \
+                    @ np.array(obj.matrix_parent_inverse, dtype=np.float64) if obj.name in probes else None
+                if parent is None or abs(np.linalg.det(parent[:3, :3])) < 1e-12:
+                    obj.matrix_world = Matrix(kept.tolist())
+                else:
+                    obj.matrix_basis = Matrix((np.linalg.inv(parent) @ kept).tolist())
+            view_layer.update()
+            for obj in at_level:
+                # (meshes, empties, curves, ...: each stays where it was, whatever its parent type)
+                for child in [c for c in obj.children if c.name in probes]:
+                    probe, before = probes[child.name]
+                    after = np.array(probe.matrix_world, dtype=np.float64)
+                    if abs(np.linalg.det(after[:3, :3])) < 1e-12:
+                        continue  # (a flat parent matrix: no inverse to take the change up with)
+                    shift = Matrix((np.linalg.inv(after) @ before).tolist())
                     child.matrix_parent_inverse = shift @ child.matrix_parent_inverse
-            self.bpy.context.view_layer.update()
+            view_layer.update()
 
     # ---- steps
     def drop_stale(self, objects):

@@ -1579,6 +1579,72 @@ def test_apply_scale_keeps_children_in_place_and_leaves_an_animated_scale(tmp_pa
     assert row and float(row[0].split()[-1]) == pytest.approx(2.0, rel=1e-5), probe.stdout + probe.stderr
 
 
+PARENT_TYPES_FIXTURE = textwrap.dedent("""
+    import sys
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0)
+    ball = bpy.context.object
+    ball.name = "Ball"
+    ball.scale = (2.0, 1.0, 3.0)
+    ball.rotation_euler = (0.3, 0.0, 0.7)
+    for name, kind, verts in (("OnVertex", "VERTEX", (5, 0, 0)), ("OnTriangle", "VERTEX_3", (0, 1, 2)),
+                              ("OnObject", "OBJECT", (0, 0, 0))):
+        empty = bpy.data.objects.new(name, None)
+        bpy.context.scene.collection.objects.link(empty)
+        empty.parent = ball
+        empty.parent_type = kind
+        empty.parent_vertices = verts
+        empty.location = (1.0, 0.0, 0.0)
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    cube = bpy.context.object
+    cube.name = "CubeOnVertex"  # a scaled mesh on a vertex of a scaled mesh: both applied
+    cube.parent = ball
+    cube.parent_type = "VERTEX"
+    cube.parent_vertices = (7, 0, 0)
+    cube.scale = (1.0, 2.0, 1.0)
+    bpy.context.view_layer.update()
+    bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+""")
+
+PROBE_MATRICES = textwrap.dedent("""
+    import sys
+    import bpy
+    import numpy as np
+    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+    bpy.context.view_layer.update()
+    for obj in sorted(bpy.data.objects, key=lambda o: o.name):
+        print("M", obj.name, *np.array(obj.matrix_world).ravel())
+""")
+
+
+@needs_bpy
+def test_apply_scale_keeps_children_of_every_parent_type_in_place(tmp_path):
+    """A VERTEX parent gives its child only its vertex's world position (which stays), a VERTEX_3
+    parent its world matrix turned to its triangle: the child's parent inverse takes up what
+    changes, and only that (a vertex child of a mesh scaled x2 moved by 1 and doubled in scale)."""
+    made = subprocess.run([sys.executable, "-c", PARENT_TYPES_FIXTURE, str(tmp_path / "parents.blend")],
+                          capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "parents.blend", "--out", out, "--format", "blend", "-q")
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+    def matrices(path):
+        probe = subprocess.run([sys.executable, "-c", PROBE_MATRICES, str(path)], capture_output=True, text=True,
+                               timeout=120)
+        return {line.split()[1]: np.array([float(x) for x in line.split()[2:]]).reshape(4, 4)
+                for line in probe.stdout.splitlines() if line.startswith("M ")}
+
+    before, after = matrices(tmp_path / "parents.blend"), matrices(out / "parents.blend")
+    assert sorted(after) == sorted(before)  # (the probes are gone)
+    for name in ("OnVertex", "OnTriangle", "OnObject"):
+        np.testing.assert_allclose(after[name], before[name], atol=2e-5, err_msg=name)
+    for name in ("Ball", "CubeOnVertex"):  # the meshes: same place, their scale now in the vertices
+        np.testing.assert_allclose(after[name][:3, 3], before[name][:3, 3], atol=2e-5, err_msg=name)
+        np.testing.assert_allclose(np.linalg.svd(after[name][:3, :3])[1], 1.0, atol=1e-5, err_msg=name)
+
+
 # --------------------------------------------------------------------------- warnings on stderr
 
 @needs_bpy
