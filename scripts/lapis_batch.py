@@ -1221,15 +1221,31 @@ def _scale_is_animated(obj):
     if data is None:
         return False
     paths = {driver.data_path for driver in data.drivers}
-    actions = [data.action] + [strip.action for track in data.nla_tracks for strip in track.strips]
-    for action in filter(None, actions):
-        curves = list(getattr(action, "fcurves", None) or ())  # up to Blender 4.x
-        for layer in getattr(action, "layers", ()):  # slotted actions (4.4+, the only kind in 5.x)
-            for strip in layer.strips:
-                for bag in getattr(strip, "channelbags", ()):
-                    curves += list(bag.fcurves)
-        paths.update(curve.data_path for curve in curves)
+    users = [data] + [strip for track in data.nla_tracks for strip in track.strips]
+    for user in users:
+        paths.update(curve.data_path for curve in _action_curves(user))
     return bool(paths & {"scale", "delta_scale"})
+
+
+def _action_curves(user):
+    """The F-curves that animate the owner of ``user`` (its animation data, or an NLA strip): of
+    a slotted action (4.4+, the only kind in 5.x) only those of the slot ``user`` is given, as
+    one action can animate other objects through their own slots."""
+    action = user.action
+    if action is None:
+        return []
+    if not hasattr(user, "action_slot"):  # up to Blender 4.3: one action, one owner
+        return list(action.fcurves)
+    slot = user.action_slot
+    if slot is None:
+        return []  # (an action without a slot animates nothing)
+    curves = []
+    for layer in action.layers:
+        for strip in layer.strips:
+            bag = strip.channelbag(slot)
+            if bag is not None:
+                curves += list(bag.fcurves)
+    return curves
 
 
 class _Shown:

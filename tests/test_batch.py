@@ -1645,6 +1645,63 @@ def test_apply_scale_keeps_children_of_every_parent_type_in_place(tmp_path):
         np.testing.assert_allclose(np.linalg.svd(after[name][:3, :3])[1], 1.0, atol=1e-5, err_msg=name)
 
 
+SLOTTED_FIXTURE = textwrap.dedent("""
+    import sys
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if not hasattr(bpy.types, "ActionSlot"):
+        raise SystemExit(3)  # (Blender before 4.4: no slotted actions)
+    action = bpy.data.actions.new("Shared")
+    slots = {name: action.slots.new(id_type="OBJECT", name=name) for name in ("Moves", "Grows")}
+    strip = action.layers.new("Layer").strips.new(type="KEYFRAME")
+    for name, path, end in (("Moves", "location", 1.0), ("Grows", "scale", 3.0)):
+        curve = strip.channelbags.new(slots[name]).fcurves.new(path, index=0)
+        curve.keyframe_points.insert(1, 1.0 if path == "scale" else 0.0)
+        curve.keyframe_points.insert(10, end)
+    # A: the action's Moves slot (its Grows slot scales another object); B: the same through an NLA
+    # strip; C: an NLA strip of the Grows slot (its scale is animated: left as it is).
+    for k, (name, slot, nla) in enumerate((("A", "Moves", False), ("B", "Moves", True), ("C", "Grows", True))):
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=2, radius=1.0, location=(4.0 * k, 0.0, 0.0))
+        obj = bpy.context.object
+        obj.name = name
+        obj.scale = (2.0, 2.0, 2.0)
+        data = obj.animation_data_create()
+        if nla:
+            nla_strip = data.nla_tracks.new().strips.new("Shared", 1, action)
+            nla_strip.action_slot = slots[slot]
+        else:
+            data.action = action
+            data.action_slot = slots[slot]
+    grower = bpy.data.objects.new("Grower", None)
+    bpy.context.scene.collection.objects.link(grower)
+    grower.animation_data_create().action = action
+    grower.animation_data.action_slot = slots["Grows"]
+    bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+""")
+
+
+@needs_bpy
+def test_another_objects_slot_of_a_shared_action_does_not_animate_this_ones_scale(tmp_path):
+    made = subprocess.run([sys.executable, "-c", SLOTTED_FIXTURE, str(tmp_path / "slots.blend")],
+                          capture_output=True, text=True, timeout=120)
+    if made.returncode == 3:
+        pytest.skip("no slotted actions before Blender 4.4 (the non-slotted path: the animated-scale test)")
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "slots.blend", "--out", out, "--format", "blend", "-q", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        f"lapis_batch: warning: {tmp_path / 'slots.blend'}: 'C': its scale is animated, so it is not "
+        "applied to the mesh: its values describe the mesh at scale 1, its outputs are at its world scale"]
+    probe = subprocess.run([sys.executable, "-c", PROBE_WORLD, str(out / "slots.blend"), "A", "B", "C"],
+                           capture_output=True, text=True, timeout=120)
+    rows = {line.split()[0]: [float(x) for x in line.split()[1:]] for line in probe.stdout.splitlines()
+            if line.split()[:1] in (["A"], ["B"], ["C"])}
+    assert rows["A"][3:] == pytest.approx([1, 1, 1, 2.0], rel=1e-5), probe.stdout + probe.stderr
+    assert rows["B"][3:] == pytest.approx([1, 1, 1, 2.0], rel=1e-5), probe.stdout + probe.stderr
+    assert rows["C"][3:6] == pytest.approx([1, 2, 2], rel=1e-5), probe.stdout + probe.stderr  # (frame 1: x 1)
+
+
 # --------------------------------------------------------------------------- warnings on stderr
 
 @needs_bpy
