@@ -74,12 +74,13 @@ steps (applied in the order given; each --step calls one Lapis operator):
       percentile  0..49                         percent clamped at each end (default 5)
       range_min, range_max                      colour range for range_mode=manual (min <= max;
                                                 defaults 0 and 1: range_min=5 alone is refused)
-      use_evaluated 0 | 1                       on the mesh with its modifiers ("With
-                                                Modifiers"; .blend inputs; same vertex count);
-                                                the PLY/OBJ and the positions in .npy/.csv are
-                                                then the mesh with its modifiers too (a .blend
-                                                keeps them as modifiers); values of both kinds
-                                                in one output: a warning, the base mesh written
+      use_evaluated 0 | 1                       on the evaluated mesh, its modifiers and shape
+                                                keys applied ("With Modifiers"; .blend inputs;
+                                                same vertex count); the PLY/OBJ and the positions
+                                                in .npy/.csv are then the evaluated mesh too (a
+                                                .blend keeps modifiers and keys as they are);
+                                                values of both kinds in one output: a warning,
+                                                the base mesh written
   principal[:DISPLAY][,key=value...] mesh.lapis_principal_curvatures
       writes principal_curvature_max, principal_curvature_min (k1 >= k2, signed),
       shape_index (-1 cup .. 0 saddle .. 1 cap) and curvedness, all four at once
@@ -1578,19 +1579,44 @@ class Session:
         return items
 
     def describes_modifiers(self, path, objects):
-        """True when the outputs should be the meshes with their modifiers: every value on them
-        was computed with use_evaluated=1, so the positions beside them must be those it measured.
-        Values of both kinds in one output cannot both match: warned, the base mesh is written."""
-        if not any(len(obj.modifiers) for obj in objects):
-            return False  # (with modifiers or without is the same mesh)
+        """True when the outputs should be the evaluated meshes (modifiers, shape keys): every
+        value on them was computed with use_evaluated=1, so the positions beside them must be those
+        it measured. Values of both kinds in one output cannot both match: warned, the base mesh
+        is written."""
         present = [name for name in VALUE_ATTRIBUTES if any(_is_point_float(o.data, name) for o in objects)]
         with_them = [name for name in present if self.with_modifiers.get(name)]
-        if with_them and len(with_them) < len(present):
+        if not with_them or not any(self._evaluated_differs(obj) for obj in objects):
+            return False  # (evaluated or not is the same mesh)
+        if len(with_them) < len(present):
             without = [name for name in present if name not in with_them]
-            _warn(f"{path}: {', '.join(with_them)} describe the mesh with its modifiers (use_evaluated=1) but "
-                  f"{', '.join(without)} the mesh without them; the positions written are the mesh's without "
-                  "them (compute all with the same use_evaluated, or save between them)")
-        return bool(with_them) and len(with_them) == len(present)
+            _warn(f"{path}: {', '.join(with_them)} describe the evaluated mesh (use_evaluated=1: its modifiers "
+                  f"and shape keys applied) but {', '.join(without)} the base mesh; the positions written are "
+                  "the base mesh's (compute all with the same use_evaluated, or save between them)")
+            return False
+        return True
+
+    def _evaluated_differs(self, obj):
+        """True when ``obj``'s evaluated mesh is not its base mesh: not only modifiers change it
+        (shape keys at a value, ...), so the positions are compared."""
+        import numpy as np
+
+        if len(obj.modifiers):
+            return True
+        mesh = obj.data
+        if mesh.shape_keys is None:
+            return False
+        shown = obj.evaluated_get(self.bpy.context.evaluated_depsgraph_get())
+        evaluated = shown.to_mesh()
+        try:
+            n = len(mesh.vertices)
+            if len(evaluated.vertices) != n:
+                return True
+            base, moved = np.empty(3 * n, dtype=np.float32), np.empty(3 * n, dtype=np.float32)
+            mesh.vertices.foreach_get("co", base)
+            evaluated.vertices.foreach_get("co", moved)
+            return not np.array_equal(base, moved)
+        finally:
+            shown.to_mesh_clear()
 
     def value_columns(self, obj, evaluated=False):
         """Positions (world, float32) and the value attributes of ``obj``; ``evaluated``: the

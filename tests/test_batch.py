@@ -1499,10 +1499,56 @@ def test_values_with_modifiers_are_written_beside_the_positions_with_modifiers(t
                      "--step", "curvature:mean,use_evaluated=1", "--step", "curvature:gaussian")
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip().splitlines()[-1:] == [  # (after the operator's 'has modifiers' for gaussian)
-        f"lapis_batch: warning: {inputs / 'displaced.blend'}: mean_curvature describe the mesh with its modifiers "
-        "(use_evaluated=1) but gaussian_curvature the mesh without them; the positions written are the mesh's "
-        "without them (compute all with the same use_evaluated, or save between them)"]
+        f"lapis_batch: warning: {inputs / 'displaced.blend'}: mean_curvature describe the evaluated mesh "
+        "(use_evaluated=1: its modifiers and shape keys applied) but gaussian_curvature the base mesh; the "
+        "positions written are the base mesh's (compute all with the same use_evaluated, or save between them)"]
     np.testing.assert_allclose(np.linalg.norm(np.load(out2 / "displaced.positions.npy"), axis=1), 2.0, rtol=1e-5)
+
+
+SHAPE_KEY_FIXTURE = textwrap.dedent("""
+    import sys
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+    ball = bpy.context.object
+    ball.name = "Ball"
+    ball.shape_key_add(name="Basis")
+    big = ball.shape_key_add(name="Big", from_mix=False)
+    for point in big.data:
+        point.co = point.co * 2.0
+    big.value = 1.0  # the evaluated mesh: radius 2; no modifiers
+    bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+""")
+
+
+@needs_bpy
+def test_values_of_a_shape_keyed_mesh_are_written_beside_its_evaluated_positions(tmp_path):
+    made = subprocess.run([sys.executable, "-c", SHAPE_KEY_FIXTURE, str(tmp_path / "keyed.blend")],
+                          capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "keyed.blend", "--out", out, "--format", "ply,obj", "--values", "npy", "-q",
+                     "--step", "curvature:mean,use_evaluated=1")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == [  # (not 'Lapis used the basis shape')
+        f"lapis_batch: warning: {tmp_path / 'keyed.blend'}: 'Ball' has shape keys: Lapis used the evaluated mesh, "
+        "the shape keys mixed in at their values (With Modifiers)"]
+    H = np.median(np.load(out / "keyed.mean_curvature.npy"))
+    assert H == pytest.approx(1 / 2, rel=0.03)  # measured on the keyed shape, radius 2
+    radius = {
+        "ply": np.linalg.norm(np.column_stack([read_ply(out / "keyed.ply")[c] for c in "xyz"]), axis=1),
+        "obj": np.linalg.norm(obj_vertices(out / "keyed.obj"), axis=1),
+        "npy": np.linalg.norm(np.load(out / "keyed.positions.npy"), axis=1),
+    }
+    for kind, r in radius.items():
+        np.testing.assert_allclose(r, 2.0, rtol=1e-5, err_msg=kind)  # (was 1: the basis shape)
+    # Without use_evaluated the basis shape is measured, and written.
+    proc = run_batch(tmp_path / "keyed.blend", "--out", tmp_path / "base", "--values", "npy", "-q",
+                     "--step", "curvature:mean")
+    assert proc.returncode == 0, proc.stderr
+    np.testing.assert_allclose(np.linalg.norm(np.load(tmp_path / "base" / "keyed.positions.npy"), axis=1), 1.0,
+                               rtol=1e-5)
+    assert np.median(np.load(tmp_path / "base" / "keyed.mean_curvature.npy")) == pytest.approx(1.0, rel=0.03)
 
 
 # --------------------------------------------------------------------------- apply scale: children, animation

@@ -611,6 +611,14 @@ def test_modifiers_and_shape_keys_warn(scene, capfd):
     bpy.ops.mesh.lapis_curvature(kind="MEAN")
     out = capfd.readouterr().out
     assert "has modifiers: Lapis used the mesh without them (With Modifiers uses them)" in out
+    assert "has shape keys: Lapis used the basis shape" in out
+    # With Modifiers reads the evaluated mesh, keys mixed in: not "the basis shape".
+    obj.modifiers.remove(obj.modifiers["Subsurf"])  # (it changes the vertex count: refused there)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
+    out = capfd.readouterr().out
+    assert "has shape keys: Lapis used the evaluated mesh, the shape keys mixed in at their values " \
+           "(With Modifiers)" in out
+    assert "basis shape" not in out and "has modifiers" not in out
 
 
 def test_refusal_in_one_object_is_bit_exact_with_undo_stack(scene):

@@ -284,6 +284,9 @@ def _attribute_in_the_way(obj, names):
 
 def _shape_key_note(data, changes):
     """Which shape Lapis used (and, for the operators that move vertices, changed)."""
+    if data.evaluated:  # (With Modifiers: the keys are mixed in, as the viewport shows them)
+        return ("has shape keys: Lapis used the evaluated mesh, the shape keys mixed in at their values "
+                "(With Modifiers)")
     if data.shape_key is not None:
         return (f"has shape keys: Lapis used {'and changed ' if changes else ''}shape key "
                 f"'{data.shape_key.name}', the one Edit Mode shows")
