@@ -152,7 +152,9 @@ outputs:
   object's world scale (its own and its parents') is first applied to its mesh, so
   the values describe the shape written; location and rotation stay on the object,
   and its children (empties, curves, ...) keep their world transforms.  An animated
-  scale (keyframes, drivers; its own or a parent's) is left unapplied, with a warning.
+  scale (keyframes, drivers; its own or a parent's), an object with constraints (any:
+  Copy Scale, Child Of, ... would scale it again) and one another object's constraint
+  follows are left unapplied, with a warning.
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
 
 all or nothing, or each input on its own:
@@ -1249,6 +1251,41 @@ def _action_curves(user):
     return curves
 
 
+def _constraint_targets(bpy):
+    """``{object name: (follower name, constraint name)}`` for the objects other objects'
+    constraints read (target, and the targets of Armature constraints)."""
+    followed = {}
+    for other in bpy.data.objects:
+        for constraint in other.constraints:
+            targets = [getattr(constraint, "target", None)]
+            targets += [t.target for t in getattr(constraint, "targets", ())]
+            for target in filter(None, targets):
+                if target is not other:
+                    followed.setdefault(target.name, (other.name, constraint.name))
+    return followed
+
+
+def _scale_held(obj, followed):
+    """Why ``obj``'s world scale must stay on the object, or None.
+
+    Constraints act after the object's own transform: the world matrix's scale from a Copy Scale
+    or a Child Of moved into the mesh would be applied again by the constraint, and which of the
+    many constraint types change the scale depends on their settings, so any counts. A parent's
+    constraints do not matter (the child's matrix is set against its parent's final matrix)."""
+    if _scale_is_animated(obj):
+        return "its scale is animated"
+    animated = next((o for o in _ancestors(obj) if _scale_is_animated(o)), None)
+    if animated is not None:
+        return f"the scale of its parent '{animated.name}' is animated"
+    if len(obj.constraints):
+        names = ", ".join(repr(c.name) for c in obj.constraints)
+        return f"it has constraints ({names}), which can set its scale"
+    if obj.name in followed:
+        follower, constraint = followed[obj.name]
+        return f"constraint '{constraint}' of '{follower}' follows its transform"
+    return None
+
+
 class _Shown:
     """Visibility flags the script cleared so the operators see every mesh of a .blend (hidden
     objects and collections are neither visible nor selectable), to put back in its .blend
@@ -1378,12 +1415,15 @@ class Session:
 
         Children keep their world transforms, as with Blender's Apply Scale: their parent inverse
         takes up the change of the matrix their parent gives them (an OBJECT or VERTEX_3 parent's
-        loses its scale; a VERTEX parent's, its vertex's world position, stays). A scale that is animated (keyframes, drivers, NLA, its
-        own or a parent's) is left alone with a warning: applied, the animation would scale the
-        mesh a second time.
+        loses its scale; a VERTEX parent's, its vertex's world position, stays). A scale that is
+        animated (keyframes, drivers, NLA, its own or a parent's), or set by constraints (the
+        object's own, or another object's that follows it), is left alone with a warning:
+        applied, the animation or constraint would scale the mesh a second time (or the follower
+        would lose the scale it copies).
         """
         import numpy as np
 
+        followed = _constraint_targets(self.bpy)
         factors = {}
         for obj in objects:
             linear = np.array(obj.matrix_world, dtype=np.float64)[:3, :3]
@@ -1391,10 +1431,9 @@ class Session:
             stretch = vt.T @ np.diag(sigma) @ vt  # P: symmetric, positive
             if np.allclose(stretch, np.eye(3), rtol=0.0, atol=1e-9):
                 continue
-            animated = next((o for o in (obj, *_ancestors(obj)) if _scale_is_animated(o)), None)
-            if animated is not None:
-                whose = "its" if animated is obj else f"its parent '{animated.name}''s"
-                _warn(f"{path}: '{obj.name}': {whose} scale is animated, so it is not applied to the mesh: "
+            held = _scale_held(obj, followed)
+            if held:
+                _warn(f"{path}: '{obj.name}': {held}, so it is not applied to the mesh: "
                       "its values describe the mesh at scale 1, its outputs are at its world scale")
                 continue
             factors[obj.name] = (stretch, u @ vt)

@@ -1691,6 +1691,68 @@ def test_apply_scale_keeps_children_of_every_parent_type_in_place(tmp_path):
         np.testing.assert_allclose(np.linalg.svd(after[name][:3, :3])[1], 1.0, atol=1e-5, err_msg=name)
 
 
+CONSTRAINT_FIXTURE = textwrap.dedent("""
+    import sys
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    big = bpy.data.objects.new("Big", None)  # an Empty at scale 2
+    bpy.context.scene.collection.objects.link(big)
+    big.scale = (2.0, 2.0, 2.0)
+    for k, (name, kind) in enumerate((("Copied", "COPY_SCALE"), ("Adopted", "CHILD_OF"))):
+        bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+        obj = bpy.context.object
+        obj.name = name
+        constraint = obj.constraints.new(kind)
+        constraint.target = big
+        if kind == "CHILD_OF":
+            constraint.inverse_matrix.identity()
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0, location=(6.0, 0.0, 0.0))
+    leader = bpy.context.object
+    leader.name = "Leader"
+    leader.scale = (2.0, 2.0, 2.0)
+    follower = bpy.data.objects.new("Follower", None)  # copies the Leader's scale
+    bpy.context.scene.collection.objects.link(follower)
+    follower.constraints.new("COPY_SCALE").target = leader
+    pulser = bpy.data.objects.new("Pulser", None)  # a driven scale, on the parent
+    bpy.context.scene.collection.objects.link(pulser)
+    pulser.driver_add("scale", 0).driver.expression = "2"
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=1, radius=1.0, location=(0.0, 6.0, 0.0))
+    bpy.context.object.name = "Riding"
+    bpy.context.object.parent = pulser
+    bpy.context.view_layer.update()
+    bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+""")
+
+
+@needs_bpy
+def test_a_scale_from_constraints_is_not_applied_twice(tmp_path):
+    made = subprocess.run([sys.executable, "-c", CONSTRAINT_FIXTURE, str(tmp_path / "held.blend")],
+                          capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "held.blend", "--out", out, "--format", "blend", "--values", "npy", "-q",
+                     "--step", "curvature:mean")
+    assert proc.returncode == 0, proc.stderr
+    tail = "so it is not applied to the mesh: its values describe the mesh at scale 1, its outputs are at its world scale"
+    head = f"lapis_batch: warning: {tmp_path / 'held.blend'}: "
+    assert sorted(proc.stderr.strip().splitlines()) == [
+        head + f"'Adopted': it has constraints ('Child Of'), which can set its scale, {tail}",
+        head + f"'Copied': it has constraints ('Copy Scale'), which can set its scale, {tail}",
+        head + f"'Leader': constraint 'Copy Scale' of 'Follower' follows its transform, {tail}",
+        head + f"'Riding': the scale of its parent 'Pulser' is animated, {tail}"]
+    probe = subprocess.run([sys.executable, "-c", PROBE_WORLD, str(out / "held.blend"), "Copied", "Adopted",
+                            "Leader", "Follower"], capture_output=True, text=True, timeout=120)
+    rows = {line.split()[0]: [float(x) for x in line.split()[1:]] for line in probe.stdout.splitlines()
+            if line.split()[:1] in (["Copied"], ["Adopted"], ["Leader"], ["Follower"])}
+    for name, far in (("Copied", 2.0), ("Adopted", 2.0), ("Leader", 8.0)):  # (the farthest vertex: was 4, 10)
+        assert rows[name][6] == pytest.approx(far, rel=1e-4), (name, probe.stdout + probe.stderr)
+    assert rows["Follower"][3:6] == pytest.approx([2, 2, 2], rel=1e-5), probe.stdout + probe.stderr
+    for name in ("Copied", "Adopted", "Leader"):  # as warned: world positions, values of the unscaled mesh
+        positions = np.load(out / f"held.{name}.positions.npy") - (np.array([6.0, 0, 0]) if name == "Leader" else 0)
+        np.testing.assert_allclose(np.linalg.norm(positions, axis=1).max(), 2.0, rtol=1e-4, err_msg=name)
+        assert np.median(np.load(out / f"held.{name}.mean_curvature.npy")) == pytest.approx(1.0, rel=0.05)
+
+
 SLOTTED_FIXTURE = textwrap.dedent("""
     import sys
     import bpy
