@@ -189,7 +189,8 @@ exit codes:
      Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
   A run that succeeds with degraded results (an operator's warning: modifiers left
-  out, bow-tie vertices, flipped triangles, a solver that stopped early) exits 0 and
+  out, bow-tie vertices, flipped triangles, a solver that stopped early; an importer
+  that dropped faces, as one line with the count of its like) exits 0 and
   prints each warning as a line "lapis_batch: warning: INPUT: ..." on stderr, also
   with --quiet: check stderr to catch them.
 
@@ -1146,11 +1147,13 @@ def _blender_output(where=None):
     """Collect what Blender's C code and the operators print meanwhile (both to stdout and to
     stderr: the importers log their errors there), then sort it: its ``Warning:`` lines (Lapis'
     reports of degraded results: modifiers left out, bow-tie vertices, flipped triangles, a solver
-    that stopped early) are warnings on stderr, named after ``where`` (the input), also with
-    ``--quiet``; an ``Error:`` report of a call that still succeeded too; the rest is progress on
-    stdout, dropped with ``--quiet`` (:data:`_quiet`). An ``Error:`` of a call that failed, and
-    anything printed while a signal stops the run (the KeyboardInterrupt traceback of the
-    operator it hit), are left out: the one-line message of the script says what happened.
+    that stopped early) and the WARNING lines of Blender's log (an importer that dropped faces:
+    :data:`_LOG_LINE`) are warnings on stderr, named after ``where`` (the input), also with
+    ``--quiet``; an ``Error:`` report (or log ERROR) of a call that still succeeded too; the rest
+    is progress on stdout, dropped with ``--quiet`` (:data:`_quiet`). An ``Error:`` line of a call
+    that failed, and anything printed while a signal stops the run (the KeyboardInterrupt
+    traceback of the operator it hit), are left out, on stdout too: the one-line message of the
+    script says what happened.
     The add-on's own progress lines of a long call (:data:`_PROGRESS_LINE`) are passed on as
     they come, through a pipe read by a thread: held back to the call's end, they would say
     nothing about a step that runs for minutes."""
@@ -1195,16 +1198,45 @@ def _blender_output(where=None):
             _pass_on(text, where, failed)
 
 
+#: A warning or error of Blender's own log ("00:00.492  io.obj  | WARNING Invalid vertex index
+#: 99999 (valid range [0, 4)), ignoring face"): the importers say so when they drop faces.
+_LOG_LINE = re.compile(r"^[\d:.]+\s+(?P<logger>\S+)\s+\|\s+(?P<level>WARNING|ERROR|FATAL)\s+(?P<message>.*\S)\s*$")
+#: The same warning of Blender 4.2's OBJ importer, which printed it without the log's prefix.
+_DROPPED_FACE = re.compile(r"^Invalid vertex index .*, ignoring face$")
+
+
 def _pass_on(text, where, failed):
-    """Blender's output, sorted as :func:`_blender_output` says."""
+    """Blender's output, sorted as :func:`_blender_output` says. Log lines that differ only in
+    their numbers (one per dropped face: thousands) are one warning with their count; the
+    others like it stay in the progress."""
     named = f"{where}: " if where else ""
+    warnings, alike = [], {}
     for line in text.splitlines():
-        if line.startswith("Warning: "):
-            _warn(named + line[len("Warning: "):].strip())
-        elif line.startswith("Error: ") and not failed:
-            _warn(named + line[len("Error: "):].strip())
+        log = _LOG_LINE.match(line)
+        if log is None and _DROPPED_FACE.match(line.strip()):
+            message = f"io.obj: {line.strip()}"
+        elif log is not None and not (failed and log["level"] != "WARNING"):
+            message = f"{log['logger']}: {log['message']}"
+        else:
+            message = None
+        if message is not None:
+            shape = re.sub(r"\d+", "#", message)
+            if shape in alike:
+                alike[shape][1] += 1
+                if not _quiet:
+                    _echo(line)
+            else:
+                alike[shape] = [message, 0]
+                warnings.append(alike[shape])
+        elif line.startswith("Warning: "):
+            warnings.append([line[len("Warning: "):].strip(), 0])
+        elif line.startswith("Error: "):
+            if not failed:  # (a failed call's error is the script's own one-line message)
+                warnings.append([line[len("Error: "):].strip(), 0])
         elif not _quiet and line.strip():
             _echo(line)
+    for message, more in warnings:
+        _warn(named + message + (f" (and {more:,} more like it)" if more else ""))
 
 
 #: ``--quiet``: Blender's own output is dropped too (see :func:`_blender_output`).
@@ -1793,6 +1825,8 @@ _warnings = None
 def _echo(line):
     """A progress line on stdout (see :func:`_logger`), named after its input in a --jobs worker,
     whose lines interleave with the other workers' (:data:`_line_prefix`)."""
+    if _line_prefix and line.startswith("lapis: " + _line_prefix):  # (name the input once)
+        line = line[len("lapis: " + _line_prefix):]
     print(_line_prefix + line, flush=True)
 
 

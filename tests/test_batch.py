@@ -1916,6 +1916,8 @@ def test_jobs_progress_lines_name_their_input(tmp_path, inputs):
     assert len(steps) >= 6, proc.stdout
     for name in names:
         assert sum(line.startswith(name + "[") for line in steps) == 2, proc.stdout
+        assert f"{name}lapis: {name}" not in proc.stdout  # (named once)
+        assert any(line.startswith(name + "1 mesh object, ") for line in proc.stdout.splitlines()), proc.stdout
     assert all(line.startswith(names) for line in steps), proc.stdout
 
 
@@ -1938,6 +1940,44 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
     out, err = capfd.readouterr()
     assert "lapis_batch: warning: scan.ply: 'Scan' has 2 bow-tie vertices" in err
     assert "Info: Smoothed 5 vertices" in out
+
+
+def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(capfd):
+    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    capfd.readouterr()
+    with batch._blender_output("bad.obj"):
+        for k in range(3):  # (Blender 5's log; one line per dropped face)
+            os.write(2, f"00:00.492  io.obj           | WARNING Invalid vertex index {99999 + k} (valid range "
+                        "[0, 4)), ignoring face\n".encode())
+        os.write(2, b"Invalid vertex index 7 (valid range [0, 4)), ignoring face\n")  # (Blender 4.2's)
+        os.write(1, b"00:00.500  blend            | Read blend: x\n")
+    out, err = capfd.readouterr()
+    assert err.splitlines() == [
+        "lapis_batch: warning: bad.obj: io.obj: Invalid vertex index 99999 (valid range [0, 4)), ignoring face "
+        "(and 3 more like it)"]
+    assert out.count("ignoring face") == 3 and "Read blend: x" in out  # (the rest: progress)
+    with pytest.raises(RuntimeError):
+        with batch._blender_output("bad.obj"):
+            os.write(1, b"Error: 'B' has no faces\n")
+            raise RuntimeError("Error: 'B' has no faces")
+    out, err = capfd.readouterr()
+    assert "has no faces" not in out + err  # (the script's own one-line error says it)
+
+
+@needs_bpy
+def test_an_importer_that_drops_faces_says_so_on_stderr(tmp_path):
+    V, F = sphere()
+    write_obj(tmp_path / "bad.obj", V, F)
+    with open(tmp_path / "bad.obj", "a") as f:
+        f.writelines(f"f 1 2 {len(V) + 10 + k}\n" for k in range(50))
+    proc = run_batch(tmp_path / "bad.obj", "--out", tmp_path / "out", "-q", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"lapis_batch: warning: {tmp_path / 'bad.obj'}: io.obj: "
+                                                   f"Invalid vertex index {len(V) + 9} "), proc.stderr
+    assert lines[0].endswith("ignoring face (and 49 more like it)"), proc.stderr
 
 
 @needs_bpy
