@@ -54,6 +54,13 @@ def assert_failed(proc, code, *fragments):
     assert "Traceback" not in proc.stderr + proc.stdout
 
 
+def make_fixture(script, *args):
+    """Run a fixture-building ``script`` (bpy code) with ``args`` in a fresh Python."""
+    made = subprocess.run([sys.executable, "-c", script, *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
+    assert made.returncode == 0, made.stderr
+
+
 def no_files(folder):
     """Nothing was written: the folder is absent or empty (no output, no temporary file)."""
     return not os.path.exists(folder) or os.listdir(folder) == []
@@ -1523,9 +1530,7 @@ SHAPE_KEY_FIXTURE = textwrap.dedent("""
 
 @needs_bpy
 def test_values_of_a_shape_keyed_mesh_are_written_beside_its_evaluated_positions(tmp_path):
-    made = subprocess.run([sys.executable, "-c", SHAPE_KEY_FIXTURE, str(tmp_path / "keyed.blend")],
-                          capture_output=True, text=True, timeout=120)
-    assert made.returncode == 0, made.stderr
+    make_fixture(SHAPE_KEY_FIXTURE, tmp_path / "keyed.blend")
     out = tmp_path / "out"
     proc = run_batch(tmp_path / "keyed.blend", "--out", out, "--format", "ply,obj", "--values", "npy", "-q",
                      "--step", "curvature:mean,use_evaluated=1")
@@ -1598,9 +1603,7 @@ PROBE_WORLD = textwrap.dedent("""
 
 @needs_bpy
 def test_apply_scale_keeps_children_in_place_and_leaves_an_animated_scale(tmp_path):
-    fixtures = subprocess.run([sys.executable, "-c", SCALE_FIXTURES, str(tmp_path)], capture_output=True,
-                              text=True, timeout=120)
-    assert fixtures.returncode == 0, fixtures.stderr
+    make_fixture(SCALE_FIXTURES, tmp_path)
     out = tmp_path / "out"
     proc = run_batch(tmp_path / "children.blend", "--out", out, "--format", "blend", "--values", "npy",
                      "--step", "curvature:mean")
@@ -1669,9 +1672,7 @@ def test_apply_scale_keeps_children_of_every_parent_type_in_place(tmp_path):
     """A VERTEX parent gives its child only its vertex's world position (which stays), a VERTEX_3
     parent its world matrix turned to its triangle: the child's parent inverse takes up what
     changes, and only that (a vertex child of a mesh scaled x2 moved by 1 and doubled in scale)."""
-    made = subprocess.run([sys.executable, "-c", PARENT_TYPES_FIXTURE, str(tmp_path / "parents.blend")],
-                          capture_output=True, text=True, timeout=120)
-    assert made.returncode == 0, made.stderr
+    make_fixture(PARENT_TYPES_FIXTURE, tmp_path / "parents.blend")
     out = tmp_path / "out"
     proc = run_batch(tmp_path / "parents.blend", "--out", out, "--format", "blend", "-q")
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
@@ -1726,9 +1727,7 @@ CONSTRAINT_FIXTURE = textwrap.dedent("""
 
 @needs_bpy
 def test_a_scale_from_constraints_is_not_applied_twice(tmp_path):
-    made = subprocess.run([sys.executable, "-c", CONSTRAINT_FIXTURE, str(tmp_path / "held.blend")],
-                          capture_output=True, text=True, timeout=120)
-    assert made.returncode == 0, made.stderr
+    make_fixture(CONSTRAINT_FIXTURE, tmp_path / "held.blend")
     out = tmp_path / "out"
     proc = run_batch(tmp_path / "held.blend", "--out", out, "--format", "blend", "--values", "npy", "-q",
                      "--step", "curvature:mean")
@@ -1838,8 +1837,7 @@ def test_an_empty_mesh_object_in_a_blend_is_skipped_with_a_warning(tmp_path):
         bpy.data.objects.remove(bpy.data.objects["Ball"])
         bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1] + "/all_empty.blend")
     """)
-    made = subprocess.run([sys.executable, "-c", make, str(tmp_path)], capture_output=True, text=True, timeout=120)
-    assert made.returncode == 0, made.stderr
+    make_fixture(make, tmp_path)
     out = tmp_path / "out"
     proc = run_batch(tmp_path / "some_empty.blend", "--out", out, "-q", "--step", "curvature")
     assert proc.returncode == 0, proc.stderr

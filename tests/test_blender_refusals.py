@@ -23,6 +23,16 @@ def _call_expecting_error(op, props, match):
         getattr(bpy.ops.mesh, op)(**props)
 
 
+def _call_in_mode_expecting_error(mode, op, props, match):
+    """:func:`_call_expecting_error` in ``mode`` ('OBJECT' or 'EDIT'), back in Object Mode after."""
+    if mode == "EDIT":
+        bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        _call_expecting_error(op, props, match)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
 @pytest.mark.parametrize("op, props", OPERATORS)
 def test_nan_coordinates_are_refused_with_a_count(scene, op, props):
     V, F = icosphere(2)
@@ -169,12 +179,7 @@ def test_a_vertex_group_with_the_attribute_name_is_refused(scene, mode, op, prop
     obj = add_mesh("Grouped", V, F)
     obj.vertex_groups.new(name=group)
     names = set(obj.data.attributes.keys())
-    if mode == "EDIT":
-        bpy.ops.object.mode_set(mode="EDIT")
-    try:
-        _call_expecting_error(op, props, f"vertex group named '{group}'.*rename the vertex group")
-    finally:
-        bpy.ops.object.mode_set(mode="OBJECT")
+    _call_in_mode_expecting_error(mode, op, props, f"vertex group named '{group}'.*rename the vertex group")
     assert set(obj.data.attributes.keys()) == names
     obj.vertex_groups.clear()  # renamed: it works
     assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
@@ -206,12 +211,8 @@ def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refus
         return {name for name in obj.data.attributes.keys() if not name.startswith(".uv_select")}
 
     names = names_now()
-    if mode == "EDIT":
-        bpy.ops.object.mode_set(mode="EDIT")
-    try:
-        _call_expecting_error(op, props, f"already has an attribute '{name}' \\({data_type} on .*rename or remove it first")
-    finally:
-        bpy.ops.object.mode_set(mode="OBJECT")
+    _call_in_mode_expecting_error(mode, op, props,
+                                  f"already has an attribute '{name}' \\({data_type} on .*rename or remove it first")
     assert names_now() == names
     attr = obj.data.attributes[name]
     assert (attr.data_type, attr.domain) == (data_type, domain)
