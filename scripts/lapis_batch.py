@@ -623,8 +623,8 @@ def build_parser():
     parser.add_argument("--report", metavar="FILE.json",
                         help="also write what the run did as JSON: the exit code, the files written, "
                              "each input's status, vertices, seconds, outputs and error, and every "
-                             "warning and error line (written whatever the outcome, once the command "
-                             "line is understood)")
+                             "warning and error line (written whatever the outcome, usage errors "
+                             "included; it must be a .json file, so that it cannot replace a mesh)")
     return parser
 
 
@@ -1202,7 +1202,7 @@ def _blender_output(where=None):
 #: 99999 (valid range [0, 4)), ignoring face"): the importers say so when they drop faces.
 _LOG_LINE = re.compile(r"^[\d:.]+\s+(?P<logger>\S+)\s+\|\s+(?P<level>WARNING|ERROR|FATAL)\s+(?P<message>.*\S)\s*$")
 #: The same warning of Blender 4.2's OBJ importer, which printed it without the log's prefix.
-_DROPPED_FACE = re.compile(r"^Invalid vertex index .*, ignoring face$")
+_DROPPED_FACE = re.compile(r"^Invalid (vertex|UV|normal|texture coordinate) index .*, ignoring face$", re.IGNORECASE)
 
 
 def _pass_on(text, where, failed):
@@ -1283,12 +1283,26 @@ def _action_curves(user):
     return curves
 
 
+#: Constraint types that can set or read a scale (the others — Track To, Damped Track, Copy
+#: Location or Rotation, Limit Location … — only place or turn an object, or read a location).
+SCALE_CONSTRAINTS = frozenset({"COPY_SCALE", "COPY_TRANSFORMS", "CHILD_OF", "TRANSFORM", "LIMIT_SCALE",
+                               "MAINTAIN_VOLUME", "STRETCH_TO", "ACTION", "ARMATURE", "TRANSFORM_CACHE",
+                               "OBJECT_SOLVER", "CAMERA_SOLVER", "FOLLOW_TRACK"})
+
+
+def _scale_constraints(obj):
+    """``obj``'s constraints that act and can touch a scale (not muted, influence above 0)."""
+    return [c for c in obj.constraints if c.type in SCALE_CONSTRAINTS and not getattr(c, "mute", False)
+            and getattr(c, "enabled", True) and getattr(c, "influence", 1.0) > 0.0]
+
+
 def _constraint_targets(bpy):
     """``{object name: (follower name, constraint name)}`` for the objects other objects'
-    constraints read (target, and the targets of Armature constraints)."""
+    scale constraints read (:func:`_scale_constraints`: target, and the targets of Armature
+    constraints)."""
     followed = {}
     for other in bpy.data.objects:
-        for constraint in other.constraints:
+        for constraint in _scale_constraints(other):
             targets = [getattr(constraint, "target", None)]
             targets += [t.target for t in getattr(constraint, "targets", ())]
             for target in filter(None, targets):
@@ -1302,15 +1316,17 @@ def _scale_held(obj, followed):
 
     Constraints act after the object's own transform: the world matrix's scale from a Copy Scale
     or a Child Of moved into the mesh would be applied again by the constraint, and which of the
-    many constraint types change the scale depends on their settings, so any counts. A parent's
+    many constraint types change the scale depends on their settings, so any of those that can
+    (:data:`SCALE_CONSTRAINTS`, not muted, influence above 0) counts. A parent's
     constraints do not matter (the child's matrix is set against its parent's final matrix)."""
     if _scale_is_animated(obj):
         return "its scale is animated"
     animated = next((o for o in _ancestors(obj) if _scale_is_animated(o)), None)
     if animated is not None:
         return f"the scale of its parent '{animated.name}' is animated"
-    if len(obj.constraints):
-        names = ", ".join(repr(c.name) for c in obj.constraints)
+    held = _scale_constraints(obj)
+    if held:
+        names = ", ".join(repr(c.name) for c in held)
         return f"it has constraints ({names}), which can set its scale"
     if obj.name in followed:
         follower, constraint = followed[obj.name]
@@ -1520,7 +1536,7 @@ class Session:
         def stretch_mesh(mesh, stretch):
             transform = np.eye(4)
             transform[:3, :3] = stretch
-            mesh.transform(Matrix(transform.tolist()))
+            mesh.transform(Matrix(transform.tolist()), shape_keys=True)  # (the keys are positions too)
             mesh.update()
 
         for users in by_mesh.values():
@@ -1799,6 +1815,35 @@ def _stderr_line(line):
 _report = None
 
 
+def _report_path(argv):
+    """The ``--report`` argument, read ahead of the parse, so that a usage error the parse finds
+    is reported in it too (a pipeline must not read an earlier run's report as this one's)."""
+    for k, arg in enumerate(argv):
+        if arg == "--":
+            break
+        if arg == "--report" and k + 1 < len(argv):
+            return argv[k + 1]
+        if arg.startswith("--report="):
+            return arg[len("--report="):]
+    return None
+
+
+def _check_report_path(path):
+    """``BatchError`` (usage) unless ``path`` is a .json file that can be written: any other name
+    could be an input or an output (a mesh, a .npy or .csv), which the report would replace."""
+    if os.path.splitext(path)[1].lower() != ".json":
+        raise BatchError(f"--report {path}: the report must be a .json file", EXIT_USAGE)
+    if os.path.isdir(path):
+        raise BatchError(f"--report {path}: is a folder", EXIT_USAGE)
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as error:
+        raise BatchError(f"--report {path}: cannot make its folder: {error.strerror or error}", EXIT_USAGE) from None
+    if not os.access(folder, os.W_OK):
+        raise BatchError(f"--report {path}: its folder cannot be written", EXIT_USAGE)
+
+
 def write_report(path, code):
     """Write --report's JSON (atomically: a reader never sees half of it)."""
     report = dict(_report, exit_code=code)
@@ -1812,10 +1857,14 @@ def write_report(path, code):
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     tmp = os.path.join(folder, f".{os.path.basename(path)}.lapis-tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as handle:
-        json.dump(report, handle, indent=1, default=str)
-        handle.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as handle:
+            json.dump(report, handle, indent=1, default=str)
+            handle.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 #: In a --jobs worker: the warnings of the input it is on (see :func:`_warn`), else None.
@@ -2241,6 +2290,8 @@ def run_transaction(plan):
             except BatchError as error:
                 records.append({"input": inp.path, "status": "FAILED", "vertices": stats.get("vertices"),
                                 "seconds": time.perf_counter() - start, "outputs": [], "error": str(error)})
+                records += [{"input": rest.path, "status": "not run", "vertices": None, "seconds": 0.0,
+                             "outputs": []} for rest in plan.inputs[len(records):]]
                 raise
             records.append({"input": inp.path, "status": "ok", "vertices": stats.get("vertices"),
                             "seconds": time.perf_counter() - start,
@@ -2264,6 +2315,8 @@ def run_independent(plan):
     log = _logger(plan)
     total = time.perf_counter()
     records = [None] * len(plan.inputs)
+    if _report is not None:  # (filled as inputs finish: a run stopped halfway reports what it did)
+        _report["inputs"] = records
     for i, inp in enumerate(plan.inputs):
         if inp.problem:
             records[i] = {"input": inp.path, "status": "FAILED", "vertices": None, "seconds": 0.0,
@@ -2293,8 +2346,6 @@ def run_independent(plan):
         if record["status"] != "ok":
             record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
     failed = [r for r in records if r["status"] != "ok"]
-    if _report is not None:
-        _report["inputs"] = records
     print(summary_table(records, plan.out_dir), flush=True)
     print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
           f"{sum(len(r['outputs']) for r in records)} files written in {time.perf_counter() - total:.2f} s "
@@ -2676,17 +2727,17 @@ def main(argv=None):
                   "--python scripts/lapis_batch.py -- INPUT ... (see -- --help)", file=sys.stderr, flush=True)
             return EXIT_USAGE
     signal.signal(signal.SIGTERM, _stop_on)
-    if argv[:1] == [WORKER_FLAG] and len(argv) == 2:
-        return worker_main(argv[1])
     global _report
-    report_path = None
+    worker = argv[:1] == [WORKER_FLAG] and len(argv) == 2
+    report_path = None if worker else _report_path(argv)
     code = EXIT_FAILED
     try:
-        plan = parse_args(argv)
-        report_path = plan.report
+        if worker:
+            return worker_main(argv[1])
         if report_path:
+            _check_report_path(report_path)  # (before any work: not found out after the outputs)
             _report = {"warnings": [], "errors": [], "inputs": []}
-        code = run(plan)
+        code = run(parse_args(argv))
     except SystemExit as done:  # --help
         code = done.code if isinstance(done.code, int) else EXIT_OK
     except BatchError as error:

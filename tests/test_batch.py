@@ -2008,3 +2008,73 @@ def test_report_says_in_json_what_the_run_did(inputs, tmp_path, mode):
     assert data["written"] == ([] if not mode else [str(tmp_path / "out2" / "ball.ply")])
     assert data["errors"] and all(line in proc.stderr for line in data["errors"])
     assert any("garbage.ply" in line for line in data["errors"])
+
+
+def test_report_must_be_json_and_a_usage_error_is_reported_too(inputs, tmp_path):
+    import json
+
+    before = (inputs / "ball.obj").read_bytes()
+    for report in (inputs / "ball.obj", tmp_path / "out" / "ball.ply", tmp_path):  # an input, an output, a folder
+        proc = run_batch(inputs / "ball.obj", "--out", tmp_path / "out", "--report", report, "-q")
+        assert_failed(proc, EXIT_USAGE, "--report")
+    assert (inputs / "ball.obj").read_bytes() == before and not (tmp_path / "out").exists()
+    assert not [name for name in os.listdir(tmp_path) if "lapis-tmp" in name]
+    # A usage error the parse finds: the report says so (an earlier run's report would say success).
+    report = tmp_path / "run.json"
+    report.write_text('{"exit_code": 0}')
+    proc = run_batch(inputs / "ball.obj", "--out", tmp_path / "out", "--report", report, "-q",
+                     "--step", "save:x", "--step", "save:x")
+    assert_failed(proc, EXIT_USAGE, "save label 'x' used twice")
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == EXIT_USAGE and data["written"] == []
+    assert data["errors"] == [proc.stderr.strip()]
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [["-k"], ["-j", "2"]], ids=["keep-going", "jobs"])
+def test_report_of_a_run_stopped_halfway_lists_what_it_wrote(inputs, tmp_path, mode):
+    import json
+
+    # The SIGTERM hits the process working on the torus: the run itself with -k (exit 143), the
+    # torus' worker with --jobs (that input fails, the run goes on: exit 1).
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--report", report, "-q", *mode,
+                     env={"LAPIS_BATCH_TEST_CRASH": "torus.", "LAPIS_BATCH_TEST_SIGNAL": "TERM"})
+    expected = 128 + 15 if mode == ["-k"] else EXIT_FAILED
+    assert proc.returncode == expected, (proc.stdout, proc.stderr)
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == expected
+    assert data["written"] == sorted(str(p) for p in out.iterdir()) == [str(out / "ball.ply")]
+    statuses = {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}
+    assert statuses == ({"ball.obj": "ok"} if mode == ["-k"] else {"ball.obj": "ok", "torus.ply": "FAILED"})
+
+
+TRACKED_FIXTURE = textwrap.dedent("""
+    import sys
+    import bpy
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=3, radius=1.0)
+    ball = bpy.context.object
+    ball.name = "Ball"
+    ball.scale = (2.0, 2.0, 2.0)
+    ball.constraints.new("COPY_LOCATION").mute = True  # a muted constraint acts on nothing
+    camera = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(camera)
+    camera.location = (0.0, -10.0, 0.0)
+    camera.constraints.new("TRACK_TO").target = ball  # reads the ball's place, not its scale
+    bpy.ops.wm.save_as_mainfile(filepath=sys.argv[1])
+""")
+
+
+@needs_bpy
+def test_constraints_that_cannot_touch_a_scale_leave_it_applied(tmp_path):
+    make_fixture(TRACKED_FIXTURE, tmp_path / "tracked.blend")
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / "tracked.blend", "--out", out, "--values", "npy", "-q", "--step", "curvature:mean")
+    assert proc.returncode == 0, proc.stderr
+    assert "scale" not in proc.stderr
+    positions = np.load(out / "tracked.positions.npy")
+    H = np.load(out / "tracked.mean_curvature.npy")
+    radius = np.linalg.norm(positions - positions.mean(axis=0), axis=1)
+    assert np.median(radius) == pytest.approx(2.0, rel=0.02)
+    assert np.median(H) == pytest.approx(0.5, rel=0.05)  # values of the sphere written: radius 2
