@@ -152,9 +152,11 @@ outputs:
   object's world scale (its own and its parents') is first applied to its mesh, so
   the values describe the shape written; location and rotation stay on the object,
   and its children (empties, curves, ...) keep their world transforms.  An animated
-  scale (keyframes, drivers; its own or a parent's), an object with constraints (any:
-  Copy Scale, Child Of, ... would scale it again) and one another object's constraint
-  follows are left unapplied, with a warning.
+  scale (keyframes, drivers; its own or a parent's), an object with a constraint that
+  can set a scale (Copy Scale, Child Of, Transformation, Limit Scale, Stretch To, ...,
+  not muted: it would scale it again) and one whose scale another object's such
+  constraint reads are left unapplied, with a warning (Track To, Copy Location and
+  the like do not count).
   Vertices without a curvature value (boundary, non-manifold) hold 0.0.
 
 all or nothing, or each input on its own:
