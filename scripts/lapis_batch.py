@@ -1203,6 +1203,9 @@ def _blender_output(where=None):
 #: A warning or error of Blender's own log ("00:00.492  io.obj  | WARNING Invalid vertex index
 #: 99999 (valid range [0, 4)), ignoring face"): the importers say so when they drop faces.
 _LOG_LINE = re.compile(r"^[\d:.]+\s+(?P<logger>\S+)\s+\|\s+(?P<level>WARNING|ERROR|FATAL)\s+(?P<message>.*\S)\s*$")
+#: The log's format before Blender 5.0 ("WARN (io.obj): source/.../obj_import_file_reader.cc:258
+#: geom_add_polygon: Invalid vertex index 275 (valid range [0, 266)), ignoring face", 4.5).
+_OLD_LOG_LINE = re.compile(r"^(?P<level>WARN|ERROR|FATAL) \((?P<logger>[^)\s]+)\): \S+:\d+ [^:\s]+: (?P<message>.*\S)\s*$")
 #: The same warning of Blender 4.2's OBJ importer, which printed it without the log's prefix.
 _DROPPED_FACE = re.compile(r"^Invalid (vertex|UV|normal|texture coordinate) index .*, ignoring face$", re.IGNORECASE)
 
@@ -1214,10 +1217,10 @@ def _pass_on(text, where, failed):
     named = f"{where}: " if where else ""
     warnings, alike = [], {}
     for line in text.splitlines():
-        log = _LOG_LINE.match(line)
+        log = _LOG_LINE.match(line) or _OLD_LOG_LINE.match(line)
         if log is None and _DROPPED_FACE.match(line.strip()):
             message = f"io.obj: {line.strip()}"
-        elif log is not None and not (failed and log["level"] != "WARNING"):
+        elif log is not None and not (failed and not log["level"].startswith("WARN")):
             message = f"{log['logger']}: {log['message']}"
         else:
             message = None
