@@ -801,7 +801,6 @@ class Plan:
         self.jobs = jobs
         self.keep_going = keep_going
         self.skipped = []         # files of the output folder the expansion left out
-        self.report = None        # --report FILE.json (the parent writes it; workers need not know)
 
     @property
     def independent(self):
@@ -898,7 +897,6 @@ def parse_args(argv):
     plan = Plan(inputs, args.steps, out_dir, out_file, formats or ["ply"], values, args.quiet,
                 jobs, args.keep_going or args.jobs != 1)
     plan.skipped = skipped
-    plan.report = args.report
     labels = [step.params["label"] for step in plan.steps if step.name == "save"]
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:

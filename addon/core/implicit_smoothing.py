@@ -84,6 +84,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .laplace import Workspace, check_finite, triangle_geometry, vertex_areas
+from .manifold import connected_parts
 from .smoothing import movable_weights
 
 __all__ = [
@@ -255,16 +256,9 @@ def time_scale(V, topology, time_unit="EDGE"):
     """
     X = check_finite(V, topology)
     if time_unit == "EDGE":
-        e = topology.edges
-        if len(e) == 0:
+        if len(topology.edges) == 0:
             return 0.0, 0.0
-        i, j = np.ascontiguousarray(e[:, 0]), np.ascontiguousarray(e[:, 1])
-        sq = np.zeros(len(e))
-        for c in range(3):
-            d = X[j, c] - X[i, c]
-            d *= d
-            sq += d
-        h = float(np.sqrt(sq, out=sq).mean())
+        h = float(_edge_lengths(X, topology).mean())
         return h * h, h
     if time_unit == "AREA":
         area = float(triangle_geometry(X, topology.triangles).double_area.sum() * 0.5)
@@ -272,24 +266,27 @@ def time_scale(V, topology, time_unit="EDGE"):
     raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
 
 
+def _edge_lengths(X, topology):
+    """(e,) float64 length of each polygon edge of ``topology`` at ``X: (n,3)``."""
+    e = topology.edges
+    sq = np.zeros(len(e))
+    for c in range(3):
+        d = X[e[:, 1], c] - X[e[:, 0], c]
+        d *= d
+        sq += d
+    return np.sqrt(sq, out=sq)
+
+
 def part_time_scales(V, topology, time_unit="EDGE"):
     """:func:`time_scale` of each edge-connected part (:func:`~.manifold.connected_parts`), so
     that each part is smoothed as if alone: ``(factor (count,), length (count,))``, 0 for a
     part without edges (or triangles, for ``'AREA'``)."""
-    from .manifold import connected_parts
-
     X = check_finite(V, topology)
     part, count = connected_parts(topology)
     if time_unit == "EDGE":
-        e = topology.edges
-        sq = np.zeros(len(e))
-        for c in range(3):
-            d = X[e[:, 1], c] - X[e[:, 0], c]
-            d *= d
-            sq += d
-        edge_part = part[e[:, 0]]
+        edge_part = part[topology.edges[:, 0]]
         edges_per_part = np.bincount(edge_part, minlength=count)
-        total = np.bincount(edge_part, weights=np.sqrt(sq, out=sq), minlength=count)
+        total = np.bincount(edge_part, weights=_edge_lengths(X, topology), minlength=count)
         length = np.divide(total, edges_per_part, out=np.zeros(count), where=edges_per_part > 0)
         return length * length, length
     if time_unit == "AREA":
@@ -503,8 +500,6 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     X = np.ascontiguousarray(V.T)  # (3,n) coordinate rows; a copy, the input is not modified
     n = X.shape[1]
     info = ImplicitSmoothingInfo()
-    from .manifold import connected_parts
-
     part, count = connected_parts(topology)
     factors, lengths = part_time_scales(V, topology, time_unit)
     t = time_step * factors[part]  # (n,): each part smoothed as if alone
@@ -551,7 +546,7 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         D *= w  # fractional weights blend x + w (x' − x); w = 0 ⇒ D = 0 exactly
         X += D
         if target_volumes is not None:
-            ok, msg = _rescale_volumes(X, T, w, part, triangle_part, count, target_volumes)
+            ok, msg = _rescale_volumes(X, T, w, part, triangle_part, solid, target_volumes)
             if not ok:
                 info.message = msg
                 target_volumes = None
@@ -578,24 +573,23 @@ def _part_volumes_and_centroids(X, T, triangle_part, count):
     p = [X[:, T[k]] for k in range(3)]
     det = _triple(p[0], p[1], p[2])
     six_volume = np.bincount(triangle_part, weights=det, minlength=count)
-    centroid = np.empty((3, count))
+    centroid = np.zeros((3, count))  # (0 for a part enclosing nothing)
     for c in range(3):
         moment = np.bincount(triangle_part, weights=(p[0][c] + p[1][c] + p[2][c]) * det, minlength=count)
         np.divide(moment, 4.0 * six_volume, out=centroid[c], where=six_volume != 0.0)
-        centroid[c][six_volume == 0.0] = 0.0
     return six_volume / 6.0, centroid
 
 
-def _rescale_volumes(X, T, w, part, triangle_part, count, targets):
+def _rescale_volumes(X, T, w, part, triangle_part, solid, targets):
     """Scale each part's free vertices about its solid's centroid so that its volume is its
-    ``targets`` entry; in place. Parts without triangles stay.
+    ``targets`` entry; in place. ``solid``: (count,) bool, the parts with triangles (the others stay).
 
     Vertex ``i`` moves to ``a_i + s b_i`` with ``b_i = w_i (x_i − c)``, ``a_i = x_i − b_i``;
     each part's volume is a cubic in its ``s``, solved by Newton's method from ``(target/V)^⅓``
     (the root when nothing is pinned). Returns ``(ok, message)``; on failure ``X`` is unchanged.
     """
+    count = len(solid)
     volume, centre = _part_volumes_and_centroids(X, T, triangle_part, count)
-    solid = np.bincount(triangle_part, minlength=count) > 0
     if not np.all(volume[solid] * targets[solid] > 0.0):
         return False, "volume not preserved: smoothing turned the mesh (or a part of it) inside out or flat"
     Bv = (X - centre[:, part]) * w
