@@ -9,10 +9,12 @@ and unused vertices, zero-area vertices) the value is 0.0 — never NaN — and
 callers should show it distinctly.
 
 Units: ``H_U`` is a length (it grows with the mesh), ``H`` is 1/length,
-``K`` is 1/length². On a sphere of radius r, ``H`` tends to ``1/r`` and ``K`` to ``1/r²`` as
-the mesh is refined with the mixed Voronoi area (``area='voronoi'``) at every vertex. With the
-barycentric reference area they do on regular meshes (a UV sphere, a torus), but not pointwise
-at irregular vertices: an icosphere's valence-5 vertices keep ``H ≈ 1.15/r`` at any level.
+``K`` is 1/length². Pointwise convergence needs a regular mesh: on an icosphere or a torus grid,
+``H`` and ``K`` with the mixed Voronoi area (``area='voronoi'``) tend to ``1/r`` and ``1/r²``
+(order h²). With the barycentric reference area irregular vertices keep an error at any level:
+an icosphere's valence-5 vertices ``H ≈ 1.15/r``, a UV sphere's poles ``0.75/r``. On irregularly
+sampled meshes neither area converges pointwise (the discrete operators only converge weakly,
+on average); the sum ``Σ K A`` is ``2πχ`` on every closed manifold mesh (Gauss–Bonnet).
 """
 
 from __future__ import annotations

@@ -79,9 +79,9 @@ def grid_plane(nx=32, ny=32, jitter=0.0, seed=0, size=1.0):
     """Flat square in z = 0 triangulated on a grid; ``jitter`` moves interior points in-plane.
 
     ``jitter`` is a fraction of the grid spacing, per coordinate. Below 0.25
-    every triangle keeps its orientation (each vertex moves less than a
-    quarter of the smallest altitude, ``h/√2``, in each direction); from about
-    0.3 on, triangles can fold over.
+    every triangle keeps its orientation (each vertex moves less than
+    ``0.25 √2 h``, so a corner and its opposite edge close in by less than
+    ``h/√2``, the smallest altitude); from about 0.3 on, triangles can fold over.
     """
     x, y = np.meshgrid(np.linspace(0, size, nx), np.linspace(0, size, ny), indexing="ij")
     V = np.stack((x, y, np.zeros_like(x)), -1).reshape(-1, 3)
