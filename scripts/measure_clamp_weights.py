@@ -8,8 +8,6 @@ Prints one table row per mesh and setting (the numbers in docs/robustness.md). P
 import os
 import sys
 
-import numpy as np
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 

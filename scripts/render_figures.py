@@ -26,6 +26,7 @@ and on the operators' results) go to ``docs/figures/measurements.json``;
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import time
@@ -1269,8 +1270,6 @@ def _run_script(script, args):
 @figure("x6")
 def x6():
     """Live enhancement: α = 1, 1.5, 2, 3 from one cached smoothing; updates/s at 100k vertices."""
-    import re
-
     from addon.blender.live import LiveEnhancement
     from addon.blender.mesh_io import read_mesh
     from addon.core.smoothing import smooth
@@ -1343,8 +1342,6 @@ def x7():
     t = time.perf_counter()
     code, stdout, stderr = _run_script(os.path.join(HERE, "lapis_batch.py"), args)
     wall = time.perf_counter() - t
-    import re
-
     lines = stdout.splitlines()
     start = next((i for i, s in enumerate(lines) if s.startswith("lapis: summary")), None)
     table = lines[start:] if start is not None else lines[-12:]

@@ -86,7 +86,7 @@ class Reference:
         self.V = np.asarray(V, dtype=np.float64)
         self.n = n = len(self.V)
         self.polygons = [list(p) for p in polygons]
-        self.T = T = fan_triangulate(self.polygons)
+        self.T = fan_triangulate(self.polygons)
 
         # --- connectivity from a sparse incidence count of polygon edges
         a = np.concatenate([np.asarray(p) for p in self.polygons])

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions, run,  # noqa: F401
+from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, positions,  # noqa: F401
                               scene, topology)
-from addon.core.curvature import curvature as core_curvature
+from addon.core.curvature import curvature_by_kind as core_curvature
 from addon.core.enhancement import enhance
 from addon.core.primitives import grid_plane, icosphere
 from addon.core.smoothing import smooth
@@ -231,6 +231,30 @@ def _edit_select(obj, mask):
         vertex.select = selected
     bm.select_flush(True)
     bmesh.update_edit_mesh(obj.data)
+
+
+@pytest.mark.parametrize("op, props", [
+    ("lapis_smooth", {"method": "UNIFORM"}),
+    ("lapis_smooth", {"method": "COTAN"}),
+    ("lapis_enhance", {"method": "COTAN", "alpha": 3.0}),
+])
+def test_edit_mode_writes_leave_the_normals_of_the_new_shape(scene, op, props):
+    """The edit mesh's face and vertex normals (its shading, Shrink/Fatten) follow the write."""
+    import bmesh
+
+    V, F = icosphere(3)
+    obj = add_mesh("Bumpy", V * (1 + 0.2 * np.sin(7 * V[:, :1]) * np.cos(5 * V[:, 1:2])), F)
+    _edit_select(obj, np.ones(len(V), dtype=bool))
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+    bm = bmesh.from_edit_mesh(obj.data)
+    stored = [np.array([e.normal[:] for e in elements]) for elements in (bm.faces, bm.verts)]
+    moved = np.array([v.co[:] for v in bm.verts])
+    assert np.abs(moved - V * (1 + 0.2 * np.sin(7 * V[:, :1]) * np.cos(5 * V[:, 1:2]))).max() > 1e-3
+    bm.normal_update()
+    fresh = [np.array([e.normal[:] for e in elements]) for elements in (bm.faces, bm.verts)]
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for a, b in zip(stored, fresh):
+        np.testing.assert_allclose(a, b, atol=1e-6)
 
 
 def test_edit_mode_reports_count_the_selected_vertices(scene, capfd):

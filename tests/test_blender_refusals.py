@@ -138,6 +138,25 @@ def test_shape_keys_use_and_change_the_basis(scene):
     np.testing.assert_array_equal(basis.reshape(-1, 3), positions(obj).astype(np.float32))
 
 
+def test_absolute_shape_keys_are_left_alone_when_the_basis_changes(scene, capfd):
+    """With Relative off each key is a whole shape (a scan sequence played by Evaluation Time):
+    Blender's Edit Mode moves none of them with the basis, and Lapis neither."""
+    V, F = icosphere(2)
+    obj = add_mesh("Keyed", V * (1 + 0.1 * np.sin(5 * V[:, :1])), F)
+    obj.shape_key_add(name="Basis")
+    other = obj.shape_key_add(name="Frame 2")
+    other.data.foreach_set("co", (V * 1.3).astype(np.float32).reshape(-1))
+    obj.data.shape_keys.use_relative = False
+    obj.active_shape_key_index = 0
+    before = key_positions(other)
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_smooth(iterations=2) == {"FINISHED"}
+    assert "absolute shape keys: Lapis used and changed the basis shape (the first key) only" in capfd.readouterr().out
+    np.testing.assert_array_equal(key_positions(other), before)
+    np.testing.assert_array_equal(key_positions(obj.data.shape_keys.reference_key), positions(obj))
+    assert np.abs(positions(obj) - V * (1 + 0.1 * np.sin(5 * V[:, :1]))).max() > 1e-3
+
+
 def test_register_and_unregister_twice(scene):
     for _ in range(2):
         addon.unregister()
@@ -310,7 +329,7 @@ def test_smoothing_the_basis_keeps_the_offsets_of_the_keys_relative_to_it(scene,
 
 
 def test_edit_mode_uses_and_changes_the_active_shape_key(scene, capfd):
-    from addon.core import curvature, smooth
+    from addon.core import curvature_by_kind, smooth
 
     obj, P0, t = _keyed_sphere()
     keys = obj.data.shape_keys.key_blocks
@@ -325,7 +344,7 @@ def test_edit_mode_uses_and_changes_the_active_shape_key(scene, capfd):
         assert "used and changed shape key 'Lift'" in capfd.readouterr().out
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
-    K, defined = curvature(lift0, t, "GAUSSIAN")
+    K, defined = curvature_by_kind(lift0, t, "GAUSSIAN")
     np.testing.assert_allclose(attribute(obj, "gaussian_curvature")[defined], K[defined], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(key_positions(keys["Lift"]), smooth(lift0, t, "COTAN", 2, 0.5), atol=1e-6)
     np.testing.assert_array_equal(key_positions(keys["Basis"]), P0)  # the basis is not the shape edited

@@ -5,7 +5,7 @@ import pytest
 
 from addon.core import (
     MeshTopology,
-    curvature,
+    curvature_by_kind,
     gaussian_curvature,
     mean_curvature,
     principal_curvatures,
@@ -453,7 +453,7 @@ def test_collapsed_fan_vertex_is_undefined():
         mean_curvature,
         gaussian_curvature,
         principal_curvatures,
-        lambda V, t: curvature(V, t, "MEAN", area="voronoi"),
+        lambda V, t: curvature_by_kind(V, t, "MEAN", area="voronoi"),
     ],
 )
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
@@ -472,13 +472,13 @@ def test_nonfinite_coordinates_raise_with_count(fn, bad):
 def test_dispatch_matches_functions_and_rejects_unknown():
     V, F = icosphere(2)
     t = topo(V, F)
-    np.testing.assert_array_equal(curvature(V, t, "UNIFORM_MEAN")[0], uniform_mean_curvature(V, t)[0])
+    np.testing.assert_array_equal(curvature_by_kind(V, t, "UNIFORM_MEAN")[0], uniform_mean_curvature(V, t)[0])
     np.testing.assert_array_equal(
-        curvature(V, t, "MEAN", area="voronoi", signed=True)[0], mean_curvature(V, t, "voronoi", True)[0]
+        curvature_by_kind(V, t, "MEAN", area="voronoi", signed=True)[0], mean_curvature(V, t, "voronoi", True)[0]
     )
-    np.testing.assert_array_equal(curvature(V, t, "GAUSSIAN", area="voronoi")[0], gaussian_curvature(V, t, "voronoi")[0])
+    np.testing.assert_array_equal(curvature_by_kind(V, t, "GAUSSIAN", area="voronoi")[0], gaussian_curvature(V, t, "voronoi")[0])
     with pytest.raises(ValueError, match="kind"):
-        curvature(V, t, "CURVY")
+        curvature_by_kind(V, t, "CURVY")
     with pytest.raises(ValueError, match="area"):
         mean_curvature(V, t, area="circumcentric")
     with pytest.raises(ValueError, match="shape"):

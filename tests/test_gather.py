@@ -4,7 +4,7 @@ the plan-order blend equals its formula."""
 import numpy as np
 import pytest
 
-from addon.core import gather, parallel
+from addon.core import parallel
 from addon.core.gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 
 

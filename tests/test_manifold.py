@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from addon.core import MeshTopology, curvature, smooth
+from addon.core import MeshTopology, curvature_by_kind, smooth
 from addon.core import clamped, manifold
 from addon.core.enhancement import blend
 from addon.core.manifold import RobustTopology
@@ -87,18 +87,9 @@ def test_robust_topology_fixes_bowties_everywhere():
         np.testing.assert_array_equal(out[shared], V[shared])
         assert not np.array_equal(out, V)
     for kind in ("UNIFORM_MEAN", "MEAN", "GAUSSIAN"):
-        values, defined = curvature(V, t, kind)
+        values, defined = curvature_by_kind(V, t, kind)
         assert not defined[shared] and values[shared] == 0.0 and np.isfinite(values).all()
     assert t.summary()["bowtie_vertices"] == 1
-
-
-def test_movable_weights_pin_bowties():
-    V, F, shared, _ = _two_spheres_touching()
-    t = MeshTopology.from_triangles(len(V), F)
-    w = manifold.movable_weights(t)
-    assert w[shared] == 0.0 and w.sum() == len(V) - 1
-    clean = MeshTopology.from_triangles(*[len(icosphere(1)[0]), icosphere(1)[1]])
-    assert manifold.movable_weights(clean) is None
 
 
 def test_inconsistent_orientation_counted():
@@ -122,7 +113,7 @@ def test_orientation_does_not_change_unsigned_results():
     a, b = MeshTopology.from_triangles(len(V), F), MeshTopology.from_triangles(len(V), G)
     assert manifold.inconsistent_edge_count(b) > 0
     for kind in ("MEAN", "GAUSSIAN", "UNIFORM_MEAN"):
-        np.testing.assert_allclose(curvature(V, a, kind)[0], curvature(V, b, kind)[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(curvature_by_kind(V, a, kind)[0], curvature_by_kind(V, b, kind)[0], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(smooth(V, a, "COTAN", 3), smooth(V, b, "COTAN", 3), rtol=1e-12, atol=1e-12)
 
 
@@ -141,7 +132,7 @@ def test_coincident_vertices_make_curvature_undefined():
         values, defined = manifold.robust_curvature(V, t, kind)
         assert not defined[bad].any() and (values[bad] == 0).all() and np.isfinite(values).all()
     values, defined = manifold.robust_curvature(V, t, "UNIFORM_MEAN")  # no angles: only the usual rules
-    np.testing.assert_array_equal(defined, curvature(V, t, "UNIFORM_MEAN")[1])
+    np.testing.assert_array_equal(defined, curvature_by_kind(V, t, "UNIFORM_MEAN")[1])
     assert manifold.defect_summary(V, t)["coincident_triangles"] == 1
 
 
@@ -236,14 +227,14 @@ def test_extreme_scales_scale_correctly(method):
     V, F = icosphere(2)
     V = V * (1 + 0.05 * np.random.default_rng(5).standard_normal((len(V), 1)))
     t = MeshTopology.from_triangles(len(V), F)
-    H, _ = curvature(V, t, "MEAN")
-    K, _ = curvature(V, t, "GAUSSIAN")
-    HU, _ = curvature(V, t, "UNIFORM_MEAN")
+    H, _ = curvature_by_kind(V, t, "MEAN")
+    K, _ = curvature_by_kind(V, t, "GAUSSIAN")
+    HU, _ = curvature_by_kind(V, t, "UNIFORM_MEAN")
     S = smooth(V, t, method, 3)
     for s in (1e-7, 1e7):
-        np.testing.assert_allclose(curvature(V * s, t, "MEAN")[0], H / s, rtol=1e-9)
-        np.testing.assert_allclose(curvature(V * s, t, "GAUSSIAN")[0], K / s**2, rtol=1e-6, atol=1e-9 / s**2)
-        np.testing.assert_allclose(curvature(V * s, t, "UNIFORM_MEAN")[0], HU * s, rtol=1e-9)
+        np.testing.assert_allclose(curvature_by_kind(V * s, t, "MEAN")[0], H / s, rtol=1e-9)
+        np.testing.assert_allclose(curvature_by_kind(V * s, t, "GAUSSIAN")[0], K / s**2, rtol=1e-6, atol=1e-9 / s**2)
+        np.testing.assert_allclose(curvature_by_kind(V * s, t, "UNIFORM_MEAN")[0], HU * s, rtol=1e-9)
         np.testing.assert_allclose(smooth(V * s, t, method, 3), S * s, rtol=1e-9, atol=1e-12 * s)
         assert not manifold.coincident_vertices(V * s, t).any()
 

@@ -1,8 +1,9 @@
 """Live enhancement: cache the smoothed mesh once, then every α is one blend and one write.
 
 ``x* = x_out + α (x_in − x_out)`` with ``x_in`` and ``x_out`` fixed for the
-session, so dragging α costs O(n) numpy work and one ``foreach_set`` per
-update instead of a new smoothing run.
+session, so dragging α costs O(n) numpy work and one write per update (a ``foreach_set`` in
+Object Mode; in Edit Mode the moved BMesh vertices one by one, BMesh having no bulk write)
+instead of a new smoothing run.
 """
 
 import bmesh

@@ -30,7 +30,8 @@ from ..core.topology import MeshTopology
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
            "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute",
            "note_values_computed", "stale_values", "positions_fingerprint", "values_records",
-           "restore_values_records"]
+           "restore_values_records", "read_positions", "read_vertex_group", "forget_deleted_meshes",
+           "VALUE_ATTRIBUTES", "LAPIS_COLORS", "VALUES_POSITIONS"]
 
 
 @dataclass
@@ -214,15 +215,15 @@ _QUAD_BLOCK = 32768
 
 
 def _quads_blender_flips(positions, corner_verts, face_sizes):
-    """True when a quad may be one Blender splits along its 2-4 diagonal instead of 1-3.
+    """True when a quad may be one Blender splits along its 1-3 diagonal instead of 0-2.
 
     Blender's loop triangles split a quad ``(0,1,2,3)`` into ``(0,1,2), (0,2,3)``
     unless ``is_quad_flip_v3_first_third_fast`` finds the first-third diagonal
     outside the quad (a concave quad: then ``(0,1,3), (1,2,3)``; seen in 4.2 and 5.3).
     The test is repeated here in float64 with a margin, so any quad near the
-    decision makes the caller take Blender's own triangles: with ``a = p2 - p1``,
-    ``b = p4 - p1``, ``d = p3 - p1``, a quad may flip unless
-    ``(a × d)·(b × d) ≤ -1e-6 |a × d| |b × d|`` (p2 and p4 clearly on opposite sides of 1-3).
+    decision makes the caller take Blender's own triangles: with ``a = p1 - p0``,
+    ``b = p3 - p0``, ``d = p2 - p0``, a quad may flip unless
+    ``(a × d)·(b × d) ≤ -1e-6 |a × d| |b × d|`` (p1 and p3 clearly on opposite sides of 0-2).
 
     Every call on a quad mesh runs this (smoothing can make a quad concave), so it works on
     coordinate rows block by block and stops at the first quad that may flip: at 1M quads
@@ -235,10 +236,10 @@ def _quads_blender_flips(positions, corner_verts, face_sizes):
     X = np.ascontiguousarray(positions.T)
     for start in range(0, len(first_corner), _QUAD_BLOCK):
         c = first_corner[start:start + _QUAD_BLOCK]
-        p1, p2, p3, p4 = (np.take(X, corner_verts[c + k], axis=1) for k in range(4))  # (3,q) each
-        d = p3 - p1
-        a = p2 - p1
-        b = p4 - p1
+        p0, p1, p2, p3 = (np.take(X, corner_verts[c + k], axis=1) for k in range(4))  # (3,q) each
+        d = p2 - p0
+        a = p1 - p0
+        b = p3 - p0
         cross_a = np.empty_like(d)
         cross_b = np.empty_like(d)
         for axis in range(3):
@@ -485,8 +486,11 @@ def _read_shape_key(key, n):
 
 
 def _keys_relative_to(keys, basis):
-    """The shape keys whose positions are offsets from ``basis``, directly or through others."""
+    """The shape keys whose positions are offsets from ``basis``, directly or through others
+    (none when the keys are absolute, ``use_relative`` off: each is a whole shape of its own)."""
     dependent = []
+    if not keys.use_relative:
+        return dependent
     for key in keys.key_blocks:
         seen, parent = {key.name}, key.relative_key
         while parent is not None and parent != basis and parent.name not in seen:
@@ -514,6 +518,9 @@ def write_positions(data, positions, changed=None):
             verts = bm.verts
             for i, co in zip(index.tolist(), positions[index].tolist()):
                 verts[i].co = co
+        # update_edit_mesh does not recompute normals: without this the Edit-Mode shading and the
+        # normal-based tools (Shrink/Fatten, Extrude along normals) use the old shape's.
+        bm.normal_update()
         bmesh.update_edit_mesh(mesh, loop_triangles=True, destructive=False)
         return
     flat = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1)

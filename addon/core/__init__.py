@@ -14,7 +14,7 @@ smoothing with clamped weights), :mod:`.colormap` (value → colour),
 from .topology import MeshTopology
 from .manifold import RobustTopology
 from .curvature import (
-    curvature,
+    curvature_by_kind,
     curvedness,
     shape_index,
     gaussian_curvature,
@@ -31,7 +31,7 @@ from .quality import count_flipped_triangles
 __all__ = [
     "MeshTopology",
     "RobustTopology",
-    "curvature",
+    "curvature_by_kind",
     "curvedness",
     "shape_index",
     "gaussian_curvature",

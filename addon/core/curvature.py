@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .manifold import coincident_vertices
+from .manifold import coincident_vertices, connected_parts
 from .laplace import (
     VERTEX_SUMS,
     _laplace_beltrami_from_sums,
@@ -46,7 +46,7 @@ __all__ = [
     "wound_inward",
     "part_volumes",
     "vertex_normals",
-    "curvature",
+    "curvature_by_kind",
 ]
 
 #: Curvature kinds by their Blender enum identifiers.
@@ -202,8 +202,6 @@ def part_volumes(V, topology, area="barycentric"):
     for a part wound inward (or a cavity's wall), 0 for a part without triangles, meaningful for
     closed parts only. ``V: (n,3)``. Free after signed mean curvature, but for the parts (kept
     with the topology)."""
-    from .manifold import connected_parts
-
     V = check_finite(V, topology)
     part, count = connected_parts(topology)
     normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
@@ -262,7 +260,7 @@ def principal_curvatures(V, topology, area="voronoi"):
     return np.where(defined, H + root, 0.0), np.where(defined, H - root, 0.0), defined
 
 
-def curvature(V, topology, kind, area="barycentric", signed=False):
+def curvature_by_kind(V, topology, kind, area="barycentric", signed=False):
     """Dispatch by Blender enum ``kind`` in :data:`KINDS` (``'UNIFORM_MEAN'``: length,
     ``'MEAN'``: 1/length, ``'GAUSSIAN'``: 1/length²). ``V: (n,3)``; returns
     ``(values (n,) float64, defined (n,) bool)``."""

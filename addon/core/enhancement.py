@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from .clamped import smooth_clamped
 from .laplace import check_finite
+from .quality import FlipReference
 from .smoothing import refuse_non_finite, smooth
 
 __all__ = ["enhance", "blend", "enhance_and_repair"]
@@ -64,19 +66,17 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     those are no fold the enhancement made.
 
     Returns ``(V_out (n,3) float64, log)`` where ``log`` is a list of dicts
-    per attempted round: ``flipped_after_enhance``, ``repair_iterations``,
+    per attempted round: ``round`` (1-based), ``flipped_after_enhance``, ``repair_iterations``,
     ``flipped_after_repair`` (by the enhancement, as above), ``flipped_by_smoothing_alone``,
     ``kept`` (bool). ``clamp_weights``: the enhancement's Laplace–Beltrami smoothing clamps
-    negative cotan weights to 0 (:mod:`.clamped`).
+    negative cotan weights to 0 (:mod:`.clamped`). ``progress(r, rounds)`` is called after
+    each round ``r`` (1-based; a round discarded as unrepairable is the last one called).
     """
-    from .clamped import smooth_clamped
-    from .quality import FlipReference
-
     X = check_finite(V, topology)
     log = []
     for r in range(int(rounds)):
         Y = blend(X, smooth_clamped(X, topology, method, iterations, step, weights, clamp_weights=clamp_weights),
-                  alpha)  # = enhance(...) without clamping
+                  alpha)  # = enhance(...), the weights clamped when asked
         start = FlipReference(X, topology)  # every check of this round compares with X
         flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)

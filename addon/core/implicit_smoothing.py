@@ -115,8 +115,9 @@ class ImplicitSmoothingInfo:
         converged: every CG solve reached the tolerance.
         cg_iterations: CG iterations of each implicit step (the most of x, y, z).
         residuals: final true relative residual ``‖b − A d‖ / ‖b‖`` of each step (worst of x, y, z).
-        time: the absolute time step ``t`` used, in length² units.
-        length_scale: ``h̄`` (``'EDGE'``) or ``√area`` (``'AREA'``) of the input, length units.
+        time: the absolute time step ``t``, in length² units, of the largest connected part (each
+            part is smoothed as if alone, with its own ``t``).
+        length_scale: that part's ``h̄`` (``'EDGE'``) or ``√area`` (``'AREA'``), length units.
         free_vertices: number of vertices solved for in the last step (0 when no step ran).
         volume_preserved: the volume rescaling was applied (after every step).
         volume_before: enclosed volume of the input (``None`` when not requested).
@@ -479,7 +480,8 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     ValueError
         Non-finite coordinates, negative ``iterations``, a negative or
         non-finite ``time_step``, an unknown ``time_unit``, a tolerance not in
-        (0, 1), or ``cg_max_iterations`` < 1.
+        (0, 1), or ``cg_max_iterations`` < 1; a step that leaves a part more than
+        :data:`MAX_SPREAD_GROWTH` times as spread out (the input is not changed).
     """
     iterations = int(iterations)
     if iterations < 0:

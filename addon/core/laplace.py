@@ -1,7 +1,11 @@
 """Discrete Laplacians: uniform (graph) and Laplace–Beltrami (cotan).
 
-All positions are ``V: (n,3) float64``; results are per vertex and come with
-``defined: (n,) bool`` telling where the value means something.
+The public functions take positions ``V: (n,3) float64``; the kernels behind them (names with
+``_soa``, and those taking ``X``) take ``X: (3,n)``, one row per coordinate, so each pass runs
+over one contiguous row. Results are per vertex and come with ``defined: (n,) bool`` telling
+where the value means something: for ``L_U`` every vertex with a neighbour (boundary vertices
+too), for ``L_B`` only those off the boundary (``topology.fixed_vertices``), with a positive
+area and weight sum.
 
 Sign convention: both Laplacians point from a vertex towards the average of
 its neighbours, so on a convex surface they point *inwards* (against the
@@ -469,7 +473,8 @@ def uniform_laplacian(V, topology):
     """Uniform Laplacian ``L_U(v) = (1/N) Σ_i (x_i - x)`` over polygon-edge neighbours.
 
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
-    neighbours are undefined and get ``L = 0``.
+    neighbours are undefined and get ``L = 0`` (boundary vertices are defined here;
+    :func:`~.curvature.uniform_mean_curvature` leaves them undefined, as every curvature does).
     """
     V = check_finite(V, topology)
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.

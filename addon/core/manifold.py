@@ -40,7 +40,6 @@ __all__ = [
     "fans_per_vertex",
     "bowtie_vertices",
     "fixed_vertex_mask",
-    "movable_weights",
     "inconsistent_edges",
     "inconsistent_edge_count",
     "coincident_triangles",
@@ -150,21 +149,6 @@ def fixed_vertex_mask(topology):
     return _cached(topology, "fixed", lambda: topology.fixed_vertices | bowtie_vertices(topology))
 
 
-def movable_weights(topology, weights=None):
-    """Per-vertex step factors for the smoothers with bow-tie vertices pinned.
-
-    ``weights: (n,) float`` or None (all 1). Returns None when nothing needs
-    pinning and ``weights`` was None (so the core's fast path is kept), else an
-    (n,) float64 array, 0 on bow-tie vertices.
-    """
-    bowtie = bowtie_vertices(topology)
-    if not bowtie.any():
-        return weights
-    w = np.ones(topology.n_vertices) if weights is None else np.array(weights, dtype=np.float64)
-    w[bowtie] = 0.0
-    return w
-
-
 def inconsistent_edges(topology):
     """(e',2) int64: edges with exactly two polygons that traverse them in the same direction."""
 
@@ -245,9 +229,9 @@ def robust_curvature(V, topology, kind, area="barycentric", signed=False):
 
     Returns ``(values (n,) float64, defined (n,) bool)``; undefined values are 0.0.
     """
-    from .curvature import curvature
+    from .curvature import curvature_by_kind
 
-    values, defined = curvature(V, topology, kind, area=area, signed=signed)
+    values, defined = curvature_by_kind(V, topology, kind, area=area, signed=signed)
     bad = bowtie_vertices(topology)
     if bad.any():
         defined = defined & ~bad

@@ -3,7 +3,7 @@
 One iteration is a Jacobi step: every vertex is updated from the previous
 iteration's positions, never in place. Cotan weights are recomputed from the
 current geometry at every iteration. Boundary, non-manifold and unused
-vertices never move.
+vertices never move (``topology.fixed_vertices``; a :class:`~.manifold.RobustTopology` adds bow-ties).
 
 ``V: (n,3) float64`` positions; ``weights: (n,) float`` in [0, 1] scales
 each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
@@ -145,19 +145,14 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     Moves vertices along the surface as well as across it (the result
     depends on the triangulation); it tends to regularise triangle shapes.
     ``V: (n,3)`` (not modified); returns the smoothed ``(n,3) float64``. All vertices move at
-    once from the previous iteration's positions (Jacobi); fixed vertices (boundary,
-    non-manifold, bow-tie, unused) never move. ``weights: (n,)`` in [0, 1], optional, scales
+    once from the previous iteration's positions (Jacobi); ``topology.fixed_vertices`` never move
+    (boundary, non-manifold and unused vertices; bow-ties too with a :class:`~.manifold.RobustTopology`,
+    what the Blender layer builds). ``weights: (n,)`` in [0, 1], optional, scales
     each vertex's step (0 pins it). ``progress(i, iterations)`` is called after each iteration.
     """
 
     iterations, step = _check_parameters(iterations, step)
     return _iterate_uniform(V, topology, iterations, (step,), weights, progress, _diverged(step, iterations))
-
-
-def cotan_step_direction(X, topology):
-    """``L̄_B(v) = Σ w_i (x_i - x) / Σ w_i`` (n,3); zero where the weight sum is not positive."""
-    XT = np.ascontiguousarray(np.asarray(X, dtype=np.float64).T)
-    return cotan_direction_pull(XT, topology, Workspace()).T
 
 
 def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=None):
@@ -168,8 +163,9 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
     a vertex whose cotan weight sum is not positive does not move in that
     iteration.
     ``V: (n,3)`` (not modified); returns the smoothed ``(n,3) float64``. All vertices move at
-    once from the previous iteration's positions (Jacobi); fixed vertices (boundary,
-    non-manifold, bow-tie, unused) never move. ``weights: (n,)`` in [0, 1], optional, scales
+    once from the previous iteration's positions (Jacobi); ``topology.fixed_vertices`` never move
+    (boundary, non-manifold and unused vertices; bow-ties too with a :class:`~.manifold.RobustTopology`,
+    what the Blender layer builds). ``weights: (n,)`` in [0, 1], optional, scales
     each vertex's step (0 pins it). ``progress(i, iterations)`` is called after each iteration.
     """
 

@@ -16,9 +16,9 @@ attenuated; ``f(1/λ) = 0``. Hence ``μ = 1 / (k_PB − 1/λ)``; the defaults
 ``λ = 0.5``, ``k_PB = 0.1`` give ``μ = −1/1.9 ≈ −0.5263``.
 
 Directions, weights and boundary follow :mod:`.smoothing` exactly:
-``'UNIFORM'`` uses :func:`.laplace.uniform_laplacian` (SPEC 1.1, polygon
-edges), ``'COTAN'`` the cotan-normalised ``L̄_B`` of SPEC 2.2
-(:func:`.smoothing.cotan_step_direction`, recomputed from the current
+``'UNIFORM'`` the uniform Laplacian ``L_U`` of SPEC 1.1 (polygon edges, the
+uniform smoother's own iteration), ``'COTAN'`` the cotan-normalised ``L̄_B`` of
+SPEC 2.2 (:func:`.laplace.cotan_direction_pull`, recomputed from the current
 geometry before *every* λ and μ step). Boundary, non-manifold and unused
 vertices never move; ``weights`` in [0,1] scale both steps of a vertex
 (:func:`.smoothing.movable_weights`). Pure numpy, no bpy.

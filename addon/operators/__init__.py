@@ -1,4 +1,4 @@
-"""Blender operators, one file per operator."""
+"""Blender operators, one file per operator (Live Enhance's Stop beside it) and what they share (common)."""
 
 import bpy
 

@@ -1,4 +1,4 @@
-"""What the three operators share: choosing meshes, refusing bad input, progress, messages."""
+"""What the operators share: choosing meshes, refusing bad input, progress, messages."""
 
 import functools
 import time
@@ -292,6 +292,8 @@ def _shape_key_note(data, changes):
                 f"'{data.shape_key.name}', the one Edit Mode shows")
     if not changes:
         return "has shape keys: Lapis used the basis shape"
+    if not data.mesh.shape_keys.use_relative:
+        return "has absolute shape keys: Lapis used and changed the basis shape (the first key) only"
     return "has shape keys: Lapis used and changed the basis shape, and moved the keys relative to it with it"
 
 

@@ -170,7 +170,7 @@ def flip_advice(flipped, repair_hint=True):
 
 
 class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
-    """Smooth the mesh with a Laplacian: uniform or Laplace-Beltrami (Edit Mode: selected vertices)"""
+    """Smooth the mesh with a Laplacian: uniform, Laplace-Beltrami, Taubin or implicit (Edit Mode: selected vertices)"""
 
     bl_idname = "mesh.lapis_smooth"
     bl_label = "Lapis Smooth"
