@@ -25,11 +25,43 @@ def test_nesting_restores_mmap_once_and_keeps_the_freed_heap(monkeypatch):
             assert memory._depth == 2
         assert len(calls) == 2
     assert memory._depth == 0
-    # Big blocks are mmap'ed again; the heap is not trimmed: the next call reuses it.
+    # Blocks above 32 MB are mmap'ed again; the heap is not trimmed: the next call reuses it.
     assert calls == [(memory._M_MMAP_THRESHOLD, memory._LARGE), (memory._M_TRIM_THRESHOLD, memory._LARGE),
-                     (memory._M_MMAP_THRESHOLD, memory._DEFAULT_MMAP_THRESHOLD)]
+                     (memory._M_MMAP_THRESHOLD, memory._LEFT_MMAP_THRESHOLD)]
     memory.return_freed_memory()
-    assert calls[3:] == [(memory._M_TRIM_THRESHOLD, memory._DEFAULT_TRIM_THRESHOLD), ("trim", 0)]
+    assert calls[3:] == [(memory._M_TRIM_THRESHOLD, memory._LEFT_TRIM_THRESHOLD), ("trim", 0)]
+
+
+def test_after_leaving_mid_sized_blocks_still_come_from_the_heap():
+    """glibc stops adjusting its mmap threshold once it is set: left at its 128 KB default, every
+    later block above it (4 MB numpy temporaries of Blender or another add-on) was an mmap, 4x
+    slower to fill. A 4 MB block freed and asked for again must come back from the heap."""
+    import ctypes
+
+    if memory._glibc is None:
+        pytest.skip("glibc only")
+    libc = ctypes.CDLL("libc.so.6")
+    if not hasattr(libc, "mallinfo2"):
+        pytest.skip("glibc < 2.33: no mallinfo2")
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                                                          "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    libc.mallinfo2.restype = MallInfo2
+    libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+    libc.free.argtypes = [ctypes.c_void_p]
+    with reuse_freed_memory():
+        np.ones(1 << 20).sum()
+    memory.return_freed_memory()
+    size = 4 << 20
+    libc.free(libc.malloc(size))
+    mapped = libc.mallinfo2().hblks
+    block = libc.malloc(size)
+    try:
+        assert libc.mallinfo2().hblks == mapped
+    finally:
+        libc.free(block)
 
 
 def test_restored_after_an_exception():

@@ -8,7 +8,7 @@ million vertices the kernels make hundreds of such temporaries. Inside
 :func:`reuse_freed_memory` big blocks come from the heap and freed ones stay there for
 the next temporary.
 
-On leaving, new big blocks are ``mmap``'ed again, but the freed heap is *kept* for the next
+On leaving, blocks above 32 MB are ``mmap``'ed again, but the freed heap is *kept* for the next
 call until :func:`return_freed_memory` gives it back to the system (meanwhile glibc does not
 trim the heap on its own either, for anyone's frees). Returning it after every call made the
 next one fault its pages in again, and on this VM that was not only slow but erratic: numpy
@@ -34,9 +34,13 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 # Heap blocks of any size a mesh needs; large enough that nothing numpy allocates is mmap'ed.
 _LARGE = 1 << 30
-# glibc's documented defaults.
-_DEFAULT_MMAP_THRESHOLD = 128 * 1024
-_DEFAULT_TRIM_THRESHOLD = 128 * 1024
+# What to leave behind. Setting either threshold switches glibc's own adjustment off for the rest of
+# the process (``man mallopt``), so its defaults (128 KB, growing with the blocks freed) cannot come
+# back: 128 KB fixed made every numpy temporary above it an mmap, 4 MB ones 4x slower for everyone in
+# the process. These are where glibc's adjustment ends for a process that frees big blocks (its
+# DEFAULT_MMAP_THRESHOLD_MAX on 64-bit, and the trim threshold it sets beside it, twice that).
+_LEFT_MMAP_THRESHOLD = 32 * 1024 * 1024
+_LEFT_TRIM_THRESHOLD = 2 * _LEFT_MMAP_THRESHOLD
 
 _lock = threading.Lock()
 _depth = 0
@@ -84,13 +88,14 @@ def reuse_freed_memory():
         with _lock:
             _depth -= 1
             if _depth == 0:
-                mallopt(_M_MMAP_THRESHOLD, _DEFAULT_MMAP_THRESHOLD)
+                mallopt(_M_MMAP_THRESHOLD, _LEFT_MMAP_THRESHOLD)
                 # _M_TRIM_THRESHOLD stays large: the freed heap is kept (see the module's doc).
 
 
 def return_freed_memory():
     """Give the heap's free pages back to the system (``malloc_trim``) and let glibc trim it
-    again as usual; a no-op inside :func:`reuse_freed_memory`, and off glibc.
+    again (above 64 MB free at its top, where its own adjustment would have ended); a no-op inside
+    :func:`reuse_freed_memory`, and off glibc.
 
     Arrays made inside :func:`reuse_freed_memory` live on the heap, and freeing them returns
     their pages only to the heap: measured here, 0.65 GB of a 1M-vertex mesh's kept
@@ -101,5 +106,5 @@ def return_freed_memory():
     mallopt, malloc_trim = _glibc
     with _lock:
         if _depth == 0:
-            mallopt(_M_TRIM_THRESHOLD, _DEFAULT_TRIM_THRESHOLD)
+            mallopt(_M_TRIM_THRESHOLD, _LEFT_TRIM_THRESHOLD)
             malloc_trim(0)
