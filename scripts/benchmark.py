@@ -671,6 +671,11 @@ def main(argv=None):
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--size", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--outdir", help=argparse.SUPPRESS)
+    bpy = sys.modules.get("bpy")
+    if argv is None and bpy is not None and getattr(bpy.app, "binary_path", ""):
+        # Inside a Blender binary sys.executable is its bundled Python, without bpy: no worker starts.
+        parser.exit(2, "benchmark.py: run it with a Python that has the bpy module (bash scripts/benchmark.sh, "
+                       "or python scripts/benchmark.py), not inside blender --python\n")
     args = parser.parse_args(argv)
     if args.repeat is None:
         args.repeat = 1 if args.quick else 3

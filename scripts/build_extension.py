@@ -21,6 +21,7 @@ import zipfile
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MANIFEST = os.path.join(REPO_ROOT, "blender_manifest.toml")
 PACKAGE = os.path.join(REPO_ROOT, "addon")
+LICENSE = os.path.join(REPO_ROOT, "LICENSE")
 
 
 def _bundled_extension_tool():
@@ -42,9 +43,10 @@ def _not_python(folder, names):
 
 
 def stage(directory, package=PACKAGE):
-    """Copy the package's modules and the manifest into ``directory`` (the zip's root)."""
+    """Copy the package's modules, the manifest and the licence into ``directory`` (the zip's root)."""
     shutil.copytree(package, directory, dirs_exist_ok=True, ignore=_not_python)
     shutil.copy2(MANIFEST, os.path.join(directory, "blender_manifest.toml"))
+    shutil.copy2(LICENSE, os.path.join(directory, "LICENSE"))  # (GPL-3.0 §4: the licence goes with the program)
 
 
 def build(output_dir):
@@ -80,8 +82,14 @@ def build(output_dir):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output-dir", default=os.path.join(REPO_ROOT, "dist"))
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_own_arguments() if argv is None else argv)
     print(build(args.output_dir))
+
+
+def _own_arguments():
+    """The script's arguments: after ``--`` when there is one (``blender --background --python
+    build_extension.py -- --output-dir dist``: what comes before it is Blender's), else all."""
+    return sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
 
 
 if __name__ == "__main__":

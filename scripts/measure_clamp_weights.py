@@ -38,7 +38,8 @@ def main(paths):
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
+    # (after "--" when there is one: blender --background --python measure_clamp_weights.py -- FILES)
+    args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     if "-h" in args or "--help" in args:
         print(__doc__.strip())
         sys.exit(0)

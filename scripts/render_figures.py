@@ -23,10 +23,12 @@ and on the operators' results) go to ``docs/figures/measurements.json``;
 ``docs/figures/README_snippet.md`` lists every image with its parameters.
 """
 
+import atexit
 import json
 import math
 import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -55,6 +57,7 @@ if REPO_ROOT not in sys.path:
 OUT = os.path.join(REPO_ROOT, "docs", "figures")
 DATA = os.path.join(REPO_ROOT, "data")
 TMP = tempfile.mkdtemp(prefix="lapis_figures_")
+atexit.register(shutil.rmtree, TMP, ignore_errors=True)
 
 QUICK = "--quick" in ARGS
 
@@ -111,7 +114,8 @@ def setup_render():
     sc.view_settings.view_transform = "Standard"
     sc.view_settings.look = "None"
     world = bpy.data.worlds.get("LapisWorld") or bpy.data.worlds.new("LapisWorld")
-    world.use_nodes = True
+    if bpy.app.version < (5, 0):  # (5.0 gives every new world and material its nodes; use_nodes is deprecated)
+        world.use_nodes = True
     bg = world.node_tree.nodes.get("Background")
     bg.inputs["Color"].default_value = (0.85, 0.87, 0.9, 1.0)
     bg.inputs["Strength"].default_value = 0.45
@@ -220,7 +224,8 @@ LIGHT_POWER = float(os.environ.get("LAPIS_LIGHT", "15"))
 
 def material(use_colors, wire=False, base=CLAY):
     mat = bpy.data.materials.new("LapisMat")
-    mat.use_nodes = True
+    if bpy.app.version < (5, 0):
+        mat.use_nodes = True
     nt = mat.node_tree
     bsdf = nt.nodes.get("Principled BSDF")
     bsdf.inputs["Roughness"].default_value = 0.55
@@ -1331,8 +1336,6 @@ def _live_benchmark(args):
 @figure("x7")
 def x7():
     """Batch at scale: data/*.obj plus one broken file, --jobs 2; the summary table."""
-    import shutil
-
     folder = tempfile.mkdtemp(prefix="lapis_batch_")
     with open(os.path.join(folder, "broken.obj"), "w") as fh:
         fh.write("this is not a mesh\n")

@@ -13,12 +13,7 @@ REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def main():
-    own = sys.argv[:sys.argv.index("--")] if "--" in sys.argv else sys.argv
-    if "-h" in own or "--help" in own:
-        print(__doc__.strip())
-        print("\nARGS go to pytest (e.g. -k smooth). With the bpy module instead of a Blender binary: "
-              "bash scripts/test.sh")
-        sys.exit(0)
+    # (Blender answers -h before it runs any script; "-- -h" is pytest's help.)
     args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
     site = os.path.join(REPO_ROOT, ".venv", "blender-site-%d.%d" % sys.version_info[:2])
     sys.path.insert(0, site)

@@ -413,12 +413,54 @@ def test_quad_flip_test_block_by_block_matches_the_whole_array_one(monkeypatch, 
         assert mesh_io._quads_blender_flips(bent, corner_verts, sizes)
 
 
-def test_fandisk_quads_all_operators(scene):
+def _blender_triangulated_topology(obj):
+    """The core's topology of ``obj``'s polygons with Blender's own loop triangles (read here,
+    not through Lapis' mesh_io): what every operator's result on a quad mesh must match."""
+    from addon.core import MeshTopology
+
+    me = obj.data
+    me.calc_loop_triangles()
+    corners = np.empty(len(me.loops), dtype=np.int64)
+    me.loops.foreach_get("vertex_index", corners)
+    sizes = np.empty(len(me.polygons), dtype=np.int64)
+    me.polygons.foreach_get("loop_total", sizes)
+    triangles = np.empty(3 * len(me.loop_triangles), dtype=np.int64)
+    me.loop_triangles.foreach_get("vertices", triangles)
+    faces = np.empty(len(me.loop_triangles), dtype=np.int64)
+    me.loop_triangles.foreach_get("polygon_index", faces)
+    return MeshTopology(len(me.vertices), corners, sizes, triangles=triangles.reshape(-1, 3), triangle_face=faces)
+
+
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_fandisk_quads_every_operator_matches_the_core(scene, op, props):
+    """A quad mesh with sharp features through each operator: finite, and the core's numbers on
+    Blender's triangulation (polygon edges for the uniform Laplacian, loop triangles for the rest)."""
     from blender_fixtures import import_mesh
 
+    from addon.core import curvature_by_kind, enhance
+    from addon.core.clamped import smooth_clamped
+
     obj = import_mesh("fandisk_quads.obj")
-    for op, props in OPERATORS:
-        _run_all_finite(obj, op, props)
+    t = _blender_triangulated_topology(obj)
+    before, after = _run_all_finite(obj, op, props)
+    size = np.abs(before).max()
+    if op == "lapis_curvature":
+        area = props.get("area", "BARYCENTRIC").lower()
+        expected, defined = curvature_by_kind(before, t, props["kind"], area=area, signed=props.get("signed", False))
+        assert defined.sum() > 0.9 * len(before)
+        np.testing.assert_allclose(_values(obj, props), expected, rtol=2e-5, atol=2e-5 * np.abs(expected).max())
+        return
+    method, clamp = props["method"], props.get("clamp_weights", False)
+    if op == "lapis_smooth":
+        expected = smooth_clamped(before, t, method, 10, 0.5, clamp_weights=clamp)
+    elif clamp:
+        from addon.core.enhancement import blend
+
+        expected = blend(before, smooth_clamped(before, t, method, 10, 0.5, clamp_weights=True), 2.0)
+    else:
+        expected = enhance(before, t, method, 10, 2.0)
+    assert np.abs(after - before).max() > 1e-4 * size
+    np.testing.assert_allclose(after, expected, rtol=0, atol=1e-6 * size)
 
 
 # -- NaN / inf, extreme scales, enormous parameters -----------------------------------------------------

@@ -71,4 +71,5 @@ def test_only_the_package_modules_are_staged(tmp_path):
     out = tmp_path / "stage"
     build_extension.stage(str(out), package=str(package))
     staged = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
-    assert staged == ["__init__.py", "blender_manifest.toml", "core/__init__.py", "core/curvature.py"]
+    assert staged == ["LICENSE", "__init__.py", "blender_manifest.toml", "core/__init__.py", "core/curvature.py"]
+    assert "GNU GENERAL PUBLIC LICENSE" in (out / "LICENSE").read_text()
