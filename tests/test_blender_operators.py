@@ -474,3 +474,94 @@ def test_edit_mode_leaves_hidden_vertices_alone_even_if_flagged_selected(scene, 
     np.testing.assert_array_equal(after[hidden], before[hidden])  # as Blender's own smoothing does
     assert (after[~hidden] != before[~hidden]).any(axis=1).mean() > 0.9
     assert refused == ([] if copies else ["Hidden"])
+
+
+def _half_selected_symmetric_sphere(use_mirror_x):
+    """A UV sphere (symmetric about x = 0) in Edit Mode with the vertices at x > 0.01 selected;
+    returns (object, positions, selected, partner of each vertex or -1)."""
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16)
+    obj = bpy.context.active_object
+    obj.data.use_mirror_x = use_mirror_x
+    V = positions(obj)
+    V[:, 1] *= 1 + 0.3 * np.sin(3 * V[:, 2]) ** 2  # not a sphere: smoothing moves every vertex its own way
+    obj.data.vertices.foreach_set("co", V.astype(np.float32).reshape(-1))
+    obj.data.update()
+    V = positions(obj)
+    image = V * (-1, 1, 1)
+    d = np.linalg.norm(V[None] - image[:, None], axis=2)
+    partner = np.where(d.min(axis=1) <= 2e-5, d.argmin(axis=1), -1)
+    partner[partner == np.arange(len(V))] = -1
+    selected = V[:, 0] > 0.01
+    _edit_select(obj, selected)
+    return obj, V, selected, partner
+
+
+@pytest.mark.parametrize("op, props", [
+    ("lapis_smooth", {"method": "UNIFORM", "iterations": 5}),
+    ("lapis_smooth", {"method": "COTAN"}),
+    ("lapis_smooth", {"method": "TAUBIN"}),
+    ("lapis_enhance", {"method": "COTAN"}),
+    ("lapis_enhance_repair", {}),
+])
+def test_mesh_symmetry_x_moves_the_mirror_partners_as_blender_does(scene, capfd, op, props):
+    """Blender's Smooth Vertices with Mesh Symmetry X puts each selected vertex's unselected mirror
+    partner at its mirror image; so do Lapis' Edit-Mode operators."""
+    obj, V, selected, partner = _half_selected_symmetric_sphere(True)
+    followers = selected & (partner >= 0)
+    assert followers.sum() > 100
+    capfd.readouterr()
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+    assert f"X Mirror: {followers.sum():,} unselected vertices followed" in capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")
+    after = positions(obj)
+    sources = np.flatnonzero(followers)
+    assert np.abs(after[sources] - V[sources]).max() > 1e-3
+    np.testing.assert_array_equal(after[partner[sources]], after[sources] * (-1, 1, 1))
+    others = ~selected & ~np.isin(np.arange(len(V)), partner[sources])
+    np.testing.assert_array_equal(after[others], V[others])
+
+
+def test_without_mesh_symmetry_only_the_selection_moves(scene, capfd):
+    obj, V, selected, partner = _half_selected_symmetric_sphere(False)
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM") == {"FINISHED"}
+    assert "X Mirror" not in capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(positions(obj)[~selected], V[~selected])
+
+
+def test_live_enhancement_mirrors_each_alpha_and_restores_exactly(scene):
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+
+    obj, V, selected, partner = _half_selected_symmetric_sphere(True)
+    data = read_mesh(obj)
+    weights = selected.astype(float)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5, weights)])
+    sources = np.flatnonzero(selected & (partner >= 0))
+    for alpha in (1.5, 3.0):
+        session.apply(alpha)
+        obj.update_from_editmode()
+        after = positions(obj)
+        expected = enhance(V, data.topology, "COTAN", 10, alpha, weights=weights).astype(np.float32)
+        np.testing.assert_array_equal(after[sources], expected[sources])
+        np.testing.assert_array_equal(after[partner[sources]], after[sources] * (-1, 1, 1))
+    session.restore()
+    obj.update_from_editmode()
+    np.testing.assert_array_equal(positions(obj), V.astype(np.float32))
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def test_the_mirror_partners_are_those_blender_moves(scene):
+    """Independent check of the pairing: Blender's own Smooth Vertices moves the same unselected
+    vertices, to the mirror images of the same selected ones."""
+    from addon.blender.mesh_io import read_mesh, x_mirror_pairs
+
+    obj, V, selected, _ = _half_selected_symmetric_sphere(True)
+    sources, targets = x_mirror_pairs(read_mesh(obj))
+    assert bpy.ops.mesh.vertices_smooth(factor=0.5, repeat=3) == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    after = positions(obj)
+    moved = np.flatnonzero(~selected & (after != V).any(axis=1))
+    np.testing.assert_array_equal(np.sort(targets), moved)
+    np.testing.assert_array_equal(after[targets], after[sources] * (-1, 1, 1))

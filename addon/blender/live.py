@@ -10,7 +10,7 @@ import bmesh
 import numpy as np
 
 from ..core.enhancement import blend
-from .mesh_io import write_positions
+from .mesh_io import mirrored, write_positions, x_mirror_pairs
 
 __all__ = ["LiveEnhancement", "MeshChanged"]
 
@@ -54,8 +54,13 @@ class LiveEnhancement:
     def __init__(self, targets, smoothed):
         self.targets = list(targets)
         self.smoothed = list(smoothed)
-        # Only vertices that smoothing moved can change: Edit-Mode writes touch just those.
+        # Only vertices that smoothing moved can change (and their X Mirror partners): Edit-Mode
+        # writes touch just those.
         self.moved = [(s != d.positions).any(axis=1) for d, s in zip(self.targets, self.smoothed)]
+        for data, moved in zip(self.targets, self.moved):
+            pairs = x_mirror_pairs(data)
+            if pairs is not None:
+                moved[pairs[1]] = True
         self.counts = [_element_counts(d) for d in self.targets]
         rng = np.random.default_rng(0)
         self.checked = [np.sort(rng.choice(d.n_vertices, min(d.n_vertices, CHECKED_VERTICES), replace=False))
@@ -68,8 +73,9 @@ class LiveEnhancement:
         self.expected = [np.asarray(P[i], dtype=np.float32) for P, i in zip(positions, self.checked)]
 
     def positions(self, alpha):
-        """Blended positions per target for ``alpha`` (ValueError if they would overflow)."""
-        return [blend(d.positions, s, alpha) for d, s in zip(self.targets, self.smoothed)]
+        """Blended positions per target for ``alpha`` (ValueError if they would overflow), the
+        X Mirror partners of the selected vertices following them (Edit Mode)."""
+        return [mirrored(d, blend(d.positions, s, alpha)) for d, s in zip(self.targets, self.smoothed)]
 
     def follow_modes(self):
         """Write where each mesh is now: Tab during the session moves it between its edit mesh and

@@ -25,13 +25,14 @@ import numpy as np
 from ..core.fans import forget_fans
 from ..core.manifold import RobustTopology
 from ..core.memory import return_freed_memory
+from ..core.symmetry import mirror_partners
 from ..core.topology import MeshTopology
 
 __all__ = ["MeshData", "forget_topologies", "read_mesh", "read_point_attributes", "trim_kept_topologies",
            "write_positions", "write_point_values", "write_point_colors", "remove_point_attribute",
            "note_values_computed", "stale_values", "positions_fingerprint", "values_records",
            "restore_values_records", "read_positions", "read_vertex_group", "forget_deleted_meshes",
-           "VALUE_ATTRIBUTES", "LAPIS_COLORS", "VALUES_POSITIONS"]
+           "VALUE_ATTRIBUTES", "LAPIS_COLORS", "VALUES_POSITIONS", "x_mirror_pairs", "mirrored"]
 
 
 @dataclass
@@ -58,6 +59,11 @@ class MeshData:
     #: ``positions`` as read, (n,3) float32 (None for an evaluated mesh or a shape key): what
     #: :func:`note_values_computed` fingerprints without converting back (5 vs 14 ms at 1M).
     stored_positions: np.ndarray = None
+    #: Edit Mode: the vertex selection as read (``selected`` may be narrowed later, to the
+    #: vertices a mask lets move), which X Mirror pairs by.
+    selected_as_read: np.ndarray = None
+    #: :func:`x_mirror_pairs`, once asked.
+    mirror_pairs: tuple = None
     #: :func:`positions_fingerprint` of the positions read, once asked for.
     fingerprint: str = None
 
@@ -410,14 +416,16 @@ def read_mesh(obj, depsgraph=None):
             positions = stored.astype(np.float64) if shape_key is None else _read_shape_key(shape_key, n)
             topology = _topology(source, n, positions, obj.name, key=mesh.as_pointer())
             selected = _read_selection(source, n)
-        return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key, stored_positions=stored)
+        return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key, stored_positions=stored,
+                        selected_as_read=selected)
     else:
         stored = _stored_positions(mesh)
         positions = stored.astype(np.float64)
         topology = _topology(mesh, n, positions, obj.name)
         selected = np.ones(n, dtype=bool)
         return MeshData(obj, mesh, positions, topology, selected, edit_mode, stored_positions=stored)
-    return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=True)
+    return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=True,
+                    selected_as_read=selected if edit_mode else None)
 
 
 #: Mesh custom property: per Lapis value attribute, the fingerprint of the positions it was
@@ -499,6 +507,37 @@ def _keys_relative_to(keys, basis):
         if key != basis and parent == basis:
             dependent.append(key)
     return dependent
+
+
+def x_mirror_pairs(data):
+    """``(sources, targets)``, (k,) int64 each, of Mesh Symmetry X (``Mesh.use_mirror_x``) in Edit
+    Mode, as Blender's own Smooth Vertices applies it: each selected vertex and the unselected
+    vertex at its mirror image ``(-x, y, z)`` (:func:`~..core.symmetry.mirror_partners`, at the
+    positions read; hidden ones too, as in Blender). None outside Edit Mode or with X off.
+    Topology Mirror is not followed: partners are found by position only."""
+    if not data.edit_mode or data.selected_as_read is None or not getattr(data.mesh, "use_mirror_x", False):
+        return None
+    if data.mirror_pairs is None:
+        selected = data.selected_as_read
+        sources = np.flatnonzero(selected)
+        partners = mirror_partners(data.positions, sources, axis=0)
+        keep = partners >= 0
+        keep[keep] = ~selected[partners[keep]]
+        data.mirror_pairs = (sources[keep], partners[keep])
+    return data.mirror_pairs
+
+
+def mirrored(data, positions):
+    """``positions: (n,3)`` with :func:`x_mirror_pairs`' targets at the mirror images of their
+    sources' positions (a copy), or ``positions`` itself when nothing follows."""
+    pairs = x_mirror_pairs(data)
+    if pairs is None or not len(pairs[0]):
+        return positions
+    sources, targets = pairs
+    out = np.array(positions, dtype=np.float64, copy=True)
+    out[targets] = out[sources]
+    out[targets, 0] *= -1.0
+    return out
 
 
 def write_positions(data, positions, changed=None):

@@ -8,7 +8,10 @@ gathering), :mod:`.laplace`
 :mod:`.enhancement`, :mod:`.quality` (flipped triangles), :mod:`.manifold`
 (bow-ties, orientation, coincident vertices), :mod:`.clamped` (cotan
 smoothing with clamped weights), :mod:`.colormap` (value → colour),
-:mod:`.value_export`, :mod:`.primitives` (shapes with analytic curvature).
+:mod:`.value_export`, :mod:`.symmetry` (mirror partners, for Mesh Symmetry X),
+:mod:`.primitives` (shapes with analytic curvature); and two helpers of the
+kernels: :mod:`.parallel` (threads over parts of an array) and :mod:`.memory`
+(reusing freed memory).
 """
 
 from .topology import MeshTopology

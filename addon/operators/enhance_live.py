@@ -17,7 +17,7 @@ from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, 
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, reusing_memory, typed
 from .curvature import ShownCurvature, recompute_shown_curvature
-from .smooth import flip_advice, smooth_targets, stale_values_note, write_all
+from .smooth import flip_advice, mirror_note, smooth_targets, stale_values_note, write_all
 
 #: The running session (one at a time), so the panel can show it and ask it to stop.
 _session = {"operator": None}
@@ -94,7 +94,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             recompute_shown_curvature(context, session.targets, results)
             current = (context.scene.lapis.legend_attribute,)
         self.report({"WARNING"} if flipped else {"INFO"},
-                    f"Enhanced {describe(session.targets, selection=True)} (alpha {alpha:g})" + flip_advice(flipped)
+                    f"Enhanced {describe(session.targets, selection=True)} (alpha {alpha:g})"
+                    + mirror_note(session.targets) + flip_advice(flipped)
                     + stale_values_note(context, session.targets, current))
         return {"FINISHED"}
 

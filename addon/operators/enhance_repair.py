@@ -7,7 +7,7 @@ from ..core.enhancement import enhance_and_repair
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
-from .smooth import draw_vertex_group, stale_values_note, vertex_weights, write_all
+from .smooth import draw_vertex_group, mirror_note, stale_values_note, vertex_weights, write_all
 
 
 class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
@@ -74,7 +74,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             return {"CANCELLED"}
         message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                    f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
-        message += stale_values_note(context, targets)
+        message += mirror_note(targets) + stale_values_note(context, targets)
         if stops:
             self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops)
                         + ". Try a smaller alpha or more repair iterations")

@@ -4,7 +4,7 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty
 
-from ..blender.mesh_io import VALUE_ATTRIBUTES, read_vertex_group, write_positions
+from ..blender.mesh_io import VALUE_ATTRIBUTES, mirrored, read_vertex_group, write_positions, x_mirror_pairs
 from ..core.quality import count_flipped_triangles
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
@@ -91,7 +91,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     """Write every result once, or nothing if any would not fit Blender's float32 positions
     (``advice`` says what to change then). ``changed``: per target, the (n,) bool vertices to
     write, when the mesh no longer holds the positions read (a live session's last α); else
-    those whose result differs from them.
+    those whose result differs from them. In Edit Mode with Mesh Symmetry X the selected
+    vertices' mirror partners follow (:func:`~..blender.mesh_io.mirrored`).
 
     Returns the number of flipped triangles, or None when refused.
     """
@@ -104,6 +105,7 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     flipped = 0
     for k, (data, after) in enumerate(zip(targets, results)):
         before = data.positions
+        after = mirrored(data, after)
         differs = after != before
         moved = differs[:, 0] | differs[:, 1] | differs[:, 2]  # (any(axis=1): slow)
         write_positions(data, after, changed=moved if changed is None else changed[k])
@@ -134,6 +136,19 @@ def unmoved_note(targets, fixed_note):
     if fixed_note or any(d.moved for d in targets):
         return ""
     return "; nothing moved with these settings"
+
+
+def mirror_note(targets):
+    """After :func:`write_all`: how many unselected vertices followed their selected partners
+    under Mesh Symmetry X (Edit Mode), else ""."""
+    pairs = [x_mirror_pairs(d) for d in targets]
+    count = sum(len(p[1]) for p in pairs if p is not None)
+    if not any(p is not None for p in pairs):
+        return ""
+    note = f"; X Mirror: {count:,} unselected {'vertex' if count == 1 else 'vertices'} followed"
+    if any(p is not None and d.mesh.use_mirror_topology for d, p in zip(targets, pairs)):
+        note += " (found by position: Topology Mirror is not followed)"
+    return note
 
 
 def fixed_advice(targets):
@@ -257,6 +272,6 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         self.report(level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                            f"({METHOD_LABEL[self.method]}{clamp}, "
                            f"{plural(self.iterations, 'step' if self.method == 'IMPLICIT' else 'iteration')})"
-                    + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck
+                    + mirror_note(targets) + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck
                     + unmoved_note(targets, stuck) + stale_values_note(context, targets))
         return {"FINISHED"}

@@ -1,0 +1,61 @@
+"""addon.core.symmetry: mirror partners by position, against a brute-force nearest-neighbour search."""
+
+import numpy as np
+import pytest
+
+from addon.core.primitives import icosphere
+from addon.core.symmetry import MIRROR_TOLERANCE, mirror_partners
+
+
+def brute_force(V, sources, axis, tolerance):
+    images = V[sources].copy()
+    images[:, axis] *= -1
+    d = np.linalg.norm(V[None, :, :] - images[:, None, :], axis=2)  # (k, n)
+    nearest = np.argmin(d, axis=1)  # (ties: lowest index, as argmin)
+    ok = (d[np.arange(len(sources)), nearest] <= tolerance) & (nearest != sources)
+    return np.where(ok, nearest, -1)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_partners_of_a_symmetric_sphere_with_noise_below_the_tolerance(axis):
+    V, _ = icosphere(3)
+    rng = np.random.default_rng(axis)
+    V = V + rng.uniform(-0.4, 0.4, V.shape) * MIRROR_TOLERANCE / np.sqrt(3)
+    sources = np.arange(len(V))
+    partners = mirror_partners(V, sources, axis)
+    np.testing.assert_array_equal(partners, brute_force(V, sources, axis, MIRROR_TOLERANCE))
+    on_plane = np.abs(V[:, axis]) < 0.5 * MIRROR_TOLERANCE
+    assert (partners[on_plane] == -1).all()  # (a vertex on the plane is its own image)
+    paired = partners >= 0
+    assert paired.sum() == len(V) - on_plane.sum()
+    np.testing.assert_array_equal(partners[partners[paired]], sources[paired])  # partners of partners
+
+
+def test_no_partner_beyond_the_tolerance_and_the_nearest_among_several():
+    V = np.array([[1.0, 0, 0], [-1.0, 0, 0], [-1.0 - 3e-5, 0, 0], [2.0, 5, 5], [-2.0, 5, 5 + 1e-5],
+                  [-2.0, 5, 5 - 5e-6], [0.0, 1, 1], [7.0, 7, 7]])
+    sources = np.array([0, 3, 6, 7])
+    np.testing.assert_array_equal(mirror_partners(V, sources), [1, 5, -1, -1])
+    np.testing.assert_array_equal(mirror_partners(V, sources), brute_force(V, sources, 0, MIRROR_TOLERANCE))
+
+
+def test_random_clouds_and_scales_match_brute_force():
+    rng = np.random.default_rng(7)
+    tolerance = 3e-5
+    for scale in (1e-3, 1.0, 1e4):
+        half = rng.uniform(0.1, 1.0, (3000, 3)) * scale
+        # Images up to 1.2 tolerances away: inside and beyond, across the search grid's cell faces.
+        noise = rng.normal(size=half.shape)
+        noise *= rng.uniform(0, 1.2 * tolerance, (len(half), 1)) / np.linalg.norm(noise, axis=1, keepdims=True)
+        V = np.concatenate((half, half * (-1, 1, 1) + noise, rng.uniform(-1, 1, (50, 3)) * scale))
+        sources = rng.choice(len(V), 2000, replace=False)
+        partners = mirror_partners(V, sources, 0, tolerance)
+        np.testing.assert_array_equal(partners, brute_force(V, sources, 0, tolerance))
+        assert 0.3 * len(sources) < (partners >= 0).sum() < len(sources)
+
+
+def test_empty_inputs():
+    assert len(mirror_partners(np.zeros((0, 3)), [])) == 0
+    np.testing.assert_array_equal(mirror_partners(np.zeros((0, 3)), np.zeros(0, int)), [])
+    np.testing.assert_array_equal(mirror_partners(np.ones((3, 3)), []), [])
+    np.testing.assert_array_equal(mirror_partners(np.zeros((1, 3)), [0]), [-1])
