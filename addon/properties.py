@@ -76,7 +76,9 @@ def time_step_property():
 
 
 def range_mode_property():
-    return EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE")
+    return EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE",
+                        description="The values the colour map spans: a percentile range of them (the exercise's "
+                                    "5 %-95 %), or Min and Max as typed")
 
 
 def percentile_property():
@@ -126,7 +128,8 @@ class LapisSettings(bpy.types.PropertyGroup):
                                 description="Implicit smoothing: how many steps of Time Step (each a linear "
                                             "solve, seconds at a million vertices)")
     preserve_volume: preserve_volume_property()
-    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
+    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM",
+                                   description="The Laplacian of Taubin's two steps")
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",
                          description="Live Enhance and Enhance and Repair: the smoothing they enhance against")
     rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,

@@ -303,7 +303,9 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
     bl_idname = "mesh.lapis_curvature"
     bl_label = "Lapis Curvature"
 
-    kind: EnumProperty(name="Kind", items=KIND_ITEMS, default="MEAN")
+    kind: EnumProperty(name="Kind", items=KIND_ITEMS, default="MEAN",
+                       description="Which curvature: uniform mean H_U (a length), Laplace-Beltrami mean H "
+                                   "(1/length) or Gaussian K (1/length²), stored per vertex under its own name")
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,

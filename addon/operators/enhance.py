@@ -17,7 +17,8 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     bl_idname = "mesh.lapis_enhance"
     bl_label = "Lapis Enhance"
 
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",
+                         description="The smoothing the mesh is enhanced against (x* = x_out + alpha (x_in - x_out))")
     clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     alpha: alpha_property()

@@ -55,7 +55,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
     bl_idname = "mesh.lapis_enhance_live"
     bl_label = "Lapis Live Enhance"
 
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",
+                         description="The smoothing the mesh is enhanced against (x* = x_out + alpha (x_in - x_out))")
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()

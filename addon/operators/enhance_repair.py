@@ -18,7 +18,8 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
 
     rounds: IntProperty(name="Rounds", default=2, min=1, soft_max=10, max=100,
                         description="How many times to enhance and repair")
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="COTAN",
+                         description="The smoothing the mesh is enhanced against (x* = x_out + alpha (x_in - x_out))")
     iterations: iterations_property()
     alpha: alpha_property()
     step: step_property()

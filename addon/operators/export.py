@@ -30,7 +30,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
 
     filename_ext = ".csv"
     filter_glob: StringProperty(default="*.csv;*.npy", options={"HIDDEN"})
-    file_format: EnumProperty(name="Format", items=(
+    file_format: EnumProperty(name="Format", description="How the values are written", items=(
         ("CSV", "CSV", "One table: vertex, x, y, z and one column per value"),
         ("NPY", "NPY", "One NumPy array per value: <name>.<value>.npy, plus <name>.positions.npy"),
     ), default="CSV")

@@ -190,13 +190,16 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     bl_idname = "mesh.lapis_smooth"
     bl_label = "Lapis Smooth"
 
-    method: EnumProperty(name="Method", items=SMOOTH_METHOD_ITEMS, default="UNIFORM")
+    method: EnumProperty(name="Method", items=SMOOTH_METHOD_ITEMS, default="UNIFORM",
+                         description="The smoothing: uniform or Laplace-Beltrami steps (the exercise's), Taubin "
+                                     "(without shrinking) or implicit (Iterations are its solver steps of Time Step)")
     clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     step: step_property()
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
-    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM")
+    taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM",
+                                   description="The Laplacian of Taubin's two steps")
     pass_band: pass_band_property()
     time_step: time_step_property()
     preserve_volume: preserve_volume_property()
