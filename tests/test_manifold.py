@@ -213,8 +213,10 @@ def test_clamped_smoothing_keeps_boundary_and_weights():
 
 def test_clamped_enhancement_of_the_bunny_as_documented(bunny_case):
     """docs/robustness.md: on the bunny (10 iterations, alpha 2) clamping flips more triangles, not fewer."""
-    V, P, t, _ = bunny_case
-    assert clamped.negative_weight_edges(V, t) == 2141
+    V, P, t, ref = bunny_case
+    C = ref.cotan_matrix(V)  # the independent reference's cot α + cot β per edge (both directions)
+    negative = int((C.data < 0).sum()) // 2
+    assert clamped.negative_weight_edges(V, t) == negative == 2141  # (the count docs/robustness.md quotes)
     exact = blend(V, smooth(V, t, "COTAN", 10, 0.5), 2.0)
     clamp = blend(V, clamped.smooth_cotan_clamped(V, t, 10, 0.5), 2.0)
     assert np.isfinite(clamp).all()
