@@ -565,3 +565,99 @@ def test_the_mirror_partners_are_those_blender_moves(scene):
     moved = np.flatnonzero(~selected & (after != V).any(axis=1))
     np.testing.assert_array_equal(np.sort(targets), moved)
     np.testing.assert_array_equal(after[targets], after[sources] * (-1, 1, 1))
+
+
+class _LiveOperatorStandIn:
+    """What MESH_OT_lapis_enhance_live._finish reads of its operator."""
+    recoloured = None
+    alpha = 2.0
+
+    def __init__(self):
+        self.reports = []
+
+    def report(self, level, message):
+        self.reports.append(message)
+
+
+def test_live_enhancement_keeps_its_mirror_through_tab_and_a_change_of_the_setting(scene):
+    """The pairs are found when the session starts: Tab to Object Mode before Apply, or turning
+    Mesh Symmetry X off meanwhile, neither drops the partners nor breaks the session."""
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.operators.enhance_live import MESH_OT_lapis_enhance_live
+
+    obj, V, selected, partner = _half_selected_symmetric_sphere(True)
+    data = read_mesh(obj)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5, selected.astype(float))])
+    session.apply(1.5)
+    obj.data.use_mirror_x = False
+    session.apply(2.0)
+    bpy.ops.object.mode_set(mode="OBJECT")  # Tab during the session
+    operator = _LiveOperatorStandIn()
+    assert MESH_OT_lapis_enhance_live._finish(operator, bpy.context, session, 2.0) == {"FINISHED"}
+    after = positions(obj)
+    sources = np.flatnonzero(selected & (partner >= 0))
+    assert np.abs(after[sources] - V[sources]).max() > 1e-3
+    np.testing.assert_array_equal(after[partner[sources]], after[sources] * (-1, 1, 1))
+    assert f"X Mirror: {len(sources):,} unselected vertices followed" in operator.reports[-1]
+
+
+def test_a_session_started_without_mesh_symmetry_ignores_it_turned_on(scene):
+    from addon.blender.live import LiveEnhancement
+    from addon.blender.mesh_io import read_mesh
+    from addon.operators.enhance_live import MESH_OT_lapis_enhance_live
+
+    obj, V, selected, partner = _half_selected_symmetric_sphere(False)
+    data = read_mesh(obj)
+    session = LiveEnhancement([data], [smooth(data.positions, data.topology, "COTAN", 10, 0.5, selected.astype(float))])
+    session.apply(1.5)
+    obj.data.use_mirror_x = True
+    session.apply(2.0)  # (was: MeshChanged, "had vertices moved or reordered")
+    assert MESH_OT_lapis_enhance_live._finish(_LiveOperatorStandIn(), bpy.context, session, 2.0) == {"FINISHED"}
+    bpy.ops.object.mode_set(mode="OBJECT")
+    np.testing.assert_array_equal(positions(obj)[~selected], V[~selected])
+
+
+def _hide_flagged(obj, selected, hidden):
+    """In Edit Mode: ``hidden`` vertices hidden and, as a script may leave them, flagged selected."""
+    import bmesh
+
+    bm = bmesh.from_edit_mesh(obj.data)
+    for v in bm.verts:  # (BMesh selects no hidden vertex: flag them first, then hide them)
+        v.select = True
+    for v, s, h in zip(bm.verts, selected.tolist(), hidden.tolist()):
+        v.hide = bool(h)
+        if not (s or h):
+            v.select = False
+    bmesh.update_edit_mesh(obj.data)
+    assert all(v.select for v, h in zip(bm.verts, hidden.tolist()) if h)
+
+
+@pytest.mark.parametrize("flagged", [False, True])
+def test_hidden_partners_move_exactly_as_with_blenders_smooth_vertices(scene, flagged):
+    """Hidden partners of selected vertices: Blender's Smooth Vertices moves those not flagged
+    selected and leaves those a script left flagged; Lapis moves the same ones."""
+    moved = {}
+    for tool in ("blender", "lapis"):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        obj, V, selected, partner = _half_selected_symmetric_sphere(True)
+        hidden = (V[:, 0] < -0.01) & (V[:, 2] > 0.3)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        bpy.ops.object.mode_set(mode="EDIT")
+        _hide_flagged(obj, selected, hidden) if flagged else _edit_select(obj, selected)
+        if not flagged:
+            import bmesh
+
+            bm = bmesh.from_edit_mesh(obj.data)
+            for v, h in zip(bm.verts, hidden.tolist()):
+                if h:
+                    v.hide_set(True)
+            bmesh.update_edit_mesh(obj.data)
+        if tool == "blender":
+            assert bpy.ops.mesh.vertices_smooth(factor=0.5, repeat=2) == {"FINISHED"}
+        else:
+            assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}
+        bpy.ops.object.mode_set(mode="OBJECT")
+        moved[tool] = np.flatnonzero(hidden & (positions(obj) != V).any(axis=1))
+    np.testing.assert_array_equal(moved["lapis"], moved["blender"])
+    assert len(moved["lapis"]) == (0 if flagged else int(hidden.sum()))

@@ -59,3 +59,31 @@ def test_empty_inputs():
     np.testing.assert_array_equal(mirror_partners(np.zeros((0, 3)), np.zeros(0, int)), [])
     np.testing.assert_array_equal(mirror_partners(np.ones((3, 3)), []), [])
     np.testing.assert_array_equal(mirror_partners(np.zeros((1, 3)), [0]), [-1])
+
+
+def test_exactly_mirrored_models_with_duplicates_and_the_plane():
+    """A mirrored model's partners are exact (found by coordinates); duplicates take the lowest
+    index, vertices on the plane (x = 0 or -0.0) have none, and the rest go by distance."""
+    rng = np.random.default_rng(3)
+    half = rng.uniform(0.1, 1.0, (500, 3))
+    plane = np.column_stack((np.zeros(20), rng.uniform(0, 1, (20, 2))))
+    plane[::2, 0] = -0.0
+    V = np.concatenate((half, half * (-1, 1, 1), half[:50] * (-1, 1, 1), plane, plane[:5],
+                        half[50:80] * (-1, 1, 1) + 5e-6))
+    sources = np.arange(len(V))
+    partners = mirror_partners(V, sources)
+    np.testing.assert_array_equal(partners, brute_force(V, sources, 0, MIRROR_TOLERANCE))
+    np.testing.assert_array_equal(partners[:500], np.arange(500, 1000))  # (not the later duplicates)
+
+
+def test_a_far_stray_vertex_does_not_crowd_the_search():
+    """The search cells do not grow with the mesh's extent: one loose vertex far away used to put
+    the whole mesh into a few cells (0.16 G candidate pairs for 40k vertices, then MemoryError)."""
+    V, _ = icosphere(6)
+    V = V + np.random.default_rng(4).uniform(-0.3, 0.3, V.shape) * MIRROR_TOLERANCE / np.sqrt(3)
+    alone = mirror_partners(V, np.arange(len(V)))
+    for far in (1e6, 1e7, -1e12):
+        with_stray = mirror_partners(np.vstack((V, [[far, 0.0, 0.0]])), np.arange(len(V) + 1))
+        np.testing.assert_array_equal(with_stray[:-1], alone)
+        assert with_stray[-1] == -1
+    assert (alone >= 0).sum() > 0.9 * len(V)

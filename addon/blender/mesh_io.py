@@ -59,11 +59,14 @@ class MeshData:
     #: ``positions`` as read, (n,3) float32 (None for an evaluated mesh or a shape key): what
     #: :func:`note_values_computed` fingerprints without converting back (5 vs 14 ms at 1M).
     stored_positions: np.ndarray = None
-    #: Edit Mode: the vertex selection as read (``selected`` may be narrowed later, to the
-    #: vertices a mask lets move), which X Mirror pairs by.
-    selected_as_read: np.ndarray = None
-    #: :func:`x_mirror_pairs`, once asked.
-    mirror_pairs: tuple = None
+    #: Edit Mode with Mesh Symmetry X on when read: ``(selected, flagged)``, the selection as read
+    #: (``selected`` may be narrowed later, to what a mask lets move) and the vertices' select
+    #: flags, hidden ones included, which X Mirror pairs by.
+    mirror_selection: tuple = None
+    #: :func:`x_mirror_pairs` once asked (False: none), kept for the rest of the call or session.
+    mirror_pairs: object = None
+    #: Set by a write: how many X Mirror partners moved.
+    mirror_followed: int = 0
     #: :func:`positions_fingerprint` of the positions read, once asked for.
     fingerprint: str = None
 
@@ -377,6 +380,14 @@ def _read_point_flag(mesh, name, vertex_property, n):
     return _foreach_get(mesh.vertices, vertex_property, bool, n)
 
 
+def _mirror_selection(mesh, source, selected, n):
+    """:attr:`MeshData.mirror_selection` of Edit-Mode ``mesh`` (None with Mesh Symmetry X off),
+    its flags read from ``source`` (``mesh`` or its synced copy)."""
+    if not getattr(mesh, "use_mirror_x", False):
+        return None
+    return selected.copy(), _read_point_flag(source, ".select_vert", "select", n)
+
+
 def read_mesh(obj, depsgraph=None):
     """Arrays of ``obj``'s base mesh (modifiers not applied; the basis shape, or in Edit Mode the
     shape key Edit Mode shows when it is not the basis).
@@ -406,6 +417,7 @@ def read_mesh(obj, depsgraph=None):
             # entry, 168 MB at 300k vertices, until the cache's cap), apart from its own topology.
             topology = _topology(source, n, positions, obj.name, key=("evaluated", mesh.as_pointer()))
             selected = _read_selection(mesh, n) if edit_mode else np.ones(n, dtype=bool)
+            mirror_selection = _mirror_selection(mesh, mesh, selected, n) if edit_mode else None
         finally:
             evaluated.to_mesh_clear()
     elif edit_mode:
@@ -416,8 +428,9 @@ def read_mesh(obj, depsgraph=None):
             positions = stored.astype(np.float64) if shape_key is None else _read_shape_key(shape_key, n)
             topology = _topology(source, n, positions, obj.name, key=mesh.as_pointer())
             selected = _read_selection(source, n)
+            mirror_selection = _mirror_selection(mesh, source, selected, n)
         return MeshData(obj, mesh, positions, topology, selected, edit_mode, shape_key, stored_positions=stored,
-                        selected_as_read=selected)
+                        mirror_selection=mirror_selection)
     else:
         stored = _stored_positions(mesh)
         positions = stored.astype(np.float64)
@@ -425,7 +438,7 @@ def read_mesh(obj, depsgraph=None):
         selected = np.ones(n, dtype=bool)
         return MeshData(obj, mesh, positions, topology, selected, edit_mode, stored_positions=stored)
     return MeshData(obj, mesh, positions, topology, selected, edit_mode, evaluated=True,
-                    selected_as_read=selected if edit_mode else None)
+                    mirror_selection=mirror_selection)
 
 
 #: Mesh custom property: per Lapis value attribute, the fingerprint of the positions it was
@@ -513,18 +526,19 @@ def x_mirror_pairs(data):
     """``(sources, targets)``, (k,) int64 each, of Mesh Symmetry X (``Mesh.use_mirror_x``) in Edit
     Mode, as Blender's own Smooth Vertices applies it: each selected vertex and the unselected
     vertex at its mirror image ``(-x, y, z)`` (:func:`~..core.symmetry.mirror_partners`, at the
-    positions read; hidden ones too, as in Blender). None outside Edit Mode or with X off.
-    Topology Mirror is not followed: partners are found by position only."""
-    if not data.edit_mode or data.selected_as_read is None or not getattr(data.mesh, "use_mirror_x", False):
-        return None
+    positions read; hidden ones too, as in Blender, unless flagged selected). None outside Edit
+    Mode or with X off when read. Found once, then kept: a live session keeps them through Tab
+    and a change of the setting. Topology Mirror is not followed: partners are found by position."""
     if data.mirror_pairs is None:
-        selected = data.selected_as_read
-        sources = np.flatnonzero(selected)
-        partners = mirror_partners(data.positions, sources, axis=0)
-        keep = partners >= 0
-        keep[keep] = ~selected[partners[keep]]
-        data.mirror_pairs = (sources[keep], partners[keep])
-    return data.mirror_pairs
+        data.mirror_pairs = False
+        if data.edit_mode and data.mirror_selection is not None:
+            selected, flagged = data.mirror_selection
+            sources = np.flatnonzero(selected)
+            partners = mirror_partners(data.positions, sources, axis=0)
+            keep = partners >= 0
+            keep[keep] = ~flagged[partners[keep]]
+            data.mirror_pairs = (sources[keep], partners[keep])
+    return data.mirror_pairs or None
 
 
 def mirrored(data, positions):

@@ -15,9 +15,18 @@ __all__ = ["MIRROR_TOLERANCE", "mirror_partners"]
 #: Blender's distance for a mirror partner (its ``KD_THRESH``), in the mesh's own units.
 MIRROR_TOLERANCE = 2e-5
 
-# Grid cells per axis at most, so a cell's three indices fit one int64 key: (2^20 + 3)^3 < 2^63.
-_CELLS_PER_AXIS = 1 << 20
-_NEIGHBOUR_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
+#: Candidate pairs examined at once: bounds the memory of a dense cluster (about 0.3 GB).
+_PAIRS_PER_CHUNK = 1 << 23
+_CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+# Odd 64-bit multipliers of the cell hash (splitmix64's and xxhash's).
+_HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+
+
+def _cell_keys(cells):
+    """(k,) uint64 hash of integer cells ``(k,3) int64``: equal cells, equal keys (two cells may
+    share a key: the distance test after the lookup drops what does not belong)."""
+    u = cells.astype(np.uint64)
+    return (u[:, 0] * _HASH[0]) ^ (u[:, 1] * _HASH[1]) ^ (u[:, 2] * _HASH[2])
 
 
 def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
@@ -26,9 +35,12 @@ def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
     ``V: (n,3) float`` positions; ``sources: (k,) int`` vertex indices; ``axis``: the coordinate
     negated (0 = x). The partner is the vertex nearest to the image (coordinate ``axis`` of
     ``V[sources[i]]`` negated), when within ``tolerance`` (length units), else -1; -1 too when the
-    nearest is the source itself (a vertex on the mirror plane). Grid hashing with cells of at
-    least 16 ``tolerance``, so an image looks in its own cell and only in the neighbour cells its
-    tolerance sphere reaches: O((n + k) log n).
+    nearest is the source itself (a vertex on the mirror plane). The vertices are hashed into
+    cells of twice the tolerance, so an image's tolerance ball meets at most 8 cells: linear in
+    ``n + k`` and in the vertices found near each image, whatever the mesh's extent (a mesh
+    whose vertices lie much closer together than the tolerance, 1e-5 apart, costs seconds per
+    100k images). Images with a vertex exactly on them (a mirrored model) are paired by their
+    coordinates first.
     """
     V = np.asarray(V, dtype=np.float64)
     sources = np.asarray(sources, dtype=np.int64).reshape(-1)
@@ -37,64 +49,87 @@ def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
         return partners
     images = V[sources]
     images[:, axis] *= -1.0
-    low = V.min(axis=0)
-    # Cells of 16 tolerances: an image's sphere of radius ``tolerance`` reaches a neighbour cell
-    # only within 1/16 of its faces, so few images look beyond their own cell.
-    cell = max(16.0 * float(tolerance), float((V.max(axis=0) - low).max()) / (_CELLS_PER_AXIS - 1),
-               np.finfo(float).tiny)
-    cells = np.floor((V - low) / cell).astype(np.int64)  # (n,3), each in [0, _CELLS_PER_AXIS)
-    top = cells.max(axis=0)
-    dims = top + 1
+    images += 0.0  # (-0.0 to 0.0: the same image)
+    # A mirrored model's partners sit exactly at the images (Blender's Symmetrize, a Mirror
+    # modifier applied): those are found by their coordinates alone, whatever the mesh's density.
+    exact = _exact_partners(V, images)
+    found = exact >= 0
+    partners[found] = np.where(exact[found] == sources[found], -1, exact[found])
+    rest = np.flatnonzero(~found)
+    if len(rest):
+        partners[rest] = _nearest_partners(V, images[rest], sources[rest], tolerance)
+    return partners
 
-    def key(c):
-        return (c[:, 0] * dims[1] + c[:, 1]) * dims[2] + c[:, 2]
 
-    keys = key(cells)
+def _exact_partners(V, images):
+    """(k,) int64: the lowest-index vertex at exactly each image, or -1 (also when a hash
+    collision hides it: :func:`_nearest_partners` then finds it)."""
+    coordinates = V + 0.0
+    keys = _cell_keys(coordinates.view(np.int64))
+    order = np.argsort(keys, kind="stable")  # (equal keys: lowest index first)
+    sorted_keys = keys[order]
+    image_keys = _cell_keys(np.ascontiguousarray(images).view(np.int64))
+    at = np.minimum(np.searchsorted(sorted_keys, image_keys, side="left"), len(order) - 1)
+    candidate = order[at]
+    equal = (sorted_keys[at] == image_keys) & np.all(coordinates[candidate] == images, axis=1)
+    return np.where(equal, candidate, -1)
+
+
+def _nearest_partners(V, images, sources, tolerance):
+    """:func:`mirror_partners` for ``images: (k,3)`` of ``sources: (k,)``, by distance."""
+    partners = np.full(len(sources), -1, dtype=np.int64)
+    # Twice the tolerance, or coarser where coordinates are so large that float64 cannot tell
+    # finer cells apart (and their indices would overflow).
+    cell = max(2.0 * float(tolerance), float(np.abs(V).max()) * 2.0 ** -50, np.finfo(float).tiny)
+    keys = _cell_keys(np.floor(V / cell).astype(np.int64))
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
-    # An image far outside the mesh's box has no vertex near it (and its cell would overflow).
-    inside = np.all((images >= low - 2 * cell) & (images <= low + (top + 2) * cell), axis=1)
-    image_index = np.flatnonzero(inside)
-    scaled = (images[image_index] - low) / cell
-    image_cells = np.floor(scaled).astype(np.int64)
-    within = scaled - image_cells  # (k',3) in [0, 1): where in its cell each image lies
-    reach = float(tolerance) / cell
-    low_side, high_side = within < reach, within > 1.0 - reach
 
-    found_image, found_vertex = [], []
-    for offset in _NEIGHBOUR_OFFSETS:
-        # Only images whose tolerance sphere crosses into that neighbour cell look there.
-        near_side = np.ones(len(image_index), dtype=bool)
-        for a in range(3):
-            if offset[a] == -1:
-                near_side &= low_side[:, a]
-            elif offset[a] == 1:
-                near_side &= high_side[:, a]
-        c = image_cells[near_side] + offset
-        valid = np.all((c >= 0) & (c <= top), axis=1)
-        which = image_index[near_side][valid]
-        k = key(c[valid])
-        start = np.searchsorted(sorted_keys, k, side="left")
-        count = np.searchsorted(sorted_keys, k, side="right") - start
-        hits = int(count.sum())
-        if hits == 0:
-            continue
-        owner = np.repeat(which, count)
-        first = np.repeat(start - (np.cumsum(count) - count), count)  # per hit: its run's start, shifted
-        found_image.append(owner)
-        found_vertex.append(order[first + np.arange(hits)])
-    if not found_image:
-        return partners
-    image = np.concatenate(found_image)
-    vertex = np.concatenate(found_vertex)
+    scaled = images / cell
+    base = np.floor(scaled)
+    # The ball of radius tolerance (half a cell) around an image meets the cell it is in and, on
+    # each axis, the neighbour on the side it is nearer: 8 cells, from ``base`` shifted so.
+    base -= scaled - base < 0.5
+    base = base.astype(np.int64)
+    starts = np.empty((8, len(sources)), dtype=np.int64)
+    counts = np.empty((8, len(sources)), dtype=np.int64)
+    for c, corner in enumerate(_CORNERS):
+        k = _cell_keys(base + corner)
+        starts[c] = np.searchsorted(sorted_keys, k, side="left")
+        counts[c] = np.searchsorted(sorted_keys, k, side="right") - starts[c]
+
+    per_image = counts.sum(axis=0)
+    ends = np.cumsum(per_image)
+    begin = 0
+    while begin < len(sources):
+        # Images begin:stop, their candidates at most _PAIRS_PER_CHUNK (or one image's, if more).
+        limit = (ends[begin - 1] if begin else 0) + _PAIRS_PER_CHUNK
+        stop = max(int(np.searchsorted(ends, limit, side="right")), begin + 1)
+        _nearest_in_chunk(V, images, sources, order, starts[:, begin:stop], counts[:, begin:stop],
+                          begin, tolerance, partners)
+        begin = stop
+    return partners
+
+
+def _nearest_in_chunk(V, images, sources, order, starts, counts, begin, tolerance, partners):
+    """Fill ``partners[begin : begin + width]`` from the candidates of those images' 8 cells."""
+    width = starts.shape[1]
+    count = counts.reshape(-1)  # (8·width,), corner-major
+    hits = int(count.sum())
+    if hits == 0:
+        return
+    image = np.repeat(np.tile(np.arange(begin, begin + width), 8), count)
+    first = np.repeat(starts.reshape(-1) - (np.cumsum(count) - count), count)  # per hit: its run's start, shifted
+    vertex = order[first + np.arange(hits)]
     d = V[vertex] - images[image]
-    distance = np.sqrt(np.einsum("ij,ij->i", d, d))
-    near = distance <= tolerance
+    distance = np.einsum("ij,ij->i", d, d)
+    near = distance <= tolerance * tolerance
     image, vertex, distance = image[near], vertex[near], distance[near]
+    if len(image) == 0:
+        return
     best = np.lexsort((vertex, distance, image))  # per image: nearest first (ties: lowest index)
     image, vertex = image[best], vertex[best]
-    first = np.ones(len(image), dtype=bool)
-    first[1:] = image[1:] != image[:-1]
-    image, vertex = image[first], vertex[first]
+    keep = np.ones(len(image), dtype=bool)
+    keep[1:] = image[1:] != image[:-1]
+    image, vertex = image[keep], vertex[keep]
     partners[image] = np.where(vertex == sources[image], -1, vertex)
-    return partners

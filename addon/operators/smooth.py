@@ -110,6 +110,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         moved = differs[:, 0] | differs[:, 1] | differs[:, 2]  # (any(axis=1): slow)
         write_positions(data, after, changed=moved if changed is None else changed[k])
         data.moved = bool(moved.any())
+        pairs = x_mirror_pairs(data)
+        data.mirror_followed = int(moved[pairs[1]].sum()) if pairs is not None else 0
         flipped += count_flipped_triangles(before, after, data.topology)
     return flipped
 
@@ -139,14 +141,13 @@ def unmoved_note(targets, fixed_note):
 
 
 def mirror_note(targets):
-    """After :func:`write_all`: how many unselected vertices followed their selected partners
+    """After :func:`write_all`: how many unselected vertices moved with their selected partners
     under Mesh Symmetry X (Edit Mode), else ""."""
-    pairs = [x_mirror_pairs(d) for d in targets]
-    count = sum(len(p[1]) for p in pairs if p is not None)
-    if not any(p is not None for p in pairs):
+    count = sum(d.mirror_followed for d in targets)
+    if not count:
         return ""
     note = f"; X Mirror: {count:,} unselected {'vertex' if count == 1 else 'vertices'} followed"
-    if any(p is not None and d.mesh.use_mirror_topology for d, p in zip(targets, pairs)):
+    if any(d.mirror_followed and d.mesh.use_mirror_topology for d in targets):
         note += " (found by position: Topology Mirror is not followed)"
     return note
 
