@@ -661,3 +661,30 @@ def test_hidden_partners_move_exactly_as_with_blenders_smooth_vertices(scene, fl
         moved[tool] = np.flatnonzero(hidden & (positions(obj) != V).any(axis=1))
     np.testing.assert_array_equal(moved["lapis"], moved["blender"])
     assert len(moved["lapis"]) == (0 if flagged else int(hidden.sum()))
+
+
+def test_enhance_and_repair_reports_folds_where_the_mirror_partners_meet_the_selection(scene, capfd):
+    """The repair checks the selection's own result; partners put at their images afterwards can
+    fold the quads that straddle the mirror plane, and the report must say so."""
+    xs = np.array([-3.01, -2.01, -1.01, -0.01, 0.01, 1.01, 2.01, 3.01])
+    V = np.array([(x, y, 0.0) for y in np.arange(5.0) for x in xs])
+    nx = len(xs)
+    quads = [(j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i) for j in range(4) for i in range(nx - 1)]
+    mesh = bpy.data.meshes.new("Strip")
+    mesh.from_pydata(V.tolist(), [], quads)
+    mesh.update()
+    obj = bpy.data.objects.new("Strip", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    mesh.use_mirror_x = True
+    _edit_select(obj, V[:, 0] > 0)
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_enhance_repair(rounds=2, method="UNIFORM", iterations=1, alpha=6.8) == {"FINISHED"}
+    out = capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")
+    from addon.core.quality import count_flipped_triangles
+
+    flipped = count_flipped_triangles(V, positions(obj), topology(obj))
+    assert flipped > 0
+    assert f"{flipped:,} triangle{'s' if flipped != 1 else ''} flipped where the X Mirror partners meet the selection" in out

@@ -82,8 +82,14 @@ def test_a_far_stray_vertex_does_not_crowd_the_search():
     V, _ = icosphere(6)
     V = V + np.random.default_rng(4).uniform(-0.3, 0.3, V.shape) * MIRROR_TOLERANCE / np.sqrt(3)
     alone = mirror_partners(V, np.arange(len(V)))
-    for far in (1e6, 1e7, -1e12):
+    for far in (1e6, 1e7, -1e12, 1e16, 1.7e38):
         with_stray = mirror_partners(np.vstack((V, [[far, 0.0, 0.0]])), np.arange(len(V) + 1))
         np.testing.assert_array_equal(with_stray[:-1], alone)
         assert with_stray[-1] == -1
     assert (alone >= 0).sum() > 0.9 * len(V)
+
+
+def test_vertices_beyond_the_grid_pair_exactly_or_not_at_all():
+    V = np.array([[1e20, 5.0, 0], [-1e20, 5.0, 0], [3e38, 1.0, 2.0], [-3e38, 1.0, 2.0], [1e12, 0, 0],
+                  [-1e12 - 1e-5, 0, 0], [1.0, 0, 0], [-1.0 + 1e-5, 0, 0]])
+    np.testing.assert_array_equal(mirror_partners(V, np.arange(len(V))), [1, 0, 3, 2, 5, 4, 7, 6])

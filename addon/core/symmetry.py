@@ -18,15 +18,25 @@ MIRROR_TOLERANCE = 2e-5
 #: Candidate pairs examined at once: bounds the memory of a dense cluster (about 0.3 GB).
 _PAIRS_PER_CHUNK = 1 << 23
 _CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-# Odd 64-bit multipliers of the cell hash (splitmix64's and xxhash's).
+# Odd 64-bit multipliers of the cell hash (splitmix64's and xxhash's), and splitmix64's finaliser.
 _HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+_MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
+#: Cell indices at most this large: a vertex farther out (beyond about 4.5e10 at Blender's
+#: tolerance, where float32 positions are thousands of units apart) is paired exactly or not at all.
+_LARGEST_CELL = 2.0 ** 50
 
 
 def _cell_keys(cells):
     """(k,) uint64 hash of integer cells ``(k,3) int64``: equal cells, equal keys (two cells may
     share a key: the distance test after the lookup drops what does not belong)."""
     u = cells.astype(np.uint64)
-    return (u[:, 0] * _HASH[0]) ^ (u[:, 1] * _HASH[1]) ^ (u[:, 2] * _HASH[2])
+    h = u[:, 0] * _HASH[0] + u[:, 1] * _HASH[1] + u[:, 2] * _HASH[2]
+    h ^= h >> np.uint64(30)
+    h *= _MIX[0]
+    h ^= h >> np.uint64(27)
+    h *= _MIX[1]
+    h ^= h >> np.uint64(31)
+    return h
 
 
 def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
@@ -40,7 +50,8 @@ def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
     ``n + k`` and in the vertices found near each image, whatever the mesh's extent (a mesh
     whose vertices lie much closer together than the tolerance, 1e-5 apart, costs seconds per
     100k images). Images with a vertex exactly on them (a mirrored model) are paired by their
-    coordinates first.
+    coordinates first; beyond about ``2^51`` tolerances from the origin (4.5e10 at Blender's) only
+    those exact pairs are found.
     """
     V = np.asarray(V, dtype=np.float64)
     sources = np.asarray(sources, dtype=np.int64).reshape(-1)
@@ -77,13 +88,18 @@ def _exact_partners(V, images):
 
 def _nearest_partners(V, images, sources, tolerance):
     """:func:`mirror_partners` for ``images: (k,3)`` of ``sources: (k,)``, by distance."""
-    partners = np.full(len(sources), -1, dtype=np.int64)
-    # Twice the tolerance, or coarser where coordinates are so large that float64 cannot tell
-    # finer cells apart (and their indices would overflow).
-    cell = max(2.0 * float(tolerance), float(np.abs(V).max()) * 2.0 ** -50, np.finfo(float).tiny)
-    keys = _cell_keys(np.floor(V / cell).astype(np.int64))
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
+    result = np.full(len(sources), -1, dtype=np.int64)
+    cell = max(2.0 * float(tolerance), np.finfo(float).tiny)
+    # One cell size for the whole mesh; the rare vertices too far out for its indices are left
+    # out (a coarser grid for their sake crowded the whole mesh into a few cells).
+    reach = _LARGEST_CELL * cell
+    inside = np.flatnonzero(np.all(np.abs(V) < reach, axis=1))
+    keys = _cell_keys(np.floor(V[inside] / cell).astype(np.int64))
+    by_key = np.argsort(keys, kind="stable")
+    order, sorted_keys = inside[by_key], keys[by_key]
+    near = np.flatnonzero(np.all(np.abs(images) < reach - cell, axis=1))
+    images, sources = images[near], sources[near]
+    partners = np.full(len(near), -1, dtype=np.int64)
 
     scaled = images / cell
     base = np.floor(scaled)
@@ -108,7 +124,8 @@ def _nearest_partners(V, images, sources, tolerance):
         _nearest_in_chunk(V, images, sources, order, starts[:, begin:stop], counts[:, begin:stop],
                           begin, tolerance, partners)
         begin = stop
-    return partners
+    result[near] = partners
+    return result
 
 
 def _nearest_in_chunk(V, images, sources, order, starts, counts, begin, tolerance, partners):

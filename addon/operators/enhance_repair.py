@@ -4,6 +4,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty
 
 from ..core.enhancement import enhance_and_repair
+from ..core.quality import count_flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
@@ -71,14 +72,25 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                                  f"so that round was undone")
         finally:
             progress.end()
-        if write_all(self, targets, results) is None:
+        written_flips = write_all(self, targets, results)
+        if written_flips is None:
             return {"CANCELLED"}
         message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                    f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
         message += mirror_note(targets) + stale_values_note(context, targets)
+        # The repair checked the selection's own result; X Mirror's partners, put at their images
+        # afterwards, can fold triangles where the two sides meet.
+        folds = ""
+        if any(d.mirror_followed for d in targets):
+            extra = written_flips - sum(count_flipped_triangles(d.positions, r, d.topology)
+                                        for d, r in zip(targets, results))
+            if extra > 0:
+                folds = (f"; {extra:,} triangle{'s' if extra != 1 else ''} flipped where the X Mirror partners "
+                         f"meet the selection (select across the mirror plane, or turn X Mirror off)")
+        message += folds
         if stops:
             self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops)
                         + ". Try a smaller alpha or more repair iterations")
         else:
-            self.report({"INFO"}, message)
+            self.report({"WARNING"} if folds else {"INFO"}, message)
         return {"FINISHED"}

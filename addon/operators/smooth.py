@@ -111,7 +111,7 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         write_positions(data, after, changed=moved if changed is None else changed[k])
         data.moved = bool(moved.any())
         pairs = x_mirror_pairs(data)
-        data.mirror_followed = int(moved[pairs[1]].sum()) if pairs is not None else 0
+        data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
         flipped += count_flipped_triangles(before, after, data.topology)
     return flipped
 
@@ -156,6 +156,9 @@ def fixed_advice(targets):
     """A note when no vertex can move at all (every one fixed or unselected), else ""."""
     if any((~d.topology.fixed_vertices & d.selected).any() for d in targets):
         return ""
+    if any(d.mirror_followed for d in targets):  # (only the X Mirror partners moved, to their images)
+        return ("; no selected vertex moved: every one is on a boundary, a non-manifold edge or a bow-tie "
+                "(or of weight 0 in the vertex group), and those never move")
     return ("; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie "
             "(or not selected, or of weight 0 in the vertex group), and those never move")
 
