@@ -688,3 +688,26 @@ def test_enhance_and_repair_reports_folds_where_the_mirror_partners_meet_the_sel
     flipped = count_flipped_triangles(V, positions(obj), topology(obj))
     assert flipped > 0
     assert f"{flipped:,} triangle{'s' if flipped != 1 else ''} flipped where the X Mirror partners meet the selection" in out
+
+
+def test_a_fold_by_the_partners_is_reported_even_where_another_one_unfolds(scene, capfd):
+    """A case a reviewer's fuzz found (tests/data/mirror_fold_case.npz: a bumpy strip, a random
+    one-sided selection): the partners fold one triangle and unfold another, so the totals are
+    equal, and a net count reported nothing. The folds are counted triangle by triangle."""
+    import os
+
+    case = np.load(os.path.join(os.path.dirname(__file__), "data", "mirror_fold_case.npz"))
+    mesh = bpy.data.meshes.new("Strip")
+    mesh.from_pydata(case["V"].tolist(), [], case["quads"].tolist())
+    mesh.update()
+    obj = bpy.data.objects.new("Strip", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    mesh.use_mirror_x = True
+    _edit_select(obj, case["selected"])
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_enhance_repair(rounds=1, method="UNIFORM", iterations=3,
+                                             alpha=float(case["params"][2])) == {"FINISHED"}
+    assert "1 triangle flipped where the X Mirror partners meet the selection" in capfd.readouterr().out
+    bpy.ops.object.mode_set(mode="OBJECT")

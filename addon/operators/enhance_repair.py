@@ -3,8 +3,9 @@
 import bpy
 from bpy.props import EnumProperty, IntProperty
 
+from ..blender.mesh_io import mirrored
 from ..core.enhancement import enhance_and_repair
-from ..core.quality import count_flipped_triangles
+from ..core.quality import flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
@@ -72,8 +73,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                                  f"so that round was undone")
         finally:
             progress.end()
-        written_flips = write_all(self, targets, results)
-        if written_flips is None:
+        if write_all(self, targets, results) is None:
             return {"CANCELLED"}
         message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                    f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
@@ -82,8 +82,10 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         # afterwards, can fold triangles where the two sides meet.
         folds = ""
         if any(d.mirror_followed for d in targets):
-            extra = written_flips - sum(count_flipped_triangles(d.positions, r, d.topology)
-                                        for d, r in zip(targets, results))
+            # (triangles flipped in the mesh written and not in the selection's own result)
+            extra = sum(int((flipped_triangles(d.positions, mirrored(d, r), d.topology)
+                             & ~flipped_triangles(d.positions, r, d.topology)).sum())
+                        for d, r in zip(targets, results) if d.mirror_followed)
             if extra > 0:
                 folds = (f"; {extra:,} triangle{'s' if extra != 1 else ''} flipped where the X Mirror partners "
                          f"meet the selection (select across the mirror plane, or turn X Mirror off)")
