@@ -663,6 +663,20 @@ def test_hidden_partners_move_exactly_as_with_blenders_smooth_vertices(scene, fl
     assert len(moved["lapis"]) == (0 if flagged else int(hidden.sum()))
 
 
+def _mirrored_strip(V, polygons, selected):
+    """A mesh of ``polygons`` with Mesh Symmetry X on, in Edit Mode with ``selected`` selected."""
+    mesh = bpy.data.meshes.new("Strip")
+    mesh.from_pydata(np.asarray(V).tolist(), [], polygons)
+    mesh.update()
+    obj = bpy.data.objects.new("Strip", mesh)
+    bpy.context.scene.collection.objects.link(obj)
+    bpy.context.view_layer.objects.active = obj
+    obj.select_set(True)
+    mesh.use_mirror_x = True
+    _edit_select(obj, selected)
+    return obj
+
+
 def test_enhance_and_repair_reports_folds_where_the_mirror_partners_meet_the_selection(scene, capfd):
     """The repair checks the selection's own result; partners put at their images afterwards can
     fold the quads that straddle the mirror plane, and the report must say so."""
@@ -670,15 +684,7 @@ def test_enhance_and_repair_reports_folds_where_the_mirror_partners_meet_the_sel
     V = np.array([(x, y, 0.0) for y in np.arange(5.0) for x in xs])
     nx = len(xs)
     quads = [(j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i) for j in range(4) for i in range(nx - 1)]
-    mesh = bpy.data.meshes.new("Strip")
-    mesh.from_pydata(V.tolist(), [], quads)
-    mesh.update()
-    obj = bpy.data.objects.new("Strip", mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    mesh.use_mirror_x = True
-    _edit_select(obj, V[:, 0] > 0)
+    obj = _mirrored_strip(V, quads, V[:, 0] > 0)
     capfd.readouterr()
     assert bpy.ops.mesh.lapis_enhance_repair(rounds=2, method="UNIFORM", iterations=1, alpha=6.8) == {"FINISHED"}
     out = capfd.readouterr().out
@@ -697,15 +703,7 @@ def test_a_fold_by_the_partners_is_reported_even_where_another_one_unfolds(scene
     import os
 
     case = np.load(os.path.join(os.path.dirname(__file__), "data", "mirror_fold_case.npz"))
-    mesh = bpy.data.meshes.new("Strip")
-    mesh.from_pydata(case["V"].tolist(), [], case["quads"].tolist())
-    mesh.update()
-    obj = bpy.data.objects.new("Strip", mesh)
-    bpy.context.scene.collection.objects.link(obj)
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    mesh.use_mirror_x = True
-    _edit_select(obj, case["selected"])
+    _mirrored_strip(case["V"], case["quads"].tolist(), case["selected"])
     capfd.readouterr()
     assert bpy.ops.mesh.lapis_enhance_repair(rounds=1, method="UNIFORM", iterations=3,
                                              alpha=float(case["params"][2])) == {"FINISHED"}
