@@ -26,10 +26,11 @@ _MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
 _LARGEST_CELL = 2.0 ** 50
 
 
-def _cell_keys(cells):
-    """(k,) uint64 hash of integer cells ``(k,3) int64``: equal cells, equal keys (two cells may
-    share a key: the distance test after the lookup drops what does not belong)."""
-    u = cells.astype(np.uint64)
+def _row_keys(rows):
+    """(k,) uint64 hash of ``rows: (k,3) int64`` (grid cells, or coordinates' float bits): equal
+    rows, equal keys (two rows may share a key: the comparison after the lookup drops what does
+    not belong)."""
+    u = rows.astype(np.uint64)
     h = u[:, 0] * _HASH[0] + u[:, 1] * _HASH[1] + u[:, 2] * _HASH[2]
     h ^= h >> np.uint64(30)
     h *= _MIX[0]
@@ -76,10 +77,10 @@ def _exact_partners(V, images):
     """(k,) int64: the lowest-index vertex at exactly each image, or -1 (also when a hash
     collision hides it: :func:`_nearest_partners` then finds it)."""
     coordinates = V + 0.0
-    keys = _cell_keys(coordinates.view(np.int64))
+    keys = _row_keys(coordinates.view(np.int64))
     order = np.argsort(keys, kind="stable")  # (equal keys: lowest index first)
     sorted_keys = keys[order]
-    image_keys = _cell_keys(np.ascontiguousarray(images).view(np.int64))
+    image_keys = _row_keys(np.ascontiguousarray(images).view(np.int64))
     at = np.minimum(np.searchsorted(sorted_keys, image_keys, side="left"), len(order) - 1)
     candidate = order[at]
     equal = (sorted_keys[at] == image_keys) & np.all(coordinates[candidate] == images, axis=1)
@@ -94,7 +95,7 @@ def _nearest_partners(V, images, sources, tolerance):
     # out (a coarser grid for their sake crowded the whole mesh into a few cells).
     reach = _LARGEST_CELL * cell
     inside = np.flatnonzero(np.all(np.abs(V) < reach, axis=1))
-    keys = _cell_keys(np.floor(V[inside] / cell).astype(np.int64))
+    keys = _row_keys(np.floor(V[inside] / cell).astype(np.int64))
     by_key = np.argsort(keys, kind="stable")
     order, sorted_keys = inside[by_key], keys[by_key]
     near = np.flatnonzero(np.all(np.abs(images) < reach - cell, axis=1))
@@ -110,7 +111,7 @@ def _nearest_partners(V, images, sources, tolerance):
     starts = np.empty((8, len(sources)), dtype=np.int64)
     counts = np.empty((8, len(sources)), dtype=np.int64)
     for c, corner in enumerate(_CORNERS):
-        k = _cell_keys(base + corner)
+        k = _row_keys(base + corner)
         starts[c] = np.searchsorted(sorted_keys, k, side="left")
         counts[c] = np.searchsorted(sorted_keys, k, side="right") - starts[c]
 

@@ -119,7 +119,7 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     nonmanifold = topology._cached("lapis_nonmanifold_edge_count", lambda: int((topology.edge_face_count >= 3).sum()))
     bowties = topology._cached("lapis_bowtie_count", lambda: int(manifold.bowtie_vertices(topology).sum()))
     if nonmanifold or bowties:
-        parts = [f"{nonmanifold:,} non-manifold edge{'s' if nonmanifold != 1 else ''}" if nonmanifold else "",
+        parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
         notes.append(" and ".join(p for p in parts if p) + ": those vertices are not moved and get no curvature "
                      "(Select > Select All by Trait > Non Manifold shows them)")
@@ -128,20 +128,25 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
             loose = _loose_edge_count(data.mesh)
         if loose > 0:
-            notes.append(f"{loose:,} loose edge{'s' if loose != 1 else ''} (in no face): Lapis uses the faces' "
+            notes.append(f"{plural(loose, 'loose edge')} (in no face): Lapis uses the faces' "
                          "edges only, so a loose edge makes no neighbours (Select > Select All by Trait > Loose "
                          "Geometry shows them)")
     if orientation_matters:
         flipped = manifold.inconsistent_edge_count(topology)
         if flipped:
-            notes.append(f"{flipped:,} edge{'s' if flipped != 1 else ''} between faces of opposite orientation: "
+            notes.append(f"{plural(flipped, 'edge')} between faces of opposite orientation: "
                          "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
-            notes.append(f"{count:,} triangle{'s' if count != 1 else ''} with coincident vertices: their vertices "
+            notes.append(f"{plural(count, 'triangle')} with coincident vertices: their vertices "
                          "get no curvature (Mesh > Clean Up > Merge by Distance)")
     return notes
+
+
+def plural(count, word):
+    """"1 iteration", "10 iterations"."""
+    return f"{count:,} {word}{'' if count == 1 else 's'}"
 
 
 def report_zero_area(operator, data, defined, area):
@@ -157,7 +162,7 @@ def report_zero_area(operator, data, defined, area):
         return
     count = int(np.count_nonzero(~manifold.coincident_triangles(data.positions, data.topology)[zero]))
     if count:
-        operator.report({"WARNING"}, f"'{data.object.name}' has {count:,} triangle{'s' if count != 1 else ''} of zero "
+        operator.report({"WARNING"}, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
                                      "area (collinear corners, to the rounding of the positions): their vertices get "
                                      "no mean curvature (Mesh > Clean Up > Degenerate Dissolve, then Face > "
                                      "Triangulate Faces)")

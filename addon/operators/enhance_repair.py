@@ -8,7 +8,8 @@ from ..core.enhancement import enhance_and_repair
 from ..core.quality import flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
+                     reusing_memory, typed)
 from .smooth import draw_vertex_group, mirror_note, stale_values_note, vertex_weights, write_all
 
 
@@ -68,9 +69,9 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                 results.append(out)
                 if log and not log[-1]["kept"]:
                     last = log[-1]
-                    stops.append(f"'{data.object.name}' round {last['round']}: {last['flipped_after_repair']:,} "
-                                 f"triangle{'s' if last['flipped_after_repair'] != 1 else ''} still flipped after {last['repair_iterations']} uniform iterations, "
-                                 f"so that round was undone")
+                    stops.append(f"'{data.object.name}' round {last['round']}: "
+                                 f"{plural(last['flipped_after_repair'], 'triangle')} still flipped after "
+                                 f"{last['repair_iterations']} uniform iterations, so that round was undone")
         finally:
             progress.end()
         if write_all(self, targets, results) is None:
@@ -87,7 +88,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                              & ~flipped_triangles(d.positions, r, d.topology)).sum())
                         for d, r in zip(targets, results) if d.mirror_followed)
             if extra > 0:
-                folds = (f"; {extra:,} triangle{'s' if extra != 1 else ''} flipped where the X Mirror partners "
+                folds = (f"; {plural(extra, 'triangle')} flipped where the X Mirror partners "
                          f"meet the selection (select across the mirror plane, or turn X Mirror off)")
         message += folds
         if stops:

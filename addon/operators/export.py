@@ -8,6 +8,7 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, MeshData, read_point_attributes, read_positions, stale_values
 from ..core.value_export import write_values_csv, write_values_npy
+from .common import plural
 
 
 def lapis_values(obj):
@@ -76,7 +77,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         except OSError as error:
             self.report({"ERROR"}, f"Could not write {self.filepath}: {error.strerror or error}")
             return {"CANCELLED"}
-        message = (f"Wrote {len(columns)} value{'s' if len(columns) != 1 else ''} of "
+        message = (f"Wrote {plural(len(columns), 'value')} of "
                    f"{len(positions):,} vertices to {', '.join(os.path.basename(p) for p in written)}")
         stale = stale_values(obj.data, list(columns), positions)
         if stale:  # (written all the same: the file says what the mesh holds)

@@ -12,7 +12,8 @@ from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
 from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
                           invert_vertex_group_property, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
-from .common import SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, reusing_memory, typed
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
+                     reusing_memory, typed)
 from .curvature import legend_mesh_names
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
@@ -173,11 +174,6 @@ def draw_method(layout, operator):
     elif operator.method == "IMPLICIT":
         layout.prop(operator, "time_step")
         layout.prop(operator, "preserve_volume")
-
-
-def plural(count, word):
-    """"1 iteration", "10 iterations"."""
-    return f"{count:,} {word}{'' if count == 1 else 's'}"
 
 
 def flip_advice(flipped, repair_hint=True):
