@@ -257,8 +257,8 @@ def _blender_rows(bpy, V, F, repeat, rec):
         # for the last positions it saw are dropped, so each run computes its curvature.
         restore()
         for topology in mesh_io._topology_cache.values():
-            for key in [k for k in topology._cache if isinstance(k, tuple) and k[0] == "curvature_sums"]:
-                del topology._cache[key]
+            for key in [k for k in topology.table_names() if isinstance(k, tuple) and k[0] == "curvature_sums"]:
+                topology.forget_table(key)
 
     def point_values(name):
         out = np.empty(n, dtype=np.float32)

@@ -744,8 +744,8 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     others = list(mesh_io._topology_cache.values())[:-1]
     shed = others[0].held_bytes()
     assert kept() == ["Sphere0", "Sphere1", "Sphere2"]
-    assert all("lapis_fans_walk" not in t._cache for t in others) and shed < one
-    assert "lapis_fans_walk" in mesh_io._topology_cache[objects[1].data.as_pointer()]._cache  # in use
+    assert all(not t.has_table("lapis_fans_walk") for t in others) and shed < one
+    assert mesh_io._topology_cache[objects[1].data.as_pointer()].has_table("lapis_fans_walk")  # in use
     assert len(others) * shed <= int(1.5 * one) < (len(others) + 1) * shed  # none dropped that would have fitted
     from addon.core.smoothing import smooth
 
@@ -757,14 +757,14 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     before = positions(objects[0])
     run_on(objects[0])  # its fans were dropped, its plan kept: nothing is made again
     reused = mesh_io._topology_cache[objects[0].data.as_pointer()]
-    assert not {"lapis_fans_half_edges", "lapis_fans_walk", "half_edges_by_edge"} & reused._cache.keys()
+    assert not {"lapis_fans_half_edges", "lapis_fans_walk", "half_edges_by_edge"} & set(reused.table_names())
     expected = smooth(before, topology(objects[0]), "UNIFORM", 1).astype(np.float32).astype(np.float64)
     np.testing.assert_array_equal(positions(objects[0]), expected)
     monkeypatch.setattr(mesh_io, "_TOPOLOGY_CACHE_BYTES", 0)
     run_on(objects[3])
     assert kept() == ["Sphere3"]  # the mesh in use is always kept, but not its walk when it alone is over
     in_use = mesh_io._topology_cache[objects[3].data.as_pointer()]
-    assert "lapis_fans_walk" not in in_use._cache and "uniform_plan" in in_use._cache
+    assert not in_use.has_table("lapis_fans_walk") and in_use.has_table("uniform_plan")
     from addon.core.curvature import mean_curvature
 
     before = positions(objects[3])
@@ -781,7 +781,7 @@ def test_kept_connectivity_stays_within_its_budget(scene, monkeypatch):
     others = list(mesh_io._topology_cache.values())[:-1]
     sizes = [t.held_bytes() for t in others]
     assert sum(sizes) <= int(1.5 * one) < sum(sizes) + min(sizes)  # none dropped that would have fitted
-    assert all("lapis_fans_walk" not in t._cache for t in others)
+    assert all(not t.has_table("lapis_fans_walk") for t in others)
 
 
 def test_long_work_prints_progress_in_the_background(scene, capfd, monkeypatch):

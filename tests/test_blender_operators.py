@@ -434,7 +434,7 @@ def test_the_sorted_half_edges_are_not_kept_between_calls(scene):
 
     def kept_sorts():
         return [t for t in mesh_io._topology_cache.values()
-                if {"half_edges_by_edge", "next_corner", "lapis_fans_vertex_corners"} & t._cache.keys()]
+                if {"half_edges_by_edge", "next_corner", "lapis_fans_vertex_corners"} & set(t.table_names())]
 
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
     assert mesh_io._topology_cache and not kept_sorts()

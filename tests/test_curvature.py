@@ -504,7 +504,7 @@ def test_second_kind_on_unchanged_positions_reuses_the_sums(area):
     V = V + 0.01 * np.random.default_rng(3).standard_normal(V.shape)
     t = topo(V, F)
     H, _ = mean_curvature(V, t, area=area)
-    assert ("curvature_sums", area) in t._cache
+    assert t.has_table(("curvature_sums", area))
     K, _ = gaussian_curvature(V, t, area=area)
     np.testing.assert_array_equal(K, gaussian_curvature(V, topo(V, F), area=area)[0])
     H_again, _ = mean_curvature(V, t, area=area)

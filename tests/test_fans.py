@@ -57,7 +57,7 @@ def test_vertex_corners_count_each_vertex_corners_and_name_one(name, topo):
     assert all(s in c for s, c in zip(start.tolist(), corners_of) if c)
     assert start[-1] == -1 and count[-1] == 0
     fan_walk(topo)
-    assert "lapis_fans_vertex_corners" not in topo._cache  # the walk used it up
+    assert not topo.has_table("lapis_fans_vertex_corners")  # the walk used it up
 
 
 @pytest.mark.parametrize("name, topo", MESHES, ids=IDS)

@@ -381,5 +381,5 @@ def test_the_solver_structure_is_kept_with_the_topology_and_counted():
     topology = MeshTopology.from_triangles(len(V), F)
     before = topology.held_bytes()
     smooth_implicit(V, topology, time_step=1.0, iterations=1)
-    assert "lapis_implicit_structure" in topology._cache
+    assert topology.has_table("lapis_implicit_structure")
     assert topology.held_bytes() > before

@@ -135,5 +135,5 @@ def test_a_table_asked_for_by_two_threads_is_built_once(monkeypatch):
         time.sleep(0.05)
         return object()
 
-    results = parallel.run_concurrently([lambda: t._cached("slow", build)] * 2)
+    results = parallel.run_concurrently([lambda: t.cached("slow", build)] * 2)
     assert len(builds) == 1 and results[0] is results[1]

@@ -210,7 +210,7 @@ def test_held_bytes_counts_every_kept_buffer_once():
         if isinstance(item, (list, tuple)):
             return sum(every_array(v, seen) for v in item)
         return every_array(vars(item), seen) if hasattr(item, "__dict__") else 0
-    assert grown <= every_array(t._cache, set())
+    assert grown <= every_array([t.recalled(name) for name in t.table_names()], set())
 
 
 @pytest.mark.parametrize("scattered", [True, False], ids=["scattered", "generated order"])

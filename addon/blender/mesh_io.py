@@ -185,7 +185,7 @@ def _held_bytes(topology):
     topology's arrays at each new mesh would cost a multi-object call time quadratic in its
     number of objects). Not their count: tables are dropped too (:func:`trim_kept_topologies`);
     and an entry replaced under the same name (the curvature sums, signed after unsigned) counts."""
-    tables = tuple((name, id(table)) for name, table in topology._cache.items())
+    tables = tuple((name, id(topology.recalled(name))) for name in topology.table_names())
     memo = getattr(topology, "_lapis_held", None)
     if memo is None or memo[0] != tables:
         memo = topology._lapis_held = (tables, topology.held_bytes())

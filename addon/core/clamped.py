@@ -28,9 +28,7 @@ __all__ = ["triangle_edges", "cotan_edge_weights", "negative_weight_edges", "smo
 def triangle_edges(topology):
     """``(edges (E,2) int64, edge_of (3,m) int64)``: unique triangulation edges; ``edge_of[k, t]`` is
     the edge opposite corner ``k`` of triangle ``t``. Cached in the topology."""
-    cache = getattr(topology, "_cache", {})
-    key = "lapis_clamped_triangle_edges"
-    if key not in cache:
+    def build():
         T = topology.corners_by_triangle_corner  # (3,m)
         a = np.concatenate((T[1], T[2], T[0]))  # edge opposite corner k joins corners k+1, k+2
         b = np.concatenate((T[2], T[0], T[1]))
@@ -38,8 +36,9 @@ def triangle_edges(topology):
         keys = np.minimum(a, b) * n + np.maximum(a, b)
         unique, inverse = np.unique(keys, return_inverse=True)
         edges = np.stack((unique // n, unique % n), axis=1)
-        cache[key] = (edges, inverse.reshape(3, -1))
-    return cache[key]
+        return edges, inverse.reshape(3, -1)
+
+    return topology.cached("lapis_clamped_triangle_edges", build)
 
 
 def _edge_weights(geometry, topology):

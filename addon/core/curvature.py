@@ -69,7 +69,7 @@ def _summing(topology):
     corner plan when the topology already has one (the operators build it beside their other
     checks; once built, a gather is faster than the scatter: 260 vs 300 ms at 1M), else one
     ``bincount`` per row."""
-    if "corner_plan" in getattr(topology, "_cache", {}):
+    if topology.has_table("corner_plan"):
         return {"plan": corner_plan(topology)}
     return {"corner_parts": topology.corner_index_by_part}
 
@@ -86,9 +86,8 @@ def _curvature_sums(V, topology, quantities, area):
     Mean then Gaussian curvature of an unchanged mesh (the exercise's menu, principal
     curvatures) is one pass over the triangles: the second call costs a comparison of positions.
     """
-    cache = getattr(topology, "_cache", None)
     key = ("curvature_sums", area)
-    entry = None if cache is None else cache.get(key)
+    entry = topology.recalled(key)
     if entry is not None and set(quantities) <= entry[1].keys() and np.array_equal(entry[0], V):
         return entry[1]
     wanted = set(quantities)
@@ -97,8 +96,7 @@ def _curvature_sums(V, topology, quantities, area):
     X = np.ascontiguousarray(V.T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
                        area, thin_rounding=RELATIVE_ROUNDING, **_summing(topology))
-    if cache is not None:
-        cache[key] = (V.copy(), sums)  # V: float64 from check_finite
+    topology.remember(key, (V.copy(), sums))  # V: float64 from check_finite
     return sums
 
 

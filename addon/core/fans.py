@@ -25,15 +25,11 @@ LOCKSTEP_DEGREES = 64
 
 
 def _cached(topology, key, build):
-    if getattr(topology, "_cache", None) is None:
-        return build()
-    return topology._cached("lapis_fans_" + key, build)
+    return topology.cached("lapis_fans_" + key, build)
 
 
 def _forget(topology, key):
     """Drop what :func:`_cached` kept under ``key``; whether it was there."""
-    if getattr(topology, "_cache", None) is None:
-        return False
     return topology.forget_table("lapis_fans_" + key)
 
 

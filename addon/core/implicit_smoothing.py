@@ -229,10 +229,7 @@ class _Structure:
 def _structure(topology):
     """The solver's structure, kept with the topology's other tables (so the cache's memory
     budget counts it and can drop it)."""
-    cached = getattr(topology, "_cached", None)
-    if cached is None:  # (a topology-like object of a test)
-        return _Structure(topology)
-    return cached("lapis_implicit_structure", lambda: _Structure(topology))
+    return topology.cached("lapis_implicit_structure", lambda: _Structure(topology))
 
 
 def is_closed_oriented(topology):

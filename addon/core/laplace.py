@@ -392,7 +392,7 @@ def uniform_plan(topology):
         tables += [(members, _map_in_parts(lambda v: rank[v], rows)) for members, rows in others]
         return ConsecutivePlan(tables, order, rank)
 
-    return topology._cached("uniform_plan", build)
+    return topology.cached("uniform_plan", build)
 
 
 def corner_plan(topology):
@@ -425,7 +425,7 @@ def corner_plan(topology):
             tables += owner_tables(counts, ids[items_by_owner(owners[ids], n)])
         return GatherPlan.from_tables(tables)
 
-    return topology._cached("corner_plan", build)
+    return topology.cached("corner_plan", build)
 
 
 def _uniform_laplacian_soa(X, topology, work):
@@ -478,7 +478,7 @@ def uniform_laplacian(V, topology):
     """
     V = check_finite(V, topology)
     # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
-    if "uniform_plan" in getattr(topology, "_cache", {}):
+    if topology.has_table("uniform_plan"):
         return uniform_laplacian_points(V, topology, Workspace())
     X = np.ascontiguousarray(V.T)
     L, defined = _uniform_laplacian_soa(X, topology, Workspace())

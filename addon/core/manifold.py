@@ -53,9 +53,7 @@ COINCIDENT_RELATIVE_LENGTH = 1e-12
 
 
 def _cached(topology, key, build):
-    if getattr(topology, "_cache", None) is None:
-        return build()
-    return topology._cached("lapis_manifold_" + key, build)
+    return topology.cached("lapis_manifold_" + key, build)
 
 
 def connected_parts(topology):
@@ -180,13 +178,11 @@ def coincident_triangles(V, topology):
     The last answer is kept with the topology: asking again for the same positions (the
     operators' warning, then their curvature) costs one comparison instead of a recount.
     """
-    cache = getattr(topology, "_cache", None)
-    last = cache.get("lapis_manifold_coincident") if cache is not None else None
+    last = topology.recalled("lapis_manifold_coincident")
     if last is not None and last[0].shape == np.shape(V) and np.array_equal(last[0], V):
         return last[1]
     mask = _coincident_triangles(V, topology)
-    if cache is not None:
-        cache["lapis_manifold_coincident"] = (np.array(V, dtype=np.float64, copy=True), mask)
+    topology.remember("lapis_manifold_coincident", (np.array(V, dtype=np.float64, copy=True), mask))
     return mask
 
 

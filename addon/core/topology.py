@@ -168,7 +168,9 @@ class MeshTopology:
 
     Derived (cached on first use): ``edges``, ``edge_face_count``,
     ``boundary_vertices``, ``nonmanifold_vertices``, ``fixed_vertices``,
-    ``valence``, ``referenced_vertices``.
+    ``valence``, ``referenced_vertices``. Other modules keep their own tables of this
+    connectivity with it too (:meth:`cached`, :meth:`remember`), so one topology object carries
+    everything made for its mesh.
     """
 
     def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
@@ -280,9 +282,16 @@ class MeshTopology:
 
     # -- edges and their incidence ----------------------------------------------------
 
-    def _cached(self, key, build):
-        """``self._cache[key]``, built on first use. Thread-safe: when two threads ask for the same
-        table (:func:`.parallel.run_concurrently` preparing a new mesh), one builds, the other waits."""
+    # -- tables kept with the topology ----------------------------------------------------
+    #
+    # Everything derived from the connectivity is kept here, under a name, so that the tables
+    # live as long as the topology, and the memory budget of the Blender layer
+    # (``held_bytes``) sees and can drop them. Modules name theirs ``lapis_<module>_<what>``.
+
+    def cached(self, key, build):
+        """The table ``key``, made by ``build()`` on first use and kept. Thread-safe: when two
+        threads ask for the same table (:func:`.parallel.run_concurrently` preparing a new mesh),
+        one builds, the other waits."""
         try:
             return self._cache[key]
         except KeyError:
@@ -299,9 +308,22 @@ class MeshTopology:
         return key in self._cache
 
     def forget_table(self, key):
-        """Drop the cached table ``key`` (one that only served to build others): it is built
+        """Drop the kept table ``key`` (one that only served to build others): it is built
         again if asked for. Returns whether it was there."""
         return self._cache.pop(key, None) is not None
+
+    def table_names(self):
+        """The names of the tables kept now (a tuple, in the order they were made)."""
+        return tuple(self._cache)
+
+    def recalled(self, key):
+        """What :meth:`remember` kept under ``key``, or None: for answers that depend on the
+        positions too (the caller keeps the positions with them and compares)."""
+        return self._cache.get(key)
+
+    def remember(self, key, value):
+        """Keep ``value`` under ``key``, replacing what was there (see :meth:`recalled`)."""
+        self._cache[key] = value
 
     @property
     def next_corner(self):
@@ -313,7 +335,7 @@ class MeshTopology:
                 nxt[self.face_offsets + self.face_sizes - 1] = self.face_offsets
             return nxt
 
-        return self._cached("next_corner", build)
+        return self.cached("next_corner", build)
 
     @property
     def _edge_key_bits(self):
@@ -339,7 +361,7 @@ class MeshTopology:
             np.maximum(a, b, out=b)
             return _sort_edge_keys(low, b, self._edge_key_bits)
 
-        return self._cached("half_edges_by_edge", build)
+        return self.cached("half_edges_by_edge", build)
 
     def _edge_tables(self):
         keys, _ = self.half_edges_by_edge
@@ -364,18 +386,18 @@ class MeshTopology:
     @property
     def edges(self):
         """(e,2) int64 unique undirected polygon edges, ``edges[:,0] < edges[:,1]``."""
-        return self._cached("edges", self._edge_tables)[0]
+        return self.cached("edges", self._edge_tables)[0]
 
     @property
     def edge_face_count(self):
         """(e,) int64 number of polygons using each edge (1 = boundary, ≥3 = non-manifold)."""
-        return self._cached("edges", self._edge_tables)[1]
+        return self.cached("edges", self._edge_tables)[1]
 
     @property
     def is_closed(self):
         """True when the mesh has polygons and every edge has exactly two (no boundary, no
         non-manifold edge)."""
-        return self._cached("closed", lambda: bool(self.n_faces and (self.edge_face_count == 2).all()))
+        return self.cached("closed", lambda: bool(self.n_faces and (self.edge_face_count == 2).all()))
 
     def _vertices_on_edges(self, edge_mask):
         marked = np.zeros(self.n_vertices, dtype=bool)
@@ -385,12 +407,12 @@ class MeshTopology:
     @property
     def boundary_vertices(self):
         """(n,) bool: vertex lies on an edge with exactly one polygon."""
-        return self._cached("boundary", lambda: self._vertices_on_edges(self.edge_face_count == 1))
+        return self.cached("boundary", lambda: self._vertices_on_edges(self.edge_face_count == 1))
 
     @property
     def nonmanifold_vertices(self):
         """(n,) bool: vertex lies on an edge with three or more polygons."""
-        return self._cached("nonmanifold", lambda: self._vertices_on_edges(self.edge_face_count >= 3))
+        return self.cached("nonmanifold", lambda: self._vertices_on_edges(self.edge_face_count >= 3))
 
     @property
     def referenced_vertices(self):
@@ -401,7 +423,7 @@ class MeshTopology:
             used[self.corner_verts] = True
             return used
 
-        return self._cached("referenced", build)
+        return self.cached("referenced", build)
 
     @property
     def fixed_vertices(self):
@@ -409,7 +431,7 @@ class MeshTopology:
 
         Boundary and non-manifold vertices, and vertices no polygon uses.
         """
-        return self._cached(
+        return self.cached(
             "fixed",
             lambda: self.boundary_vertices | self.nonmanifold_vertices | ~self.referenced_vertices,
         )
@@ -422,7 +444,7 @@ class MeshTopology:
             e = self.edges
             return np.bincount(e.reshape(-1), minlength=self.n_vertices).astype(np.int64)
 
-        return self._cached("valence", build)
+        return self.cached("valence", build)
 
     @property
     def directed_edges(self):
@@ -436,12 +458,12 @@ class MeshTopology:
             e = self.edges
             return np.concatenate((e[:, 0], e[:, 1])), np.concatenate((e[:, 1], e[:, 0]))
 
-        return self._cached("directed_edges", build)
+        return self.cached("directed_edges", build)
 
     @property
     def corners_by_triangle_corner(self):
         """(3,m) int64 contiguous: ``[k, t]`` is the vertex at corner ``k`` of triangle ``t``."""
-        return self._cached("triangles_soa", lambda: np.ascontiguousarray(self.triangles.T))
+        return self.cached("triangles_soa", lambda: np.ascontiguousarray(self.triangles.T))
 
     @property
     def corner_index_by_part(self):
@@ -449,7 +471,7 @@ class MeshTopology:
         and contiguous: a list of ``(3m_p,) int64`` (what the threaded kernels sum into)."""
         T = self.corners_by_triangle_corner
         key = ("corner_index_by_part", len(part_slices(T.shape[1])))  # parts depend on a setting
-        return self._cached(key, lambda: corner_index_by_part(T))
+        return self.cached(key, lambda: corner_index_by_part(T))
 
     def summary(self):
         """Counts a user may want to see: a dict of plain ints."""

@@ -116,8 +116,8 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     topology = data.topology
     notes = []
     # Counts of the connectivity alone: kept with it (a recount at each call: 3-4 ms at 1M).
-    nonmanifold = topology._cached("lapis_nonmanifold_edge_count", lambda: int((topology.edge_face_count >= 3).sum()))
-    bowties = topology._cached("lapis_bowtie_count", lambda: int(manifold.bowtie_vertices(topology).sum()))
+    nonmanifold = topology.cached("lapis_nonmanifold_edge_count", lambda: int((topology.edge_face_count >= 3).sum()))
+    bowties = topology.cached("lapis_bowtie_count", lambda: int(manifold.bowtie_vertices(topology).sum()))
     if nonmanifold or bowties:
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
