@@ -635,9 +635,9 @@ def fig4():
     after = Snapshot(ob, "after", "mean_curvature_color")
     topo = topology_of(ob)
     H1 = point_values(ob, "mean_curvature")
-    from addon.core.curvature import mean_curvature
+    from addon.core.curvature import FLOAT32_ROUNDING, mean_curvature
 
-    H0, _ = mean_curvature(V0, topo)
+    H0, _ = mean_curvature(V0, topo, rounding=FLOAT32_ROUNDING)  # (Blender's positions, as the operator)
     paths = render_snapshots(ob, [before, after], BUNNY_VIEW, "fig4")
     compose(paths, ["input", "after 10 uniform smoothing iterations (λ = ½)"],
             "fig4_uniform_smoothing_curvature.png",

@@ -397,21 +397,73 @@ def test_t_junction_moved_and_stored_in_float32_has_no_false_mean_curvature(seed
     # Rotated, scaled and moved, then rounded to float32 as Blender stores it: v lands off the
     # segment by the rounding (1e-8 of its coordinates), the zero-area test alone (1e-12) passed
     # it, and its cotangents of ~1e8 gave H = 4.6 at v on a flat sheet.
-    from addon.core.curvature import rounding_height, zero_area_triangles
+    from addon.core.curvature import FLOAT32_ROUNDING, rounding_height, zero_area_triangles
 
     V, P, v = t_junction()
     rng = np.random.default_rng(seed)
     Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    W = (0.37 * V @ Q.T + rng.uniform(-5, 5, 3)).astype(np.float32).astype(np.float64)
+    W32 = (0.37 * V @ Q.T + rng.uniform(-5, 5, 3)).astype(np.float32)
+    W = W32.astype(np.float64)  # (the operators' copy of Blender's positions: they say float32)
     t = topo(W, P)
-    H, d = mean_curvature(W, t)
-    assert not d[v] and H[v] == 0.0
-    np.testing.assert_array_equal(zero_area_triangles(W, t), [0])  # (v is the sheet's one inner vertex)
+    for H, d in (mean_curvature(W, t, rounding=FLOAT32_ROUNDING), mean_curvature(W32, t)):
+        assert not d[v] and H[v] == 0.0
+    np.testing.assert_array_equal(zero_area_triangles(W, t, rounding=FLOAT32_ROUNDING), [0])  # (v: the one inner vertex)
+    np.testing.assert_array_equal(zero_area_triangles(W32, t), [0])
     # A thin triangle well above the rounding keeps its value (the sheet's 0).
-    V1, P1, v1 = t_junction(1e3 * rounding_height(W) / 0.37)
+    V1, P1, v1 = t_junction(1e3 * rounding_height(W, FLOAT32_ROUNDING) / 0.37)
     W1 = (0.37 * V1 @ Q.T + rng.uniform(-5, 5, 3)).astype(np.float32).astype(np.float64)
-    H1, d1 = mean_curvature(W1, topo(W1, P1))
+    H1, d1 = mean_curvature(W1, topo(W1, P1), rounding=FLOAT32_ROUNDING)
     assert d1[v1] and abs(H1[v1]) < 1e-2
+
+
+@pytest.mark.parametrize("offset", [3e5, 5e6])
+def test_float64_positions_far_from_the_origin_keep_their_mean_curvature(offset):
+    # A unit sphere at UTM-like coordinates: its triangles (0.06 high) are far above float64's
+    # rounding there, though below float32's (which decided them flat before, leaving H on none).
+    from addon.core.curvature import FLOAT32_ROUNDING, principal_curvatures, zero_area_triangles
+
+    V, F = icosphere(4)
+    W = V + [offset, offset / 2, 0.0]
+    t = topo(W, F)
+    H, d = mean_curvature(W, t, area="voronoi")
+    H0, _ = mean_curvature(V, topo(V, F), area="voronoi")
+    assert d.all() and np.abs(H - H0).max() < 1e-6 and len(zero_area_triangles(W, t)) == 0
+    k1, k2, dk = principal_curvatures(W, t)
+    assert dk.all() and np.abs(k1 - 1).max() < 0.05 and np.abs(k2 - 1).max() < 0.05
+    # Stored as float32 the same sphere is rounding (~0.03 per coordinate at 3e5): no value.
+    assert not mean_curvature(W, t, rounding=FLOAT32_ROUNDING)[1].any()
+    assert not mean_curvature(W.astype(np.float32), t)[1].any()
+
+
+def test_rounding_follows_the_dtype_and_is_checked():
+    from addon.core.curvature import FLOAT32_ROUNDING, FLOAT64_ROUNDING, positions_rounding
+
+    V = np.zeros((3, 3))
+    assert positions_rounding(V) == FLOAT64_ROUNDING == 2.0 ** -53
+    assert positions_rounding(V.astype(np.float32)) == FLOAT32_ROUNDING == 2.0 ** -24
+    assert positions_rounding(V.astype(np.float16)) == 2.0 ** -11
+    assert positions_rounding(V.tolist()) == positions_rounding(V.astype(int)) == FLOAT64_ROUNDING
+    assert positions_rounding(V, 1e-3) == 1e-3
+    Vs, Fs = icosphere(1)
+    for bad in (0.0, 1e-20, 0.5, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="relative rounding"):
+            mean_curvature(Vs, topo(Vs, Fs), rounding=bad)
+
+
+def test_gaussian_curvature_shares_the_mean_curvature_pass_at_the_same_rounding(monkeypatch):
+    from addon.core import curvature
+    from addon.core.curvature import FLOAT32_ROUNDING, gaussian_curvature
+
+    V, F = icosphere(3)
+    t = topo(V, F)
+    calls = []
+    real = curvature.vertex_sums
+    monkeypatch.setattr(curvature, "vertex_sums", lambda *a, **k: calls.append(k["thin_rounding"]) or real(*a, **k))
+    mean_curvature(V, t, rounding=FLOAT32_ROUNDING)
+    gaussian_curvature(V, t, rounding=FLOAT32_ROUNDING)  # shared
+    gaussian_curvature(V, t)  # K does not depend on the rounding: shared too
+    mean_curvature(V, t)  # another rounding: which triangles are thin is decided again
+    assert calls == [4 * FLOAT32_ROUNDING, 4 * 2.0 ** -53]
 
 
 def test_a_far_loose_vertex_does_not_make_other_triangles_thin():
@@ -586,7 +638,7 @@ def test_shape_index_of_a_plane_in_float32_is_flat_not_noise(offset):
     """A tilted plane rounded to float32 (as Blender stores it) has rounding noise for curvature,
     whose k1 : k2 ratio picked shapes from cups to caps; below flat_curvedness it is 0. Far from
     the origin the rounding, and the noise, are larger."""
-    from addon.core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
+    from addon.core.curvature import FLOAT32_ROUNDING, curvedness, flat_curvedness, principal_curvatures, shape_index
 
     V, F = grid_plane(20, 20, jitter=0.2, seed=3)
     a, b = 0.7, 0.4  # tilted about two axes, then stored as float32
@@ -594,10 +646,11 @@ def test_shape_index_of_a_plane_in_float32_is_flat_not_noise(offset):
     Ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
     V = (V @ (Rx @ Ry).T + offset).astype(np.float32).astype(np.float64)
     t = topo(V, F)
-    k1, k2, defined = principal_curvatures(V, t)
+    k1, k2, defined = principal_curvatures(V, t, rounding=FLOAT32_ROUNDING)
     C = curvedness(k1, k2, defined)
-    floor = flat_curvedness(V, t)
+    floor = flat_curvedness(V, t, rounding=FLOAT32_ROUNDING)
     assert C.max() > 0 and (C < floor).all()  # noise, all of it below the floor
+    np.testing.assert_array_equal(flat_curvedness(V.astype(np.float32), t), floor)  # (the dtype says it)
     assert np.abs(shape_index(k1, k2, defined)).max() > 0.5  # which alone picks shapes
     np.testing.assert_array_equal(shape_index(k1, k2, defined, flat_below=floor), 0.0)
 

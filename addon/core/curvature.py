@@ -15,6 +15,12 @@ Units: ``H_U`` is a length (it grows with the mesh), ``H`` is 1/length,
 an icosphere's valence-5 vertices ``H ≈ 1.15/r``, a UV sphere's poles ``0.75/r``. On irregularly
 sampled meshes neither area converges pointwise (the discrete operators only converge weakly,
 on average); the sum ``Σ K A`` is ``2πχ`` on every closed manifold mesh (Gauss–Bonnet).
+
+Rounding: a triangle no higher than the rounding of its own corners' coordinates cannot be
+told from a flat one, and its vertices get no mean curvature. What that rounding is depends on
+how the positions were stored: the functions take it from ``V``'s dtype (float64: ``2^-53``
+relative, float32: ``2^-24``), or from ``rounding=`` (the Blender operators pass
+:data:`FLOAT32_ROUNDING`: Blender stores float32, Lapis computes on float64 copies).
 """
 
 from __future__ import annotations
@@ -43,6 +49,9 @@ __all__ = [
     "flat_curvedness",
     "zero_area_triangles",
     "rounding_height",
+    "positions_rounding",
+    "FLOAT32_ROUNDING",
+    "FLOAT64_ROUNDING",
     "wound_inward",
     "part_volumes",
     "vertex_normals",
@@ -79,32 +88,61 @@ def _summing(topology):
 _FREE_WITH = {"cotan": ("angle",)}
 
 
-def _curvature_sums(V, topology, quantities, area):
+#: The relative rounding of float32 positions, as Blender stores them: ``2^-24``.
+FLOAT32_ROUNDING = 2.0 ** -24
+#: The relative rounding of float64 positions: ``2^-53`` (Lapis computes in float64, so no
+#: positions are rounded less than this).
+FLOAT64_ROUNDING = 2.0 ** -53
+
+
+def positions_rounding(V, rounding=None):
+    """The relative rounding of positions ``V`` as they were stored: ``rounding`` when given
+    (e.g. :data:`FLOAT32_ROUNDING` for float64 copies of Blender's float32 positions), else
+    ``V``'s own: ``2^-24`` for float32, ``2^-11`` for float16, ``2^-53`` for float64 and for
+    integers or lists. Lapis computes in float64 whatever the input: never below ``2^-53``."""
+    if rounding is None:
+        dtype = getattr(V, "dtype", None)
+        own = float(np.finfo(dtype).eps) / 2.0 if dtype is not None and dtype.kind == "f" else FLOAT64_ROUNDING
+        return max(own, FLOAT64_ROUNDING)
+    value = float(rounding)
+    if not FLOAT64_ROUNDING <= value < 0.5:  # (also NaN)
+        raise ValueError(f"rounding is the positions' relative rounding, from 2^-53 (float64) to below 0.5, "
+                         f"e.g. 2^-24 for float32; not {rounding!r}")
+    return value
+
+
+def _curvature_sums(V, topology, quantities, area, rounding=None, thin_used=True):
     """:func:`~.laplace.vertex_sums` of ``quantities`` at positions ``V: (n,3) float64``,
     remembered with the topology for the last positions it saw (per vertex-area kind).
 
-    Mean then Gaussian curvature of an unchanged mesh (the exercise's menu, principal
+    ``rounding``: the positions' relative rounding (:func:`positions_rounding`; None: float64's),
+    which decides the triangles too thin to tell from flat (among the ``"degenerate"`` ones).
+    ``thin_used=False``: the caller does not use those, so sums remembered at another rounding
+    serve too. Mean then Gaussian curvature of an unchanged mesh (the exercise's menu, principal
     curvatures) is one pass over the triangles: the second call costs a comparison of positions.
     """
+    rounding = FLOAT64_ROUNDING if rounding is None else rounding
     key = ("curvature_sums", area)
     entry = topology.recalled(key)
-    if entry is not None and set(quantities) <= entry[1].keys() and np.array_equal(entry[0], V):
+    if (entry is not None and set(quantities) <= entry[1].keys() and (not thin_used or rounding == entry[2])
+            and np.array_equal(entry[0], V)):
         return entry[1]
     wanted = set(quantities)
     for q in quantities:
         wanted.update(_FREE_WITH.get(q, ()))
     X = np.ascontiguousarray(V.T)
     sums = vertex_sums(X, topology.corners_by_triangle_corner, tuple(q for q in VERTEX_SUMS if q in wanted),
-                       area, thin_rounding=RELATIVE_ROUNDING, **_summing(topology))
-    topology.remember(key, (V.copy(), sums))  # V: float64 from check_finite
+                       area, thin_rounding=FLAT_ROUNDING * rounding, **_summing(topology))
+    topology.remember(key, (V.copy(), sums, rounding))  # V: float64 from check_finite
     return sums
 
 
-def rounding_height(V):
-    """The float32 rounding of positions ``V: (n,3)`` as a length (Blender stores them so):
-    ``FLAT_ROUNDING · 2^-24 · max|V|`` (0 for no vertices). Rounding moves a vertex by up to
-    ``2^-24 · |x|`` per coordinate: shapes below this size are decided by rounding."""
-    return RELATIVE_ROUNDING * largest_magnitude(V)
+def rounding_height(V, rounding=None):
+    """The rounding of positions ``V: (n,3)`` as a length: ``FLAT_ROUNDING · u · max|V|`` with
+    ``u`` their relative rounding (:func:`positions_rounding`: ``2^-24`` for float32, as Blender
+    stores them; 0 for no vertices). Rounding moves a vertex by up to ``u · |x|`` per coordinate:
+    shapes below this size are decided by rounding."""
+    return FLAT_ROUNDING * positions_rounding(V, rounding) * largest_magnitude(V)
 
 
 def vertex_normals(V, topology, geometry=None):
@@ -141,7 +179,7 @@ def _without_coincident(values, defined, V, topology):
     return values, defined
 
 
-def mean_curvature(V, topology, area="barycentric", signed=False):
+def mean_curvature(V, topology, area="barycentric", signed=False, rounding=None):
     """Laplace–Beltrami mean curvature ``H = ½ ‖L_B(v)‖`` (1/length): ``V: (n,3)``, returns
     ``(H (n,) float64, defined (n,) bool)``; ``area`` ``'barycentric'`` (SPEC 1.2) or ``'voronoi'``.
 
@@ -150,13 +188,17 @@ def mean_curvature(V, topology, area="barycentric", signed=False):
     outward normal (a sphere with outward normals has ``H = +1/r``).
     Undefined (0): fixed vertices (boundary, non-manifold, unused), vertices without area, and
     vertices of triangles of zero area (:func:`zero_area_triangles`: coincident or collinear
-    corners, to the float32 rounding of the positions). Such a triangle's cotangents are infinite,
+    corners, to the rounding of the positions). Such a triangle's cotangents are infinite,
     or as large as the rounding makes them: dropping its terms would leave a finite but false
     ``L_B``, keeping them a value the rounding decides (a flat T-junction vertex got ``H = 1.5``
-    and, rotated so that rounding moves it off the line, 4.6, instead of 0).
+    and, rotated so that float32 rounding moves it off the line, 4.6, instead of 0).
+    ``rounding``: the positions' relative rounding (:func:`positions_rounding`; default ``V``'s
+    dtype's: pass :data:`FLOAT32_ROUNDING` for float64 copies of float32 data such as Blender's).
     """
+    rounding = positions_rounding(V, rounding)
     V = check_finite(V, topology)
-    sums = _curvature_sums(V, topology, ("cotan", "area", "normal") if signed else ("cotan", "area"), area)
+    sums = _curvature_sums(V, topology, ("cotan", "area", "normal") if signed else ("cotan", "area"), area,
+                           rounding)
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
@@ -188,7 +230,7 @@ def wound_inward(V, topology, area="barycentric"):
     if topology.n_triangles == 0 or not topology.is_closed:
         return False
     V = check_finite(V, topology)
-    normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
+    normal = _curvature_sums(V, topology, ("normal",), area, thin_used=False)["normal"]
     centre = V.mean(axis=0)
     volume = sum(float(np.dot(V[:, c] - centre[c], normal[c])) for c in range(3))
     return volume < 0.0
@@ -202,7 +244,7 @@ def part_volumes(V, topology, area="barycentric"):
     with the topology)."""
     V = check_finite(V, topology)
     part, count = connected_parts(topology)
-    normal = _curvature_sums(V, topology, ("normal",), area)["normal"]
+    normal = _curvature_sums(V, topology, ("normal",), area, thin_used=False)["normal"]
     size = np.maximum(np.bincount(part, minlength=count), 1)
     volume = np.zeros(count)
     for c in range(3):
@@ -211,17 +253,20 @@ def part_volumes(V, topology, area="barycentric"):
     return volume / 18.0
 
 
-def zero_area_triangles(V, topology, area="barycentric"):
+def zero_area_triangles(V, topology, area="barycentric", rounding=None):
     """(k,) int64 ascending: the triangles of zero area at ``V: (n,3)``, whose vertices
     :func:`mean_curvature` leaves undefined: relative area ≤ :data:`~.laplace.DEGENERATE_RELATIVE_AREA`,
-    or no higher over their longest edge than the float32 rounding of their own corners,
-    ``FLAT_ROUNDING · 2^-24 · max |corner coordinate|`` (a loose vertex or a part far away does
-    not change another triangle's). Cached with the mean curvature's sums: free right after it."""
+    or no higher over their longest edge than the rounding of their own corners,
+    ``FLAT_ROUNDING · u · max |corner coordinate|`` with ``u`` the positions' relative rounding
+    (``rounding``, :func:`positions_rounding`: ``2^-24`` for float32; a loose vertex or a part
+    far away does not change another triangle's). Cached with the mean curvature's sums: free
+    right after it."""
+    rounding = positions_rounding(V, rounding)
     V = check_finite(V, topology)
-    return _curvature_sums(V, topology, ("angle",), area)["degenerate"]
+    return _curvature_sums(V, topology, ("angle",), area, rounding)["degenerate"]
 
 
-def gaussian_curvature(V, topology, area="barycentric"):
+def gaussian_curvature(V, topology, area="barycentric", rounding=None):
     """Angle-deficit Gaussian curvature ``K = (2π - Σ_j θ_j) / A`` (1/length²): ``V: (n,3)``,
     returns ``(K (n,) float64, defined (n,) bool)``.
 
@@ -230,9 +275,12 @@ def gaussian_curvature(V, topology, area="barycentric"):
     zero on a plane, negative at saddles. Undefined (0) where :func:`mean_curvature` is, except
     next to collinear triangles: their angles (0, 0 and π) and zero area are their limits, so
     the angle sum stays right. Triangles with coincident corners (``atan2(0, 0)``) undefine it.
+    ``rounding``: as :func:`mean_curvature`'s; ``K`` does not depend on it, but a call with the
+    same positions and rounding as the mean curvature's before it shares its pass over the triangles.
     """
+    rounding = positions_rounding(V, rounding)
     V = check_finite(V, topology)
-    sums = _curvature_sums(V, topology, ("angle", "area"), area)
+    sums = _curvature_sums(V, topology, ("angle", "area"), area, rounding, thin_used=False)
     angle_sum, A = sums["angle"], sums["area"]
     defined = (A > 0.0) & ~topology.fixed_vertices
     if defined.all():  # (plain arithmetic: the masked form costs 5 ms more at 1M)
@@ -244,53 +292,54 @@ def gaussian_curvature(V, topology, area="barycentric"):
     return _without_coincident(K, defined, V, topology)
 
 
-def principal_curvatures(V, topology, area="voronoi"):
+def principal_curvatures(V, topology, area="voronoi", rounding=None):
     """``k1, k2 = H ± sqrt(max(H² - K, 0))`` (1/length) from signed ``H`` and ``K``.
 
     ``V: (n,3)``. Returns ``(k1 (n,) float64, k2 (n,) float64, defined (n,) bool)`` with
     ``k1 ≥ k2``, 0.0 where not defined; signs follow the winding, as signed ``H`` does (a sphere
-    with outward normals: ``k1 = k2 = +1/r``).
+    with outward normals: ``k1 = k2 = +1/r``). ``rounding``: as :func:`mean_curvature`'s.
     """
-    H, defined_h = mean_curvature(V, topology, area=area, signed=True)
-    K, defined_k = gaussian_curvature(V, topology, area=area)
+    rounding = positions_rounding(V, rounding)
+    H, defined_h = mean_curvature(V, topology, area=area, signed=True, rounding=rounding)
+    K, defined_k = gaussian_curvature(V, topology, area=area, rounding=rounding)
     root = np.sqrt(np.maximum(H * H - K, 0.0))
     defined = defined_h & defined_k
     return np.where(defined, H + root, 0.0), np.where(defined, H - root, 0.0), defined
 
 
-def curvature_by_kind(V, topology, kind, area="barycentric", signed=False):
+def curvature_by_kind(V, topology, kind, area="barycentric", signed=False, rounding=None):
     """Dispatch by Blender enum ``kind`` in :data:`KINDS` (``'UNIFORM_MEAN'``: length,
     ``'MEAN'``: 1/length, ``'GAUSSIAN'``: 1/length²). ``V: (n,3)``; returns
-    ``(values (n,) float64, defined (n,) bool)``."""
+    ``(values (n,) float64, defined (n,) bool)``. ``rounding``: as :func:`mean_curvature`'s."""
     if kind == "UNIFORM_MEAN":
         return uniform_mean_curvature(V, topology)
     if kind == "MEAN":
-        return mean_curvature(V, topology, area=area, signed=signed)
+        return mean_curvature(V, topology, area=area, signed=signed, rounding=rounding)
     if kind == "GAUSSIAN":
-        return gaussian_curvature(V, topology, area=area)
+        return gaussian_curvature(V, topology, area=area, rounding=rounding)
     raise ValueError(f"kind must be one of {KINDS}, not {kind!r}")
 
 
-#: Rounding positions to float32 (as Blender stores them) moves each coordinate by up to
-#: ``2^-24 · |x|``, which a vertex's curvature sees divided by its edge length squared: a
-#: tilted plane's rounding noise reached 2.3 times ``2^-24 · max|x| / h²`` (h the mean length of
-#: the vertex's edges). A vertex is flat below this many times that.
+#: Rounding positions (to float32, as Blender stores them: relative rounding ``u = 2^-24``) moves
+#: each coordinate by up to ``u · |x|``, which a vertex's curvature sees divided by its edge
+#: length squared: a tilted plane's rounding noise reached 2.3 times ``u · max|x| / h²`` (h the
+#: mean length of the vertex's edges). A vertex is flat below this many times that; times
+#: ``u · |x|``, it is the length below which rounding decides a shape (zero-area triangles).
 FLAT_ROUNDING = 4.0
-#: ``FLAT_ROUNDING · 2^-24``: times a coordinate's magnitude, the length below which float32
-#: rounding decides a shape (zero-area triangles, flat vertices).
-RELATIVE_ROUNDING = FLAT_ROUNDING * 2.0 ** -24
 
 
-def flat_curvedness(V, topology):
+def flat_curvedness(V, topology, rounding=None):
     """(n,) float64: per vertex, the curvedness (1/length) below which it counts as flat for
-    :func:`shape_index`, ``FLAT_ROUNDING · 2^-24 · max|V| / h_v²`` with ``h_v`` the mean
-    length of the vertex's polygon edges (0 for a vertex without edges).
+    :func:`shape_index`, ``FLAT_ROUNDING · u · max|V| / h_v²`` with ``u`` the positions'
+    relative rounding (``rounding``, :func:`positions_rounding`: ``2^-24`` for float32) and
+    ``h_v`` the mean length of the vertex's polygon edges (0 for a vertex without edges).
 
-    What float32 rounding of the positions makes of a plane, wherever the mesh sits (the
-    rounding grows with the coordinates, not with the mesh's size), and however dense it is
-    (real curvature is measured apart from it: a sphere cap of radius 2 on a 700 × 700 grid
-    has curvedness 0.5 and a floor of 0.04-0.05).
+    What rounding the positions makes of a plane, wherever the mesh sits (the rounding grows
+    with the coordinates, not with the mesh's size), and however dense it is (real curvature is
+    measured apart from it: a sphere cap of radius 2 on a 700 × 700 float32 grid has curvedness
+    0.5 and a floor of 0.04-0.05).
     """
+    rounding = positions_rounding(V, rounding)
     V = check_finite(V, topology)
     n = len(V)
     e = topology.edges
@@ -303,7 +352,7 @@ def flat_curvedness(V, topology):
     h = np.divide(total, count, out=np.zeros(n), where=count > 0)
     # (r / h) / h: h * h underflows to 0 for h below 1e-154, where r / h² is still finite
     with np.errstate(over="ignore"):  # (beyond float64, edges far below the rounding: all flat)
-        per_length = np.divide(rounding_height(V), h, out=np.zeros(n), where=h > 0)
+        per_length = np.divide(rounding_height(V, rounding), h, out=np.zeros(n), where=h > 0)
         return np.divide(per_length, h, out=per_length, where=h > 0)
 
 

@@ -219,15 +219,16 @@ def coincident_vertices(V, topology):
     return out
 
 
-def robust_curvature(V, topology, kind, area="barycentric", signed=False):
-    """:func:`~.curvature.curvature` with bow-tie vertices undefined too (for ``'MEAN'`` and
+def robust_curvature(V, topology, kind, area="barycentric", signed=False, rounding=None):
+    """:func:`~.curvature.curvature_by_kind` with bow-tie vertices undefined too (for ``'MEAN'`` and
     ``'GAUSSIAN'``, which use angles, those of triangles with coincident vertices already are).
+    ``rounding``: the positions' relative rounding (:func:`~.curvature.positions_rounding`).
 
     Returns ``(values (n,) float64, defined (n,) bool)``; undefined values are 0.0.
     """
     from .curvature import curvature_by_kind
 
-    values, defined = curvature_by_kind(V, topology, kind, area=area, signed=signed)
+    values, defined = curvature_by_kind(V, topology, kind, area=area, signed=signed, rounding=rounding)
     bad = bowtie_vertices(topology)
     if bad.any():
         defined = defined & ~bad

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..blender.mesh_io import LAPIS_COLORS, forget_deleted_meshes, read_mesh, trim_kept_topologies
 from ..core import fans, laplace, manifold
-from ..core.curvature import part_volumes, wound_inward, zero_area_triangles
+from ..core.curvature import FLOAT32_ROUNDING, part_volumes, wound_inward, zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
@@ -151,13 +151,13 @@ def plural(count, word):
 
 def report_zero_area(operator, data, defined, area):
     """Warn about triangles of zero area whose corners are not coincident (collinear, to the float32
-    rounding of the positions: a T-junction, a vertex on an edge), which leave their vertices
+    rounding of Blender's positions: a T-junction, a vertex on an edge), which leave their vertices
     without a mean curvature
     (``defined``: what it left defined). Triangles with coincident corners were reported when
     the mesh was read. Costs nothing when every vertex has a value."""
     if defined.all():
         return
-    zero = zero_area_triangles(data.positions, data.topology, area)
+    zero = zero_area_triangles(data.positions, data.topology, area, rounding=FLOAT32_ROUNDING)
     if not len(zero):
         return
     count = int(np.count_nonzero(~manifold.coincident_triangles(data.positions, data.topology)[zero]))

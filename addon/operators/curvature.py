@@ -9,6 +9,7 @@ from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed,
                                restore_values_records, stale_values, values_records, write_point_colors,
                                write_point_values)
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
+from ..core.curvature import FLOAT32_ROUNDING
 from ..core.manifold import robust_curvature
 from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, percentile_property, range_max_property,
                           range_min_property, range_mode_property)
@@ -216,7 +217,7 @@ def recompute_shown_curvature(context, targets, positions):
     results = []
     for d, P in zip(targets, stored):
         X = P.astype(np.float64)
-        values, defined = robust_curvature(X, d.topology, kind, area=area, signed=signed)
+        values, defined = robust_curvature(X, d.topology, kind, area=area, signed=signed, rounding=FLOAT32_ROUNDING)
         if signed and wound_inward_throughout(d, area, X):  # (as the operator turned them)
             values = outward(values, defined)
         results.append((values, defined))
@@ -337,7 +338,8 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
             for data in targets:
                 # bow-tie vertices and vertices of triangles with coincident vertices: undefined
                 values, defined = robust_curvature(data.positions, data.topology, self.kind,
-                                                   area=self.area.lower(), signed=signed)
+                                                   area=self.area.lower(), signed=signed,
+                                                   rounding=FLOAT32_ROUNDING)  # (Blender's positions)
                 if self.kind == "MEAN":
                     report_zero_area(self, data, defined, self.area.lower())
                 if signed and report_wound_inward(self, data, self.area.lower()):

@@ -5,7 +5,7 @@ import numpy as np
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import note_values_computed, write_point_values
-from ..core.curvature import curvedness, flat_curvedness, principal_curvatures, shape_index
+from ..core.curvature import FLOAT32_ROUNDING, curvedness, flat_curvedness, principal_curvatures, shape_index
 from ..properties import AREA_ITEMS
 from .common import (LapisOperatorMixin, describe, load_targets, outward, report_wound_inward, report_zero_area,
                      reusing_memory)
@@ -52,7 +52,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
         computed = []
         for data in targets:
             # (vertices of triangles with coincident vertices are undefined already: meaningless angles)
-            k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower())
+            k1, k2, defined = principal_curvatures(data.positions, data.topology, area=self.area.lower(),
+                                                  rounding=FLOAT32_ROUNDING)  # (Blender's positions)
             report_zero_area(self, data, defined, self.area.lower())
             if report_wound_inward(self, data, self.area.lower()):  # towards the outside: max and min swap
                 k1, k2 = outward(k2, defined), outward(k1, defined)
@@ -60,7 +61,8 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
                 "principal_curvature_max": k1,
                 "principal_curvature_min": k2,
                 # Flat within rounding (a plane stored in float32): 0, not a shape drawn from noise.
-                "shape_index": shape_index(k1, k2, defined, flat_below=flat_curvedness(data.positions, data.topology)),
+                "shape_index": shape_index(k1, k2, defined, flat_below=flat_curvedness(data.positions, data.topology,
+                                                                                   rounding=FLOAT32_ROUNDING)),
                 "curvedness": curvedness(k1, k2, defined),
             }
             computed.append((values, defined))
