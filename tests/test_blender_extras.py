@@ -9,7 +9,7 @@ from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, impo
                               run, scene, set_polygons, topology)
 from addon.core.curvature import principal_curvatures
 from addon.core.enhancement import enhance_and_repair
-from addon.core.primitives import icosphere, torus, torus_curvature
+from addon.core.primitives import icosphere, torus, torus_curvature, uv_sphere
 
 
 def test_principal_curvatures_shape_index_and_curvedness_on_a_torus(scene):
@@ -164,6 +164,36 @@ def test_curvature_with_modifiers(scene):
     obj.modifiers.new("Subdivide", "SUBSURF")
     with pytest.raises(RuntimeError, match="change the vertex count"):
         bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
+
+
+def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
+    # Build's random order keeps the vertex count at its end frame but numbers the vertices
+    # anew: each value went to another vertex (K off by up to 5.5 of a 0.09-5.7 range).
+    V, F = icosphere(3)
+    V[:, 0] *= 3.0  # (curvature varies from vertex to vertex)
+    obj = add_mesh("Stretched", V, F)
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    before = attribute(obj, "gaussian_curvature").copy()
+    build = obj.modifiers.new("Build", "BUILD")
+    build.frame_start, build.frame_duration, build.use_random_order, build.seed = 1, 1, True, 3
+    bpy.context.scene.frame_set(10)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = obj.evaluated_get(depsgraph).to_mesh()
+    assert len(evaluated.vertices) == len(V)  # (the count alone passes)
+    obj.evaluated_get(depsgraph).to_mesh_clear()
+    with pytest.raises(RuntimeError, match="its modifiers reorder the vertices"):
+        bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True)
+    np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), before)  # left as it was
+    # Triangulate adds edges and keeps the numbering: accepted, with the base mesh's values.
+    obj.select_set(False)
+    V, F = uv_sphere(16, 8)
+    V[:, 2] *= 2.0
+    quads = add_mesh("Quads", V, F)
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
+    base = attribute(quads, "gaussian_curvature").copy()
+    quads.modifiers.new("Triangulate", "TRIANGULATE").quad_method = "FIXED"
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
+    np.testing.assert_allclose(attribute(quads, "gaussian_curvature"), base, atol=1e-5)
 
 
 def test_with_modifiers_in_edit_mode_names_the_modifiers_edit_mode_leaves_out(scene, capfd):

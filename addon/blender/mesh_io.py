@@ -105,6 +105,31 @@ def _read_corner_verts(mesh):
     return _foreach_get(mesh.loops, "vertex_index", np.int32, count)
 
 
+def _read_edge_verts(mesh):
+    """(E,2) int32: each edge's two vertices."""
+    count = len(mesh.edges)
+    attr = mesh.attributes.get(".edge_verts")
+    if attr is not None and attr.data_type == "INT32_2D" and len(attr.data) == count:
+        return _foreach_get(attr.data, "value", np.int32, 2 * count).reshape(count, 2)
+    return _foreach_get(mesh.edges, "vertices", np.int32, 2 * count).reshape(count, 2)
+
+
+def _keeps_vertex_order(base, evaluated, n):
+    """Whether the evaluated mesh's vertex ``i`` is still the base mesh's vertex ``i``, as far as
+    the edges tell: every base edge joins the same two vertices there (deforming modifiers keep
+    every edge, Triangulate adds diagonals; Build's random order or a Sort Elements node, which
+    keep the count, join other indices)."""
+    a, b = _read_edge_verts(base), _read_edge_verts(evaluated)
+    if np.array_equal(a, b):  # (deforming modifiers: the same edge table)
+        return True
+
+    def keys(e):
+        e = e.astype(np.int64)
+        return np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+
+    return bool(np.isin(keys(a), keys(b)).all())
+
+
 def _read_face_sizes(mesh, corner_count):
     """``(sizes (f,), triangle_face (t,))``: the polygon sizes and Blender's loop triangles'
     polygons (:func:`_loop_triangle_owners`), or ``(None, None)`` when there are three corners
@@ -411,6 +436,12 @@ def read_mesh(obj, depsgraph=None):
                 raise ValueError(
                     f"'{obj.name}': its modifiers change the vertex count ({n:,} to "
                     f"{len(source.vertices):,}); apply them first, or use the base mesh"
+                )
+            if not _keeps_vertex_order(mesh, source, n):
+                raise ValueError(
+                    f"'{obj.name}': its modifiers reorder the vertices (e.g. Build's random order or a Sort "
+                    "Elements node: its edges join other vertex numbers), so the values could not go to "
+                    "the right vertices; apply them first, or use the base mesh"
                 )
             positions = read_positions(source)
             # Kept under the base mesh (the evaluated one is new at every call: each call added an
