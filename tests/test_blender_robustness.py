@@ -601,6 +601,39 @@ def test_edit_mode_with_nothing_selected_is_refused_untouched(scene, op, props):
     bpy.ops.object.mode_set(mode="OBJECT")
 
 
+@pytest.mark.parametrize("op, props", [o for o in OPERATORS if o[0] != "lapis_curvature"])
+def test_multi_object_edit_mode_leaves_out_objects_with_nothing_selected(scene, op, props):
+    # B (loose vertices, nothing selected) is not part of the edit, as for Blender's Smooth
+    # Vertices: its lack of faces refused the whole call, A included. Two all unselected: refused.
+    import bmesh
+
+    V, F = _bumpy()
+    a = add_mesh("A", V, F)
+    b = add_mesh("B", [[0, 0, 0], [1, 0, 0], [0, 1, 0]], [])
+    a.select_set(True)
+    bpy.context.view_layer.objects.active = a
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        edit = bmesh.from_edit_mesh(b.data)
+        for v in edit.verts:
+            v.select = False
+        bmesh.update_edit_mesh(b.data)
+        a.update_from_editmode()
+        before = positions(a)
+        assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+        a.update_from_editmode()
+        assert not np.array_equal(positions(a), before)
+        bpy.ops.mesh.select_all(action="DESELECT")  # (both objects)
+        a.update_from_editmode()
+        before = positions(a)
+        with pytest.raises(RuntimeError, match="No vertices selected"):
+            getattr(bpy.ops.mesh, op)(**props)
+        a.update_from_editmode()
+        np.testing.assert_array_equal(positions(a), before)
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
 def test_loose_edges_beside_faces_are_named_and_make_no_neighbours(scene, capfd):
     from addon.core import MeshTopology, uniform_mean_curvature
 

@@ -321,6 +321,10 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
     forget_deleted_meshes()  # (their connectivity would otherwise stay until a file loads)
     loaded = []
     for obj in targets:
+        if need_selection and obj.mode == "EDIT" and obj.data.total_vert_sel == 0 and len(targets) > 1:
+            # Not part of the edit (as for Blender's Smooth Vertices): its defects, such as no
+            # faces, must not stop the others. (Alone, it gets the no-selection message below.)
+            continue
         locked = locked_reason(obj)
         if locked:
             operator.report({"ERROR"}, locked)
@@ -344,7 +348,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
             operator.report({"ERROR"}, problem)
             return None
         loaded.append(data)
-    if need_selection and all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded):
+    if need_selection and (not loaded or all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded)):
         operator.report({"ERROR"}, "No vertices selected: select the vertices to change in Edit Mode")
         return None
     prepare_topologies(loaded, orientation_matters, coincident, prepare)
