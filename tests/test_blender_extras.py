@@ -7,7 +7,8 @@ import pytest
 
 from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, import_mesh, key_positions, positions,  # noqa: F401
                               run, scene, set_polygons, topology)
-from addon.core.curvature import principal_curvatures
+from addon.core.curvature import FLOAT32_ROUNDING, gaussian_curvature, principal_curvatures
+from addon.core.topology import MeshTopology
 from addon.core.enhancement import enhance_and_repair
 from addon.core.primitives import icosphere, torus, torus_curvature, uv_sphere
 
@@ -194,6 +195,35 @@ def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
     quads.modifiers.new("Triangulate", "TRIANGULATE").quad_method = "FIXED"
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
     np.testing.assert_allclose(attribute(quads, "gaussian_curvature"), base, atol=1e-5)
+
+
+def test_with_modifiers_on_a_shared_mesh_uses_the_active_objects_modifiers(scene, capfd):
+    # A and B share a mesh; B, the active one, has a Cast modifier: the values were A's (the
+    # first selected), and nothing said B's modifiers were left out.
+    V, F = icosphere(3)
+    a = add_mesh("A", V, F)
+    b = bpy.data.objects.new("B", a.data)
+    bpy.context.scene.collection.objects.link(b)
+    cast = b.modifiers.new("Cast", "CAST")
+    cast.cast_type, cast.factor = "CUBOID", 1.0
+    a.select_set(True)
+    b.select_set(True)
+    bpy.context.view_layer.objects.active = b
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "'B' shares its mesh with 'A', whose modifiers differ: the values are of 'B' with its modifiers" in out
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    evaluated = b.evaluated_get(depsgraph).to_mesh()
+    cube = np.empty(3 * len(evaluated.vertices), dtype=np.float32)
+    evaluated.vertices.foreach_get("co", cube)
+    cube = cube.reshape(-1, 3).astype(np.float64)
+    b.evaluated_get(depsgraph).to_mesh_clear()
+    K, _ = gaussian_curvature(cube, MeshTopology.from_triangles(len(V), F), rounding=FLOAT32_ROUNDING)
+    np.testing.assert_allclose(attribute(a, "gaussian_curvature"), K, rtol=1e-4, atol=1e-4)
+    bpy.context.view_layer.objects.active = a  # A's (no modifiers) when A is active
+    assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
+    K, _ = gaussian_curvature(positions(a), MeshTopology.from_triangles(len(V), F))
+    np.testing.assert_allclose(attribute(a, "gaussian_curvature"), K, rtol=1e-4, atol=1e-4)
 
 
 def test_with_modifiers_in_edit_mode_names_the_modifiers_edit_mode_leaves_out(scene, capfd):

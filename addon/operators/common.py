@@ -23,12 +23,18 @@ def target_objects(context):
     Edit Mode: the meshes in Edit Mode. Object Mode: every selected mesh object, as Blender's
     own Object-Mode tools do (the active object only when it is selected too: after Select None
     nothing is changed). Selected objects count whether shown or not (a script's selection, a
-    context override, a batch run over a file's hidden collections).
+    context override, a batch run over a file's hidden collections). A mesh that several of
+    them share is taken through the active object if it is one of them (its modifiers, for
+    With Modifiers), else through the first.
     """
     if context.mode == "EDIT_MESH":
         objects = list(getattr(context, "objects_in_mode_unique_data", None) or [context.edit_object])
     else:
         objects = list(getattr(context, "selected_objects", None) or [])
+    active = getattr(context, "active_object", None)
+    if active is not None and active in objects:
+        objects.remove(active)
+        objects.insert(0, active)
     seen, targets = set(), []
     for obj in objects:
         if obj is None or obj.type != "MESH" or obj.data in seen:
@@ -302,6 +308,23 @@ def _shape_key_note(data, changes):
     return "has shape keys: Lapis used and changed the basis shape, and moved the keys relative to it with it"
 
 
+def _modifier_stack(obj):
+    return [(m.type, m.name) for m in obj.modifiers if m.show_viewport]
+
+
+def _other_users_note(context, data):
+    """With Modifiers on a mesh that other selected objects share with other modifiers: which
+    object's modifiers the values are of (they are stored once, on the shared mesh)."""
+    objects = getattr(context, "selected_objects", None) or []
+    mine = _modifier_stack(data.object)
+    others = [o.name for o in objects if o.data is data.mesh and o is not data.object and _modifier_stack(o) != mine]
+    if not others:
+        return []
+    names = ", ".join(repr(name) for name in others)
+    return [f"shares its mesh with {names}, whose modifiers differ: the values are of '{data.object.name}' "
+            "with its modifiers (stored once, on the shared mesh)"]
+
+
 def load_targets(operator, context, need_selection=False, evaluated=False, orientation_matters=False,
                  coincident=False, prepare=(), writes=()):
     """Read every target mesh; on any refusal report it and return None (nothing was changed).
@@ -360,6 +383,8 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         # as Blender's own vertex tools do, and a warning there could only be ignored.)
         if not need_selection and not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them (With Modifiers uses them)")
+        if evaluated:
+            notes += _other_users_note(context, data)
         if evaluated and data.edit_mode:  # Blender evaluates Edit Mode without these
             hidden = [m.name for m in data.object.modifiers if m.show_viewport and not m.show_in_editmode]
             if hidden:
