@@ -657,6 +657,27 @@ def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
     np.testing.assert_allclose(attribute(obj, "gaussian_curvature_color"), after, atol=1e-5)
 
 
+def test_the_sidebar_range_recolours_only_the_meshes_the_legend_describes(scene):
+    # B holds unsigned mean curvature (viridis), A then signed (coolwarm, the legend's): with
+    # both selected a range change gave B's values coolwarm colours.
+    from addon.operators.curvature import recolor_from_settings
+
+    V, F = icosphere(3)
+    b = add_mesh("B", V * 2.0, F)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=False)
+    b.select_set(False)
+    a = add_mesh("A", V, F)
+    bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True)
+    assert scene.lapis.legend_colormap == "coolwarm"
+    kept_b, kept_a = attribute(b, "mean_curvature_color").copy(), attribute(a, "mean_curvature_color").copy()
+    b.select_set(True)
+    scene.lapis.range_mode = "MANUAL"
+    scene.lapis.range_min, scene.lapis.range_max = -0.5, 0.8
+    recolor_from_settings(bpy.context)
+    np.testing.assert_array_equal(attribute(b, "mean_curvature_color"), kept_b)  # not the legend's mesh
+    assert not np.array_equal(attribute(a, "mean_curvature_color"), kept_a)
+
+
 def test_live_curvature_follows_alpha(scene):
     from addon.blender.live import LiveEnhancement
     from addon.blender.mesh_io import read_mesh

@@ -181,13 +181,17 @@ def recolor_from_settings(context):
     """Recolour the legend's attribute on the selected meshes with the scene's colour range.
 
     What the sidebar does while the user drags the range: no recomputation, only the
-    colour map. Vertices without a value are recognised by their neutral grey.
+    colour map. Vertices without a value are recognised by their neutral grey. Only the meshes
+    the legend's values were computed on: another mesh's values of the same name may have
+    another colour map (unsigned mean curvature is viridis, signed coolwarm).
     """
     settings = context.scene.lapis
     name = settings.legend_attribute
     if not name:
         return
-    targets = [MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT") for obj in target_objects(context)]
+    shown = legend_mesh_names(settings)
+    targets = [MeshData(obj, obj.data, None, None, None, obj.mode == "EDIT") for obj in target_objects(context)
+               if not shown or obj.data.name in shown]
     results, kept = [], []
     for data in targets:
         values, colors = read_point_attributes(data, [(name, "FLOAT"), (name + COLOR_SUFFIX, "FLOAT_COLOR")])
