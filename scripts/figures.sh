@@ -3,7 +3,8 @@
 #   bash scripts/figures.sh            # full quality, with docs/beyond.md (about 5 minutes on 2 cores)
 #   bash scripts/figures.sh --only extras   # only the additions beyond the exercise (x1..x7)
 #   bash scripts/figures.sh --quick    # low resolution preview
-# Uses .venv/bpy-5.3 (created by scripts/env.sh) plus requirements/docs.txt (matplotlib).
+# Uses .venv/bpy-5.3 (created by scripts/env.sh, the test environment) and, when matplotlib or PIL cannot be
+# imported there, pip-installs requirements/docs.txt (matplotlib, pillow) into that same environment.
 set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/env.sh"
 PY="$(lapis_python 5.3)"
