@@ -1745,7 +1745,10 @@ def write_snippet():
              "Rendered headlessly by `bash scripts/figures.sh` (Cycles on the CPU) through Lapis' own operators; "
              "every step below is the exact operator call, in order, on the mesh from `data/`. "
              "Numbers are from `docs/figures/measurements.json`; why the pictures look as they do is explained in "
-             "[docs/signal_processing.md](docs/signal_processing.md).", ""]
+             "[docs/signal_processing.md](docs/signal_processing.md).", "",
+             "`scripts/figures.sh` runs in the test environment `.venv/bpy-5.3` and, when matplotlib or PIL is "
+             "missing there, pip-installs the documentation-only `requirements/docs.txt` (matplotlib, pillow) into "
+             "it; the extension never ships them.", ""]
     for item in SNIPPET:
         lines.append(f"### {item['title']}")
         lines.append("")
