@@ -1,4 +1,4 @@
-"""The README's Quick start: its commands exist, CI runs the test command, and the demo runs under $BLENDER."""
+"""The README's Quick start: its commands exist, CI runs the test command, and the demo runs under $BLENDER; its core example runs."""
 
 import os
 import re
@@ -6,6 +6,7 @@ import stat
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,3 +63,16 @@ def test_demo_runs_under_a_blender_binary(tmp_path):
     for label in ("curvature", "smoothed", "enhanced"):
         assert f"bunny.{label}.ply" in written and f"bunny.{label}.csv" in written
     assert "bunny.curvature.gaussian_curvature.npy" in written
+
+
+def test_the_readmes_core_example_runs_and_says_what_it_shows():
+    text = open(os.path.join(REPO_ROOT, "README.md"), encoding="utf-8").read()
+    section = text.split("## The core in plain Python", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    namespace = {}
+    exec(compile(code, "README.md (the core in plain Python)", "exec"), namespace)
+    V, L, H, K = (namespace[k] for k in ("V", "L", "H", "K"))
+    r = np.linalg.norm(V, axis=1)
+    np.testing.assert_allclose(np.einsum("ij,ij->i", L, V / r[:, None]), -2.0, rtol=0.2)  # L_B ≈ -(2/r) n
+    assert abs(np.median(H) - 1.0) < 1e-3 and abs(np.median(K) - 1.0) < 1e-2  # the unit sphere
+    assert namespace["V_smooth"].shape == namespace["V_sharp"].shape == V.shape

@@ -25,6 +25,7 @@ from .curvature import (
     principal_curvatures,
     uniform_mean_curvature,
 )
+from .laplace import laplace_beltrami, uniform_laplacian
 from .smoothing import smooth, smooth_cotan, smooth_uniform
 from .enhancement import enhance, enhance_and_repair
 from .implicit_smoothing import smooth_implicit
@@ -41,6 +42,8 @@ __all__ = [
     "mean_curvature",
     "principal_curvatures",
     "uniform_mean_curvature",
+    "laplace_beltrami",
+    "uniform_laplacian",
     "smooth",
     "smooth_cotan",
     "smooth_uniform",
