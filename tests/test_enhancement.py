@@ -147,3 +147,45 @@ def test_repair_does_not_blame_the_enhancement_for_what_smoothing_alone_flips(bu
     # The Figure 7 defaults work on it too.
     out, log = enhance_and_repair(X, t)
     assert all(entry["kept"] for entry in log) and np.abs(out - X).max() > 0
+
+
+def _unrepairable_grid():
+    """A bumpy open grid on which α = 30 folds triangles one repair iteration cannot mend."""
+    rng = np.random.default_rng(0)
+    nx = ny = 20
+    gx, gy = np.meshgrid(np.arange(nx, dtype=float), np.arange(ny, dtype=float), indexing="ij")
+    V = np.c_[gx.ravel(), gy.ravel(), 0.3 * rng.standard_normal(nx * ny)]
+    quads = [[i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1]
+             for i in range(nx - 1) for j in range(ny - 1)]
+    return V, MeshTopology.from_polygons(len(V), quads)
+
+
+def test_enhance_and_repair_returns_a_new_array_when_no_round_is_kept(bumpy):
+    # It returned the caller's own array: writing into the result changed the input.
+    from addon.core.enhancement import enhance_and_repair
+
+    V, t = _unrepairable_grid()
+    before = V.copy()
+    out, log = enhance_and_repair(V, t, rounds=2, alpha=30.0, repair_iterations=1, max_extra_repair=0)
+    assert [entry["kept"] for entry in log] == [False]
+    assert out is not V and not np.shares_memory(out, V)
+    np.testing.assert_array_equal(out, before)
+    out[:] = 0.0
+    np.testing.assert_array_equal(V, before)
+    W, tw = bumpy
+    out, log = enhance_and_repair(W, tw, rounds=0)
+    assert log == [] and not np.shares_memory(out, W)
+    np.testing.assert_array_equal(out, W)
+
+
+@pytest.mark.parametrize("name", ["rounds", "repair_iterations", "max_extra_repair"])
+def test_enhance_and_repair_refuses_negative_or_fractional_counts(bumpy, name):
+    from addon.core.enhancement import enhance_and_repair
+
+    V, t = bumpy
+    with pytest.raises(ValueError, match=rf"^{name} must be 0 or more, not -1$"):
+        enhance_and_repair(V, t, **{name: -1})
+    with pytest.raises(TypeError, match=rf"^{name} must be a whole number, not 2.5 \(float\)$"):
+        enhance_and_repair(V, t, **{name: 2.5})
+    with pytest.raises(TypeError, match=rf"^{name} must be a whole number, not True$"):
+        enhance_and_repair(V, t, **{name: True})

@@ -14,7 +14,7 @@ import numpy as np
 from .clamped import smooth_clamped
 from .laplace import check_finite
 from .quality import FlipReference
-from .smoothing import refuse_non_finite, smooth
+from .smoothing import check_count, refuse_non_finite, smooth
 
 __all__ = ["enhance", "blend", "enhance_and_repair"]
 
@@ -65,23 +65,29 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
     (the bunny, scans) uniform smoothing itself turns a few slivers over, whatever α is, and
     those are no fold the enhancement made.
 
-    Returns ``(V_out (n,3) float64, log)`` where ``log`` is a list of dicts
+    Returns ``(V_out (n,3) float64, log)``: ``V_out`` a new array, also when no round is kept (the
+    input's values then; the input itself is never modified). ``log`` is a list of dicts
     per attempted round: ``round`` (1-based), ``flipped_after_enhance``, ``repair_iterations``,
     ``flipped_after_repair`` (by the enhancement, as above), ``flipped_by_smoothing_alone``,
     ``kept`` (bool). ``clamp_weights``: the enhancement's Laplace–Beltrami smoothing clamps
     negative cotan weights to 0 (:mod:`.clamped`). ``progress(r, rounds)`` is called after
     each round ``r`` (1-based; a round discarded as unrepairable is the last one called).
+    ``rounds``, ``repair_iterations`` and ``max_extra_repair`` are whole numbers ≥ 0
+    (``ValueError`` for a negative one, ``TypeError`` for a fraction or a bool).
     """
     X = check_finite(V, topology)
+    rounds = check_count(rounds, "rounds")
+    repair_iterations = check_count(repair_iterations, "repair_iterations")
+    max_extra_repair = check_count(max_extra_repair, "max_extra_repair")
     log = []
-    for r in range(int(rounds)):
+    for r in range(rounds):
         Y = blend(X, smooth_clamped(X, topology, method, iterations, step, weights, clamp_weights=clamp_weights),
                   alpha)  # = enhance(...), the weights clamped when asked
         start = FlipReference(X, topology)  # every check of this round compares with X
         flipped_enhanced = start.count_flipped_triangles(Y)
         Z = smooth(Y, topology, "UNIFORM", repair_iterations, step, weights)
         alone = smooth(X, topology, "UNIFORM", repair_iterations, step, weights)  # the repair without enhancing
-        used = int(repair_iterations)
+        used = repair_iterations
 
         def left_flipped():
             flipped = start.flipped_triangles(Z)
@@ -102,4 +108,6 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
         if not kept:
             break
         X = Z
+    if not any(entry["kept"] for entry in log):
+        X = X.copy()  # (check_finite's result can be the caller's own array)
     return X, log
