@@ -304,3 +304,19 @@ def test_robust_topology_is_public_and_pins_a_bow_tie():
     t = RobustTopology.from_triangles(len(W), np.vstack((F, G[:, ::-1])))
     K, defined = gaussian_curvature(W, t)
     assert t.fixed_vertices[0] and not defined[0] and defined.sum() == len(W) - 1
+
+
+def test_public_helpers_refuse_positions_that_do_not_fit_the_topology():
+    # They skipped check_finite: V[:10] for a 162-vertex sphere made all 320 triangles
+    # "coincident" (the gathers clip to the last row); all-NaN positions gave weights of 0.
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    nan = np.full_like(V, np.nan)
+    for call in (manifold.coincident_triangles, manifold.coincident_vertices, manifold.defect_summary,
+                 clamped.cotan_edge_weights, clamped.negative_weight_edges):
+        with pytest.raises(ValueError, match=r"^positions have 10 rows but the topology has 162 vertices$"):
+            call(V[:10], t)
+        with pytest.raises(ValueError, match=r"^162 vertices have NaN or infinite coordinates; fix or delete them first$"):
+            call(nan, t)
+    assert manifold.defect_summary(V, t)["coincident_triangles"] == 0
+    assert clamped.negative_weight_edges(V, t) == 0

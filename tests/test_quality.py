@@ -167,3 +167,22 @@ def test_states_with_another_row_count_are_refused():
             count_flipped_triangles(before, after, t)
     with pytest.raises(ValueError, match="for a topology of 162 vertices"):
         FlipReference(V, t).flipped_triangles(W[:-3])
+
+
+def test_non_finite_or_huge_states_are_refused():
+    # All-NaN positions counted 0 flips (NaN compares false); at 1e200 the products overflowed.
+    from addon.core.primitives import icosphere
+    from addon.core.quality import FlipReference
+
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    nan = np.full_like(V, np.nan)
+    for before, after in ((V, nan), (nan, V)):
+        with pytest.raises(ValueError, match=r"^162 vertices have NaN or infinite coordinates; fix or delete them first$"):
+            count_flipped_triangles(before, after, t)
+    with pytest.raises(ValueError, match="coordinates up to 1e.200 in magnitude: .* rescale the mesh first"):
+        flipped_triangles(V, V * 1e200, t)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        FlipReference(V, t).flipped_triangles(nan)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        FlipReference(nan, t)

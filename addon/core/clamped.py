@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import _triangle_geometry_soa, triangle_geometry
+from .laplace import _triangle_geometry_soa, check_finite, geometry_of
 from .smoothing import _iterate, smooth
 
 __all__ = ["triangle_edges", "cotan_edge_weights", "negative_weight_edges", "smooth_cotan_clamped",
@@ -49,13 +49,17 @@ def _edge_weights(geometry, topology):
 
 
 def cotan_edge_weights(V, topology):
-    """``(edges (E,2), w (E,))``: ``w_ij = cot α_ij + cot β_ij`` over the triangulation's edges
-    (one term on a boundary edge; degenerate triangles contribute 0)."""
-    return _edge_weights(triangle_geometry(V, topology.triangles), topology)
+    """``(edges (E,2) int64, w (E,) float64)``: ``w_ij = cot α_ij + cot β_ij`` (dimensionless) over
+    the triangulation's edges at ``V: (n,3)`` (one term on a boundary edge; degenerate triangles
+    contribute 0). ``ValueError`` for positions :func:`~.laplace.check_finite` refuses (another
+    row count than the topology's, NaN or infinite coordinates)."""
+    V = check_finite(V, topology)
+    return _edge_weights(geometry_of(np.ascontiguousarray(V.T), topology), topology)
 
 
 def negative_weight_edges(V, topology):
-    """Number of edges with a negative cotan weight at positions ``V``."""
+    """Number of edges with a negative cotan weight at positions ``V: (n,3)`` (checked as by
+    :func:`cotan_edge_weights`)."""
     return int((cotan_edge_weights(V, topology)[1] < 0.0).sum())
 
 

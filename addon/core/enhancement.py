@@ -14,7 +14,8 @@ import numpy as np
 from .clamped import smooth_clamped
 from .laplace import check_finite
 from .quality import FlipReference
-from .smoothing import check_count, refuse_non_finite, smooth
+from .smoothing import refuse_non_finite, smooth
+from .topology import check_count
 
 __all__ = ["enhance", "blend", "enhance_and_repair"]
 
@@ -90,8 +91,8 @@ def enhance_and_repair(V, topology, rounds=2, method="COTAN", iterations=10, alp
         used = repair_iterations
 
         def left_flipped():
-            flipped = start.flipped_triangles(Z)
-            by_smoothing = start.flipped_triangles(alone)  # (counted even when none is left: the log says it)
+            flipped = start.flipped_triangles_of_result(Z)
+            by_smoothing = start.flipped_triangles_of_result(alone)  # (counted even when none is left: the log says it)
             return int((flipped & ~by_smoothing).sum()), int(by_smoothing.sum())
 
         flipped, by_smoothing = left_flipped()

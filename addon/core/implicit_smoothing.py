@@ -83,7 +83,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .laplace import Workspace, check_finite, triangle_geometry, vertex_areas
+from .laplace import Workspace, _vertex_areas_soa, check_finite, geometry_of
 from .manifold import connected_parts
 from .smoothing import movable_weights
 
@@ -259,7 +259,7 @@ def time_scale(V, topology, time_unit="EDGE"):
         h = float(_edge_lengths(X, topology).mean())
         return h * h, h
     if time_unit == "AREA":
-        area = float(triangle_geometry(X, topology.triangles).double_area.sum() * 0.5)
+        area = float(geometry_of(np.ascontiguousarray(X.T), topology).double_area.sum() * 0.5)
         return area, area ** 0.5
     raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
 
@@ -288,7 +288,7 @@ def part_time_scales(V, topology, time_unit="EDGE"):
         length = np.divide(total, edges_per_part, out=np.zeros(count), where=edges_per_part > 0)
         return length * length, length
     if time_unit == "AREA":
-        double_area = triangle_geometry(X, topology.triangles).double_area
+        double_area = geometry_of(np.ascontiguousarray(X.T), topology).double_area
         area = np.bincount(part[topology.triangles[:, 0]], weights=0.5 * double_area, minlength=count)
         return area, np.sqrt(area)
     raise ValueError(f"time_unit must be one of {TIME_UNITS}, not {time_unit!r}")
@@ -531,9 +531,9 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     work = Workspace()
     B = np.empty((3, n))
     for i in range(iterations_to_run):
-        g = triangle_geometry(X.T, topology.triangles, work)
+        g = geometry_of(X, topology, work)
         half_cot = 0.5 * np.ascontiguousarray(g.cot.T).reshape(-1)  # corner-major (3m,)
-        area = vertex_areas(n, T.T, g, "barycentric")
+        area = _vertex_areas_soa(n, T, g, "barycentric")
         system = _System(structure, half_cot, area, t, free)
         info.free_vertices = int(system.free.sum())
         for c in range(3):

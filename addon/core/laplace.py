@@ -24,7 +24,7 @@ import numpy as np
 from .fans import fan_walk
 from .gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 from .parallel import map_parts, part_slices, sum_parts
-from .topology import corner_index_by_part
+from .topology import _index_array, check_count, corner_index_by_part
 
 __all__ = [
     "AREA_KINDS",
@@ -143,19 +143,48 @@ class TriangleGeometry:
                  "raw_double_area", "all_valid", "thin")
 
 
-def _triangles_soa(triangles):
-    """(3,m) contiguous int64 corner indices from ``(m,3)`` triangles."""
-    return np.ascontiguousarray(np.asarray(triangles, dtype=np.int64).reshape(-1, 3).T)
+def _checked_triangles(triangles, n):
+    """(3,m) contiguous int64 corners of ``triangles: (m,3)``, whole vertex indices from 0 to
+    ``n - 1``; ``ValueError`` otherwise (the kernels' gathers clip an index beyond the last row to
+    it, silently: a raw triangle array has not been checked by a :class:`~.topology.MeshTopology`)."""
+    T = _index_array(triangles, "triangles")
+    if T.size == 0:
+        T = T.reshape(0, 3)
+    if T.ndim != 2 or T.shape[1] != 3:
+        raise ValueError(f"triangles must have shape (m,3), not {T.shape}")
+    if T.size:
+        low, high = int(T.min()), int(T.max())
+        if low < 0 or high >= n:
+            raise ValueError(f"a triangle refers to vertex {low if low < 0 else high:,}, outside the {n:,} "
+                             f"vertices (indices 0 to {n - 1:,})")
+    return np.ascontiguousarray(T.T)
+
+
+def _check_geometry(geometry, m, owner="the triangle array"):
+    """``ValueError`` unless ``geometry`` (a :class:`TriangleGeometry`) has ``m`` triangles, as
+    ``owner`` has (another mesh's geometry would be summed into these vertices)."""
+    count = len(geometry.double_area)
+    if count != m:
+        raise ValueError(f"the geometry has {count:,} triangles but {owner} has {m:,}: pass the TriangleGeometry "
+                         "of these positions and triangles (triangle_geometry(V, triangles)), or none")
 
 
 def triangle_geometry(V, triangles, workspace=None):
-    """Edge vectors, areas and corner cotangents of ``triangles: (m,3)`` at ``V: (n,3)``.
+    """Edge vectors, areas and corner cotangents of ``triangles: (m,3) int`` at ``V: (n,3) float``.
 
-    ``workspace`` (a :class:`Workspace`) keeps the arrays for reuse by the next call; the
-    returned geometry then stays valid only until that next call.
+    ``ValueError`` for positions :func:`check_finite` refuses and for triangles of another shape or
+    with an index outside ``0 … n-1``. ``workspace`` (a :class:`Workspace`) keeps the arrays for
+    reuse by the next call; the returned geometry then stays valid only until that next call.
     """
-    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-    return _triangle_geometry_soa(X, _triangles_soa(triangles), workspace or Workspace())
+    V = check_finite(V)
+    T = _checked_triangles(triangles, len(V))
+    return _triangle_geometry_soa(np.ascontiguousarray(V.T), T, workspace or Workspace())
+
+
+def geometry_of(X, topology, workspace=None):
+    """:func:`triangle_geometry` of ``topology``'s triangles at ``X: (3,n)`` float64 positions that
+    :func:`check_finite` has passed (the kernels' own: no checks, e.g. once per solver step)."""
+    return _triangle_geometry_soa(X, topology.corners_by_triangle_corner, workspace or Workspace())
 
 
 def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bound=None):
@@ -266,8 +295,14 @@ def vertex_areas(n, triangles, geometry, area="barycentric"):
     (2003): the Voronoi region for non-obtuse triangles, and for an obtuse
     triangle half its area at the obtuse corner and a quarter at the others.
     Both partition the total surface area.
+
+    ``n``: the vertex count (an int ≥ 0); ``triangles: (m,3) int`` with indices below ``n``;
+    ``geometry``: their :func:`triangle_geometry` (``ValueError`` for another triangle count).
     """
-    return _vertex_areas_soa(n, _triangles_soa(triangles), geometry, area)
+    n = check_count(n, "n")
+    T = _checked_triangles(triangles, n)
+    _check_geometry(geometry, T.shape[1])
+    return _vertex_areas_soa(n, T, geometry, area)
 
 
 def _vertex_areas_soa(n, T, geometry, area):
@@ -679,11 +714,19 @@ def cotan_laplacian_terms(V, triangles, geometry):
     Returns ``(S (n,3), W (n,))`` with ``S(v) = Σ_i w_i (x_i - x)`` and
     ``W(v) = Σ_i w_i``, where ``w_i = cot α_i + cot β_i`` (one term on a
     boundary edge, all terms on a non-manifold edge).
+
+    ``V: (n,3) float``, ``triangles: (m,3) int`` with indices below ``n``, ``geometry``: their
+    :func:`triangle_geometry`, or None (computed here). ``ValueError`` for positions
+    :func:`check_finite` refuses, an index outside the positions or another mesh's geometry.
     """
+    V = check_finite(V)
+    T = _checked_triangles(triangles, len(V))
     g = geometry
     if getattr(g, "edge_vectors", None) is None:
-        g = triangle_geometry(V, triangles)
-    S, W = _cotan_terms_soa(_triangles_soa(triangles), g, len(V), Workspace())
+        g = _triangle_geometry_soa(np.ascontiguousarray(V.T), T, Workspace())
+    else:
+        _check_geometry(g, T.shape[1])
+    S, W = _cotan_terms_soa(T, g, len(V), Workspace())
     return S.T, W
 
 
@@ -691,7 +734,8 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
     """Laplace–Beltrami operator ``L_B(v) = (1/2A) Σ_i w_i (x_i - x)``.
 
     ``V: (n,3) float64``. ``area`` is ``'barycentric'`` (reference) or
-    ``'voronoi'``. Returns ``(L (n,3) float64, A (n,) float64, defined (n,) bool)``.
+    ``'voronoi'``. ``geometry``: the :func:`triangle_geometry` of ``V`` and the topology's
+    triangles, if the caller has it (``ValueError`` for one with another triangle count). Returns ``(L (n,3) float64, A (n,) float64, defined (n,) bool)``.
     Undefined (L = 0): fixed vertices (boundary, non-manifold, unused),
     vertices with zero area and vertices whose cotan weight sum is not
     positive. (Each valid triangle adds ``cot β + cot γ = sin α / (sin β sin γ) > 0``
@@ -708,7 +752,9 @@ def laplace_beltrami(V, topology, area="barycentric", geometry=None):
         A = sums["area"]
     else:
         if getattr(g, "edge_vectors", None) is None:
-            g = triangle_geometry(V, topology.triangles)
+            g = geometry_of(np.ascontiguousarray(V.T), topology)
+        else:
+            _check_geometry(g, T.shape[1], "the topology")
         A = _vertex_areas_soa(n, T, g, area)
         S, W = _cotan_terms_soa(T, g, n, Workspace())
     return _laplace_beltrami_from_sums(S, W, A, topology)

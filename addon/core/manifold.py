@@ -31,7 +31,7 @@ import numpy as np
 
 from .fans import fan_walk, half_edges
 from .gather import items_by_owner
-from .laplace import BLOCK_TRIANGLES, Workspace, _take
+from .laplace import BLOCK_TRIANGLES, Workspace, _take, check_finite
 from .topology import MeshTopology
 
 __all__ = [
@@ -177,17 +177,20 @@ def coincident_triangles(V, topology):
 
     The last answer is kept with the topology: asking again for the same positions (the
     operators' warning, then their curvature) costs one comparison instead of a recount.
+    ``ValueError`` for positions :func:`~.laplace.check_finite` refuses (another row count than
+    the topology's, NaN or infinite coordinates).
     """
     last = topology.recalled("lapis_manifold_coincident")
     if last is not None and last[0].shape == np.shape(V) and np.array_equal(last[0], V):
-        return last[1]
+        return last[1]  # (positions that passed the checks below)
+    V = check_finite(V, topology)
     mask = _coincident_triangles(V, topology)
-    topology.remember("lapis_manifold_coincident", (np.array(V, dtype=np.float64, copy=True), mask))
+    topology.remember("lapis_manifold_coincident", (V.copy(), mask))
     return mask
 
 
 def _coincident_triangles(V, topology):
-    X = np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)  # (3,n): one row per coordinate
+    X = np.ascontiguousarray(V.T)  # (3,n): one row per coordinate
     T = topology.corners_by_triangle_corner  # (3,m)
     m = T.shape[1]
     coincident = np.empty(m, dtype=bool)
@@ -237,14 +240,16 @@ def robust_curvature(V, topology, kind, area="barycentric", signed=False, roundi
 
 
 def defect_summary(V, topology):
-    """Counts of every defect Lapis looks at: a dict of plain ints."""
+    """Counts of every defect Lapis looks at, at positions ``V: (n,3)``: a dict of plain ints
+    (``ValueError`` for positions :func:`coincident_triangles` refuses)."""
+    coincident = int(coincident_triangles(V, topology).sum())  # (first: it checks V)
     count = topology.edge_face_count
     return {
         "boundary_edges": int((count == 1).sum()),
         "nonmanifold_edges": int((count >= 3).sum()),
         "bowtie_vertices": int(bowtie_vertices(topology).sum()),
         "inconsistent_edges": inconsistent_edge_count(topology),
-        "coincident_triangles": int(coincident_triangles(V, topology).sum()),
+        "coincident_triangles": coincident,
         "unreferenced_vertices": int((~topology.referenced_vertices).sum()),
         "fixed_vertices": int(fixed_vertex_mask(topology).sum()),
     }

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, triangle_geometry
+from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, _triangle_geometry_soa,
+                      check_finite)
 from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "FlipReference"]
@@ -14,21 +15,25 @@ def flipped_triangles(V_before, V_after, topology):
     """(m,) bool: triangle normal turned by more than 90° between two states.
 
     ``V_before, V_after: (n,3) float64`` with the same topology (``ValueError`` for another row
-    count: the gathers do not check their indices). Triangles degenerate in either state are not
+    count, the gathers do not check their indices, and for positions :func:`~.laplace.check_finite`
+    refuses: NaN compares as no flip). Triangles degenerate in either state are not
     counted. (Several states against one start: :class:`FlipReference` computes the start's
     normals once.)
     """
     _check_rows(topology, V_before, V_after)
+    V_before = check_finite(V_before, topology)
+    V_after = check_finite(V_after, topology)
     T = topology.corners_by_triangle_corner
-    X0 = np.ascontiguousarray(np.asarray(V_before, dtype=np.float64).T)
+    X0 = np.ascontiguousarray(V_before.T)
     turned = _turned(T, V_after, lambda start, stop, work: _triangle_normals_soa(X0, T[:, start:stop],
                                                                                  work.get_workspace("before")))
     return _without_degenerate(turned, T, V_before, V_after)
 
 
 def _check_rows(topology, *states):
-    """``ValueError`` unless every state has ``(n_vertices, 3)`` rows (only the shape: the
-    smoothers' own results are finite, and a finiteness pass would cost 5 ms per state at 1M)."""
+    """``ValueError`` unless every state has ``(n_vertices, 3)`` rows (only the shape: for the
+    smoothers' own results, which are finite, where a finiteness pass would cost 5 ms per state at
+    1M in every repair iteration; what a caller passes goes through :func:`~.laplace.check_finite`)."""
     for V in states:
         shape = np.shape(V)
         if len(shape) != 2 or shape[1] != 3 or shape[0] != topology.n_vertices:
@@ -65,8 +70,10 @@ def _without_degenerate(turned, T, V_before, V_after):
     candidates = np.flatnonzero(turned)
     if len(candidates):
         # The degeneracy test needs the full geometry: only for the (few) turned triangles.
-        sub = T[:, candidates].T
-        turned[candidates] = triangle_geometry(V_before, sub).valid & triangle_geometry(V_after, sub).valid
+        sub = np.ascontiguousarray(T[:, candidates])
+        valid = [_triangle_geometry_soa(np.ascontiguousarray(np.asarray(V, dtype=np.float64).T), sub, Workspace()).valid
+                 for V in (V_before, V_after)]
+        turned[candidates] = valid[0] & valid[1]
     return turned
 
 
@@ -81,12 +88,19 @@ class FlipReference:
 
     def __init__(self, V, topology):
         _check_rows(topology, V)
-        self.V = np.array(V, dtype=np.float64, copy=True)
+        self.V = np.array(check_finite(V, topology), copy=True)
         self.topology = topology
         self.normals = triangle_normals(self.V, topology.corners_by_triangle_corner)
 
     def flipped_triangles(self, V_after):
-        """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``."""
+        """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``
+        (``ValueError`` for positions :func:`~.laplace.check_finite` refuses)."""
+        _check_rows(self.topology, V_after)
+        return self.flipped_triangles_of_result(check_finite(V_after, self.topology))
+
+    def flipped_triangles_of_result(self, V_after):
+        """:meth:`flipped_triangles` of the smoothers' own (finite) result ``V_after (n,3) float64``:
+        only its shape is checked (a loop of repair iterations calls it at every iteration)."""
         _check_rows(self.topology, V_after)
         T = self.topology.corners_by_triangle_corner
         turned = _turned(T, V_after, lambda start, stop, work: self.normals[:, start:stop])

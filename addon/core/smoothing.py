@@ -14,8 +14,6 @@ non-finite ``step``, or a step so large that positions would overflow.
 
 from __future__ import annotations
 
-import operator
-
 import numpy as np
 
 from .laplace import (
@@ -25,6 +23,7 @@ from .laplace import (
     uniform_plan,
 )
 from .parallel import THREADS, part_slices
+from .topology import check_count
 
 __all__ = ["METHODS", "check_count", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
 
@@ -43,23 +42,6 @@ def movable_weights(topology, weights=None):
             raise ValueError(f"weights has {len(w)} entries for {n} vertices")
         w = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
     return np.where(topology.fixed_vertices, 0.0, w)
-
-
-def check_count(value, name):
-    """``value`` as an ``int`` ≥ 0 (an iteration or round count called ``name`` in the messages).
-
-    ``TypeError`` for a bool or anything that is not an integer (``2.7`` is not read as 2, nor
-    ``True`` as 1: :func:`operator.index`), ``ValueError`` for a negative count.
-    """
-    if isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be a whole number, not {value!r}")
-    try:
-        count = operator.index(value)
-    except TypeError:
-        raise TypeError(f"{name} must be a whole number, not {value!r} ({type(value).__name__})") from None
-    if count < 0:
-        raise ValueError(f"{name} must be 0 or more, not {count}")
-    return count
 
 
 def _check_parameters(iterations, step):

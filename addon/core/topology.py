@@ -25,13 +25,31 @@ Conventions
 
 from __future__ import annotations
 
+import operator
 import threading
 
 import numpy as np
 
 from .parallel import part_slices
 
-__all__ = ["MeshTopology", "corner_index_by_part"]
+__all__ = ["MeshTopology", "check_count", "corner_index_by_part"]
+
+
+def check_count(value, name):
+    """``value`` as an ``int`` ≥ 0 (an iteration or round count called ``name`` in the messages).
+
+    ``TypeError`` for a bool or anything that is not an integer (``2.7`` is not read as 2, nor
+    ``True`` as 1: :func:`operator.index`), ``ValueError`` for a negative count.
+    """
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a whole number, not {value!r}")
+    try:
+        count = operator.index(value)
+    except TypeError:
+        raise TypeError(f"{name} must be a whole number, not {value!r} ({type(value).__name__})") from None
+    if count < 0:
+        raise ValueError(f"{name} must be 0 or more, not {count}")
+    return count
 
 
 def corner_index_by_part(T):

@@ -1,0 +1,72 @@
+"""The Laplacians' public helpers (addon/core/laplace.py): what they refuse, with which message.
+
+Their values are tested through the curvatures and smoothers that use them (test_curvature.py,
+test_smoothing.py); here, the checks that keep a raw triangle array, another mesh's geometry or
+positions that do not fit from being read silently (the kernels' gathers clip indices).
+"""
+
+import numpy as np
+import pytest
+
+from addon.core import MeshTopology
+from addon.core.laplace import cotan_laplacian_terms, laplace_beltrami, triangle_geometry, vertex_areas
+from addon.core.primitives import icosphere
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    V, F = icosphere(2)
+    return V, F, MeshTopology.from_triangles(len(V), F)
+
+
+def test_triangle_geometry_refuses_indices_outside_the_positions(sphere):
+    # F + 500 was accepted: every corner clipped to the last vertex, all areas 0.
+    V, F, _ = sphere
+    with pytest.raises(ValueError, match=r"^a triangle refers to vertex 661, outside the 162 vertices \(indices 0 to 161\)$"):
+        triangle_geometry(V, F + 500)
+    with pytest.raises(ValueError, match=r"^a triangle refers to vertex -1, outside the 162 vertices"):
+        triangle_geometry(V, F - 1)
+    with pytest.raises(ValueError, match=r"^triangles must have shape \(m,3\), not \(320, 2\)$"):
+        triangle_geometry(V, F[:, :2])
+    with pytest.raises(ValueError, match="1 vertex has NaN or infinite coordinates"):
+        triangle_geometry(np.where(np.arange(len(V))[:, None] == 7, np.nan, V), F)
+    np.testing.assert_allclose(triangle_geometry(V, F).double_area.sum() / 2, 4 * np.pi, rtol=0.03)
+
+
+def test_vertex_areas_refuse_a_vertex_count_or_geometry_that_does_not_fit(sphere):
+    # n = 10 gave numpy's broadcast error; another mesh's geometry its bincount error.
+    V, F, _ = sphere
+    g = triangle_geometry(V, F)
+    with pytest.raises(ValueError, match=r"^a triangle refers to vertex 161, outside the 10 vertices \(indices 0 to 9\)$"):
+        vertex_areas(10, F, g)
+    V1, F1 = icosphere(1)
+    with pytest.raises(ValueError, match=r"^the geometry has 80 triangles but the triangle array has 320: pass the "
+                                         r"TriangleGeometry of these positions and triangles"):
+        vertex_areas(len(V), F, triangle_geometry(V1, F1))
+    with pytest.raises(TypeError, match=r"^n must be a whole number, not 162.0 \(float\)$"):
+        vertex_areas(162.0, F, g)
+    A = vertex_areas(len(V) + 2, F, g)  # vertices no triangle uses have no area
+    assert A.shape == (164,) and (A[-2:] == 0).all()
+    np.testing.assert_allclose(A[:-2].sum(), g.double_area.sum() / 2, rtol=1e-14)
+
+
+def test_laplace_beltrami_refuses_another_meshs_geometry(sphere):
+    V, F, t = sphere
+    V1, F1 = icosphere(1)
+    with pytest.raises(ValueError, match=r"^the geometry has 80 triangles but the topology has 320"):
+        laplace_beltrami(V, t, geometry=triangle_geometry(V1, F1))
+    L, A, defined = laplace_beltrami(V, t, geometry=triangle_geometry(V, F))
+    np.testing.assert_allclose(L, laplace_beltrami(V, t)[0], rtol=0, atol=1e-12)
+
+
+def test_cotan_laplacian_terms_refuse_positions_the_triangles_do_not_fit(sphere):
+    # V[:10] with the sphere's triangles: numpy's bincount error.
+    V, F, _ = sphere
+    with pytest.raises(ValueError, match=r"^a triangle refers to vertex 161, outside the 10 vertices"):
+        cotan_laplacian_terms(V[:10], F, None)
+    V1, F1 = icosphere(1)
+    with pytest.raises(ValueError, match=r"^the geometry has 80 triangles but the triangle array has 320"):
+        cotan_laplacian_terms(V, F, triangle_geometry(V1, F1))
+    S, W = cotan_laplacian_terms(V, F, None)
+    assert S.shape == (162, 3) and (W > 0).all()
+    np.testing.assert_array_equal(S, cotan_laplacian_terms(V, F, triangle_geometry(V, F))[0])
