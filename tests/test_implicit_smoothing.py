@@ -383,3 +383,59 @@ def test_the_solver_structure_is_kept_with_the_topology_and_counted():
     smooth_implicit(V, topology, time_step=1.0, iterations=1)
     assert topology.has_table("lapis_implicit_structure")
     assert topology.held_bytes() > before
+
+
+@pytest.mark.parametrize("scale", [1e-59, 1e-55, 1e-52, 1e52, 1e55, 1e59])
+def test_scale_invariant_to_the_ends_of_the_accepted_range(noisy_sphere, scale):
+    """The CG's squared norms are length⁶: beyond about 1e51 they overflowed (one iteration,
+    "converged" with an error of 0.12 on a move of 0.19), below 1e-54 they underflowed (nothing
+    moved, converged); the volume check's product of two volumes too. Each right-hand side is
+    now solved scaled by a power of two, which scales every iterate exactly."""
+    V, F, t = noisy_sphere
+    X, info = smooth_implicit(V, t, iterations=2)
+    Xs, info_s = smooth_implicit(V * scale, t, iterations=2)
+    assert np.abs(X - V).max() > 0.1
+    assert np.abs(Xs / scale - X).max() < 1e-13
+    assert info_s.converged and info_s.cg_iterations == info.cg_iterations
+    np.testing.assert_allclose(info_s.residuals, info.residuals, rtol=1e-3)
+    Xv, info_v = smooth_implicit(V * scale, t, iterations=2, preserve_volume=True)
+    assert info_v.volume_preserved, info_v.message
+    np.testing.assert_allclose(Xv / scale, smooth_implicit(V, t, iterations=2, preserve_volume=True)[0],
+                               rtol=0, atol=1e-13)
+
+
+def test_a_residual_that_is_not_a_number_is_not_converged():
+    # Python's max(0.0, nan) is 0.0: a NaN residual was reported as 0 and the solve as converged
+    # (a NaN in p·q had stopped the column as if at the exact solution).
+    from addon.core.implicit_smoothing import _cg
+
+    class Diagonal:  # the solver's interface: A = diag(d)
+        def __init__(self, d):
+            self.d, self.inv_diag = d, 1.0 / d
+
+        def apply(self, y, out):
+            return np.multiply(self.d, y, out=out)
+
+    d = np.linspace(1.0, 2.0, 50)
+    B = np.vstack([np.sin(np.arange(50.0)), np.cos(np.arange(50.0)), np.ones(50)])
+    D, _, residual, converged = _cg(Diagonal(d), B, 1e-10, 100)
+    assert converged and residual < 1e-10
+    np.testing.assert_allclose(D, B / d, rtol=1e-12)
+    d[7] = np.nan
+    D, _, residual, converged = _cg(Diagonal(d), B, 1e-10, 100)
+    assert np.isnan(residual) and not converged
+
+
+def test_a_part_below_float64_resolution_at_its_position_is_refused_as_such():
+    # A unit sphere beside a sphere of 1e-9 at x = 1e6, where float64 numbers are 1.2e-10 apart:
+    # refused as "went unstable ... use a smaller Time Step", which would not help.
+    V, F = icosphere(4)
+    both = np.vstack([V, V * 1e-9 + [1e6, 0, 0]])
+    t = MeshTopology.from_triangles(len(both), np.vstack([F, F + len(V)]))
+    with pytest.raises(ValueError, match=r"^implicit smoothing cannot smooth a part of the mesh that is too small for "
+                                         r"where it is: its mean edge length, 8.4\de-11, is only 0.7\d* times the "
+                                         r"spacing of float64 numbers at its coordinates \(1.16e-10 at 1e\+06\), so "
+                                         r"rounding decides its shape; move it nearer the origin or scale it up$"):
+        smooth_implicit(both, t)
+    out, info = smooth_implicit(np.vstack([V, V * 1e-9 + [1.0, 0, 0]]), t)  # resolved at x = 1
+    assert info.converged

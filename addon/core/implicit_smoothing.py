@@ -380,7 +380,16 @@ def _cg(system, B, tol, max_iterations):
     A column that reaches ``max_iterations`` gets its iterate with the smallest residual, not
     the last one: on badly conditioned systems (sliver triangles) the last can be worse than
     not moving at all.
+
+    Each column is solved for ``B`` scaled by the power of two nearest ``1 / max|b|``: ``b`` grows
+    as length³ and its squared norm as length⁶, which left float64 beyond about 1e51 and
+    below 1e-54 (one iteration "converged" on an infinite norm; a norm of 0 stopped before the
+    first). A power of two scales every iterate exactly, so the solution is the same, bit for
+    bit, wherever the norms fit. A residual that is not a number is never converged.
     """
+    _, exponent = np.frexp(np.max(np.abs(B), axis=1) if B.shape[1] else np.zeros(len(B)))
+    scale = np.ldexp(1.0, -exponent)[:, None]  # (3,1); 1 for a column of zeros (or NaN)
+    B = B * scale
     D = np.zeros_like(B)
     best = np.zeros_like(B)  # the iterate with the smallest residual so far, per column
     best_rr = np.einsum("ij,ij->i", B, B)  # that of D = 0
@@ -391,6 +400,7 @@ def _cg(system, B, tol, max_iterations):
     rz = np.einsum("ij,ij->i", R, Z)
     b_norm = np.sqrt(np.einsum("ij,ij->i", B, B))
     active = b_norm > 0.0
+    failed = np.zeros(len(B), dtype=bool)
     iterations = 0
     while active.any() and iterations < max_iterations:
         iterations += 1
@@ -400,6 +410,7 @@ def _cg(system, B, tol, max_iterations):
             pq = _dot(p, q)
             if not pq > 0.0:  # exact solution reached (or breakdown): stop this column
                 active[c] = False
+                failed[c] = pq != pq  # (NaN: no number came out; the residual says how far it is)
                 continue
             alpha = rz[c] / pq
             d += alpha * p
@@ -420,13 +431,17 @@ def _cg(system, B, tol, max_iterations):
     for c in np.flatnonzero(active):  # stopped by max_iterations
         D[c] = best[c]
     # True residual, reported (the recurrence can drift from it).
-    worst = 0.0
+    residuals = [0.0]
     for c in range(3):
-        if b_norm[c] > 0.0:
-            system.apply(D[c], Q[c])
-            Q[c] -= B[c]
-            worst = max(worst, float(np.sqrt(_dot(Q[c], Q[c]))) / b_norm[c])
-    return D, iterations, worst, not active.any()
+        if not b_norm[c] > 0.0:  # (0: nothing to solve; NaN: a right-hand side that is no number)
+            residuals.append(0.0 if b_norm[c] == 0.0 else np.nan)
+            continue
+        system.apply(D[c], Q[c])
+        Q[c] -= B[c]
+        residuals.append(float(np.sqrt(_dot(Q[c], Q[c]))) / b_norm[c])
+    worst = float(np.max(residuals))  # (NaN propagates: Python's max(0.0, nan) is 0.0)
+    D /= scale
+    return D, iterations, worst, not active.any() and not failed.any() and worst == worst
 
 
 def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, preserve_volume=False,
@@ -549,8 +564,11 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
             if not ok:
                 info.message = msg
                 target_volumes = None
-        growth = float(np.max(_part_spread(X, part, count) / np.maximum(spread_before, np.finfo(float).tiny)))
+        growths = _part_spread(X, part, count) / np.maximum(spread_before, np.finfo(float).tiny)
+        growth = float(np.max(growths))
         if not growth <= MAX_SPREAD_GROWTH:
+            worst = int(np.argmax(np.where(np.isnan(growths), np.inf, growths)))
+            _refuse_unresolved_part(V, part == worst, float(lengths[worst]), time_unit)
             raise ValueError(f"implicit smoothing went unstable at this time step: after step {i + 1} the mesh "
                              f"spread out {growth:.3g} times (smoothing only draws it together); use a smaller "
                              "Time Step")
@@ -565,6 +583,28 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         info.volume_after = enclosed_volume(out, topology)
         info.volume_preserved = target_volumes is not None  # (nothing moved: the input's volume)
     return out, info
+
+
+#: A part whose length scale is below this many times the spacing of float64 numbers at its
+#: coordinates (``np.spacing(max |x|)``) is not resolved: its positions are rounded to a few
+#: steps of that spacing, and so are its edges and angles.
+MIN_RESOLVED_STEPS = 1e4
+
+
+def _refuse_unresolved_part(V, members, length, time_unit):
+    """``ValueError`` naming the resolution, for a part (``members: (n,) bool``, ``length`` its
+    :func:`part_time_scales` length) that a step spread out, when its length is below
+    :data:`MIN_RESOLVED_STEPS` float64 steps at its coordinates: a smaller time step would not help
+    there. (Only on that refusal: one pass over the positions.)"""
+    largest = float(np.abs(V[members]).max(initial=0.0))
+    spacing = float(np.spacing(largest))
+    if not length < MIN_RESOLVED_STEPS * spacing:
+        return
+    what = "mean edge length" if time_unit == "EDGE" else "size (the square root of its area)"
+    raise ValueError(f"implicit smoothing cannot smooth a part of the mesh that is too small for where it is: its {what}, "
+                     f"{length:.3g}, is only {length / spacing:.3g} times the spacing of float64 numbers at its "
+                     f"coordinates ({spacing:.3g} at {largest:.3g}), so rounding decides its shape; move it nearer "
+                     "the origin or scale it up")
 
 
 def _part_volumes_and_centroids(X, T, triangle_part, count):
@@ -589,7 +629,8 @@ def _rescale_volumes(X, T, w, part, triangle_part, solid, targets):
     """
     count = len(solid)
     volume, centre = _part_volumes_and_centroids(X, T, triangle_part, count)
-    if not np.all(volume[solid] * targets[solid] > 0.0):
+    if not np.all(np.sign(volume[solid]) * np.sign(targets[solid]) > 0.0):  # (the product of two volumes
+        # is length⁶: it left float64 beyond about 1e51 and below 1e-54)
         return False, "volume not preserved: smoothing turned the mesh (or a part of it) inside out or flat"
     Bv = (X - centre[:, part]) * w
     Av = X - Bv
