@@ -70,3 +70,47 @@ def test_cotan_laplacian_terms_refuse_positions_the_triangles_do_not_fit(sphere)
     S, W = cotan_laplacian_terms(V, F, None)
     assert S.shape == (162, 3) and (W > 0).all()
     np.testing.assert_array_equal(S, cotan_laplacian_terms(V, F, triangle_geometry(V, F))[0])
+
+
+def test_positions_that_are_not_real_numbers_are_refused_clearly(sphere):
+    # numpy's own errors came out: "ufunc 'isfinite' not supported" for None or objects, and its
+    # "inhomogeneous shape" for ragged rows; complex positions lost their imaginary parts with a
+    # ComplexWarning.
+    from addon.core.laplace import check_finite
+
+    V, F, t = sphere
+    for bad, message in ((V.astype(object), r"not Python objects \(dtype object: None or other non-numbers"),
+                         ([[1.0, 2.0, None]] * len(V), r"not Python objects"),
+                         (V + 1j, r"not complex numbers \(complex128; V.real if their imaginary parts are 0\)"),
+                         (V.astype(str), r"not values of dtype <U")):
+        with pytest.raises(TypeError, match=r"^positions must be real numbers, " + message):
+            check_finite(bad, t)
+    with pytest.raises(ValueError, match=r"^positions must be an \(n,3\) array of numbers, not rows of different lengths$"):
+        check_finite([[0.0, 0.0, 0.0], [1.0, 0.0]])
+    X = check_finite(V.astype(np.float32).tolist(), t)  # lists and float32 are fine
+    assert X.dtype == np.float64 and X.shape == V.shape
+    assert check_finite(V, t) is V  # (already contiguous float64: no copy)
+
+
+def test_a_triangle_array_for_a_topology_is_refused_with_how_to_make_one(sphere):
+    # mean_curvature(V, F) raised AttributeError: 'numpy.ndarray' object has no attribute 'n_vertices'.
+    from addon.core import count_flipped_triangles, enhance, mean_curvature, smooth, smooth_implicit, smooth_taubin
+    from addon.core.clamped import cotan_edge_weights
+    from addon.core.implicit_smoothing import is_closed_oriented
+    from addon.core.laplace import check_finite
+    from addon.core.manifold import coincident_triangles, connected_parts, defect_summary
+    from addon.core.smoothing import movable_weights
+
+    V, F, _ = sphere
+    message = (r"^topology must be a MeshTopology, e.g. MeshTopology.from_triangles\(len\(V\), F\), "
+               r"not ndarray$")
+    for call in (lambda: check_finite(V, F), lambda: mean_curvature(V, F), lambda: smooth(V, F, "COTAN"),
+                 lambda: smooth(V, F, "UNIFORM"), lambda: enhance(V, F), lambda: smooth_taubin(V, F),
+                 lambda: smooth_implicit(V, F), lambda: laplace_beltrami(V, F), lambda: cotan_edge_weights(V, F),
+                 lambda: count_flipped_triangles(V, V, F), lambda: coincident_triangles(V, F),
+                 lambda: defect_summary(V, F), lambda: connected_parts(F), lambda: is_closed_oriented(F),
+                 lambda: movable_weights(F)):
+        with pytest.raises(TypeError, match=message):
+            call()
+    with pytest.raises(TypeError, match="not list$"):
+        check_finite(V, F.tolist())

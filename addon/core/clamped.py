@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import _triangle_geometry_soa, check_finite, geometry_of
+from .laplace import _triangle_geometry_soa, check_finite, check_topology, geometry_of
 from .smoothing import _iterate, smooth
 
 __all__ = ["triangle_edges", "cotan_edge_weights", "negative_weight_edges", "smooth_cotan_clamped",
@@ -38,7 +38,7 @@ def triangle_edges(topology):
         edges = np.stack((unique // n, unique % n), axis=1)
         return edges, inverse.reshape(3, -1)
 
-    return topology.cached("lapis_clamped_triangle_edges", build)
+    return check_topology(topology).cached("lapis_clamped_triangle_edges", build)
 
 
 def _edge_weights(geometry, topology):

@@ -83,7 +83,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .laplace import Workspace, _vertex_areas_soa, check_finite, geometry_of
+from .laplace import Workspace, _vertex_areas_soa, check_finite, check_topology, geometry_of
 from .manifold import connected_parts
 from .smoothing import movable_weights
 
@@ -239,7 +239,7 @@ def is_closed_oriented(topology):
     does not depend on the origin. False for open meshes (boundary edges) and
     inconsistently wound ones.
     """
-    return _structure(topology).closed_oriented
+    return _structure(check_topology(topology)).closed_oriented
 
 
 # -- time step ----------------------------------------------------------------------------

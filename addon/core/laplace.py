@@ -24,10 +24,12 @@ import numpy as np
 from .fans import fan_walk
 from .gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 from .parallel import map_parts, part_slices, sum_parts
-from .topology import _index_array, check_count, corner_index_by_part
+from .topology import MeshTopology, _index_array, check_count, corner_index_by_part
 
 __all__ = [
     "AREA_KINDS",
+    "check_finite",
+    "check_topology",
     "TriangleGeometry",
     "Workspace",
     "triangle_geometry",
@@ -49,31 +51,59 @@ MAX_COORDINATE = 1e60
 MIN_COORDINATE = 1e-60
 
 
+def check_topology(topology):
+    """``topology`` if it is a :class:`~.topology.MeshTopology` (a :class:`~.manifold.RobustTopology`
+    too), else ``TypeError`` saying how to make one (a raw ``(m,3)`` triangle array is the usual
+    mistake: it failed deep inside with numpy's "no attribute 'n_vertices'")."""
+    if not isinstance(topology, MeshTopology):
+        raise TypeError("topology must be a MeshTopology, e.g. MeshTopology.from_triangles(len(V), F), "
+                        f"not {type(topology).__name__}")
+    return topology
+
+
 def check_finite(V, topology=None):
     """``V`` as contiguous ``(n,3) float64``; ``ValueError`` for another shape, for NaN or infinite
     coordinates (naming how many vertices have them), for coordinates beyond
     :data:`MAX_COORDINATE` (or all below :data:`MIN_COORDINATE`), and for a row count other than
     the ``topology``'s vertex count (the kernels gather without bounds checks: a mismatch would
-    read or drop rows silently)."""
-    V = np.asarray(V)
+    read or drop rows silently). ``TypeError`` for positions that are not real numbers (complex,
+    Python objects such as ``None``, strings) and for a ``topology`` that is not a
+    :class:`~.topology.MeshTopology` (:func:`check_topology`).
+
+    One pass for the checks: the largest and smallest coordinate (NaN and inf among them show
+    there; only then are the vertices counted).
+    """
+    if topology is not None:
+        check_topology(topology)
+    try:
+        V = np.asarray(V)
+    except ValueError:  # (numpy's "inhomogeneous shape")
+        raise ValueError("positions must be an (n,3) array of numbers, not rows of different lengths") from None
+    if V.dtype.kind not in "biuf":
+        if V.dtype.kind == "c":
+            what = f"complex numbers ({V.dtype}; V.real if their imaginary parts are 0)"
+        elif V.dtype.kind == "O":
+            what = "Python objects (dtype object: None or other non-numbers among them?)"
+        else:
+            what = f"values of dtype {V.dtype}"
+        raise TypeError(f"positions must be real numbers, not {what}")
     if V.ndim != 2 or V.shape[1] != 3:
         raise ValueError(f"positions must have shape (n,3), not {V.shape}")
     if topology is not None and len(V) != topology.n_vertices:
         raise ValueError(f"positions have {len(V):,} rows but the topology has {topology.n_vertices:,} vertices")
-    finite = np.isfinite(V)
-    count = 0 if finite.all() else int((~finite.all(axis=1)).sum())  # (the count is slow: only when needed)
-    if count:
-        raise ValueError(
-            f"{count:,} {'vertices' if count != 1 else 'vertex'} "
-            f"{'have' if count != 1 else 'has'} NaN or infinite coordinates; "
-            "fix or delete them first"
-        )
-    if V.size and V.dtype.kind == "f":
-        largest = max(float(V.max()), -float(V.min()))
-        if largest > MAX_COORDINATE or 0.0 < largest < MIN_COORDINATE:
-            raise ValueError(f"coordinates up to {largest:.3g} in magnitude: beyond 1e{round(np.log10(MAX_COORDINATE))} "
-                             f"or below 1e{round(np.log10(MIN_COORDINATE))} the fourth powers of edge lengths in "
-                             "triangle areas leave float64's range; rescale the mesh first")
+    largest = max(float(V.max()), -float(V.min())) if V.size else 0.0  # (NaN if any is NaN)
+    if not largest <= MAX_COORDINATE:
+        count = int((~np.isfinite(V).all(axis=1)).sum())
+        if count:
+            raise ValueError(
+                f"{count:,} {'vertices' if count != 1 else 'vertex'} "
+                f"{'have' if count != 1 else 'has'} NaN or infinite coordinates; "
+                "fix or delete them first"
+            )
+    if largest > MAX_COORDINATE or 0.0 < largest < MIN_COORDINATE:
+        raise ValueError(f"coordinates up to {largest:.3g} in magnitude: beyond 1e{round(np.log10(MAX_COORDINATE))} "
+                         f"or below 1e{round(np.log10(MIN_COORDINATE))} the fourth powers of edge lengths in "
+                         "triangle areas leave float64's range; rescale the mesh first")
     return np.ascontiguousarray(V, dtype=np.float64)
 
 

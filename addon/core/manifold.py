@@ -31,7 +31,7 @@ import numpy as np
 
 from .fans import fan_walk, half_edges
 from .gather import items_by_owner
-from .laplace import BLOCK_TRIANGLES, Workspace, _take, check_finite
+from .laplace import BLOCK_TRIANGLES, Workspace, _take, check_finite, check_topology
 from .topology import MeshTopology
 
 __all__ = [
@@ -53,7 +53,7 @@ COINCIDENT_RELATIVE_LENGTH = 1e-12
 
 
 def _cached(topology, key, build):
-    return topology.cached("lapis_manifold_" + key, build)
+    return check_topology(topology).cached("lapis_manifold_" + key, build)
 
 
 def connected_parts(topology):
@@ -180,7 +180,7 @@ def coincident_triangles(V, topology):
     ``ValueError`` for positions :func:`~.laplace.check_finite` refuses (another row count than
     the topology's, NaN or infinite coordinates).
     """
-    last = topology.recalled("lapis_manifold_coincident")
+    last = check_topology(topology).recalled("lapis_manifold_coincident")
     if last is not None and last[0].shape == np.shape(V) and np.array_equal(last[0], V):
         return last[1]  # (positions that passed the checks below)
     V = check_finite(V, topology)

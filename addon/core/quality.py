@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, _triangle_geometry_soa,
-                      check_finite)
+                      check_finite, check_topology)
 from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "FlipReference"]
@@ -20,7 +20,7 @@ def flipped_triangles(V_before, V_after, topology):
     counted. (Several states against one start: :class:`FlipReference` computes the start's
     normals once.)
     """
-    _check_rows(topology, V_before, V_after)
+    _check_rows(check_topology(topology), V_before, V_after)
     V_before = check_finite(V_before, topology)
     V_after = check_finite(V_after, topology)
     T = topology.corners_by_triangle_corner
@@ -87,7 +87,7 @@ class FlipReference:
     """
 
     def __init__(self, V, topology):
-        _check_rows(topology, V)
+        _check_rows(check_topology(topology), V)
         self.V = np.array(check_finite(V, topology), copy=True)
         self.topology = topology
         self.normals = triangle_normals(self.V, topology.corners_by_triangle_corner)

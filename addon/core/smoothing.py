@@ -20,6 +20,7 @@ from .laplace import (
     Workspace,
     cotan_direction_pull,
     check_finite,
+    check_topology,
     uniform_plan,
 )
 from .parallel import THREADS, part_slices
@@ -33,7 +34,7 @@ METHODS = ("UNIFORM", "COTAN")
 
 def movable_weights(topology, weights=None):
     """(n,) float64 per-vertex step factor: ``weights`` clipped to [0,1], 0 on fixed vertices."""
-    n = topology.n_vertices
+    n = check_topology(topology).n_vertices
     if weights is None:
         w = np.ones(n)
     else:
