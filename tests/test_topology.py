@@ -269,3 +269,61 @@ def test_whole_float_indices_and_empty_triangle_lists_still_work():
 def test_a_fractional_index_is_named_in_the_refusal():
     with pytest.raises(ValueError, match=r"not values like np.float64\(2.5\)|not values like 2.5"):
         MeshTopology.from_triangles(5, [[0, 1, 2.5]])
+
+
+def test_boolean_triangles_are_refused():
+    # np.ones((1, 3), bool) was read as the triangle [1, 1, 1].
+    with pytest.raises(ValueError, match=r"^triangles must hold whole vertex indices, not booleans \(True and False "
+                                         r"would be read as vertices 1 and 0"):
+        MeshTopology.from_triangles(3, np.ones((1, 3), bool))
+
+
+@pytest.mark.parametrize("n, error, message", [
+    (42.9, TypeError, r"^n_vertices must be a whole number, not 42.9 \(float\)$"),  # was read as 42
+    (42.0, TypeError, r"^n_vertices must be a whole number, not 42.0 \(float\)$"),
+    (True, TypeError, r"^n_vertices must be a whole number, not True$"),
+    (-1, ValueError, r"^n_vertices must be 0 or more, not -1$"),  # was numpy's "negative dimensions"
+])
+def test_a_vertex_count_that_is_no_count_is_refused(n, error, message):
+    with pytest.raises(error, match=message):
+        MeshTopology.from_triangles(n, np.zeros((0, 3), int)).fixed_vertices
+    assert MeshTopology.from_triangles(np.int64(3), [[0, 1, 2]]).n_vertices == 3
+
+
+def test_an_object_array_of_whole_indices_is_taken_and_other_objects_are_named():
+    # An object array of ints was refused as "not values like 0".
+    t = MeshTopology.from_triangles(4, np.array([[0, 1, 2], [0, 2, 3.0]], dtype=object))
+    np.testing.assert_array_equal(t.triangles, [[0, 1, 2], [0, 2, 3]])
+    with pytest.raises(ValueError, match=r"^triangles must hold whole vertex indices, not values like None \(NoneType\)$"):
+        MeshTopology.from_triangles(4, [[0, 1, None]])
+    with pytest.raises(ValueError, match=r"not values like 2.5 \(float\)$"):
+        MeshTopology.from_triangles(4, np.array([[0, 1, 2.5]], dtype=object))
+    with pytest.raises(ValueError, match=r"not values like np.str_\('0'\) \(dtype <U1\)$|not values like '0' \(dtype <U1\)$"):
+        MeshTopology.from_triangles(4, [["0", "1", "2"]])
+    with pytest.raises(ValueError, match=r"^triangles must be an array of vertex indices, not rows of different lengths"):
+        MeshTopology.from_triangles(4, [[0, 1, 2], [0, 1]])
+
+
+def test_polygons_from_any_iterable():
+    # A generator failed with "object of type 'generator' has no len()".
+    polygons = [[0, 1, 2, 3], [3, 2, 4]]
+    t = MeshTopology.from_polygons(5, (p for p in polygons))
+    np.testing.assert_array_equal(t.face_sizes, [4, 3])
+    np.testing.assert_array_equal(t.corner_verts, MeshTopology.from_polygons(5, polygons).corner_verts)
+    with pytest.raises(TypeError, match=r"^polygons must be an iterable of vertex-index sequences, one per polygon .*"
+                                        r"not of int64 \(a flat list of indices\?"):
+        MeshTopology.from_polygons(5, np.array([0, 1, 2, 3]))
+    with pytest.raises(TypeError, match=r"^polygons must be an iterable of vertex-index sequences.* not int$"):
+        MeshTopology.from_polygons(5, 4)
+
+
+def test_triangle_face_must_name_a_polygon_per_triangle():
+    # Neither its length nor its range was checked.
+    quad = dict(triangles=[[1, 2, 3], [1, 3, 0]])
+    with pytest.raises(ValueError, match=r"^triangle_face has 1 entry for 2 triangles: it needs one polygon index per "
+                                         r"triangle$"):
+        MeshTopology(4, [0, 1, 2, 3], [4], triangle_face=[0], **quad)
+    for faces, bad in (([0, 1], 1), ([0, -1], -1)):
+        with pytest.raises(ValueError, match=rf"^triangle_face refers to polygon {bad}, but the polygons are numbered "
+                                             r"0 to 0$"):
+            MeshTopology(4, [0, 1, 2, 3], [4], triangle_face=faces, **quad)

@@ -25,6 +25,7 @@ Conventions
 
 from __future__ import annotations
 
+import numbers
 import operator
 import threading
 
@@ -154,13 +155,32 @@ def _sort_edge_keys(low, high, key_bits):
 
 def _index_array(indices, what):
     """``indices`` as int64; ``ValueError`` for values that are not whole numbers (a float array
-    of indices would otherwise be truncated silently)."""
-    a = np.asarray(indices)
-    if a.size and a.dtype.kind not in "iub":
+    of indices would otherwise be truncated silently), for booleans (a mask is no list of
+    indices: True and False would be read as vertices 1 and 0) and for rows of different lengths.
+    An array of Python objects is taken when they are all whole numbers (ints, or floats such as
+    2.0, as in a float array)."""
+    try:
+        a = np.asarray(indices)
+    except ValueError:  # (numpy's "inhomogeneous shape")
+        raise ValueError(f"{what} must be an array of vertex indices, not rows of different lengths "
+                         "(polygons of any sizes: MeshTopology.from_polygons)") from None
+    if a.size and a.dtype.kind == "b":
+        raise ValueError(f"{what} must hold whole vertex indices, not booleans (True and False would be read as "
+                         "vertices 1 and 0; np.flatnonzero(mask) gives the indices of a mask)")
+    if a.size and a.dtype.kind == "O":  # (Python objects: already element by element, never a hot path)
+        for value in a.reshape(-1):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (numbers.Integral, numbers.Real)) or (
+                    not isinstance(value, numbers.Integral) and not float(value).is_integer()):
+                raise ValueError(f"{what} must hold whole vertex indices, not values like {value!r} "
+                                 f"({type(value).__name__})")
+        return np.array(a.tolist(), dtype=np.int64).reshape(a.shape)
+    if a.size and a.dtype.kind not in "iu":
         flat = a.reshape(-1)
         bad = (flat != np.round(flat)) | ~np.isfinite(flat) if a.dtype.kind == "f" else np.ones(len(flat), bool)
         if bad.any():
-            raise ValueError(f"{what} must hold whole vertex indices, not values like {flat[np.argmax(bad)]!r}")
+            value = flat[np.argmax(bad)]
+            kind = "" if a.dtype.kind == "f" else f" (dtype {a.dtype})"
+            raise ValueError(f"{what} must hold whole vertex indices, not values like {value!r}{kind}")
     return a.astype(np.int64, copy=False)
 
 
@@ -192,7 +212,7 @@ class MeshTopology:
     """
 
     def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
-        self.n_vertices = int(n_vertices)
+        self.n_vertices = check_count(n_vertices, "n_vertices")  # (42.9 was read as 42)
         self.corner_verts = _own(_index_array(corner_verts, "corner vertices"), corner_verts)
         self.face_sizes = _own(_index_array(face_sizes, "face sizes"), face_sizes)
         if np.any(self.face_sizes < 3):
@@ -223,6 +243,15 @@ class MeshTopology:
             if triangle_face is None:
                 raise ValueError("triangle_face is required with triangles")
             self.triangle_face = _own(_index_array(triangle_face, "triangle faces"), triangle_face)
+            if len(self.triangle_face) != len(self.triangles):
+                count = len(self.triangle_face)
+                raise ValueError(f"triangle_face has {count:,} {'entry' if count == 1 else 'entries'} for "
+                                 f"{len(self.triangles):,} triangles: it needs one polygon index per triangle")
+            if len(self.triangle_face):
+                low, high = int(self.triangle_face.min()), int(self.triangle_face.max())
+                if low < 0 or high >= len(self.face_sizes):
+                    raise ValueError(f"triangle_face refers to polygon {low if low < 0 else high:,}, but the polygons "
+                                     f"are numbered 0 to {len(self.face_sizes) - 1:,}")
             if len(self.triangles) and (
                 self.triangles.min() < 0 or self.triangles.max() >= self.n_vertices
             ):
@@ -249,9 +278,22 @@ class MeshTopology:
 
     @classmethod
     def from_polygons(cls, n_vertices, polygons):
-        """Topology from a list of vertex-index sequences (any sizes), fanned from each polygon's first
-        corner (a concave quad or n-gon needs its own ``triangles=``, see the module notes)."""
-        sizes = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
+        """Topology from vertex-index sequences (any sizes; a list, or any iterable, e.g. a generator),
+        fanned from each polygon's first corner (a concave quad or n-gon needs its own ``triangles=``,
+        see the module notes)."""
+        if not isinstance(polygons, (list, tuple, np.ndarray)):
+            try:
+                polygons = list(polygons)
+            except TypeError:
+                raise TypeError("polygons must be an iterable of vertex-index sequences, one per polygon "
+                                f"(e.g. [[0, 1, 2, 3], [3, 2, 4]]), not {type(polygons).__name__}") from None
+        try:
+            sizes = np.fromiter((len(p) for p in polygons), dtype=np.int64, count=len(polygons))
+        except TypeError:
+            kind = next(type(p).__name__ for p in polygons if not hasattr(p, "__len__"))
+            raise TypeError("polygons must be an iterable of vertex-index sequences, one per polygon "
+                            f"(e.g. [[0, 1, 2, 3], [3, 2, 4]]), not of {kind} (a flat list of indices? "
+                            "MeshTopology(n, corners, face_sizes) takes those)") from None
         corners = (
             np.concatenate([_index_array(p, "polygons").reshape(-1) for p in polygons])
             if len(polygons)
