@@ -189,3 +189,10 @@ def test_enhance_and_repair_refuses_negative_or_fractional_counts(bumpy, name):
         enhance_and_repair(V, t, **{name: 2.5})
     with pytest.raises(TypeError, match=rf"^{name} must be a whole number, not True$"):
         enhance_and_repair(V, t, **{name: True})
+
+
+def test_an_iteration_count_that_is_not_a_whole_number_is_refused(bumpy):
+    V, t = bumpy
+    for bad, shown in ((2.7, r"2.7 \(float\)"), (True, "True")):  # ran as 2 and 1
+        with pytest.raises(TypeError, match=rf"^iterations must be a whole number, not {shown}$"):
+            enhance(V, t, iterations=bad)

@@ -439,3 +439,11 @@ def test_a_part_below_float64_resolution_at_its_position_is_refused_as_such():
         smooth_implicit(both, t)
     out, info = smooth_implicit(np.vstack([V, V * 1e-9 + [1.0, 0, 0]]), t)  # resolved at x = 1
     assert info.converged
+
+
+@pytest.mark.parametrize("name", ["iterations", "cg_max_iterations"])
+def test_counts_that_are_not_whole_numbers_are_refused(noisy_sphere, name):
+    V, F, t = noisy_sphere
+    for bad, shown in ((2.7, r"2.7 \(float\)"), (True, "True")):  # were read as 2 and 1
+        with pytest.raises(TypeError, match=rf"^{name} must be a whole number, not {shown}$"):
+            smooth_implicit(V, t, **{name: bad})

@@ -299,3 +299,21 @@ def test_uniform_a_vertex_without_neighbours_stays():
     X = smooth_uniform(V, t, iterations=3)
     np.testing.assert_array_equal(X[-1], V[-1])
     assert np.abs(X[:-1] - V[:-1]).max() > 1e-3
+
+
+@pytest.mark.parametrize("call", ["UNIFORM", "COTAN", "clamped"])
+def test_an_iteration_count_that_is_not_a_whole_number_is_refused(call):
+    # iterations=2.7 ran 2 iterations and True ran 1, silently.
+    from addon.core.clamped import smooth_cotan_clamped
+
+    V, F = icosphere(1)
+    t = topo(V, F)
+    run = {"UNIFORM": lambda it: smooth(V, t, "UNIFORM", it), "COTAN": lambda it: smooth(V, t, "COTAN", it),
+           "clamped": lambda it: smooth_cotan_clamped(V, t, it)}[call]
+    for bad, shown in ((2.7, r"2.7 \(float\)"), (2.0, r"2.0 \(float\)"), (True, "True"), ("3", r"'3' \(str\)"),
+                       (None, r"None \(NoneType\)")):
+        with pytest.raises(TypeError, match=rf"^iterations must be a whole number, not {shown}$"):
+            run(bad)
+    with pytest.raises(ValueError, match=r"^iterations must be 0 or more, not -1$"):
+        run(-1)
+    np.testing.assert_array_equal(run(np.int64(2)), run(2))

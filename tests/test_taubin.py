@@ -210,3 +210,13 @@ def test_a_step_that_would_grow_the_finest_detail_is_refused(noisy_sphere, lam, 
     else:
         with pytest.raises(ValueError, match="unstable: the finest detail grows .*use a smaller step"):
             smooth_taubin(V, t, iterations=50, lam=lam, pass_band=0.1)
+
+
+@pytest.mark.parametrize("method", ["UNIFORM", "COTAN"])
+def test_an_iteration_count_that_is_not_a_whole_number_is_refused(method):
+    V, F = icosphere(1)
+    t = topo(V, F)
+    for bad, shown in ((2.7, r"2.7 \(float\)"), (True, "True")):  # ran as 2 and 1
+        with pytest.raises(TypeError, match=rf"^iterations must be a whole number, not {shown}$"):
+            smooth_taubin(V, t, method, iterations=bad)
+    np.testing.assert_array_equal(smooth_taubin(V, t, method, iterations=np.int32(2)), smooth_taubin(V, t, method, iterations=2))

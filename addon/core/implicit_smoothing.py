@@ -86,6 +86,7 @@ import numpy as np
 from .laplace import Workspace, _vertex_areas_soa, check_finite, check_topology, geometry_of
 from .manifold import connected_parts
 from .smoothing import movable_weights
+from .topology import check_count
 
 __all__ = [
     "TIME_UNITS",
@@ -494,10 +495,10 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         non-finite ``time_step``, an unknown ``time_unit``, a tolerance not in
         (0, 1), or ``cg_max_iterations`` < 1; a step that leaves a part more than
         :data:`MAX_SPREAD_GROWTH` times as spread out (the input is not changed).
+    TypeError
+        ``iterations`` or ``cg_max_iterations`` not a whole number (2.7, True).
     """
-    iterations = int(iterations)
-    if iterations < 0:
-        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    iterations = check_count(iterations, "iterations")
     time_step = float(time_step)
     if not (np.isfinite(time_step) and time_step >= 0.0):
         raise ValueError(f"time step must be a finite number ≥ 0, not {time_step}")
@@ -506,7 +507,7 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     tolerance = float(tolerance)
     if not (0.0 < tolerance < 1.0):
         raise ValueError(f"tolerance must be between 0 and 1, not {tolerance}")
-    cg_max_iterations = int(cg_max_iterations)
+    cg_max_iterations = check_count(cg_max_iterations, "cg_max_iterations")
     if cg_max_iterations < 1:
         raise ValueError(f"cg_max_iterations must be 1 or more, not {cg_max_iterations}")
 

@@ -9,7 +9,8 @@ vertices never move (``topology.fixed_vertices``; a :class:`~.manifold.RobustTop
 each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
 group). Returns new positions ``(n,3) float64``; the input is not modified.
 ``ValueError`` for non-finite coordinates, a negative ``iterations``, a
-non-finite ``step``, or a step so large that positions would overflow.
+non-finite ``step``, or a step so large that positions would overflow;
+``TypeError`` for an ``iterations`` that is not a whole number (2.7, True).
 """
 
 from __future__ import annotations
@@ -46,10 +47,9 @@ def movable_weights(topology, weights=None):
 
 
 def _check_parameters(iterations, step):
-    """Validate ``iterations`` (int ≥ 0) and ``step`` (finite); return them as int and float."""
-    iterations = int(iterations)
-    if iterations < 0:
-        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    """Validate ``iterations`` (a whole number ≥ 0, :func:`~.topology.check_count`) and ``step``
+    (finite); return them as int and float."""
+    iterations = check_count(iterations, "iterations")
     step = float(step)
     if not np.isfinite(step):
         raise ValueError(f"step must be a finite number, not {step}")

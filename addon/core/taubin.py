@@ -30,6 +30,7 @@ import numpy as np
 
 from .laplace import cotan_direction_pull
 from .smoothing import _iterate_steps, _iterate_uniform
+from .topology import check_count
 
 __all__ = ["METHODS", "taubin_mu", "taubin_gains", "smooth_taubin"]
 
@@ -109,12 +110,12 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         Non-finite coordinates, negative ``iterations``, invalid λ/k_PB/μ, an
         unstable pair (the finest detail would grow, :func:`taubin_gains`),
         unknown ``method``, or factors so large that positions would overflow.
+    TypeError
+        ``iterations`` not a whole number (2.7 is not read as 2, nor True as 1).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
-    iterations = int(iterations)
-    if iterations < 0:
-        raise ValueError(f"iterations must be 0 or more, not {iterations}")
+    iterations = check_count(iterations, "iterations")
     lam = float(lam)
     if mu is None:
         mu = taubin_mu(lam, pass_band)
