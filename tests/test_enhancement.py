@@ -196,3 +196,12 @@ def test_an_iteration_count_that_is_not_a_whole_number_is_refused(bumpy):
     for bad, shown in ((2.7, r"2.7 \(float\)"), (True, "True")):  # ran as 2 and 1
         with pytest.raises(TypeError, match=rf"^iterations must be a whole number, not {shown}$"):
             enhance(V, t, iterations=bad)
+
+
+def test_an_alpha_that_takes_the_result_beyond_what_the_core_takes_is_refused(bumpy):
+    # alpha=1e300 on a unit sphere returned coordinates of about 2.5e299.
+    V, t = bumpy
+    with pytest.raises(ValueError, match=r"^alpha 1e\+300 is too large: \d+ vertices would get coordinates beyond 1e60 "
+                                         r"\(up to \d\.\d+e\+299\), more than Lapis computes with; use a smaller alpha$"):
+        enhance(V, t, alpha=1e300)
+    assert np.isfinite(enhance(V, t, alpha=1e20)).all()

@@ -317,3 +317,17 @@ def test_an_iteration_count_that_is_not_a_whole_number_is_refused(call):
     with pytest.raises(ValueError, match=r"^iterations must be 0 or more, not -1$"):
         run(-1)
     np.testing.assert_array_equal(run(np.int64(2)), run(2))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_a_result_beyond_what_the_core_takes_is_refused(method):
+    # step=1e10 returned coordinates of 6e99, which every core function then refused as input.
+    from addon.core.laplace import MAX_COORDINATE
+
+    V, F = jittered_sphere(2)
+    t = topo(V, F)
+    with pytest.raises(ValueError, match=rf"^smoothing diverged \(step 1e\+10, 10 iterations\): \d+ vertices would get "
+                                         r"coordinates beyond 1e60 \(up to \d\.\d+e\+\d+\), more than Lapis computes "
+                                         r"with; use a step between 0 and 1$"):
+        smooth(V, t, method, 10, step=1e10)
+    assert np.abs(smooth(V, t, method, 2, step=1e10)).max() < MAX_COORDINATE  # (within range: returned)

@@ -24,7 +24,8 @@ def blend(V_in, V_out, alpha):
     """``V_out + α (V_in - V_out)``: (n,3) float64. ``α = 1`` returns ``V_in`` bit-exactly.
 
     Raises ``ValueError`` for a non-finite ``α`` or when the result would
-    overflow to infinity (never returns NaN or inf).
+    overflow to infinity or reach beyond :data:`~.laplace.MAX_COORDINATE` (1e60, what the core
+    takes as input): never returns NaN, inf or a mesh it would refuse.
     """
     alpha = float(alpha)
     if not np.isfinite(alpha):

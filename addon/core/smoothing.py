@@ -9,7 +9,8 @@ vertices never move (``topology.fixed_vertices``; a :class:`~.manifold.RobustTop
 each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
 group). Returns new positions ``(n,3) float64``; the input is not modified.
 ``ValueError`` for non-finite coordinates, a negative ``iterations``, a
-non-finite ``step``, or a step so large that positions would overflow;
+non-finite ``step``, or a step so large that positions would overflow (or
+pass 1e60, :data:`~.laplace.MAX_COORDINATE`, beyond which the core refuses input);
 ``TypeError`` for an ``iterations`` that is not a whole number (2.7, True).
 """
 
@@ -18,8 +19,10 @@ from __future__ import annotations
 import numpy as np
 
 from .laplace import (
+    MAX_COORDINATE,
     Workspace,
     cotan_direction_pull,
+    largest_magnitude,
     check_finite,
     check_topology,
     uniform_plan,
@@ -103,12 +106,22 @@ def _iterate_steps(V, topology, iterations, steps, weights, progress, direction_
 
 def refuse_non_finite(X, what, advice):
     """Raise ``ValueError`` "<what>: N vertices would get infinite coordinates; <advice>" if ``X (n,3)``
-    is not finite everywhere."""
-    if np.isfinite(X).all():
+    is not finite everywhere, or "... coordinates beyond 1e60 ..." if it reaches beyond
+    :data:`~.laplace.MAX_COORDINATE`, which :func:`~.laplace.check_finite` refuses as input (a
+    result the core could not take again: ``smooth(step=1e10)`` returned 6e99). One pass when
+    it is in range (the largest and smallest coordinate)."""
+    largest = largest_magnitude(X)  # (NaN if any is NaN)
+    if largest <= MAX_COORDINATE:
         return
-    bad = int((~np.isfinite(X).all(axis=1)).sum())
-    raise ValueError(f"{what}: {bad:,} {'vertices' if bad != 1 else 'vertex'} would get infinite "
-                     f"coordinates; {advice}")
+    finite = np.isfinite(X).all(axis=1)
+    bad = int((~finite).sum())
+    if bad:
+        raise ValueError(f"{what}: {bad:,} {'vertices' if bad != 1 else 'vertex'} would get infinite "
+                         f"coordinates; {advice}")
+    bad = int((np.abs(X) > MAX_COORDINATE).any(axis=1).sum())
+    raise ValueError(f"{what}: {bad:,} {'vertices' if bad != 1 else 'vertex'} would get coordinates beyond "
+                     f"1e{round(np.log10(MAX_COORDINATE))} (up to {largest:.3g}), more than Lapis computes with; "
+                     f"{advice}")
 
 
 def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged):
