@@ -154,9 +154,9 @@ def test_weights_mask(method):
     np.testing.assert_array_equal(X[::3], V[::3])  # pinned, bit-exact
     np.testing.assert_allclose(X[1::3] - V[1::3], 0.5 * (full[1::3] - V[1::3]), rtol=1e-12, atol=1e-17)
     np.testing.assert_array_equal(X[2::3], full[2::3])
-    # out-of-range and NaN weights are clipped: >1 → 1, <0 and NaN → 0
+    # out-of-range weights are clipped: >1 → 1, <0 → 0 (NaN is refused: test_non_finite_weights_are_refused)
     w2 = np.where(w == 1.0, 7.0, w)
-    w2[::3] = np.r_[-1.0, np.nan][np.arange(len(w2[::3])) % 2]
+    w2[::3] = -1.0
     np.testing.assert_array_equal(smooth(V, t, method, iterations=1, weights=w2), X)
     with pytest.raises(ValueError, match="weights"):
         smooth(V, t, method, weights=np.ones(len(V) - 1))
@@ -331,3 +331,28 @@ def test_a_result_beyond_what_the_core_takes_is_refused(method):
                                          r"with; use a step between 0 and 1$"):
         smooth(V, t, method, 10, step=1e10)
     assert np.abs(smooth(V, t, method, 2, step=1e10)).max() < MAX_COORDINATE  # (within range: returned)
+
+
+@pytest.mark.parametrize("call", ["UNIFORM", "COTAN", "enhance", "taubin", "implicit"])
+def test_non_finite_weights_are_refused(call):
+    # A NaN weight was taken as 0 (pinned), silently; complex weights lost their imaginary parts.
+    from addon.core import enhance, smooth_implicit, smooth_taubin
+
+    V, F = icosphere(1)
+    t = topo(V, F)
+    run = {"UNIFORM": lambda w: smooth(V, t, "UNIFORM", weights=w), "COTAN": lambda w: smooth(V, t, "COTAN", weights=w),
+           "enhance": lambda w: enhance(V, t, weights=w), "taubin": lambda w: smooth_taubin(V, t, weights=w),
+           "implicit": lambda w: smooth_implicit(V, t, weights=w)[0]}[call]
+    w = np.ones(len(V))
+    w[[3, 9]] = np.nan
+    with pytest.raises(ValueError, match=r"^2 weights are NaN or infinite; weights must be numbers from 0 \(pinned\) to "
+                                         r"1 \(moves fully\)$"):
+        run(w)
+    w[9] = 1.0
+    w[3] = np.inf
+    with pytest.raises(ValueError, match=r"^1 weight is NaN or infinite"):
+        run(w)
+    for bad, dtype in ((np.ones(len(V), complex), "complex128"), (["a"] * len(V), "<U1"), ([None] * len(V), "object")):
+        with pytest.raises(TypeError, match=rf"^weights must be real numbers, not values of dtype {dtype}$"):
+            run(bad)
+    np.testing.assert_array_equal(run(np.ones(len(V), bool)), run(None))  # a selection mask is fine

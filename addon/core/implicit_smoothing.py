@@ -466,7 +466,8 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         mesh). Any size is stable; 0 returns the input.
     weights : (n,) array_like of float in [0,1], optional
         0 pins a vertex (Dirichlet constraint), 1 moves it fully, values in
-        between blend ``x + w (x' − x)`` (clipped, NaN counts as 0).
+        between blend ``x + w (x' − x)`` (clipped; NaN or infinite weights are
+        refused, :func:`~.smoothing.movable_weights`).
     preserve_volume : bool
         Rescale after each step so the enclosed volume equals the input's
         (closed, consistently oriented meshes only; otherwise skipped and

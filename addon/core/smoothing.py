@@ -7,7 +7,7 @@ vertices never move (``topology.fixed_vertices``; a :class:`~.manifold.RobustTop
 
 ``V: (n,3) float64`` positions; ``weights: (n,) float`` in [0, 1] scales
 each vertex's step (1 moves fully, 0 pins; an Edit-Mode selection or a vertex
-group). Returns new positions ``(n,3) float64``; the input is not modified.
+group; clipped to [0, 1], NaN or infinite weights refused: :func:`movable_weights`). Returns new positions ``(n,3) float64``; the input is not modified.
 ``ValueError`` for non-finite coordinates, a negative ``iterations``, a
 non-finite ``step``, or a step so large that positions would overflow (or
 pass 1e60, :data:`~.laplace.MAX_COORDINATE`, beyond which the core refuses input);
@@ -37,15 +37,26 @@ METHODS = ("UNIFORM", "COTAN")
 
 
 def movable_weights(topology, weights=None):
-    """(n,) float64 per-vertex step factor: ``weights`` clipped to [0,1], 0 on fixed vertices."""
+    """(n,) float64 per-vertex step factor: ``weights: (n,)`` real numbers clipped to [0,1], 0 on
+    fixed vertices. ``ValueError`` for another length and for NaN or infinite weights (naming how
+    many: a NaN is no weight, and was taken as 0 silently), ``TypeError`` for weights that are not
+    real numbers (complex, strings, None)."""
     n = check_topology(topology).n_vertices
     if weights is None:
         w = np.ones(n)
     else:
-        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        w = np.asarray(weights)
+        if w.dtype.kind not in "biuf":
+            raise TypeError(f"weights must be real numbers, not values of dtype {w.dtype}")
+        w = np.asarray(w, dtype=np.float64).reshape(-1)
         if len(w) != n:
             raise ValueError(f"weights has {len(w)} entries for {n} vertices")
-        w = np.clip(np.nan_to_num(w, nan=0.0), 0.0, 1.0)
+        if not np.isfinite(w.sum()):  # (one pass; NaN and inf show in the sum)
+            bad = int((~np.isfinite(w)).sum())
+            if bad:
+                raise ValueError(f"{bad:,} {'weights are' if bad != 1 else 'weight is'} NaN or infinite; weights "
+                                 "must be numbers from 0 (pinned) to 1 (moves fully)")
+        w = np.clip(w, 0.0, 1.0)
     return np.where(topology.fixed_vertices, 0.0, w)
 
 

@@ -93,7 +93,8 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         ``k_PB``; sets ``μ = 1/(k_PB − 1/λ)`` (default 0.1 → μ ≈ −0.5263).
     weights : (n,) array_like of float in [0,1], optional
         Per-vertex step factor (1 moves fully, 0 pins, values in between
-        scale both the λ and the μ step; clipped, NaN counts as 0).
+        scale both the λ and the μ step; clipped; NaN or infinite weights are
+        refused, :func:`~.smoothing.movable_weights`).
     progress : callable, optional
         ``progress(i, iterations)`` after each completed iteration.
     mu : float, optional
