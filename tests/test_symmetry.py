@@ -93,3 +93,28 @@ def test_vertices_beyond_the_grid_pair_exactly_or_not_at_all():
     V = np.array([[1e20, 5.0, 0], [-1e20, 5.0, 0], [3e38, 1.0, 2.0], [-3e38, 1.0, 2.0], [1e12, 0, 0],
                   [-1e12 - 1e-5, 0, 0], [1.0, 0, 0], [-1.0 + 1e-5, 0, 0]])
     np.testing.assert_array_equal(mirror_partners(V, np.arange(len(V))), [1, 0, 3, 2, 5, 4, 7, 6])
+
+
+def test_arguments_that_do_not_fit_are_refused_clearly():
+    # A source of -1 wrapped to the last vertex; a negative or NaN tolerance found nothing and an
+    # infinite one hashed every vertex into one cell; axis=3 or (n,2) positions: a bare IndexError.
+    V = np.array([[1.0, 0, 0], [-1.0 - 1e-6, 0, 0], [0.5, 1, 0], [3.0, 3, 3]])
+    assert mirror_partners(V, [0]).tolist() == [1]
+    for sources, bad in (([-1], -1), ([0, 4], 4)):
+        with pytest.raises(ValueError, match=rf"^source vertex {bad} is outside the 4 vertices \(indices 0 to 3\)$"):
+            mirror_partners(V, sources)
+    for tolerance in (-1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match=rf"^tolerance must be a finite distance of 0 or more, not {tolerance}$"):
+            mirror_partners(V, [0], tolerance=tolerance)
+    assert mirror_partners(V, [0], tolerance=0.0).tolist() == [-1]  # exact images only
+    with pytest.raises(ValueError, match=r"^axis must be 0, 1 or 2 \(x, y or z\), not 3$"):
+        mirror_partners(V, [0], axis=3)
+    with pytest.raises(TypeError, match=r"^axis must be 0, 1 or 2 \(x, y or z\), not True$"):
+        mirror_partners(V, [0], axis=True)
+    with pytest.raises(ValueError, match=r"^positions must have shape \(n,3\), not \(4, 2\)$"):
+        mirror_partners(V[:, :2], [0])
+    with pytest.raises(ValueError, match=r"^sources must hold whole vertex indices, not values like 0.5$"):
+        mirror_partners(V, [0.5])
+    W = V.copy()
+    W[1, 1] = np.nan  # no partner, nobody's partner
+    assert mirror_partners(W, [0, 1]).tolist() == [-1, -1]

@@ -8,7 +8,11 @@ the mirror plane has no partner). Pure numpy, no bpy.
 
 from __future__ import annotations
 
+import operator
+
 import numpy as np
+
+from .topology import _index_array
 
 __all__ = ["MIRROR_TOLERANCE", "mirror_partners"]
 
@@ -53,9 +57,14 @@ def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
     100k images). Images with a vertex exactly on them (a mirrored model) are paired by their
     coordinates first; beyond about ``2^51`` tolerances from the origin (4.5e10 at Blender's) only
     those exact pairs are found.
+
+    A vertex with a NaN or infinite coordinate is nobody's partner and has none (the Blender layer
+    refuses such meshes before it looks for partners). ``ValueError`` for positions of another
+    shape, a source index outside ``0 … n-1`` (-1 is no "last vertex" here), an ``axis`` other
+    than 0, 1 or 2, and a ``tolerance`` that is not a finite distance ≥ 0 (0 pairs exact mirror
+    images only); ``TypeError`` for positions that are not real numbers.
     """
-    V = np.asarray(V, dtype=np.float64)
-    sources = np.asarray(sources, dtype=np.int64).reshape(-1)
+    V, sources, axis, tolerance = _checked(V, sources, axis, tolerance)
     partners = np.full(len(sources), -1, dtype=np.int64)
     if len(V) == 0 or len(sources) == 0:
         return partners
@@ -71,6 +80,34 @@ def mirror_partners(V, sources, axis=0, tolerance=MIRROR_TOLERANCE):
     if len(rest):
         partners[rest] = _nearest_partners(V, images[rest], sources[rest], tolerance)
     return partners
+
+
+def _checked(V, sources, axis, tolerance):
+    """:func:`mirror_partners`'s arguments checked: ``(V (n,3) float64, sources (k,) int64, axis, tolerance)``."""
+    V = np.asarray(V)
+    if V.dtype.kind not in "biuf":
+        raise TypeError(f"positions must be real numbers, not values of dtype {V.dtype}")
+    if V.ndim != 2 or V.shape[1] != 3:
+        raise ValueError(f"positions must have shape (n,3), not {V.shape}")
+    V = np.asarray(V, dtype=np.float64)
+    sources = _index_array(sources, "sources").reshape(-1)
+    if len(sources):
+        low, high = int(sources.min()), int(sources.max())
+        if low < 0 or high >= len(V):
+            raise ValueError(f"source vertex {low if low < 0 else high:,} is outside the {len(V):,} vertices "
+                             f"(indices 0 to {len(V) - 1:,})")
+    if isinstance(axis, (bool, np.bool_)):
+        raise TypeError(f"axis must be 0, 1 or 2 (x, y or z), not {axis!r}")
+    try:
+        axis = operator.index(axis)
+    except TypeError:
+        raise TypeError(f"axis must be 0, 1 or 2 (x, y or z), not {axis!r}") from None
+    if axis not in (0, 1, 2):
+        raise ValueError(f"axis must be 0, 1 or 2 (x, y or z), not {axis}")
+    tolerance = float(tolerance)
+    if not (np.isfinite(tolerance) and tolerance >= 0.0):
+        raise ValueError(f"tolerance must be a finite distance of 0 or more, not {tolerance}")
+    return V, sources, axis, tolerance
 
 
 def _exact_partners(V, images):

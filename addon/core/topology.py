@@ -178,7 +178,7 @@ def _index_array(indices, what):
         flat = a.reshape(-1)
         bad = (flat != np.round(flat)) | ~np.isfinite(flat) if a.dtype.kind == "f" else np.ones(len(flat), bool)
         if bad.any():
-            value = flat[np.argmax(bad)]
+            value = flat[np.argmax(bad)].item()  # (2.5, not np.float64(2.5))
             kind = "" if a.dtype.kind == "f" else f" (dtype {a.dtype})"
             raise ValueError(f"{what} must hold whole vertex indices, not values like {value!r}{kind}")
     return a.astype(np.int64, copy=False)
