@@ -130,3 +130,29 @@ def test_sorted_percentiles_equal_numpys_to_the_last_bit():
     ties = np.sort(rng.integers(0, 3, 101).astype(float))  # equal neighbours, integers
     assert sorted_percentiles(ties, [5.0, 95.0]) == np.percentile(ties, [5.0, 95.0]).tolist()
 
+
+
+@pytest.mark.parametrize("presorted", [False, True])
+def test_non_finite_values_are_left_out_of_the_range(presorted):
+    # One NaN made the range (nan, nan); an inf made it reach infinity.
+    values = np.r_[np.arange(101.0), np.nan, np.inf, -np.inf]
+    ordered = sorted_defined(values) if presorted else None
+    assert color_range(values, presorted=ordered) == (5.0, 95.0)
+    assert color_range(values, percentile=0.0, presorted=ordered) == (0.0, 100.0)
+    nothing = np.array([np.nan, np.inf])
+    assert color_range(nothing, presorted=sorted_defined(nothing) if presorted else None) == (0.0, 1.0)
+
+
+def test_bad_range_and_map_arguments_are_refused_clearly():
+    values = np.linspace(0.0, 1.0, 11)
+    with pytest.raises(ValueError, match=r"^percentile must be a number from 0 to 50, not nan$"):
+        color_range(values, percentile=np.nan)  # (numpy's own message came out)
+    with pytest.raises(ValueError, match=r"^a manual colour range must be two finite numbers, not \(nan, 1.0\)$"):
+        color_range(values, mode="MANUAL", manual=(np.nan, 1.0))
+    with pytest.raises(ValueError, match=r"^colormap must be one of \('viridis', 'coolwarm'\), not 'jet'$"):
+        map_colors(values, None, 0.0, 1.0, "jet")  # (a bare KeyError)
+    with pytest.raises(ValueError, match=r"^values must be a 1-D array, one value per vertex, not of shape \(\)$"):
+        map_colors(0.5, None, 0.0, 1.0)  # (a bare TypeError)
+    with pytest.raises(ValueError, match=r"^defined has shape \(3,\) for 11 values$"):
+        map_colors(values, np.ones(3, bool), 0.0, 1.0)
+    assert map_colors(values, None, 0.0, 1.0).shape == (11, 4)

@@ -88,18 +88,32 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     half-width when diverging) is widened to it, so rounding noise on a flat
     region is not stretched over the whole colour map. ``presorted``: :func:`sorted_defined`
     of ``values, defined``, if the caller has it (the same range, faster).
+
+    NaN and infinite values are left out of a percentile range (they gave ``(nan, nan)``); a
+    ``percentile`` or ``manual`` bound that is not a finite number is refused (``ValueError``).
     """
     if mode == "MANUAL":
         lo, hi = float(manual[0]), float(manual[1])
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            raise ValueError(f"a manual colour range must be two finite numbers, not ({lo}, {hi})")
     elif mode == "PERCENTILE":
+        p = float(percentile)
+        if not np.isfinite(p):
+            raise ValueError(f"percentile must be a number from 0 to 50, not {p}")
         if presorted is not None:
             picked = presorted
+            if len(picked) and not (np.isfinite(picked[0]) and np.isfinite(picked[-1])):  # (sorted: NaN last)
+                picked = picked[np.searchsorted(picked, -np.inf, side="right"):
+                                np.searchsorted(picked, np.inf, side="left")]
         else:
             values = np.asarray(values, dtype=np.float64)
             picked = values if defined is None else values[np.asarray(defined, dtype=bool)]
+            finite = np.isfinite(picked)
+            if not finite.all():
+                picked = picked[finite]
         if len(picked) == 0:
             return (-1.0, 1.0) if diverging else (0.0, 1.0)
-        p = min(max(float(percentile), 0.0), 49.9)
+        p = min(max(p, 0.0), 49.9)
         if presorted is not None:
             lo, hi = sorted_percentiles(picked, [p, 100.0 - p])
         else:
@@ -148,9 +162,17 @@ def map_colors(values, defined, lo, hi, colormap="viridis"):
     """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``.
 
     The map is interpolated in sRGB between its control points, then converted to linear.
-    A NaN value, or an empty ``[lo, hi]``, gets the map's middle colour.
+    A NaN value, or an empty ``[lo, hi]``, gets the map's middle colour. ``values: (n,)``,
+    ``defined: (n,) bool`` or None, ``colormap`` one of :data:`COLORMAPS` (``ValueError``
+    otherwise).
     """
+    if colormap not in COLORMAPS:
+        raise ValueError(f"colormap must be one of {tuple(COLORMAPS)}, not {colormap!r}")
     values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 1:
+        raise ValueError(f"values must be a 1-D array, one value per vertex, not of shape {values.shape}")
+    if defined is not None and np.shape(defined) != values.shape:
+        raise ValueError(f"defined has shape {np.shape(defined)} for {len(values):,} values")
     colours, steps = _linear_lut(colormap)
     top = len(colours) - 1
     span = hi - lo
