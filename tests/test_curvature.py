@@ -723,3 +723,13 @@ def test_flat_curvedness_of_edges_far_below_the_rounding_is_huge_without_warning
     assert (floor[len(V):] > 1e300).all()
     alone = flat_curvedness(V, MeshTopology.from_triangles(len(V), F))
     np.testing.assert_array_equal(floor[:len(V)], alone)  # (the speck changes no other vertex's)
+
+
+def test_every_public_curvature_function_says_when_it_got_triangles_instead_of_a_topology():
+    from addon.core import curvature
+
+    V, F = icosphere(1)
+    for name in ("uniform_mean_curvature", "mean_curvature", "gaussian_curvature", "principal_curvatures",
+                 "zero_area_triangles", "flat_curvedness", "wound_inward", "part_volumes", "vertex_normals"):
+        with pytest.raises(TypeError, match=r"topology must be a MeshTopology, e.g. MeshTopology.from_triangles"):
+            getattr(curvature, name)(V, np.asarray(F))

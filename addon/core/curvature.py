@@ -227,9 +227,9 @@ def wound_inward(V, topology, area="barycentric"):
     surface makes ``c``, the mean position, free to choose: it keeps the sum away from rounding).
     The normal sums are those signed mean curvature computes: free right after it.
     """
+    V = check_finite(V, topology)
     if topology.n_triangles == 0 or not topology.is_closed:
         return False
-    V = check_finite(V, topology)
     normal = _curvature_sums(V, topology, ("normal",), area, thin_used=False)["normal"]
     centre = V.mean(axis=0)
     volume = sum(float(np.dot(V[:, c] - centre[c], normal[c])) for c in range(3))
