@@ -182,7 +182,7 @@ def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
     evaluated = obj.evaluated_get(depsgraph).to_mesh()
     assert len(evaluated.vertices) == len(V)  # (the count alone passes)
     obj.evaluated_get(depsgraph).to_mesh_clear()
-    with pytest.raises(RuntimeError, match="its modifiers reorder the vertices"):
+    with pytest.raises(RuntimeError, match="its modifiers renumber the vertices or take edges away"):
         bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True)
     np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), before)  # left as it was
     # Triangulate adds edges and keeps the numbering: accepted, with the base mesh's values.
@@ -195,6 +195,31 @@ def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
     quads.modifiers.new("Triangulate", "TRIANGULATE").quad_method = "FIXED"
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
     np.testing.assert_allclose(attribute(quads, "gaussian_curvature"), base, atol=1e-5)
+
+
+def test_the_vertex_order_check_of_with_modifiers_on_each_of_its_paths(scene):
+    from addon.blender.mesh_io import _keeps_vertex_order, read_positions
+
+    V, F = icosphere(2)
+    n = len(V)
+
+    def mesh(V, F):
+        m = bpy.data.meshes.new("m")
+        m.from_pydata(np.asarray(V, dtype=float).tolist(), [], np.asarray(F).tolist())
+        return m
+
+    base = mesh(V, F)
+    assert _keeps_vertex_order(base, mesh(V, F), n, read_positions(base))  # same polygons
+    reversed_faces = mesh(V, F[::-1])  # other corners and edge order, same positions
+    assert _keeps_vertex_order(base, reversed_faces, n, read_positions(reversed_faces))
+    moved = V.copy()
+    moved[5] *= 1.1  # other corners, edge order and positions: the edges are searched
+    other = mesh(moved, F[::-1])
+    assert _keeps_vertex_order(base, other, n, read_positions(other))
+    order = np.random.default_rng(1).permutation(n)  # renumbered: vertex i of the new mesh is order[i]
+    rank = np.argsort(order)
+    renumbered = mesh(moved[order], rank[F])
+    assert not _keeps_vertex_order(base, renumbered, n, read_positions(renumbered))
 
 
 def test_with_modifiers_on_a_shared_mesh_uses_the_active_objects_modifiers(scene, capfd):
