@@ -249,6 +249,15 @@ def test_with_modifiers_on_a_shared_mesh_uses_the_active_objects_modifiers(scene
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True) == {"FINISHED"}
     K, _ = gaussian_curvature(positions(a), MeshTopology.from_triangles(len(V), F))
     np.testing.assert_allclose(attribute(a, "gaussian_curvature"), K, rtol=1e-4, atol=1e-4)
+    assert "'A' shares its mesh with 'B'" in capfd.readouterr().out
+    # The same modifier with the same settings on both: one shape, nothing to say; other settings: said.
+    same = a.modifiers.new("Cast", "CAST")
+    same.cast_type, same.factor = "CUBOID", 1.0
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True)
+    assert "shares its mesh" not in capfd.readouterr().out
+    same.factor = 0.5
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True)
+    assert "'A' shares its mesh with 'B', whose modifiers differ" in capfd.readouterr().out
 
 
 def test_with_modifiers_in_edit_mode_names_the_modifiers_edit_mode_leaves_out(scene, capfd):

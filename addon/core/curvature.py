@@ -275,8 +275,9 @@ def gaussian_curvature(V, topology, area="barycentric", rounding=None):
     zero on a plane, negative at saddles. Undefined (0) where :func:`mean_curvature` is, except
     next to collinear triangles: their angles (0, 0 and π) and zero area are their limits, so
     the angle sum stays right. Triangles with coincident corners (``atan2(0, 0)``) undefine it.
-    ``rounding``: as :func:`mean_curvature`'s; ``K`` does not depend on it, but a call with the
-    same positions and rounding as the mean curvature's before it shares its pass over the triangles.
+    ``rounding``: as :func:`mean_curvature`'s; ``K`` does not depend on it (a call at the same
+    positions as a mean curvature call before it shares its pass over the triangles, whatever the
+    rounding; a new pass is made at this one).
     """
     rounding = positions_rounding(V, rounding)
     V = check_finite(V, topology)

@@ -340,8 +340,6 @@ class MeshTopology:
                 stack.append(vars(item))
         return total
 
-    # -- edges and their incidence ----------------------------------------------------
-
     # -- tables kept with the topology ----------------------------------------------------
     #
     # Everything derived from the connectivity is kept here, under a name, so that the tables
@@ -377,13 +375,16 @@ class MeshTopology:
         return tuple(self._cache)
 
     def recalled(self, key):
-        """What :meth:`remember` kept under ``key``, or None: for answers that depend on the
-        positions too (the caller keeps the positions with them and compares)."""
+        """What is kept under ``key`` (by :meth:`remember` or :meth:`cached`), or None. For
+        :meth:`remember`'s answers that depend on the positions too, the caller keeps the
+        positions with them and compares."""
         return self._cache.get(key)
 
     def remember(self, key, value):
         """Keep ``value`` under ``key``, replacing what was there (see :meth:`recalled`)."""
         self._cache[key] = value
+
+    # -- edges and their incidence ----------------------------------------------------
 
     @property
     def next_corner(self):

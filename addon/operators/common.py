@@ -6,7 +6,7 @@ import time
 import bpy
 import numpy as np
 
-from ..blender.mesh_io import LAPIS_COLORS, forget_deleted_meshes, read_mesh, trim_kept_topologies
+from ..blender.mesh_io import LAPIS_COLORS, forget_deleted_meshes, read_mesh, read_positions, trim_kept_topologies
 from ..core import fans, laplace, manifold
 from ..core.curvature import FLOAT32_ROUNDING, part_volumes, wound_inward, zero_area_triangles
 from ..core.memory import return_freed_memory, reuse_freed_memory
@@ -308,19 +308,25 @@ def _shape_key_note(data, changes):
     return "has shape keys: Lapis used and changed the basis shape, and moved the keys relative to it with it"
 
 
-def _modifier_stack(obj):
-    return [(m.type, m.name) for m in obj.modifiers if m.show_viewport]
-
-
-def _other_users_note(context, data):
-    """With Modifiers on a mesh that other selected objects share with other modifiers: which
-    object's modifiers the values are of (they are stored once, on the shared mesh)."""
-    objects = getattr(context, "selected_objects", None) or []
-    mine = _modifier_stack(data.object)
-    others = [o.name for o in objects if o.data is data.mesh and o is not data.object and _modifier_stack(o) != mine]
-    if not others:
+def _other_users_note(context, data, depsgraph):
+    """With Modifiers on a mesh that other selected objects share, whose modifiers make another
+    shape of it: which object's the values are of (they are stored once, on the shared mesh).
+    Compares the evaluated positions: modifiers of the same names with other settings count."""
+    others = [o for o in getattr(context, "selected_objects", None) or []
+              if o.data is data.mesh and o is not data.object]
+    mine = data.positions.astype(np.float32)
+    differ = []
+    for other in others:
+        evaluated = other.evaluated_get(depsgraph)
+        shape = evaluated.to_mesh()
+        try:
+            if len(shape.vertices) != len(mine) or not np.array_equal(read_positions(shape).astype(np.float32), mine):
+                differ.append(other.name)
+        finally:
+            evaluated.to_mesh_clear()
+    if not differ:
         return []
-    names = ", ".join(repr(name) for name in others)
+    names = ", ".join(repr(name) for name in differ)
     return [f"shares its mesh with {names}, whose modifiers differ: the values are of '{data.object.name}' "
             "with its modifiers (stored once, on the shared mesh)"]
 
@@ -384,7 +390,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         if not need_selection and not evaluated and any(m.show_viewport for m in data.object.modifiers):
             notes.append("has modifiers: Lapis used the mesh without them (With Modifiers uses them)")
         if evaluated:
-            notes += _other_users_note(context, data)
+            notes += _other_users_note(context, data, depsgraph)
         if evaluated and data.edit_mode:  # Blender evaluates Edit Mode without these
             hidden = [m.name for m in data.object.modifiers if m.show_viewport and not m.show_in_editmode]
             if hidden:
