@@ -242,6 +242,11 @@ class BatchError(Exception):
 
 # --------------------------------------------------------------------------- step syntax
 
+def _plural(n, word):
+    """ "1 file", "2 files", "1,000 files"."""
+    return f"{n:,} {word}{'' if n == 1 else 's'}"
+
+
 def _enum(*choices, aliases=None):
     table = {c.lower(): c for c in choices}
     table.update(aliases or {})
@@ -1383,10 +1388,11 @@ class Session:
     """Blender work for one process: load, run steps, write. Imports bpy only when created."""
 
     def __init__(self, plan, log):
-        import bpy  # fails early, with a clear message, when bpy is missing
-        from _lapis import ensure_lapis
+        with _signals_held():  # (a KeyboardInterrupt in Blender's start is swallowed, or crashes it)
+            import bpy  # fails early, with a clear message, when bpy is missing
+            from _lapis import ensure_lapis
 
-        ensure_lapis()  # under the bpy module it also unregisters at exit (bpy 4.2 segfault)
+            ensure_lapis()  # under the bpy module it also unregisters at exit (bpy 4.2 segfault)
         resolve_steps(plan.steps, bpy)
         self.bpy = bpy
         self.ensure_lapis = ensure_lapis
@@ -2049,19 +2055,25 @@ class Outputs:
         return len(items)
 
     def commit(self, log):
-        for final, _ in self.staged:  # before any rename: all or nothing
-            if os.path.isdir(final):
-                raise BatchError(f"cannot write {final}: a folder of that name is in the way")
-        written = []
-        for final, tmp in self.staged:
-            try:
-                os.replace(tmp, final)
-            except FileNotFoundError:
-                raise BatchError(f"cannot write {final}: its temporary file {os.path.basename(tmp)} was "
-                                 "removed meanwhile (by another program)") from None
-            written.append(final)
-            log(f"  wrote {final}")
-        self.staged, self.created, self.claimed = [], [], []
+        """Rename the staged files into place; returns their final paths. SIGTERM and SIGINT wait
+        until the last rename (all or nothing): the caller keeps the record of what was written,
+        then calls :func:`_honour_held_signal`."""
+        with _signals_held(defer=True):
+            for final, _ in self.staged:  # before any rename: all or nothing
+                if os.path.isdir(final):
+                    raise BatchError(f"cannot write {final}: a folder of that name is in the way")
+            written = []
+            for final, tmp in self.staged:
+                try:
+                    os.replace(tmp, final)
+                except FileNotFoundError:
+                    raise BatchError(f"cannot write {final}: its temporary file {os.path.basename(tmp)} was "
+                                     "removed meanwhile (by another program)") from None
+                written.append(final)
+                _files_written.append(final)
+                log(f"  wrote {final}")
+                _test_crash_hook(os.path.basename(final), "commit")
+            self.staged, self.created, self.claimed = [], [], []
         return written
 
     def discard(self):
@@ -2234,12 +2246,13 @@ def _process_runs(pid):
     return True
 
 
-def _test_crash_hook(name):
+def _test_crash_hook(name, point="stage"):
     """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
     staging an output whose file name starts with the prefix, to test the parent's clean-up;
-    LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job)."""
+    LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job);
+    LAPIS_BATCH_TEST_AT=commit does it right after renaming that output into place instead."""
     prefix = os.environ.get("LAPIS_BATCH_TEST_CRASH")
-    if prefix and name.startswith(prefix):
+    if prefix and name.startswith(prefix) and os.environ.get("LAPIS_BATCH_TEST_AT", "stage") == point:
         sys.stdout.flush()
         os.kill(os.getpid(), signal.Signals["SIG" + os.environ.get("LAPIS_BATCH_TEST_SIGNAL", "KILL")])
 
@@ -2302,6 +2315,7 @@ def run_transaction(plan):
         written = outputs.commit(log)
         if _report is not None:
             _report["committed"] = True
+        _honour_held_signal()  # (one that came during the renames: they are all done, and reported)
     finally:
         outputs.discard()
         session.close()
@@ -2328,10 +2342,11 @@ def run_independent(plan):
     workers = min(plan.jobs, len(todo))
     if workers > 1:
         if any(step.deferred or _one_ended_range(step) for step in plan.steps):  # a usage error must
-            import bpy  # noqa: F401  (stop the run before any work; only for what the table cannot say)
-            from _lapis import ensure_lapis
+            with _signals_held():  # (as in Session)
+                import bpy  # noqa: F401  (stop the run before any work; only for what the table cannot say)
+                from _lapis import ensure_lapis
 
-            ensure_lapis()
+                ensure_lapis()
             resolve_steps(plan.steps, bpy)
         WorkerPool(plan, workers, log).run(todo, records)
     elif todo:
@@ -2341,6 +2356,7 @@ def run_independent(plan):
             for i in todo:
                 records[i] = process_one(session, plan, plan.inputs[i], log, claims)
                 _report_done(log, i, records, len(records))
+                _honour_held_signal()  # (one that came while its outputs were renamed into place)
         finally:
             session.close()
     # (an input that failed on another's output name: that file is this run's, not an earlier run's)
@@ -2545,6 +2561,8 @@ class WorkerPool:
                 proc.lapis_err.close()
                 proc = None
             with self.lock:
+                if record["status"] == "ok":
+                    _files_written.extend(record["outputs"])
                 for warning in record.get("warnings", ()):
                     _stderr_line(warning)
                 self.records[i] = record
@@ -2602,14 +2620,70 @@ class WorkerPool:
 _IN_WORKER = False
 #: The signal that stopped the run (SIGTERM, SIGINT), once one has.
 _signalled = None
+#: While :func:`_signals_held` holds them off: the signals that came meanwhile, else None.
+_held = None
+#: A signal held through a commit, raised by :func:`_honour_held_signal` once its record is kept.
+_deferred = None
+#: The files this process (and its --jobs workers) renamed into place: the "terminated" line counts them.
+_files_written = []
+_HELD_SIGNALS = {signal.SIGTERM, signal.SIGINT}
 
 
 def _stop_on(signum, frame):
-    """SIGTERM handler: stop like Ctrl-C does, so that staged files are discarded and --jobs
-    workers stopped (the default action would kill the process and leave both behind)."""
+    """SIGTERM and SIGINT handler: stop as Ctrl-C does, so that staged files are discarded and
+    --jobs workers stopped (SIGTERM's default action would kill the process and leave both
+    behind). While :func:`_signals_held` holds them off, only noted (a signal delivered to another
+    thread, which the mask of this one does not stop)."""
     global _signalled
+    if _held is not None:
+        _held.append(signum)
+        return
     _signalled = signum
     raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _signals_held(defer=False):
+    """Hold SIGTERM and SIGINT off while the body runs, then stop the run if one came meanwhile.
+
+    For two windows where a KeyboardInterrupt does harm: Blender's start (``import bpy`` runs its
+    load_scripts, which catches the exception and goes on: the run was done to the end and exited
+    0, or left numpy half imported and crashed with SIGSEGV or failed its input with a bogus
+    error) and Lapis' registration; and a commit's renames (stopped halfway, some of the files
+    were in place while the run said none were). The signals are blocked in this thread
+    (``pthread_sigmask``: Blender's threads started meanwhile inherit that) and noted by the
+    handler when another thread gets one; a pending one is taken (``sigwait``) and raised as the
+    handler would, at the end, or with ``defer`` when :func:`_honour_held_signal` is called (once
+    the record of what the commit wrote is kept). SIGTERM wins over SIGINT."""
+    global _held, _deferred
+    if _held is not None:  # (held already)
+        yield
+        return
+    _held = []
+    mask = hasattr(signal, "pthread_sigmask")
+    if mask:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        if mask:
+            for signum in sorted(signal.sigpending() & _HELD_SIGNALS):
+                signal.sigwait({signum})
+                _held.append(signum)
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+        came, _held = _held, None
+        if came and _deferred is None:
+            _deferred = signal.SIGTERM if signal.SIGTERM in came else came[0]
+        if not defer:
+            _honour_held_signal()
+
+
+def _honour_held_signal():
+    """Stop the run (KeyboardInterrupt, as :func:`_stop_on`) if a signal was held off meanwhile."""
+    global _signalled, _deferred
+    if _deferred is not None:
+        _signalled, _deferred = _deferred, None
+        raise KeyboardInterrupt
 
 
 def worker_main(job_dir):
@@ -2633,6 +2707,7 @@ def worker_main(job_dir):
             with open(path + ".tmp", "w") as handle:
                 json.dump(record, handle)
             os.replace(path + ".tmp", path)
+            _honour_held_signal()  # (one that came while its outputs were renamed: the parent has them now)
     finally:
         session.close()
     return EXIT_OK
@@ -2730,6 +2805,7 @@ def main(argv=None):
                   "--python scripts/lapis_batch.py -- INPUT ... (see -- --help)", file=sys.stderr, flush=True)
             return EXIT_USAGE
     signal.signal(signal.SIGTERM, _stop_on)
+    signal.signal(signal.SIGINT, _stop_on)  # (as Python's own, but held off by _signals_held too)
     global _report
     worker = argv[:1] == [WORKER_FLAG] and len(argv) == 2
     report_path = None if worker else _report_path(argv)
@@ -2748,7 +2824,9 @@ def main(argv=None):
         code = error.code
     except KeyboardInterrupt:
         if _signalled == signal.SIGTERM:
-            _stderr_line("lapis_batch: terminated (nothing of the unfinished work was written)")
+            n = len(_files_written)
+            done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
+            _stderr_line(f"lapis_batch: terminated (nothing of the unfinished work was written{done})")
             code = 128 + signal.SIGTERM
         else:
             _stderr_line("lapis_batch: interrupted")
@@ -2772,6 +2850,8 @@ def main(argv=None):
 if __name__ == "__main__":
     relay = None if WORKER_FLAG in sys.argv else _relay_stdout()  # (a worker writes to its parent's)
     code = main()
+    if hasattr(signal, "pthread_sigmask"):  # the run is over (its report written): a signal now would
+        signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)  # only turn its exit code into -15 or a traceback
     sys.stdout.flush()
     sys.stderr.flush()
     if relay is not None:

@@ -1034,6 +1034,91 @@ def test_sigterm_to_the_parent_stops_the_workers(tmp_path, inputs):
     assert listing(out) == []
 
 
+#: A sitecustomize that sends this process a signal when it first imports a given module: a
+#: signal that lands inside Blender's start (``import bpy``), where no hook of the script reaches.
+SIGNAL_ON_IMPORT = textwrap.dedent("""
+    import os, signal, sys
+    module, name, where = os.environ["LAPIS_TEST_SIGNAL_ON_IMPORT"].split(":")
+    if ("--lapis-worker" in sys.argv) == (where == "worker"):
+        class Finder:
+            def find_spec(self, fullname, path=None, target=None):
+                if fullname == module:
+                    sys.meta_path.remove(self)
+                    os.kill(os.getpid(), getattr(signal, "SIG" + name))
+                return None
+        sys.meta_path.insert(0, Finder())
+""")
+
+
+def signal_on_import(tmp_path, module, name, where="run"):
+    """The environment that runs :data:`SIGNAL_ON_IMPORT` in the script (or in its workers)."""
+    site = tmp_path / "site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(SIGNAL_ON_IMPORT)
+    path = os.pathsep.join([str(site)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))
+    return {"PYTHONPATH": path, "LAPIS_TEST_SIGNAL_ON_IMPORT": f"{module}:{name}:{where}"}
+
+
+@needs_bpy
+@pytest.mark.parametrize("module, name", [("numpy", "TERM"), ("bl_operators.anim", "TERM"), ("numpy", "INT"),
+                                          ("addon", "TERM")])
+def test_a_signal_while_blender_starts_stops_the_run(tmp_path, inputs, module, name):
+    """Blender's start swallowed a KeyboardInterrupt (the run went on and exited 0), or crashed on
+    a half-imported numpy (SIGSEGV, tracebacks): the signal waits until it has started."""
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "ball.obj", "--out", out, "--step", "curvature",
+                     env=signal_on_import(tmp_path, module, name))
+    expected = "lapis_batch: terminated (nothing of the unfinished work was written)" if name == "TERM" else \
+        "lapis_batch: interrupted"
+    assert proc.returncode == (128 + 15 if name == "TERM" else 130), (proc.stdout, proc.stderr)
+    assert proc.stderr.strip().splitlines() == [expected]
+    assert "Traceback" not in proc.stdout
+    assert no_files(out)
+
+
+@needs_bpy
+def test_a_signal_while_a_worker_starts_stops_that_worker(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--jobs", "2", "--out", out, "--step", "curvature",
+                     env=signal_on_import(tmp_path, "numpy", "TERM", "worker"))
+    assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
+    errors = proc.stderr.strip().splitlines()
+    assert len(errors) == 2 and all("the worker process exited with code 143 while processing it: "
+                                    "lapis_batch: terminated" in line for line in errors), proc.stderr
+    assert "Traceback" not in proc.stdout
+    assert no_files(out)
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-k"], ["-j", "2"]], ids=["all-or-nothing", "keep-going", "jobs"])
+def test_sigterm_while_outputs_are_renamed_waits_for_the_last(tmp_path, inputs, mode):
+    """All or nothing holds through the renames: a SIGTERM after the first of them stops the run
+    once they are all done (it left the first alone before, the report saying none was written)."""
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv", "-q",
+                     "--report", report, *mode, env={"LAPIS_BATCH_TEST_CRASH": "ball.", "LAPIS_BATCH_TEST_SIGNAL": "TERM",
+                                                     "LAPIS_BATCH_TEST_AT": "commit"})
+    data = json.loads(report.read_text())
+    if mode == ["-j", "2"]:  # (the worker stops after sending its record; the other one is done too)
+        assert proc.returncode == 0, (proc.stdout, proc.stderr)
+        assert listing(out) == ["ball.csv", "ball.ply", "torus.csv", "torus.ply"]
+    elif mode == ["-k"]:  # (ball is done when the signal stops the run)
+        assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+        assert proc.stderr.strip().splitlines() == [
+            "lapis_batch: terminated (nothing of the unfinished work was written; 2 files of the finished work were)"]
+        assert listing(out) == ["ball.csv", "ball.ply"]
+    else:  # (the whole run is renamed together)
+        assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+        assert proc.stderr.strip().splitlines() == [
+            "lapis_batch: terminated (nothing of the unfinished work was written; 4 files of the finished work were)"]
+        assert listing(out) == ["ball.csv", "ball.ply", "torus.csv", "torus.ply"]
+    assert data["exit_code"] == proc.returncode
+    assert data["written"] == sorted(str(out / name) for name in listing(out))
+    assert {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}["ball.obj"] == "ok"
+
+
 def _cmdline_has(pid, text):
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as handle:
