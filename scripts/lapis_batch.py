@@ -184,7 +184,8 @@ all or nothing, or each input on its own:
 exit codes:
   0  success (every input)
   1  an input is missing, unreadable or has no mesh, an operator refused a mesh
-     (for example empty, no faces, NaN coordinates), or an output failed; with
+     (for example empty, no faces, NaN coordinates), or an output failed (also a
+     PLY or OBJ that Blender's exporter left short, as on a full disk); with
      --keep-going / --jobs: at least one input failed (the others were written).
      Also an input whose output file another input of the run writes.
      OBJ, PLY and STL files are checked for NaN and infinite coordinates before
@@ -1751,6 +1752,8 @@ class Session:
         try:
             with _blender_output(self.current_input):
                 self._export(fmt, tmp, objects, evaluated)
+            if fmt in ("ply", "obj") and os.path.isfile(tmp):
+                _check_complete(fmt, tmp, _mesh_counts(bpy, objects, evaluated))
         except RuntimeError as error:
             raise BatchError(f"cannot write {fmt.upper()}: {_blender_message(error)}") from None
         finally:
@@ -1953,6 +1956,100 @@ def _check_ply(tmp, objects):
     missing = sorted(wanted - written)
     if missing:
         raise BatchError(f"Blender's PLY exporter did not write {', '.join(missing)}")
+
+
+def _mesh_counts(bpy, objects, evaluated=False):
+    """(vertices, faces, face corners) the exporters write for ``objects``: their evaluated meshes'
+    with ``evaluated`` (modifiers applied), else their own."""
+    vertices = faces = corners = 0
+    depsgraph = bpy.context.evaluated_depsgraph_get() if evaluated else None
+    for obj in objects:
+        mesh = obj.evaluated_get(depsgraph).data if evaluated else obj.data
+        vertices, faces, corners = vertices + len(mesh.vertices), faces + len(mesh.polygons), corners + len(mesh.loops)
+    return vertices, faces, corners
+
+
+def _check_complete(fmt, tmp, counts):
+    """``BatchError`` unless the PLY or OBJ file ``tmp`` is whole: Blender's exporters do not
+    report a short write (a full disk left a truncated PLY, an empty OBJ, and the run exited 0).
+
+    A PLY's size must be what its header makes it (a binary one: each element's count times its
+    record size; the faces' lists from ``counts``, the exported meshes' (vertices, faces, face
+    corners), else at least three corners each; an ASCII one: a line per element); an OBJ must
+    hold a ``v`` line per vertex and an ``f`` line per face of ``counts``, and end its last line.
+    Counts bytes, not numbers (0.01 s at a million vertices)."""
+    with open(tmp, "rb") as handle:
+        problem = (_ply_short if fmt == "ply" else _obj_short)(handle, counts)
+    if problem:
+        raise BatchError(f"cannot write {tmp}: Blender's {fmt.upper()} exporter wrote {problem} "
+                         "(disk full?)")
+
+
+def _count_in(handle, patterns, start=b"\n"):
+    """How often each of ``patterns`` (bytes of 2 or more) occurs in the rest of the file (read in
+    16 MB pieces), ``start`` put before it (a line start: ``b"\\nv "`` counts the first line too)."""
+    found, tail = [0] * len(patterns), start
+    for chunk in iter(lambda: handle.read(1 << 24), b""):
+        piece = tail + chunk
+        for k, pattern in enumerate(patterns):
+            found[k] += piece.count(pattern)
+        keep = max(len(p) for p in patterns) - 1
+        tail = piece[-keep:]  # (too short to hold a whole pattern: none counted twice)
+    return found
+
+
+def _ply_short(handle, counts):
+    """What a PLY file lacks (see :func:`_check_complete`), or None when it is whole."""
+    size = os.fstat(handle.fileno()).st_size
+    head = handle.read(1 << 16)
+    end = head.find(b"end_header\n")
+    if not head.startswith(b"ply\n") or end < 0:
+        return f"{size:,} bytes and no whole header"
+    body = end + len(b"end_header\n")
+    fmt, elements = None, []  # [name, count, fixed record size, [(count size, index size)] of its lists]
+    for line in head[:end].decode("ascii", "replace").splitlines():
+        words = line.split()
+        if words[:1] == ["format"] and len(words) > 1:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) == 3:
+            elements.append([words[1], int(words[2]), 0, []])
+        elif words[:1] == ["property"] and elements and len(words) >= 3:
+            sizes = [int(_PLY_TYPES.get(kind, "i0")[1:]) for kind in words[1:-1] if kind != "list"]
+            if words[1] == "list" and len(sizes) == 2:
+                elements[-1][3].append(tuple(sizes))
+            elif sizes:
+                elements[-1][2] += sizes[0]
+    total = sum(count for _, count, _, _ in elements)
+    if fmt == "ascii":
+        handle.seek(body)
+        [lines] = _count_in(handle, [b"\n"], b"")
+        handle.seek(max(size - 1, 0))
+        if lines < total or (total and handle.read(1) != b"\n"):
+            return f"{min(lines, total):,} of its {total:,} element lines"
+        return None
+    expected = body
+    vertices, faces, corners = counts
+    for name, count, fixed, lists in elements:
+        expected += count * fixed
+        for count_size, index_size in lists:
+            if name == "face" and count == faces:  # (each polygon as it is: export_triangulated_mesh=False)
+                expected += count * count_size + corners * index_size
+            else:
+                expected += count * (count_size + 3 * index_size)  # (at least a triangle each)
+    if size < expected:
+        return f"{size:,} of its {expected:,} bytes"
+    return None
+
+
+def _obj_short(handle, counts):
+    """What an OBJ file lacks (see :func:`_check_complete`), or None when it is whole."""
+    vertices, faces, _ = counts
+    size = os.fstat(handle.fileno()).st_size
+    found_v, found_f = _count_in(handle, [b"\nv ", b"\nf "])
+    handle.seek(max(size - 1, 0))
+    if found_v < vertices or found_f < faces or not size or handle.read(1) != b"\n":
+        return f"{size:,} bytes: {found_v:,} of its {vertices:,} vertices, {found_f:,} of its {faces:,} faces"
+    return None
 
 
 # --------------------------------------------------------------------------- one input

@@ -1331,6 +1331,50 @@ def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
     assert not (tmp_path / "a.ply").exists()
 
 
+#: Runs the script with Blender's exporter of SHORT_FORMAT made to write SHORT_BY bytes short
+#: (all of them: -1), as it does on a full disk without a word.
+SHORT_WRITE = textwrap.dedent("""
+    import os, sys
+    sys.path.insert(0, os.path.dirname(sys.argv[1]))
+    import lapis_batch
+    export = lapis_batch.Session._export
+    def short(self, fmt, tmp, objects, evaluated=False):
+        export(self, fmt, tmp, objects, evaluated)
+        if fmt == os.environ["SHORT_FORMAT"]:
+            by = int(os.environ["SHORT_BY"])
+            os.truncate(tmp, 0 if by < 0 else os.path.getsize(tmp) - by)
+    lapis_batch.Session._export = short
+    sys.exit(lapis_batch.main(sys.argv[2:]))
+""")
+
+
+def pyramid_with_a_loose_edge(path):
+    """A closed square pyramid (a quad and four triangles: faces of two sizes) and a loose edge."""
+    path.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0.5 0.5 1\nv 3 3 3\nv 4 4 4\n"
+                    "f 1 4 3 2\nf 1 2 5\nf 2 3 5\nf 3 4 5\nf 4 1 5\nl 6 7\n")
+
+
+@needs_bpy
+@pytest.mark.parametrize("fmt, by", [("ply", 1), ("ply", -1), ("obj", -1), ("obj", 10)])
+def test_a_short_write_of_the_exporter_is_refused(tmp_path, inputs, fmt, by):
+    """A full disk: Blender's exporters leave a truncated PLY or an empty OBJ and say nothing."""
+    pyramid_with_a_loose_edge(tmp_path / "pyramid.obj")
+    out = tmp_path / "out"
+    args = [tmp_path / "pyramid.obj", inputs / "ball.obj", "--out", out, "--format", "ply,obj", "-q",
+            "--step", "curvature"]
+    proc = run_batch(*args)
+    assert proc.returncode == 0, proc.stderr  # (faces of two sizes, a loose edge: the whole files pass)
+    shutil.rmtree(out)
+    proc = subprocess.run([sys.executable, "-c", SHORT_WRITE, SCRIPT, *map(str, args)], capture_output=True,
+                          text=True, timeout=300, env=dict(os.environ, SHORT_FORMAT=fmt, SHORT_BY=str(by)))
+    assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
+    [error] = [line for line in proc.stderr.splitlines() if "loose edge" not in line]
+    assert error.startswith(f"lapis_batch: error: cannot write {out / ('pyramid.' + fmt)}: Blender's {fmt.upper()} "
+                            "exporter wrote ") and error.endswith(" (disk full?)"), error
+    assert "lapis-tmp" not in error and "Traceback" not in proc.stderr
+    assert no_files(out)
+
+
 NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"
 
 
