@@ -193,7 +193,9 @@ exit codes:
   2  usage error: unknown option, step, parameter or value (nothing was done)
   A run that succeeds with degraded results (an operator's warning: modifiers left
   out, bow-tie vertices, flipped triangles, a solver that stopped early; an importer
-  that dropped faces, as one line with the count of its like) exits 0 and
+  that dropped faces, as one line with the count of its like; an OBJ's vertices that
+  no face or edge uses, which Blender's OBJ importer drops: the outputs' rows are then
+  not the file's vertex numbers, a PLY keeps them) exits 0 and
   prints each warning as a line "lapis_batch: warning: INPUT: ..." on stderr, also
   with --quiet: check stderr to catch them.
 
@@ -630,7 +632,8 @@ def build_parser():
                         help="no progress lines (warnings and errors still go to stderr)")
     parser.add_argument("--report", metavar="FILE.json",
                         help="also write what the run did as JSON: the exit code, the files written, "
-                             "each input's status, vertices, seconds, outputs and error, and every "
+                             "each input's status, vertices, seconds, outputs and error (and "
+                             "dropped_vertices: an OBJ's vertices no face used), and every "
                              "warning and error line (written whatever the outcome, usage errors "
                              "included; it must be a .json file, so that it cannot replace a mesh)")
     return parser
@@ -955,7 +958,7 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
-def nonfinite_vertices(path):
+def nonfinite_vertices(path, found=None):
     """How many vertices of the OBJ, PLY or STL file ``path`` have a NaN or infinite coordinate
     (or one too large for Blender's float32), or None when this reader cannot tell (a layout it
     does not know: the file is then imported unchecked, as before).
@@ -966,15 +969,16 @@ def nonfinite_vertices(path):
     with numpy; at a million vertices (2 million triangles) on the test machine: binary PLY
     0.02 s, binary STL 0.15 s, ASCII PLY 0.15 s, OBJ 0.25 s (0.65 s written with exponents),
     ASCII STL (300 MB) 1.4 s, against 0.6-3 s for Blender's import. Text is parsed only where a
-    number could be non-finite.
+    number could be non-finite. ``found`` (a dict), for an OBJ: gets ``vertices``, the number of
+    its vertex lines (Blender's importer drops the vertices no face or edge uses).
     """
-    reader = {".obj": _obj_nonfinite, ".ply": _ply_nonfinite, ".stl": _stl_nonfinite}.get(
-        os.path.splitext(path)[1].lower())
+    ext = os.path.splitext(path)[1].lower()
+    reader = {".obj": _obj_nonfinite, ".ply": _ply_nonfinite, ".stl": _stl_nonfinite}.get(ext)
     if reader is None:
         return None
     try:
         with open(path, "rb") as handle:
-            return reader(handle)
+            return reader(handle, found) if ext == ".obj" else reader(handle)
     except (OSError, ValueError, DeprecationWarning):  # unreadable or malformed: the importer says so
         return None
 
@@ -1022,13 +1026,16 @@ def _mapped(handle):
     return mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
 
 
-def _obj_nonfinite(handle):
-    """OBJ: the "v x y z [w]" lines (not vn, vt, vp)."""
+def _obj_nonfinite(handle, found=None):
+    """OBJ: the "v x y z [w]" lines (not vn, vt, vp); their number goes into ``found``."""
     data = _mapped(handle)
     # A pattern that starts with a literal newline is searched fast; the first line on its own.
     rows = re.findall(rb"\nv[ \t]([^\n]*)", data)
     first = re.match(rb"v[ \t]([^\n]*)", data)
-    return _text_nonfinite(([first.group(1)] if first else []) + rows)
+    rows = ([first.group(1)] if first else []) + rows
+    if found is not None:
+        found["vertices"] = len(rows)
+    return _text_nonfinite(rows)
 
 
 def _ply_nonfinite(handle):
@@ -1412,7 +1419,8 @@ class Session:
         """Replace the scene by ``path``'s content; return its mesh objects (selected, first active)."""
         bpy = self.bpy
         ext = os.path.splitext(path)[1].lower()
-        bad = None if ext == ".blend" else nonfinite_vertices(path)
+        in_file = {}
+        bad = None if ext == ".blend" else nonfinite_vertices(path, in_file)
         if bad:  # (the importer would make them 0: refused like NaN in a .blend, by the operators)
             raise BatchError(f"{path}: {bad:,} {'vertex' if bad == 1 else 'vertices'} with NaN or infinite "
                              "coordinates (Blender's importer would read them as 0): fix them first")
@@ -1443,6 +1451,13 @@ class Session:
                              + (f" in the active view layer ({elsewhere} elsewhere in the file)" if elsewhere else ""))
         if not any(len(o.data.vertices) for o in objects):
             raise BatchError(f"{path}: the mesh is empty (no vertices)")
+        imported = sum(len(o.data.vertices) for o in objects)
+        self.dropped_vertices = max(0, in_file.get("vertices", imported) - imported)
+        if self.dropped_vertices:  # (a PLY keeps them: the rows of its outputs are its vertex numbers)
+            n = self.dropped_vertices
+            _warn(f"{path}: {n:,} {'vertex' if n == 1 else 'vertices'} used by no face or edge "
+                  f"{'was' if n == 1 else 'were'} dropped by Blender's OBJ importer: output rows follow the "
+                  "imported vertices, not the file's vertex numbers")
         empty = [o.name for o in objects if not len(o.data.vertices)]
         if empty:  # (the operators refuse an empty mesh, and with it the file's other meshes)
             _warn(f"{path}: skipped {len(empty)} empty mesh object{'s' if len(empty) != 1 else ''} "
@@ -2062,6 +2077,8 @@ def run_input(session, plan, inp, outputs, log, stats=None):
     n = sum(len(o.data.vertices) for o in objects)
     if stats is not None:
         stats["vertices"] = n
+        if session.dropped_vertices:
+            stats["dropped_vertices"] = session.dropped_vertices
     log(f"lapis: {path}: {len(objects)} mesh object{'s' if len(objects) != 1 else ''}, "
         f"{n:,} vertices, read in {time.perf_counter() - start:.2f} s")
     for index, step in enumerate(plan.steps, 1):
@@ -2106,6 +2123,8 @@ def process_one(session, plan, inp, log, claims):
     finally:
         outputs.discard()
     record["vertices"] = stats.get("vertices")
+    if stats.get("dropped_vertices"):
+        record["dropped_vertices"] = stats["dropped_vertices"]
     record["seconds"] = time.perf_counter() - start
     return record
 
@@ -2409,6 +2428,8 @@ def run_transaction(plan):
             records.append({"input": inp.path, "status": "ok", "vertices": stats.get("vertices"),
                             "seconds": time.perf_counter() - start,
                             "outputs": [final for final, _ in outputs.staged[before:]]})
+            if stats.get("dropped_vertices"):
+                records[-1]["dropped_vertices"] = stats["dropped_vertices"]
         written = outputs.commit(log)
         if _report is not None:
             _report["committed"] = True

@@ -231,7 +231,7 @@ def inputs(tmp_path_factory):
     write_obj(folder / "ball.obj", V, F)
     write_ply_ascii(folder / "ball.ply", V, F)
     write_stl(folder / "ball.stl", V, F)
-    (folder / "loose.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nl 1 2\n")
+    (folder / "loose.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nl 1 2\nl 2 3\n")  # (each vertex on an edge)
     (folder / "nothing.obj").write_text("# no geometry\n")
     (folder / "garbage.ply").write_bytes(b"not a ply file\n" + bytes(range(256)))
     (folder / "zero.stl").write_bytes(b"\0" * 80 + struct.pack("<I", 0))
@@ -884,7 +884,7 @@ def test_jobs_folder_and_glob_with_a_bad_and_a_crashing_input(tmp_path, inputs):
         assert words[1:3] == ["ok", f"{n}"] and words[4] == "s"
         stem = name.rsplit(".", 1)[0]
         assert " ".join(words[5:]) == ", ".join(p.format(stem) for p in per_input)
-    assert rows[str(scans / "loose.obj")].split()[1:3] == ["FAILED", "2"]
+    assert rows[str(scans / "loose.obj")].split()[1:3] == ["FAILED", "3"]
     assert rows[str(scans / "crash.obj")].split()[1:3] == ["FAILED", "-"]
     assert "lapis: 3 ok, 2 FAILED, 24 files written in " in proc.stdout and "(2 processes)" in proc.stdout
     assert proc.stdout.strip().splitlines()[-1] == f"Outputs in {out}"
@@ -1373,6 +1373,30 @@ def test_a_short_write_of_the_exporter_is_refused(tmp_path, inputs, fmt, by):
                             "exporter wrote ") and error.endswith(" (disk full?)"), error
     assert "lapis-tmp" not in error and "Traceback" not in proc.stderr
     assert no_files(out)
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-j", "2"]], ids=["one process", "jobs"])
+def test_obj_vertices_no_face_uses_are_dropped_with_a_warning(tmp_path, inputs, mode):
+    """Blender's OBJ importer drops them and numbers the rest anew: the rows of the outputs are
+    no longer the file's vertex numbers (a PLY keeps them)."""
+    import json
+
+    lines = (inputs / "ball.obj").read_text().splitlines()
+    faces = [" ".join(["f"] + [str(int(k) + 2) for k in line.split()[1:]]) for line in lines if line.startswith("f ")]
+    (tmp_path / "spare.obj").write_text("\n".join(["v 9 9 9", "v 8 8 8"] + [line for line in lines if line.startswith("v ")]
+                                                  + faces) + "\n")
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(tmp_path / "spare.obj", inputs / "ball.obj", "--out", out, "--values", "npy", "-q",
+                     "--report", report, *mode)
+    assert proc.returncode == 0, proc.stderr
+    warning = (f"lapis_batch: warning: {tmp_path / 'spare.obj'}: 2 vertices used by no face or edge were dropped by "
+               "Blender's OBJ importer: output rows follow the imported vertices, not the file's vertex numbers")
+    assert proc.stderr.splitlines() == [warning]
+    assert len(np.load(out / "spare.positions.npy")) == len(np.load(out / "ball.positions.npy"))
+    data = json.loads(report.read_text())
+    assert data["warnings"] == [warning]
+    assert [r.get("dropped_vertices") for r in data["inputs"]] == [2, None]
 
 
 NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"
