@@ -633,9 +633,13 @@ def build_parser():
     parser.add_argument("--report", metavar="FILE.json",
                         help="also write what the run did as JSON: the exit code, the files written, "
                              "each input's status, vertices, seconds, outputs and error (and "
-                             "dropped_vertices: an OBJ's vertices no face used), and every "
+                             "dropped_vertices: an OBJ's vertices no face used; every input is "
+                             "listed, 'not run' or 'interrupted' if the run stopped first), and every "
                              "warning and error line (written whatever the outcome, usage errors "
-                             "included; it must be a .json file, so that it cannot replace a mesh)")
+                             "included; it must be a .json file, so that it cannot replace a mesh). "
+                             "As the run starts, a stub with status 'running' and exit_code null "
+                             "replaces an earlier report: a killed run (SIGKILL) leaves that, the "
+                             "finished one has status 'finished'")
     return parser
 
 
@@ -1840,6 +1844,8 @@ def _stderr_line(line):
 
 #: --report: what the run did, filled as it goes (see :func:`write_report`), else None.
 _report = None
+#: The inputs being processed now (a --jobs run: those sent to a worker that has not answered yet).
+_in_progress = set()
 
 
 def _report_path(argv):
@@ -1871,11 +1877,20 @@ def _check_report_path(path):
         raise BatchError(f"--report {path}: its folder cannot be written", EXIT_USAGE)
 
 
-def write_report(path, code):
-    """Write --report's JSON (atomically: a reader never sees half of it)."""
-    report = dict(_report, exit_code=code)
+def write_report(path, code, status="finished"):
+    """Write --report's JSON (atomically: a reader never sees half of it). ``status`` "running",
+    ``code`` None: the stub written as the run starts, which a killed run (SIGKILL, the OOM killer)
+    leaves in place of an earlier run's report. Every input of the plan is listed: those the run
+    did not get to are "not run", those it was on when a signal stopped it "interrupted"."""
+    report = dict(_report, status=status, exit_code=code)
+    planned, records = report.pop("planned", []), list(report["inputs"])
+    records += [None] * (len(planned) - len(records))
+    for k, record in enumerate(records):
+        if record is None and k < len(planned):
+            records[k] = {"input": planned[k], "status": "interrupted" if planned[k] in _in_progress else "not run",
+                          "vertices": None, "seconds": 0.0, "outputs": []}
     # (a --jobs worker's warnings came with its record: they are in the run's list already)
-    report["inputs"] = [{k: v for k, v in r.items() if k != "warnings"} for r in report["inputs"] if r]
+    report["inputs"] = [{k: v for k, v in r.items() if k != "warnings"} for r in records if r]
     if not report.pop("committed", True):  # all or nothing, and not all: none of it was written
         report["inputs"] = [dict(r, status="withheld", outputs=[]) if r["status"] == "ok" else r
                             for r in report["inputs"]]
@@ -2417,6 +2432,7 @@ def run_transaction(plan):
     try:
         for inp in plan.inputs:
             start, stats, before = time.perf_counter(), {}, len(outputs.staged)
+            _in_progress.add(inp.path)
             try:
                 run_input(session, plan, inp, outputs, log, stats)
             except BatchError as error:
@@ -2428,6 +2444,7 @@ def run_transaction(plan):
             records.append({"input": inp.path, "status": "ok", "vertices": stats.get("vertices"),
                             "seconds": time.perf_counter() - start,
                             "outputs": [final for final, _ in outputs.staged[before:]]})
+            _in_progress.discard(inp.path)
             if stats.get("dropped_vertices"):
                 records[-1]["dropped_vertices"] = stats["dropped_vertices"]
         written = outputs.commit(log)
@@ -2472,7 +2489,9 @@ def run_independent(plan):
         claims = Claims()
         try:
             for i in todo:
+                _in_progress.add(plan.inputs[i].path)
                 records[i] = process_one(session, plan, plan.inputs[i], log, claims)
+                _in_progress.discard(plan.inputs[i].path)
                 _report_done(log, i, records, len(records))
                 _honour_held_signal()  # (one that came while its outputs were renamed into place)
         finally:
@@ -2662,6 +2681,8 @@ class WorkerPool:
                 proc = self._spawn(k, generation)
             result = os.path.join(self.job_dir, f"result-{i}.json")
             start = time.perf_counter()
+            with self.lock:
+                _in_progress.add(inp.path)
             try:
                 proc.stdin.write(json.dumps({"index": i, "path": inp.path, "subdir": inp.subdir}) + "\n")
                 proc.stdin.flush()
@@ -2684,6 +2705,7 @@ class WorkerPool:
                 for warning in record.get("warnings", ()):
                     _stderr_line(warning)
                 self.records[i] = record
+                _in_progress.discard(inp.path)
                 _report_done(self.log, i, self.records, len(self.records))
         if proc is not None:
             try:
@@ -2934,7 +2956,14 @@ def main(argv=None):
         if report_path:
             _check_report_path(report_path)  # (before any work: not found out after the outputs)
             _report = {"warnings": [], "errors": [], "inputs": []}
-        code = run(parse_args(argv))
+        plan = parse_args(argv)
+        if report_path:  # (a killed run must not leave an earlier run's report, saying exit code 0)
+            _report["planned"] = [inp.path for inp in plan.inputs]
+            try:
+                write_report(report_path, None, "running")
+            except OSError as error:
+                raise BatchError(f"cannot write the report {report_path}: {error.strerror or error}") from None
+        code = run(plan)
     except SystemExit as done:  # --help
         code = done.code if isinstance(done.code, int) else EXIT_OK
     except BatchError as error:

@@ -2199,7 +2199,44 @@ def test_report_of_a_run_stopped_halfway_lists_what_it_wrote(inputs, tmp_path, m
     assert data["exit_code"] == expected
     assert data["written"] == sorted(str(p) for p in out.iterdir()) == [str(out / "ball.ply")]
     statuses = {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}
-    assert statuses == ({"ball.obj": "ok"} if mode == ["-k"] else {"ball.obj": "ok", "torus.ply": "FAILED"})
+    assert statuses == {"ball.obj": "ok", "torus.ply": "interrupted" if mode == ["-k"] else "FAILED"}
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-k"]], ids=["all-or-nothing", "keep-going"])
+def test_report_of_an_interrupted_run_lists_every_input(inputs, tmp_path, mode):
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", inputs / "noisy.ply", "--out", out, "--report", report,
+                     "-q", *mode, env={"LAPIS_BATCH_TEST_CRASH": "torus.", "LAPIS_BATCH_TEST_SIGNAL": "TERM"})
+    assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+    data = json.loads(report.read_text())
+    assert data["status"] == "finished" and data["exit_code"] == 128 + 15
+    assert [(os.path.basename(r["input"]), r["status"]) for r in data["inputs"]] == [
+        ("ball.obj", "ok" if mode else "withheld"), ("torus.ply", "interrupted"), ("noisy.ply", "not run")]
+
+
+@needs_bpy
+def test_a_killed_run_leaves_a_running_report_not_the_last_runs(inputs, tmp_path):
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(inputs / "ball.obj", "--out", out, "--report", report, "-q")
+    assert proc.returncode == 0 and json.loads(report.read_text())["exit_code"] == 0
+    proc = subprocess.Popen([sys.executable, SCRIPT, inputs / "ball.obj", inputs / "torus.ply", "--out", out,
+                             "--report", report, "--step", "smooth:cotan,iterations=100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = ""
+    while "read in" not in line:  # (it works on the ball now)
+        line = proc.stdout.readline()
+        assert line, proc.stderr.read()
+    proc.kill()  # (SIGKILL: the OOM killer, a lost node)
+    proc.communicate(timeout=60)
+    data = json.loads(report.read_text())
+    assert data["status"] == "running" and data["exit_code"] is None and data["written"] == []
+    assert [(r["input"], r["status"]) for r in data["inputs"]] == [(str(inputs / "ball.obj"), "not run"),
+                                                                  (str(inputs / "torus.ply"), "not run")]
 
 
 TRACKED_FIXTURE = textwrap.dedent("""
