@@ -2503,10 +2503,12 @@ def run_independent(plan):
             record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
     failed = [r for r in records if r["status"] != "ok"]
     print(summary_table(records, plan.out_dir), flush=True)
+    n = sum(len(r['outputs']) for r in records)
     print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
-          f"{sum(len(r['outputs']) for r in records)} files written in {time.perf_counter() - total:.2f} s "
+          f"{_plural(n, 'file')} written in {time.perf_counter() - total:.2f} s "
           f"({workers if workers > 1 else 1} process{'es' if workers > 1 else ''})", flush=True)
-    print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
+    if n:  # (every input failed: no folder to point to, it may not even exist)
+        print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
     for record in failed:
         _stderr_line(f"lapis_batch: error: {record['error']}")
     return EXIT_FAILED if failed else EXIT_OK

@@ -893,6 +893,15 @@ def test_jobs_folder_and_glob_with_a_bad_and_a_crashing_input(tmp_path, inputs):
 
 
 @needs_bpy
+def test_a_run_where_every_input_failed_points_to_no_output_folder(tmp_path, inputs):
+    out = tmp_path / "out"
+    proc = run_batch(inputs / "garbage.ply", "--out", out, "-k")
+    assert proc.returncode == EXIT_FAILED
+    assert "lapis: 0 ok, 1 FAILED, 0 files written in " in proc.stdout
+    assert "Outputs in" not in proc.stdout and not out.exists()
+
+
+@needs_bpy
 def test_keep_going_in_one_process_and_usage_errors_before_any_work(tmp_path, inputs):
     out = tmp_path / "out"
     proc = run_batch(inputs / "nothing.obj", inputs / "ball.obj", inputs / "gone.obj", "--keep-going", "--out", out,
@@ -901,7 +910,7 @@ def test_keep_going_in_one_process_and_usage_errors_before_any_work(tmp_path, in
     assert proc.stderr.count("lapis_batch: error: ") == 2
     assert "nothing.obj: no mesh object" in proc.stderr and "gone.obj: no such file" in proc.stderr
     assert os.listdir(out) == ["ball.ply"]
-    assert "lapis: 1 ok, 2 FAILED, 1 files written in " in proc.stdout and "(1 process)" in proc.stdout
+    assert "lapis: 1 ok, 2 FAILED, 1 file written in " in proc.stdout and "(1 process)" in proc.stdout
     # A parameter neither the table nor the operator knows stops a parallel run before any work.
     out2 = tmp_path / "out2"
     proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--jobs", "2", "--out", out2,
@@ -1214,7 +1223,7 @@ def test_jobs_0_on_one_cpu_keeps_going(tmp_path, inputs):
                           capture_output=True, text=True, timeout=300, env=dict(os.environ, PYTHON_CPU_COUNT="1"))
     assert proc.returncode == EXIT_FAILED, proc.stderr
     assert os.listdir(out) == ["ball.ply"]  # not all or nothing
-    assert "lapis: 1 ok, 1 FAILED, 1 files written in " in proc.stdout and "(1 process)" in proc.stdout
+    assert "lapis: 1 ok, 1 FAILED, 1 file written in " in proc.stdout and "(1 process)" in proc.stdout
 
 
 def run_batch_without_reader(*args):
