@@ -197,7 +197,9 @@ exit codes:
   no face or edge uses, which Blender's OBJ importer drops: the outputs' rows are then
   not the file's vertex numbers, a PLY keeps them) exits 0 and
   prints each warning as a line "lapis_batch: warning: INPUT: ..." on stderr, also
-  with --quiet: check stderr to catch them.
+  with --quiet: check stderr to catch them. Of an importer's warnings of one kind
+  (a binary file named .obj: one per "line") the first 20 are shown, then their count;
+  control characters in them are shown as "?".
 
 examples:
   # the three curvatures of the bunny, with values for numpy and a spreadsheet
@@ -1225,12 +1227,34 @@ _OLD_LOG_LINE = re.compile(r"^(?P<level>WARN|ERROR|FATAL) \((?P<logger>[^)\s]+)\
 _DROPPED_FACE = re.compile(r"^Invalid (vertex|UV|normal|texture coordinate) index .*, ignoring face$", re.IGNORECASE)
 
 
+#: Warnings of one kind (:func:`_warning_kind`) passed on per Blender call; the rest are counted.
+MAX_ALIKE_WARNINGS = 20
+#: Control characters (ESC, NUL, ...; not tab) in Blender's output: a binary file read as text
+#: puts them in its messages, and a terminal would act on them.
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def _warning_kind(message):
+    """``"io.obj: OBJ element not recognized"`` of ``"io.obj: OBJ element not recognized: 'x'"``:
+    the message up to what it quotes or counts."""
+    logger, _, rest = message.partition(": ")
+    return f"{logger}: {_KIND_END.split(rest, maxsplit=1)[0].strip()}"
+
+
+#: Where a warning's kind ends (:func:`_warning_kind`): a colon, a quote or a digit.
+_KIND_END = re.compile(r"""[:'"\d]""")
+
+
 def _pass_on(text, where, failed):
     """Blender's output, sorted as :func:`_blender_output` says. Log lines that differ only in
     their numbers (one per dropped face: thousands) are one warning with their count; the
-    others like it stay in the progress."""
+    others like it stay in the progress. Of the log's warnings of one kind that differ in more
+    (a binary file named .obj: one per "line" of it, 11,000), the first
+    :data:`MAX_ALIKE_WARNINGS` are passed on and the rest counted in one more. Control
+    characters are shown as "?"."""
     named = f"{where}: " if where else ""
-    warnings, alike = [], {}
+    warnings, alike, kinds = [], {}, {}
+    text = _CONTROL.sub("?", text)
     for line in text.splitlines():
         log = _LOG_LINE.match(line) or _OLD_LOG_LINE.match(line)
         if log is None and _DROPPED_FACE.match(line.strip()):
@@ -1241,11 +1265,15 @@ def _pass_on(text, where, failed):
             message = None
         if message is not None:
             shape = re.sub(r"\d+", "#", message)
+            kind = _warning_kind(message)
             if shape in alike:
                 alike[shape][1] += 1
                 if not _quiet:
                     _echo(line)
+            elif kinds.get(kind, 0) >= MAX_ALIKE_WARNINGS:
+                kinds[kind] += 1
             else:
+                kinds[kind] = kinds.get(kind, 0) + 1
                 alike[shape] = [message, 0]
                 warnings.append(alike[shape])
         elif line.startswith("Warning: "):
@@ -1257,6 +1285,9 @@ def _pass_on(text, where, failed):
             _echo(line)
     for message, more in warnings:
         _warn(named + message + (f" (and {more:,} more like it)" if more else ""))
+    for kind, n in kinds.items():
+        if n > MAX_ALIKE_WARNINGS:
+            _warn(f"{named}{kind}: {n - MAX_ALIKE_WARNINGS:,} more warnings of this kind left out")
 
 
 #: ``--quiet``: Blender's own output is dropped too (see :func:`_blender_output`).

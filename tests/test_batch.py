@@ -2126,6 +2126,26 @@ def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(
     assert "has no faces" not in out + err  # (the script's own one-line error says it)
 
 
+def test_many_warnings_of_one_kind_are_capped_and_control_characters_shown_as_marks(capfd):
+    """A binary file named .obj: one warning per "line" of it (11,000), raw bytes (ESC) and all."""
+    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    capfd.readouterr()
+    with batch._blender_output("scan.obj"):
+        for k in range(30):
+            junk = bytes([0x1B, ord("["), ord("A") + k % 26, 7, ord("a") + k % 26, 0x9B & 0x7F, ord("z")] * (k + 1))
+            os.write(2, b"00:00.492  io.obj           | WARNING OBJ element not recognized: '" + junk + b"'\n")
+    out, err = capfd.readouterr()
+    lines = err.splitlines()
+    assert len(lines) == 21, err
+    assert all(line.startswith("lapis_batch: warning: scan.obj: io.obj: OBJ element not recognized: '?[")
+               for line in lines[:20]), lines[0]
+    assert lines[20] == "lapis_batch: warning: scan.obj: io.obj: OBJ element not recognized: 10 more warnings " \
+        "of this kind left out"
+    assert not any(ord(c) < 32 for c in err.replace("\n", ""))
+
+
 @needs_bpy
 def test_an_importer_that_drops_faces_says_so_on_stderr(tmp_path):
     V, F = sphere()
