@@ -176,7 +176,8 @@ all or nothing, or each input on its own:
   a summary table: input, ok or FAILED, vertices, time, and the files written or
   the one-line error; each failure is also one line on stderr, which names the
   files an earlier run left in the output folder under the failed input's name
-  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT) of
+  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT, NAME
+  cut short where the whole would be too long for the folder) of
   a run that was killed are removed by the next run on the same machine (and in the
   same container) that writes to their folder.
   A closed stdout (| head) stops the progress lines, not the run.
@@ -2202,8 +2203,7 @@ class Outputs:
                 raise BatchError(f"{owner}: two of its outputs would be written to {final}")
             self._make_folder(folder)
             remove_dead_temporaries(folder)
-            stem, ext = os.path.splitext(name)
-            tmp = os.path.join(folder, f".{stem}.{_temporary_mark(os.getpid())}-{len(self.staged)}{ext}")
+            tmp = os.path.join(folder, _temporary_name(folder, name, len(self.staged)))
             self.staged.append((final, tmp))
             try:
                 writer(tmp)
@@ -2363,6 +2363,22 @@ PROCESS_TAG = _process_tag()
 def _temporary_mark(pid):
     """What a staged file's name holds after its stem: ``lapis-tmp-<tag>-<pid>``."""
     return f"lapis-tmp-{PROCESS_TAG}-{pid}"
+
+
+def _temporary_name(folder, name, k):
+    """``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` for the output ``name``; its stem cut short when
+    that would be longer than the folder's longest name (255 bytes: 30 more than ``name``, so a
+    valid name of 226 bytes or more failed, blaming the final file)."""
+    stem, ext = os.path.splitext(name)
+    tail = f".{_temporary_mark(os.getpid())}-{k}{ext}"
+    try:
+        longest = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):
+        longest = 255
+    room = longest - 1 - len(os.fsencode(tail))
+    if len(os.fsencode(stem)) > room:  # (no half UTF-8 character; the pid and k keep it unique)
+        stem = os.fsencode(stem)[:max(room, 0)].decode("utf-8", "ignore") or "x"
+    return f".{stem}{tail}"
 
 
 #: The name of a staged file, ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (see :class:`Outputs`).

@@ -1329,6 +1329,20 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
     assert listing(out) == sorted(["ball.csv", "ball.ply"] + others)
 
 
+@needs_bpy
+def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inputs):
+    """The hidden temporary name is 30 bytes longer than the output's: its stem is cut short."""
+    stem = "扫描" * 37 + "x"  # (223 bytes of UTF-8)
+    shutil.copy(inputs / "ball.obj", tmp_path / f"{stem}.obj")
+    out = tmp_path / "out"
+    proc = run_batch(tmp_path / f"{stem}.obj", "--out", out, "--values", "npy", "-q", "--step", "curvature")
+    assert proc.returncode == 0, proc.stderr
+    assert listing(out) == sorted(f"{stem}.{name}" for name in ("ply", "positions.npy", "mean_curvature.npy"))
+    name = lapis_batch._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
+    assert len(os.fsencode(name)) <= 255 and lapis_batch._TEMPORARY.fullmatch(name)
+    assert name.endswith("-12.npy") and name.startswith(".扫描")
+
+
 def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
     outputs = lapis_batch.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
