@@ -179,7 +179,8 @@ all or nothing, or each input on its own:
   (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT, NAME
   cut short where the whole would be too long for the folder) of
   a run that was killed are removed by the next run on the same machine (and in the
-  same container) that writes to their folder.
+  same container) that writes to their folder, and a killed --jobs run's folder in the
+  temporary folder ($TMPDIR/lapis-batch-TAG-PID-*) by the next --jobs run.
   A closed stdout (| head) stops the progress lines, not the run.
 
 exit codes:
@@ -2414,6 +2415,43 @@ def remove_dead_temporaries(folder):
             os.remove(os.path.join(folder, name))
 
 
+#: A --jobs run's folder for its plan, results and claims: ``lapis-batch-<tag>-<pid>-<random>``
+#: in the temporary folder (TMPDIR), removed at the end of the run.
+_JOB_PREFIX = "lapis-batch-"
+_JOB_FOLDER = re.compile(r"lapis-batch-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[^/]+")
+
+
+def remove_dead_job_folders(root=None):
+    """Remove the job folders (:data:`_JOB_FOLDER`) of --jobs runs that were killed (SIGKILL: no
+    clean-up of their own), as :func:`remove_dead_temporaries` does their staged files: this host
+    and pid namespace's, whose process is gone and that no process names on its command line (a
+    killed run's workers finish the input they are on). Linux reads /proc for that; elsewhere
+    the pid alone decides. POSIX only."""
+    root = root or tempfile.gettempdir()
+    if os.name != "posix":
+        return
+    try:
+        names = os.listdir(root)
+    except OSError:
+        return
+    dead = [os.path.join(root, name) for name in names if (match := _JOB_FOLDER.fullmatch(name))
+            and match["tag"] == PROCESS_TAG and not _process_runs(int(match["pid"]))]
+    if dead and os.path.isdir("/proc"):
+        for pid in os.listdir("/proc"):
+            if not dead:
+                break
+            if not pid.isdigit():
+                continue
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as handle:
+                    cmdline = handle.read()
+            except OSError:
+                continue
+            dead = [folder for folder in dead if os.fsencode(folder) not in cmdline]
+    for folder in dead:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def _process_runs(pid):
     try:
         os.kill(pid, 0)
@@ -2678,7 +2716,8 @@ class WorkerPool:
             while folder not in self.existing and os.path.isdir(folder):
                 self.existing.add(folder)
                 folder = os.path.dirname(folder)
-        self.job_dir = tempfile.mkdtemp(prefix="lapis-batch-")
+        remove_dead_job_folders()
+        self.job_dir = tempfile.mkdtemp(prefix=f"{_JOB_PREFIX}{PROCESS_TAG}-{os.getpid()}-")
         try:
             with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
                 json.dump(self.plan.to_json(), handle)

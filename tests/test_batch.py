@@ -1128,6 +1128,33 @@ def test_sigterm_while_outputs_are_renamed_waits_for_the_last(tmp_path, inputs, 
     assert {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}["ball.obj"] == "ok"
 
 
+@needs_bpy
+def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # (a pid no process has now)
+    tag = lapis_batch.PROCESS_TAG
+    dead, alive = scratch / f"lapis-batch-{tag}-{gone.pid}-k1ll3d", scratch / f"lapis-batch-{tag}-{os.getpid()}-x"
+    others = [alive, scratch / f"lapis-batch-0badc0de-{gone.pid}-x", scratch / "lapis-batch-old5x2"]
+    for folder in [dead, *others]:
+        (folder / "claims").mkdir(parents=True)
+        (folder / "plan.json").write_text("{}")
+    # Its worker still at work on an input: the folder is left to it.
+    user = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)",
+                             str(scratch / f"lapis-batch-{tag}-{gone.pid}-busy")])
+    (scratch / f"lapis-batch-{tag}-{gone.pid}-busy").mkdir()
+    others.append(scratch / f"lapis-batch-{tag}-{gone.pid}-busy")
+    try:
+        proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--jobs", "2", "--out", tmp_path / "out", "-q",
+                         env={"TMPDIR": str(scratch)})
+    finally:
+        user.kill()
+        user.wait()
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(os.listdir(scratch)) == sorted(folder.name for folder in others)
+
+
 def _cmdline_has(pid, text):
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as handle:
