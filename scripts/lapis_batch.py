@@ -51,8 +51,9 @@ inputs:
   Files (.obj .ply .stl .blend), folders (their mesh files; with --recursive also
   those of every subfolder, skipping hidden ones) and glob patterns, expanded by
   the script itself (quote them: 'scans/*.ply', 'scans/**/*.obj'), before or after
-  the options.  Files found in subfolders of a folder or glob keep their relative
-  folder under --out (scans/a/x.obj -> OUT/a/x.ply).  A folder or glob leaves out
+  the options (a name that starts with "-": ./-x.obj, or after a "--" that follows
+  the options; a "--" first is Blender's separator).  Files found in subfolders of
+  a folder or glob keep their relative folder under --out (scans/a/x.obj -> OUT/a/x.ply).  A folder or glob leaves out
   the files in the output folder when that is below it (". -r" and ./out: an
   earlier run's outputs are not read back).  Two inputs that would write the same
   names, or an output that would overwrite an input (--out the inputs' own
@@ -861,8 +862,16 @@ def _parse_command_line(argv):
     if "--" in argv:
         cut = argv.index("--")
         argv, tail = argv[:cut], argv[cut + 1:]
-    args = build_parser().parse_intermixed_args(
-        argv + [os.path.join(".", item) if item.startswith("-") else item for item in tail])
+    try:
+        args = build_parser().parse_intermixed_args(
+            argv + [os.path.join(".", item) if item.startswith("-") else item for item in tail])
+    except BatchError as error:  # (a leading "--" is Blender's separator, dropped under plain Python too)
+        dashed = [item for item in argv if item.startswith("-") and os.path.isfile(item)]
+        if dashed:
+            message = str(error).removesuffix(" (see --help)")
+            raise BatchError(f"{message} ({dashed[0]} is a file: name it ./{dashed[0]}, or put it after a '--' "
+                             "that follows the options; see --help)", error.code) from None
+        raise
     if tail:  # the inputs keep the command line's order: those after "--" come last
         args.inputs[-len(tail):] = tail
     return args

@@ -415,6 +415,18 @@ def test_a_missing_file_is_reported_as_missing_not_as_a_name_clash(tmp_path, inp
     assert no_files(out)
 
 
+def test_an_input_named_like_an_option_is_named_in_the_error(tmp_path, monkeypatch):
+    """``python lapis_batch.py -- -x.obj``: the leading "--" is the separator, dropped."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "-x.obj").write_text("v 0 0 0\n")
+    with pytest.raises(BatchError, match=r"\(-x\.obj is a file: name it \./-x\.obj, or put it after a '--' that "
+                                         r"follows the options; see --help\)$") as error:
+        parse_args(["-x.obj", "--out", "o"])
+    assert error.value.code == EXIT_USAGE
+    assert [inp.path for inp in parse_args(["./-x.obj", "--out", "o"]).inputs] == ["./-x.obj"]
+    assert [inp.path for inp in parse_args(["--out", "o", "--", "-x.obj"]).inputs] == ["-x.obj"]
+
+
 def test_inputs_may_come_after_options():
     plan = parse_args(["--out", "o", "good.obj", "--step", "smooth", "other.obj", "-k", "third.ply"])
     assert [i.path for i in plan.inputs] == ["good.obj", "other.obj", "third.ply"]
