@@ -12,7 +12,21 @@ import sys
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+USAGE = """\
+usage: blender --background --python scripts/run_tests_in_blender.py -- [PYTEST ARGS]
+
+Runs the pytest suite inside a Blender binary (its bundled Python). Under the bpy module
+from PyPI run pytest itself: python -m pytest tests/ [PYTEST ARGS]."""
+
+
 def main():
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _lapis import in_blender_binary
+
+    if not in_blender_binary():  # (plain Python: without this, --help ran the whole suite)
+        asked = any(arg in ("-h", "--help") for arg in sys.argv[1:])
+        print(USAGE, file=sys.stdout if asked else sys.stderr)
+        sys.exit(0 if asked else 2)
     # (Blender answers -h before it runs any script; "-- -h" is pytest's help.)
     args = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
     site = os.path.join(REPO_ROOT, ".venv", "blender-site-%d.%d" % sys.version_info[:2])

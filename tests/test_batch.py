@@ -535,6 +535,17 @@ def test_script_arguments_inside_blender_and_under_python(monkeypatch, argv, ins
     assert _lapis.script_args() == expected
 
 
+@pytest.mark.parametrize("args, code", [(["--help"], 0), ([], 2)])
+def test_run_tests_in_blender_under_plain_python_says_where_it_runs(args, code):
+    """It runs the suite inside a Blender binary: under plain Python, --help ran all the tests."""
+    proc = subprocess.run([sys.executable, os.path.join(REPO_ROOT, "scripts", "run_tests_in_blender.py"), *args],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == code, (proc.stdout, proc.stderr)
+    text = proc.stdout if code == 0 else proc.stderr
+    assert text.startswith("usage: blender --background --python scripts/run_tests_in_blender.py -- [PYTEST ARGS]")
+    assert "passed" not in proc.stdout
+
+
 def test_inside_blender_without_the_separator_says_where_the_arguments_go(monkeypatch, capsys):
     import types
 
