@@ -194,6 +194,10 @@ exit codes:
      OBJ, PLY and STL files are checked for NaN and infinite coordinates before
      Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
+  143, 130  stopped by SIGTERM ("terminated") or Ctrl-C ("interrupted"): nothing of the
+     unfinished work was written (with --keep-going / --jobs the finished inputs' files
+     were). A signal that arrives while Blender starts, or while an input's outputs are
+     renamed into place, takes effect once that is done: never half of them renamed.
   A run that succeeds with degraded results (an operator's warning: modifiers left
   out, bow-tie vertices, flipped triangles, a solver that stopped early; an importer
   that dropped faces, as one line with the count of its like; an OBJ's vertices that
