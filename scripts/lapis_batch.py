@@ -1818,7 +1818,10 @@ class Session:
             with _blender_output(self.current_input):
                 self._export(fmt, tmp, objects, evaluated)
             if fmt in ("ply", "obj") and os.path.isfile(tmp):
+                # (first: a file cut short in its header lacks every property _check_ply looks for)
                 _check_complete(fmt, tmp, _mesh_counts(bpy, objects, evaluated))
+                if fmt == "ply":
+                    _check_ply(tmp, objects)
         except RuntimeError as error:
             raise BatchError(f"cannot write {fmt.upper()}: {_blender_message(error)}") from None
         finally:
@@ -1839,7 +1842,6 @@ class Session:
             ops.ply_export(filepath=tmp, export_selected_objects=True, apply_modifiers=evaluated,
                            export_uv=False, export_normals=False, export_attributes=True,
                            export_colors="SRGB", export_triangulated_mesh=False)
-            _check_ply(tmp, objects)
         elif fmt == "obj":
             axes = {} if self.source_format == ".obj" else {"forward_axis": "Y", "up_axis": "Z"}
             ops.obj_export(filepath=tmp, export_selected_objects=True, apply_modifiers=evaluated,
@@ -2062,15 +2064,16 @@ def _check_complete(fmt, tmp, counts):
 
 
 def _count_in(handle, patterns, start=b"\n"):
-    """How often each of ``patterns`` (bytes of 2 or more) occurs in the rest of the file (read in
+    """How often each of ``patterns`` (non-empty bytes) occurs in the rest of the file (read in
     16 MB pieces), ``start`` put before it (a line start: ``b"\\nv "`` counts the first line too)."""
     found, tail = [0] * len(patterns), start
+    keep = max(len(p) for p in patterns) - 1  # (enough to finish any pattern the piece cut)
     for chunk in iter(lambda: handle.read(1 << 24), b""):
         piece = tail + chunk
         for k, pattern in enumerate(patterns):
-            found[k] += piece.count(pattern)
-        keep = max(len(p) for p in patterns) - 1
-        tail = piece[-keep:]  # (too short to hold a whole pattern: none counted twice)
+            # Those wholly in the carried tail were counted with the piece before (or are start's).
+            found[k] += piece.count(pattern) - tail.count(pattern)
+        tail = piece[len(piece) - keep:] if keep else b""  # (piece[-0:] would be all of it)
     return found
 
 
@@ -2250,6 +2253,8 @@ class Outputs:
                 log(f"  wrote {final}")
                 _test_crash_hook(os.path.basename(final), "commit")
             self.staged, self.created, self.claimed = [], [], []
+        for final in written:  # (still held: until the caller has kept its record)
+            _test_crash_hook(os.path.basename(final), "committed")
         return written
 
     def discard(self):
@@ -2479,7 +2484,8 @@ def _test_crash_hook(name, point="stage"):
     """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
     staging an output whose file name starts with the prefix, to test the parent's clean-up;
     LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job);
-    LAPIS_BATCH_TEST_AT=commit does it right after renaming that output into place instead."""
+    LAPIS_BATCH_TEST_AT=commit does it right after renaming that output into place instead, and
+    LAPIS_BATCH_TEST_AT=committed once all of the commit's renames are done."""
     prefix = os.environ.get("LAPIS_BATCH_TEST_CRASH")
     if prefix and name.startswith(prefix) and os.environ.get("LAPIS_BATCH_TEST_AT", "stage") == point:
         sys.stdout.flush()
@@ -2894,34 +2900,55 @@ def _signals_held(defer=False):
     were in place while the run said none were). The signals are blocked in this thread
     (``pthread_sigmask``: Blender's threads started meanwhile inherit that) and noted by the
     handler when another thread gets one; a pending one is taken (``sigwait``) and raised as the
-    handler would, at the end, or with ``defer`` when :func:`_honour_held_signal` is called (once
-    the record of what the commit wrote is kept). SIGTERM wins over SIGINT."""
-    global _held, _deferred
+    handler would, at the end. With ``defer``, a body that ends normally leaves them held until
+    :func:`_honour_held_signal` (the caller keeps the record of what the commit wrote first: a
+    signal between the renames and that record made the report say nothing was written); one
+    that raises lets them go, and the exception through. SIGTERM wins over SIGINT."""
+    global _held, _held_since
     if _held is not None:  # (held already)
         yield
         return
     _held = []
     mask = hasattr(signal, "pthread_sigmask")
-    if mask:
-        previous = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS) if mask else None
+    ended = False
     try:
         yield
+        ended = True
     finally:
-        if mask:
-            for signum in sorted(signal.sigpending() & _HELD_SIGNALS):
-                signal.sigwait({signum})
-                _held.append(signum)
-            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-        came, _held = _held, None
-        if came and _deferred is None:
-            _deferred = signal.SIGTERM if signal.SIGTERM in came else came[0]
-        if not defer:
-            _honour_held_signal()
+        if defer and ended:
+            _held_since = (previous,)  # (let go by _honour_held_signal)
+        else:
+            _let_signals_go(previous)
+            if not defer:
+                _honour_held_signal()
+
+
+#: ``(mask,)``: the signal mask from before a deferred hold (:func:`_signals_held`) that is still
+#: open (None in it without ``pthread_sigmask``), else None.
+_held_since = None
+
+
+def _let_signals_go(previous):
+    """End a hold: take the pending signals, put the mask back to ``previous``, and note which came."""
+    global _held, _deferred
+    if previous is not None:
+        for signum in sorted(signal.sigpending() & _HELD_SIGNALS):
+            signal.sigwait({signum})
+            _held.append(signum)
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+    came, _held = _held, None
+    if came and _deferred is None:
+        _deferred = signal.SIGTERM if signal.SIGTERM in came else came[0]
 
 
 def _honour_held_signal():
-    """Stop the run (KeyboardInterrupt, as :func:`_stop_on`) if a signal was held off meanwhile."""
-    global _signalled, _deferred
+    """End a deferred hold if one is open, and stop the run (KeyboardInterrupt, as :func:`_stop_on`)
+    if a signal was held off meanwhile."""
+    global _signalled, _deferred, _held_since
+    if _held_since is not None:
+        (previous,), _held_since = _held_since, None
+        _let_signals_go(previous)
     if _deferred is not None:
         _signalled, _deferred = _deferred, None
         raise KeyboardInterrupt
@@ -3098,8 +3125,11 @@ def main(argv=None):
 if __name__ == "__main__":
     relay = None if WORKER_FLAG in sys.argv else _relay_stdout()  # (a worker writes to its parent's)
     code = main()
-    if hasattr(signal, "pthread_sigmask"):  # the run is over (its report written): a signal now would
-        signal.pthread_sigmask(signal.SIG_BLOCK, _HELD_SIGNALS)  # only turn its exit code into -15 or a traceback
+    # The run is over (its report written): a signal now would only turn its exit code into -15 or a
+    # traceback. Ignored, not blocked: a mask holds this thread only, and inside a Blender binary its
+    # own threads, started before the script, would take the signal to Python's handler.
+    for signum in _HELD_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
     sys.stdout.flush()
     sys.stderr.flush()
     if relay is not None:

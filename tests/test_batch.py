@@ -1122,16 +1122,18 @@ def test_a_signal_while_a_worker_starts_stops_that_worker(tmp_path, inputs):
 
 
 @needs_bpy
+@pytest.mark.parametrize("at", ["commit", "committed"], ids=["after the first rename", "after the last"])
 @pytest.mark.parametrize("mode", [[], ["-k"], ["-j", "2"]], ids=["all-or-nothing", "keep-going", "jobs"])
-def test_sigterm_while_outputs_are_renamed_waits_for_the_last(tmp_path, inputs, mode):
+def test_sigterm_while_outputs_are_renamed_waits_for_the_last(tmp_path, inputs, mode, at):
     """All or nothing holds through the renames: a SIGTERM after the first of them stops the run
-    once they are all done (it left the first alone before, the report saying none was written)."""
+    once they are all done (it left the first alone before, the report saying none was written),
+    and one after the last waits until the run has kept the record of what was written."""
     import json
 
     out, report = tmp_path / "out", tmp_path / "run.json"
     proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv", "-q",
                      "--report", report, *mode, env={"LAPIS_BATCH_TEST_CRASH": "ball.", "LAPIS_BATCH_TEST_SIGNAL": "TERM",
-                                                     "LAPIS_BATCH_TEST_AT": "commit"})
+                                                     "LAPIS_BATCH_TEST_AT": at})
     data = json.loads(report.read_text())
     if mode == ["-j", "2"]:  # (the worker stops after sending its record; the other one is done too)
         assert proc.returncode == 0, (proc.stdout, proc.stderr)
@@ -1415,10 +1417,19 @@ SHORT_WRITE = textwrap.dedent("""
         export(self, fmt, tmp, objects, evaluated)
         if fmt == os.environ["SHORT_FORMAT"]:
             by = int(os.environ["SHORT_BY"])
-            os.truncate(tmp, 0 if by < 0 else os.path.getsize(tmp) - by)
+            os.truncate(tmp, -by - 1 if by < 0 else os.path.getsize(tmp) - by)  # (by < 0: keep -by - 1 bytes)
     lapis_batch.Session._export = short
     sys.exit(lapis_batch.main(sys.argv[2:]))
 """)
+
+
+def test_counting_lines_in_pieces_counts_each_once():
+    # A one-byte pattern carried the whole 16 MB piece over to the next: 10M lines counted 26.8M.
+    import io
+
+    data = b"a b\n" * (10 << 20)  # 40 MB: three pieces
+    assert lapis_batch._count_in(io.BytesIO(data), [b"\n"], b"") == [10 << 20]
+    assert lapis_batch._count_in(io.BytesIO(data), [b"\na ", b"\n"]) == [10 << 20, 10 << 20]
 
 
 def pyramid_with_a_loose_edge(path):
@@ -1428,7 +1439,7 @@ def pyramid_with_a_loose_edge(path):
 
 
 @needs_bpy
-@pytest.mark.parametrize("fmt, by", [("ply", 1), ("ply", -1), ("obj", -1), ("obj", 10)])
+@pytest.mark.parametrize("fmt, by", [("ply", 1), ("ply", -1), ("ply", -101), ("obj", -1), ("obj", 10)])
 def test_a_short_write_of_the_exporter_is_refused(tmp_path, inputs, fmt, by):
     """A full disk: Blender's exporters leave a truncated PLY or an empty OBJ and say nothing."""
     pyramid_with_a_loose_edge(tmp_path / "pyramid.obj")
