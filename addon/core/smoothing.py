@@ -51,7 +51,7 @@ def movable_weights(topology, weights=None):
         w = np.asarray(w, dtype=np.float64).reshape(-1)
         if len(w) != n:
             raise ValueError(f"weights has {len(w)} entries for {n} vertices")
-        if not np.isfinite(w.sum()):  # (one pass; NaN and inf show in the sum)
+        if not np.isfinite(w).all():
             bad = int((~np.isfinite(w)).sum())
             if bad:
                 raise ValueError(f"{bad:,} {'weights are' if bad != 1 else 'weight is'} NaN or infinite; weights "

@@ -42,12 +42,13 @@ def check_count(value, name):
     ``TypeError`` for a bool or anything that is not an integer (``2.7`` is not read as 2, nor
     ``True`` as 1: :func:`operator.index`), ``ValueError`` for a negative count.
     """
+    shown = value.item() if isinstance(value, np.generic) else value  # (2.7, not np.float64(2.7))
     if isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be a whole number, not {value!r}")
+        raise TypeError(f"{name} must be a whole number, not {shown!r}")
     try:
         count = operator.index(value)
     except TypeError:
-        raise TypeError(f"{name} must be a whole number, not {value!r} ({type(value).__name__})") from None
+        raise TypeError(f"{name} must be a whole number, not {shown!r} ({type(value).__name__})") from None
     if count < 0:
         raise ValueError(f"{name} must be 0 or more, not {count}")
     return count
