@@ -2169,14 +2169,15 @@ def run_input(session, plan, inp, outputs, log, stats=None):
 def process_one(session, plan, inp, log, claims):
     """One input as its own transaction: ``{status, vertices, seconds, outputs, error}``.
     Its outputs are renamed into place only when everything succeeded; never raises a BatchError.
-    ``claims``: the run's :class:`Claims`, shared by all its inputs."""
+    ``claims``: the run's :class:`Claims`, shared by all its inputs. After a commit SIGTERM and
+    SIGINT stay held: the caller keeps the record, then calls :func:`_honour_held_signal`."""
     outputs = Outputs(claims)
     stats = {}
     start = time.perf_counter()
     record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [], "error": None}
     try:
         run_input(session, plan, inp, outputs, log, stats)
-        record["outputs"] = outputs.commit(log)
+        record["outputs"] = outputs.commit(log, hold=True)  # (the caller honours a held signal)
         record["status"] = "ok"
     except BatchError as error:
         record["error"] = str(error)
@@ -2233,11 +2234,13 @@ class Outputs:
             _test_crash_hook(name)
         return len(items)
 
-    def commit(self, log):
+    def commit(self, log, hold=False):
         """Rename the staged files into place; returns their final paths. SIGTERM and SIGINT wait
-        until the last rename (all or nothing): the caller keeps the record of what was written,
-        then calls :func:`_honour_held_signal`."""
-        with _signals_held(defer=True):
+        until the last rename (all or nothing); with ``hold`` until the caller, having kept the
+        record of what was written, calls :func:`_honour_held_signal` (the run's own commits:
+        without it, a signal between the renames and that record made the report say nothing
+        was written). Without ``hold`` (a test's commit) they are let go at the end."""
+        with _signals_held(defer=True, keep=hold):
             for final, _ in self.staged:  # before any rename: all or nothing
                 if os.path.isdir(final):
                     raise BatchError(f"cannot write {final}: a folder of that name is in the way")
@@ -2551,7 +2554,7 @@ def run_transaction(plan):
             _in_progress.discard(inp.path)
             if stats.get("dropped_vertices"):
                 records[-1]["dropped_vertices"] = stats["dropped_vertices"]
-        written = outputs.commit(log)
+        written = outputs.commit(log, hold=True)
         if _report is not None:
             _report["committed"] = True
         _honour_held_signal()  # (one that came during the renames: they are all done, and reported)
@@ -2890,7 +2893,7 @@ def _stop_on(signum, frame):
 
 
 @contextlib.contextmanager
-def _signals_held(defer=False):
+def _signals_held(defer=False, keep=False):
     """Hold SIGTERM and SIGINT off while the body runs, then stop the run if one came meanwhile.
 
     For two windows where a KeyboardInterrupt does harm: Blender's start (``import bpy`` runs its
@@ -2900,10 +2903,10 @@ def _signals_held(defer=False):
     were in place while the run said none were). The signals are blocked in this thread
     (``pthread_sigmask``: Blender's threads started meanwhile inherit that) and noted by the
     handler when another thread gets one; a pending one is taken (``sigwait``) and raised as the
-    handler would, at the end. With ``defer``, a body that ends normally leaves them held until
-    :func:`_honour_held_signal` (the caller keeps the record of what the commit wrote first: a
-    signal between the renames and that record made the report say nothing was written); one
-    that raises lets them go, and the exception through. SIGTERM wins over SIGINT."""
+    handler would, at the end, or with ``defer`` only when :func:`_honour_held_signal` is called.
+    With ``keep`` too, a body that ends normally leaves them held until then (the caller keeps the
+    record of what the commit wrote first); one that raises lets them go, and the exception
+    through. SIGTERM wins over SIGINT."""
     global _held, _held_since
     if _held is not None:  # (held already)
         yield
@@ -2916,7 +2919,7 @@ def _signals_held(defer=False):
         yield
         ended = True
     finally:
-        if defer and ended:
+        if defer and keep and ended:
             _held_since = (previous,)  # (let go by _honour_held_signal)
         else:
             _let_signals_go(previous)

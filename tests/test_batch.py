@@ -1395,6 +1395,16 @@ def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inp
     assert name.endswith("-12.npy") and name.startswith(".扫描")
 
 
+def test_a_commit_without_hold_leaves_no_signal_blocked(tmp_path):
+    # A commit left SIGTERM and SIGINT blocked in the process that made it (here pytest), and
+    # every process it started after (the mask is inherited): their signals waited for a commit.
+    outputs = lapis_batch.Outputs()
+    outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
+    outputs.commit(lambda line: None)
+    assert not signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGTERM, signal.SIGINT}
+    assert lapis_batch._held is None and lapis_batch._held_since is None
+
+
 def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
     outputs = lapis_batch.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
