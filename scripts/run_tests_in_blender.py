@@ -23,7 +23,9 @@ def main():
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _lapis import in_blender_binary
 
-    if not in_blender_binary():  # (plain Python: without this, --help ran the whole suite)
+    # Plain `python run_tests_in_blender.py --help` ran the whole suite: without Blender's `--`
+    # (which a stand-in for Blender passes on too) it only says what it is for.
+    if not in_blender_binary() and "--" not in sys.argv:
         asked = any(arg in ("-h", "--help") for arg in sys.argv[1:])
         print(USAGE, file=sys.stdout if asked else sys.stderr)
         sys.exit(0 if asked else 2)
