@@ -10,7 +10,7 @@ from blender_fixtures import (add_mesh, attribute, bpy, forbid_mesh_copies, impo
 from addon.core.curvature import FLOAT32_ROUNDING, gaussian_curvature, principal_curvatures
 from addon.core.topology import MeshTopology
 from addon.core.enhancement import enhance_and_repair
-from addon.core.primitives import icosphere, torus, torus_curvature, uv_sphere
+from addon.core.primitives import grid_plane, icosphere, torus, torus_curvature, uv_sphere
 
 
 def test_principal_curvatures_shape_index_and_curvedness_on_a_torus(scene):
@@ -182,7 +182,7 @@ def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
     evaluated = obj.evaluated_get(depsgraph).to_mesh()
     assert len(evaluated.vertices) == len(V)  # (the count alone passes)
     obj.evaluated_get(depsgraph).to_mesh_clear()
-    with pytest.raises(RuntimeError, match="its modifiers renumber the vertices or take edges away"):
+    with pytest.raises(RuntimeError, match="its modifiers renumber the vertices, or move them and change the edges"):
         bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", use_evaluated=True)
     np.testing.assert_array_equal(attribute(obj, "gaussian_curvature"), before)  # left as it was
     # Triangulate adds edges and keeps the numbering: accepted, with the base mesh's values.
@@ -200,7 +200,8 @@ def test_with_modifiers_refuses_modifiers_that_reorder_the_vertices(scene):
 def test_the_vertex_order_check_of_with_modifiers_on_each_of_its_paths(scene):
     from addon.blender.mesh_io import _keeps_vertex_order, read_positions
 
-    V, F = icosphere(2)
+    V, F = grid_plane(12, 12)
+    V[:, 2] = np.random.default_rng(2).uniform(0.0, 0.3, len(V))  # (terrain: curvature varies)
     n = len(V)
 
     def mesh(V, F):
@@ -208,18 +209,22 @@ def test_the_vertex_order_check_of_with_modifiers_on_each_of_its_paths(scene):
         m.from_pydata(np.asarray(V, dtype=float).tolist(), [], np.asarray(F).tolist())
         return m
 
+    def keeps(other):
+        return _keeps_vertex_order(base, other, read_positions(other))
+
     base = mesh(V, F)
-    assert _keeps_vertex_order(base, mesh(V, F), n, read_positions(base))  # same polygons
-    reversed_faces = mesh(V, F[::-1])  # other corners and edge order, same positions
-    assert _keeps_vertex_order(base, reversed_faces, n, read_positions(reversed_faces))
     moved = V.copy()
-    moved[5] *= 1.1  # other corners, edge order and positions: the edges are searched
-    other = mesh(moved, F[::-1])
-    assert _keeps_vertex_order(base, other, n, read_positions(other))
-    order = np.random.default_rng(1).permutation(n)  # renumbered: vertex i of the new mesh is order[i]
+    moved[:, 2] *= 1.5
+    assert keeps(mesh(moved, F))  # a deforming modifier: the same edge table
+    assert keeps(mesh(V, F[: len(F) // 2]))  # faces taken away, nothing moved: the same positions
+    # Read backwards (a Sort Elements node by -x or -index): the grid's edges are the same pairs
+    # under other numbers, and each value went to the mirrored vertex without a word.
+    backwards = n - 1 - np.arange(n)
+    assert not keeps(mesh(moved[backwards], backwards[F]))
+    order = np.random.default_rng(1).permutation(n)  # any renumbering: vertex i of the new mesh is order[i]
     rank = np.argsort(order)
-    renumbered = mesh(moved[order], rank[F])
-    assert not _keeps_vertex_order(base, renumbered, n, read_positions(renumbered))
+    assert not keeps(mesh(moved[order], rank[F]))
+    assert not keeps(mesh(moved, F[::-1]))  # moved, and the edges in another order: cannot tell
 
 
 def test_with_modifiers_on_a_shared_mesh_uses_the_active_objects_modifiers(scene, capfd):

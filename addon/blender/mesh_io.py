@@ -114,29 +114,19 @@ def _read_edge_verts(mesh):
     return _foreach_get(mesh.edges, "vertices", np.int32, 2 * count).reshape(count, 2)
 
 
-def _keeps_vertex_order(base, evaluated, n, positions):
-    """Whether the evaluated mesh's vertex ``i`` is still the base mesh's vertex ``i`` (``n``
-    vertices in both; ``positions``: the evaluated ones, (n,3)). Deforming modifiers keep the
+def _keeps_vertex_order(base, evaluated, positions):
+    """Whether the evaluated mesh's vertex ``i`` is still the base mesh's vertex ``i`` (as many
+    vertices in both; ``positions``: the evaluated ones, (n,3); vertices on no edge aside, which get
+    no value anyway). Deforming modifiers keep the
     edge table (6 ms to compare at 1M), Triangulate keeps it and adds diagonals after it,
-    modifiers that only take faces or edges away keep the positions; otherwise every base edge
-    must join the same two vertices there. Build's random order and a Sort Elements node, which
-    keep the count, renumber the vertices and fail."""
+    modifiers that only take faces or edges away keep the positions. Anything else is taken for
+    a renumbering (Build's random order, a Sort Elements node): whether every base edge is still
+    an edge there cannot tell, since a grid read backwards, a ring turned or a cube mirrored has
+    the same edges under other numbers."""
     a, b = _read_edge_verts(base), _read_edge_verts(evaluated)
     if len(b) >= len(a) and np.array_equal(a, b[:len(a)]):
         return True
-    if np.array_equal(_stored_positions(base), positions.astype(np.float32)):
-        return True
-
-    def keys(e):
-        e = e.astype(np.int64)
-        return np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
-
-    # (np.isin takes the unique path: 3 s for 3M edges; a sorted search 0.16 s)
-    wanted, present = keys(a), np.sort(keys(b))
-    if not len(present):
-        return not len(wanted)
-    found = present[np.minimum(np.searchsorted(present, wanted), len(present) - 1)]
-    return bool(np.array_equal(found, wanted))
+    return bool(np.array_equal(_stored_positions(base), positions.astype(np.float32)))
 
 
 def _read_face_sizes(mesh, corner_count):
@@ -447,11 +437,11 @@ def read_mesh(obj, depsgraph=None):
                     f"{len(source.vertices):,}); apply them first, or use the base mesh"
                 )
             positions = read_positions(source)
-            if not _keeps_vertex_order(mesh, source, n, positions):
+            if not _keeps_vertex_order(mesh, source, positions):
                 raise ValueError(
-                    f"'{obj.name}': its modifiers renumber the vertices or take edges away (e.g. Build's random "
-                    "order, a Sort Elements node: its edges join other vertex numbers), so Lapis cannot tell which "
-                    "value belongs to which vertex; apply them first, or use the base mesh"
+                    f"'{obj.name}': its modifiers renumber the vertices, or move them and change the edges "
+                    "(e.g. Build's random order, a Sort Elements node), so Lapis cannot tell which value belongs "
+                    "to which vertex; apply them first, or use the base mesh"
                 )
             # Kept under the base mesh (the evaluated one is new at every call: each call added an
             # entry, 168 MB at 300k vertices, until the cache's cap), apart from its own topology.
