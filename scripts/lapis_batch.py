@@ -53,9 +53,9 @@ inputs:
   the script itself (quote them: 'scans/*.ply', 'scans/**/*.obj'), before or after
   the options (a name that starts with "-": ./-x.obj, or after a "--" that follows
   the options; a "--" first is Blender's separator).  Files found in subfolders of
-  a folder or glob keep their relative folder under --out (scans/a/x.obj -> OUT/a/x.ply).  A folder or glob leaves out
-  the files in the output folder when that is below it (". -r" and ./out: an
-  earlier run's outputs are not read back).  Two inputs that would write the same
+  a folder or glob keep their relative folder under --out (scans/a/x.obj ->
+  OUT/a/x.ply).  A folder or glob leaves out the files in the output folder when
+  that is below it (". -r" and ./out: an earlier run's outputs are not read back).  Two inputs that would write the same
   names, or an output that would overwrite an input (--out the inputs' own
   folder), are a usage error.  Names known only once a file is read (the
   <name>.<object>.* of an OBJ or .blend with several objects) are checked as its
@@ -77,7 +77,8 @@ steps (applied in the order given; each --step calls one Lapis operator):
                                                 defaults 0 and 1: range_min=5 alone is refused)
       use_evaluated 0 | 1                       on the evaluated mesh, its modifiers and shape
                                                 keys applied ("With Modifiers"; .blend inputs;
-                                                same vertex count); the PLY/OBJ and the positions
+                                                the same vertices, their count and numbering);
+                                                the PLY/OBJ and the positions
                                                 in .npy/.csv are then the evaluated mesh too (a
                                                 .blend keeps modifiers and keys as they are);
                                                 values of both kinds in one output: a warning,
@@ -177,10 +178,10 @@ all or nothing, or each input on its own:
   a summary table: input, ok or FAILED, vertices, time, and the files written or
   the one-line error; each failure is also one line on stderr, which names the
   files an earlier run left in the output folder under the failed input's name
-  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT, NAME
-  cut short where the whole would be too long for the folder) of
-  a run that was killed are removed by the next run on the same machine (and in the
-  same container) that writes to their folder, and a killed --jobs run's folder in the
+  (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT,
+  NAME cut short where the whole would be too long for the folder) of a run that
+  was killed are removed by the next run on the same machine (and in the same
+  container) that writes to their folder, and a killed --jobs run's folder in the
   temporary folder ($TMPDIR/lapis-batch-TAG-PID-*) by the next --jobs run.
   A closed stdout (| head) stops the progress lines, not the run.
 
@@ -642,7 +643,7 @@ def build_parser():
     parser.add_argument("--report", metavar="FILE.json",
                         help="also write what the run did as JSON: the exit code, the files written, "
                              "each input's status, vertices, seconds, outputs and error (and "
-                             "dropped_vertices: an OBJ's vertices no face used; every input is "
+                             "dropped_vertices: an OBJ's vertices no face or edge used; every input is "
                              "listed, 'not run' or 'interrupted' if the run stopped first), and every "
                              "warning and error line (written whatever the outcome, usage errors "
                              "included; it must be a .json file, so that it cannot replace a mesh). "
@@ -2107,7 +2108,7 @@ def _ply_short(handle, counts):
             return f"{min(lines, total):,} of its {total:,} element lines"
         return None
     expected = body
-    vertices, faces, corners = counts
+    _, faces, corners = counts
     for name, count, fixed, lists in elements:
         expected += count * fixed
         for count_size, index_size in lists:
@@ -3101,14 +3102,11 @@ def main(argv=None):
         _stderr_line(f"lapis_batch: error: {error}")
         code = error.code
     except KeyboardInterrupt:
-        if _signalled == signal.SIGTERM:
-            n = len(_files_written)
-            done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
-            _stderr_line(f"lapis_batch: terminated (nothing of the unfinished work was written{done})")
-            code = 128 + signal.SIGTERM
-        else:
-            _stderr_line("lapis_batch: interrupted")
-            code = 130
+        n = len(_files_written)
+        done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
+        stopped = "terminated" if _signalled == signal.SIGTERM else "interrupted"
+        _stderr_line(f"lapis_batch: {stopped} (nothing of the unfinished work was written{done})")
+        code = 128 + signal.SIGTERM if _signalled == signal.SIGTERM else 130
     except Exception as error:  # a bug: still one line, unless asked for the traceback
         if os.environ.get("LAPIS_DEBUG"):
             raise

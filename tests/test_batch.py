@@ -1101,7 +1101,7 @@ def test_a_signal_while_blender_starts_stops_the_run(tmp_path, inputs, module, n
     proc = run_batch(inputs / "ball.obj", "--out", out, "--step", "curvature",
                      env=signal_on_import(tmp_path, module, name))
     expected = "lapis_batch: terminated (nothing of the unfinished work was written)" if name == "TERM" else \
-        "lapis_batch: interrupted"
+        "lapis_batch: interrupted (nothing of the unfinished work was written)"
     assert proc.returncode == (128 + 15 if name == "TERM" else 130), (proc.stdout, proc.stderr)
     assert proc.stderr.strip().splitlines() == [expected]
     assert "Traceback" not in proc.stdout

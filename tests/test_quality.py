@@ -126,7 +126,7 @@ def test_triangle_normals_are_the_geometrys_across_blocks(monkeypatch):
     V, F = icosphere(2)
     V = V + np.random.default_rng(3).normal(0.0, 0.01, V.shape)
     t = MeshTopology.from_triangles(len(V), F)
-    normals = quality.triangle_normals(V, t.corners_by_triangle_corner)
+    normals = quality._triangle_normals(V, t.corners_by_triangle_corner)
     np.testing.assert_array_equal(normals, triangle_geometry(V, t.triangles).normal.T)
 
 
@@ -162,11 +162,15 @@ def test_states_with_another_row_count_are_refused():
     t = MeshTopology.from_triangles(len(V), F)
     W = V * [1.0, 1.0, -1.0]
     assert count_flipped_triangles(V, W, t) > 0
-    for before, after in ((V, W[:-3]), (V[:-3], W), (V, W[:, :2])):
-        with pytest.raises(ValueError, match=r"positions of shape .* for a topology of 162 vertices"):
+    for before, after in ((V, W[:-3]), (V[:-3], W)):
+        with pytest.raises(ValueError, match=r"^positions have 159 rows but the topology has 162 vertices$"):
             count_flipped_triangles(before, after, t)
-    with pytest.raises(ValueError, match="for a topology of 162 vertices"):
+    with pytest.raises(ValueError, match=r"^positions must have shape \(n,3\), not \(162, 2\)$"):
+        count_flipped_triangles(V, W[:, :2], t)
+    with pytest.raises(ValueError, match="positions have 159 rows but the topology has 162 vertices"):
         FlipReference(V, t).flipped_triangles(W[:-3])
+    with pytest.raises(ValueError, match="for a topology of 162 vertices"):  # (the unchecked path: shape only)
+        FlipReference(V, t).flipped_triangles_of_result(W[:-3])
 
 
 def test_non_finite_or_huge_states_are_refused():

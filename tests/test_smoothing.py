@@ -326,7 +326,7 @@ def test_a_result_beyond_what_the_core_takes_is_refused(method):
 
     V, F = jittered_sphere(2)
     t = topo(V, F)
-    with pytest.raises(ValueError, match=rf"^smoothing diverged \(step 1e\+10, 10 iterations\): \d+ vertices would get "
+    with pytest.raises(ValueError, match=r"^smoothing diverged \(step 1e\+10, 10 iterations\): \d+ vertices would get "
                                          r"coordinates beyond 1e60 \(up to \d\.\d+e\+\d+\), more than Lapis computes "
                                          r"with; use a step between 0 and 1$"):
         smooth(V, t, method, 10, step=1e10)

@@ -327,3 +327,10 @@ def test_triangle_face_must_name_a_polygon_per_triangle():
         with pytest.raises(ValueError, match=rf"^triangle_face refers to polygon {bad}, but the polygons are numbered "
                                              r"0 to 0$"):
             MeshTopology(4, [0, 1, 2, 3], [4], triangle_face=faces, **quad)
+
+
+def test_an_index_outside_the_vertices_is_named():
+    with pytest.raises(ValueError, match=r"^a polygon refers to vertex 5, outside the 3 vertices \(indices 0 to 2\)$"):
+        MeshTopology.from_triangles(3, [[0, 1, 5]])
+    with pytest.raises(ValueError, match=r"^a triangle refers to vertex -1, outside the 4 vertices"):
+        MeshTopology(4, [0, 1, 2, 3], [4], triangles=[[0, 1, 2], [0, 2, -1]], triangle_face=[0, 0])

@@ -118,7 +118,7 @@ def _keeps_vertex_order(base, evaluated, positions):
     """Whether the evaluated mesh's vertex ``i`` is still the base mesh's vertex ``i`` (as many
     vertices in both; ``positions``: the evaluated ones, (n,3); vertices on no edge aside, which get
     no value anyway). Deforming modifiers keep the
-    edge table (6 ms to compare at 1M), Triangulate keeps it and adds diagonals after it,
+    edge table (5-7 ms to read and compare at 1M), Triangulate keeps it and adds diagonals after it,
     modifiers that only take faces or edges away keep the positions. Anything else is taken for
     a renumbering (Build's random order, a Sort Elements node): whether every base edge is still
     an edge there cannot tell, since a grid read backwards, a ring turned or a cube mirrored has

@@ -17,6 +17,7 @@ kernels: :mod:`.parallel` (threads over parts of an array) and :mod:`.memory`
 from .topology import MeshTopology
 from .manifold import RobustTopology
 from .curvature import (
+    FLOAT32_ROUNDING,
     curvature_by_kind,
     curvedness,
     shape_index,
@@ -35,6 +36,7 @@ from .quality import count_flipped_triangles
 __all__ = [
     "MeshTopology",
     "RobustTopology",
+    "FLOAT32_ROUNDING",
     "curvature_by_kind",
     "curvedness",
     "shape_index",

@@ -495,7 +495,8 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         Non-finite coordinates, negative ``iterations``, a negative or
         non-finite ``time_step``, an unknown ``time_unit``, a tolerance not in
         (0, 1), or ``cg_max_iterations`` < 1; a step that leaves a part more than
-        :data:`MAX_SPREAD_GROWTH` times as spread out (the input is not changed).
+        :data:`MAX_SPREAD_GROWTH` times as spread out (the input is not changed; when the part is
+        too small for float64 to resolve where it is, the message says that instead).
     TypeError
         ``iterations`` or ``cg_max_iterations`` not a whole number (2.7, True).
     """
@@ -508,9 +509,7 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
     tolerance = float(tolerance)
     if not (0.0 < tolerance < 1.0):
         raise ValueError(f"tolerance must be between 0 and 1, not {tolerance}")
-    cg_max_iterations = check_count(cg_max_iterations, "cg_max_iterations")
-    if cg_max_iterations < 1:
-        raise ValueError(f"cg_max_iterations must be 1 or more, not {cg_max_iterations}")
+    cg_max_iterations = check_count(cg_max_iterations, "cg_max_iterations", minimum=1)
 
     V = check_finite(V, topology)
     X = np.ascontiguousarray(V.T)  # (3,n) coordinate rows; a copy, the input is not modified

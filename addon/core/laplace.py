@@ -24,7 +24,7 @@ import numpy as np
 from .fans import fan_walk
 from .gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 from .parallel import map_parts, part_slices, sum_parts
-from .topology import MeshTopology, _index_array, check_count, corner_index_by_part
+from .topology import MeshTopology, _index_array, check_count, check_vertex_indices, corner_index_by_part
 
 __all__ = [
     "AREA_KINDS",
@@ -91,7 +91,7 @@ def check_finite(V, topology=None):
         raise ValueError(f"positions must have shape (n,3), not {V.shape}")
     if topology is not None and len(V) != topology.n_vertices:
         raise ValueError(f"positions have {len(V):,} rows but the topology has {topology.n_vertices:,} vertices")
-    largest = max(float(V.max()), -float(V.min())) if V.size else 0.0  # (NaN if any is NaN)
+    largest = largest_magnitude(V)  # (NaN if any is NaN)
     if not largest <= MAX_COORDINATE:
         count = int((~np.isfinite(V).all(axis=1)).sum())
         if count:
@@ -182,11 +182,7 @@ def _checked_triangles(triangles, n):
         T = T.reshape(0, 3)
     if T.ndim != 2 or T.shape[1] != 3:
         raise ValueError(f"triangles must have shape (m,3), not {T.shape}")
-    if T.size:
-        low, high = int(T.min()), int(T.max())
-        if low < 0 or high >= n:
-            raise ValueError(f"a triangle refers to vertex {low if low < 0 else high:,}, outside the {n:,} "
-                             f"vertices (indices 0 to {n - 1:,})")
+    check_vertex_indices(T, n, "a triangle")
     return np.ascontiguousarray(T.T)
 
 

@@ -8,20 +8,19 @@ from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot
                       check_finite, check_topology)
 from .parallel import map_parts, part_slices
 
-__all__ = ["flipped_triangles", "count_flipped_triangles", "triangle_normals", "FlipReference"]
+__all__ = ["flipped_triangles", "count_flipped_triangles", "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
     """(m,) bool: triangle normal turned by more than 90° between two states.
 
-    ``V_before, V_after: (n,3) float64`` with the same topology (``ValueError`` for another row
-    count, the gathers do not check their indices, and for positions :func:`~.laplace.check_finite`
-    refuses: NaN compares as no flip). Triangles degenerate in either state are not
+    ``V_before, V_after: (n,3) float64`` with the same topology (``ValueError`` for positions
+    :func:`~.laplace.check_finite` refuses: another row count, as the gathers do not check their
+    indices; NaN, which would compare as no flip). Triangles degenerate in either state are not
     counted. (Several states against one start: :class:`FlipReference` computes the start's
     normals once.)
     """
-    _check_rows(check_topology(topology), V_before, V_after)
-    V_before = check_finite(V_before, topology)
+    V_before = check_finite(V_before, check_topology(topology))
     V_after = check_finite(V_after, topology)
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(V_before.T)
@@ -87,15 +86,13 @@ class FlipReference:
     """
 
     def __init__(self, V, topology):
-        _check_rows(check_topology(topology), V)
-        self.V = np.array(check_finite(V, topology), copy=True)
+        self.V = np.array(check_finite(V, check_topology(topology)), copy=True)
         self.topology = topology
-        self.normals = triangle_normals(self.V, topology.corners_by_triangle_corner)
+        self.normals = _triangle_normals(self.V, topology.corners_by_triangle_corner)
 
     def flipped_triangles(self, V_after):
         """(m,) bool: triangle normal turned by more than 90° from the reference state to ``V_after``
         (``ValueError`` for positions :func:`~.laplace.check_finite` refuses)."""
-        _check_rows(self.topology, V_after)
         return self.flipped_triangles_of_result(check_finite(V_after, self.topology))
 
     def flipped_triangles_of_result(self, V_after):
@@ -131,7 +128,7 @@ def _triangle_normals_soa(X, T, work):
     return normal
 
 
-def triangle_normals(V, T):
+def _triangle_normals(V, T):
     """(3,m) unnormalised normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
 
     The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry;

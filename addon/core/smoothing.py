@@ -30,7 +30,7 @@ from .laplace import (
 from .parallel import THREADS, part_slices
 from .topology import check_count
 
-__all__ = ["METHODS", "check_count", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
+__all__ = ["METHODS", "movable_weights", "smooth_uniform", "smooth_cotan", "smooth"]
 
 #: Smoothing methods by their Blender enum identifiers.
 METHODS = ("UNIFORM", "COTAN")
@@ -51,11 +51,11 @@ def movable_weights(topology, weights=None):
         w = np.asarray(w, dtype=np.float64).reshape(-1)
         if len(w) != n:
             raise ValueError(f"weights has {len(w)} entries for {n} vertices")
-        if not np.isfinite(w).all():
-            bad = int((~np.isfinite(w)).sum())
-            if bad:
-                raise ValueError(f"{bad:,} {'weights are' if bad != 1 else 'weight is'} NaN or infinite; weights "
-                                 "must be numbers from 0 (pinned) to 1 (moves fully)")
+        finite = np.isfinite(w)
+        if not finite.all():
+            bad = int((~finite).sum())
+            raise ValueError(f"{bad:,} {'weights are' if bad != 1 else 'weight is'} NaN or infinite; weights "
+                             "must be numbers from 0 (pinned) to 1 (moves fully)")
         w = np.clip(w, 0.0, 1.0)
     return np.where(topology.fixed_vertices, 0.0, w)
 

@@ -33,14 +33,14 @@ import numpy as np
 
 from .parallel import part_slices
 
-__all__ = ["MeshTopology", "check_count", "corner_index_by_part"]
+__all__ = ["MeshTopology", "check_count", "check_vertex_indices", "corner_index_by_part"]
 
 
-def check_count(value, name):
-    """``value`` as an ``int`` ≥ 0 (an iteration or round count called ``name`` in the messages).
+def check_count(value, name, minimum=0):
+    """``value`` as an ``int`` ≥ ``minimum`` (an iteration or round count called ``name`` in the messages).
 
     ``TypeError`` for a bool or anything that is not an integer (``2.7`` is not read as 2, nor
-    ``True`` as 1: :func:`operator.index`), ``ValueError`` for a negative count.
+    ``True`` as 1: :func:`operator.index`), ``ValueError`` for a count below ``minimum``.
     """
     shown = value.item() if isinstance(value, np.generic) else value  # (2.7, not np.float64(2.7))
     if isinstance(value, (bool, np.bool_)):
@@ -49,9 +49,19 @@ def check_count(value, name):
         count = operator.index(value)
     except TypeError:
         raise TypeError(f"{name} must be a whole number, not {shown!r} ({type(value).__name__})") from None
-    if count < 0:
-        raise ValueError(f"{name} must be 0 or more, not {count}")
+    if count < minimum:
+        raise ValueError(f"{name} must be {minimum} or more, not {count}")
     return count
+
+
+def check_vertex_indices(indices, n, what):
+    """``ValueError`` naming the first bad one unless every vertex index of ``indices`` (any
+    shape) lies in ``0 .. n-1``; ``what`` says whose indices they are (``"a triangle"``)."""
+    if np.size(indices):
+        low, high = int(indices.min()), int(indices.max())
+        if low < 0 or high >= n:
+            raise ValueError(f"{what} refers to vertex {low if low < 0 else high:,}, outside the {n:,} "
+                             f"vertices (indices 0 to {n - 1:,})")
 
 
 def corner_index_by_part(T):
@@ -223,10 +233,7 @@ class MeshTopology:
                 f"face sizes add up to {int(self.face_sizes.sum())} corners, "
                 f"but {len(self.corner_verts)} corner vertices were given"
             )
-        if len(self.corner_verts) and (
-            self.corner_verts.min() < 0 or self.corner_verts.max() >= self.n_vertices
-        ):
-            raise ValueError("a polygon refers to a vertex index outside the vertex array")
+        check_vertex_indices(self.corner_verts, self.n_vertices, "a polygon")
         self.face_offsets = np.cumsum(self.face_sizes) - self.face_sizes
         #: Triangle ``t``'s corners are polygon corners ``3t, 3t+1, 3t+2`` (an all-triangle mesh).
         self.triangles_are_corners = False
@@ -253,10 +260,7 @@ class MeshTopology:
                 if low < 0 or high >= len(self.face_sizes):
                     raise ValueError(f"triangle_face refers to polygon {low if low < 0 else high:,}, but the polygons "
                                      f"are numbered 0 to {len(self.face_sizes) - 1:,}")
-            if len(self.triangles) and (
-                self.triangles.min() < 0 or self.triangles.max() >= self.n_vertices
-            ):
-                raise ValueError("a triangle refers to a vertex index outside the vertex array")
+            check_vertex_indices(self.triangles, self.n_vertices, "a triangle")
         for table in (self.corner_verts, self.face_sizes, self.triangles, self.triangle_face, self.face_offsets):
             table.flags.writeable = False  # every cached table is derived from these
         self._cache = {}
@@ -345,7 +349,7 @@ class MeshTopology:
     #
     # Everything derived from the connectivity is kept here, under a name, so that the tables
     # live as long as the topology, and the memory budget of the Blender layer
-    # (``held_bytes``) sees and can drop them. Modules name theirs ``lapis_<module>_<what>``.
+    # (``held_bytes``) sees and can drop them. Most modules prefix theirs ``lapis_<module>_``.
 
     def cached(self, key, build):
         """The table ``key``, made by ``build()`` on first use and kept. Thread-safe: when two

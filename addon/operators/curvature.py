@@ -71,8 +71,9 @@ class ColorRangeMixin:
     range_min: range_min_property()
     range_max: range_max_property()
     use_evaluated: BoolProperty(name="With Modifiers", default=False,
-                                description="Compute on the mesh with its modifiers applied (the vertex count "
-                                            "must not change); the values are stored on the base mesh")
+                                description="Compute on the mesh with its modifiers applied (they must keep "
+                                            "the vertices: their count and their numbering); the values are "
+                                            "stored on the base mesh")
 
     def draw_range(self, layout):
         layout.prop(self, "range_mode")
