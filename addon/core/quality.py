@@ -8,7 +8,7 @@ from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot
                       check_finite, check_topology)
 from .parallel import map_parts, part_slices
 
-__all__ = ["flipped_triangles", "count_flipped_triangles", "FlipReference"]
+__all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
@@ -21,7 +21,14 @@ def flipped_triangles(V_before, V_after, topology):
     normals once.)
     """
     V_before = check_finite(V_before, check_topology(topology))
-    V_after = check_finite(V_after, topology)
+    return flipped_triangles_of_results(V_before, check_finite(V_after, topology), topology)
+
+
+def flipped_triangles_of_results(V_before, V_after, topology):
+    """:func:`flipped_triangles` of two states known to be finite ``(n,3) float64`` (a mesh as
+    read and checked, and a smoother's result): only their shapes are checked (the operators
+    count the flips of every call: two finiteness passes saved, 4 ms at 1M)."""
+    _check_rows(topology, V_before, V_after)
     T = topology.corners_by_triangle_corner
     X0 = np.ascontiguousarray(V_before.T)
     turned = _turned(T, V_after, lambda start, stop, work: _triangle_normals_soa(X0, T[:, start:stop],

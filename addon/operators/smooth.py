@@ -5,7 +5,8 @@ import numpy as np
 from bpy.props import EnumProperty
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, mirrored, read_vertex_group, write_positions, x_mirror_pairs
-from ..core.quality import count_flipped_triangles
+from ..core.laplace import largest_magnitude
+from ..core.quality import flipped_triangles_of_results
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
 from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
@@ -99,7 +100,7 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     """
     limit = float(np.finfo(np.float32).max) / 2
     for data, after in zip(targets, results):
-        if not (np.isfinite(after).all() and np.abs(after).max(initial=0.0) < limit):
+        if not largest_magnitude(after) < limit:  # (NaN and inf fail it too: one pass, no temporaries)
             operator.report({"ERROR"}, f"'{data.object.name}': the result would overflow Blender's "
                                        f"coordinates; {advice} (mesh left unchanged)")
             return None
@@ -113,7 +114,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         data.moved = bool(moved.any())
         pairs = x_mirror_pairs(data)
         data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
-        flipped += count_flipped_triangles(before, after, data.topology)
+        # (both finite: the positions as read were checked, the result just now)
+        flipped += int(flipped_triangles_of_results(before, after, data.topology).sum())
     return flipped
 
 
