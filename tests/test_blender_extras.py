@@ -1361,3 +1361,20 @@ def test_the_principal_button_says_it_uses_the_voronoi_area_when_the_sidebar_say
         bpy.types.VIEW3D_PT_lapis_curvature.draw(type("FakePanel", (), {"layout": _Recorder(log)})(), bpy.context)
         assert (note in log) == shown
         assert ("set", "mesh.lapis_principal_curvatures", "area", "VORONOI") in log
+
+
+def test_enhance_and_repair_says_when_no_round_was_kept(scene, capfd):
+    # With 30 repair iterations round 1 of this α = 6 stays flipped and is undone: the message said
+    # "Enhanced and repaired … Try … more repair iterations" and "after 50 uniform iterations"
+    # where the panel said 30.
+    obj = import_mesh("bunny.obj")
+    before = positions(obj)
+    assert bpy.ops.mesh.lapis_enhance_repair(method="COTAN", iterations=30, alpha=6.0, rounds=2,
+                                             repair_iterations=30) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert "(2 rounds, alpha 6); stopped early: 'bunny' round 1: " in out
+    assert "after 50 uniform iterations (30 and 20 of Extra Repair), so that round was undone: no round kept, " \
+           "the mesh is unchanged. Try a smaller alpha\n" in out
+    np.testing.assert_array_equal(positions(obj), before)
+    bpy.ops.mesh.lapis_enhance_repair(method="COTAN", iterations=10, alpha=2.0, rounds=1)
+    assert "(1 round, alpha 2)" in capfd.readouterr().out

@@ -69,15 +69,22 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                 results.append(out)
                 if log and not log[-1]["kept"]:
                     last = log[-1]
-                    stops.append(f"'{data.object.name}' round {last['round']}: "
-                                 f"{plural(last['flipped_after_repair'], 'triangle')} still flipped after "
-                                 f"{last['repair_iterations']} uniform iterations, so that round was undone")
+                    used = last["repair_iterations"]
+                    extra = used - self.repair_iterations
+                    stop = (f"'{data.object.name}' round {last['round']}: "
+                            f"{plural(last['flipped_after_repair'], 'triangle')} still flipped after "
+                            f"{plural(used, 'uniform iteration')}"
+                            + (f" ({self.repair_iterations} and {extra} of Extra Repair)" if extra > 0 else "")
+                            + ", so that round was undone")
+                    if not any(entry["kept"] for entry in log):
+                        stop += ": no round kept, the mesh is unchanged"
+                    stops.append(stop)
         finally:
             progress.end()
         if write_all(self, targets, results) is None:
             return {"CANCELLED"}
         message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
-                   f"({self.rounds} rounds, alpha {typed(self.alpha):g})")
+                   f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})")
         message += mirror_note(targets) + stale_values_note(context, targets)
         # The repair checked the selection's own result; X Mirror's partners, put at their images
         # afterwards, can fold triangles where the two sides meet.
@@ -92,8 +99,9 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                          f"meet the selection (select across the mirror plane, or turn X Mirror off)")
         message += folds
         if stops:
-            self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops)
-                        + ". Try a smaller alpha or more repair iterations")
+            # (not "more repair iterations": uniform iterations turn slivers over by themselves too,
+            # so more of them can leave more flipped)
+            self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops) + ". Try a smaller alpha")
         else:
             self.report({"WARNING"} if folds else {"INFO"}, message)
         return {"FINISHED"}
