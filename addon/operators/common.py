@@ -128,25 +128,27 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
         notes.append(" and ".join(p for p in parts if p) + ": those vertices are not moved and get no curvature "
-                     "(Select > Select All by Trait > Non Manifold shows them)")
+                     "(in Edit Mode, Select > Select All by Trait > Non Manifold shows them; on an open mesh "
+                     "untick its Boundaries)")
     if not data.evaluated:  # (the base mesh's edges against its own faces')
         loose = len(data.mesh.edges) - len(topology.edges)
         if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
             loose = _loose_edge_count(data.mesh)
         if loose > 0:
             notes.append(f"{plural(loose, 'loose edge')} (in no face): Lapis uses the faces' "
-                         "edges only, so a loose edge makes no neighbours (Select > Select All by Trait > Loose "
-                         "Geometry shows them)")
+                         "edges only, so a loose edge makes no neighbours (in Edit Mode, Select > Select All by "
+                         "Trait > Loose Geometry shows them)")
     if orientation_matters:
         flipped = manifold.inconsistent_edge_count(topology)
         if flipped:
             notes.append(f"{plural(flipped, 'edge')} between faces of opposite orientation: "
-                         "the sign of the curvature is unreliable there (Mesh > Normals > Recalculate Outside)")
+                         "the sign of the curvature is unreliable there (in Edit Mode, Mesh > Normals > "
+                         "Recalculate Outside)")
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
             notes.append(f"{plural(count, 'triangle')} with coincident vertices: their vertices "
-                         "get no curvature (Mesh > Clean Up > Merge by Distance)")
+                         "get no curvature (in Edit Mode, Mesh > Clean Up > Merge by Distance)")
     return notes
 
 
@@ -201,11 +203,12 @@ def report_wound_inward(operator, data, area):
     if winding == "inward":
         operator.report({"WARNING"}, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
                                      "negative volume): signed curvature is taken towards its outside, against its "
-                                     "normals (Mesh > Normals > Recalculate Outside fixes them)")
+                                     "normals (in Edit Mode, Mesh > Normals > Recalculate Outside fixes them)")
     elif winding == "mixed":
         operator.report({"WARNING"}, f"'{data.object.name}' encloses a negative volume, but its closed parts are "
                                      "wound both ways: signed curvature follows each part's normals, and is negative "
-                                     "where an inside-out part bulges out (Mesh > Normals > Recalculate Outside)")
+                                     "where an inside-out part bulges out (in Edit Mode, Mesh > Normals > Recalculate "
+                                     "Outside)")
     return winding == "inward"
 
 
@@ -377,7 +380,8 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
             operator.report({"ERROR"}, problem)
             return None
         loaded.append(data)
-    if need_selection and (not loaded or all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded)):
+    nothing_selected = all(d.edit_mode for d in loaded) and not any(d.selected.any() for d in loaded)
+    if need_selection and (not loaded or nothing_selected):
         operator.report({"ERROR"}, "No vertices selected: select the vertices to change in Edit Mode")
         return None
     prepare_topologies(loaded, orientation_matters, coincident, prepare)
