@@ -708,3 +708,20 @@ def test_refusal_in_one_object_is_bit_exact_with_undo_stack(scene):
     with pytest.raises(RuntimeError, match="'Bad'"):
         run(bpy.ops.mesh.lapis_enhance, method="COTAN")
     np.testing.assert_array_equal(positions(bpy.context.scene.objects["Good"]), before)
+
+
+def test_smoothing_that_undoes_a_fold_reports_no_flip(scene, capfd):
+    # A scan's folded triangles, turned back into line by smoothing, were counted as flipped
+    # ("2 triangles flipped: try 2 iterations of uniform smoothing" after a smoothing that removed
+    # the fold).
+    from addon.core import MeshTopology, count_flipped_triangles
+    from addon.core.primitives import grid_plane
+
+    V, F = grid_plane(10, 10)
+    V[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbour: two of its triangles fold over
+    obj = add_mesh("Folded", V, F)
+    assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}
+    assert count_flipped_triangles(V, positions(obj), MeshTopology.from_triangles(len(V), F)) == 2  # (orientation)
+    out = capfd.readouterr().out
+    assert "Smoothed 100 vertices of 'Folded'" in out and "flipped" not in out
+    # (folds made are still reported: test_enormous_alpha_and_iterations_stay_finite_and_report_flips)

@@ -190,3 +190,22 @@ def test_non_finite_or_huge_states_are_refused():
         FlipReference(V, t).flipped_triangles(nan)
     with pytest.raises(ValueError, match="NaN or infinite"):
         FlipReference(nan, t)
+
+
+def test_folded_triangles_are_those_against_their_neighbours():
+    from addon.core.primitives import grid_plane
+    from addon.core.quality import folded_triangles
+
+    V, F = grid_plane(10, 10)
+    t = MeshTopology.from_triangles(len(V), F)
+    every = np.arange(len(F))
+    assert not folded_triangles(V, t, every).any()  # a plane: none
+    W = V.copy()
+    W[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbour
+    folded = folded_triangles(W, t, every)
+    normal_z = np.cross(W[F[:, 1]] - W[F[:, 0]], W[F[:, 2]] - W[F[:, 0]])[:, 2]
+    np.testing.assert_array_equal(np.flatnonzero(folded), np.flatnonzero(normal_z < 0))  # the two turned over
+    assert len(np.flatnonzero(folded)) == 2
+    lone = MeshTopology.from_triangles(3, [[0, 1, 2]])
+    assert not folded_triangles(np.eye(3), lone, [0]).any()  # nothing to be folded against
+    assert folded_triangles(W, t, []).shape == (0,)

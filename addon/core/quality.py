@@ -8,7 +8,8 @@ from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot
                       check_finite, check_topology)
 from .parallel import map_parts, part_slices
 
-__all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "FlipReference"]
+__all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "folded_triangles",
+           "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
@@ -34,6 +35,33 @@ def flipped_triangles_of_results(V_before, V_after, topology):
     turned = _turned(T, V_after, lambda start, stop, work: _triangle_normals_soa(X0, T[:, start:stop],
                                                                                  work.get_workspace("before")))
     return _without_degenerate(turned, T, V_before, V_after)
+
+
+def folded_triangles(V, topology, candidates):
+    """(k,) bool: which of the triangles ``candidates`` ((k,) int) are folded over at ``V: (n,3)
+    float64`` (finite, checked by the caller): the triangle's normal points against the sum of the
+    other triangles' normals at two or more of its three corners.
+
+    What tells a fold from a flip that undid one: smoothing a scan turns its folded triangles back
+    into line with their neighbours, and :func:`flipped_triangles` counts them too (orientation
+    against the start). A triangle alone (no other triangle at its corners) is not folded. One pass
+    over all triangles (the vertex sums), made only for the candidates' sake: call it when there are some.
+    """
+    T = topology.corners_by_triangle_corner
+    candidates = np.asarray(candidates, dtype=np.int64)
+    if not len(candidates):
+        return np.zeros(0, dtype=bool)
+    normals = _triangle_normals(V, T)  # (3,m)
+    n = topology.n_vertices
+    corners = T.reshape(-1)
+    summed = [np.bincount(corners, weights=np.tile(normals[c], 3), minlength=n) for c in range(3)]
+    own = normals[:, candidates]  # (3,k)
+    against = np.zeros(len(candidates), dtype=np.int64)
+    for k in range(3):
+        v = T[k, candidates]
+        dot = sum(own[c] * (summed[c][v] - own[c]) for c in range(3))
+        against += dot < 0.0
+    return against >= 2
 
 
 def _check_rows(topology, *states):

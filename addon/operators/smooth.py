@@ -6,7 +6,7 @@ from bpy.props import EnumProperty
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, mirrored, read_vertex_group, write_positions, x_mirror_pairs
 from ..core.laplace import largest_magnitude
-from ..core.quality import flipped_triangles_of_results
+from ..core.quality import flipped_triangles_of_results, folded_triangles
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
 from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
@@ -96,7 +96,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     those whose result differs from them. In Edit Mode with Mesh Symmetry X the selected
     vertices' mirror partners follow (:func:`~..blender.mesh_io.mirrored`).
 
-    Returns the number of flipped triangles, or None when refused.
+    Returns the number of triangles flipped (turned by more than 90°) that were not folded over
+    before (:func:`~..core.quality.folded_triangles`), or None when refused.
     """
     limit = float(np.finfo(np.float32).max) / 2
     for data, after in zip(targets, results):
@@ -115,7 +116,10 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         pairs = x_mirror_pairs(data)
         data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
         # (both finite: the positions as read were checked, the result just now)
-        flipped += int(flipped_triangles_of_results(before, after, data.topology).sum())
+        turned = np.flatnonzero(flipped_triangles_of_results(before, after, data.topology))
+        # Not those that were folded over before: smoothing a scan turns its folds back into line,
+        # which is no flip to warn about (and 2 uniform iterations would not be the cure).
+        flipped += int(np.count_nonzero(~folded_triangles(before, data.topology, turned)))
     return flipped
 
 
