@@ -209,3 +209,30 @@ def test_folded_triangles_are_those_against_their_neighbours():
     lone = MeshTopology.from_triangles(3, [[0, 1, 2]])
     assert not folded_triangles(np.eye(3), lone, [0]).any()  # nothing to be folded against
     assert folded_triangles(W, t, []).shape == (0,)
+
+
+def test_new_flips_leave_out_folds_undone_not_folds_of_mixed_winding():
+    from addon.core.primitives import grid_plane
+    from addon.core.quality import flipped_triangles, folded_triangles, new_flips
+
+    V, F = grid_plane(10, 10)
+    t = MeshTopology.from_triangles(len(V), F)
+    folded = V.copy()
+    folded[55] += 1.6 * (V[56] - V[55])
+    assert len(flipped_triangles(folded, V, t).nonzero()[0]) == 2
+    assert len(new_flips(folded, V, t)) == 0  # the fold undone: no flip to report
+    assert len(new_flips(V, folded, t)) == 2  # the fold made: both
+    # Half the grid wound the other way: its seam triangles look folded in every state, so a
+    # fold made there must still count (folded before and after; leaving out all that were folded
+    # before counted 0 of these 2).
+    V, F = grid_plane(11, 11)
+    G = np.asarray(F).copy()
+    right = V[G].mean(axis=1)[:, 0] > 0.5
+    G[right] = G[right][:, ::-1]
+    m = MeshTopology.from_triangles(len(V), G)
+    assert folded_triangles(V, m, np.arange(len(G))).any()
+    W = V.copy()
+    W[60] += 1.6 * (V[61] - V[60])  # the seam vertex (0.5, 0.5), pushed past its neighbour along y
+    turned = flipped_triangles(V, W, m).nonzero()[0]
+    assert len(turned) == 2 and not (~folded_triangles(V, m, turned)).any()
+    assert len(new_flips(V, W, m)) == 2

@@ -9,7 +9,7 @@ from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot
 from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "folded_triangles",
-           "FlipReference"]
+           "new_flips", "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
@@ -44,24 +44,43 @@ def folded_triangles(V, topology, candidates):
 
     What tells a fold from a flip that undid one: smoothing a scan turns its folded triangles back
     into line with their neighbours, and :func:`flipped_triangles` counts them too (orientation
-    against the start). A triangle alone (no other triangle at its corners) is not folded. One pass
-    over all triangles (the vertex sums), made only for the candidates' sake: call it when there are some.
+    against the start). A triangle alone (no other triangle at its corners) is not folded; nor is
+    one of zero area. A triangle wound against its neighbours looks folded, and so can one on a
+    ridge sharper than 45°: compare the states before and after (the operators leave a turned
+    triangle out of their flip count only when it was folded before and is not after; the core's
+    :func:`count_flipped_triangles` counts every turned one). Sums only the triangles at the
+    candidates' corners (a mask pass over the corners, then the few).
     """
     T = topology.corners_by_triangle_corner
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
-    normals = _triangle_normals(V, T)  # (3,m)
     n = topology.n_vertices
-    corners = T.reshape(-1)
+    mark = np.zeros(n, dtype=bool)
+    mark[T[:, candidates].reshape(-1)] = True
+    near = np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])  # (ascending; the candidates among them)
+    T_near = np.ascontiguousarray(T[:, near])
+    normals = _triangle_normals(V, T_near)  # (3,k')
+    corners = T_near.reshape(-1)
     summed = [np.bincount(corners, weights=np.tile(normals[c], 3), minlength=n) for c in range(3)]
-    own = normals[:, candidates]  # (3,k)
+    own = normals[:, np.searchsorted(near, candidates)]  # (3,k)
     against = np.zeros(len(candidates), dtype=np.int64)
     for k in range(3):
         v = T[k, candidates]
         dot = sum(own[c] * (summed[c][v] - own[c]) for c in range(3))
         against += dot < 0.0
     return against >= 2
+
+
+def new_flips(V_before, V_after, topology):
+    """(k,) int64 ascending: the triangles flipped from ``V_before`` to ``V_after`` (finite
+    ``(n,3) float64`` states, as :func:`flipped_triangles_of_results`) but for the folds undone:
+    those :func:`folded_triangles` finds folded before and not after (smoothing a scan turns its
+    folds back into line: no flip to warn about). What the operators count and report."""
+    turned = np.flatnonzero(flipped_triangles_of_results(V_before, V_after, topology))
+    undone = folded_triangles(V_before, topology, turned)
+    undone[undone] = ~folded_triangles(V_after, topology, turned[undone])
+    return turned[~undone]
 
 
 def _check_rows(topology, *states):

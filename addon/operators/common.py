@@ -172,8 +172,8 @@ def report_zero_area(operator, data, defined, area):
     if count:
         operator.report({"WARNING"}, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
                                      "area (collinear corners, to the rounding of the positions): their vertices get "
-                                     "no mean curvature (Mesh > Clean Up > Degenerate Dissolve, then Face > "
-                                     "Triangulate Faces)")
+                                     "no mean curvature (in Edit Mode, Mesh > Clean Up > Degenerate Dissolve, then "
+                                     "Face > Triangulate Faces)")
 
 
 def _winding(data, area, positions=None):

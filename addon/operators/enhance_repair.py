@@ -81,7 +81,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                     stops.append(stop)
         finally:
             progress.end()
-        if write_all(self, targets, results) is None:
+        if write_all(self, targets, results, count_flips=False) is None:  # (the rounds counted their own)
             return {"CANCELLED"}
         message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
                    f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})")

@@ -6,7 +6,7 @@ from bpy.props import EnumProperty
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, mirrored, read_vertex_group, write_positions, x_mirror_pairs
 from ..core.laplace import largest_magnitude
-from ..core.quality import flipped_triangles_of_results, folded_triangles
+from ..core.quality import new_flips
 from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
 from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
@@ -89,15 +89,16 @@ def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_group
     row.prop(owner, "invert_vertex_group", text="", icon="ARROW_LEFTRIGHT")
 
 
-def write_all(operator, targets, results, advice="use a smaller alpha", changed=None):
+def write_all(operator, targets, results, advice="use a smaller alpha", changed=None, count_flips=True):
     """Write every result once, or nothing if any would not fit Blender's float32 positions
     (``advice`` says what to change then). ``changed``: per target, the (n,) bool vertices to
     write, when the mesh no longer holds the positions read (a live session's last α); else
     those whose result differs from them. In Edit Mode with Mesh Symmetry X the selected
     vertices' mirror partners follow (:func:`~..blender.mesh_io.mirrored`).
 
-    Returns the number of triangles flipped (turned by more than 90°) that were not folded over
-    before (:func:`~..core.quality.folded_triangles`), or None when refused.
+    Returns the number of triangles flipped (turned by more than 90°), except those that were
+    folded over before and are not after (:func:`~..core.quality.folded_triangles`: a fold the
+    result undid), or None when refused (0 without ``count_flips``: a caller that counted its own).
     """
     limit = float(np.finfo(np.float32).max) / 2
     for data, after in zip(targets, results):
@@ -115,11 +116,13 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         data.moved = bool(moved.any())
         pairs = x_mirror_pairs(data)
         data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
-        # (both finite: the positions as read were checked, the result just now)
-        turned = np.flatnonzero(flipped_triangles_of_results(before, after, data.topology))
-        # Not those that were folded over before: smoothing a scan turns its folds back into line,
-        # which is no flip to warn about (and 2 uniform iterations would not be the cure).
-        flipped += int(np.count_nonzero(~folded_triangles(before, data.topology, turned)))
+        if not count_flips:
+            continue
+        # Not folds the result undid (folded before, not after): smoothing a scan turns its folds
+        # back into line. Folded before and after (a triangle wound against its neighbours, a
+        # sharp ridge): counted, as a new fold there cannot be told apart. (Both states finite:
+        # the positions as read were checked, the result just now.)
+        flipped += len(new_flips(before, after, data.topology))
     return flipped
 
 
