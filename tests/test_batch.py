@@ -2187,10 +2187,16 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
     assert "Info: Smoothed 5 vertices" in out
 
 
-def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(capfd):
+def fresh_batch_module():
+    """The batch script loaded anew (its module-level state, the warning caps among it, fresh)."""
     spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
     batch = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(batch)
+    return batch
+
+
+def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(capfd):
+    batch = fresh_batch_module()
     capfd.readouterr()
     with batch._blender_output("bad.obj"):
         for k in range(3):  # (Blender 5's log; one line per dropped face)
@@ -2213,9 +2219,7 @@ def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(
 
 def test_many_warnings_of_one_kind_are_capped_and_control_characters_shown_as_marks(capfd):
     """A binary file named .obj: one warning per "line" of it (11,000), raw bytes (ESC) and all."""
-    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
+    batch = fresh_batch_module()
     capfd.readouterr()
     with batch._blender_output("scan.obj"):
         for k in range(30):

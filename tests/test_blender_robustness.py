@@ -586,18 +586,23 @@ def test_no_selection_disables_the_buttons(scene):
     assert bpy.ops.mesh.lapis_smooth.poll()
 
 
+def _refused_in_edit_mode_untouched(obj, op, props, match):
+    """Operator ``op`` refuses (an error matching ``match``) and ``obj``, in Edit Mode, keeps its positions."""
+    obj.update_from_editmode()
+    before = positions(obj)
+    with pytest.raises(RuntimeError, match=match):
+        getattr(bpy.ops.mesh, op)(**props)
+    obj.update_from_editmode()
+    np.testing.assert_array_equal(positions(obj), before)
+
+
 @pytest.mark.parametrize("op, props", [o for o in OPERATORS if o[0] != "lapis_curvature"])
 def test_edit_mode_with_nothing_selected_is_refused_untouched(scene, op, props):
     V, F = _bumpy()
     obj = add_mesh("Edit", V, F)
     bpy.ops.object.mode_set(mode="EDIT")
     bpy.ops.mesh.select_all(action="DESELECT")
-    obj.update_from_editmode()
-    before = positions(obj)
-    with pytest.raises(RuntimeError, match="No vertices selected"):
-        getattr(bpy.ops.mesh, op)(**props)
-    obj.update_from_editmode()
-    np.testing.assert_array_equal(positions(obj), before)
+    _refused_in_edit_mode_untouched(obj, op, props, "No vertices selected")
     bpy.ops.object.mode_set(mode="OBJECT")
 
 
@@ -624,12 +629,7 @@ def test_multi_object_edit_mode_leaves_out_objects_with_nothing_selected(scene, 
         a.update_from_editmode()
         assert not np.array_equal(positions(a), before)
         bpy.ops.mesh.select_all(action="DESELECT")  # (both objects)
-        a.update_from_editmode()
-        before = positions(a)
-        with pytest.raises(RuntimeError, match="No vertices selected"):
-            getattr(bpy.ops.mesh, op)(**props)
-        a.update_from_editmode()
-        np.testing.assert_array_equal(positions(a), before)
+        _refused_in_edit_mode_untouched(a, op, props, "No vertices selected")
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
 
