@@ -1378,3 +1378,15 @@ def test_enhance_and_repair_says_when_no_round_was_kept(scene, capfd):
     np.testing.assert_array_equal(positions(obj), before)
     bpy.ops.mesh.lapis_enhance_repair(method="COTAN", iterations=10, alpha=2.0, rounds=1)
     assert "(1 round, alpha 2)" in capfd.readouterr().out
+
+
+def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, capfd):
+    V, F = icosphere(2)
+    add_mesh("Small", V, F)
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert out.startswith("Warning: Smoothed 162 vertices of 'Small'")
+    assert "; 1 part shrank to " in out and "% of its size or less (big implicit steps draw small closed parts " \
+        "together fast): use a smaller Time Step or fewer Steps, or Preserve Volume" in out
+    bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=1, time_step=1.0)
+    assert "shrank" not in capfd.readouterr().out

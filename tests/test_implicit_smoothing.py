@@ -447,3 +447,18 @@ def test_counts_that_are_not_whole_numbers_are_refused(noisy_sphere, name):
     for bad, shown in ((2.7, r"2.7 \(float\)"), (True, "True")):  # were read as 2 and 1
         with pytest.raises(TypeError, match=rf"^{name} must be a whole number, not {shown}$"):
             smooth_implicit(V, t, **{name: bad})
+
+
+def test_a_part_shrunk_to_almost_nothing_is_counted():
+    # Big steps collapse a small closed part (a sphere of radius r after a total time of r²/4):
+    # an artist got only an Info line for a sphere smoothed to radius 0.
+    from addon.core.implicit_smoothing import SHRUNK_SPREAD
+
+    V, F = icosphere(2)
+    t = MeshTopology.from_triangles(len(V), F)
+    _, info = smooth_implicit(V, t, iterations=5, time_step=10.0)
+    assert info.shrunk_parts == 1 and info.smallest_spread < SHRUNK_SPREAD
+    _, info = smooth_implicit(V, t, iterations=1, time_step=1.0)
+    assert info.shrunk_parts == 0 and 0.5 < info.smallest_spread < 1.0
+    _, info = smooth_implicit(V, t, iterations=0)
+    assert info.shrunk_parts == 0 and info.smallest_spread == 1.0

@@ -124,6 +124,10 @@ class ImplicitSmoothingInfo:
         volume_before: enclosed volume of the input (``None`` when not requested).
         volume_after: enclosed volume of the result (``None`` when not requested).
         message: why the volume was not preserved, or ``''``.
+        smallest_spread: the smallest ratio over the moved parts of a part's spread (RMS distance
+            of its vertices from their mean) after the steps to before (1.0 when nothing moved).
+        shrunk_parts: how many parts shrank below :data:`SHRUNK_SPREAD` of their spread (big
+            steps collapse small closed parts: a sphere of radius r after a total time of r²/4).
     """
 
     converged: bool = True
@@ -136,6 +140,12 @@ class ImplicitSmoothingInfo:
     volume_before: float | None = None
     volume_after: float | None = None
     message: str = ""
+    smallest_spread: float = 1.0
+    shrunk_parts: int = 0
+
+
+#: A part smoothed to less than this fraction of its spread counts in :attr:`ImplicitSmoothingInfo.shrunk_parts`.
+SHRUNK_SPREAD = 0.1
 
 
 # -- volume -------------------------------------------------------------------------------
@@ -575,6 +585,12 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
                              "Time Step")
         if progress is not None:
             progress(i + 1, iterations)
+    if iterations_to_run:
+        moved = spread_before > 0.0
+        ratios = growths[moved]
+        if len(ratios):
+            info.smallest_spread = float(ratios.min())
+            info.shrunk_parts = int(np.count_nonzero(ratios < SHRUNK_SPREAD))
     if iterations_to_run == 0 and progress is not None:
         for i in range(iterations):
             progress(i + 1, iterations)

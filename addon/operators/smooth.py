@@ -243,6 +243,12 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                                                "use a smaller time step, and more steps for as much smoothing")
                 if preserve_volume and not info.volume_preserved and info.message:
                     self.implicit_notes.append(info.message)
+                if info.shrunk_parts:
+                    self.implicit_notes.append(
+                        f"{plural(info.shrunk_parts, 'part')} shrank to {100 * info.smallest_spread:.2g} % of "
+                        f"{'its' if info.shrunk_parts == 1 else 'their'} size or less (big implicit steps draw "
+                        "small closed parts together fast): use a smaller Time Step or fewer Steps, or Preserve "
+                        "Volume")
                 return X
 
             return implicit
