@@ -24,7 +24,7 @@ import numpy as np
 from .fans import fan_walk
 from .gather import ConsecutivePlan, GatherPlan, items_by_owner, owner_tables, plan_order
 from .parallel import map_parts, part_slices, sum_parts
-from .topology import MeshTopology, _index_array, check_count, check_vertex_indices, corner_index_by_part
+from .topology import MeshTopology, check_count, check_vertex_indices, corner_index_by_part, triangle_array
 
 __all__ = [
     "AREA_KINDS",
@@ -177,11 +177,7 @@ def _checked_triangles(triangles, n):
     """(3,m) contiguous int64 corners of ``triangles: (m,3)``, whole vertex indices from 0 to
     ``n - 1``; ``ValueError`` otherwise (the kernels' gathers clip an index beyond the last row to
     it, silently: a raw triangle array has not been checked by a :class:`~.topology.MeshTopology`)."""
-    T = _index_array(triangles, "triangles")
-    if T.size == 0:
-        T = T.reshape(0, 3)
-    if T.ndim != 2 or T.shape[1] != 3:
-        raise ValueError(f"triangles must have shape (m,3), not {T.shape}")
+    T = triangle_array(triangles)
     check_vertex_indices(T, n, "a triangle")
     return np.ascontiguousarray(T.T)
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from .parallel import part_slices
 
-__all__ = ["MeshTopology", "check_count", "check_vertex_indices", "corner_index_by_part"]
+__all__ = ["MeshTopology", "check_count", "check_vertex_indices", "corner_index_by_part", "triangle_array"]
 
 
 def check_count(value, name, minimum=0):
@@ -195,6 +195,17 @@ def _index_array(indices, what):
     return a.astype(np.int64, copy=False)
 
 
+def triangle_array(triangles, hint=""):
+    """``triangles`` as an ``(m,3)`` int64 index array (:func:`_index_array`'s checks; an empty
+    one as ``(0,3)``); ``ValueError`` for another shape, its message ended by ``hint``."""
+    T = _index_array(triangles, "triangles")
+    if T.size == 0:
+        T = T.reshape(0, 3)
+    if T.ndim != 2 or T.shape[1] != 3:
+        raise ValueError(f"triangles must have shape (m,3), not {T.shape}{hint}")
+    return T
+
+
 def _own(array, given, flat=True):
     """``array`` (int64, from ``given``) contiguous and not sharing memory with ``given``: the
     topology makes its tables read-only, and a caller editing its own array afterwards must not
@@ -243,11 +254,7 @@ class MeshTopology:
             )
             self.triangles_are_corners = len(self.triangles) * 3 == len(self.corner_verts)
         else:
-            self.triangles = _own(_index_array(triangles, "triangles"), triangles, flat=False)
-            if self.triangles.size == 0:
-                self.triangles = self.triangles.reshape(0, 3)
-            if self.triangles.ndim != 2 or self.triangles.shape[1] != 3:
-                raise ValueError(f"triangles must have shape (m,3), not {self.triangles.shape}")
+            self.triangles = _own(triangle_array(triangles), triangles, flat=False)
             if triangle_face is None:
                 raise ValueError("triangle_face is required with triangles")
             self.triangle_face = _own(_index_array(triangle_face, "triangle faces"), triangle_face)
@@ -273,12 +280,7 @@ class MeshTopology:
     def from_triangles(cls, n_vertices, triangles):
         """Topology of a pure triangle mesh. ``triangles: (m,3) int`` (``ValueError`` otherwise:
         quads go through :meth:`from_polygons`)."""
-        triangles = _index_array(triangles, "triangles")
-        if triangles.size == 0:
-            triangles = triangles.reshape(0, 3)
-        if triangles.ndim != 2 or triangles.shape[1] != 3:
-            raise ValueError(f"triangles must have shape (m,3), not {triangles.shape} "
-                             "(polygons of other sizes: MeshTopology.from_polygons)")
+        triangles = triangle_array(triangles, " (polygons of other sizes: MeshTopology.from_polygons)")
         return cls(n_vertices, triangles.reshape(-1), np.full(len(triangles), 3, dtype=np.int64))
 
     @classmethod
