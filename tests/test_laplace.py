@@ -114,3 +114,79 @@ def test_a_triangle_array_for_a_topology_is_refused_with_how_to_make_one(sphere)
             call()
     with pytest.raises(TypeError, match="not list$"):
         check_finite(V, F.tolist())
+
+
+def _random_triangles(rng, count):
+    """``(V (3·count,3), F (count,3))`` triangles from fat to needle-thin (shares of ``ℓ⁴`` from
+    1 down to 1e-14), far from the origin or near it."""
+    p = rng.standard_normal((count, 3, 3))
+    thinness = 10.0 ** rng.uniform(-7, 1, count)
+    along = rng.uniform(-0.5, 1.5, count)[:, None]
+    p[:, 2] = p[:, 0] + (p[:, 1] - p[:, 0]) * along + thinness[:, None] * rng.standard_normal((count, 3))
+    p += rng.standard_normal((count, 1, 3)) * 10.0 ** rng.uniform(-1, 2, (count, 1, 1))
+    return p.reshape(-1, 3), np.arange(3 * count).reshape(-1, 3)
+
+
+def _exact_squared_double_areas(V, F):
+    """``|e_1 × e_2|²`` in exact rational arithmetic from the float64 edge vectors."""
+    from fractions import Fraction
+
+    e1 = V[F[:, 0]] - V[F[:, 2]]
+    e2 = V[F[:, 1]] - V[F[:, 0]]
+    out = []
+    for a, b in zip(e1, e2):
+        a, b = [Fraction(float(x)) for x in a], [Fraction(float(x)) for x in b]
+        c = (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+        out.append(float(sum(x * x for x in c)))
+    return np.array(out)
+
+
+def test_areas_from_the_corner_dot_products_are_exact_to_rounding():
+    # The kernels take |e1 × e2|² from the dot products (Lagrange's identity) where that is
+    # exact to rounding and from the cross product on thinner triangles: against exact
+    # arithmetic, every area is as close as the cross product's own (which alone was used).
+    from addon.core.laplace import IDENTITY_TRUSTED_SHARE, Workspace, _cross_products, _triangle_geometry_soa
+
+    rng = np.random.default_rng(5)
+    V, F = _random_triangles(rng, 3000)
+    X, T = np.ascontiguousarray(V.T), np.ascontiguousarray(F.T)
+    g = _triangle_geometry_soa(X, T, Workspace(), normals=False)
+    assert g.normal is None
+    exact = _exact_squared_double_areas(V, F)
+    squared = g.raw_double_area**2
+    longest = np.max(g.sq_len, axis=1)
+    share = exact / longest**2
+    assert share.min() < 1e-12 and share.max() > 0.1  # (needles and fat triangles both)
+    trusted = share >= 2 * IDENTITY_TRUSTED_SHARE
+    assert 0.1 < trusted.mean() < 0.9
+    relative = np.abs(squared - exact) / exact
+    assert relative[trusted].max() < 1e-12
+    e = g.edge_vectors
+    cross = _cross_products(e, np.empty((3, len(F))), np.empty(len(F)))
+    cross_relative = np.abs((cross**2).sum(axis=0) - exact) / exact
+    thinner = share < IDENTITY_TRUSTED_SHARE / 2
+    # Below the share, the cross product's own numbers (summed in another order: to rounding).
+    np.testing.assert_allclose(squared[thinner], (cross**2).sum(axis=0)[thinner], rtol=1e-14)
+    assert (relative[thinner] <= cross_relative[thinner] * 1.01 + 1e-15).all()
+    with_normals = _triangle_geometry_soa(X, T, Workspace())
+    np.testing.assert_array_equal(with_normals.raw_double_area, g.raw_double_area)
+    np.testing.assert_array_equal(with_normals.normal.T, cross)
+
+
+def test_a_triangles_area_does_not_depend_on_the_block_it_is_computed_in():
+    # A block of fat triangles takes the dot products' areas wholesale; a block with one needle
+    # decides triangle by triangle: the same bits either way (the kernels' results must not
+    # depend on how the triangles are cut into blocks or threads).
+    from addon.core.laplace import Workspace, _triangle_geometry_soa
+
+    rng = np.random.default_rng(8)
+    V, F = _random_triangles(rng, 2000)
+    X, T = np.ascontiguousarray(V.T), np.ascontiguousarray(F.T)
+    whole = _triangle_geometry_soa(X, T, Workspace(), normals=False)
+    for size in (1, 7, 64, 333):
+        pieces = [_triangle_geometry_soa(X, T[:, s:s + size], Workspace(), normals=False).raw_double_area.copy()
+                  for s in range(0, T.shape[1], size)]
+        np.testing.assert_array_equal(np.concatenate(pieces), whole.raw_double_area)
+        np.testing.assert_array_equal(
+            np.concatenate([_triangle_geometry_soa(X, T[:, s:s + size], Workspace(), normals=False).cot.T
+                            for s in range(0, T.shape[1], size)], axis=1), whole.cot.T)

@@ -156,7 +156,8 @@ class TriangleGeometry:
         cot: (m,3) float64, cotangent of the angle at each corner (0 on degenerate triangles)
         sq_len: (m,3) float64, squared length of the edge opposite each corner
         valid: (m,) bool, False for degenerate triangles
-        normal: (m,3) float64, unnormalised normal ``(p1-p0) × (p2-p0)``
+        normal: (m,3) float64, unnormalised normal ``(p1-p0) × (p2-p0)`` (None in the kernels'
+            blocks that do not sum normals)
         dot: (m,3) float64, dot product of the two edge vectors at each corner
         edge_vectors: (3,3,m) float64, ``edge_vectors[k, c]`` is coordinate ``c`` of ``e_k``, the
             edge opposite corner ``k`` (``e_0 = p2 - p1``, ``e_1 = p0 - p2``, ``e_2 = p1 - p0``)
@@ -209,7 +210,7 @@ def geometry_of(X, topology, workspace=None):
     return _triangle_geometry_soa(X, topology.corners_by_triangle_corner, workspace or Workspace())
 
 
-def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bound=None):
+def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bound=None, normals=True):
     """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners.
 
     ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out and
@@ -219,6 +220,8 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
     triangles whose height over their longest edge is at most that times their largest corner
     coordinate (the rounding of their own corners; else ``thin`` is None). They stay ``valid``.
     ``thin_bound``: a length no triangle's such height exceeds (``thin_rounding · max|X|``).
+    ``normals=False`` (every kernel but the normal sums) leaves ``normal`` out (None): the areas
+    come from the corner dot products (:func:`_squared_double_areas`) either way.
     """
     m = T.shape[1]
     p = work.get("corner_coordinate", (3, m))
@@ -239,22 +242,17 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
         sq = work.get("sq_len", (3, m))
         for k in range(3):
             _dot3(e[k], e[k], sq[k], tmp)
-    normal = work.get("normal", (3, m))
-    e1, e2 = e[1], e[2]  # normal = (p1 - p0) × (p2 - p0) = e2 × (-e1) = e1 × e2
-    for c in range(3):
-        a, b = (c + 1) % 3, (c + 2) % 3
-        np.multiply(e1[a], e2[b], out=normal[c])
-        np.multiply(e1[b], e2[a], out=tmp)
-        normal[c] -= tmp
-    raw_double_area = _dot3(normal, normal, work.get("raw_double_area", (m,)), tmp)  # (squared so far)
     if lengths:
-        threshold = np.maximum(sq[0], sq[1], out=tmp)
+        threshold = np.maximum(sq[0], sq[1], out=work.get("longest", (m,)))
         np.maximum(threshold, sq[2], out=threshold)
     else:  # max_k (dot_{k+1} + dot_{k+2}) = Σ dot - min dot
         threshold = np.minimum(dot[0], dot[1], out=p[1])
         np.minimum(threshold, dot[2], out=threshold)
         np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
-        threshold = np.add(tmp, dot[2], out=tmp)
+        threshold = np.add(tmp, dot[2], out=work.get("longest", (m,)))
+    raw_double_area = work.get("raw_double_area", (m,))  # (squared so far)
+    _squared_double_areas(dot, threshold, e, raw_double_area, tmp)
+    normal = _cross_products(e, work.get("normal", (3, m)), tmp) if normals else None
     thin = None
     # height = |e1 × e2| / longest: thin where |e1 × e2|² ≤ h² · longest². Two reductions say
     # whether any triangle of the block can be, by the bound (almost never: then no mask is
@@ -285,13 +283,63 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
     g.cot = cot.T
     g.sq_len = None if sq is None else sq.T
     g.valid = valid
-    g.normal = normal.T
+    g.normal = None if normal is None else normal.T
     g.dot = dot.T
     g.edge_vectors = e
     g.raw_double_area = raw_double_area
     g.all_valid = all_valid
     g.thin = thin
     return g
+
+
+def _cross_products(e, out, tmp):
+    """``e_1 × e_2 = (p1 - p0) × (p2 - p0)`` (3,m) of the edge vectors ``e: (3,3,m)``."""
+    e1, e2 = e[1], e[2]  # (p1 - p0) × (p2 - p0) = e2 × (-e1) = e1 × e2
+    for c in range(3):
+        a, b = (c + 1) % 3, (c + 2) % 3
+        np.multiply(e1[a], e2[b], out=out[c])
+        np.multiply(e1[b], e2[a], out=tmp)
+        out[c] -= tmp
+    return out
+
+
+#: ``|e_1 × e_2|²`` from the corner dot products is trusted where it is at least this share of
+#: the longest edge's fourth power (no angle below about 1.8°); below, the cross product.
+IDENTITY_TRUSTED_SHARE = 1e-3
+
+
+def _squared_double_areas(dot, longest, e, out, tmp):
+    """``|e_1 × e_2|²`` (m,) into ``out``, from the corner dot products ``dot: (3,m)`` where
+    that is exact to rounding, else from the cross product of the edge vectors ``e: (3,3,m)``.
+
+    With ``d_k = -e_{k+1}·e_{k+2}`` and ``|e_k|² = d_{k+1} + d_{k+2}``, Lagrange's identity
+    ``|a × b|² = |a|²|b|² - (a·b)²`` gives ``d_0 d_1 + d_1 d_2 + d_2 d_0``: 5 array passes
+    instead of the cross product's 14. It cancels on thin triangles (relative error about
+    ``6e-17 / s``, measured on random triangles, where ``s = |e_1 × e_2|² / ℓ⁴``, ``ℓ`` the
+    longest edge, ``longest = ℓ²``), so it is used only where ``s`` ≥
+    :data:`IDENTITY_TRUSTED_SHARE` (at most 6e-14, the cross product's own 3e-15 there);
+    thinner triangles (degenerate and thin ones among them) get the cross product.
+    """
+    np.multiply(dot[0], dot[1], out=out)
+    np.multiply(dot[1], dot[2], out=tmp)
+    out += tmp
+    np.multiply(dot[2], dot[0], out=tmp)
+    out += tmp
+    if not len(out):
+        return out
+    largest = float(longest.max())
+    # The same rounding as the per-triangle test below, so that a triangle gets the same bits
+    # whichever block it is in. (Products of floats, not **: inf instead of an OverflowError.)
+    if out.min() >= largest * largest * IDENTITY_TRUSTED_SHARE:
+        return out  # the usual case: two reductions say every triangle of the block is trusted
+    np.multiply(longest, longest, out=tmp)
+    tmp *= IDENTITY_TRUSTED_SHARE
+    thinner = np.flatnonzero(out < tmp)
+    if len(thinner):
+        scratch = np.empty(len(thinner))
+        cross = _cross_products(e[:, :, thinner], np.empty((3, len(thinner))), scratch)
+        out[thinner] = _dot3(cross, cross, np.empty(len(thinner)), scratch)
+    return out
 
 
 def corner_angles(geometry):
@@ -671,7 +719,8 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
             else:  # straight into the table's rows
                 out = table[:, :, start:stop]
             g = _triangle_geometry_soa(X, T[:, start:stop], block_work, lengths=lengths,
-                                       thin_rounding=thin_rounding, thin_bound=thin_bound)
+                                       thin_rounding=thin_rounding, thin_bound=thin_bound,
+                                       normals="normal" in rows)
             thin = g.thin is not None and bool(g.thin.any())
             if not g.all_valid or thin:
                 bad = np.logical_or(~g.valid, g.thin) if thin else ~g.valid
