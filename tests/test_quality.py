@@ -236,3 +236,50 @@ def test_new_flips_leave_out_folds_undone_not_folds_of_mixed_winding():
     turned = flipped_triangles(V, W, m).nonzero()[0]
     assert len(turned) == 2 and not (~folded_triangles(V, m, turned)).any()
     assert len(new_flips(V, W, m)) == 2
+
+
+def _patch_flipped(V, inside):
+    """``V`` with the vertices ``inside`` (bool) mirrored in x about the patch's centre: the triangles
+    within turn over together (and agree with each other), its rim folds."""
+    W = V.copy()
+    centre = V[inside, 0].mean()
+    W[inside, 0] = 2 * centre - V[inside, 0]
+    return W
+
+
+def test_a_flipped_patch_smoothed_back_is_no_flip_but_a_patch_flipped_over_is():
+    # Enhancement can fold a whole patch; smoothing it back turned every triangle of the patch,
+    # whose inner ones agree with each other before: only the rim looked folded, and the inner
+    # ones were counted as flips (the user guide's walk: a scan smoothed after enhancing).
+    from addon.core.primitives import grid_plane
+    from addon.core.quality import flipped_triangles, folded_triangles, new_flips
+
+    V, F = grid_plane(13, 13)
+    t = MeshTopology.from_triangles(len(V), F)
+    inside = (np.abs(V[:, 0] - 0.5) < 0.3) & (np.abs(V[:, 1] - 0.5) < 0.3)
+    patched = _patch_flipped(V, inside)
+    turned = flipped_triangles(patched, V, t).nonzero()[0]
+    folded = folded_triangles(patched, t, turned)
+    assert len(turned) > 30 and 0 < folded.sum() < len(turned)  # inner ones not folded before
+    assert len(new_flips(patched, V, t)) == 0  # smoothed back: nothing to warn about
+    assert len(new_flips(V, patched, t)) == len(turned)  # flipped over: every one counts
+    # A fold undone far from a patch that flipped over at the same time: each group on its own.
+    def nearest(x, y):
+        return int(np.argmin(np.hypot(V[:, 0] - x, V[:, 1] - y)))
+
+    corner, beside = nearest(1 / 12, 1 / 12), nearest(2 / 12, 1 / 12)
+    folded_corner = V.copy()
+    folded_corner[corner] += 1.6 * (V[beside] - V[corner])
+    assert len(new_flips(folded_corner, V, t)) == 0 and len(new_flips(V, folded_corner, t)) == 2
+    assert len(new_flips(folded_corner, patched, t)) == len(turned)  # the patch counts, the corner not
+
+
+def test_turned_groups_join_through_shared_edges_only():
+    from addon.core.quality import _edge_connected_groups
+
+    T = np.array([[0, 1, 2], [2, 1, 3], [3, 4, 5], [5, 4, 6], [7, 8, 9]]).T  # 0-1 share an edge, 1-2 a vertex
+    group, count = _edge_connected_groups(T)
+    assert count == 3 and group[0] == group[1] and group[1] != group[2] and group[2] == group[3]
+    assert group[4] not in group[:4]
+    group, count = _edge_connected_groups(np.zeros((3, 0), dtype=np.int64))
+    assert count == 0 and group.shape == (0,)

@@ -37,6 +37,7 @@ from .topology import MeshTopology
 __all__ = [
     "RobustTopology",
     "connected_parts",
+    "component_labels",
     "fans_per_vertex",
     "bowtie_vertices",
     "fixed_vertex_mask",
@@ -63,15 +64,16 @@ def connected_parts(topology):
 
     def build():
         edges = topology.edges
-        label = _components(topology.n_vertices, edges[:, 0], edges[:, 1])
+        label = component_labels(topology.n_vertices, edges[:, 0], edges[:, 1])
         roots, part = np.unique(label, return_inverse=True)
         return part.reshape(-1).astype(np.int64, copy=False), len(roots)
 
     return _cached(topology, "parts", build)
 
 
-def _components(n_items, u, w):
-    """Connected-component label (smallest member) of each item; links ``u[k] -- w[k]``."""
+def component_labels(n_items, u, w):
+    """(n_items,) int64 connected-component label (its smallest member) of each item ``0 …
+    n_items-1``, linked by ``u[k] -- w[k]`` (int arrays of one length)."""
     label = np.arange(n_items, dtype=np.int64)
     while len(u):
         lu, lw = label[u], label[w]
@@ -127,7 +129,7 @@ def _general_fans(topology, wanted):
         w = np.concatenate((at_tail, at_head))
         keep = wanted[cv[u]]
         u, w = rank[u[keep]], rank[w[keep]]
-        label = _components(c, u, w)
+        label = component_labels(c, u, w)
         roots = cv[by_vertex[label == np.arange(c)]]
         return np.bincount(roots, minlength=topology.n_vertices).astype(np.int64)
 

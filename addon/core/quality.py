@@ -6,6 +6,7 @@ import numpy as np
 
 from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, _triangle_geometry_soa,
                       check_finite, check_topology)
+from .manifold import component_labels
 from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "folded_triangles",
@@ -74,13 +75,41 @@ def folded_triangles(V, topology, candidates):
 
 def new_flips(V_before, V_after, topology):
     """(k,) int64 ascending: the triangles flipped from ``V_before`` to ``V_after`` (finite
-    ``(n,3) float64`` states, as :func:`flipped_triangles_of_results`) but for the folds undone:
-    those :func:`folded_triangles` finds folded before and not after (smoothing a scan turns its
-    folds back into line: no flip to warn about). What the operators count and report."""
+    ``(n,3) float64`` states, as :func:`flipped_triangles_of_results`) but for the folds undone.
+    What the operators count and report.
+
+    A fold undone is a group of turned triangles (joined through shared edges) of which some
+    were folded before (:func:`folded_triangles`) and none is after: smoothing a scan turns its
+    folds back into line, and smoothing an enhanced mesh turns a whole flipped patch back, whose
+    inner triangles agree with each other before (only its rim looks folded). A group that
+    turned with no fold before (a patch flipped over), or is folded after, counts whole.
+    """
     turned = np.flatnonzero(flipped_triangles_of_results(V_before, V_after, topology))
-    undone = folded_triangles(V_before, topology, turned)
-    undone[undone] = ~folded_triangles(V_after, topology, turned[undone])
-    return turned[~undone]
+    if not len(turned):
+        return turned
+    folded_before = folded_triangles(V_before, topology, turned)
+    if not folded_before.any():
+        return turned
+    group, count = _edge_connected_groups(topology.corners_by_triangle_corner[:, turned])
+    undone = np.zeros(count, dtype=bool)
+    undone[group[folded_before]] = True
+    undone[group[folded_triangles(V_after, topology, turned)]] = False
+    return turned[~undone[group]]
+
+
+def _edge_connected_groups(T):
+    """``(group (k,) int64, count)``: the triangles of ``T: (3,k)`` joined through shared edges
+    (either orientation), groups numbered ``0 … count-1``."""
+    k = T.shape[1]
+    a, b = T, T[[1, 2, 0]]
+    low, high = np.minimum(a, b).reshape(-1), np.maximum(a, b).reshape(-1)
+    owner = np.tile(np.arange(k), 3)
+    order = np.lexsort((high, low))
+    low, high, owner = low[order], high[order], owner[order]
+    same = (low[1:] == low[:-1]) & (high[1:] == high[:-1])
+    label = component_labels(k, owner[:-1][same], owner[1:][same])
+    roots, group = np.unique(label, return_inverse=True)
+    return group.reshape(-1).astype(np.int64, copy=False), len(roots)
 
 
 def _check_rows(topology, *states):

@@ -11,7 +11,7 @@ from ..core.clamped import smooth_clamped
 from ..core.implicit_smoothing import smooth_implicit
 from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
 from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
-                          invert_vertex_group_property, iterations_property, pass_band_property,
+                          invert_vertex_group_property, item_description, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
                      reusing_memory, typed)
@@ -96,9 +96,9 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     those whose result differs from them. In Edit Mode with Mesh Symmetry X the selected
     vertices' mirror partners follow (:func:`~..blender.mesh_io.mirrored`).
 
-    Returns the number of triangles flipped (turned by more than 90°), except those that were
-    folded over before and are not after (:func:`~..core.quality.folded_triangles`: a fold the
-    result undid), or None when refused (0 without ``count_flips``: a caller that counted its own).
+    Returns the number of triangles flipped (turned by more than 90°), except folds the result
+    undid (:func:`~..core.quality.new_flips`: groups of turned triangles folded over before and
+    not after), or None when refused (0 without ``count_flips``: a caller that counted its own).
     """
     limit = float(np.finfo(np.float32).max) / 2
     for data, after in zip(targets, results):
@@ -119,9 +119,10 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         if not count_flips:
             continue
         # Not folds the result undid (folded before, not after): smoothing a scan turns its folds
-        # back into line. Folded before and after (a triangle wound against its neighbours, a
-        # sharp ridge): counted, as a new fold there cannot be told apart. (Both states finite:
-        # the positions as read were checked, the result just now.)
+        # back into line, and an enhanced mesh's flipped patches. Folded before and after (a
+        # triangle wound against its neighbours, a sharp ridge): counted, as a new fold there
+        # cannot be told apart. (Both states finite: the positions as read were checked, the
+        # result just now.)
         flipped += len(new_flips(before, after, data.topology))
     return flipped
 
@@ -212,6 +213,12 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     pass_band: pass_band_property()
     time_step: time_step_property()
     preserve_volume: preserve_volume_property()
+
+    @classmethod
+    def description(cls, context, properties):
+        # One tooltip per button (Uniform, Laplace-Beltrami, Taubin, Implicit) instead of the class's.
+        what = item_description(SMOOTH_METHOD_ITEMS, properties.method)
+        return f"{what} (Edit Mode: the selected vertices)" if what else cls.__doc__
 
     def draw(self, context):
         layout = self.layout
