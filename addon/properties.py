@@ -4,15 +4,18 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, StringProperty
 
 AREA_ITEMS = (
-    ("BARYCENTRIC", "Barycentric", "One third of the incident triangle areas (the reference)"),
+    ("BARYCENTRIC", "Barycentric", "One third of the incident triangle areas (the exercise's definition)"),
     ("VORONOI", "Mixed Voronoi", "Mixed Voronoi area (Meyer et al. 2003): more accurate on irregular meshes"),
 )
 METHOD_ITEMS = (
-    ("UNIFORM", "Uniform", "Uniform Laplacian: moves vertices along the surface too and evens out triangles"),
-    ("COTAN", "Laplace-Beltrami", "Cotan-normalised Laplace-Beltrami: moves vertices along the normal only"),
+    ("UNIFORM", "Uniform", "Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x) per iteration: moves "
+                           "vertices along the surface too and evens out triangles"),
+    ("COTAN", "Laplace-Beltrami", "Laplace-Beltrami smoothing, x' = x + Step (cotan-weighted neighbours' average - x), "
+                                  "weights recomputed every iteration: moves vertices along the normal only"),
 )
 SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
-    ("TAUBIN", "Taubin", "Taubin lambda|mu smoothing: alternating shrink and inflate steps, almost no shrinkage"),
+    ("TAUBIN", "Taubin", "Taubin smoothing: a shrinking Step and an inflating step (set by Pass Band) in turn, "
+                         "almost no shrinkage"),
     ("IMPLICIT", "Implicit", "Implicit (backward Euler) Laplace-Beltrami smoothing: large stable steps"),
 )
 TAUBIN_LAPLACIAN_ITEMS = (
@@ -20,9 +23,11 @@ TAUBIN_LAPLACIAN_ITEMS = (
     ("COTAN", "Laplace-Beltrami", "Taubin steps along the cotan-normalised Laplace-Beltrami operator"),
 )
 KIND_ITEMS = (
-    ("UNIFORM_MEAN", "Uniform Laplacian", "Uniform mean curvature H_U = |L_U| / 2 (a length; depends on the triangulation)"),
-    ("MEAN", "Laplace-Beltrami", "Mean curvature H = |L_B| / 2 (1/length; a sphere of radius r has H = 1/r)"),
-    ("GAUSSIAN", "Gaussian", "Gaussian curvature K = (2 pi - angle sum) / area (1/length squared)"),
+    ("UNIFORM_MEAN", "Uniform Laplacian", "Uniform mean curvature H_U = |L_U| / 2, from the uniform Laplacian L_U "
+                                          "(a length; it depends on the triangulation)"),
+    ("MEAN", "Laplace-Beltrami", "Mean curvature H = |L_B| / 2, from the Laplace-Beltrami operator L_B (1/length; a "
+                                 "sphere of radius r has H = 1/r)"),
+    ("GAUSSIAN", "Gaussian", "Gaussian curvature K = (2 pi - angle sum) / area (1/length squared; 1/r² on a sphere)"),
 )
 RANGE_ITEMS = (
     ("PERCENTILE", "Percentile", "Clamp to a robust percentile range of the values (the exercise uses 5 %-95 %)"),
@@ -31,13 +36,19 @@ RANGE_ITEMS = (
 LEGEND_SWATCHES = 7
 
 
+def item_description(items, identifier):
+    """The tooltip of ``identifier`` among an EnumProperty's ``items`` ("" if it is not one)."""
+    return next((description for key, _, description in items if key == identifier), "")
+
+
 def iterations_property(default=10):
     return IntProperty(name="Iterations", description="Number of smoothing iterations",
                        default=default, min=0, soft_max=100, max=100000)
 
 
 def step_property():
-    return FloatProperty(name="Step", description="Step size lambda of each smoothing iteration",
+    return FloatProperty(name="Step", description="Step size (lambda) of each smoothing iteration: the share of "
+                         "the way to the neighbours' average a vertex moves",
                          default=0.5, min=0.0, max=1.0)
 
 
@@ -51,7 +62,8 @@ def alpha_property(name="Alpha"):
 def clamp_weights_property():
     return BoolProperty(name="Clamp Weights", default=False,
                         description="Laplace-Beltrami only: use max(w_ij, 0) for each cotan edge weight. Obtuse and "
-                                    "sliver triangles give negative weights; off (the reference) uses them as they are")
+                                    "sliver triangles give negative weights; off (the exercise's definition) uses "
+                                    "them as they are")
 
 
 def vertex_group_property():
@@ -65,7 +77,8 @@ def invert_vertex_group_property():
 
 def pass_band_property():
     return FloatProperty(name="Pass Band", default=0.1, min=0.001, max=0.99,
-                         description="Taubin pass-band frequency k_PB: mu = 1 / (k_PB - 1/lambda)")
+                         description="Taubin's pass-band frequency: detail coarser than it is kept. It sets the "
+                                     "inflating step mu = 1 / (Pass Band - 1/Step); 0.01-0.1 is usual")
 
 
 def time_step_property():
@@ -144,7 +157,8 @@ class LapisSettings(bpy.types.PropertyGroup):
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
-                         description="Signed mean curvature: positive where convex w.r.t. the outward normal")
+                         description="Signed mean curvature: positive where convex with respect to the outward "
+                                     "normal")
     range_mode: range_mode_property()
     percentile: percentile_property()
     range_min: range_min_property()

@@ -1337,6 +1337,39 @@ def test_the_lapis_menu_in_the_object_and_mesh_menus_lists_every_operator(scene)
         addon.register()
 
 
+def test_each_button_has_its_own_tooltip_naming_what_it_computes(scene):
+    """Blender asks an operator's ``description`` for the tooltip of a button with its properties:
+    three Curvature buttons shared one tooltip, as did the four Smooth buttons."""
+    from types import SimpleNamespace
+
+    def tooltip(idname, **properties):
+        operator_type = getattr(bpy.types, idname)  # the registered class
+        return operator_type.description(bpy.context, SimpleNamespace(**properties))
+
+    curvature = {kind: tooltip("MESH_OT_lapis_curvature", kind=kind) for kind in ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")}
+    # The button says "Uniform Laplacian", the report "uniform mean curvature": the tooltip names both.
+    assert curvature["UNIFORM_MEAN"].startswith("Uniform mean curvature H_U = |L_U| / 2, from the uniform Laplacian")
+    assert curvature["UNIFORM_MEAN"].endswith("Stored per vertex as 'mean_curvature_uniform', shown as the colours "
+                                              "'mean_curvature_uniform_color'")
+    assert "'mean_curvature_color'" in curvature["MEAN"] and "H = 1/r" in curvature["MEAN"]
+    assert "'gaussian_curvature'" in curvature["GAUSSIAN"] and "angle sum" in curvature["GAUSSIAN"]
+    smooth = {method: tooltip("MESH_OT_lapis_smooth", method=method) for method in ("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT")}
+    assert smooth["UNIFORM"].startswith("Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x)")
+    assert "cotan-weighted" in smooth["COTAN"] and "Pass Band" in smooth["TAUBIN"] and "backward Euler" in smooth["IMPLICIT"]
+    enhance = {method: tooltip("MESH_OT_lapis_enhance", method=method) for method in ("UNIFORM", "COTAN")}
+    assert enhance["COTAN"].startswith("Exaggerate detail: x* = x_out + alpha (x_in - x_out)")
+    assert "Laplace-Beltrami smoothing" in enhance["COTAN"] and "uniform smoothing" in enhance["UNIFORM"]
+    for tips in (curvature, smooth, enhance):
+        assert len(set(tips.values())) == len(tips)
+        assert all("Edit Mode: the selected vertices" in tip for tip in tips.values()) == (tips is not curvature)
+    assert tooltip("MESH_OT_lapis_curvature", kind="") == bpy.types.MESH_OT_lapis_curvature.__doc__
+    # No jargon the panel does not explain.
+    for items in ("AREA_ITEMS", "METHOD_ITEMS", "SMOOTH_METHOD_ITEMS", "KIND_ITEMS"):
+        import addon.properties
+        for _, _, description in getattr(addon.properties, items):
+            assert "w.r.t." not in description and "the reference" not in description and "k_PB" not in description
+
+
 @pytest.mark.parametrize("mode", ["SCULPT", "WEIGHT_PAINT"])
 def test_in_sculpt_or_weight_paint_mode_the_tab_says_why_its_buttons_are_gone(scene, mode):
     add_mesh("Sphere", *icosphere(2))

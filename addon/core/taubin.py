@@ -118,7 +118,8 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         raise ValueError(f"method must be one of {METHODS}, not {method!r}")
     iterations = check_count(iterations, "iterations")
     lam = float(lam)
-    if mu is None:
+    from_pass_band = mu is None
+    if from_pass_band:
         mu = taubin_mu(lam, pass_band)
     else:
         mu = float(mu)
@@ -129,7 +130,10 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
 
     finest = taubin_gains(lam, mu)[1]
     if finest > 1.0 + 1e-12:
-        raise ValueError(f"Taubin smoothing with lambda {lam:g} and mu {mu:g} is unstable: the finest detail "
+        # (Step and Pass Band: as the Blender panel names them.)
+        given = (f"step (lambda) {lam:g} and pass band {float(pass_band):g} (mu {mu:g})" if from_pass_band
+                 else f"lambda {lam:g} and mu {mu:g}")
+        raise ValueError(f"Taubin smoothing with {given} is unstable: the finest detail "
                          f"grows {finest:.4g}x every iteration; use a smaller step (or pass band)")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
                 "use a smaller step and pass band")

@@ -11,8 +11,8 @@ from ..blender.mesh_io import (VALUES_POSITIONS, MeshData, note_values_computed,
 from ..core.colormap import color_range, map_colors, sorted_defined, sparkline
 from ..core.curvature import FLOAT32_ROUNDING
 from ..core.manifold import robust_curvature
-from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, percentile_property, range_max_property,
-                          range_min_property, range_mode_property)
+from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, item_description, percentile_property,
+                          range_max_property, range_min_property, range_mode_property)
 from .common import (LapisOperatorMixin, Progress, describe, load_targets, outward, report_wound_inward,
                      report_zero_area, reusing_memory, target_objects, typed, wound_inward_throughout)
 
@@ -315,7 +315,18 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="BARYCENTRIC",
                        description="Vertex area used by Laplace-Beltrami and Gaussian curvature")
     signed: BoolProperty(name="Signed", default=False,
-                         description="Mean curvature only: positive where convex w.r.t. the outward normal")
+                         description="Mean curvature only: positive where convex with respect to the outward normal")
+
+    @classmethod
+    def description(cls, context, properties):
+        # One tooltip per button (Uniform Laplacian, Laplace-Beltrami, Gaussian), naming what it computes
+        # (the report's name) and where it is stored.
+        kind = properties.kind
+        name = ATTRIBUTE_NAMES.get(kind)
+        if name is None:
+            return cls.__doc__
+        return (f"{item_description(KIND_ITEMS, kind)}. Stored per vertex as '{name}', shown as the colours "
+                f"'{name}{COLOR_SUFFIX}'")
 
     def draw(self, context):
         layout = self.layout

@@ -26,6 +26,13 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
     vertex_group: vertex_group_property()
     invert_vertex_group: invert_vertex_group_property()
 
+    @classmethod
+    def description(cls, context, properties):
+        # One tooltip per button (Uniform, Laplace-Beltrami) instead of the class's.
+        label = METHOD_LABEL.get(properties.method)
+        return (f"Exaggerate detail: x* = x_out + alpha (x_in - x_out), x_out the mesh after Iterations of {label} "
+                "smoothing (Edit Mode: the selected vertices)" if label else cls.__doc__)
+
     def draw(self, context):
         layout = self.layout
         layout.use_property_split = True
