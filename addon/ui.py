@@ -30,6 +30,9 @@ def button(layout, idname, settings, text, icon="NONE", **fixed):
     return op
 
 
+#: What the legend's numbers mean where they name shapes (the shape index's fixed range -1 to 1).
+SHAPE_NAMES = {"shape_index": "-1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"}
+
 #: Modes the operators work in (their poll says so in the others).
 MODES = {"OBJECT", "EDIT_MESH"}
 
@@ -105,6 +108,8 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             row = box.row()
             row.label(text=f"{settings.legend_min:.4g}")
             row.label(text=f"{settings.legend_max:.4g}")
+            if settings.legend_attribute in SHAPE_NAMES:  # (its fixed range: the numbers are shapes)
+                box.label(text=SHAPE_NAMES[settings.legend_attribute])
             if settings.legend_histogram:
                 box.label(text=settings.legend_histogram)
             if settings.legend_undefined:

@@ -1337,6 +1337,18 @@ def test_the_lapis_menu_in_the_object_and_mesh_menus_lists_every_operator(scene)
         addon.register()
 
 
+def test_the_shape_index_legend_names_the_shapes(scene):
+    add_mesh("Torus", *torus(24, 12))
+    names = ("label", "-1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap")
+    for call, shown in ((lambda: bpy.ops.mesh.lapis_principal_curvatures(), True),
+                        (lambda: bpy.ops.mesh.lapis_principal_curvatures(display="curvedness"), False),
+                        (lambda: bpy.ops.mesh.lapis_curvature(kind="MEAN"), False)):
+        assert call() == {"FINISHED"}
+        log = []
+        bpy.types.VIEW3D_PT_lapis_curvature.draw(type("FakePanel", (), {"layout": _Recorder(log)})(), bpy.context)
+        assert (names in log) == shown, bpy.context.scene.lapis.legend_attribute
+
+
 def test_each_button_has_its_own_tooltip_naming_what_it_computes(scene):
     """Blender asks an operator's ``description`` for the tooltip of a button with its properties:
     three Curvature buttons shared one tooltip, as did the four Smooth buttons."""
