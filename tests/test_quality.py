@@ -274,6 +274,37 @@ def test_a_flipped_patch_smoothed_back_is_no_flip_but_a_patch_flipped_over_is():
     assert len(new_flips(folded_corner, patched, t)) == len(turned)  # the patch counts, the corner not
 
 
+@pytest.mark.parametrize("degrees", [100, 110, 120, 150])
+def test_a_region_bent_over_beside_a_fold_it_undid_still_counts(degrees):
+    # A review's case: a fold at a hinge undone while half the grid bends over about the hinge
+    # by 100-120°: the turned group held the undone fold and nothing looked folded after (a crease
+    # under about 130° passes the corner test), so the whole bent half was left out of the count.
+    from addon.core.primitives import grid_plane
+    from addon.core.quality import creased_triangles, new_flips
+
+    V, F = grid_plane(13, 13)
+    t = MeshTopology.from_triangles(len(V), F)
+
+    def nearest(x, y):
+        return int(np.argmin(np.hypot(V[:, 0] - x, V[:, 1] - y)))
+
+    hinge, beside = nearest(0.5, 0.5), nearest(5 / 12, 0.5)
+    before = V.copy()
+    before[hinge] += 1.6 * (V[beside] - V[hinge])
+    angle = np.radians(degrees)
+    after = V.copy()
+    right = V[:, 0] > 0.5 + 1e-9
+    d = V[right, 0] - 0.5
+    after[right, 0] = 0.5 + d * np.cos(angle)
+    after[right, 2] = d * np.sin(angle)
+    bent = len(new_flips(V, after, t))
+    assert bent > 100
+    assert len(new_flips(before, after, t)) >= bent - 4  # (at most the fold's own triangles left out)
+    every = np.arange(len(F))
+    assert creased_triangles(after, t, every).sum() == 2 * 12  # the two triangles at each hinge edge
+    assert not creased_triangles(V, t, every).any()
+
+
 def test_turned_groups_join_through_shared_edges_only():
     from addon.core.quality import _edge_connected_groups
 

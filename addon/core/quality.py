@@ -10,7 +10,7 @@ from .manifold import component_labels
 from .parallel import map_parts, part_slices
 
 __all__ = ["flipped_triangles", "flipped_triangles_of_results", "count_flipped_triangles", "folded_triangles",
-           "new_flips", "FlipReference"]
+           "creased_triangles", "new_flips", "FlipReference"]
 
 
 def flipped_triangles(V_before, V_after, topology):
@@ -57,9 +57,7 @@ def folded_triangles(V, topology, candidates):
     if not len(candidates):
         return np.zeros(0, dtype=bool)
     n = topology.n_vertices
-    mark = np.zeros(n, dtype=bool)
-    mark[T[:, candidates].reshape(-1)] = True
-    near = np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])  # (ascending; the candidates among them)
+    near = _triangles_at_the_corners_of(T, candidates, n)
     T_near = np.ascontiguousarray(T[:, near])
     normals = _triangle_normals(V, T_near)  # (3,k')
     corners = T_near.reshape(-1)
@@ -73,16 +71,54 @@ def folded_triangles(V, topology, candidates):
     return against >= 2
 
 
+def _triangles_at_the_corners_of(T, candidates, n):
+    """(k',) int64 ascending: the triangles of ``T: (3,m)`` that share a vertex with one of
+    ``candidates`` (the candidates among them): a mask pass over the corners, then the few."""
+    mark = np.zeros(n, dtype=bool)
+    mark[T[:, candidates].reshape(-1)] = True
+    return np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])
+
+
+def creased_triangles(V, topology, candidates):
+    """(k,) bool: which of the triangles ``candidates`` ((k,) int) have an edge across which a
+    neighbouring triangle's normal points against their own at ``V: (n,3) float64`` (finite,
+    checked by the caller): a dihedral angle above 90°, a fold edge. Triangles of zero area
+    have no normal to compare and are not creased; on an edge of three or more triangles, the
+    triangles are compared in pairs along their order in the mesh."""
+    T = topology.corners_by_triangle_corner
+    candidates = np.asarray(candidates, dtype=np.int64)
+    if not len(candidates):
+        return np.zeros(0, dtype=bool)
+    n = topology.n_vertices
+    near = _triangles_at_the_corners_of(T, candidates, n)
+    T_near = np.ascontiguousarray(T[:, near])
+    normals = _triangle_normals(V, T_near)  # (3,k')
+    a, b = T_near, T_near[[1, 2, 0]]
+    low, high = np.minimum(a, b).reshape(-1), np.maximum(a, b).reshape(-1)
+    owner = np.tile(np.arange(len(near)), 3)
+    order = np.lexsort((owner, high, low))
+    low, high, owner = low[order], high[order], owner[order]
+    shared = np.flatnonzero((low[1:] == low[:-1]) & (high[1:] == high[:-1]))
+    first, second = owner[shared], owner[shared + 1]
+    against = np.einsum("ij,ij->j", normals[:, first], normals[:, second]) < 0.0
+    creased = np.zeros(len(near), dtype=bool)
+    creased[first[against]] = True
+    creased[second[against]] = True
+    return creased[np.searchsorted(near, candidates)]
+
+
 def new_flips(V_before, V_after, topology):
     """(k,) int64 ascending: the triangles flipped from ``V_before`` to ``V_after`` (finite
     ``(n,3) float64`` states, as :func:`flipped_triangles_of_results`) but for the folds undone.
     What the operators count and report.
 
     A fold undone is a group of turned triangles (joined through shared edges) of which some
-    were folded before (:func:`folded_triangles`) and none is after: smoothing a scan turns its
+    were folded before (:func:`folded_triangles`) and none is after, nor has a fold edge after
+    (:func:`creased_triangles`, on its inner edges and its rim): smoothing a scan turns its
     folds back into line, and smoothing an enhanced mesh turns a whole flipped patch back, whose
     inner triangles agree with each other before (only its rim looks folded). A group that
-    turned with no fold before (a patch flipped over), or is folded after, counts whole.
+    turned with no fold before (a patch flipped over), or is folded or creased after (a region
+    bent over beside the fold it undid), counts whole.
     """
     turned = np.flatnonzero(flipped_triangles_of_results(V_before, V_after, topology))
     if not len(turned):
@@ -94,6 +130,9 @@ def new_flips(V_before, V_after, topology):
     undone = np.zeros(count, dtype=bool)
     undone[group[folded_before]] = True
     undone[group[folded_triangles(V_after, topology, turned)]] = False
+    maybe = np.flatnonzero(undone[group])  # (the turned triangles of groups still undone)
+    if len(maybe):
+        undone[group[maybe[creased_triangles(V_after, topology, turned[maybe])]]] = False
     return turned[~undone[group]]
 
 
