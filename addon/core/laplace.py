@@ -213,9 +213,9 @@ def geometry_of(X, topology, workspace=None):
 def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bound=None, normals=True):
     """:func:`triangle_geometry` from ``X: (3,n)`` positions and ``T: (3,m)`` corners.
 
-    ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out and
-    takes the degeneracy threshold's longest edge from the corner dot products instead
-    (``|e_k|² = dot_{k+1} + dot_{k+2}`` since the edges add up to zero): 11 fewer array passes.
+    ``lengths=False`` (the smoothers, which need no edge lengths) leaves ``sq_len`` out: 15 fewer
+    array passes. The degeneracy threshold's longest edge comes from the corner dot products
+    either way (``|e_k|² = dot_{k+1} + dot_{k+2}`` since the edges add up to zero).
     ``thin_rounding`` (relative, e.g. ``4 · 2^-24``): also mark, as ``thin`` (m,) bool, the
     triangles whose height over their longest edge is at most that times their largest corner
     coordinate (the rounding of their own corners; else ``thin`` is None). They stay ``valid``.
@@ -242,14 +242,13 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
         sq = work.get("sq_len", (3, m))
         for k in range(3):
             _dot3(e[k], e[k], sq[k], tmp)
-    if lengths:
-        threshold = np.maximum(sq[0], sq[1], out=work.get("longest", (m,)))
-        np.maximum(threshold, sq[2], out=threshold)
-    else:  # max_k (dot_{k+1} + dot_{k+2}) = Σ dot - min dot
-        threshold = np.minimum(dot[0], dot[1], out=p[1])
-        np.minimum(threshold, dot[2], out=threshold)
-        np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
-        threshold = np.add(tmp, dot[2], out=work.get("longest", (m,)))
+    # The longest edge², max_k (dot_{k+1} + dot_{k+2}) = Σ dot - min dot, from the dot products
+    # with or without ``sq``: the same bits on every path, so a triangle's area (whose formula
+    # it chooses) and validity do not depend on which kernel computed them.
+    threshold = np.minimum(dot[0], dot[1], out=p[1])
+    np.minimum(threshold, dot[2], out=threshold)
+    np.subtract(np.add(dot[0], dot[1], out=tmp), threshold, out=tmp)
+    threshold = np.add(tmp, dot[2], out=work.get("longest", (m,)))
     raw_double_area = work.get("raw_double_area", (m,))  # (squared so far)
     _squared_double_areas(dot, threshold, e, raw_double_area, tmp)
     normal = _cross_products(e, work.get("normal", (3, m)), tmp) if normals else None
@@ -304,7 +303,8 @@ def _cross_products(e, out, tmp):
 
 
 #: ``|e_1 × e_2|²`` from the corner dot products is trusted where it is at least this share of
-#: the longest edge's fourth power (no angle below about 1.8°); below, the cross product.
+#: the longest edge's fourth power (a needle under about 1.8° or a cap whose two small angles are
+#: under about 3.6° falls below it, and gets the cross product).
 IDENTITY_TRUSTED_SHARE = 1e-3
 
 
@@ -315,10 +315,10 @@ def _squared_double_areas(dot, longest, e, out, tmp):
     With ``d_k = -e_{k+1}·e_{k+2}`` and ``|e_k|² = d_{k+1} + d_{k+2}``, Lagrange's identity
     ``|a × b|² = |a|²|b|² - (a·b)²`` gives ``d_0 d_1 + d_1 d_2 + d_2 d_0``: 5 array passes
     instead of the cross product's 14. It cancels on thin triangles (relative error about
-    ``6e-17 / s``, measured on random triangles, where ``s = |e_1 × e_2|² / ℓ⁴``, ``ℓ`` the
-    longest edge, ``longest = ℓ²``), so it is used only where ``s`` ≥
-    :data:`IDENTITY_TRUSTED_SHARE` (at most 6e-14, the cross product's own 3e-15 there);
-    thinner triangles (degenerate and thin ones among them) get the cross product.
+    ``6e-17 / s`` on random triangles, up to about ``2.2e-16 / s`` at worst, where ``s = |e_1 ×
+    e_2|² / ℓ⁴``, ``ℓ`` the longest edge, ``longest = ℓ²``), so it is used only where ``s`` ≥
+    :data:`IDENTITY_TRUSTED_SHARE` (there at most about 2e-13; 1e-13 is the worst found), and
+    flatter triangles (the degenerate ones among them) get the cross product.
     """
     np.multiply(dot[0], dot[1], out=out)
     np.multiply(dot[1], dot[2], out=tmp)
