@@ -208,8 +208,22 @@ def test_a_step_that_would_grow_the_finest_detail_is_refused(noisy_sphere, lam, 
         X = smooth_taubin(V, t, iterations=50, lam=lam, pass_band=0.1)
         assert np.ptp(X, axis=0).max() < 1.01 * np.ptp(V, axis=0).max()
     else:
-        with pytest.raises(ValueError, match="unstable: the finest detail grows .*use a smaller step"):
+        with pytest.raises(ValueError, match=r"unstable: the finest detail grows .*; use a step of at most 0\.69$"):
             smooth_taubin(V, t, iterations=50, lam=lam, pass_band=0.1)
+
+
+def test_the_largest_stable_step_is_where_the_finest_detail_stops_growing():
+    # The refusal says which step would do: a smaller pass band barely helps (the limit is 1/√2).
+    from addon.core.taubin import largest_stable_step, taubin_gains, taubin_mu
+
+    for pass_band in (0.001, 0.01, 0.1, 0.5, 0.99):
+        lam = largest_stable_step(pass_band)
+        assert 0.5 < lam < 1 / np.sqrt(2)
+        assert taubin_gains(lam, taubin_mu(lam, pass_band))[1] <= 1.0
+        assert taubin_gains(lam + 1e-9, taubin_mu(lam + 1e-9, pass_band))[1] > 1.0
+    assert largest_stable_step(0.001) == pytest.approx(1 / np.sqrt(2), abs=1e-3)
+    with pytest.raises(ValueError, match="pass band"):
+        largest_stable_step(0.0)
 
 
 @pytest.mark.parametrize("method", ["UNIFORM", "COTAN"])

@@ -56,6 +56,23 @@ def taubin_mu(lam=0.5, pass_band=0.1):
     return 1.0 / (pass_band - 1.0 / lam)
 
 
+def largest_stable_step(pass_band=0.1):
+    """The largest λ whose Taubin pair with ``μ = taubin_mu(λ, pass_band)`` is stable (the finest
+    detail's factor ``|f(2)|`` of :func:`taubin_gains` at most 1), to 1e-12. Every λ ≤ ½ is; above
+    ½, ``|f(2)| = (2λ - 1)(1 - 2μ)`` grows with λ, towards ``4λ² - 1`` as the pass band goes to 0:
+    so never above ``1/√2``, whatever the pass band (0.70 at the default 0.1)."""
+    taubin_mu(0.5, pass_band)  # (ValueError for a pass band no step can take)
+    pass_band = float(pass_band)
+    low, high = 0.5, min(1.0 / pass_band, 1.0 / np.sqrt(2.0))
+    while high - low > 1e-12:
+        middle = 0.5 * (low + high)
+        if taubin_gains(middle, taubin_mu(middle, pass_band))[1] <= 1.0:
+            low = middle
+        else:
+            high = middle
+    return low
+
+
 def taubin_gains(lam, mu):
     """``(pass_band_peak, finest)``: the largest factor ``f(k) = (1 − λk)(1 − μk)`` one iteration
     applies to a frequency ``k`` in ``[0, 2]`` (at ``k* = (λ + μ) / 2λμ``, Taubin's slight boost
@@ -130,11 +147,15 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
 
     finest = taubin_gains(lam, mu)[1]
     if finest > 1.0 + 1e-12:
-        # (Step and Pass Band: as the Blender panel names them.)
-        given = (f"step (lambda) {lam:g} and pass band {float(pass_band):g} (mu {mu:g})" if from_pass_band
-                 else f"lambda {lam:g} and mu {mu:g}")
+        # (Step and Pass Band: as the Blender panel names them.) A smaller pass band barely helps:
+        # the step decides (above 1/√2 none is stable).
+        if from_pass_band:
+            given = f"step (lambda) {lam:g} and pass band {float(pass_band):g} (mu {mu:g})"
+            advice = f"use a step of at most {np.floor(largest_stable_step(pass_band) * 100) / 100:g}"
+        else:
+            given, advice = f"lambda {lam:g} and mu {mu:g}", "use a smaller lambda or a mu closer to -lambda"
         raise ValueError(f"Taubin smoothing with {given} is unstable: the finest detail "
-                         f"grows {finest:.4g}x every iteration; use a smaller step (or pass band)")
+                         f"grows {finest:.4g}x every iteration; {advice}")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
                 "use a smaller step and pass band")
     if method == "UNIFORM":
