@@ -11,7 +11,7 @@ METHOD_ITEMS = (
     ("UNIFORM", "Uniform", "Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x) per iteration: moves "
                            "vertices along the surface too and evens out triangles"),
     ("COTAN", "Laplace-Beltrami", "Laplace-Beltrami smoothing, x' = x + Step (cotan-weighted neighbours' average - x), "
-                                  "weights recomputed every iteration: moves vertices along the normal only"),
+                                  "weights recomputed every iteration: moves vertices mostly along the normal"),
 )
 SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
     ("TAUBIN", "Taubin", "Taubin smoothing: a shrinking Step and an inflating step (set by Pass Band) in turn, "

@@ -695,24 +695,28 @@ def _enhance_pair(key, filename, mesh, view, steps, title, captions, shading="sm
     shade(ob, shading)
     topo = topology_of(ob)
     snaps = [Snapshot(ob, "input", wire=wire)]
-    params, flips, folds = [], [], [len(fold_edges(snaps[0].V, topo))]
-    from addon.core.quality import count_flipped_triangles
+    params, flips, reported, folds = [], [], [], [len(fold_edges(snaps[0].V, topo))]
+    from addon.core.quality import count_flipped_triangles, new_flips
 
     for name, props, keep in steps:
         prev = positions(ob)
         params.append(op(name, **props))
         cur = positions(ob)
         flips.append(count_flipped_triangles(prev, cur, topo))
+        reported.append(len(new_flips(prev, cur, topo)))
         folds.append(len(fold_edges(cur, topo)))
         if keep:
             snaps.append(Snapshot(ob, name, wire=wire))
     paths = render_snapshots(ob, snaps, view, key)
     compose(paths, captions, filename, title=title)
-    MEASURE[key] = {"flipped_triangles_per_step": flips, "fold_edges_after_each_step": folds,
-                    "vertices": len(snaps[0].V)}
+    MEASURE[key] = {"flipped_triangles_per_step": flips, "reported_flips_per_step": reported,
+                    "fold_edges_after_each_step": folds, "vertices": len(snaps[0].V)}
+    # (Turned back into line is no flip: a repair step turns many triangles, and unfolds them.)
+    turned = (f"Triangles flipped by each step (normal turned > 90°): {flips}" if reported == flips else
+              f"Triangles turned over by each step (normal turned > 90°): {flips}, of which the operator "
+              f"reports as flipped (the rest were folds it turned back into line): {reported}")
     record(key, filename, title, params, (extra_text + " " if extra_text else "") +
-           f"Triangles flipped by each step (normal turned > 90°): {flips}; "
-           f"fold edges (dihedral > 90°) input then after each step: {folds}.")
+           f"{turned}; fold edges (dihedral > 90°) input then after each step: {folds}.")
 
 
 @figure("fig6")

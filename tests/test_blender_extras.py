@@ -1364,6 +1364,8 @@ def test_each_button_has_its_own_tooltip_naming_what_it_computes(scene):
     assert curvature["UNIFORM_MEAN"].endswith("Stored per vertex as 'mean_curvature_uniform', shown as the colours "
                                               "'mean_curvature_uniform_color'")
     assert "'mean_curvature_color'" in curvature["MEAN"] and "H = 1/r" in curvature["MEAN"]
+    assert "Signed" not in curvature["MEAN"]
+    assert "with Signed, positive where convex" in tooltip("MESH_OT_lapis_curvature", kind="MEAN", signed=True)
     assert "'gaussian_curvature'" in curvature["GAUSSIAN"] and "angle sum" in curvature["GAUSSIAN"]
     smooth = {method: tooltip("MESH_OT_lapis_smooth", method=method) for method in ("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT")}
     assert smooth["UNIFORM"].startswith("Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x)")

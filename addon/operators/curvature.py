@@ -325,8 +325,10 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         name = ATTRIBUTE_NAMES.get(kind)
         if name is None:
             return cls.__doc__
-        return (f"{item_description(KIND_ITEMS, kind)}. Stored per vertex as '{name}', shown as the colours "
-                f"'{name}{COLOR_SUFFIX}'")
+        signed = ("; with Signed, positive where convex and negative where concave"
+                  if kind == "MEAN" and getattr(properties, "signed", False) else "")
+        return (f"{item_description(KIND_ITEMS, kind)}{signed}. Stored per vertex as '{name}', shown as the "
+                f"colours '{name}{COLOR_SUFFIX}'")
 
     def draw(self, context):
         layout = self.layout
