@@ -190,3 +190,29 @@ def test_a_triangles_area_does_not_depend_on_the_block_it_is_computed_in():
         np.testing.assert_array_equal(
             np.concatenate([_triangle_geometry_soa(X, T[:, s:s + size], Workspace(), normals=False).cot.T
                             for s in range(0, T.shape[1], size)], axis=1), whole.cot.T)
+
+
+def test_a_triangles_area_is_the_same_on_every_kernel_path():
+    # The identity-or-cross-product choice compares with the longest edge²: taken from the squared
+    # lengths (Voronoi areas, triangle_geometry) it rounded otherwise than from the dot products
+    # (barycentric sums, the smoothers), so triangles at the limit got other bits on each path.
+    from addon.core.laplace import IDENTITY_TRUSTED_SHARE, Workspace, _triangle_geometry_soa
+
+    rng = np.random.default_rng(3)
+    count = 200_000  # (about 1 in 10,000 lands where the two roundings disagree)
+    # Caps (base 1, the longest edge; height h, apex near 180°): s = (2A)² / ℓ⁴ = h², straddling
+    # the limit by 1e-12.
+    s = IDENTITY_TRUSTED_SHARE * (1 + 1e-12 * rng.uniform(-1, 1, count))
+    p = np.zeros((count, 3, 3))
+    p[:, 1, 0] = 1.0
+    p[:, 2, 0] = 0.5
+    p[:, 2, 1] = np.sqrt(s)
+    q, _ = np.linalg.qr(rng.standard_normal((count, 3, 3)))
+    p = np.einsum("tij,tkj->tki", q, p) + rng.standard_normal((count, 1, 3))
+    V, F = p.reshape(-1, 3), np.arange(3 * count).reshape(-1, 3)
+    X, T = np.ascontiguousarray(V.T), np.ascontiguousarray(F.T)
+    with_lengths = _triangle_geometry_soa(X, T, Workspace(), lengths=True)
+    without = _triangle_geometry_soa(X, T, Workspace(), lengths=False, normals=False)
+    np.testing.assert_array_equal(with_lengths.raw_double_area, without.raw_double_area)
+    np.testing.assert_array_equal(with_lengths.cot, without.cot)
+    np.testing.assert_array_equal(with_lengths.valid, without.valid)
