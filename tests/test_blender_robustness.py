@@ -550,12 +550,50 @@ def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mod
     _run_all_finite(obj, op, props)
 
 
+def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
+    # The warning sends the user to Select > Sharp Edges with Sharpness 90°: it must select the
+    # fold edges (faces more than 90° apart), the creases quality.creased_triangles counts.
+    import bmesh
+    import math
+    from addon.core.primitives import grid_plane
+    from addon.core.quality import creased_triangles
+    from addon.core.topology import MeshTopology
+
+    V, F = grid_plane(13, 13)
+    V = np.asarray(V, dtype=np.float64)
+    hinge = int(np.argmin(np.hypot(V[:, 0] - 0.5, V[:, 1] - 0.5)))
+    beside = int(np.argmin(np.hypot(V[:, 0] - 5 / 12, V[:, 1] - 0.5)))
+    V[hinge] += 1.6 * (V[beside] - V[hinge])  # pushed past its neighbour: a fold
+    obj = add_mesh("Folded", V, F)
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        bpy.ops.mesh.select_mode(type="EDGE")
+        bpy.ops.mesh.select_all(action="DESELECT")
+        assert bpy.ops.mesh.edges_select_sharp(sharpness=math.radians(90)) == {"FINISHED"}
+        bm = bmesh.from_edit_mesh(obj.data)
+        selected = {frozenset(v.index for v in e.verts) for e in bm.edges if e.select}
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    t = MeshTopology.from_triangles(len(V), F)
+    creased = np.flatnonzero(creased_triangles(V.astype(np.float32).astype(np.float64), t, np.arange(len(F))))
+    assert len(selected) == 4 and len(creased) > 0
+
+    def edges_of(f):
+        return {frozenset((int(f[0]), int(f[1]))), frozenset((int(f[1]), int(f[2]))), frozenset((int(f[2]), int(f[0])))}
+
+    # Every selected edge is one of the creased triangles', and every creased triangle has one.
+    assert selected <= set().union(*(edges_of(f) for f in np.asarray(F)[creased]))
+    assert all(edges_of(f) & selected for f in np.asarray(F)[creased])
+
+
 def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd):
     V, F = _bumpy()
     V = V + 0.03 * np.random.default_rng(3).standard_normal(V.shape)
     obj = add_mesh("Huge", V, F)
     _run_all_finite(obj, "lapis_enhance", dict(method="COTAN", alpha=1000.0, iterations=300))
-    assert "triangles flipped" in capfd.readouterr().out
+    out = capfd.readouterr().out
+    assert "triangles flipped: try 2 iterations of uniform smoothing (to see the folds: in Edit Mode, Select > " \
+           "Sharp Edges with Sharpness 90°)" in out
     _run_all_finite(obj, "lapis_smooth", dict(method="UNIFORM", iterations=5000))
     _run_all_finite(obj, "lapis_enhance", dict(method="UNIFORM", alpha=1000.0, iterations=1000, step=1.0))
 

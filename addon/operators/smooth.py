@@ -191,7 +191,9 @@ def flip_advice(flipped, repair_hint=True):
     if not flipped:
         return ""
     hint = ": try 2 iterations of uniform smoothing" if repair_hint else " (thin or folded triangles there)"
-    return f"; {plural(flipped, 'triangle')} flipped" + hint
+    # (Blender's own tool finds them: a fold is an edge whose faces' normals are over 90° apart.)
+    return (f"; {plural(flipped, 'triangle')} flipped" + hint
+            + " (to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°)")
 
 
 class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
