@@ -27,9 +27,21 @@ sys.path.insert(0, REPO_ROOT)
 
 from addon.core.primitives import torus, torus_curvature  # noqa: E402  (plain numpy)
 
-import lapis_batch  # noqa: E402
-from lapis_batch import (EXIT_FAILED, EXIT_USAGE, BatchError, Input, expand_inputs, parse_args,  # noqa: E402
-                         parse_step, resolve_steps)
+import lapis_batch  # noqa: E402  (the entry point; the code is in the package batch beside it)
+import batch.blender_output  # noqa: E402
+import batch.common  # noqa: E402
+import batch.inputs  # noqa: E402
+import batch.jobs  # noqa: E402
+import batch.outputs  # noqa: E402
+import batch.report  # noqa: E402
+import batch.runs  # noqa: E402
+import batch.session  # noqa: E402
+import batch.signals  # noqa: E402
+import batch.steps  # noqa: E402
+from batch.cli import parse_args  # noqa: E402
+from batch.common import EXIT_FAILED, EXIT_USAGE, BatchError  # noqa: E402
+from batch.inputs import Input, expand_inputs  # noqa: E402
+from batch.steps import parse_step, resolve_steps  # noqa: E402
 
 HAVE_BPY = importlib.util.find_spec("bpy") is not None
 needs_bpy = pytest.mark.skipif(not HAVE_BPY, reason="bpy is not installed")
@@ -338,10 +350,10 @@ def test_new_operator_options_are_picked_up_from_the_rna(monkeypatch):
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    operator, bare, spec = lapis_batch.STEPS["smooth"]
-    narrow = dict(spec, method=lapis_batch._enum("UNIFORM"))
+    operator, bare, spec = batch.steps.STEPS["smooth"]
+    narrow = dict(spec, method=batch.steps._enum("UNIFORM"))
     del narrow["step"]
-    monkeypatch.setitem(lapis_batch.STEPS, "smooth", (operator, bare, narrow))
+    monkeypatch.setitem(batch.steps.STEPS, "smooth", (operator, bare, narrow))
     step = parse_step("smooth:cotan,step=0.25,iterations=3")
     assert (step.params, step.deferred) == ({"iterations": 3}, {"method": "cotan", "step": "0.25"})
     resolve_steps([step], bpy)
@@ -576,10 +588,10 @@ def test_steps_match_the_operators():
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    for name, (operator, _, spec) in lapis_batch.STEPS.items():
+    for name, (operator, _, spec) in batch.steps.STEPS.items():
         if operator is None:
             continue
-        props = lapis_batch.operator_properties(bpy, operator)
+        props = batch.steps.operator_properties(bpy, operator)
         assert set(spec) <= set(props), name  # every script parameter is an operator property
         unexposed = sorted(set(props) - set(spec))
         if unexposed:  # new operator options: usable as key=value, but without aliases or --help
@@ -599,12 +611,12 @@ def test_steps_match_the_operators():
                 for outside in (prop.hard_min - 1, prop.hard_max + 1):
                     with pytest.raises(ValueError):
                         convert(str(outside))
-            if prop.type in ("INT", "FLOAT", "BOOLEAN", "ENUM") and key in lapis_batch.STEP_DEFAULTS[name]:
-                assert lapis_batch.STEP_DEFAULTS[name][key] == prop.default, (name, key)
-    assert set(lapis_batch.CURVATURE_ATTRIBUTES.values()) == {
+            if prop.type in ("INT", "FLOAT", "BOOLEAN", "ENUM") and key in batch.steps.STEP_DEFAULTS[name]:
+                assert batch.steps.STEP_DEFAULTS[name][key] == prop.default, (name, key)
+    assert set(batch.common.CURVATURE_ATTRIBUTES.values()) == {
         "mean_curvature_uniform", "mean_curvature", "gaussian_curvature"}
-    display = lapis_batch.operator_properties(bpy, "lapis_principal_curvatures")["display"]
-    assert {item.identifier for item in display.enum_items} == set(lapis_batch.PRINCIPAL_ATTRIBUTES)
+    display = batch.steps.operator_properties(bpy, "lapis_principal_curvatures")["display"]
+    assert {item.identifier for item in display.enum_items} == set(batch.common.PRINCIPAL_ATTRIBUTES)
 
 
 # --------------------------------------------------------------------------- many inputs (no bpy)
@@ -649,7 +661,7 @@ def test_summary_table():
         {"input": "scans/broken.ply", "status": "FAILED", "vertices": None, "seconds": 0.01,
          "outputs": [], "error": "scans/broken.ply: cannot read: PLY Importer: invalid header"},
     ]
-    lines = lapis_batch.summary_table(records, "out").splitlines()
+    lines = batch.report.summary_table(records, "out").splitlines()
     assert lines[0] == "lapis: summary of 2 inputs"
     assert lines[1].split() == ["input", "status", "vertices", "time", "outputs", "/", "error"]
     assert lines[2].split() == ["scans/a.obj", "ok", "34,835", "1.23", "s", "a.ply,", "sub/a.csv"]
@@ -666,9 +678,9 @@ def test_worker_command_under_the_module_and_in_a_blender_binary(monkeypatch):
         app = App()
 
     monkeypatch.setitem(sys.modules, "bpy", FakeBpy())
-    assert lapis_batch.worker_command("/tmp/job") == [sys.executable, SCRIPT, "--lapis-worker", "/tmp/job"]
+    assert batch.jobs.worker_command("/tmp/job") == [sys.executable, SCRIPT, "--lapis-worker", "/tmp/job"]
     App.binary_path = "/opt/blender/blender"
-    assert lapis_batch.worker_command("/tmp/job") == [
+    assert batch.jobs.worker_command("/tmp/job") == [
         "/opt/blender/blender", "--background", "--factory-startup", "--python-exit-code", "1",
         "--python", SCRIPT, "--", "--lapis-worker", "/tmp/job"]
 
@@ -967,10 +979,10 @@ def test_principal_curvatures_shape_index_on_a_torus_and_a_sphere(tmp_path, inpu
     np.testing.assert_allclose(k1, 1 / 0.7, rtol=0.03)  # the tube's curvature
     np.testing.assert_allclose(np.load(out / "torus.curvedness.npy"), np.sqrt((k1**2 + k2**2) / 2), rtol=1e-5)
     table = read_ply(out / "torus.ply")
-    for name in lapis_batch.PRINCIPAL_ATTRIBUTES:
+    for name in batch.common.PRINCIPAL_ATTRIBUTES:
         np.testing.assert_array_equal(table[name], np.load(out / f"torus.{name}.npy"))
     csv = np.genfromtxt(out / "ball.csv", delimiter=",", names=True)
-    assert csv.dtype.names == ("vertex", "x", "y", "z", *lapis_batch.PRINCIPAL_ATTRIBUTES)
+    assert csv.dtype.names == ("vertex", "x", "y", "z", *batch.common.PRINCIPAL_ATTRIBUTES)
     sphere_index = np.load(out / "ball.shape_index.npy")
     assert np.median(sphere_index) > 0.95 and sphere_index.min() >= -1 and sphere_index.max() <= 1  # a cap
 
@@ -1159,7 +1171,7 @@ def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
     scratch.mkdir()
     gone = subprocess.Popen(["true"])
     gone.wait()  # (a pid no process has now)
-    tag = lapis_batch.PROCESS_TAG
+    tag = batch.outputs.PROCESS_TAG
     dead, alive = scratch / f"lapis-batch-{tag}-{gone.pid}-k1ll3d", scratch / f"lapis-batch-{tag}-{os.getpid()}-x"
     others = [alive, scratch / f"lapis-batch-0badc0de-{gone.pid}-x", scratch / "lapis-batch-old5x2"]
     for folder in [dead, *others]:
@@ -1192,13 +1204,13 @@ def test_an_exception_inside_an_operator_is_reported_by_its_last_line():
     traceback = ("Error: Python: Traceback (most recent call last):\n"
                  '  File "/x/operators/smooth.py", line 3, in execute\n    raise ValueError("boom")\n'
                  "ValueError: boom\nLocation: /x/scripts/lapis_batch.py:904\n")
-    assert lapis_batch._blender_message(RuntimeError(traceback)) == "ValueError: boom"
-    assert lapis_batch._blender_message(RuntimeError("Error: 'Ball' has no faces\n")) == "'Ball' has no faces"
+    assert batch.blender_output._blender_message(RuntimeError(traceback)) == "ValueError: boom"
+    assert batch.blender_output._blender_message(RuntimeError("Error: 'Ball' has no faces\n")) == "'Ball' has no faces"
     # Ctrl-C while an operator's Python code ran: Blender hands it on as a RuntimeError.
     interrupted = traceback.replace('raise ValueError("boom")\nValueError: boom', "time.sleep(1)\nKeyboardInterrupt")
     assert "KeyboardInterrupt\nLocation" in interrupted
     with pytest.raises(KeyboardInterrupt):
-        lapis_batch._blender_message(RuntimeError(interrupted))
+        batch.blender_output._blender_message(RuntimeError(interrupted))
 
 
 @needs_bpy
@@ -1364,7 +1376,7 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
                      env={"LAPIS_BATCH_TEST_CRASH": "ball.csv"})
     assert proc.returncode == -signal.SIGKILL
     [ply, csv] = sorted(os.listdir(out), key=lambda name: name.endswith(".csv"))
-    tag = lapis_batch.PROCESS_TAG
+    tag = batch.outputs.PROCESS_TAG
     assert ply.startswith(f".ball.lapis-tmp-{tag}-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
     dead = ply.split("-")[3]
     (out / "sub").mkdir()
@@ -1390,27 +1402,27 @@ def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inp
     proc = run_batch(tmp_path / f"{stem}.obj", "--out", out, "--values", "npy", "-q", "--step", "curvature")
     assert proc.returncode == 0, proc.stderr
     assert listing(out) == sorted(f"{stem}.{name}" for name in ("ply", "positions.npy", "mean_curvature.npy"))
-    name = lapis_batch._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
-    assert len(os.fsencode(name)) <= 255 and lapis_batch._TEMPORARY.fullmatch(name)
+    name = batch.outputs._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
+    assert len(os.fsencode(name)) <= 255 and batch.outputs._TEMPORARY.fullmatch(name)
     assert name.endswith("-12.npy") and name.startswith(".扫描")
 
 
 def test_a_commit_without_hold_leaves_no_signal_blocked(tmp_path):
     # A commit left SIGTERM and SIGINT blocked in the process that made it (here pytest), and
     # every process it started after (the mask is inherited): their signals waited for a commit.
-    outputs = lapis_batch.Outputs()
+    outputs = batch.outputs.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
     outputs.commit(lambda line: None)
     assert not signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGTERM, signal.SIGINT}
-    assert lapis_batch._held is None and lapis_batch._held_since is None
+    assert batch.signals._held is None and batch.signals._held_since is None
 
 
 def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
-    outputs = lapis_batch.Outputs()
+    outputs = batch.outputs.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
     [(_, tmp)] = outputs.staged
     os.remove(tmp)  # (a program that took it for a leftover)
-    with pytest.raises(lapis_batch.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
+    with pytest.raises(batch.common.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
         outputs.commit(lambda line: None)
     outputs.discard()
     assert not (tmp_path / "a.ply").exists()
@@ -1422,13 +1434,14 @@ SHORT_WRITE = textwrap.dedent("""
     import os, sys
     sys.path.insert(0, os.path.dirname(sys.argv[1]))
     import lapis_batch
-    export = lapis_batch.Session._export
+    from batch.session import Session
+    export = Session._export
     def short(self, fmt, tmp, objects, evaluated=False):
         export(self, fmt, tmp, objects, evaluated)
         if fmt == os.environ["SHORT_FORMAT"]:
             by = int(os.environ["SHORT_BY"])
             os.truncate(tmp, -by - 1 if by < 0 else os.path.getsize(tmp) - by)  # (by < 0: keep -by - 1 bytes)
-    lapis_batch.Session._export = short
+    Session._export = short
     sys.exit(lapis_batch.main(sys.argv[2:]))
 """)
 
@@ -1438,8 +1451,8 @@ def test_counting_lines_in_pieces_counts_each_once():
     import io
 
     data = b"a b\n" * (10 << 20)  # 40 MB: three pieces
-    assert lapis_batch._count_in(io.BytesIO(data), [b"\n"], b"") == [10 << 20]
-    assert lapis_batch._count_in(io.BytesIO(data), [b"\na ", b"\n"]) == [10 << 20, 10 << 20]
+    assert batch.outputs._count_in(io.BytesIO(data), [b"\n"], b"") == [10 << 20]
+    assert batch.outputs._count_in(io.BytesIO(data), [b"\na ", b"\n"]) == [10 << 20, 10 << 20]
 
 
 def pyramid_with_a_loose_edge(path):
@@ -1517,14 +1530,14 @@ NONFINITE_WRITERS = {
 def test_nonfinite_vertices_in_each_format(tmp_path, kind):
     path = tmp_path / f"mesh.{kind.split()[0]}"
     NONFINITE_WRITERS[kind](path, *sphere())
-    assert lapis_batch.nonfinite_vertices(str(path)) == 0
+    assert batch.inputs.nonfinite_vertices(str(path)) == 0
     NONFINITE_WRITERS[kind](path, *broken_sphere())
-    assert lapis_batch.nonfinite_vertices(str(path)) == 2  # (STL: each once, not once per triangle)
+    assert batch.inputs.nonfinite_vertices(str(path)) == 2  # (STL: each once, not once per triangle)
 
 
 def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
     V, F = sphere()
-    scan = lambda name: lapis_batch.nonfinite_vertices(str(tmp_path / name))  # noqa: E731
+    scan = lambda name: batch.inputs.nonfinite_vertices(str(tmp_path / name))  # noqa: E731
     lines = ["v 1 2 3", "vn nan 0 1", "vt inf 0", "# inf nan", "o nan_and_infinity", "v NaN 0 0", "v 0 -Infinity 0",
              "v 1e39 0 0", "v 0 0 -1E+400", "v 3.4e38 1e-300 -2.5e3", "v 1 2 3 nan", "f 1 2 3"]
     (tmp_path / "spellings.obj").write_text("\n".join(lines) + "\n")
@@ -1566,7 +1579,7 @@ def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
 def test_nonfinite_vertices_no_false_alarm_on_the_data_files():
     for path in sorted(glob.glob(os.path.join(REPO_ROOT, "data", "*"))):
         if path.endswith((".obj", ".ply", ".stl")):
-            assert lapis_batch.nonfinite_vertices(path) == 0, path
+            assert batch.inputs.nonfinite_vertices(path) == 0, path
 
 
 @needs_bpy
@@ -1650,9 +1663,9 @@ def test_a_failed_input_gives_back_the_names_of_its_outputs(tmp_path, inputs):
 def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
     """--jobs workers share their claims as files: two Claims on one folder are two workers."""
     folder = str(tmp_path / "claims")
-    first, second = lapis_batch.Claims(folder), lapis_batch.Claims(folder)
+    first, second = batch.outputs.Claims(folder), batch.outputs.Claims(folder)
     target = str(tmp_path / "o" / "two.s.A.ply")
-    outputs = lapis_batch.Outputs(first)
+    outputs = batch.outputs.Outputs(first)
     outputs.stage([(target, lambda tmp: open(tmp, "w").close())], "two.obj")
     with pytest.raises(BatchError, match="would also be two.obj's output"):
         second.claim(target, "two.s.A.stl")
@@ -1661,16 +1674,16 @@ def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
     second.claim(target, "two.s.A.stl")
     with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
         first.claim(target, "other.obj")
-    outputs = lapis_batch.Outputs(second)  # a committed input keeps its claims
+    outputs = batch.outputs.Outputs(second)  # a committed input keeps its claims
     outputs.stage([(target + ".csv", lambda tmp: open(tmp, "w").close())], "two.s.A.stl")
     outputs.commit(lambda line: None)
     outputs.discard()
     with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
         first.claim(target + ".csv", "other.obj")
     # A worker that dies holding claims: the parent gives them back with its temporary files.
-    dead = lapis_batch.Claims(folder)
+    dead = batch.outputs.Claims(folder)
     dead.claim(str(tmp_path / "o" / "crash.ply"), "crash.obj")
-    pool = lapis_batch.WorkerPool(parse_args([str(tmp_path / "crash.obj"), "--out", str(tmp_path / "o")]), 2, None)
+    pool = batch.jobs.WorkerPool(parse_args([str(tmp_path / "crash.obj"), "--out", str(tmp_path / "o")]), 2, None)
     pool.job_dir = str(tmp_path)
     pool._clean_after_crash(999999999, Input("crash.obj"))
     first.claim(str(tmp_path / "o" / "crash.ply"), "other.obj")
@@ -1720,14 +1733,14 @@ def test_help_and_a_note_say_an_obj_keeps_6_decimals(capsys, tmp_path, monkeypat
     assert "an OBJ keeps 6 decimals of each coordinate" in help_text
     assert "PLY, .npy and .csv keep the float32 positions exactly" in help_text
     lines = []
-    monkeypatch.setattr(lapis_batch, "run_transaction", lambda plan: 0)
-    monkeypatch.setattr(lapis_batch, "_logger", lambda plan: lines.append)
+    monkeypatch.setattr(batch.runs, "run_transaction", lambda plan: 0)
+    monkeypatch.setattr(batch.runs, "_logger", lambda plan: lines.append)
     (tmp_path / "a.ply").write_text("x")
-    lapis_batch.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "a.obj"), "--step", "smooth"]))
+    batch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "a.obj"), "--step", "smooth"]))
     assert lines == ["lapis: note: OBJ outputs keep 6 decimals per coordinate, the values beside them "
                      "describe the float32 positions (PLY keeps those exactly)"]
     lines.clear()
-    lapis_batch.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
+    batch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
     assert lines == []
 
 
@@ -2121,10 +2134,10 @@ def test_one_end_of_a_range_is_checked_against_the_operators_own_default(monkeyp
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    assert {key: lapis_batch.operator_properties(bpy, "lapis_curvature")[key].default
-            for key in ("range_min", "range_max")} == lapis_batch.RANGE_DEFAULTS
+    assert {key: batch.steps.operator_properties(bpy, "lapis_curvature")[key].default
+            for key in ("range_min", "range_max")} == batch.steps.RANGE_DEFAULTS
     # (as if the operator's default were not the table's: the RNA has the last word)
-    monkeypatch.setitem(lapis_batch.RANGE_DEFAULTS, "range_max", 100.0)
+    monkeypatch.setitem(batch.steps.RANGE_DEFAULTS, "range_max", 100.0)
     step = parse_step("curvature:range_min=5")
     with pytest.raises(BatchError, match=r"curvature: range_min=5 is above range_max=1 \(the default\)") as error:
         resolve_steps([step], bpy)
@@ -2171,7 +2184,7 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
     add-on's progress lines of a step that runs for minutes must not wait for its end."""
     capfd.readouterr()
     seen = ""
-    with lapis_batch._blender_output("scan.ply"):
+    with batch.blender_output._blender_output("scan.ply"):
         # (to the file descriptors, as Blender's C code and the operators' reports write)
         os.write(1, b"Lapis cotan smoothing (iterations): 170 of 200 done, 12.3 s\n")
         os.write(1, b"Warning: 'Scan' has 2 bow-tie vertices\n")
@@ -2188,17 +2201,24 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
 
 
 def fresh_batch_module():
-    """The batch script loaded anew (its module-level state, the warning caps among it, fresh)."""
-    spec = importlib.util.spec_from_file_location("lapis_batch_under_test", SCRIPT)
-    batch = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(batch)
-    return batch
+    """The batch tool's Blender output handling loaded anew, with the modules whose state it reads
+    (report, signals), so that their module-level state is fresh; the suite's own copies stay in
+    sys.modules for the other tests."""
+    ours = {name: module for name, module in sys.modules.items() if name == "batch" or name.startswith("batch.")}
+    for name in ours:
+        del sys.modules[name]
+    try:
+        return importlib.import_module("batch.blender_output")
+    finally:
+        for name in [name for name in sys.modules if name == "batch" or name.startswith("batch.")]:
+            del sys.modules[name]
+        sys.modules.update(ours)
 
 
 def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(capfd):
-    batch = fresh_batch_module()
+    fresh = fresh_batch_module()
     capfd.readouterr()
-    with batch._blender_output("bad.obj"):
+    with fresh._blender_output("bad.obj"):
         for k in range(3):  # (Blender 5's log; one line per dropped face)
             os.write(2, f"00:00.492  io.obj           | WARNING Invalid vertex index {99999 + k} (valid range "
                         "[0, 4)), ignoring face\n".encode())
@@ -2210,7 +2230,7 @@ def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(
         "(and 3 more like it)"]
     assert out.count("ignoring face") == 3 and "Read blend: x" in out  # (the rest: progress)
     with pytest.raises(RuntimeError):
-        with batch._blender_output("bad.obj"):
+        with fresh._blender_output("bad.obj"):
             os.write(1, b"Error: 'B' has no faces\n")
             raise RuntimeError("Error: 'B' has no faces")
     out, err = capfd.readouterr()
@@ -2219,9 +2239,9 @@ def test_blender_log_warnings_are_warnings_and_a_failed_calls_error_is_left_out(
 
 def test_many_warnings_of_one_kind_are_capped_and_control_characters_shown_as_marks(capfd):
     """A binary file named .obj: one warning per "line" of it (11,000), raw bytes (ESC) and all."""
-    batch = fresh_batch_module()
+    fresh = fresh_batch_module()
     capfd.readouterr()
-    with batch._blender_output("scan.obj"):
+    with fresh._blender_output("scan.obj"):
         for k in range(30):
             junk = bytes([0x1B, ord("["), ord("A") + k % 26, 7, ord("a") + k % 26, 0x9B & 0x7F, ord("z")] * (k + 1))
             os.write(2, b"00:00.492  io.obj           | WARNING OBJ element not recognized: '" + junk + b"'\n")

@@ -1,0 +1,262 @@
+"""--jobs: worker processes, one Blender each. The parent's :class:`WorkerPool` sends each an
+input at a time as a JSON line on stdin and reads its ``result-<i>.json`` from the job folder;
+:func:`worker_main` is the worker's side."""
+
+import contextlib
+import glob
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+from . import outputs, report
+from .cli import Plan
+from .common import EXIT_OK
+from .inputs import Input
+from .outputs import PROCESS_TAG, Claims, _process_runs, _temporary_mark
+from .report import _logger, _report_done, _stderr_line
+from .session import _open_session, process_one
+from .signals import _honour_held_signal
+
+WORKER_FLAG = "--lapis-worker"
+#: What a worker runs: the batch script beside this package (its entry point, which puts the
+#: package on sys.path; the package's own files are not scripts).
+ENTRY_SCRIPT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "lapis_batch.py")
+
+
+def worker_command(job_dir, script=None):
+    """The command line of one worker: the batch script again, in a new Blender of the same kind.
+
+    Under the bpy module ``sys.executable`` is the Python that has it; inside a Blender binary
+    ``sys.executable`` is Blender's bundled Python (no bpy there), so the binary itself is run.
+    """
+    script = os.path.abspath(script or ENTRY_SCRIPT)
+    bpy = sys.modules.get("bpy")
+    binary = getattr(getattr(bpy, "app", None), "binary_path", "") if bpy is not None else ""
+    if binary:
+        return [binary, "--background", "--factory-startup", "--python-exit-code", "1",
+                "--python", script, "--", WORKER_FLAG, job_dir]
+    return [sys.executable, script, WORKER_FLAG, job_dir]
+
+
+class WorkerPool:
+    """Up to ``workers`` long-lived worker processes, fed one input at a time over stdin.
+
+    Each worker writes ``result-<i>.json`` in the job folder when input ``i`` is done (its outputs
+    are committed by then); the worker's progress lines go to this process's stdout as they come.
+    A worker that dies fails only the input it was on: its temporary files are removed here
+    (they carry its pid), and a new worker takes the next input.
+    """
+
+    def __init__(self, plan, workers, log):
+        self.plan, self.workers, self.log = plan, workers, log
+        self.lock = threading.Lock()
+        self.pending = []
+        self.records = None
+        self.job_dir = None
+        self.procs = []
+        self.existing = set()  # output folders that existed before the run
+
+    def run(self, todo, records):
+        self.records = records
+        self.pending = list(todo)
+        for i in todo:
+            folder = os.path.abspath(self.plan.folder(self.plan.inputs[i]))
+            while folder not in self.existing and os.path.isdir(folder):
+                self.existing.add(folder)
+                folder = os.path.dirname(folder)
+        remove_dead_job_folders()
+        self.job_dir = tempfile.mkdtemp(prefix=f"{_JOB_PREFIX}{PROCESS_TAG}-{os.getpid()}-")
+        try:
+            with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
+                json.dump(self.plan.to_json(), handle)
+            threads = [threading.Thread(target=self._slot, args=(k,), daemon=True) for k in range(self.workers)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                while thread.is_alive():
+                    thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
+        except BaseException:
+            with self.lock:
+                self.pending.clear()
+                procs = list(self.procs)
+            for proc in procs:  # stop the workers; they discard their staged files (SIGINT/SIGTERM)
+                if proc.poll() is None:
+                    proc.terminate()
+            for proc in procs:
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+            raise
+        finally:  # no worker runs any more
+            self._remove_empty_new_folders(todo)
+            shutil.rmtree(self.job_dir, ignore_errors=True)  # (plan, results, the workers' claims)
+
+    def _next(self):
+        with self.lock:
+            return self.pending.pop(0) if self.pending else None
+
+    def _spawn(self, k, generation):
+        err = open(os.path.join(self.job_dir, f"worker-{k}-{generation}.err"), "w+b")
+        proc = subprocess.Popen(worker_command(self.job_dir), stdin=subprocess.PIPE, stdout=None, stderr=err,
+                                text=True, bufsize=1)
+        proc.lapis_err = err
+        with self.lock:
+            self.procs.append(proc)
+        return proc
+
+    def _slot(self, k):
+        proc, generation = None, 0
+        while True:
+            i = self._next()
+            if i is None:
+                break
+            inp = self.plan.inputs[i]
+            if proc is None:
+                generation += 1
+                proc = self._spawn(k, generation)
+            result = os.path.join(self.job_dir, f"result-{i}.json")
+            start = time.perf_counter()
+            with self.lock:
+                report._in_progress.add(inp.path)
+            try:
+                proc.stdin.write(json.dumps({"index": i, "path": inp.path, "subdir": inp.subdir}) + "\n")
+                proc.stdin.flush()
+            except OSError:
+                pass  # it died already: reported below
+            while not os.path.exists(result) and proc.poll() is None:
+                time.sleep(0.02)
+            if os.path.exists(result):
+                with open(result) as handle:
+                    record = json.load(handle)
+            else:
+                record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [],
+                          "seconds": time.perf_counter() - start, "error": self._crash_message(proc, inp)}
+                self._clean_after_crash(proc.pid, inp)
+                proc.lapis_err.close()
+                proc = None
+            with self.lock:
+                if record["status"] == "ok":
+                    outputs._files_written.extend(record["outputs"])
+                for warning in record.get("warnings", ()):
+                    _stderr_line(warning)
+                self.records[i] = record
+                report._in_progress.discard(inp.path)
+                _report_done(self.log, i, self.records, len(self.records))
+        if proc is not None:
+            try:
+                proc.stdin.close()
+            except OSError:
+                pass
+            proc.wait()
+            proc.lapis_err.close()
+
+    @staticmethod
+    def _crash_message(proc, inp):
+        code = proc.wait()
+        if code < 0:
+            try:
+                how = f"was killed by {signal.Signals(-code).name}"
+            except ValueError:
+                how = f"was killed by signal {-code}"
+        else:
+            how = f"exited with code {code}"
+        proc.lapis_err.seek(0)
+        lines = [line.strip() for line in proc.lapis_err.read().decode("utf-8", "replace").splitlines()
+                 if line.strip()]
+        last = f": {lines[-1]}" if lines else ""
+        return f"{inp.path}: the worker process {how} while processing it{last}"
+
+    def _clean_after_crash(self, pid, inp):
+        """Remove what the dead worker staged for ``inp``. The folders it made are removed at the
+        end of the run if still empty (now, another worker may be about to write into them)."""
+        folder = os.path.abspath(self.plan.folder(inp))
+        for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.{_temporary_mark(pid)}-*")):
+            with contextlib.suppress(OSError):
+                os.remove(tmp)
+        claims = os.path.join(self.job_dir, "claims")  # (none of its files was written)
+        for name in glob.glob(os.path.join(glob.escape(claims), "*")):
+            with contextlib.suppress(OSError):
+                if "." not in os.path.basename(name) and Claims._read_claim(name) == inp.path:
+                    os.remove(name)
+
+    def _remove_empty_new_folders(self, todo):
+        """Once no worker runs: the output folders this run made that stayed empty (failed inputs)."""
+        for i in todo:
+            folder = os.path.abspath(self.plan.folder(self.plan.inputs[i]))
+            while folder not in self.existing and os.path.isdir(folder):
+                try:
+                    os.rmdir(folder)
+                except OSError:
+                    break
+                folder = os.path.dirname(folder)
+
+
+#: A --jobs run's folder for its plan, results and claims: ``lapis-batch-<tag>-<pid>-<random>``
+#: in the temporary folder (TMPDIR), removed at the end of the run.
+_JOB_PREFIX = "lapis-batch-"
+_JOB_FOLDER = re.compile(r"lapis-batch-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[^/]+")
+
+
+def remove_dead_job_folders(root=None):
+    """Remove the job folders (:data:`_JOB_FOLDER`) of --jobs runs that were killed (SIGKILL: no
+    clean-up of their own), as :func:`outputs.remove_dead_temporaries` does their staged files: this host
+    and pid namespace's, whose process is gone and that no process names on its command line (a
+    killed run's workers finish the input they are on). Linux reads /proc for that; elsewhere
+    the pid alone decides. POSIX only."""
+    root = root or tempfile.gettempdir()
+    if os.name != "posix":
+        return
+    try:
+        names = os.listdir(root)
+    except OSError:
+        return
+    dead = [os.path.join(root, name) for name in names if (match := _JOB_FOLDER.fullmatch(name))
+            and match["tag"] == PROCESS_TAG and not _process_runs(int(match["pid"]))]
+    if dead and os.path.isdir("/proc"):
+        for pid in os.listdir("/proc"):
+            if not dead:
+                break
+            if not pid.isdigit():
+                continue
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as handle:
+                    cmdline = handle.read()
+            except OSError:
+                continue
+            dead = [folder for folder in dead if os.fsencode(folder) not in cmdline]
+    for folder in dead:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def worker_main(job_dir):
+    """A worker: read the plan, then process the inputs it is sent on stdin, one JSON line each."""
+    outputs._IN_WORKER = True
+    with open(os.path.join(job_dir, "plan.json")) as handle:
+        plan = Plan.from_json(json.load(handle))
+    log = _logger(plan)
+    session = _open_session(plan, log)
+    claims = Claims(os.path.join(job_dir, "claims"))  # (shared with the other workers)
+    try:
+        for line in sys.stdin:
+            if not line.strip():
+                continue
+            task = json.loads(line)
+            report._warnings, report._line_prefix = [], f"{task['path']}: "
+            record = process_one(session, plan, Input(task["path"], task["subdir"]), log, claims)
+            record["warnings"], report._warnings, report._line_prefix = report._warnings, None, ""
+            path = os.path.join(job_dir, f"result-{task['index']}.json")
+            with open(path + ".tmp", "w") as handle:
+                json.dump(record, handle)
+            os.replace(path + ".tmp", path)
+            _honour_held_signal()  # (one that came while its outputs were renamed: the parent has them now)
+    finally:
+        session.close()
+    return EXIT_OK
