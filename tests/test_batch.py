@@ -685,6 +685,33 @@ def test_worker_command_under_the_module_and_in_a_blender_binary(monkeypatch):
         "--python", SCRIPT, "--", "--lapis-worker", "/tmp/job"]
 
 
+def test_no_module_of_the_batch_package_imports_state_another_rebinds():
+    """A global that its module rebinds (``global``), or another module sets (``report._report = ...``),
+    keeps its import-time value where it is imported by name: run state is read through its module."""
+    import ast
+
+    folder = os.path.join(REPO_ROOT, "scripts", "batch")
+    trees = {name[:-3]: ast.parse(open(os.path.join(folder, name), encoding="utf-8").read())
+             for name in os.listdir(folder) if name.endswith(".py")}
+    rebound = {module: set() for module in trees}
+    for module, tree in trees.items():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Global):
+                rebound[module].update(node.names)
+            elif isinstance(node, ast.Assign):
+                for target in node.targets:
+                    for part in target.elts if isinstance(target, ast.Tuple) else [target]:
+                        if isinstance(part, ast.Attribute) and getattr(part.value, "id", None) in trees:
+                            rebound[part.value.id].add(part.attr)
+    assert {"_signalled", "_held", "_held_since"} <= rebound["signals"]
+    assert {"_report", "_quiet", "_warnings", "_line_prefix"} <= rebound["report"]
+    assert "_IN_WORKER" in rebound["outputs"]
+    by_name = [f"{module} imports {node.module}.{alias.name}" for module, tree in trees.items() for node in tree.body
+               if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module in trees
+               for alias in node.names if alias.name in rebound[node.module]]
+    assert by_name == []
+
+
 # --------------------------------------------------------------------------- error paths
 
 def test_missing_input(tmp_path):
