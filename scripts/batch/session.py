@@ -573,7 +573,8 @@ def _exact_obj_rotation(bpy):
 
     turn = np.array(_OBJ_TO_BLENDER)
     for obj in bpy.context.scene.objects:
-        if obj.type == "MESH" and obj.parent is None and                 np.allclose(np.array(obj.matrix_world, dtype=np.float64), turn, rtol=0.0, atol=1e-6):
+        if obj.type == "MESH" and obj.parent is None and \
+                np.allclose(np.array(obj.matrix_world, dtype=np.float64), turn, rtol=0.0, atol=1e-6):
             obj.data.transform(Matrix(_OBJ_TO_BLENDER))
             obj.matrix_world = Matrix.Identity(4)
     bpy.context.view_layer.update()
