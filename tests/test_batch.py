@@ -28,20 +28,20 @@ sys.path.insert(0, REPO_ROOT)
 from addon.core.primitives import torus, torus_curvature  # noqa: E402  (plain numpy)
 
 import lapis_batch  # noqa: E402  (the entry point; the code is in the package batch beside it)
-import batch.blender_output  # noqa: E402
-import batch.common  # noqa: E402
-import batch.inputs  # noqa: E402
-import batch.jobs  # noqa: E402
-import batch.outputs  # noqa: E402
-import batch.report  # noqa: E402
-import batch.runs  # noqa: E402
-import batch.session  # noqa: E402
-import batch.signals  # noqa: E402
-import batch.steps  # noqa: E402
-from batch.cli import parse_args  # noqa: E402
-from batch.common import EXIT_FAILED, EXIT_USAGE, BatchError  # noqa: E402
-from batch.inputs import Input, expand_inputs  # noqa: E402
-from batch.steps import parse_step, resolve_steps  # noqa: E402
+import lapisbatch.blender_output  # noqa: E402
+import lapisbatch.common  # noqa: E402
+import lapisbatch.inputs  # noqa: E402
+import lapisbatch.jobs  # noqa: E402
+import lapisbatch.outputs  # noqa: E402
+import lapisbatch.report  # noqa: E402
+import lapisbatch.runs  # noqa: E402
+import lapisbatch.session  # noqa: E402
+import lapisbatch.signals  # noqa: E402
+import lapisbatch.steps  # noqa: E402
+from lapisbatch.cli import parse_args  # noqa: E402
+from lapisbatch.common import EXIT_FAILED, EXIT_USAGE, BatchError  # noqa: E402
+from lapisbatch.inputs import Input, expand_inputs  # noqa: E402
+from lapisbatch.steps import parse_step, resolve_steps  # noqa: E402
 
 HAVE_BPY = importlib.util.find_spec("bpy") is not None
 needs_bpy = pytest.mark.skipif(not HAVE_BPY, reason="bpy is not installed")
@@ -350,10 +350,10 @@ def test_new_operator_options_are_picked_up_from_the_rna(monkeypatch):
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    operator, bare, spec = batch.steps.STEPS["smooth"]
-    narrow = dict(spec, method=batch.steps._enum("UNIFORM"))
+    operator, bare, spec = lapisbatch.steps.STEPS["smooth"]
+    narrow = dict(spec, method=lapisbatch.steps._enum("UNIFORM"))
     del narrow["step"]
-    monkeypatch.setitem(batch.steps.STEPS, "smooth", (operator, bare, narrow))
+    monkeypatch.setitem(lapisbatch.steps.STEPS, "smooth", (operator, bare, narrow))
     step = parse_step("smooth:cotan,step=0.25,iterations=3")
     assert (step.params, step.deferred) == ({"iterations": 3}, {"method": "cotan", "step": "0.25"})
     resolve_steps([step], bpy)
@@ -588,10 +588,10 @@ def test_steps_match_the_operators():
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    for name, (operator, _, spec) in batch.steps.STEPS.items():
+    for name, (operator, _, spec) in lapisbatch.steps.STEPS.items():
         if operator is None:
             continue
-        props = batch.steps.operator_properties(bpy, operator)
+        props = lapisbatch.steps.operator_properties(bpy, operator)
         assert set(spec) <= set(props), name  # every script parameter is an operator property
         unexposed = sorted(set(props) - set(spec))
         if unexposed:  # new operator options: usable as key=value, but without aliases or --help
@@ -611,12 +611,12 @@ def test_steps_match_the_operators():
                 for outside in (prop.hard_min - 1, prop.hard_max + 1):
                     with pytest.raises(ValueError):
                         convert(str(outside))
-            if prop.type in ("INT", "FLOAT", "BOOLEAN", "ENUM") and key in batch.steps.STEP_DEFAULTS[name]:
-                assert batch.steps.STEP_DEFAULTS[name][key] == prop.default, (name, key)
-    assert set(batch.common.CURVATURE_ATTRIBUTES.values()) == {
+            if prop.type in ("INT", "FLOAT", "BOOLEAN", "ENUM") and key in lapisbatch.steps.STEP_DEFAULTS[name]:
+                assert lapisbatch.steps.STEP_DEFAULTS[name][key] == prop.default, (name, key)
+    assert set(lapisbatch.common.CURVATURE_ATTRIBUTES.values()) == {
         "mean_curvature_uniform", "mean_curvature", "gaussian_curvature"}
-    display = batch.steps.operator_properties(bpy, "lapis_principal_curvatures")["display"]
-    assert {item.identifier for item in display.enum_items} == set(batch.common.PRINCIPAL_ATTRIBUTES)
+    display = lapisbatch.steps.operator_properties(bpy, "lapis_principal_curvatures")["display"]
+    assert {item.identifier for item in display.enum_items} == set(lapisbatch.common.PRINCIPAL_ATTRIBUTES)
 
 
 # --------------------------------------------------------------------------- many inputs (no bpy)
@@ -661,7 +661,7 @@ def test_summary_table():
         {"input": "scans/broken.ply", "status": "FAILED", "vertices": None, "seconds": 0.01,
          "outputs": [], "error": "scans/broken.ply: cannot read: PLY Importer: invalid header"},
     ]
-    lines = batch.report.summary_table(records, "out").splitlines()
+    lines = lapisbatch.report.summary_table(records, "out").splitlines()
     assert lines[0] == "lapis: summary of 2 inputs"
     assert lines[1].split() == ["input", "status", "vertices", "time", "outputs", "/", "error"]
     assert lines[2].split() == ["scans/a.obj", "ok", "34,835", "1.23", "s", "a.ply,", "sub/a.csv"]
@@ -678,9 +678,9 @@ def test_worker_command_under_the_module_and_in_a_blender_binary(monkeypatch):
         app = App()
 
     monkeypatch.setitem(sys.modules, "bpy", FakeBpy())
-    assert batch.jobs.worker_command("/tmp/job") == [sys.executable, SCRIPT, "--lapis-worker", "/tmp/job"]
+    assert lapisbatch.jobs.worker_command("/tmp/job") == [sys.executable, SCRIPT, "--lapis-worker", "/tmp/job"]
     App.binary_path = "/opt/blender/blender"
-    assert batch.jobs.worker_command("/tmp/job") == [
+    assert lapisbatch.jobs.worker_command("/tmp/job") == [
         "/opt/blender/blender", "--background", "--factory-startup", "--python-exit-code", "1",
         "--python", SCRIPT, "--", "--lapis-worker", "/tmp/job"]
 
@@ -690,7 +690,7 @@ def test_no_module_of_the_batch_package_imports_state_another_rebinds():
     keeps its import-time value where it is imported by name: run state is read through its module."""
     import ast
 
-    folder = os.path.join(REPO_ROOT, "scripts", "batch")
+    folder = os.path.join(REPO_ROOT, "scripts", "lapisbatch")
     trees = {name[:-3]: ast.parse(open(os.path.join(folder, name), encoding="utf-8").read())
              for name in os.listdir(folder) if name.endswith(".py")}
     rebound = {module: set() for module in trees}
@@ -1006,10 +1006,10 @@ def test_principal_curvatures_shape_index_on_a_torus_and_a_sphere(tmp_path, inpu
     np.testing.assert_allclose(k1, 1 / 0.7, rtol=0.03)  # the tube's curvature
     np.testing.assert_allclose(np.load(out / "torus.curvedness.npy"), np.sqrt((k1**2 + k2**2) / 2), rtol=1e-5)
     table = read_ply(out / "torus.ply")
-    for name in batch.common.PRINCIPAL_ATTRIBUTES:
+    for name in lapisbatch.common.PRINCIPAL_ATTRIBUTES:
         np.testing.assert_array_equal(table[name], np.load(out / f"torus.{name}.npy"))
     csv = np.genfromtxt(out / "ball.csv", delimiter=",", names=True)
-    assert csv.dtype.names == ("vertex", "x", "y", "z", *batch.common.PRINCIPAL_ATTRIBUTES)
+    assert csv.dtype.names == ("vertex", "x", "y", "z", *lapisbatch.common.PRINCIPAL_ATTRIBUTES)
     sphere_index = np.load(out / "ball.shape_index.npy")
     assert np.median(sphere_index) > 0.95 and sphere_index.min() >= -1 and sphere_index.max() <= 1  # a cap
 
@@ -1198,7 +1198,7 @@ def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
     scratch.mkdir()
     gone = subprocess.Popen(["true"])
     gone.wait()  # (a pid no process has now)
-    tag = batch.outputs.PROCESS_TAG
+    tag = lapisbatch.outputs.PROCESS_TAG
     dead, alive = scratch / f"lapis-batch-{tag}-{gone.pid}-k1ll3d", scratch / f"lapis-batch-{tag}-{os.getpid()}-x"
     others = [alive, scratch / f"lapis-batch-0badc0de-{gone.pid}-x", scratch / "lapis-batch-old5x2"]
     for folder in [dead, *others]:
@@ -1231,13 +1231,13 @@ def test_an_exception_inside_an_operator_is_reported_by_its_last_line():
     traceback = ("Error: Python: Traceback (most recent call last):\n"
                  '  File "/x/operators/smooth.py", line 3, in execute\n    raise ValueError("boom")\n'
                  "ValueError: boom\nLocation: /x/scripts/lapis_batch.py:904\n")
-    assert batch.blender_output._blender_message(RuntimeError(traceback)) == "ValueError: boom"
-    assert batch.blender_output._blender_message(RuntimeError("Error: 'Ball' has no faces\n")) == "'Ball' has no faces"
+    assert lapisbatch.blender_output._blender_message(RuntimeError(traceback)) == "ValueError: boom"
+    assert lapisbatch.blender_output._blender_message(RuntimeError("Error: 'Ball' has no faces\n")) == "'Ball' has no faces"
     # Ctrl-C while an operator's Python code ran: Blender hands it on as a RuntimeError.
     interrupted = traceback.replace('raise ValueError("boom")\nValueError: boom', "time.sleep(1)\nKeyboardInterrupt")
     assert "KeyboardInterrupt\nLocation" in interrupted
     with pytest.raises(KeyboardInterrupt):
-        batch.blender_output._blender_message(RuntimeError(interrupted))
+        lapisbatch.blender_output._blender_message(RuntimeError(interrupted))
 
 
 @needs_bpy
@@ -1403,7 +1403,7 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
                      env={"LAPIS_BATCH_TEST_CRASH": "ball.csv"})
     assert proc.returncode == -signal.SIGKILL
     [ply, csv] = sorted(os.listdir(out), key=lambda name: name.endswith(".csv"))
-    tag = batch.outputs.PROCESS_TAG
+    tag = lapisbatch.outputs.PROCESS_TAG
     assert ply.startswith(f".ball.lapis-tmp-{tag}-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
     dead = ply.split("-")[3]
     (out / "sub").mkdir()
@@ -1429,27 +1429,27 @@ def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inp
     proc = run_batch(tmp_path / f"{stem}.obj", "--out", out, "--values", "npy", "-q", "--step", "curvature")
     assert proc.returncode == 0, proc.stderr
     assert listing(out) == sorted(f"{stem}.{name}" for name in ("ply", "positions.npy", "mean_curvature.npy"))
-    name = batch.outputs._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
-    assert len(os.fsencode(name)) <= 255 and batch.outputs._TEMPORARY.fullmatch(name)
+    name = lapisbatch.outputs._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
+    assert len(os.fsencode(name)) <= 255 and lapisbatch.outputs._TEMPORARY.fullmatch(name)
     assert name.endswith("-12.npy") and name.startswith(".扫描")
 
 
 def test_a_commit_without_hold_leaves_no_signal_blocked(tmp_path):
     # A commit left SIGTERM and SIGINT blocked in the process that made it (here pytest), and
     # every process it started after (the mask is inherited): their signals waited for a commit.
-    outputs = batch.outputs.Outputs()
+    outputs = lapisbatch.outputs.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
     outputs.commit(lambda line: None)
     assert not signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGTERM, signal.SIGINT}
-    assert batch.signals._held is None and batch.signals._held_since is None
+    assert lapisbatch.signals._held is None and lapisbatch.signals._held_since is None
 
 
 def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
-    outputs = batch.outputs.Outputs()
+    outputs = lapisbatch.outputs.Outputs()
     outputs.stage([(str(tmp_path / "a.ply"), lambda tmp: open(tmp, "w").close())], "a.obj")
     [(_, tmp)] = outputs.staged
     os.remove(tmp)  # (a program that took it for a leftover)
-    with pytest.raises(batch.common.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
+    with pytest.raises(lapisbatch.common.BatchError, match=r"cannot write .*a\.ply: its temporary file .* was removed"):
         outputs.commit(lambda line: None)
     outputs.discard()
     assert not (tmp_path / "a.ply").exists()
@@ -1461,7 +1461,7 @@ SHORT_WRITE = textwrap.dedent("""
     import os, sys
     sys.path.insert(0, os.path.dirname(sys.argv[1]))
     import lapis_batch
-    from batch.session import Session
+    from lapisbatch.session import Session
     export = Session._export
     def short(self, fmt, tmp, objects, evaluated=False):
         export(self, fmt, tmp, objects, evaluated)
@@ -1478,8 +1478,8 @@ def test_counting_lines_in_pieces_counts_each_once():
     import io
 
     data = b"a b\n" * (10 << 20)  # 40 MB: three pieces
-    assert batch.outputs._count_in(io.BytesIO(data), [b"\n"], b"") == [10 << 20]
-    assert batch.outputs._count_in(io.BytesIO(data), [b"\na ", b"\n"]) == [10 << 20, 10 << 20]
+    assert lapisbatch.outputs._count_in(io.BytesIO(data), [b"\n"], b"") == [10 << 20]
+    assert lapisbatch.outputs._count_in(io.BytesIO(data), [b"\na ", b"\n"]) == [10 << 20, 10 << 20]
 
 
 def pyramid_with_a_loose_edge(path):
@@ -1557,14 +1557,14 @@ NONFINITE_WRITERS = {
 def test_nonfinite_vertices_in_each_format(tmp_path, kind):
     path = tmp_path / f"mesh.{kind.split()[0]}"
     NONFINITE_WRITERS[kind](path, *sphere())
-    assert batch.inputs.nonfinite_vertices(str(path)) == 0
+    assert lapisbatch.inputs.nonfinite_vertices(str(path)) == 0
     NONFINITE_WRITERS[kind](path, *broken_sphere())
-    assert batch.inputs.nonfinite_vertices(str(path)) == 2  # (STL: each once, not once per triangle)
+    assert lapisbatch.inputs.nonfinite_vertices(str(path)) == 2  # (STL: each once, not once per triangle)
 
 
 def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
     V, F = sphere()
-    scan = lambda name: batch.inputs.nonfinite_vertices(str(tmp_path / name))  # noqa: E731
+    scan = lambda name: lapisbatch.inputs.nonfinite_vertices(str(tmp_path / name))  # noqa: E731
     lines = ["v 1 2 3", "vn nan 0 1", "vt inf 0", "# inf nan", "o nan_and_infinity", "v NaN 0 0", "v 0 -Infinity 0",
              "v 1e39 0 0", "v 0 0 -1E+400", "v 3.4e38 1e-300 -2.5e3", "v 1 2 3 nan", "f 1 2 3"]
     (tmp_path / "spellings.obj").write_text("\n".join(lines) + "\n")
@@ -1606,7 +1606,7 @@ def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
 def test_nonfinite_vertices_no_false_alarm_on_the_data_files():
     for path in sorted(glob.glob(os.path.join(REPO_ROOT, "data", "*"))):
         if path.endswith((".obj", ".ply", ".stl")):
-            assert batch.inputs.nonfinite_vertices(path) == 0, path
+            assert lapisbatch.inputs.nonfinite_vertices(path) == 0, path
 
 
 @needs_bpy
@@ -1690,9 +1690,9 @@ def test_a_failed_input_gives_back_the_names_of_its_outputs(tmp_path, inputs):
 def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
     """--jobs workers share their claims as files: two Claims on one folder are two workers."""
     folder = str(tmp_path / "claims")
-    first, second = batch.outputs.Claims(folder), batch.outputs.Claims(folder)
+    first, second = lapisbatch.outputs.Claims(folder), lapisbatch.outputs.Claims(folder)
     target = str(tmp_path / "o" / "two.s.A.ply")
-    outputs = batch.outputs.Outputs(first)
+    outputs = lapisbatch.outputs.Outputs(first)
     outputs.stage([(target, lambda tmp: open(tmp, "w").close())], "two.obj")
     with pytest.raises(BatchError, match="would also be two.obj's output"):
         second.claim(target, "two.s.A.stl")
@@ -1701,16 +1701,16 @@ def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
     second.claim(target, "two.s.A.stl")
     with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
         first.claim(target, "other.obj")
-    outputs = batch.outputs.Outputs(second)  # a committed input keeps its claims
+    outputs = lapisbatch.outputs.Outputs(second)  # a committed input keeps its claims
     outputs.stage([(target + ".csv", lambda tmp: open(tmp, "w").close())], "two.s.A.stl")
     outputs.commit(lambda line: None)
     outputs.discard()
     with pytest.raises(BatchError, match="would also be two.s.A.stl's output"):
         first.claim(target + ".csv", "other.obj")
     # A worker that dies holding claims: the parent gives them back with its temporary files.
-    dead = batch.outputs.Claims(folder)
+    dead = lapisbatch.outputs.Claims(folder)
     dead.claim(str(tmp_path / "o" / "crash.ply"), "crash.obj")
-    pool = batch.jobs.WorkerPool(parse_args([str(tmp_path / "crash.obj"), "--out", str(tmp_path / "o")]), 2, None)
+    pool = lapisbatch.jobs.WorkerPool(parse_args([str(tmp_path / "crash.obj"), "--out", str(tmp_path / "o")]), 2, None)
     pool.job_dir = str(tmp_path)
     pool._clean_after_crash(999999999, Input("crash.obj"))
     first.claim(str(tmp_path / "o" / "crash.ply"), "other.obj")
@@ -1760,14 +1760,14 @@ def test_help_and_a_note_say_an_obj_keeps_6_decimals(capsys, tmp_path, monkeypat
     assert "an OBJ keeps 6 decimals of each coordinate" in help_text
     assert "PLY, .npy and .csv keep the float32 positions exactly" in help_text
     lines = []
-    monkeypatch.setattr(batch.runs, "run_transaction", lambda plan: 0)
-    monkeypatch.setattr(batch.runs, "_logger", lambda plan: lines.append)
+    monkeypatch.setattr(lapisbatch.runs, "run_transaction", lambda plan: 0)
+    monkeypatch.setattr(lapisbatch.runs, "_logger", lambda plan: lines.append)
     (tmp_path / "a.ply").write_text("x")
-    batch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "a.obj"), "--step", "smooth"]))
+    lapisbatch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "a.obj"), "--step", "smooth"]))
     assert lines == ["lapis: note: OBJ outputs keep 6 decimals per coordinate, the values beside them "
                      "describe the float32 positions (PLY keeps those exactly)"]
     lines.clear()
-    batch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
+    lapisbatch.runs.run(parse_args([str(tmp_path / "a.ply"), "--out", str(tmp_path / "b.ply"), "--step", "smooth"]))
     assert lines == []
 
 
@@ -2161,10 +2161,10 @@ def test_one_end_of_a_range_is_checked_against_the_operators_own_default(monkeyp
     from _lapis import ensure_lapis
 
     ensure_lapis()
-    assert {key: batch.steps.operator_properties(bpy, "lapis_curvature")[key].default
-            for key in ("range_min", "range_max")} == batch.steps.RANGE_DEFAULTS
+    assert {key: lapisbatch.steps.operator_properties(bpy, "lapis_curvature")[key].default
+            for key in ("range_min", "range_max")} == lapisbatch.steps.RANGE_DEFAULTS
     # (as if the operator's default were not the table's: the RNA has the last word)
-    monkeypatch.setitem(batch.steps.RANGE_DEFAULTS, "range_max", 100.0)
+    monkeypatch.setitem(lapisbatch.steps.RANGE_DEFAULTS, "range_max", 100.0)
     step = parse_step("curvature:range_min=5")
     with pytest.raises(BatchError, match=r"curvature: range_min=5 is above range_max=1 \(the default\)") as error:
         resolve_steps([step], bpy)
@@ -2211,7 +2211,7 @@ def test_progress_of_a_long_call_is_passed_on_while_it_runs_and_the_rest_at_its_
     add-on's progress lines of a step that runs for minutes must not wait for its end."""
     capfd.readouterr()
     seen = ""
-    with batch.blender_output._blender_output("scan.ply"):
+    with lapisbatch.blender_output._blender_output("scan.ply"):
         # (to the file descriptors, as Blender's C code and the operators' reports write)
         os.write(1, b"Lapis cotan smoothing (iterations): 170 of 200 done, 12.3 s\n")
         os.write(1, b"Warning: 'Scan' has 2 bow-tie vertices\n")
@@ -2231,13 +2231,13 @@ def fresh_batch_module():
     """The batch tool's Blender output handling loaded anew, with the modules whose state it reads
     (report, signals), so that their module-level state is fresh; the suite's own copies stay in
     sys.modules for the other tests."""
-    ours = {name: module for name, module in sys.modules.items() if name == "batch" or name.startswith("batch.")}
+    ours = {name: module for name, module in sys.modules.items() if name == "lapisbatch" or name.startswith("lapisbatch.")}
     for name in ours:
         del sys.modules[name]
     try:
-        return importlib.import_module("batch.blender_output")
+        return importlib.import_module("lapisbatch.blender_output")
     finally:
-        for name in [name for name in sys.modules if name == "batch" or name.startswith("batch.")]:
+        for name in [name for name in sys.modules if name == "lapisbatch" or name.startswith("lapisbatch.")]:
             del sys.modules[name]
         sys.modules.update(ours)
 
