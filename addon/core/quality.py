@@ -52,14 +52,11 @@ def folded_triangles(V, topology, candidates):
     :func:`count_flipped_triangles` counts every turned one). Sums only the triangles at the
     candidates' corners (a mask pass over the corners, then the few).
     """
-    T = topology.corners_by_triangle_corner
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
-    n = topology.n_vertices
-    near = _triangles_at_the_corners_of(T, candidates, n)
-    T_near = np.ascontiguousarray(T[:, near])
-    normals = _triangle_normals(V, T_near)  # (3,k')
+    T, n = topology.corners_by_triangle_corner, topology.n_vertices
+    near, T_near, normals = _around(V, T, candidates, n)
     corners = T_near.reshape(-1)
     summed = [np.bincount(corners, weights=np.tile(normals[c], 3), minlength=n) for c in range(3)]
     own = normals[:, np.searchsorted(near, candidates)]  # (3,k)
@@ -71,12 +68,27 @@ def folded_triangles(V, topology, candidates):
     return against >= 2
 
 
-def _triangles_at_the_corners_of(T, candidates, n):
-    """(k',) int64 ascending: the triangles of ``T: (3,m)`` that share a vertex with one of
-    ``candidates`` (the candidates among them): a mask pass over the corners, then the few."""
+def _around(V, T, candidates, n):
+    """``(near (k',) int64, T_near (3,k'), normals (3,k'))``: the triangles of ``T: (3,m)`` that
+    share a vertex with one of ``candidates`` (ascending; the candidates among them), their
+    corners and their unnormalised normals at ``V``: a mask pass over the corners, then the few."""
     mark = np.zeros(n, dtype=bool)
     mark[T[:, candidates].reshape(-1)] = True
-    return np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])
+    near = np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])
+    T_near = np.ascontiguousarray(T[:, near])
+    return near, T_near, _triangle_normals(V, T_near)
+
+
+def _edge_neighbours(T):
+    """``(first, second)`` (e,) int64: pairs of the triangles of ``T: (3,k)`` (their columns) that
+    share an edge, either orientation; an edge of three or more triangles gives the pairs next to
+    each other in column order."""
+    low, high = np.minimum(T, T[[1, 2, 0]]).reshape(-1), np.maximum(T, T[[1, 2, 0]]).reshape(-1)
+    owner = np.tile(np.arange(T.shape[1]), 3)
+    order = np.lexsort((owner, high, low))
+    low, high, owner = low[order], high[order], owner[order]
+    shared = np.flatnonzero((low[1:] == low[:-1]) & (high[1:] == high[:-1]))
+    return owner[shared], owner[shared + 1]
 
 
 def creased_triangles(V, topology, candidates):
@@ -85,21 +97,11 @@ def creased_triangles(V, topology, candidates):
     checked by the caller): a dihedral angle above 90°, a fold edge. Triangles of zero area
     have no normal to compare and are not creased; on an edge of three or more triangles, the
     triangles are compared in pairs along their order in the mesh."""
-    T = topology.corners_by_triangle_corner
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
-    n = topology.n_vertices
-    near = _triangles_at_the_corners_of(T, candidates, n)
-    T_near = np.ascontiguousarray(T[:, near])
-    normals = _triangle_normals(V, T_near)  # (3,k')
-    a, b = T_near, T_near[[1, 2, 0]]
-    low, high = np.minimum(a, b).reshape(-1), np.maximum(a, b).reshape(-1)
-    owner = np.tile(np.arange(len(near)), 3)
-    order = np.lexsort((owner, high, low))
-    low, high, owner = low[order], high[order], owner[order]
-    shared = np.flatnonzero((low[1:] == low[:-1]) & (high[1:] == high[:-1]))
-    first, second = owner[shared], owner[shared + 1]
+    near, T_near, normals = _around(V, topology.corners_by_triangle_corner, candidates, topology.n_vertices)
+    first, second = _edge_neighbours(T_near)
     against = np.einsum("ij,ij->j", normals[:, first], normals[:, second]) < 0.0
     creased = np.zeros(len(near), dtype=bool)
     creased[first[against]] = True
@@ -139,14 +141,8 @@ def new_flips(V_before, V_after, topology):
 def _edge_connected_groups(T):
     """``(group (k,) int64, count)``: the triangles of ``T: (3,k)`` joined through shared edges
     (either orientation), groups numbered ``0 … count-1``."""
-    k = T.shape[1]
-    a, b = T, T[[1, 2, 0]]
-    low, high = np.minimum(a, b).reshape(-1), np.maximum(a, b).reshape(-1)
-    owner = np.tile(np.arange(k), 3)
-    order = np.lexsort((high, low))
-    low, high, owner = low[order], high[order], owner[order]
-    same = (low[1:] == low[:-1]) & (high[1:] == high[:-1])
-    label = component_labels(k, owner[:-1][same], owner[1:][same])
+    first, second = _edge_neighbours(T)
+    label = component_labels(T.shape[1], first, second)
     roots, group = np.unique(label, return_inverse=True)
     return group.reshape(-1).astype(np.int64, copy=False), len(roots)
 
