@@ -67,7 +67,7 @@ class VIEW3D_PT_lapis(LapisPanelMixin, bpy.types.Panel):
         vertices = sum(len(bmesh.from_edit_mesh(obj.data).verts) if obj.mode == "EDIT" else len(obj.data.vertices)
                        for obj in targets)
         whose = f" of {len(targets)} objects" if len(targets) > 1 else ""
-        layout.label(text=f"{vertices:,} vertices{whose}", icon="MESH_DATA")
+        layout.label(text=f"{vertices:,} {'vertex' if vertices == 1 else 'vertices'}{whose}", icon="MESH_DATA")
         if context.mode == "EDIT_MESH":
             layout.label(text="Smooth, Enhance: selected vertices only", icon="VERTEXSEL")
 
@@ -113,7 +113,7 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             if settings.legend_histogram:
                 box.label(text=settings.legend_histogram)
             if settings.legend_undefined:
-                box.label(text=f"{settings.legend_undefined:,} without value: grey")
+                box.label(text=f"{settings.legend_undefined:,} without a value: grey")
             if settings.legend_stale:
                 box.label(text="Smoothed or enhanced since: compute again", icon="ERROR")
             box.operator("mesh.lapis_export_values", text="Export Values…", icon="EXPORT")

@@ -563,10 +563,10 @@ def test_export_warns_when_the_values_no_longer_describe_the_positions(scene, ca
     run(bpy.ops.mesh.lapis_curvature, kind="MEAN")
     run(bpy.ops.mesh.lapis_principal_curvatures, display="shape_index")
     out = _export_report(tmp_path, capfd)
-    assert "Info: Wrote 5 values of 162 vertices" in out and "computed before" not in out
+    assert "Info: Wrote 5 attributes (" in out and " for 162 vertices to " in out and "computed before" not in out
     run(bpy.ops.mesh.lapis_smooth, iterations=1)
     out = _export_report(tmp_path, capfd)
-    assert "Warning: Wrote 5 values" in out  # written all the same, and said
+    assert "Warning: Wrote 5 attributes" in out  # written all the same, and said
     assert ("mean_curvature, principal_curvature_max, principal_curvature_min, shape_index, curvedness were "
             "computed at other positions than these") in out
     bpy.ops.ed.undo()  # back where they were computed

@@ -189,6 +189,27 @@ def test_non_manifold_edges_are_fixed(scene, op, props, capfd):
     assert "1 non-manifold edge" in capfd.readouterr().out
 
 
+@pytest.mark.parametrize("op, props", OPERATORS)
+def test_the_closing_report_says_warnings_came_before_it(scene, op, props, capfd):
+    # Blender's status bar shows a call's last report only: an Info summary after a defect
+    # warning hid the warning there. The summary is then a warning itself and counts them.
+    V, F, _ = _with_fin(*_bumpy())
+    obj = add_mesh("Fin", V, F)
+    _run_all_finite(obj, op, props)
+    lines = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))]
+    warnings = [line for line in lines[:-1] if "1 non-manifold edge" in line]
+    assert warnings and lines[-1].startswith("Warning: ")
+    assert lines[-1].endswith(f"({len(lines) - 1} warning{'s' if len(lines) > 2 else ''} before this: see the Info editor)")
+    # A clean mesh: the summary stays Info, with no count.
+    obj = add_mesh("Clean", *_bumpy())
+    for other in bpy.context.selected_objects:
+        other.select_set(other == obj)
+    bpy.context.view_layer.objects.active = obj
+    assert getattr(bpy.ops.mesh, op)(**props) == {"FINISHED"}
+    last = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))][-1]
+    assert "before this" not in last
+
+
 def _bowtie(scale=1.0):
     V, F = _bumpy()
     V2, F2 = V + [0, 0, -2.0], F + len(V)
@@ -527,8 +548,8 @@ def test_extreme_scales(scene, scale):
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
 @pytest.mark.parametrize("scale, op, props, what", [
-    (1e-20, "lapis_curvature", dict(kind="GAUSSIAN"), "gaussian curvature"),  # K ~ 1/length²: 1e40
-    (1e-39, "lapis_curvature", dict(kind="MEAN"), "mean curvature"),  # (float32 subnormal corners)
+    (1e-20, "lapis_curvature", dict(kind="GAUSSIAN"), "Gaussian curvature"),  # K ~ 1/length²: 1e40
+    (1e-39, "lapis_curvature", dict(kind="MEAN"), "Mean curvature"),  # (float32 subnormal corners)
     (1e-39, "lapis_principal_curvatures", dict(), "principal curvature"),
 ])
 def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mode, scale, op, props, what):
@@ -539,7 +560,8 @@ def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mod
         bpy.ops.object.mode_set(mode="EDIT")
     try:
         with pytest.raises(RuntimeError, match=f"'Tiny': {what} reaches .*beyond the 3.4e\\+38 a float attribute "
-                                               "holds .*scale it up first; nothing written"):
+                                               "holds .*enlarge the mesh itself, in Edit Mode or by scaling the object "
+                                               "and then Object > Apply > Scale; mesh left unchanged"):
             getattr(bpy.ops.mesh, op)(**props)
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
@@ -548,6 +570,22 @@ def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mod
     obj.data.vertices.foreach_set("co", (positions(obj) * 1e2).reshape(-1))
     obj.data.update()
     _run_all_finite(obj, op, props)
+
+
+def test_the_flip_warning_offers_the_repair_that_can_work():
+    from types import SimpleNamespace
+    from addon.operators.smooth import ENHANCE_CHANGE, flip_advice
+
+    targets = [SimpleNamespace(topology=SimpleNamespace(n_triangles=1000))] * 2  # 2,000 triangles
+    assert flip_advice(0, targets, ENHANCE_CHANGE) == ""
+    few = flip_advice(20, targets, ENHANCE_CHANGE)
+    assert few.startswith("; 20 triangles flipped: try 2-3 iterations of uniform smoothing (to see the folds")
+    many = flip_advice(21, targets, ENHANCE_CHANGE)  # above 1 %: uniform iterations do not repair them
+    assert many.startswith("; 21 triangles flipped: undo (Ctrl+Z) and use a smaller Alpha or fewer Iterations, "
+                           "or Enhance and Repair (")
+    # Uniform smoothing made them: not uniform smoothing again.
+    assert flip_advice(1, targets, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
+        "; 1 triangle flipped: undo (Ctrl+Z) and use fewer Iterations or a smaller Step (")
 
 
 def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
@@ -592,8 +630,8 @@ def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd
     obj = add_mesh("Huge", V, F)
     _run_all_finite(obj, "lapis_enhance", dict(method="COTAN", alpha=1000.0, iterations=300))
     out = capfd.readouterr().out
-    assert "triangles flipped: try 2 iterations of uniform smoothing (to see the folds: in Edit Mode, Select > " \
-           "Sharp Edges with Sharpness 90°)" in out
+    assert "triangles flipped: try 2-3 iterations of uniform smoothing (to see the folds: in Edit Mode, Select > " \
+           "Sharp Edges with Sharpness 90°)" in out  # (3 of 320 triangles: under 1 %)
     _run_all_finite(obj, "lapis_smooth", dict(method="UNIFORM", iterations=5000))
     _run_all_finite(obj, "lapis_enhance", dict(method="UNIFORM", alpha=1000.0, iterations=1000, step=1.0))
 

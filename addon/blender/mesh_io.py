@@ -434,14 +434,14 @@ def read_mesh(obj, depsgraph=None):
             if len(source.vertices) != n:
                 raise ValueError(
                     f"'{obj.name}': its modifiers change the vertex count ({n:,} to "
-                    f"{len(source.vertices):,}); apply them first, or use the base mesh"
+                    f"{len(source.vertices):,}); apply them first, or untick With Modifiers"
                 )
             positions = read_positions(source)
             if not _keeps_vertex_order(mesh, source, positions):
                 raise ValueError(
                     f"'{obj.name}': its modifiers renumber the vertices, or move them and change the edges "
                     "(e.g. Build's random order, a Sort Elements node), so Lapis cannot tell which value belongs "
-                    "to which vertex; apply them first, or use the base mesh"
+                    "to which vertex; apply them first, or untick With Modifiers"
                 )
             # Kept under the base mesh (the evaluated one is new at every call: each call added an
             # entry, 168 MB at 300k vertices, until the cache's cap), apart from its own topology.

@@ -57,12 +57,14 @@ def locked_reason(obj):
     if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
         library = getattr(obj.data.library, "filepath", "") or "a library"
         return (f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, which Lapis cannot change: "
-                "make it local first (Object > Relations > Make Local)")
+                "make it local first (Object > Relations > Make Local > Selected Objects and Data; Selected "
+                "Objects alone leaves the mesh linked)")
     if getattr(obj.data, "override_library", None) is not None:
         # Editable, but Blender keeps no geometry edits on an overridden mesh: positions written
         # are ignored, attributes dropped on save (Blender's own Edit Mode refuses it too).
         return (f"'{obj.name}' uses mesh '{obj.data.name}', a library override, whose geometry Blender does "
-                "not let Lapis change: make it local first (Object > Relations > Make Local)")
+                "not let Lapis change: make it local first (Object > Relations > Make Local > Selected Objects and "
+                "Data)")
     return None
 
 
@@ -127,9 +129,9 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     if nonmanifold or bowties:
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
-        notes.append(" and ".join(p for p in parts if p) + ": those vertices are not moved and get no curvature "
-                     "(in Edit Mode, Select > Select All by Trait > Non Manifold shows them; on an open mesh "
-                     "untick its Boundaries)")
+        notes.append(" and ".join(p for p in parts if p) + ": the vertices there are not moved and get no "
+                     "curvature (to see them: in Edit Mode, Select > Select All by Trait > Non Manifold, and on an "
+                     "open mesh untick Boundaries in its panel)")
     if not data.evaluated:  # (the base mesh's edges against its own faces')
         loose = len(data.mesh.edges) - len(topology.edges)
         if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
@@ -142,14 +144,34 @@ def defect_notes(data, orientation_matters=False, coincident=False):
         flipped = manifold.inconsistent_edge_count(topology)
         if flipped:
             notes.append(f"{plural(flipped, 'edge')} between faces of opposite orientation: "
-                         "the sign of the curvature is unreliable there (in Edit Mode, Mesh > Normals > "
-                         "Recalculate Outside)")
+                         "the sign of the curvature is unreliable there (to fix: in Edit Mode, select all, then "
+                         "Mesh > Normals > Recalculate Outside)")
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
             notes.append(f"{plural(count, 'triangle')} with coincident vertices: their vertices "
-                         "get no curvature (in Edit Mode, Mesh > Clean Up > Merge by Distance)")
+                         "get no curvature (to fix: in Edit Mode, select all, then Mesh > Clean Up > Merge by "
+                         "Distance)")
     return notes
+
+
+def warn(operator, message):
+    """A WARNING report, counted for :func:`report_summary`. (An override of
+    ``report`` would not be called: Blender's own function shadows it on the instance.)"""
+    operator.lapis_warnings = getattr(operator, "lapis_warnings", 0) + 1
+    operator.report({"WARNING"}, message)
+
+
+def report_summary(operator, level, message):
+    """A call's closing report. Blender's status bar shows only the last report, so a summary
+    after warnings (:func:`warn`: a defect found, modifiers left out) hid them behind an Info
+    line: it is then a WARNING itself and says how many came before it."""
+    earlier = getattr(operator, "lapis_warnings", 0)
+    operator.lapis_warnings = 0
+    if earlier:
+        level = {"WARNING"}
+        message += f" ({plural(earlier, 'warning')} before this: see the Info editor)"
+    operator.report(level, message)
 
 
 def plural(count, word):
@@ -170,10 +192,10 @@ def report_zero_area(operator, data, defined, area):
         return
     count = int(np.count_nonzero(~manifold.coincident_triangles(data.positions, data.topology)[zero]))
     if count:
-        operator.report({"WARNING"}, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
-                                     "area (collinear corners, to the rounding of the positions): their vertices get "
-                                     "no mean curvature (in Edit Mode, Mesh > Clean Up > Degenerate Dissolve, then "
-                                     "Face > Triangulate Faces)")
+        warn(operator, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
+                       "area (collinear corners, to the rounding of the positions): their vertices get "
+                       "no mean curvature (to fix: in Edit Mode, select all, then Mesh > Clean Up > "
+                       "Degenerate Dissolve, then Face > Triangulate Faces)")
 
 
 def _winding(data, area, positions=None):
@@ -201,14 +223,15 @@ def report_wound_inward(operator, data, area):
     and left as wound. Meshes with faces of opposite orientation were warned about when read."""
     winding = _winding(data, area)
     if winding == "inward":
-        operator.report({"WARNING"}, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
-                                     "negative volume): signed curvature is taken towards its outside, against its "
-                                     "normals (in Edit Mode, Mesh > Normals > Recalculate Outside fixes them)")
+        warn(operator, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
+                       "negative volume): signed curvature is taken towards its outside, against its "
+                       "normals (to fix them: in Edit Mode, select all, then Mesh > Normals > "
+                       "Recalculate Outside)")
     elif winding == "mixed":
-        operator.report({"WARNING"}, f"'{data.object.name}' encloses a negative volume, but its closed parts are "
-                                     "wound both ways: signed curvature follows each part's normals, and is negative "
-                                     "where an inside-out part bulges out (in Edit Mode, Mesh > Normals > Recalculate "
-                                     "Outside)")
+        warn(operator, f"'{data.object.name}' encloses a negative volume, but its closed parts are "
+                       "wound both ways: signed curvature follows each part's normals, and is negative "
+                       "where an inside-out part bulges out (to fix: in Edit Mode, select all, then "
+                       "Mesh > Normals > Recalculate Outside)")
     return winding == "inward"
 
 
@@ -404,7 +427,7 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
                              "display, includes them)")
         notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
         if notes:
-            operator.report({"WARNING"}, f"'{data.object.name}' " + "; ".join(notes))
+            warn(operator, f"'{data.object.name}' " + "; ".join(notes))
     return loaded
 
 
@@ -519,6 +542,7 @@ def reusing_memory(method):
 
         @functools.wraps(method)
         def invoke(self, context, event):
+            self.lapis_warnings = 0  # (see report_summary)
             try:
                 with reuse_freed_memory():
                     return method(self, context, event)
@@ -529,6 +553,7 @@ def reusing_memory(method):
 
     @functools.wraps(method)
     def execute(self, context):
+        self.lapis_warnings = 0  # (see report_summary)
         try:
             with reuse_freed_memory():
                 return method(self, context)
@@ -544,6 +569,7 @@ class LapisOperatorMixin:
     @classmethod
     def poll(cls, context):
         return poll_targets(cls, context)
+
 
     @staticmethod
     def clock():

@@ -13,7 +13,7 @@ from ..core.curvature import FLOAT32_ROUNDING
 from ..core.manifold import robust_curvature
 from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, item_description, percentile_property,
                           range_max_property, range_min_property, range_mode_property)
-from .common import (LapisOperatorMixin, Progress, describe, load_targets, outward, report_wound_inward,
+from .common import (LapisOperatorMixin, Progress, describe, load_targets, outward, report_summary, report_wound_inward,
                      report_zero_area, reusing_memory, target_objects, typed, wound_inward_throughout)
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
@@ -127,8 +127,10 @@ def too_large_for_attributes(targets, results, label):
     for data, (v, _) in zip(targets, results):
         largest = float(np.abs(v).max(initial=0.0))
         if not largest <= FLOAT_ATTRIBUTE_MAX:
-            return (f"'{data.object.name}': {label} reaches {largest:.3g}, beyond the {FLOAT_ATTRIBUTE_MAX:.3g} a float "
-                    "attribute holds (the mesh is tiny: scale it up first; nothing written)")
+            # (Lapis reads the mesh's own coordinates: an object scale changes nothing.)
+            return (f"'{data.object.name}': {label} reaches {largest:.3g}, beyond the {FLOAT_ATTRIBUTE_MAX:.3g} a "
+                    "float attribute holds (the mesh is tiny: enlarge the mesh itself, in Edit Mode or by scaling the "
+                    "object and then Object > Apply > Scale; mesh left unchanged)")
     return None
 
 
@@ -366,7 +368,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
                 progress.advance()
         finally:
             progress.end()
-        too_large = too_large_for_attributes(targets, results, KIND_LABEL[self.kind].lower())
+        too_large = too_large_for_attributes(targets, results, KIND_LABEL[self.kind])
         if too_large:
             self.report({"ERROR"}, too_large)
             return {"CANCELLED"}
@@ -375,6 +377,6 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         settings = getattr(context.scene, "lapis", None)
         if settings is not None:  # (what Live Curvature Colours recomputes with)
             settings.legend_area = self.area
-        self.report({"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
-                              f"{self.clock() - start:.2f} s: {summary(*first, targets)}")
+        report_summary(self, {"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
+                                       f"{self.clock() - start:.2f} s: {summary(*first, targets)}")
         return {"FINISHED"}

@@ -9,7 +9,7 @@ from ..core.quality import flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
-                     reusing_memory, typed)
+                     report_summary, reusing_memory, typed)
 from .smooth import draw_vertex_group, mirror_note, stale_values_note, vertex_weights, write_all
 
 
@@ -101,7 +101,8 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         if stops:
             # (not "more repair iterations": uniform iterations turn slivers over by themselves too,
             # so more of them can leave more flipped)
-            self.report({"WARNING"}, message + "; stopped early: " + "; ".join(stops) + ". Try a smaller alpha")
+            report_summary(self, {"WARNING"}, message + "; stopped early: " + "; ".join(stops)
+                                 + ". Try a smaller alpha")
         else:
-            self.report({"WARNING"} if folds else {"INFO"}, message)
+            report_summary(self, {"WARNING"} if folds else {"INFO"}, message)
         return {"FINISHED"}

@@ -8,7 +8,6 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, MeshData, read_point_attributes, read_positions, stale_values
 from ..core.value_export import write_values_csv, write_values_npy
-from .common import plural
 
 
 def lapis_values(obj):
@@ -40,7 +39,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
     def poll(cls, context):
         obj = context.active_object
         if obj is None or obj.type != "MESH":
-            cls.poll_message_set("Select a mesh object")
+            cls.poll_message_set("Make a mesh object active (click it): its values are exported")
             return False
         # (by name and type only: poll runs at every redraw of the legend, and reading the values
         # costs ~1 ms per 500k vertices and attribute)
@@ -77,8 +76,10 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
         except OSError as error:
             self.report({"ERROR"}, f"Could not write {self.filepath}: {error.strerror or error}")
             return {"CANCELLED"}
-        message = (f"Wrote {plural(len(columns), 'value')} of "
-                   f"{len(positions):,} vertices to {', '.join(os.path.basename(p) for p in written)}")
+        names = list(columns)
+        what = names[0] if len(names) == 1 else f"{len(names)} attributes ({', '.join(names)})"
+        message = (f"Wrote {what} for {len(positions):,} vertices to "
+                   f"{', '.join(os.path.basename(p) for p in written)}")
         stale = stale_values(obj.data, list(columns), positions)
         if stale:  # (written all the same: the file says what the mesh holds)
             self.report({"WARNING"}, message + f"; {', '.join(stale)} {'was' if len(stale) == 1 else 'were'} computed "

@@ -14,7 +14,7 @@ from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_wei
                           invert_vertex_group_property, item_description, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
-                     reusing_memory, typed)
+                     report_summary, reusing_memory, typed)
 from .curvature import legend_mesh_names
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
@@ -30,7 +30,8 @@ def vertex_weights(operator, data):
     name = operator.vertex_group
     if name:
         if name not in data.object.vertex_groups:
-            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}'")
+            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}': choose one of its groups "
+                                       "as the mask, or leave the mask empty (mesh left unchanged)")
             return False
         group = read_vertex_group(data.object, name, operator.invert_vertex_group)
         weights = group if weights is None else weights * group
@@ -186,11 +187,24 @@ def draw_method(layout, operator):
         layout.prop(operator, "preserve_volume")
 
 
-def flip_advice(flipped, repair_hint=True):
-    """The flipped-triangle warning; uniform smoothing is the repair, so it is not offered after it."""
+#: What to make smaller when an enhancement flipped too many triangles to repair.
+ENHANCE_CHANGE = "a smaller Alpha or fewer Iterations, or Enhance and Repair"
+#: Above this share of a call's triangles flipped, a few uniform iterations will not repair them.
+MANY_FLIPS = 0.01
+
+
+def flip_advice(flipped, targets, change, repair_hint=True):
+    """The flipped-triangle warning. ``change``: what to make smaller on undo (the operator's
+    settings, as the panel names them). A few flips: uniform smoothing repairs them (not offered
+    after it: it made them); more than :data:`MANY_FLIPS` of the triangles: a few iterations would
+    not, so undo and change the settings."""
     if not flipped:
         return ""
-    hint = ": try 2 iterations of uniform smoothing" if repair_hint else " (thin or folded triangles there)"
+    triangles = sum(data.topology.n_triangles for data in targets)
+    if not repair_hint or flipped > MANY_FLIPS * triangles:
+        hint = f": undo (Ctrl+Z) and use {change}"
+    else:
+        hint = ": try 2-3 iterations of uniform smoothing"
     # (Blender's own tool finds them: a fold is an edge whose faces' normals are over 90° apart.)
     return (f"; {plural(flipped, 'triangle')} flipped" + hint
             + " (to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°)")
@@ -263,6 +277,13 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             return implicit
         return explicit_smoother(self.method, self.clamp_weights)
 
+    def flip_change(self):
+        """What to make smaller when this call flipped too many triangles (as the panel names it)."""
+        if self.method == "UNIFORM":
+            return "fewer Iterations or a smaller Step"
+        return {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step or fewer Steps"}.get(
+            self.method, "a smaller Step")
+
     def taubin_growth_note(self):
         """A warning when Taubin's pass-band boost grew some frequencies noticeably over the run, else ""."""
         if self.method != "TAUBIN":
@@ -296,9 +317,10 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             stuck += "; " + "; ".join(dict.fromkeys(notes))
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
-        self.report(level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
-                           f"({METHOD_LABEL[self.method]}{clamp}, "
-                           f"{plural(self.iterations, 'step' if self.method == 'IMPLICIT' else 'iteration')})"
-                    + mirror_note(targets) + flip_advice(flipped, repair_hint=self.method != "UNIFORM") + stuck
-                    + unmoved_note(targets, stuck) + stale_values_note(context, targets))
+        report_summary(self, level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
+                                    f"({METHOD_LABEL[self.method]}{clamp}, "
+                                    f"{plural(self.iterations, 'step' if self.method == 'IMPLICIT' else 'iteration')})"
+                             + mirror_note(targets)
+                             + flip_advice(flipped, targets, self.flip_change(), self.method != "UNIFORM") + stuck
+                             + unmoved_note(targets, stuck) + stale_values_note(context, targets))
         return {"FINISHED"}
