@@ -53,9 +53,9 @@ def step_property():
 
 
 def alpha_property(name="Alpha"):
-    return FloatProperty(name=name, description="Enhancement factor: x* = x_out + alpha (x_in - x_out); "
-                         "1 leaves the mesh unchanged, larger values exaggerate detail; below 1 (typed in, "
-                         "beyond the exercise's alpha >= 1) it blends towards the smoothed mesh",
+    return FloatProperty(name=name, description="How strongly detail is exaggerated: 1 leaves the mesh as it is, "
+                         "1.5-2.5 looks natural, from about 3 creases fold; below 1 (typed in, beyond the "
+                         "exercise's alpha >= 1) it blends towards the smoothed mesh. x* = x_out + alpha (x_in - x_out)",
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
 
 

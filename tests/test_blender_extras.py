@@ -149,7 +149,7 @@ def test_an_implicit_solve_that_stops_early_says_what_to_change(scene, capfd, mo
     capfd.readouterr()
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=50.0) == {"FINISHED"}
     out = capfd.readouterr().out
-    assert "stopped before converging: use a smaller time step, and more steps for as much smoothing" in out
+    assert "stopped before converging: use a smaller Time Step, and more Steps for as much smoothing" in out
 
 
 def test_curvature_with_modifiers(scene):
@@ -1419,21 +1419,32 @@ def test_enhance_and_repair_says_when_no_round_was_kept(scene, capfd):
     assert bpy.ops.mesh.lapis_enhance_repair(method="COTAN", iterations=30, alpha=6.0, rounds=2,
                                              repair_iterations=30) == {"FINISHED"}
     out = capfd.readouterr().out
-    assert "(2 rounds, alpha 6); stopped early: 'bunny' round 1: " in out
-    assert "after 50 uniform iterations (30 and 20 of Extra Repair), so that round was undone: no round kept, " \
+    assert "Warning: Nothing changed: 34,835 vertices of 'bunny' not enhanced (2 rounds, alpha 6); stopped early: " \
+           "'bunny' round 1: " in out
+    assert "after 50 uniform iterations (30, then 20 of Extra Repair), so that round was undone: no round kept, " \
            "the mesh is unchanged. Try a smaller alpha\n" in out
     np.testing.assert_array_equal(positions(obj), before)
     bpy.ops.mesh.lapis_enhance_repair(method="COTAN", iterations=10, alpha=2.0, rounds=1)
     assert "(1 round, alpha 2)" in capfd.readouterr().out
+    # A mesh nothing of which can move says so, as Smooth and Enhance do (it said "Enhanced and repaired").
+    tri = add_mesh("Tri", np.eye(3), [[0, 1, 2]])
+    for other in bpy.context.selected_objects:
+        other.select_set(other == tri)
+    bpy.context.view_layer.objects.active = tri
+    assert bpy.ops.mesh.lapis_enhance_repair() == {"FINISHED"}
+    assert "; nothing moved: every vertex is on a boundary" in capfd.readouterr().out
 
 
 def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, capfd):
     V, F = icosphere(2)
     add_mesh("Small", V, F)
-    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=3.0) == {"FINISHED"}  # (to ~4 %)
     out = capfd.readouterr().out
     assert out.startswith("Warning: Smoothed 162 vertices of 'Small'")
     assert "; 1 part shrank to " in out and "% of its size or less (big implicit steps draw small closed parts " \
-        "together fast): use a smaller Time Step or fewer Steps, or Preserve Volume" in out
+        "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or Preserve Volume" in out
+    # Below 1 % a part is all but gone: said so, not as "8.3e-26 %".
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
+    assert "; 1 part shrank to almost nothing (below 1 % of its size) (big implicit steps" in capfd.readouterr().out
     bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=1, time_step=1.0)
     assert "shrank" not in capfd.readouterr().out

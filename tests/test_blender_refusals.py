@@ -230,8 +230,10 @@ def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refus
         return {name for name in obj.data.attributes.keys() if not name.startswith(".uv_select")}
 
     names = names_now()
+    shown = {"INT": "Integer", "FLOAT": "Float", "BYTE_COLOR": "Byte Color", "FLOAT2": "2D Vector"}[data_type]
     _call_in_mode_expecting_error(mode, op, props,
-                                  f"already has an attribute '{name}' \\({data_type} on .*rename or remove it first")
+                                  f"already has its own attribute '{name}' \\({shown}, .*rename or delete it in "
+                                  "Object Data > Attributes")
     assert names_now() == names
     attr = obj.data.attributes[name]
     assert (attr.data_type, attr.domain) == (data_type, domain)

@@ -190,10 +190,18 @@ def test_non_manifold_edges_are_fixed(scene, op, props, capfd):
 
 
 @pytest.mark.parametrize("op, props", OPERATORS)
-def test_the_closing_report_says_warnings_came_before_it(scene, op, props, capfd):
+def test_the_closing_report_says_warnings_came_before_it(scene, op, props, capfd, monkeypatch):
     # Blender's status bar shows a call's last report only: an Info summary after a defect
-    # warning hid the warning there. The summary is then a warning itself and counts them.
+    # warning hid the warning there. The summary is then a warning itself and counts them (with a
+    # window: headless, as here and in the batch script, every report is printed anyway).
+    from addon.operators import common
+
     V, F, _ = _with_fin(*_bumpy())
+    obj = add_mesh("Fin", V, F)
+    _run_all_finite(obj, op, props)
+    last = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))][-1]
+    assert "before this" not in last
+    monkeypatch.setattr(common, "_has_status_bar", lambda: True)
     obj = add_mesh("Fin", V, F)
     _run_all_finite(obj, op, props)
     lines = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))]

@@ -48,7 +48,7 @@ def taubin_mu(lam=0.5, pass_band=0.1):
     lam = float(lam)
     pass_band = float(pass_band)
     if not (np.isfinite(lam) and lam > 0.0):
-        raise ValueError(f"the step (lambda) must be a positive finite number, not {lam}")
+        raise ValueError(f"Taubin smoothing needs a finite step (lambda) above 0, not {lam:g} (0.5 is the usual one)")
     if not (np.isfinite(pass_band) and 0.0 < pass_band < 1.0 / lam):
         raise ValueError(
             f"pass band must be between 0 and 1/lambda = {1.0 / lam:g} (exclusive), not {pass_band}"
@@ -141,7 +141,7 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
     else:
         mu = float(mu)
         if not (np.isfinite(lam) and lam > 0.0):
-            raise ValueError(f"the step (lambda) must be a positive finite number, not {lam}")
+            raise ValueError(f"Taubin smoothing needs a finite step (lambda) above 0, not {lam:g} (0.5 is the usual one)")
         if not (np.isfinite(mu) and mu < -lam):
             raise ValueError(f"mu must be a finite number below -lambda = {-lam:g}, not {mu}")
 

@@ -162,13 +162,20 @@ def warn(operator, message):
     operator.report({"WARNING"}, message)
 
 
+def _has_status_bar():
+    """Whether Blender runs with its interface, whose status bar shows the reports (not so in
+    ``blender --background`` nor in the bpy module, which has a window all the same)."""
+    return not bpy.app.background
+
+
 def report_summary(operator, level, message):
     """A call's closing report. Blender's status bar shows only the last report, so a summary
     after warnings (:func:`warn`: a defect found, modifiers left out) hid them behind an Info
-    line: it is then a WARNING itself and says how many came before it."""
+    line: with a window it is then a WARNING itself and says how many came before it. (Headless,
+    every report is printed: the batch script keeps its summaries as progress, not warnings.)"""
     earlier = getattr(operator, "lapis_warnings", 0)
     operator.lapis_warnings = 0
-    if earlier:
+    if earlier and _has_status_bar():
         level = {"WARNING"}
         message += f" ({plural(earlier, 'warning')} before this: see the Info editor)"
     operator.report(level, message)
@@ -299,8 +306,12 @@ def _name_taken(obj, names):
     return next((name for name in names if groups.get(name) is not None), None)
 
 
-#: How the refusals name an attribute's domain.
-DOMAIN_WORDS = {"POINT": "vertices", "EDGE": "edges", "FACE": "faces", "CORNER": "face corners"}
+#: How the refusals name an attribute's domain and type (as Blender's Attributes panel does).
+DOMAIN_WORDS = {"POINT": "Vertex", "EDGE": "Edge", "FACE": "Face", "CORNER": "Face Corner"}
+TYPE_WORDS = {"FLOAT": "Float", "INT": "Integer", "FLOAT_VECTOR": "Vector", "FLOAT_COLOR": "Color",
+              "BYTE_COLOR": "Byte Color", "STRING": "String", "BOOLEAN": "Boolean", "FLOAT2": "2D Vector",
+              "INT8": "8-Bit Integer", "INT32_2D": "2D Integer Vector", "QUATERNION": "Quaternion",
+              "FLOAT4X4": "4x4 Matrix"}
 
 
 def _attribute_in_the_way(obj, names):
@@ -313,9 +324,11 @@ def _attribute_in_the_way(obj, names):
         attr = attributes.get(name)
         wanted = "FLOAT_COLOR" if name in LAPIS_COLORS else "FLOAT"
         if attr is not None and (attr.data_type != wanted or attr.domain != "POINT"):
-            where = DOMAIN_WORDS.get(attr.domain, attr.domain.lower())
-            return (f"'{obj.name}' already has an attribute '{name}' ({attr.data_type} on {where}) where Lapis writes "
-                    f"{wanted} values on vertices: rename or remove it first (mesh left unchanged)")
+            where = DOMAIN_WORDS.get(attr.domain, attr.domain.title())
+            kind = TYPE_WORDS.get(attr.data_type, attr.data_type.title())
+            return (f"'{obj.name}' already has its own attribute '{name}' ({kind}, {where}) where Lapis writes "
+                    f"{TYPE_WORDS[wanted]} values on vertices: rename or delete it in Object Data > Attributes "
+                    "(mesh left unchanged)")
     return None
 
 

@@ -172,7 +172,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             return {"CANCELLED"}
         except Exception as error:  # never leave the session "running" with every Lapis button disabled
             self._stop(context)
-            self.report({"ERROR"}, f"Live enhancement stopped: {type(error).__name__}: {error}")
+            self.report({"ERROR"}, f"Live enhancement stopped by an unexpected error ({error}); the mesh is left as "
+                                   "it is now (Ctrl+Z steps back)")
             return {"CANCELLED"}
 
     def _modal(self, context, event):

@@ -10,7 +10,8 @@ from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, 
                           iterations_property, step_property, vertex_group_property)
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
                      report_summary, reusing_memory, typed)
-from .smooth import draw_vertex_group, mirror_note, stale_values_note, vertex_weights, write_all
+from .smooth import (draw_vertex_group, fixed_advice, mirror_note, stale_values_note, unmoved_note, vertex_weights,
+                     write_all)
 
 
 class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
@@ -55,7 +56,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         if any(w is False for w in weights):
             return {"CANCELLED"}
         progress = Progress(context, self.rounds * len(targets), "Lapis enhance and repair (rounds)")
-        results, stops = [], []
+        results, stops, unchanged = [], [], []
         try:
             for k, (data, w) in enumerate(zip(targets, weights)):
                 try:
@@ -74,18 +75,24 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                     stop = (f"'{data.object.name}' round {last['round']}: "
                             f"{plural(last['flipped_after_repair'], 'triangle')} still flipped after "
                             f"{plural(used, 'uniform iteration')}"
-                            + (f" ({self.repair_iterations} and {extra} of Extra Repair)" if extra > 0 else "")
+                            + (f" ({self.repair_iterations}, then {extra} of Extra Repair)" if extra > 0 else "")
                             + ", so that round was undone")
                     if not any(entry["kept"] for entry in log):
                         stop += ": no round kept, the mesh is unchanged"
+                        unchanged.append(data.object.name)
                     stops.append(stop)
         finally:
             progress.end()
         if write_all(self, targets, results, count_flips=False) is None:  # (the rounds counted their own)
             return {"CANCELLED"}
-        message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
-                   f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})")
-        message += mirror_note(targets) + stale_values_note(context, targets)
+        done = f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})"
+        if len(unchanged) == len(targets):  # (the outcome first: the details run past a status bar)
+            message = f"Nothing changed: {describe(targets, selection=True)} not enhanced {done}"
+        else:
+            message = f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s {done}"
+        stuck = fixed_advice(targets)
+        message += (mirror_note(targets) + stuck + ("" if unchanged else unmoved_note(targets, stuck))
+                    + stale_values_note(context, targets))
         # The repair checked the selection's own result; X Mirror's partners, put at their images
         # afterwards, can fold triangles where the two sides meet.
         folds = ""
@@ -104,5 +111,5 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             report_summary(self, {"WARNING"}, message + "; stopped early: " + "; ".join(stops)
                                  + ". Try a smaller alpha")
         else:
-            report_summary(self, {"WARNING"} if folds else {"INFO"}, message)
+            report_summary(self, {"WARNING"} if folds or stuck else {"INFO"}, message)
         return {"FINISHED"}

@@ -20,6 +20,10 @@ QUANTITIES = (
 )
 
 
+#: Each quantity as the Show menu names it.
+QUANTITY_LABEL = {name: label for name, label, _ in QUANTITIES}
+
+
 class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bpy.types.Operator):
     """Principal curvatures, shape index and curvedness from signed mean and Gaussian curvature"""
 
@@ -83,5 +87,5 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
         colormap = "viridis" if self.display == "curvedness" else "coolwarm"
         first = self.publish(context, targets, self.display, shown, colormap)
         report_summary(self, {"INFO"}, f"Principal curvatures of {describe(targets)} in {self.clock() - start:.2f} s; "
-                                       f"{self.display}: {summary(*first, targets)}")
+                                       f"{QUANTITY_LABEL[self.display]}: {summary(*first, targets)}")
         return {"FINISHED"}

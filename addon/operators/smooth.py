@@ -263,15 +263,18 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                 X, info = smooth_implicit(V, topology, iterations, time_step, weights, preserve_volume, progress)
                 if not info.converged:
                     self.implicit_notes.append("the implicit solver stopped before converging: "
-                                               "use a smaller time step, and more steps for as much smoothing")
+                                               "use a smaller Time Step, and more Steps for as much smoothing")
                 if preserve_volume and not info.volume_preserved and info.message:
                     self.implicit_notes.append(info.message)
                 if info.shrunk_parts:
+                    # (Below 1 % a part is all but gone: a percentage like 8.3e-26 says less than that.)
+                    size = (f"to {100 * info.smallest_spread:.2g} % of {'its' if info.shrunk_parts == 1 else 'their'} "
+                            "size or less" if info.smallest_spread >= 0.01 else "to almost nothing (below 1 % of "
+                            f"{'its' if info.shrunk_parts == 1 else 'their'} size)")
                     self.implicit_notes.append(
-                        f"{plural(info.shrunk_parts, 'part')} shrank to {100 * info.smallest_spread:.2g} % of "
-                        f"{'its' if info.shrunk_parts == 1 else 'their'} size or less (big implicit steps draw "
-                        "small closed parts together fast): use a smaller Time Step or fewer Steps, or Preserve "
-                        "Volume")
+                        f"{plural(info.shrunk_parts, 'part')} shrank {size} (big implicit steps draw small closed "
+                        "parts together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or "
+                        "Preserve Volume")
                 return X
 
             return implicit
