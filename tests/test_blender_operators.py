@@ -571,6 +571,8 @@ class _LiveOperatorStandIn:
     """What MESH_OT_lapis_enhance_live._finish reads of its operator."""
     recoloured = None
     alpha = 2.0
+    method = "COTAN"
+    iterations = 10
 
     def __init__(self):
         self.reports = []

@@ -15,10 +15,11 @@ from bpy.props import EnumProperty
 from ..blender.live import LiveEnhancement, MeshChanged
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, report_summary, reusing_memory,
-                     typed)
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, plural, report_summary,
+                     reusing_memory, typed)
 from .curvature import ShownCurvature, recompute_shown_curvature
-from .smooth import ENHANCE_CHANGE, flip_advice, mirror_note, smooth_targets, stale_values_note, write_all
+from .smooth import (ENHANCE_CHANGE, METHOD_LABEL, flip_advice, mirror_note, smooth_targets, stale_values_note,
+                     write_all)
 
 #: The running session (one at a time), so the panel can show it and ask it to stop.
 _session = {"operator": None}
@@ -96,7 +97,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
             recompute_shown_curvature(context, session.targets, results)
             current = (context.scene.lapis.legend_attribute,)
         report_summary(self, {"WARNING"} if flipped else {"INFO"},
-                             f"Enhanced {describe(session.targets, selection=True)} (alpha {alpha:g})"
+                             f"Enhanced {describe(session.targets, selection=True)} ({METHOD_LABEL[self.method]}, "
+                             f"{plural(self.iterations, 'iteration')}, alpha {alpha:g})"
                              + mirror_note(session.targets) + flip_advice(flipped, session.targets, ENHANCE_CHANGE)
                              + stale_values_note(context, session.targets, current))
         return {"FINISHED"}
