@@ -1198,7 +1198,7 @@ def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
     scratch.mkdir()
     gone = subprocess.Popen(["true"])
     gone.wait()  # (a pid no process has now)
-    tag = lapisbatch.outputs.PROCESS_TAG
+    tag = lapisbatch.common.PROCESS_TAG
     dead, alive = scratch / f"lapis-batch-{tag}-{gone.pid}-k1ll3d", scratch / f"lapis-batch-{tag}-{os.getpid()}-x"
     others = [alive, scratch / f"lapis-batch-0badc0de-{gone.pid}-x", scratch / "lapis-batch-old5x2"]
     for folder in [dead, *others]:
@@ -1403,7 +1403,7 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
                      env={"LAPIS_BATCH_TEST_CRASH": "ball.csv"})
     assert proc.returncode == -signal.SIGKILL
     [ply, csv] = sorted(os.listdir(out), key=lambda name: name.endswith(".csv"))
-    tag = lapisbatch.outputs.PROCESS_TAG
+    tag = lapisbatch.common.PROCESS_TAG
     assert ply.startswith(f".ball.lapis-tmp-{tag}-") and ply.endswith("-0.ply") and csv.endswith("-1.csv")
     dead = ply.split("-")[3]
     (out / "sub").mkdir()
@@ -1420,6 +1420,30 @@ def test_a_killed_run_leaves_temporaries_the_next_run_removes(tmp_path, inputs):
     assert listing(out) == sorted(["ball.csv", "ball.ply"] + others)
 
 
+
+#: Runs the script killed (SIGKILL, as the OOM killer would) while it writes its --report.
+KILLED_IN_REPORT = textwrap.dedent("""
+    import json, os, signal, sys
+    sys.path.insert(0, os.path.dirname(sys.argv[1]))
+    import lapis_batch
+    json.dump = lambda *args, **kwargs: os.kill(os.getpid(), signal.SIGKILL)
+    sys.exit(lapis_batch.main(sys.argv[2:]))
+""")
+
+
+def test_a_run_killed_while_it_writes_its_report_leaves_a_temporary_the_next_run_removes(tmp_path):
+    # The report's temporary file had no process tag: no sweep matched it, so it stayed for good.
+    logs, report = tmp_path / "logs", tmp_path / "logs" / "run.json"
+    args = [tmp_path / "nope.obj", "--report", report, "-q"]
+    proc = subprocess.run([sys.executable, "-c", KILLED_IN_REPORT, SCRIPT, *map(str, args)], capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    [left] = os.listdir(logs)
+    assert "lapis-tmp" in left
+    proc = run_batch(*args)
+    assert_failed(proc, EXIT_FAILED, "nope.obj: no such file")
+    assert os.listdir(logs) == ["run.json"]
+
 @needs_bpy
 def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inputs):
     """The hidden temporary name is 30 bytes longer than the output's: its stem is cut short."""
@@ -1429,8 +1453,8 @@ def test_an_output_name_near_the_longest_a_folder_takes_is_written(tmp_path, inp
     proc = run_batch(tmp_path / f"{stem}.obj", "--out", out, "--values", "npy", "-q", "--step", "curvature")
     assert proc.returncode == 0, proc.stderr
     assert listing(out) == sorted(f"{stem}.{name}" for name in ("ply", "positions.npy", "mean_curvature.npy"))
-    name = lapisbatch.outputs._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
-    assert len(os.fsencode(name)) <= 255 and lapisbatch.outputs._TEMPORARY.fullmatch(name)
+    name = lapisbatch.common._temporary_name(str(out), f"{stem}.mean_curvature.npy", 12)
+    assert len(os.fsencode(name)) <= 255 and lapisbatch.common._TEMPORARY.fullmatch(name)
     assert name.endswith("-12.npy") and name.startswith(".扫描")
 
 

@@ -1,7 +1,7 @@
 """The batch tool behind ``scripts/lapis_batch.py``, one module per concern (each imports only
 those above it):
 
-common          exit codes, file formats, value attribute names, BatchError
+common          exit codes, file formats, value attribute names, BatchError; temporary file names
 steps           the --step syntax, checked against the operators' RNA once Blender is loaded
 inputs          files, folders and globs -> Input; file checks; NaN and infinity scans
 cli             the argument parser and its --help text; parse_args -> Plan

@@ -142,9 +142,10 @@ all or nothing, or each input on its own:
   files an earlier run left in the output folder under the failed input's name
   (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT,
   NAME cut short where the whole would be too long for the folder) of a run that
-  was killed are removed by the next run on the same machine (and in the same
-  container) that writes to their folder, and a killed --jobs run's folder in the
-  temporary folder ($TMPDIR/lapis-batch-TAG-PID-*) by the next --jobs run.
+  was killed, its outputs' and its --report's, are removed by the next run on the
+  same machine (and in the same container) that writes to their folder, and a
+  killed --jobs run's folder in the temporary folder ($TMPDIR/lapis-batch-TAG-PID-*)
+  by the next --jobs run.
   A closed stdout (| head) stops the progress lines, not the run.
 
 exit codes:

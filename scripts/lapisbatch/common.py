@@ -1,5 +1,12 @@
 """What every part of the batch tool shares: exit codes, file formats, the names of the value
-attributes the operators write, and BatchError, the failure that becomes one line on stderr."""
+attributes the operators write, BatchError, the failure that becomes one line on stderr, and the
+names of the temporary files a file is written under before it is renamed into place (the staged
+outputs, the --report), which say whose they are, so that a later run can remove a killed one's."""
+
+import hashlib
+import os
+import re
+import socket
 
 EXIT_OK = 0
 EXIT_FAILED = 1  # an input could not be read or processed, or an output could not be written
@@ -31,3 +38,44 @@ class BatchError(Exception):
 def _plural(n, word):
     """ "1 file", "2 files", "1,000 files"."""
     return f"{n:,} {word}{'' if n == 1 else 's'}"
+
+
+def _process_tag():
+    """8 hex digits naming the host and the pid namespace this process runs in: a pid means a
+    process only there (a container, another machine writing to the same NFS folder have their
+    own). Without /proc (not Linux), the host alone."""
+    try:
+        namespace = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        namespace = ""
+    return hashlib.sha1(f"{socket.gethostname()}|{namespace}".encode()).hexdigest()[:8]
+
+
+#: See :func:`_process_tag`.
+PROCESS_TAG = _process_tag()
+
+
+def _temporary_mark(pid):
+    """What a temporary file's name holds after its stem: ``lapis-tmp-<tag>-<pid>``."""
+    return f"lapis-tmp-{PROCESS_TAG}-{pid}"
+
+
+def _temporary_name(folder, name, k):
+    """``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` for the file ``name`` (an output, the report);
+    its stem cut short when that would be longer than the folder's longest name (255 bytes: 30
+    more than ``name``, so a valid name of 226 bytes or more failed, blaming the final file)."""
+    stem, ext = os.path.splitext(name)
+    tail = f".{_temporary_mark(os.getpid())}-{k}{ext}"
+    try:
+        longest = os.pathconf(folder, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):
+        longest = 255
+    room = longest - 1 - len(os.fsencode(tail))
+    if len(os.fsencode(stem)) > room:  # (no half UTF-8 character; the pid and k keep it unique)
+        stem = os.fsencode(stem)[:max(room, 0)].decode("utf-8", "ignore") or "x"
+    return f".{stem}{tail}"
+
+
+#: The name of a temporary file (:func:`_temporary_name`), ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>``:
+#: what :func:`outputs.remove_dead_temporaries` looks for.
+_TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")

@@ -17,9 +17,9 @@ import time
 
 from . import outputs, report
 from .cli import Plan
-from .common import EXIT_OK
+from .common import EXIT_OK, PROCESS_TAG, _temporary_mark
 from .inputs import Input
-from .outputs import PROCESS_TAG, Claims, _process_runs, _temporary_mark
+from .outputs import Claims, _process_runs
 from .report import _logger, _report_done, _stderr_line
 from .session import _open_session, process_one
 from .signals import _honour_held_signal

@@ -6,12 +6,10 @@ exporters wrote a whole file."""
 import contextlib
 import hashlib
 import os
-import re
 import signal
-import socket
 import sys
 
-from .common import VALUE_ATTRIBUTES, BatchError
+from .common import PROCESS_TAG, VALUE_ATTRIBUTES, BatchError, _TEMPORARY, _temporary_name
 from .inputs import _PLY_TYPES
 from .signals import _signals_held
 
@@ -28,7 +26,7 @@ class Outputs:
     (``discard``).
 
     A failed transaction leaves no output file, partial or complete, and no temporary file.
-    Temporary names are ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (``tag``: :data:`PROCESS_TAG`):
+    Temporary names are ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (:func:`common._temporary_name`):
     if the process dies, the parent of a worker removes them by its pid, and a killed single
     process's are removed by the next run (:func:`remove_dead_temporaries`).
     """
@@ -195,59 +193,22 @@ class Claims:
             os.remove(draft)
 
 
-def _process_tag():
-    """8 hex digits naming the host and the pid namespace this process runs in: a pid means a
-    process only there (a container, another machine writing to the same NFS folder have their
-    own). Without /proc (not Linux), the host alone."""
-    try:
-        namespace = os.readlink("/proc/self/ns/pid")
-    except OSError:
-        namespace = ""
-    return hashlib.sha1(f"{socket.gethostname()}|{namespace}".encode()).hexdigest()[:8]
-
-
-#: See :func:`_process_tag`.
-PROCESS_TAG = _process_tag()
-
-
-def _temporary_mark(pid):
-    """What a staged file's name holds after its stem: ``lapis-tmp-<tag>-<pid>``."""
-    return f"lapis-tmp-{PROCESS_TAG}-{pid}"
-
-
-def _temporary_name(folder, name, k):
-    """``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` for the output ``name``; its stem cut short when
-    that would be longer than the folder's longest name (255 bytes: 30 more than ``name``, so a
-    valid name of 226 bytes or more failed, blaming the final file)."""
-    stem, ext = os.path.splitext(name)
-    tail = f".{_temporary_mark(os.getpid())}-{k}{ext}"
-    try:
-        longest = os.pathconf(folder, "PC_NAME_MAX")
-    except (OSError, ValueError, AttributeError):
-        longest = 255
-    room = longest - 1 - len(os.fsencode(tail))
-    if len(os.fsencode(stem)) > room:  # (no half UTF-8 character; the pid and k keep it unique)
-        stem = os.fsencode(stem)[:max(room, 0)].decode("utf-8", "ignore") or "x"
-    return f".{stem}{tail}"
-
-
-#: The name of a staged file, ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` (see :class:`Outputs`).
-_TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")
 #: Folders :func:`remove_dead_temporaries` has cleaned in this process.
 _swept = set()
 
 
 def remove_dead_temporaries(folder):
-    """Remove the staged files in ``folder`` of processes that no longer run.
+    """Remove the temporary files in ``folder`` (staged outputs, a --report being written) of
+    processes that no longer run.
 
     A --jobs worker that dies is cleaned up after by its parent, but a single process that is
     killed (SIGKILL, the OOM killer, a power cut) leaves its hidden temporary files behind for
-    good. Their names carry the pid and :data:`PROCESS_TAG`: a file of this host and pid
-    namespace whose process is gone (``os.kill(pid, 0)`` finds no such process) is such a
-    leftover; one of a running process (another run writing here now, or a pid reused since), or
-    of another host or container (whose pids mean other processes), is left alone. Once per
-    folder and process; POSIX only (on Windows ``os.kill`` would terminate the process instead of
-    probing it).
+    good. Their names (:data:`common._TEMPORARY`) carry the pid and :data:`common.PROCESS_TAG`:
+    a file of this host and pid namespace whose process is gone (``os.kill(pid, 0)`` finds no
+    such process) is such a leftover; one of a running process (another run writing here now, or
+    a pid reused since), or of another host or container (whose pids mean other processes), is
+    left alone. Once per folder and process; POSIX only (on Windows ``os.kill`` would terminate
+    the process instead of probing it).
     """
     if os.name != "posix" or folder in _swept:
         return

@@ -5,7 +5,7 @@ import json
 import os
 import sys
 
-from .common import EXIT_USAGE, BatchError
+from .common import EXIT_USAGE, BatchError, _temporary_name
 
 #: ``--quiet``: Blender's own output is dropped too (see :func:`blender_output._blender_output`).
 _quiet = False
@@ -85,7 +85,8 @@ def write_report(path, code, status="finished"):
                                 for f in r.get("outputs", ())})
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.lapis-tmp-{os.getpid()}")
+    # (tagged as the staged outputs are: a run killed meanwhile leaves it to the next run's sweep)
+    tmp = os.path.join(folder, _temporary_name(folder, os.path.basename(path), 0))
     try:
         with open(tmp, "w", encoding="utf-8") as handle:
             json.dump(report, handle, indent=1, default=str)
