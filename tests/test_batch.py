@@ -1192,6 +1192,49 @@ def test_sigterm_while_outputs_are_renamed_waits_for_the_last(tmp_path, inputs, 
     assert {os.path.basename(r["input"]): r["status"] for r in data["inputs"]}["ball.obj"] == "ok"
 
 
+
+#: Runs the script with a SIGTERM right after the first rename of a commit, whose other temporary
+#: files another program removes meanwhile: the rest of the commit fails.
+SIGNAL_THEN_FAILED_COMMIT = textwrap.dedent("""
+    import glob, os, signal, sys
+    sys.path.insert(0, os.path.dirname(sys.argv[1]))
+    import lapis_batch
+    from lapisbatch import outputs
+    def hook(name, point="stage"):
+        if point == "commit" and name == "ball.ply":
+            os.kill(os.getpid(), signal.SIGTERM)
+            for tmp in glob.glob(os.path.join(os.environ["OUT"], ".*lapis-tmp-*")):
+                os.remove(tmp)
+    outputs._test_crash_hook = hook
+    sys.exit(lapis_batch.main(sys.argv[2:]))
+""")
+
+
+@needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-k"]], ids=["all-or-nothing", "keep-going"])
+def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, inputs, mode):
+    """The signal held through the renames was dropped when one of them failed: the run exited 1,
+    as if it had not been stopped. It exits as stopped, and says why the commit failed too."""
+    import json
+
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    args = [inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv", "-q", "--report", report, *mode]
+    proc = subprocess.run([sys.executable, "-c", SIGNAL_THEN_FAILED_COMMIT, SCRIPT, *map(str, args)],
+                          capture_output=True, text=True, timeout=300, env=dict(os.environ, OUT=str(out)))
+    assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+    failure = f"cannot write {out / 'ball.csv'}: its temporary file .ball.lapis-tmp-"
+    lines = proc.stderr.strip().splitlines()
+    assert lines[-1] == ("lapis_batch: terminated (nothing of the unfinished work was written; "
+                         "1 file of the finished work was)"), proc.stderr
+    assert listing(out) == ["ball.ply"]
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == 128 + 15 and data["errors"] == lines
+    [ball] = [r for r in data["inputs"] if r["input"] == str(inputs / "ball.obj")]
+    if mode:  # (the input's record says why it failed, as with any input a stopped run had failed)
+        assert len(lines) == 1 and ball["status"] == "FAILED" and ball["error"].startswith(failure)
+    else:  # (the run's own error line)
+        assert len(lines) == 2 and lines[0].startswith(f"lapis_batch: error: {failure}"), proc.stderr
+
 @needs_bpy
 def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
     scratch = tmp_path / "scratch"

@@ -161,7 +161,9 @@ exit codes:
   143, 130  stopped by SIGTERM ("terminated") or Ctrl-C ("interrupted"): nothing of the
      unfinished work was written (with --keep-going / --jobs the finished inputs' files
      were). A signal that arrives while Blender starts, or while an input's outputs are
-     renamed into place, takes effect once that is done: never half of them renamed.
+     renamed into place, takes effect once that is done: it never leaves half of them
+     renamed (a rename that fails meanwhile is reported, and the exit code is still 143
+     or 130).
   A run that succeeds with degraded results (an operator's warning: modifiers left
   out, bow-tie vertices, flipped triangles, a solver that stopped early; an importer
   that dropped faces, as one line with the count of its like; an OBJ's vertices that

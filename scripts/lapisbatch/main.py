@@ -95,6 +95,16 @@ def _end_relay(relay):
     os.close(relay.real_stdout)
 
 
+def _stopped():
+    """The line of a run a signal stopped (SIGTERM: "terminated", SIGINT: "interrupted"); returns
+    its exit code."""
+    n = len(outputs._files_written)
+    done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
+    stopped = "terminated" if signals._signalled == signal.SIGTERM else "interrupted"
+    _stderr_line(f"lapis_batch: {stopped} (nothing of the unfinished work was written{done})")
+    return 128 + signal.SIGTERM if signals._signalled == signal.SIGTERM else 130
+
+
 def main(argv=None):
     if argv is None:
         from _lapis import in_blender_binary, script_args
@@ -130,12 +140,14 @@ def main(argv=None):
     except BatchError as error:
         _stderr_line(f"lapis_batch: error: {error}")
         code = error.code
+        try:
+            # A signal held off through a commit that then failed (all or nothing): the run was
+            # stopped all the same, and a scheduler must see that it was.
+            signals._honour_held_signal()
+        except KeyboardInterrupt:
+            code = _stopped()
     except KeyboardInterrupt:
-        n = len(outputs._files_written)
-        done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
-        stopped = "terminated" if signals._signalled == signal.SIGTERM else "interrupted"
-        _stderr_line(f"lapis_batch: {stopped} (nothing of the unfinished work was written{done})")
-        code = 128 + signal.SIGTERM if signals._signalled == signal.SIGTERM else 130
+        code = _stopped()
     except Exception as error:  # a bug: still one line, unless asked for the traceback
         if os.environ.get("LAPIS_DEBUG"):
             raise
