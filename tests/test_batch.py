@@ -2349,6 +2349,29 @@ def test_many_warnings_of_one_kind_are_capped_and_control_characters_shown_as_ma
     assert not any(ord(c) < 32 for c in err.replace("\n", ""))
 
 
+
+def test_warnings_that_start_with_a_number_are_capped_by_their_own_kind(capfd):
+    """The kind ended at the first digit: every warning that starts with a number was of one kind
+    ("io.ply: "), so 20 of one such warning left none of another. The kind masks the numbers."""
+    fresh = fresh_batch_module()
+    capfd.readouterr()
+    with fresh._blender_output("scan.ply"):
+        for k in range(25):
+            os.write(2, f"00:00.492  io.ply           | WARNING {k + 2} faces dropped: 'f{chr(97 + k)}'\n".encode())
+        for k in range(3):
+            os.write(2, f"00:00.492  io.ply           | WARNING {k + 2} vertices merged: 'v{chr(97 + k)}'\n".encode())
+        for k in range(22):  # (one kind whatever the index: only the quoted part differs more)
+            os.write(2, f"00:00.492  io.ply           | WARNING Invalid vertex index {k}: 'i{chr(97 + k)}'\n".encode())
+    _, err = capfd.readouterr()
+    lines = [line[len("lapis_batch: warning: scan.ply: io.ply: "):] for line in err.splitlines()]
+    passed = [line for line in lines if "left out" not in line]
+    assert len([line for line in passed if "faces dropped: '" in line]) == 20, err
+    assert len([line for line in passed if "vertices merged: '" in line]) == 3, err
+    assert len([line for line in passed if line.startswith("Invalid vertex index ")]) == 20, err
+    assert len(passed) == 43 and [line for line in lines if "left out" in line] == [
+        "# faces dropped: 5 more warnings of this kind left out",
+        "Invalid vertex index #: 2 more warnings of this kind left out"], err
+
 @needs_bpy
 def test_an_importer_that_drops_faces_says_so_on_stderr(tmp_path):
     V, F = sphere()

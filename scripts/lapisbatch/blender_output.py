@@ -111,14 +111,23 @@ _CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
 
 
 def _warning_kind(message):
-    """``"io.obj: OBJ element not recognized"`` of ``"io.obj: OBJ element not recognized: 'x'"``:
-    the message up to what it quotes or counts."""
-    logger, _, rest = message.partition(": ")
+    """``"io.obj: OBJ element not recognized"`` of ``"io.obj: OBJ element not recognized: 'x'"``,
+    ``"io.ply: # faces dropped"`` of ``"io.ply: 12 faces dropped: 'x'"``: the message up to what
+    it quotes, its numbers masked (:func:`_warning_shape`): cut at the first digit instead, all
+    the warnings that start with a number would be one kind, and share one cap."""
+    logger, _, rest = _warning_shape(message).partition(": ")
     return f"{logger}: {_KIND_END.split(rest, maxsplit=1)[0].strip()}"
 
 
-#: Where a warning's kind ends (:func:`_warning_kind`): a colon, a quote or a digit.
-_KIND_END = re.compile(r"""[:'"\d]""")
+def _warning_shape(message):
+    """``message`` with each number masked as "#": warnings that differ only in their numbers
+    have one shape."""
+    return _NUMBER.sub("#", message)
+
+
+#: Where a warning's kind ends (:func:`_warning_kind`): a colon or a quote.
+_KIND_END = re.compile(r"""[:'"]""")
+_NUMBER = re.compile(r"\d+")
 
 
 def _pass_on(text, where, failed):
@@ -140,7 +149,7 @@ def _pass_on(text, where, failed):
         else:
             message = None
         if message is not None:
-            shape = re.sub(r"\d+", "#", message)
+            shape = _warning_shape(message)
             kind = _warning_kind(message)
             if shape in alike:
                 alike[shape][1] += 1
