@@ -1218,7 +1218,8 @@ def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, input
     import json
 
     out, report = tmp_path / "out", tmp_path / "run.json"
-    args = [inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv", "-q", "--report", report, *mode]
+    args = [inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv", "-q", "--report", report,
+            *mode]
     proc = subprocess.run([sys.executable, "-c", SIGNAL_THEN_FAILED_COMMIT, SCRIPT, *map(str, args)],
                           capture_output=True, text=True, timeout=300, env=dict(os.environ, OUT=str(out)))
     assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
@@ -1598,6 +1599,64 @@ def test_obj_vertices_no_face_uses_are_dropped_with_a_warning(tmp_path, inputs, 
     data = json.loads(report.read_text())
     assert data["warnings"] == [warning]
     assert [r.get("dropped_vertices") for r in data["inputs"]] == [2, None]
+
+
+@needs_bpy
+def test_obj_objects_that_share_vertices_count_a_dropped_vertex_once(tmp_path):
+    """OBJ numbers its vertices across the file, and Blender gives each object a copy of those its
+    faces use: the file's vertices less the imported ones counted shared ones twice (here 0, not 1)."""
+    import json
+
+    (tmp_path / "pair.obj").write_text("o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 5 5 5\nf 1 2 3\no B\nf 2 4 3\n")
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(tmp_path / "pair.obj", "--out", out, "--values", "npy", "-q", "--report", report)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"lapis_batch: warning: {tmp_path / 'pair.obj'}: 1 vertex used by no face or edge was dropped by "
+        "Blender's OBJ importer: output rows follow the imported vertices, not the file's vertex numbers"]
+    assert [len(np.load(out / f"pair.{name}.positions.npy")) for name in "AB"] == [3, 3]
+    assert json.loads(report.read_text())["inputs"][0]["dropped_vertices"] == 1
+
+
+#: OBJ files of several objects, for what Blender's importer keeps of them: the corners of a
+#: face or polyline up to the first that is not a vertex read yet (a forward one, 0, out of
+#: range), relative numbers, v/vt/vn corners, a face continued on the next line, an object of
+#: vertices only, an object name used twice.
+OBJ_USES = [
+    "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 5 5 5\nf 1 2 3\no B\nf 2 4 3\n",
+    "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 2 3 5\no B\nv 1 1 0\nv 5 5 5\nv 6 6 6\nf 99 1 2\nf 4 0 1\n"
+    "f -1 -4 -5\n",
+    "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 5 5 5\nv 6 6 6\nv 7 7 7\nf 1/1/1 2//2 3\no B\nl 4 99 5\n"
+    "l 2 3 99\nl 6\no C\nl 99 7\nf 1 \\\n 3 4\n",
+    "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\no B\nv 1 1 0\nv 5 5 5\no A\nf 1 2 4\nf 3 2 1\n",
+]
+
+#: Prints, for each OBJ named, the vertices of its objects in all, and of the objects read as one.
+OBJ_IMPORTS = textwrap.dedent("""
+    import sys
+    import bpy
+    for path in sys.argv[1:]:
+        counts = []
+        for split in (True, False):
+            bpy.ops.wm.read_factory_settings(use_empty=True)
+            bpy.ops.wm.obj_import(filepath=path, use_split_objects=split)
+            counts.append(sum(len(o.data.vertices) for o in bpy.data.objects if o.type == "MESH"))
+        print("counts", *counts)
+""")
+
+
+@needs_bpy
+def test_obj_vertex_uses_are_those_of_blenders_importer(tmp_path):
+    paths = []
+    for k, text in enumerate(OBJ_USES):
+        paths.append(tmp_path / f"{k}.obj")
+        paths[-1].write_text(text)
+    proc = subprocess.run([sys.executable, "-c", OBJ_IMPORTS, *map(str, paths)], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    blender = [tuple(map(int, line.split()[1:])) for line in proc.stdout.splitlines() if line.startswith("counts ")]
+    assert [lapisbatch.inputs.obj_vertex_uses(str(path)) for path in paths] == blender
+    assert blender[0] == (6, 4)  # (the first: two objects share two vertices)
 
 
 NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"

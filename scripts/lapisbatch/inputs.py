@@ -265,6 +265,106 @@ def _obj_nonfinite(handle, found=None):
     return _text_nonfinite(rows)
 
 
+def obj_vertex_uses(path):
+    """``(by object, in all)``: how many vertices the faces and polylines of each object of the
+    OBJ file ``path`` use, summed over its objects, and how many they use in all; None when this
+    reader cannot tell.
+
+    OBJ numbers its vertices across the file, and Blender's importer gives each object (``o``)
+    a copy of those its own faces and polylines use and drops the rest: what it drops is the
+    file's vertices less those used in all, and objects that share vertices import more than
+    that (the first number is what Blender imports, which tells that this reader read the file
+    as it did). As the importer, it counts the corners of an ``f`` or ``l`` line up to the first
+    that is not a vertex read yet (a forward number, one out of range: that face or polyline is
+    dropped, with a warning); lines continued with a backslash are joined. A line it cannot read
+    (a comment after the corners) makes it say None. At a million vertices in two objects (2
+    million triangles, 74 MB) 3 s on the test machine, against 2.2 s for Blender's import: it
+    is read only for an OBJ of several objects."""
+    try:
+        with open(path, "rb") as handle:
+            return _obj_vertex_uses(_mapped(handle))
+    except (OSError, ValueError):  # (gone or changed since the import: it cannot tell)
+        return None
+
+
+def _obj_vertex_uses(data):
+    import numpy as np
+
+    if b"\\" in data:
+        data = re.sub(rb"\\\r?\n", b" ", data)
+    raw = np.frombuffer(data, np.uint8)
+    starts = np.concatenate(([0], np.flatnonzero(raw == ord("\n")) + 1))
+    starts = starts[starts + 1 < len(raw)]
+    keyword = np.where((raw[starts + 1] == ord(" ")) | (raw[starts + 1] == ord("\t")), raw[starts], 0)
+    is_vertex = keyword == ord("v")
+    lines = np.flatnonzero((keyword == ord("f")) | (keyword == ord("l")))
+    read = (np.cumsum(is_vertex) - is_vertex)[lines]  # (the vertices before each face or polyline)
+    objects = np.cumsum(keyword == ord("o"))[lines]
+    rows = re.findall(rb"(?m)^[fl][ \t]([^\n]*)", data)
+    if len(rows) != len(lines):
+        return None
+    numbers, apart = _corners(rows)
+    if numbers is None:
+        return None
+    row = np.cumsum(apart)[~apart]
+    numbers = numbers[~apart]
+    read, objects = read[row], objects[row]
+    index = np.where(numbers > 0, numbers - 1, read + numbers)  # (a negative number counts back)
+    bad = (index < 0) | (index >= read)
+    if bad.any():  # (a line's corners up to its first bad one: no more bad ones before them than before the line)
+        bad_before = np.cumsum(bad) - bad
+        first = np.flatnonzero(np.concatenate(([True], row[1:] != row[:-1])))
+        used = ~bad & (bad_before == np.repeat(bad_before[first], np.diff(np.append(first, len(row)))))
+        index, objects = index[used], objects[used]
+    ends = np.append(np.flatnonzero(objects[1:] != objects[:-1]) + 1, len(index))  # (objects come in turn)
+    return sum(_distinct(index[start:end]) for start, end in zip(np.append(0, ends[:-1]), ends)), _distinct(index)
+
+
+def _corners(rows):
+    """``(numbers, apart)``: the vertex numbers of the corners of ``rows``, the texts of OBJ faces
+    or polylines (of ``v/vt/vn`` the first), as int64 with an element between two rows, which
+    ``apart`` marks; (None, None) if one does not parse."""
+    import warnings
+
+    import numpy as np
+
+    numbers = None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)  # numpy 1.x: text it could not read
+            # (as integers: twice as fast as floats; 0 is no vertex number, so it can part the rows)
+            numbers = np.fromstring(re.sub(rb"/\S*", b"", b" 0 ".join(rows)), sep=" ", dtype=np.int64)
+    except (ValueError, DeprecationWarning):
+        pass
+    if numbers is not None and np.count_nonzero(numbers == 0) == max(len(rows) - 1, 0):
+        return numbers, numbers == 0
+    # A corner 0 (a file may have one all the same: its face is dropped), or a number that is no
+    # integer: read as floats, the rows apart by a NaN.
+    values = _numbers(re.sub(rb"/\S*", b"", b" nan ".join(rows)))
+    if values is None:
+        return None, None
+    apart = np.isnan(values)
+    if not np.array_equal(values[~apart], np.round(values[~apart])):
+        return None, None
+    return np.nan_to_num(np.clip(values, -2.0 ** 62, 2.0 ** 62)).astype(np.int64), apart
+
+
+def _distinct(numbers):
+    """How many different numbers (not negative) ``numbers`` holds: marked in an array as long as
+    their range, when that is not much longer than they are (an object's vertices are usually
+    together in the file), else sorted."""
+    import numpy as np
+
+    if not len(numbers):
+        return 0
+    low, high = int(numbers.min()), int(numbers.max())
+    if high - low > 8 * len(numbers) + 4096:
+        return len(np.unique(numbers))
+    seen = np.zeros(high - low + 1, dtype=bool)
+    seen[numbers - low] = True
+    return int(np.count_nonzero(seen))
+
+
 def _ply_nonfinite(handle):
     """PLY, ASCII or binary: the x, y, z properties of the vertex element. Binary files only when
     the elements before it (if any) have no list properties, whose size is not known in advance."""

@@ -8,7 +8,7 @@ import time
 
 from .blender_output import _blender_message, _blender_output
 from .common import EXIT_USAGE, PRINCIPAL_ATTRIBUTES, VALUE_ATTRIBUTES, BatchError
-from .inputs import nonfinite_vertices
+from .inputs import nonfinite_vertices, obj_vertex_uses
 from .outputs import (Outputs, _check_complete, _check_ply, _is_point_float, _mesh_counts, _save_csv, _save_npy,
                       _unique_safe_names, point_values)
 from .report import _warn
@@ -208,8 +208,12 @@ class Session:
                              + (f" in the active view layer ({elsewhere} elsewhere in the file)" if elsewhere else ""))
         if not any(len(o.data.vertices) for o in objects):
             raise BatchError(f"{path}: the mesh is empty (no vertices)")
-        imported = sum(len(o.data.vertices) for o in objects)
-        self.dropped_vertices = max(0, in_file.get("vertices", imported) - imported)
+        imported = used = sum(len(o.data.vertices) for o in objects)
+        if ext == ".obj" and len(objects) > 1:  # (objects can share vertices: each imports its copy)
+            uses = obj_vertex_uses(path)
+            if uses is not None and uses[0] == imported:  # (else it did not read the file as Blender)
+                used = uses[1]
+        self.dropped_vertices = max(0, in_file.get("vertices", used) - used)
         if self.dropped_vertices:  # (a PLY keeps them: the rows of its outputs are its vertex numbers)
             n = self.dropped_vertices
             _warn(f"{path}: {n:,} {'vertex' if n == 1 else 'vertices'} used by no face or edge "
