@@ -1105,6 +1105,53 @@ def test_sigterm_to_the_parent_stops_the_workers(tmp_path, inputs):
     assert listing(out) == []
 
 
+
+@needs_bpy
+def test_an_input_a_stopped_worker_did_not_start_is_not_run(tmp_path, inputs):
+    """A worker a signal stops once it has written its input's record was still sent the next
+    input, which was then FAILED ("while processing it") though no one had tried it."""
+    import json
+
+    shutil.copy(inputs / "ball.obj", tmp_path / "ballb.obj")
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = run_batch(inputs / "ball.obj", tmp_path / "ballb.obj", inputs / "torus.ply", "--jobs", "2", "--out", out,
+                     "-q", "--report", report, env={"LAPIS_BATCH_TEST_CRASH": "ball", "LAPIS_BATCH_TEST_SIGNAL": "TERM",
+                                                    "LAPIS_BATCH_TEST_AT": "committed"})
+    assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
+    assert listing(out) == ["ball.ply", "ballb.ply"]
+    [error] = proc.stderr.strip().splitlines()
+    assert error.startswith(f"lapis_batch: error: {inputs / 'torus.ply'}: the worker process exited with code 143 "
+                            "before it started it: lapis_batch: terminated"), error
+    row = next(line for line in proc.stdout.splitlines() if line.startswith(f"  {inputs / 'torus.ply'} "))
+    assert row.split()[1:3] == ["not", "run"], row
+    assert "lapis: 2 ok, 0 FAILED, 1 not run, 2 files written in " in proc.stdout
+    data = json.loads(report.read_text())
+    assert data["exit_code"] == EXIT_FAILED and data["errors"] == [error]
+    assert [r["status"] for r in data["inputs"]] == ["ok", "ok", "not run"]
+
+
+@needs_bpy
+def test_a_signal_to_the_whole_jobs_run_fails_no_input(tmp_path, inputs):
+    """SIGTERM to the run's process group (a scheduler, Ctrl-C in a terminal) reaches its workers
+    too: the one that was smoothing the big sphere was reported FAILED, not interrupted."""
+    import json
+
+    V, F = sphere(n_u=200, n_v=100)
+    write_obj(tmp_path / "big.obj", V, F)
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = subprocess.run([sys.executable, SCRIPT, str(inputs / "ball.obj"), str(tmp_path / "big.obj"),
+                           str(inputs / "torus.ply"), str(inputs / "noisy.ply"), "--jobs", "2", "--out", str(out),
+                           "-q", "--report", str(report), "--step", "smooth:iterations=20000"],
+                          capture_output=True, text=True, timeout=300, start_new_session=True,
+                          env=dict(os.environ, LAPIS_BATCH_TEST_CRASH="ball.", LAPIS_BATCH_TEST_SIGNAL="TERM",
+                                   LAPIS_BATCH_TEST_AT="committed", LAPIS_BATCH_TEST_GROUP="1"))
+    assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+    assert [line for line in proc.stderr.splitlines() if not line.startswith("lapis_batch: warning: ")] == [
+        "lapis_batch: terminated (nothing of the unfinished work was written; 1 file of the finished work was)"]
+    assert "FAILED" not in proc.stdout and listing(out) == ["ball.ply"]
+    data = json.loads(report.read_text())
+    assert [r["status"] for r in data["inputs"]] == ["ok", "interrupted", "not run", "not run"]
+
 #: A sitecustomize that sends this process a signal when it first imports a given module: a
 #: signal that lands inside Blender's start (``import bpy``), where no hook of the script reaches.
 SIGNAL_ON_IMPORT = textwrap.dedent("""
@@ -1154,8 +1201,9 @@ def test_a_signal_while_a_worker_starts_stops_that_worker(tmp_path, inputs):
                      env=signal_on_import(tmp_path, "numpy", "TERM", "worker"))
     assert proc.returncode == EXIT_FAILED, (proc.stdout, proc.stderr)
     errors = proc.stderr.strip().splitlines()
-    assert len(errors) == 2 and all("the worker process exited with code 143 while processing it: "
+    assert len(errors) == 2 and all("the worker process exited with code 143 before it started it: "
                                     "lapis_batch: terminated" in line for line in errors), proc.stderr
+    assert "lapis: 0 ok, 0 FAILED, 2 not run, 0 files written in " in proc.stdout
     assert "Traceback" not in proc.stdout
     assert no_files(out)
 

@@ -138,7 +138,8 @@ all or nothing, or each input on its own:
   processes each progress line starts with its input's name ("scans/a.obj: [1/2] ...":
   the workers' lines interleave).  These runs end with
   a summary table: input, ok or FAILED, vertices, time, and the files written or
-  the one-line error; each failure is also one line on stderr, which names the
+  the one-line error (an input a worker had not started when a signal stopped that
+  worker is "not run"); each failure is also one line on stderr, which names the
   files an earlier run left in the output folder under the failed input's name
   (they are not removed).  Hidden temporary files (.NAME.lapis-tmp-TAG-PID-K.EXT,
   NAME cut short where the whole would be too long for the folder) of a run that
@@ -153,8 +154,8 @@ exit codes:
   1  an input is missing, unreadable or has no mesh, an operator refused a mesh
      (for example empty, no faces, NaN coordinates), or an output failed (also a
      PLY or OBJ that Blender's exporter left short, as on a full disk); with
-     --keep-going / --jobs: at least one input failed (the others were written).
-     Also an input whose output file another input of the run writes.
+     --keep-going / --jobs: at least one input failed or was not run (the others
+     were written). Also an input whose output file another input of the run writes.
      OBJ, PLY and STL files are checked for NaN and infinite coordinates before
      Blender imports them (it would read them as 0)
   2  usage error: unknown option, step, parameter or value (nothing was done)
@@ -294,7 +295,8 @@ def build_parser():
                         help="also write what the run did as JSON: the exit code, the files written, "
                              "each input's status, vertices, seconds, outputs and error (and "
                              "dropped_vertices: an OBJ's vertices no face or edge used; every input is "
-                             "listed, 'not run' or 'interrupted' if the run stopped first), and every "
+                             "listed: 'not run' or 'interrupted' if the run stopped first, 'not run' if a "
+                             "signal stopped its --jobs worker before it started it), and every "
                              "warning and error line (written whatever the outcome, usage errors "
                              "included; it must be a .json file, so that it cannot replace a mesh). "
                              "As the run starts, a stub with status 'running' and exit_code null "

@@ -15,7 +15,7 @@ import tempfile
 import threading
 import time
 
-from . import outputs, report
+from . import outputs, report, signals
 from .cli import Plan
 from .common import EXIT_OK, PROCESS_TAG, _temporary_mark
 from .inputs import Input
@@ -48,10 +48,13 @@ def worker_command(job_dir, script=None):
 class WorkerPool:
     """Up to ``workers`` long-lived worker processes, fed one input at a time over stdin.
 
-    Each worker writes ``result-<i>.json`` in the job folder when input ``i`` is done (its outputs
-    are committed by then); the worker's progress lines go to this process's stdout as they come.
-    A worker that dies fails only the input it was on: its temporary files are removed here
-    (they carry its pid), and a new worker takes the next input.
+    Each worker writes ``started-<i>`` in the job folder as it takes input ``i``, and
+    ``result-<i>.json`` when it is done (its outputs are committed by then); the worker's progress
+    lines go to this process's stdout as they come. A worker that dies fails only the input it
+    was on: its temporary files are removed here (they carry its pid), and a new worker takes the
+    next input. An input it had not started when a signal stopped it (once it had sent its last
+    input's record, or while its Blender started) is "not run". Once a signal stops this process,
+    the workers' inputs are left to the report: "interrupted" if started, else "not run".
     """
 
     def __init__(self, plan, workers, log):
@@ -73,6 +76,7 @@ class WorkerPool:
                 folder = os.path.dirname(folder)
         remove_dead_job_folders()
         self.job_dir = tempfile.mkdtemp(prefix=f"{_JOB_PREFIX}{PROCESS_TAG}-{os.getpid()}-")
+        threads = []
         try:
             with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
                 json.dump(self.plan.to_json(), handle)
@@ -94,6 +98,8 @@ class WorkerPool:
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
+            for thread in threads:  # (they look in the job folder for what their worker started)
+                thread.join(5)
             raise
         finally:  # no worker runs any more
             self._remove_empty_new_folders(todo)
@@ -116,7 +122,7 @@ class WorkerPool:
         proc, generation = None, 0
         while True:
             i = self._next()
-            if i is None:
+            if i is None or signals._signalled is not None:  # (a stopped run sends no more inputs)
                 break
             inp = self.plan.inputs[i]
             if proc is None:
@@ -137,11 +143,19 @@ class WorkerPool:
                 with open(result) as handle:
                     record = json.load(handle)
             else:
-                record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [],
-                          "seconds": time.perf_counter() - start, "error": self._crash_message(proc, inp)}
+                started = os.path.exists(os.path.join(self.job_dir, f"started-{i}"))
+                stopped = not started and proc.wait() in _STOPPED
+                record = {"input": inp.path, "status": "not run" if stopped else "FAILED", "vertices": None,
+                          "outputs": [], "seconds": 0.0 if stopped else time.perf_counter() - start,
+                          "error": self._crash_message(proc, inp, started)}
                 self._clean_after_crash(proc.pid, inp)
                 proc.lapis_err.close()
                 proc = None
+                if signals._signalled is not None:  # (the signal reached the worker too: the report says it)
+                    if not started:
+                        with self.lock:
+                            report._in_progress.discard(inp.path)
+                    continue
             with self.lock:
                 if record["status"] == "ok":
                     outputs._files_written.extend(record["outputs"])
@@ -159,7 +173,7 @@ class WorkerPool:
             proc.lapis_err.close()
 
     @staticmethod
-    def _crash_message(proc, inp):
+    def _crash_message(proc, inp, started=True):
         code = proc.wait()
         if code < 0:
             try:
@@ -172,7 +186,8 @@ class WorkerPool:
         lines = [line.strip() for line in proc.lapis_err.read().decode("utf-8", "replace").splitlines()
                  if line.strip()]
         last = f": {lines[-1]}" if lines else ""
-        return f"{inp.path}: the worker process {how} while processing it{last}"
+        when = "while processing it" if started else "before it started it"
+        return f"{inp.path}: the worker process {how} {when}{last}"
 
     def _clean_after_crash(self, pid, inp):
         """Remove what the dead worker staged for ``inp``. The folders it made are removed at the
@@ -198,6 +213,9 @@ class WorkerPool:
                     break
                 folder = os.path.dirname(folder)
 
+
+#: How a worker that a signal stopped ends: its exit code (see :func:`main.main`), or the signal's.
+_STOPPED = {128 + signal.SIGTERM, 128 + signal.SIGINT, -signal.SIGTERM, -signal.SIGINT}
 
 #: A --jobs run's folder for its plan, results and claims: ``lapis-batch-<tag>-<pid>-<random>``
 #: in the temporary folder (TMPDIR), removed at the end of the run.
@@ -249,6 +267,8 @@ def worker_main(job_dir):
             if not line.strip():
                 continue
             task = json.loads(line)
+            # (what tells the parent, if this process stops from now on, that the input was tried)
+            open(os.path.join(job_dir, f"started-{task['index']}"), "w").close()
             report._warnings, report._line_prefix = [], f"{task['path']}: "
             record = process_one(session, plan, Input(task["path"], task["subdir"]), log, claims)
             record["warnings"], report._warnings, report._line_prefix = report._warnings, None, ""

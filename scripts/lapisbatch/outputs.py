@@ -238,13 +238,18 @@ def _process_runs(pid):
 def _test_crash_hook(name, point="stage"):
     """Tests only: LAPIS_BATCH_TEST_CRASH=<prefix> kills this process (as a crash would) right after
     staging an output whose file name starts with the prefix, to test the parent's clean-up;
-    LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job);
-    LAPIS_BATCH_TEST_AT=commit does it right after renaming that output into place instead, and
-    LAPIS_BATCH_TEST_AT=committed once all of the commit's renames are done."""
+    LAPIS_BATCH_TEST_SIGNAL=TERM sends SIGTERM instead (a scheduler stopping the job), and
+    LAPIS_BATCH_TEST_GROUP=1 to the whole process group (the run and its --jobs workers, as a
+    scheduler or Ctrl-C does); LAPIS_BATCH_TEST_AT=commit does it right after renaming that output
+    into place instead, and LAPIS_BATCH_TEST_AT=committed once all of the commit's renames are done."""
     prefix = os.environ.get("LAPIS_BATCH_TEST_CRASH")
     if prefix and name.startswith(prefix) and os.environ.get("LAPIS_BATCH_TEST_AT", "stage") == point:
         sys.stdout.flush()
-        os.kill(os.getpid(), signal.Signals["SIG" + os.environ.get("LAPIS_BATCH_TEST_SIGNAL", "KILL")])
+        signum = signal.Signals["SIG" + os.environ.get("LAPIS_BATCH_TEST_SIGNAL", "KILL")]
+        if os.environ.get("LAPIS_BATCH_TEST_GROUP"):
+            os.killpg(os.getpgrp(), signum)
+        else:
+            os.kill(os.getpid(), signum)
 
 
 def point_values(mesh, name):

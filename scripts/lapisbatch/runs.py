@@ -113,10 +113,12 @@ def run_independent(plan):
         if record["status"] != "ok":
             record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
     failed = [r for r in records if r["status"] != "ok"]
+    not_run = sum(r["status"] == "not run" for r in failed)  # (a signal stopped their --jobs worker first)
     print(summary_table(records, plan.out_dir), flush=True)
     n = sum(len(r['outputs']) for r in records)
-    print(f"lapis: {len(records) - len(failed)} ok, {len(failed)} FAILED, "
-          f"{_plural(n, 'file')} written in {time.perf_counter() - total:.2f} s "
+    print(f"lapis: {len(records) - len(failed)} ok, {len(failed) - not_run} FAILED, "
+          + (f"{not_run} not run, " if not_run else "")
+          + f"{_plural(n, 'file')} written in {time.perf_counter() - total:.2f} s "
           f"({workers if workers > 1 else 1} process{'es' if workers > 1 else ''})", flush=True)
     if n:  # (every input failed: no folder to point to, it may not even exist)
         print(f"Outputs in {os.path.abspath(plan.out_dir)}", flush=True)
