@@ -5,6 +5,7 @@ import bpy
 
 from .operators.common import no_targets_reason, target_objects
 from .operators.enhance_live import live_running
+from .operators.principal import SHAPE_INDEX_NAMES
 from .operators.smooth import draw_vertex_group
 from .properties import LEGEND_SWATCHES
 
@@ -31,7 +32,7 @@ def button(layout, idname, settings, text, icon="NONE", **fixed):
 
 
 #: What the legend's numbers mean where they name shapes (the shape index's fixed range -1 to 1).
-SHAPE_NAMES = {"shape_index": "-1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"}
+SHAPE_NAMES = {"shape_index": SHAPE_INDEX_NAMES}
 
 #: Modes the operators work in (their poll says so in the others).
 MODES = {"OBJECT", "EDIT_MESH"}

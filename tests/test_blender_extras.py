@@ -1445,6 +1445,6 @@ def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, c
         "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or Preserve Volume" in out
     # Below 1 % a part is all but gone: said so, not as "8.3e-26 %".
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
-    assert "; 1 part shrank to almost nothing (below 1 % of its size) (big implicit steps" in capfd.readouterr().out
+    assert "; 1 part shrank to almost nothing, below 1 % of its size, (big implicit steps" in capfd.readouterr().out
     bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=1, time_step=1.0)
     assert "shrank" not in capfd.readouterr().out

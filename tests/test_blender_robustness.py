@@ -189,7 +189,9 @@ def test_non_manifold_edges_are_fixed(scene, op, props, capfd):
     assert "1 non-manifold edge" in capfd.readouterr().out
 
 
-@pytest.mark.parametrize("op, props", OPERATORS)
+@pytest.mark.parametrize("op, props", OPERATORS + [
+    ("lapis_principal_curvatures", dict()), ("lapis_enhance_repair", dict(rounds=1)),
+    ("lapis_smooth", dict(method="TAUBIN")), ("lapis_smooth", dict(method="IMPLICIT", iterations=1))])
 def test_the_closing_report_says_warnings_came_before_it(scene, op, props, capfd, monkeypatch):
     # Blender's status bar shows a call's last report only: an Info summary after a defect
     # warning hid the warning there. The summary is then a warning itself and counts them (with a
@@ -558,7 +560,7 @@ def test_extreme_scales(scene, scale):
 @pytest.mark.parametrize("scale, op, props, what", [
     (1e-20, "lapis_curvature", dict(kind="GAUSSIAN"), "Gaussian curvature"),  # K ~ 1/length²: 1e40
     (1e-39, "lapis_curvature", dict(kind="MEAN"), "Mean curvature"),  # (float32 subnormal corners)
-    (1e-39, "lapis_principal_curvatures", dict(), "principal curvature"),
+    (1e-39, "lapis_principal_curvatures", dict(), "Principal curvature"),
 ])
 def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mode, scale, op, props, what):
     V, F = _bumpy()
@@ -584,16 +586,33 @@ def test_the_flip_warning_offers_the_repair_that_can_work():
     from types import SimpleNamespace
     from addon.operators.smooth import ENHANCE_CHANGE, flip_advice
 
-    targets = [SimpleNamespace(topology=SimpleNamespace(n_triangles=1000))] * 2  # 2,000 triangles
+    def mesh(triangles, selected=None, undone=0):
+        T = np.arange(3 * triangles).reshape(3, -1)
+        return SimpleNamespace(topology=SimpleNamespace(corners_by_triangle_corner=T, n_triangles=triangles),
+                               selected=np.ones(3 * triangles, bool) if selected is None else selected,
+                               folds_undone=undone)
+
+    targets = [mesh(1000), mesh(1000)]  # 2,000 triangles
     assert flip_advice(0, targets, ENHANCE_CHANGE) == ""
     few = flip_advice(20, targets, ENHANCE_CHANGE)
-    assert few.startswith("; 20 triangles flipped: try 2-3 iterations of uniform smoothing (to see the folds")
+    assert few == ("; 20 triangles flipped: try 2-3 iterations of uniform smoothing; to see the folds: in Edit Mode, "
+                   "Select > Sharp Edges with Sharpness 90°")
     many = flip_advice(21, targets, ENHANCE_CHANGE)  # above 1 %: uniform iterations do not repair them
     assert many.startswith("; 21 triangles flipped: undo (Ctrl+Z) and use a smaller Alpha or fewer Iterations, "
-                           "or Enhance and Repair (")
-    # Uniform smoothing made them: not uniform smoothing again.
+                           "or Enhance and Repair; ")
+    # Edit Mode: the share is of the triangles around the selection (a review: 74 flipped of the ~400
+    # there is no "few" because the mesh has 20,480).
+    selection = np.zeros(3 * 1000, bool)
+    selection[:100] = True  # a corner of 100 of the 1,000 triangles of each mesh (3 of 200: 1.5 %)
+    assert flip_advice(3, [mesh(1000, selection), mesh(1000, selection)], ENHANCE_CHANGE).startswith(
+        "; 3 triangles flipped: undo (Ctrl+Z)")
+    # Uniform smoothing made them: undo, not uniform smoothing again...
     assert flip_advice(1, targets, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
-        "; 1 triangle flipped: undo (Ctrl+Z) and use fewer Iterations or a smaller Step (")
+        "; 1 triangle flipped: undo (Ctrl+Z) and use fewer Iterations or a smaller Step; ")
+    # ...unless it was the repair: it turned folds back into line, and a few more finish it.
+    repairing = [mesh(1000, undone=70), mesh(1000, undone=4)]
+    assert flip_advice(14, repairing, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
+        "; 14 triangles flipped: 1-2 more iterations may repair them (this one turned 74 folded back into line); ")
 
 
 def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
@@ -638,8 +657,8 @@ def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd
     obj = add_mesh("Huge", V, F)
     _run_all_finite(obj, "lapis_enhance", dict(method="COTAN", alpha=1000.0, iterations=300))
     out = capfd.readouterr().out
-    assert "triangles flipped: try 2-3 iterations of uniform smoothing (to see the folds: in Edit Mode, Select > " \
-           "Sharp Edges with Sharpness 90°)" in out  # (3 of 320 triangles: under 1 %)
+    assert "triangles flipped: try 2-3 iterations of uniform smoothing; to see the folds: in Edit Mode, Select > " \
+           "Sharp Edges with Sharpness 90°" in out  # (3 of 320 triangles: under 1 %)
     _run_all_finite(obj, "lapis_smooth", dict(method="UNIFORM", iterations=5000))
     _run_all_finite(obj, "lapis_enhance", dict(method="UNIFORM", alpha=1000.0, iterations=1000, step=1.0))
 

@@ -56,7 +56,7 @@ def folded_triangles(V, topology, candidates):
     if not len(candidates):
         return np.zeros(0, dtype=bool)
     T, n = topology.corners_by_triangle_corner, topology.n_vertices
-    near, T_near, normals = _around(V, T, candidates, n)
+    near, T_near, normals = _triangles_around(V, T, candidates, n)
     corners = T_near.reshape(-1)
     summed = [np.bincount(corners, weights=np.tile(normals[c], 3), minlength=n) for c in range(3)]
     own = normals[:, np.searchsorted(near, candidates)]  # (3,k)
@@ -68,7 +68,7 @@ def folded_triangles(V, topology, candidates):
     return against >= 2
 
 
-def _around(V, T, candidates, n):
+def _triangles_around(V, T, candidates, n):
     """``(near (k',) int64, T_near (3,k'), normals (3,k'))``: the triangles of ``T: (3,m)`` that
     share a vertex with one of ``candidates`` (ascending; the candidates among them), their
     corners and their unnormalised normals at ``V``: a mask pass over the corners, then the few."""
@@ -100,7 +100,7 @@ def creased_triangles(V, topology, candidates):
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
-    near, T_near, normals = _around(V, topology.corners_by_triangle_corner, candidates, topology.n_vertices)
+    near, T_near, normals = _triangles_around(V, topology.corners_by_triangle_corner, candidates, topology.n_vertices)
     first, second = _edge_neighbours(T_near)
     against = np.einsum("ij,ij->j", normals[:, first], normals[:, second]) < 0.0
     creased = np.zeros(len(near), dtype=bool)
@@ -109,10 +109,11 @@ def creased_triangles(V, topology, candidates):
     return creased[np.searchsorted(near, candidates)]
 
 
-def new_flips(V_before, V_after, topology):
+def new_flips(V_before, V_after, topology, with_undone=False):
     """(k,) int64 ascending: the triangles flipped from ``V_before`` to ``V_after`` (finite
     ``(n,3) float64`` states, as :func:`flipped_triangles_of_results`) but for the folds undone.
-    What the operators count and report.
+    What the operators count and report. ``with_undone``: ``(flips, u)``, ``u`` how many turned
+    triangles were folds undone.
 
     A fold undone is a group of turned triangles (joined through shared edges) of which some
     were folded before (:func:`folded_triangles`) and none is after, nor has a fold edge after
@@ -124,10 +125,10 @@ def new_flips(V_before, V_after, topology):
     """
     turned = np.flatnonzero(flipped_triangles_of_results(V_before, V_after, topology))
     if not len(turned):
-        return turned
+        return (turned, 0) if with_undone else turned
     folded_before = folded_triangles(V_before, topology, turned)
     if not folded_before.any():
-        return turned
+        return (turned, 0) if with_undone else turned
     group, count = _edge_connected_groups(topology.corners_by_triangle_corner[:, turned])
     undone = np.zeros(count, dtype=bool)
     undone[group[folded_before]] = True
@@ -135,7 +136,8 @@ def new_flips(V_before, V_after, topology):
     maybe = np.flatnonzero(undone[group])  # (the turned triangles of groups still undone)
     if len(maybe):
         undone[group[maybe[creased_triangles(V_after, topology, turned[maybe])]]] = False
-    return turned[~undone[group]]
+    flips = turned[~undone[group]]
+    return (flips, len(turned) - len(flips)) if with_undone else flips
 
 
 def _edge_connected_groups(T):

@@ -60,7 +60,7 @@ def largest_stable_step(pass_band=0.1):
     """The largest λ whose Taubin pair with ``μ = taubin_mu(λ, pass_band)`` is stable (the finest
     detail's factor ``|f(2)|`` of :func:`taubin_gains` at most 1), to 1e-12. Every λ ≤ ½ is; above
     ½, ``|f(2)| = (2λ - 1)(1 - 2μ)`` grows with λ, towards ``4λ² - 1`` as the pass band goes to 0:
-    so never above ``1/√2``, whatever the pass band (0.70 at the default 0.1)."""
+    so never above ``1/√2``, whatever the pass band (0.6996 at the default 0.1)."""
     taubin_mu(0.5, pass_band)  # (ValueError for a pass band no step can take)
     pass_band = float(pass_band)
     low, high = 0.5, min(1.0 / pass_band, 1.0 / np.sqrt(2.0))

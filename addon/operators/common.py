@@ -306,12 +306,14 @@ def _name_taken(obj, names):
     return next((name for name in names if groups.get(name) is not None), None)
 
 
-#: How the refusals name an attribute's domain and type (as Blender's Attributes panel does).
+#: How the refusals name an attribute's domain (as Blender's mesh Attributes panel does).
 DOMAIN_WORDS = {"POINT": "Vertex", "EDGE": "Edge", "FACE": "Face", "CORNER": "Face Corner"}
-TYPE_WORDS = {"FLOAT": "Float", "INT": "Integer", "FLOAT_VECTOR": "Vector", "FLOAT_COLOR": "Color",
-              "BYTE_COLOR": "Byte Color", "STRING": "String", "BOOLEAN": "Boolean", "FLOAT2": "2D Vector",
-              "INT8": "8-Bit Integer", "INT32_2D": "2D Integer Vector", "QUATERNION": "Quaternion",
-              "FLOAT4X4": "4x4 Matrix"}
+
+
+def _type_name(attr, data_type):
+    """``data_type``'s name as Blender's Attributes panel shows it (its own enum: new types too)."""
+    items = attr.bl_rna.properties["data_type"].enum_items
+    return items[data_type].name if data_type in items.keys() else data_type.title()
 
 
 def _attribute_in_the_way(obj, names):
@@ -325,10 +327,9 @@ def _attribute_in_the_way(obj, names):
         wanted = "FLOAT_COLOR" if name in LAPIS_COLORS else "FLOAT"
         if attr is not None and (attr.data_type != wanted or attr.domain != "POINT"):
             where = DOMAIN_WORDS.get(attr.domain, attr.domain.title())
-            kind = TYPE_WORDS.get(attr.data_type, attr.data_type.title())
-            return (f"'{obj.name}' already has its own attribute '{name}' ({kind}, {where}) where Lapis writes "
-                    f"{TYPE_WORDS[wanted]} values on vertices: rename or delete it in Object Data > Attributes "
-                    "(mesh left unchanged)")
+            return (f"'{obj.name}' already has its own attribute '{name}' ({_type_name(attr, attr.data_type)}, "
+                    f"{where}) where Lapis writes {_type_name(attr, wanted)} values on vertices: rename or delete it "
+                    "in Object Data > Attributes (mesh left unchanged)")
     return None
 
 
@@ -582,7 +583,6 @@ class LapisOperatorMixin:
     @classmethod
     def poll(cls, context):
         return poll_targets(cls, context)
-
 
     @staticmethod
     def clock():

@@ -16,7 +16,7 @@ from ..blender.live import LiveEnhancement, MeshChanged
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, plural, report_summary,
-                     reusing_memory, typed)
+                     reusing_memory, typed, warn)
 from .curvature import ShownCurvature, recompute_shown_curvature
 from .smooth import (ENHANCE_CHANGE, METHOD_LABEL, flip_advice, mirror_note, smooth_targets, stale_values_note,
                      write_all)
@@ -118,7 +118,8 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
         if not self._begin(context):
             return {"CANCELLED"}
         context.window_manager.modal_handler_add(self)
-        self.report({"INFO"}, "Live enhancement: drag Live Alpha in the Lapis panel; Enter applies, Esc cancels")
+        report_summary(self, {"INFO"},
+                       "Live enhancement: drag Live Alpha in the Lapis panel; Enter applies, Esc cancels")
         return {"RUNNING_MODAL"}
 
     def _begin(self, context):
@@ -200,7 +201,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
                         self.recoloured = ShownCurvature(context, self.session.targets)
                     recompute_shown_curvature(context, self.session.targets, blended)
             except ValueError as error:
-                self.report({"WARNING"}, str(error))
+                warn(self, str(error))
             self.last_alpha = alpha
             for area in context.screen.areas if context.screen else ():
                 if area.type == "VIEW_3D":

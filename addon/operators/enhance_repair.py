@@ -85,11 +85,12 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             progress.end()
         if write_all(self, targets, results, count_flips=False) is None:  # (the rounds counted their own)
             return {"CANCELLED"}
-        done = f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})"
+        settings_text = f"({plural(self.rounds, 'round')}, alpha {typed(self.alpha):g})"
         if len(unchanged) == len(targets):  # (the outcome first: the details run past a status bar)
-            message = f"Nothing changed: {describe(targets, selection=True)} not enhanced {done}"
+            message = f"Nothing changed: {describe(targets, selection=True)} not enhanced {settings_text}"
         else:
-            message = f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s {done}"
+            message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
+                       f"{settings_text}")
         stuck = fixed_advice(targets)
         message += (mirror_note(targets) + stuck + ("" if unchanged else unmoved_note(targets, stuck))
                     + stale_values_note(context, targets))

@@ -11,11 +11,13 @@ from .common import (LapisOperatorMixin, describe, load_targets, outward, report
                      report_zero_area, reusing_memory)
 from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary, too_large_for_attributes
 
+#: The shapes the shape index's numbers stand for.
+SHAPE_INDEX_NAMES = "-1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"
 #: What each attribute holds; the colour attribute shows the one chosen in ``display``.
 QUANTITIES = (
     ("principal_curvature_max", "Maximum Principal", "k1 = H + sqrt(H² - K), signed (1/length)"),
     ("principal_curvature_min", "Minimum Principal", "k2 = H - sqrt(H² - K), signed (1/length)"),
-    ("shape_index", "Shape Index", "(2/π) atan((k1 + k2)/(k1 - k2)): -1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"),
+    ("shape_index", "Shape Index", f"(2/π) atan((k1 + k2)/(k1 - k2)): {SHAPE_INDEX_NAMES}"),
     ("curvedness", "Curvedness", "sqrt((k1² + k2²)/2): how strongly curved (1/length)"),
 )
 
@@ -73,7 +75,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
         # (the larger |k| of the two decides: curvedness is at most that, the shape index at most 1)
         largest = [(np.maximum(np.abs(values["principal_curvature_max"]), np.abs(values["principal_curvature_min"])),
                     defined) for values, defined in computed]
-        too_large = too_large_for_attributes(targets, largest, "principal curvature")
+        too_large = too_large_for_attributes(targets, largest, "Principal curvature")
         if too_large:
             self.report({"ERROR"}, too_large)
             return {"CANCELLED"}

@@ -117,6 +117,7 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         data.moved = bool(moved.any())
         pairs = x_mirror_pairs(data)
         data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
+        data.folds_undone = 0
         if not count_flips:
             continue
         # Not folds the result undid (folded before, not after): smoothing a scan turns its folds
@@ -124,7 +125,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         # triangle wound against its neighbours, a sharp ridge): counted, as a new fold there
         # cannot be told apart. (Both states finite: the positions as read were checked, the
         # result just now.)
-        flipped += len(new_flips(before, after, data.topology))
+        flips, data.folds_undone = new_flips(before, after, data.topology, with_undone=True)
+        flipped += len(flips)
     return flipped
 
 
@@ -194,20 +196,39 @@ MANY_FLIPS = 0.01
 
 
 def flip_advice(flipped, targets, change, repair_hint=True):
-    """The flipped-triangle warning. ``change``: what to make smaller on undo (the operator's
-    settings, as the panel names them). A few flips: uniform smoothing repairs them (not offered
-    after it: it made them); more than :data:`MANY_FLIPS` of the triangles: a few iterations would
-    not, so undo and change the settings."""
+    """The flipped-triangle warning, after :func:`write_all`. ``change``: what to make smaller on
+    undo (the operator's settings, as the panel names them). A few flips: uniform smoothing
+    repairs them. More than :data:`MANY_FLIPS` of the triangles that could move (the selection's
+    in Edit Mode): a few iterations would not, so undo and change the settings. ``repair_hint``
+    False (uniform smoothing made them): undo, unless the call was the repair itself (it turned
+    folds back into line: a few more iterations finish it)."""
     if not flipped:
         return ""
-    triangles = sum(data.topology.n_triangles for data in targets)
-    if not repair_hint or flipped > MANY_FLIPS * triangles:
+    undone = sum(getattr(d, "folds_undone", 0) for d in targets)
+    if not repair_hint:
+        hint = (f": 1-2 more iterations may repair them (this one turned {undone:,} folded back into line)" if undone
+                else f": undo (Ctrl+Z) and use {change}")
+    elif flipped > MANY_FLIPS * _movable_triangles(targets):
         hint = f": undo (Ctrl+Z) and use {change}"
     else:
         hint = ": try 2-3 iterations of uniform smoothing"
     # (Blender's own tool finds them: a fold is an edge whose faces' normals are over 90° apart.)
     return (f"; {plural(flipped, 'triangle')} flipped" + hint
-            + " (to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°)")
+            + "; to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°")
+
+
+def _movable_triangles(targets):
+    """The triangles with a vertex the call could move: all of them in Object Mode, those of the
+    selection in Edit Mode."""
+    count = 0
+    for data in targets:
+        T = data.topology.corners_by_triangle_corner
+        selected = getattr(data, "selected", None)
+        if selected is None or selected.all():
+            count += T.shape[1]
+        else:
+            count += int(np.count_nonzero(selected[T[0]] | selected[T[1]] | selected[T[2]]))
+    return count
 
 
 class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
@@ -269,8 +290,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                 if info.shrunk_parts:
                     # (Below 1 % a part is all but gone: a percentage like 8.3e-26 says less than that.)
                     size = (f"to {100 * info.smallest_spread:.2g} % of {'its' if info.shrunk_parts == 1 else 'their'} "
-                            "size or less" if info.smallest_spread >= 0.01 else "to almost nothing (below 1 % of "
-                            f"{'its' if info.shrunk_parts == 1 else 'their'} size)")
+                            "size or less" if info.smallest_spread >= 0.01 else "to almost nothing, below 1 % of "
+                            f"{'its' if info.shrunk_parts == 1 else 'their'} size,")
                     self.implicit_notes.append(
                         f"{plural(info.shrunk_parts, 'part')} shrank {size} (big implicit steps draw small closed "
                         "parts together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or "
