@@ -698,15 +698,17 @@ def test_no_module_of_the_batch_package_imports_state_another_rebinds():
         for node in ast.walk(tree):
             if isinstance(node, ast.Global):
                 rebound[module].update(node.names)
-            elif isinstance(node, ast.Assign):
-                for target in node.targets:
+            elif isinstance(node, (ast.Assign, ast.AugAssign, ast.AnnAssign)):
+                for target in node.targets if isinstance(node, ast.Assign) else [node.target]:
                     for part in target.elts if isinstance(target, ast.Tuple) else [target]:
                         if isinstance(part, ast.Attribute) and getattr(part.value, "id", None) in trees:
                             rebound[part.value.id].add(part.attr)
     assert {"_signalled", "_held", "_held_since"} <= rebound["signals"]
     assert {"_report", "_quiet", "_warnings", "_line_prefix"} <= rebound["report"]
     assert "_IN_WORKER" in rebound["outputs"]
-    by_name = [f"{module} imports {node.module}.{alias.name}" for module, tree in trees.items() for node in tree.body
+    # (Imports anywhere, a function's own too.)
+    by_name = [f"{module} imports {node.module}.{alias.name}" for module, tree in trees.items()
+               for node in ast.walk(tree)
                if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module in trees
                for alias in node.names if alias.name in rebound[node.module]]
     assert by_name == []
