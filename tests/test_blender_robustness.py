@@ -203,7 +203,7 @@ def test_the_closing_report_says_warnings_came_before_it(scene, op, props, capfd
     _run_all_finite(obj, op, props)
     last = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))][-1]
     assert "before this" not in last
-    monkeypatch.setattr(common, "_has_status_bar", lambda: True)
+    monkeypatch.setattr(common, "with_interface", lambda: True)
     obj = add_mesh("Fin", V, F)
     _run_all_finite(obj, op, props)
     lines = [line for line in capfd.readouterr().out.splitlines() if line.startswith(("Info:", "Warning:"))]
@@ -582,9 +582,12 @@ def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mod
     _run_all_finite(obj, op, props)
 
 
-def test_the_flip_warning_offers_the_repair_that_can_work():
+def test_the_flip_warning_offers_the_repair_that_can_work(monkeypatch):
     from types import SimpleNamespace
+    from addon.operators import common
     from addon.operators.smooth import ENHANCE_CHANGE, flip_advice
+
+    monkeypatch.setattr(common, "with_interface", lambda: True)  # (Blender's interface: keys and menus)
 
     def mesh(triangles, selected=None, undone=0):
         T = np.arange(3 * triangles).reshape(3, -1)
@@ -613,6 +616,11 @@ def test_the_flip_warning_offers_the_repair_that_can_work():
     repairing = [mesh(1000, undone=70), mesh(1000, undone=4)]
     assert flip_advice(14, repairing, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
         "; 14 triangles flipped: 1-2 more iterations may repair them (this one turned 74 folded back into line); ")
+    # Headless (the batch script's log) no keys or menus: there is nothing to press.
+    monkeypatch.setattr(common, "with_interface", lambda: False)
+    assert flip_advice(21, targets, ENHANCE_CHANGE) == ("; 21 triangles flipped: use a smaller Alpha or fewer "
+                                                        "Iterations, or Enhance and Repair")
+    assert flip_advice(20, targets, ENHANCE_CHANGE) == "; 20 triangles flipped: try 2-3 iterations of uniform smoothing"
 
 
 def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
@@ -657,8 +665,7 @@ def test_enormous_alpha_and_iterations_stay_finite_and_report_flips(scene, capfd
     obj = add_mesh("Huge", V, F)
     _run_all_finite(obj, "lapis_enhance", dict(method="COTAN", alpha=1000.0, iterations=300))
     out = capfd.readouterr().out
-    assert "triangles flipped: try 2-3 iterations of uniform smoothing; to see the folds: in Edit Mode, Select > " \
-           "Sharp Edges with Sharpness 90°" in out  # (3 of 320 triangles: under 1 %)
+    assert "triangles flipped: try 2-3 iterations of uniform smoothing" in out  # (3 of 320 triangles: under 1 %)
     _run_all_finite(obj, "lapis_smooth", dict(method="UNIFORM", iterations=5000))
     _run_all_finite(obj, "lapis_enhance", dict(method="UNIFORM", alpha=1000.0, iterations=1000, step=1.0))
 

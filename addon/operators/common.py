@@ -162,9 +162,10 @@ def warn(operator, message):
     operator.report({"WARNING"}, message)
 
 
-def _has_status_bar():
-    """Whether Blender runs with its interface, whose status bar shows the reports (not so in
-    ``blender --background`` nor in the bpy module, which has a window all the same)."""
+def with_interface():
+    """Whether Blender runs with its interface: a status bar shows the reports, and advice can
+    name keys and menus (not so in ``blender --background`` nor in the bpy module, which has a
+    window all the same: the batch script's log)."""
     return not bpy.app.background
 
 
@@ -175,7 +176,7 @@ def report_summary(operator, level, message):
     every report is printed: the batch script keeps its summaries as progress, not warnings.)"""
     earlier = getattr(operator, "lapis_warnings", 0)
     operator.lapis_warnings = 0
-    if earlier and _has_status_bar():
+    if earlier and with_interface():
         level = {"WARNING"}
         message += f" ({plural(earlier, 'warning')} before this: see the Info editor)"
     operator.report(level, message)

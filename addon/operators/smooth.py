@@ -13,6 +13,7 @@ from ..core.taubin import smooth_taubin, taubin_gains, taubin_mu
 from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_weights_property,
                           invert_vertex_group_property, item_description, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
+from . import common
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
                      report_summary, reusing_memory, typed)
 from .curvature import legend_mesh_names
@@ -205,16 +206,18 @@ def flip_advice(flipped, targets, change, repair_hint=True):
     if not flipped:
         return ""
     undone = sum(getattr(d, "folds_undone", 0) for d in targets)
+    interface = common.with_interface()  # (headless, as in a batch log, no keys or menus)
+    again = f": undo (Ctrl+Z) and use {change}" if interface else f": use {change}"
     if not repair_hint:
         hint = (f": 1-2 more iterations may repair them (this one turned {undone:,} folded back into line)" if undone
-                else f": undo (Ctrl+Z) and use {change}")
+                else again)
     elif flipped > MANY_FLIPS * _movable_triangles(targets):
-        hint = f": undo (Ctrl+Z) and use {change}"
+        hint = again
     else:
         hint = ": try 2-3 iterations of uniform smoothing"
     # (Blender's own tool finds them: a fold is an edge whose faces' normals are over 90° apart.)
     return (f"; {plural(flipped, 'triangle')} flipped" + hint
-            + "; to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°")
+            + ("; to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°" if interface else ""))
 
 
 def _movable_triangles(targets):
