@@ -300,7 +300,7 @@ def summary(values, defined, lo, hi, targets=()):
     shown = values if not undefined else values[defined]
     span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
     whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
-    return (f"{span}; colours {lo:.4g} to {hi:.4g}{whose}"
+    return (f"{span}; colour range {lo:.4g} to {hi:.4g}{whose}"
             + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (grey)"
                if undefined else ""))
 
