@@ -55,8 +55,14 @@ def folded_triangles(V, topology, candidates):
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
+    near, T_near = _triangles_around(topology, candidates)
+    return _folded(topology, candidates, near, T_near, _triangle_normals(V, T_near))
+
+
+def _folded(topology, candidates, near, T_near, normals):
+    """:func:`folded_triangles` from the triangles around the candidates (:func:`_triangles_around`,
+    or those of a superset of them) and their ``normals (3,k')``."""
     T, n = topology.corners_by_triangle_corner, topology.n_vertices
-    near, T_near, normals = _triangles_around(V, T, candidates, n)
     corners = T_near.reshape(-1)
     summed = [np.bincount(corners, weights=np.tile(normals[c], 3), minlength=n) for c in range(3)]
     own = normals[:, np.searchsorted(near, candidates)]  # (3,k)
@@ -68,15 +74,15 @@ def folded_triangles(V, topology, candidates):
     return against >= 2
 
 
-def _triangles_around(V, T, candidates, n):
-    """``(near (k',) int64, T_near (3,k'), normals (3,k'))``: the triangles of ``T: (3,m)`` that
-    share a vertex with one of ``candidates`` (ascending; the candidates among them), their
-    corners and their unnormalised normals at ``V``: a mask pass over the corners, then the few."""
-    mark = np.zeros(n, dtype=bool)
+def _triangles_around(topology, candidates):
+    """``(near (k',) int64, T_near (3,k'))``: the triangles that share a vertex with one of
+    ``candidates`` (ascending; the candidates among them) and their corners: a mask pass over the
+    corners, then the few."""
+    T = topology.corners_by_triangle_corner
+    mark = np.zeros(topology.n_vertices, dtype=bool)
     mark[T[:, candidates].reshape(-1)] = True
     near = np.flatnonzero(mark[T[0]] | mark[T[1]] | mark[T[2]])
-    T_near = np.ascontiguousarray(T[:, near])
-    return near, T_near, _triangle_normals(V, T_near)
+    return near, np.ascontiguousarray(T[:, near])
 
 
 def _edge_neighbours(T):
@@ -100,7 +106,13 @@ def creased_triangles(V, topology, candidates):
     candidates = np.asarray(candidates, dtype=np.int64)
     if not len(candidates):
         return np.zeros(0, dtype=bool)
-    near, T_near, normals = _triangles_around(V, topology.corners_by_triangle_corner, candidates, topology.n_vertices)
+    near, T_near = _triangles_around(topology, candidates)
+    return _creased(candidates, near, T_near, _triangle_normals(V, T_near))
+
+
+def _creased(candidates, near, T_near, normals):
+    """:func:`creased_triangles` from the triangles around the candidates (or a superset of them:
+    every triangle on a candidate's edge is among them either way) and their ``normals (3,k')``."""
     first, second = _edge_neighbours(T_near)
     against = np.einsum("ij,ij->j", normals[:, first], normals[:, second]) < 0.0
     creased = np.zeros(len(near), dtype=bool)
@@ -126,16 +138,19 @@ def new_flips(V_before, V_after, topology, with_undone=False):
     turned = np.flatnonzero(flipped_triangles_of_results(V_before, V_after, topology))
     if not len(turned):
         return (turned, 0) if with_undone else turned
-    folded_before = folded_triangles(V_before, topology, turned)
+    # The triangles around the turned ones, found once for the three checks below.
+    near, T_near = _triangles_around(topology, turned)
+    folded_before = _folded(topology, turned, near, T_near, _triangle_normals(V_before, T_near))
     if not folded_before.any():
         return (turned, 0) if with_undone else turned
     group, count = _edge_connected_groups(topology.corners_by_triangle_corner[:, turned])
     undone = np.zeros(count, dtype=bool)
     undone[group[folded_before]] = True
-    undone[group[folded_triangles(V_after, topology, turned)]] = False
+    normals_after = _triangle_normals(V_after, T_near)
+    undone[group[_folded(topology, turned, near, T_near, normals_after)]] = False
     maybe = np.flatnonzero(undone[group])  # (the turned triangles of groups still undone)
     if len(maybe):
-        undone[group[maybe[creased_triangles(V_after, topology, turned[maybe])]]] = False
+        undone[group[maybe[_creased(turned[maybe], near, T_near, normals_after)]]] = False
     flips = turned[~undone[group]]
     return (flips, len(turned) - len(flips)) if with_undone else flips
 
