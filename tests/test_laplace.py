@@ -162,7 +162,7 @@ def test_areas_from_the_corner_dot_products_are_exact_to_rounding():
     relative = np.abs(squared - exact) / exact
     assert relative[trusted].max() < 1e-12
     e = g.edge_vectors
-    cross = _cross_products(e, np.empty((3, len(F))), np.empty(len(F)))
+    cross = _cross_products(e[1], e[2], np.empty((3, len(F))), np.empty(len(F)))
     cross_relative = np.abs((cross**2).sum(axis=0) - exact) / exact
     thinner = share < IDENTITY_TRUSTED_SHARE / 2
     # Below the share, the cross product's own numbers (summed in another order: to rounding).

@@ -251,7 +251,7 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
     threshold = np.add(tmp, dot[2], out=work.get("longest", (m,)))
     raw_double_area = work.get("raw_double_area", (m,))  # (squared so far)
     _squared_double_areas(dot, threshold, e, raw_double_area, tmp)
-    normal = _cross_products(e, work.get("normal", (3, m)), tmp) if normals else None
+    normal = _cross_products(e[1], e[2], work.get("normal", (3, m)), tmp) if normals else None
     thin = None
     # height = |e1 × e2| / longest: thin where |e1 × e2|² ≤ h² · longest². Two reductions say
     # whether any triangle of the block can be, by the bound (almost never: then no mask is
@@ -291,13 +291,13 @@ def _triangle_geometry_soa(X, T, work, lengths=True, thin_rounding=None, thin_bo
     return g
 
 
-def _cross_products(e, out, tmp):
-    """``e_1 × e_2 = (p1 - p0) × (p2 - p0)`` (3,m) of the edge vectors ``e: (3,3,m)``."""
-    e1, e2 = e[1], e[2]  # (p1 - p0) × (p2 - p0) = e2 × (-e1) = e1 × e2
+def _cross_products(u, w, out, tmp):
+    """``u × w`` (3,m) of two (3,m) coordinate arrays into ``out`` (``tmp``: (m,) scratch). A
+    triangle's normal ``(p1 - p0) × (p2 - p0) = e2 × (-e1)`` is ``e_1 × e_2`` of its edge vectors."""
     for c in range(3):
         a, b = (c + 1) % 3, (c + 2) % 3
-        np.multiply(e1[a], e2[b], out=out[c])
-        np.multiply(e1[b], e2[a], out=tmp)
+        np.multiply(u[a], w[b], out=out[c])
+        np.multiply(u[b], w[a], out=tmp)
         out[c] -= tmp
     return out
 
@@ -337,7 +337,7 @@ def _squared_double_areas(dot, longest, e, out, tmp):
     thinner = np.flatnonzero(out < tmp)
     if len(thinner):
         scratch = np.empty(len(thinner))
-        cross = _cross_products(e[:, :, thinner], np.empty((3, len(thinner))), scratch)
+        cross = _cross_products(e[1][:, thinner], e[2][:, thinner], np.empty((3, len(thinner))), scratch)
         out[thinner] = _dot3(cross, cross, np.empty(len(thinner)), scratch)
     return out
 

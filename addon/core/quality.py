@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _dot3, _take, _triangle_geometry_soa,
-                      check_finite, check_topology)
+from .laplace import (BLOCK_TRIANGLES, THREADED_BLOCK_TRIANGLES, Workspace, _cross_products, _dot3, _take,
+                      _triangle_geometry_soa, check_finite, check_topology)
 from .manifold import component_labels
 from .parallel import map_parts, part_slices
 
@@ -254,13 +254,7 @@ def _triangle_normals_soa(X, T, work):
             _take(X[c], T[k], p[k])
         np.subtract(p[1], p[0], out=a[c])
         np.subtract(p[2], p[0], out=b[c])
-    normal = work.get("normal", (3, m))
-    tmp = p[0]
-    for c in range(3):
-        i, j = (c + 1) % 3, (c + 2) % 3
-        np.multiply(a[i], b[j], out=normal[c])
-        normal[c] -= np.multiply(a[j], b[i], out=tmp)
-    return normal
+    return _cross_products(a, b, work.get("normal", (3, m)), p[0])
 
 
 def _triangle_normals(V, T):
