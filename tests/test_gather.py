@@ -36,6 +36,29 @@ def test_sums_match_bincount(chunk, parts, monkeypatch):
     assert np.isnan(by_row.T[~owned]).all()
 
 
+@pytest.mark.parametrize("members", ["consecutive", "shuffled", "gapped"])
+def test_sums_by_row_of_consecutive_and_scattered_owners(members):
+    """Chunks whose owners are consecutive and ascending are written as one slice (straight from
+    the reduction), others by index: the same sums either way, other rows left as they were."""
+    rng = np.random.default_rng(3)
+    n, d = 40, 3
+    owners = np.arange(n)
+    if members == "shuffled":
+        owners = rng.permutation(n)  # every value of the range, but not ascending
+    elif members == "gapped":
+        owners = np.arange(0, 2 * n, 2)
+    items = rng.permutation(d * len(owners)).reshape(d, len(owners))
+    plan = GatherPlan.from_tables([(owners, items)], chunk_rows=d * 8)
+    slices = [isinstance(t, slice) for t in plan.targets]
+    assert all(slices) if members == "consecutive" else not any(slices)
+    table = rng.normal(size=(4, d * len(owners)))
+    out = np.full((4, 2 * n), np.nan)
+    assert plan.sums_by_row(table, out, parts=2) is out
+    expected = np.full((4, 2 * n), np.nan)
+    expected[:, owners] = table[:, items].sum(axis=1)
+    np.testing.assert_allclose(out, expected, rtol=1e-14, atol=1e-14)  # (NaN where unowned in both)
+
+
 def test_a_vertex_of_very_high_valence(monkeypatch):
     """One owner with 5,000 items (a fan centre) and many with 1: one chunk each way, exact sums."""
     owners = np.concatenate((np.zeros(5000, dtype=np.int64), np.arange(1, 301)))

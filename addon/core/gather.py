@@ -97,6 +97,9 @@ class GatherPlan:
 
     def _cut_into_chunks(self, tables, chunk_rows):
         self.chunks = cut_into_chunks(tables, chunk_rows)  # (d, members (k,), rows (d*k,))
+        # Where a chunk's owners are consecutive, its sums are written as one slice: straight
+        # from the reduction, no scattered copy.
+        self.targets = [_as_slice(members) for _, members, _ in self.chunks]
         self.max_rows = max((len(rows) for _, _, rows in self.chunks), default=0)
         self.max_members = max((len(m) for _, m, _ in self.chunks), default=0)
         self.n_owners = sum(len(m) for _, m, _ in self.chunks)  # owners whose sums are written
@@ -126,22 +129,36 @@ class GatherPlan:
     def sums_by_row(self, table, out, parts=1):
         """:meth:`sums` of a table stored row by row: ``table: (w,R)``, ``out: (w,n)`` float64.
 
-        For tables the kernels fill row by row (contiguous writes): each row is gathered on its
-        own (more cache lines touched than one ``(R,w)`` row, but no transposing write).
+        For tables the kernels fill row by row (contiguous writes). Each chunk gathers its rows
+        of every table row in one ``np.take`` and adds them in one reduction (a call per table
+        row and rank cost 20 % more at 1M vertices on two threads: the threads take turns for
+        the GIL between calls).
         """
         width = table.shape[0]
         bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
 
         def run(p):
-            gathered = np.empty(self.max_rows)
-            for d, members, rows in self.chunks[bounds[p]:bounds[p + 1]]:
-                g = gathered[:len(rows)].reshape(d, len(members))
-                for r in range(width):
-                    np.take(table[r], rows, out=g.reshape(-1), mode="clip")
-                    out[r][members] = np.add.reduce(g, axis=0)
+            gathered = np.empty(width * self.max_rows)
+            total = np.empty(width * self.max_members)
+            for (d, members, rows), target in zip(self.chunks[bounds[p]:bounds[p + 1]],
+                                                  self.targets[bounds[p]:bounds[p + 1]]):
+                k = len(members)
+                g = table.take(rows, axis=1, out=gathered[:width * len(rows)].reshape(width, len(rows)),
+                               mode="clip").reshape(width, d, k)
+                if isinstance(target, slice):
+                    np.add.reduce(g, axis=1, out=out[:, target])
+                else:
+                    out[:, target] = np.add.reduce(g, axis=1, out=total[:width * k].reshape(width, k))
 
         map_parts(run, range(parts))
         return out
+
+
+def _as_slice(members):
+    """``members`` ((k,) int64) as the slice they fill if they are consecutive and ascending, else as is."""
+    if len(members) and bool((np.diff(members) == 1).all()):
+        return slice(int(members[0]), int(members[-1]) + 1)
+    return members
 
 
 def plan_order(members, n):
