@@ -288,6 +288,46 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
     np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())
 
 
+@pytest.mark.parametrize("pinned", [False, True])
+@pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
+def test_cotan_iterations_in_plan_order_match_the_direction_pull(request, monkeypatch, mesh, pinned):
+    """The Laplace-Beltrami iterations (positions in plan order, each chunk's vertices updated as
+    soon as they are summed, in several parts and small chunks) give the same bits as Jacobi steps
+    with :func:`cotan_direction_pull`, Taubin's two steps too; an isolated vertex, a boundary and
+    pinned vertices stay bit-exact; a vertex with no positive weight sum takes the masked path."""
+    from addon.core import gather, laplace, parallel, smoothing
+
+    monkeypatch.setattr(gather, "CHUNK_ROWS", 37)
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 500)  # several parts, run on the threads
+    monkeypatch.setattr(laplace, "THREADED_BLOCK_TRIANGLES", 300)
+    V, P = request.getfixturevalue(mesh)
+    rng = np.random.default_rng(5)
+    V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no corner, no sum
+    V[:-1] += rng.normal(scale=0.2 * np.median(np.abs(np.diff(V[:-1], axis=0))), size=(len(V) - 1, 3))
+    P = [list(p) for p in P]
+    flat = P[len(P) // 2][:3]  # a degenerate triangle: its corners on one line
+    V[flat[2]] = 0.5 * (V[flat[0]] + V[flat[1]])
+    t = topo(V, P)
+    centre = int(np.flatnonzero(~t.fixed_vertices)[len(V) // 3])
+    V[np.unique(t.triangles[(t.triangles == centre).any(axis=1)])] = V[centre]  # its fan collapsed
+    W = laplace.vertex_sums(np.ascontiguousarray(V.T), t.corners_by_triangle_corner, ("cotan",))["cotan"][1]
+    assert W[centre] <= 0.0
+    assert len(parallel.part_slices(t.n_triangles)) > 1
+    weights = rng.uniform(size=len(V)) * (rng.uniform(size=len(V)) > 0.2) if pinned else None
+    diverged = ("diverged", "")
+
+    def direction_of(X, work):
+        return laplace.cotan_direction_pull(X, t, work)
+
+    for steps in [(0.5,), (0.5, -0.53)]:
+        expected = smoothing._iterate_steps(V, t, 3, steps, weights, None, direction_of, diverged)
+        got = smoothing._iterate_cotan(V, t, 3, steps, weights, None, diverged)
+        np.testing.assert_array_equal(got, expected)
+    still = t.fixed_vertices | (np.zeros(len(V), bool) if weights is None else weights == 0)
+    assert still[-1] and (mesh != "hemisphere" or t.boundary_vertices.any())
+    np.testing.assert_array_equal(got[still], V[still])
+
+
 def test_uniform_a_vertex_without_neighbours_stays():
     """A polygon that repeats one vertex gives it no edge: L_U = 0 there, so it never moves (even
     on a plain MeshTopology, where it is not a fixed vertex)."""

@@ -95,8 +95,19 @@ class GatherPlan:
         plan._cut_into_chunks(tables, chunk_rows or CHUNK_ROWS)
         return plan
 
+    @classmethod
+    def from_chunks(cls, chunks):
+        """A plan of ``(d, members (k,), rows (d*k,))`` chunks as :func:`cut_into_chunks` gives
+        them (e.g. another plan's, its owners renumbered)."""
+        plan = cls.__new__(cls)
+        plan._set_chunks(chunks)
+        return plan
+
     def _cut_into_chunks(self, tables, chunk_rows):
-        self.chunks = cut_into_chunks(tables, chunk_rows)  # (d, members (k,), rows (d*k,))
+        self._set_chunks(cut_into_chunks(tables, chunk_rows))
+
+    def _set_chunks(self, chunks):
+        self.chunks = chunks  # (d, members (k,), rows (d*k,))
         # Where a chunk's owners are consecutive, its sums are written as one slice: straight
         # from the reduction, no scattered copy.
         self.targets = [_as_slice(members) for _, members, _ in self.chunks]
@@ -126,13 +137,18 @@ class GatherPlan:
         map_parts(run, range(parts))
         return out
 
-    def sums_by_row(self, table, out, parts=1):
+    def sums_by_row(self, table, out, parts=1, apply=None):
         """:meth:`sums` of a table stored row by row: ``table: (w,R)``, ``out: (w,n)`` float64.
 
         For tables the kernels fill row by row (contiguous writes). Each chunk gathers its rows
         of every table row in one ``np.take`` and adds them in one reduction (a call per table
         row and rank cost 20 % more at 1M vertices on two threads: the threads take turns for
         the GIL between calls).
+
+        ``apply(owners, sums)``, if given, gets each chunk's sums ``(w,k)`` instead of ``out``
+        (which may then be None), ``owners`` a slice where they are consecutive (else their
+        (k,) indices), while the sums are in the CPU cache; chunks run concurrently when
+        ``parts > 1``, so ``apply`` may write only its owners' rows of anything.
         """
         width = table.shape[0]
         bounds = [len(self.chunks) * p // parts for p in range(parts + 1)]
@@ -145,7 +161,9 @@ class GatherPlan:
                 k = len(members)
                 g = table.take(rows, axis=1, out=gathered[:width * len(rows)].reshape(width, len(rows)),
                                mode="clip").reshape(width, d, k)
-                if isinstance(target, slice):
+                if apply is not None:
+                    apply(target, np.add.reduce(g, axis=1, out=total[:width * k].reshape(width, k)))
+                elif isinstance(target, slice):
                     np.add.reduce(g, axis=1, out=out[:, target])
                 else:
                     out[:, target] = np.add.reduce(g, axis=1, out=total[:width * k].reshape(width, k))

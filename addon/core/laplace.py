@@ -533,6 +533,45 @@ def corner_plan(topology):
     return topology.cached("corner_plan", build)
 
 
+class CotanPlan:
+    """The Laplace–Beltrami iterations' connectivity, in *plan order*: the vertices renumbered
+    (:func:`~.gather.plan_order`) so that every chunk of the :func:`corner_plan` owns consecutive
+    vertices. Each chunk's sums are then one contiguous run, and an iteration updates those
+    vertices as soon as they are summed, in the CPU cache (:meth:`~.gather.GatherPlan.sums_by_row`
+    with ``apply``); vertex order scattered over chunks made that a scattered copy of 4 rows.
+
+    Attributes: ``plan`` (a :class:`~.gather.GatherPlan`, owners in plan order, the same rows as
+    the corner plan's), ``order, rank: (n,) int64`` (:func:`~.gather.plan_order`), ``triangles:
+    (3,m) int64`` the triangle corners in plan order.
+    """
+
+    def __init__(self, topology):
+        corners = corner_plan(topology)
+        self.order, self.rank = plan_order([members for _, members, _ in corners.chunks], topology.n_vertices)
+        self.plan = GatherPlan.from_chunks([(d, self.rank[members], rows) for d, members, rows in corners.chunks])
+        rank = self.rank
+        self.triangles = _map_in_parts(lambda v: rank[v], topology.corners_by_triangle_corner)
+
+    def to_plan_order(self, V):
+        """``V: (n,3)`` as ``X: (3,n)`` float64 in plan order (a copy)."""
+        X = np.empty((3, len(V)))
+        for c in range(3):
+            np.take(V[:, c], self.order, out=X[c], mode="clip")
+        return X
+
+    def from_plan_order(self, X):
+        """``X: (3,n)`` in plan order as ``V: (n,3)`` float64 in vertex order (a copy)."""
+        V = np.empty((X.shape[1], 3))
+        for c in range(3):
+            np.take(X[c], self.rank, out=V[:, c], mode="clip")
+        return V
+
+
+def cotan_plan(topology):
+    """The topology's :class:`CotanPlan` (cached with it)."""
+    return topology.cached("cotan_plan", lambda: CotanPlan(topology))
+
+
 def _uniform_laplacian_soa(X, topology, work):
     """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour.
 
@@ -688,25 +727,69 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
     ``plan``: the topology's :func:`corner_plan`: the corners' values are then gathered per
     vertex (:mod:`.gather`) instead of summed with one ``bincount`` per row.
     """
+    work = work or Workspace()
+    n = X.shape[1]
+    if plan is not None:
+        table, rows, degenerate = corner_table(X, T, quantities, area, work, thin_rounding)
+        n_rows = len(table)
+        pulled = work.get("vertex_rows", (n_rows, n))
+        # Vertices without corners sum to 0. When every vertex has corners every row is written:
+        # no 32 MB fill per Laplace-Beltrami iteration at 1M.
+        if plan.n_owners < n:
+            pulled[...] = 0.0
+        # Row by row: the blocks write contiguous rows (an (R, rows) table made them write
+        # strided: 10% slower per Laplace-Beltrami iteration at 1M, same sums).
+        plan.sums_by_row(table.reshape(n_rows, -1), pulled, parts=len(part_slices(T.shape[1])))
+        total = list(pulled)
+    else:
+        corner_parts = corner_parts or corner_index_by_part(T)
+        sums, rows, degenerate = _corner_values_by_part(
+            X, T, quantities, area, work, thin_rounding,
+            lambda p, values: [np.bincount(corner_parts[p], weights=values[r].reshape(-1), minlength=n)
+                               for r in range(len(values))])
+        total = [sum_parts([s[r] for s in sums]) for r in range(len(sums[0]))]
+    result = {"degenerate": degenerate}
+    for q, r in rows.items():
+        if q == "cotan":  # coordinate rows as a list, not stacked: a (3,n) copy cost 0.1 s at 1M
+            result[q] = (total[r.start:r.start + 3], total[r.start + 3])
+        elif q == "normal":
+            result[q] = total[r]
+        else:
+            result[q] = total[r.start]
+    return result
+
+
+def corner_table(X, T, quantities, area="barycentric", work=None, thin_rounding=None):
+    """``(table (R,3,m), rows, degenerate)``: the per-corner values :func:`vertex_sums` adds up,
+    ``table[r, k, t]`` row ``r`` of corner ``k`` of triangle ``t``, ``rows`` the dict of each
+    quantity's ``slice`` of rows (:data:`VERTEX_SUMS`), ``degenerate`` as there. The table is
+    ``work``'s (reused by the next call); filled in blocks on all cores."""
+    work = work or Workspace()
+    _, rows, degenerate = _corner_values_by_part(X, T, quantities, area, work, thin_rounding, None)
+    return work.get("corner_table", (sum(VERTEX_SUMS[q] for q in rows), 3, T.shape[1])), rows, degenerate
+
+
+def _corner_values_by_part(X, T, quantities, area, work, thin_rounding, sum_part):
+    """The per-corner values of :func:`vertex_sums`, block by block, part by part on all cores:
+    ``(per_part, rows, degenerate)``. With ``sum_part(p, values (R,3,k))`` each part's values are
+    its own array and ``per_part`` lists what ``sum_part`` made of them; without (None), every
+    part writes its rows of ``work``'s ``"corner_table"`` ``(R,3,m)`` and ``per_part`` is None."""
     if area not in AREA_KINDS:
         raise ValueError(f"area must be one of {AREA_KINDS}, not {area!r}")
-    work = work or Workspace()
-    n, m = X.shape[1], T.shape[1]
+    m = T.shape[1]
     rows = {}
     for q in quantities:
         rows[q] = slice(sum(VERTEX_SUMS[p] for p in rows), sum(VERTEX_SUMS[p] for p in rows) + VERTEX_SUMS[q])
     n_rows = sum(VERTEX_SUMS[q] for q in rows)
     parts = part_slices(m)
-    if plan is None:
-        corner_parts = corner_parts or corner_index_by_part(T)
     block = BLOCK_TRIANGLES if len(parts) == 1 else THREADED_BLOCK_TRIANGLES
     lengths = "area" in rows and area == "voronoi"
 
-    table = work.get("corner_table", (n_rows, 3, m)) if plan is not None else None
+    table = work.get("corner_table", (n_rows, 3, m)) if sum_part is None else None
     degenerate = []  # index arrays, appended by the parts' threads
     thin_bound = None if thin_rounding is None else thin_rounding * largest_magnitude(X)
 
-    def part_sums(p):
+    def part_values(p):
         part = parts[p]
         part_work = work.get_workspace(f"part{p}")
         block_work = part_work.get_workspace("block")
@@ -736,32 +819,11 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
                 for c in range(3):
                     face = np.multiply(g.normal.T[c], g.valid, out=block_work.get("face_normal", (stop - start,)))
                     out[r + c] = face  # the same value at each of the three corners
-        if table is not None:
-            return None
-        return [np.bincount(corner_parts[p], weights=values[r].reshape(-1), minlength=n) for r in range(n_rows)]
+        return sum_part(p, values) if table is None else None
 
-    sums = map_parts(part_sums, range(len(parts)))
-    if table is not None:
-        pulled = work.get("vertex_rows", (n_rows, n))
-        # Vertices without corners sum to 0. When every vertex has corners every row is written:
-        # no 32 MB fill per Laplace-Beltrami iteration at 1M.
-        if plan.n_owners < n:
-            pulled[...] = 0.0
-        # Row by row: the blocks above write contiguous rows (an (R, rows) table made them
-        # write strided: 10% slower per Laplace-Beltrami iteration at 1M, same sums).
-        plan.sums_by_row(table.reshape(n_rows, -1), pulled, parts=len(parts))
-        total = list(pulled)
-    else:
-        total = [sum_parts([s[r] for s in sums]) for r in range(n_rows)]
-    result = {"degenerate": np.sort(np.concatenate(degenerate)) if degenerate else np.zeros(0, dtype=np.int64)}
-    for q, r in rows.items():
-        if q == "cotan":  # coordinate rows as a list, not stacked: a (3,n) copy cost 0.1 s at 1M
-            result[q] = (total[r.start:r.start + 3], total[r.start + 3])
-        elif q == "normal":
-            result[q] = total[r]
-        else:
-            result[q] = total[r.start]
-    return result
+    per_part = map_parts(part_values, range(len(parts)))
+    degenerate = np.sort(np.concatenate(degenerate)) if degenerate else np.zeros(0, dtype=np.int64)
+    return (None if sum_part is None else per_part), rows, degenerate
 
 
 def _corner_areas(g, area):

@@ -21,7 +21,8 @@ import numpy as np
 from .laplace import (
     MAX_COORDINATE,
     Workspace,
-    cotan_direction_pull,
+    corner_table,
+    cotan_plan,
     largest_magnitude,
     check_finite,
     check_topology,
@@ -165,6 +166,54 @@ def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged
     return X
 
 
+def _iterate_cotan(V, topology, iterations, steps, weights, progress, diverged):
+    """:func:`_iterate_steps` with ``L̄_B`` (:func:`~.laplace.cotan_direction_pull`'s direction),
+    each vertex updated as soon as its sums are gathered.
+
+    Positions are kept in the :class:`~.laplace.CotanPlan`'s plan order: every chunk of the
+    gather owns consecutive vertices, and ``x += s·w·S/W`` is applied to them while their sums
+    ``S, W`` are in the CPU cache (the sums need only the per-corner table, made from the
+    previous positions before any vertex moves: still Jacobi). The same bits as
+    :func:`_iterate_steps`; 0 where ``W ≤ 0``, and a vertex with ``w = 0`` keeps its exact position.
+    """
+    V = check_finite(V, topology)
+    cotan = cotan_plan(topology)
+    X = cotan.to_plan_order(V)
+    w = movable_weights(topology, weights)[cotan.order]
+    factors = [s * w for s in steps]
+    moving = w > 0.0
+    all_move = bool(moving.all())
+    parts = len(part_slices(topology.n_triangles))
+    work = Workspace()
+
+    def update(factor):
+        def apply(owners, sums):  # sums: (4,k) of owners (consecutive: a slice)
+            S, W = sums[:3], sums[3]
+            ok = W > 0.0
+            if ok.all():
+                np.divide(S, W, out=S)
+            else:
+                np.divide(S, np.where(ok, W, 1.0), out=S)
+                S[:, ~ok] = 0.0
+            S *= factor[owners]
+            if not all_move:
+                S[:, ~moving[owners]] = 0.0  # (pinned: +0, not 0·inf)
+            X[:, owners] += S
+        return apply
+
+    appliers = [update(factor) for factor in factors]
+    with np.errstate(over="ignore", invalid="ignore"):
+        for i in range(iterations):
+            for apply in appliers:
+                table, _, _ = corner_table(X, cotan.triangles, ("cotan",), work=work)
+                cotan.plan.sums_by_row(table.reshape(4, -1), None, parts=parts, apply=apply)
+            if progress is not None:
+                progress(i + 1, iterations)
+    X = cotan.from_plan_order(X)
+    refuse_non_finite(X, *diverged)
+    return X
+
+
 def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=None):
     """Uniform Laplacian smoothing: ``x' = x + λ L_U(v)``, ``iterations`` times.
 
@@ -195,10 +244,8 @@ def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=No
     each vertex's step (0 pins it). ``progress(i, iterations)`` is called after each iteration.
     """
 
-    def direction_of(X, work):
-        return cotan_direction_pull(X, topology, work)
-
-    return _iterate(V, topology, iterations, step, weights, progress, direction_of)
+    iterations, step = _check_parameters(iterations, step)
+    return _iterate_cotan(V, topology, iterations, (step,), weights, progress, _diverged(step, iterations))
 
 
 def smooth(V, topology, method="UNIFORM", iterations=10, step=0.5, weights=None, progress=None):

@@ -28,8 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .laplace import cotan_direction_pull
-from .smoothing import _iterate_steps, _iterate_uniform
+from .smoothing import _iterate_cotan, _iterate_uniform
 from .topology import check_count
 
 __all__ = ["METHODS", "taubin_mu", "taubin_gains", "smooth_taubin"]
@@ -158,10 +157,5 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
                          f"grows {finest:.4g}x every iteration; {advice}")
     diverged = (f"Taubin smoothing diverged (lambda {lam:g}, mu {mu:g}, {iterations} iterations)",
                 "use a smaller step and pass band")
-    if method == "UNIFORM":
-        return _iterate_uniform(V, topology, iterations, (lam, mu), weights, progress, diverged)
-
-    def direction_of(X, work):
-        return cotan_direction_pull(X, topology, work)
-
-    return _iterate_steps(V, topology, iterations, (lam, mu), weights, progress, direction_of, diverged)
+    iterate = _iterate_uniform if method == "UNIFORM" else _iterate_cotan
+    return iterate(V, topology, iterations, (lam, mu), weights, progress, diverged)

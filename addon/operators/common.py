@@ -252,10 +252,11 @@ def outward(values, defined):
 PREPARATIONS = {
     "corner_plan": lambda data: laplace.corner_plan(data.topology),  # curvature, Laplace-Beltrami
     "uniform_plan": lambda data: laplace.uniform_plan(data.topology),  # uniform iterations
+    "cotan_plan": lambda data: laplace.cotan_plan(data.topology),  # Laplace-Beltrami iterations
 }
 
 #: What the smoothers of each method iterate with.
-SMOOTHING_PREPARATIONS = {"UNIFORM": ("uniform_plan",), "COTAN": ("corner_plan",)}
+SMOOTHING_PREPARATIONS = {"UNIFORM": ("uniform_plan",), "COTAN": ("cotan_plan",)}
 
 
 def prepare_topologies(loaded, orientation_matters=False, coincident=False, prepare=()):
