@@ -166,7 +166,7 @@ def _all_triangles(mesh):
 # repeated operator calls (redo, slider drags, batch pipelines) skip rebuilding connectivity.
 _topology_cache = {}
 #: Besides the mesh in use, keep at most this much of other meshes' connectivity (a 1M-vertex
-#: mesh's is about 0.58 GB, 0.37 GB without its fan walk): three to five such meshes, or
+#: mesh's is about 0.7 GB with every operator's tables, 0.55 GB without its fan walk): two to four such meshes, or
 #: hundreds of small ones ...
 _TOPOLOGY_CACHE_BYTES = 2 << 30
 #: ... but no more than this many meshes (100 selected 2.5k-vertex objects: a repeated uniform
