@@ -137,3 +137,42 @@ def test_a_table_asked_for_by_two_threads_is_built_once(monkeypatch):
 
     results = parallel.run_concurrently([lambda: t.cached("slow", build)] * 2)
     assert len(builds) == 1 and results[0] is results[1]
+
+
+def test_parts_run_under_the_callers_errstate(monkeypatch):
+    """numpy keeps ``errstate`` per thread and the pool's threads do not inherit it: the parts run
+    under the caller's, so what a caller silences (a diverging smoothing's overflow, refused
+    afterwards) prints no warnings from the threads, and what it raises on still raises."""
+    import warnings
+
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    big = np.full(1000, 1e300)
+
+    def overflow(p):
+        return float(np.multiply(big, big).max())
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with np.errstate(over="ignore"):
+            assert parallel.map_parts(overflow, range(4)) == [np.inf] * 4
+            assert parallel.run_concurrently([lambda: overflow(0)] * 2) == [np.inf] * 2
+    with np.errstate(over="raise"), pytest.raises(FloatingPointError):
+        parallel.map_parts(overflow, range(4))
+
+
+def test_a_diverging_cotan_smoothing_in_parts_warns_nothing(monkeypatch):
+    """Refused with a message, and no RuntimeWarning from the worker threads on the way."""
+    import warnings
+
+    from addon.core import MeshTopology, smooth_cotan
+    from addon.core.primitives import icosphere
+
+    monkeypatch.setattr(parallel, "THREADS", 2)
+    monkeypatch.setattr(parallel, "MIN_PART_ITEMS", 100)
+    V, F = icosphere(3)
+    t = MeshTopology.from_triangles(len(V), F)
+    assert len(parallel.part_slices(t.n_triangles)) > 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="diverged"):
+            smooth_cotan(V, t, 200, step=1e3)

@@ -18,6 +18,8 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
+
 __all__ = ["THREADS", "part_slices", "map_parts", "sum_parts", "run_concurrently", "stop_workers"]
 
 #: Items (triangles, directed edges) per part at least; fewer items make one part.
@@ -77,7 +79,20 @@ def map_parts(function, parts):
     parts = list(parts)
     if len(parts) == 1 or THREADS == 1 or _in_worker():
         return [function(p) for p in parts]
-    return list(_executor().map(function, parts))
+    return list(_executor().map(_with_callers_errstate(function), parts))
+
+
+def _with_callers_errstate(function):
+    """``function`` run under the calling thread's ``np.errstate``: numpy keeps it per thread (a
+    context variable), and the pool's threads do not inherit it, so overflow that the caller
+    silences (a diverging smoothing, refused afterwards) would print warnings from the parts."""
+    settings = np.geterr()
+
+    def run(*args):
+        with np.errstate(**settings):
+            return function(*args)
+
+    return run
 
 
 def run_concurrently(functions):
@@ -89,7 +104,7 @@ def run_concurrently(functions):
     functions = list(functions)
     if len(functions) <= 1 or THREADS == 1 or _in_worker():
         return [f() for f in functions]
-    futures = [_executor().submit(f) for f in functions]
+    futures = [_executor().submit(_with_callers_errstate(f)) for f in functions]
     return [future.result() for future in futures]
 
 
