@@ -4,7 +4,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, StringProperty
 
 AREA_ITEMS = (
-    ("BARYCENTRIC", "Barycentric", "One third of the incident triangle areas (the exercise's definition)"),
+    ("BARYCENTRIC", "Barycentric", "One third of the incident triangle areas (the textbook definition)"),
     ("VORONOI", "Mixed Voronoi", "Mixed Voronoi area (Meyer et al. 2003): more accurate on irregular meshes"),
 )
 METHOD_ITEMS = (
@@ -30,7 +30,8 @@ KIND_ITEMS = (
     ("GAUSSIAN", "Gaussian", "Gaussian curvature K = (2 pi - angle sum) / area (1/length squared; 1/r² on a sphere)"),
 )
 RANGE_ITEMS = (
-    ("PERCENTILE", "Percentile", "Clamp to a robust percentile range of the values (the exercise uses 5 %-95 %)"),
+    ("PERCENTILE", "Percentile", "Clamp to a percentile range of the values (5 %-95 % by default), so a few outliers "
+                                 "do not wash the colours out"),
     ("MANUAL", "Manual", "Clamp to a fixed minimum and maximum"),
 )
 LEGEND_SWATCHES = 7
@@ -54,15 +55,15 @@ def step_property():
 
 def alpha_property(name="Alpha"):
     return FloatProperty(name=name, description="How strongly detail is exaggerated: 1 leaves the mesh as it is, "
-                         "1.5-2.5 looks natural, from about 3 creases fold; below 1 (typed in, beyond the "
-                         "exercise's alpha >= 1) it blends towards the smoothed mesh. x* = x_out + alpha (x_in - x_out)",
+                         "1.5-2.5 looks natural, from about 3 creases fold; below 1 (type it in) it blends towards the "
+                         "smoothed mesh. x* = x_out + alpha (x_in - x_out)",
                          default=2.0, min=0.0, soft_min=1.0, soft_max=5.0, max=1000.0)
 
 
 def clamp_weights_property():
     return BoolProperty(name="Clamp Weights", default=False,
                         description="Laplace-Beltrami only: use max(w_ij, 0) for each cotan edge weight. Obtuse and "
-                                    "sliver triangles give negative weights; off (the exercise's definition) uses "
+                                    "sliver triangles give negative weights; off (the textbook definition) uses "
                                     "them as they are")
 
 
@@ -90,8 +91,8 @@ def time_step_property():
 
 def range_mode_property():
     return EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE",
-                        description="The values the colour map spans: a percentile range of them (the exercise's "
-                                    "5 %-95 %), or Min and Max as typed")
+                        description="The values the colour map spans: a percentile range of them (5 %-95 % by "
+                                    "default), or Min and Max as typed")
 
 
 def percentile_property():

@@ -183,7 +183,7 @@ class VIEW3D_PT_lapis_enhance(LapisPanelMixin, bpy.types.Panel):
         button(box, "mesh.lapis_enhance_live", settings, "Live Enhance", icon="PLAY")
         box.prop(settings, "live_curvature")
         box = layout.box()
-        box.label(text="Enhance and Repair (Figure 7)")
+        box.label(text="Enhance, Repair Folds, Repeat")
         box.prop(settings, "rounds")
         box.prop(settings, "repair_iterations")
         button(box, "mesh.lapis_enhance_repair", settings, "Enhance and Repair")
@@ -195,6 +195,8 @@ class VIEW3D_MT_lapis(bpy.types.Menu):
     take the operator's last-used value: 2 iterations after an Implicit call, another mesh's mask.)"""
 
     bl_label = "Lapis"
+    # (Its tooltip: without it, Blender would show the docstring above.)
+    bl_description = "Every Lapis operator, with the sidebar's settings (the redo panel adjusts each call)"
 
     def draw(self, context):
         layout = self.layout

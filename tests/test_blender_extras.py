@@ -1,6 +1,7 @@
 """Beyond the exercise: principal curvatures, Enhance and Repair, value export, modifiers, the panel."""
 
 import os
+import pathlib
 
 import numpy as np
 import pytest
@@ -1382,6 +1383,111 @@ def test_each_button_has_its_own_tooltip_naming_what_it_computes(scene):
         import addon.properties
         for _, _, description in getattr(addon.properties, items):
             assert "w.r.t." not in description and "the reference" not in description and "k_PB" not in description
+
+
+class _TextRecorder(_Recorder):
+    """A :class:`_Recorder` that also keeps every text the layout would show (labels, the ``text=``
+    of buttons and fields)."""
+
+    def __init__(self, log, texts):
+        super().__init__(log)
+        self.texts = texts
+
+    def _child(self, *args, **kwargs):
+        self.texts.append(kwargs.get("heading", ""))
+        return _TextRecorder(self.log, self.texts)
+
+    row = column = box = split = _child
+
+    def label(self, text="", **kwargs):
+        self.texts.append(text)
+        super().label(text=text, **kwargs)
+
+    def prop(self, data, name, **kwargs):
+        self.texts.append(kwargs.get("text", ""))
+        super().prop(data, name, **kwargs)
+
+    def prop_search(self, data, name, search_data, search_name, **kwargs):
+        self.texts.append(kwargs.get("text", ""))
+        super().prop_search(data, name, search_data, search_name, **kwargs)
+
+    def operator(self, idname, **kwargs):
+        self.texts.append(kwargs.get("text", ""))
+        return super().operator(idname, **kwargs)
+
+
+def _lapis_rna_texts():
+    """Every name and tooltip Blender shows for Lapis: each operator's label and description, each
+    property's name and description, with its enum items' names and descriptions (operators,
+    the scene settings, Live Alpha), and the Lapis menu's tooltip (its docstring)."""
+    import addon.operators
+
+    def operator_rna(cls):
+        module, name = cls.bl_idname.split(".")
+        return getattr(getattr(bpy.ops, module), name).get_rna_type()
+
+    structs = [operator_rna(cls) for cls in addon.operators.classes]
+    structs += [bpy.context.scene.lapis.bl_rna]
+    texts = [bpy.types.VIEW3D_MT_lapis.__dict__.get("bl_description", bpy.types.VIEW3D_MT_lapis.__doc__)]
+    texts += [bpy.types.WindowManager.bl_rna.properties["lapis_live_alpha"].description]
+    for struct in structs:
+        texts += [struct.name, struct.description]
+        for prop in struct.properties:
+            texts += [prop.name, prop.description]
+            if prop.type == "ENUM":
+                texts += [text for item in prop.enum_items for text in (item.name, item.description)]
+    # The buttons' own tooltips (an operator's description() for its kind or method).
+    from types import SimpleNamespace
+
+    for cls, key in ((bpy.types.MESH_OT_lapis_curvature, "kind"), (bpy.types.MESH_OT_lapis_smooth, "method"),
+                     (bpy.types.MESH_OT_lapis_enhance, "method")):
+        for item in operator_rna(cls).properties[key].enum_items:
+            for signed in (False, True):
+                texts.append(cls.description(bpy.context, SimpleNamespace(**{key: item.identifier, "signed": signed})))
+    return [text for text in texts if text]
+
+
+def _drawn_texts():
+    """The texts the sidebar's panels and the Lapis menu draw, with a legend shown and the active mesh
+    having a vertex group."""
+    texts = []
+    for name in ("VIEW3D_PT_lapis", "VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance",
+                 "VIEW3D_MT_lapis"):
+        getattr(bpy.types, name).draw(type("Fake", (), {"layout": _TextRecorder([], texts)})(), bpy.context)
+    return [text for text in texts if text]
+
+
+def _addon_string_literals():
+    """The string constants of the add-on's modules other than docstrings: its messages and tooltips
+    (the core's errors reach users inside reports)."""
+    import ast
+
+    import addon
+
+    literals = []
+    for path in sorted(pathlib.Path(addon.__file__).parent.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        docstrings = {id(node.body[0].value) for node in ast.walk(tree)
+                      if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+                      and node.body and isinstance(node.body[0], ast.Expr)
+                      and isinstance(node.body[0].value, ast.Constant)}
+        literals += [(f"{path.name}:{node.lineno}", node.value) for node in ast.walk(tree)
+                     if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docstrings]
+    return literals
+
+
+def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
+    """An artist does not know which exercise Lapis reproduces: no label, tooltip or message says
+    "the exercise" or "(Figure 7)"; each describes the behaviour itself."""
+    obj = add_mesh("Sphere", *icosphere(2))
+    obj.vertex_groups.new(name="group")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # (the legend is drawn too)
+    shown = _lapis_rna_texts() + _drawn_texts()
+    assert "Enhance, Repair Folds, Repeat" in shown
+    for text in shown:
+        assert "exercise" not in text.lower() and "figure" not in text.lower(), text
+    for where, text in _addon_string_literals():
+        assert "exercise" not in text.lower() and "figure " not in text.lower(), (where, text)
 
 
 @pytest.mark.parametrize("mode", ["SCULPT", "WEIGHT_PAINT"])

@@ -241,7 +241,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     bl_label = "Lapis Smooth"
 
     method: EnumProperty(name="Method", items=SMOOTH_METHOD_ITEMS, default="UNIFORM",
-                         description="The smoothing: uniform or Laplace-Beltrami steps (the exercise's), Taubin "
+                         description="The smoothing: uniform or Laplace-Beltrami steps, Taubin "
                                      "(without shrinking) or implicit (Iterations are its solver steps of Time Step)")
     clamp_weights: clamp_weights_property()
     iterations: iterations_property()
