@@ -117,7 +117,7 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
                 box.label(text=f"{settings.legend_undefined:,} without a value: grey")
             if settings.legend_stale:
                 box.label(text="Smoothed or enhanced since: compute again", icon="ERROR")
-            box.operator("mesh.lapis_export_values", text="Export Values…", icon="EXPORT")
+            box.operator("mesh.lapis_export_values", text="Export Curvature Values…", icon="EXPORT")
         layout.prop(settings, "use_evaluated")
 
 

@@ -1476,6 +1476,19 @@ def _addon_string_literals():
     return literals
 
 
+def test_the_export_operator_has_one_name_in_the_sidebar_the_menu_and_f3(scene):
+    """The legend's button said "Export Values…", the menu "Export Curvature Values…" and F3 (the
+    operator's label) "Export Lapis Values"."""
+    add_mesh("Sphere", *icosphere(2))
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # (the legend, with its button, is drawn)
+    label = bpy.ops.mesh.lapis_export_values.get_rna_type().name
+    assert label == "Export Curvature Values"
+    for name in ("VIEW3D_PT_lapis_curvature", "VIEW3D_MT_lapis"):
+        texts = []
+        getattr(bpy.types, name).draw(type("Fake", (), {"layout": _TextRecorder([], texts)})(), bpy.context)
+        assert [text for text in texts if "Export" in text] == [label + "…"], name
+
+
 def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
     """An artist does not know which exercise Lapis reproduces: no label, tooltip or message says
     "the exercise" or "(Figure 7)"; each describes the behaviour itself."""

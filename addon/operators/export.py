@@ -22,10 +22,10 @@ def _is_point_float(attribute):
 
 
 class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
-    """Save the active mesh's Lapis values (curvatures, shape index...) with the vertex positions"""
+    """Save the active mesh's curvature values (curvatures, shape index, curvedness) and positions as CSV or NPY"""
 
     bl_idname = "mesh.lapis_export_values"
-    bl_label = "Export Lapis Values"
+    bl_label = "Export Curvature Values"
     bl_options = {"REGISTER"}
 
     filename_ext = ".csv"
@@ -58,7 +58,7 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
             obj.update_from_editmode()
         columns = lapis_values(obj)
         if not columns:
-            self.report({"ERROR"}, f"'{obj.name}' has no Lapis values yet: compute a curvature first")
+            self.report({"ERROR"}, f"'{obj.name}' has no curvature values yet: compute a curvature first")
             return {"CANCELLED"}
         path = bpy.path.abspath(self.filepath)
         if not os.path.basename(path) or os.path.isdir(path):
