@@ -11,7 +11,8 @@ from .properties import LEGEND_SWATCHES
 
 
 def draw_mask(layout, settings, context):
-    draw_vertex_group(layout, settings, context, text="Mask", only_if_groups=True)
+    """The vertex-group row, named as in the redo panel and Blender's own modifiers."""
+    draw_vertex_group(layout, settings, context, only_if_groups=True)
 
 
 def button(layout, idname, settings, text, icon="NONE", **fixed):

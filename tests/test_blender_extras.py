@@ -1409,6 +1409,7 @@ class _TextRecorder(_Recorder):
 
     def prop_search(self, data, name, search_data, search_name, **kwargs):
         self.texts.append(kwargs.get("text", ""))
+        self.log.append(("prop_search", name, kwargs.get("text")))
         super().prop_search(data, name, search_data, search_name, **kwargs)
 
     def operator(self, idname, **kwargs):
@@ -1489,6 +1490,31 @@ def test_the_export_operator_has_one_name_in_the_sidebar_the_menu_and_f3(scene):
         assert [text for text in texts if "Export" in text] == [label + "…"], name
 
 
+def test_the_vertex_group_row_has_one_name_in_the_sidebar_and_the_redo_panels(scene, capfd):
+    """The sidebar called it "Mask", the redo panels "Vertex Group" (as Blender's modifiers do)."""
+    from types import SimpleNamespace
+
+    obj = add_mesh("Sphere", *icosphere(2))
+    obj.vertex_groups.new(name="group")
+    rows = []
+    for name in ("VIEW3D_PT_lapis_smooth", "VIEW3D_PT_lapis_enhance"):
+        getattr(bpy.types, name).draw(type("Fake", (), {"layout": _TextRecorder(rows, [])})(), bpy.context)
+    for idname in ("lapis_smooth", "lapis_enhance", "lapis_enhance_repair"):
+        rna = getattr(bpy.ops.mesh, idname).get_rna_type()
+        operator = SimpleNamespace(bl_rna=rna, **{p.identifier: getattr(p, "default", None) for p in rna.properties})
+        getattr(bpy.types, f"MESH_OT_{idname}").draw(SimpleNamespace(layout=_TextRecorder(rows, []), **vars(operator)),
+                                                     bpy.context)
+    searches = [entry for entry in rows if entry[0] == "prop_search"]
+    assert len(searches) == 5
+    assert all(entry[1] == "vertex_group" and entry[2] == "Vertex Group" for entry in searches), searches
+    # The refusal of a group the mesh lacks names the field as the panels do.
+    with pytest.raises(RuntimeError):
+        bpy.ops.mesh.lapis_smooth(vertex_group="Gone")
+    out = capfd.readouterr().out + capfd.readouterr().err
+    assert "'Sphere' has no vertex group 'Gone': choose one of its vertex groups, or leave Vertex Group empty" in out
+    assert "mask" not in out.lower()
+
+
 def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
     """An artist does not know which exercise Lapis reproduces: no label, tooltip or message says
     "the exercise" or "(Figure 7)"; each describes the behaviour itself."""
@@ -1499,6 +1525,7 @@ def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
     assert "Enhance, Repair Folds, Repeat" in shown
     for text in shown:
         assert "exercise" not in text.lower() and "figure" not in text.lower(), text
+        assert "mask" not in text.lower(), text  # (the panels and Blender's modifiers say Vertex Group)
     for where, text in _addon_string_literals():
         assert "exercise" not in text.lower() and "figure " not in text.lower(), (where, text)
 

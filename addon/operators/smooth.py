@@ -31,8 +31,8 @@ def vertex_weights(operator, data):
     name = operator.vertex_group
     if name:
         if name not in data.object.vertex_groups:
-            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}': choose one of its groups "
-                                       "as the mask, or leave the mask empty (mesh left unchanged)")
+            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}': choose one of its "
+                                       "vertex groups, or leave Vertex Group empty (mesh left unchanged)")
             return False
         group = read_vertex_group(data.object, name, operator.invert_vertex_group)
         weights = group if weights is None else weights * group
@@ -77,7 +77,7 @@ def smooth_targets(operator, context, targets, method, iterations, step, clamp_w
 
 
 def draw_vertex_group(layout, owner, context, text="Vertex Group", only_if_groups=False):
-    """The mask row: ``owner.vertex_group`` searched in the active mesh's groups, and the invert toggle.
+    """The Vertex Group row: ``owner.vertex_group`` searched in the active mesh's groups, and the invert toggle.
 
     ``owner`` is an operator (redo panel) or the scene settings (sidebar). ``only_if_groups``
     hides it for a mesh without groups, unless a name is set (a group deleted since, or of
