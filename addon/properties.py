@@ -16,7 +16,8 @@ METHOD_ITEMS = (
 SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
     ("TAUBIN", "Taubin", "Taubin smoothing: a shrinking Step and an inflating step (set by Pass Band) in turn, "
                          "almost no shrinkage"),
-    ("IMPLICIT", "Implicit", "Implicit (backward Euler) Laplace-Beltrami smoothing: large stable steps"),
+    ("IMPLICIT", "Implicit", "Implicit (backward Euler) Laplace-Beltrami smoothing: Solver Steps of Time Step, "
+                             "large and stable"),
 )
 TAUBIN_LAPLACIAN_ITEMS = (
     ("UNIFORM", "Uniform", "Taubin steps along the uniform Laplacian"),
@@ -43,7 +44,8 @@ def item_description(items, identifier):
 
 
 def iterations_property(default=10):
-    return IntProperty(name="Iterations", description="Number of smoothing iterations",
+    return IntProperty(name="Iterations", description="Number of smoothing iterations (implicit smoothing: its "
+                       "Solver Steps, each a linear solve)",
                        default=default, min=0, soft_max=100, max=100000)
 
 
@@ -84,9 +86,9 @@ def pass_band_property():
 
 def time_step_property():
     return FloatProperty(name="Time Step", default=1.0, min=1e-6, soft_max=100.0, max=1e6,
-                         description="Implicit smoothing time step in units of the squared mean edge length "
-                                     "(scale-independent; at first about 8 explicit iterations per unit, "
-                                     "faster as the mesh shrinks)")
+                         description="Implicit smoothing: how far each Solver Step goes, in units of the squared "
+                                     "mean edge length (scale-independent; at first about 8 explicit iterations "
+                                     "per unit, faster as the mesh shrinks)")
 
 
 def range_mode_property():
@@ -138,9 +140,10 @@ class LapisSettings(bpy.types.PropertyGroup):
     clamp_weights: clamp_weights_property()
     pass_band: pass_band_property()
     time_step: time_step_property()
-    implicit_steps: IntProperty(name="Steps", default=2, min=1, soft_max=20, max=1000,
-                                description="Implicit smoothing: how many steps of Time Step (each a linear "
-                                            "solve, seconds at a million vertices)")
+    implicit_steps: IntProperty(name="Solver Steps", default=2, min=1, soft_max=20, max=1000,
+                                description="Implicit smoothing: how many steps of Time Step the Implicit button "
+                                            "takes (its own count, not Iterations: each step is a linear solve, "
+                                            "seconds at a million vertices)")
     preserve_volume: preserve_volume_property()
     taubin_laplacian: EnumProperty(name="Taubin Laplacian", items=TAUBIN_LAPLACIAN_ITEMS, default="UNIFORM",
                                    description="The Laplacian of Taubin's two steps")

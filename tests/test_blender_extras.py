@@ -150,7 +150,7 @@ def test_an_implicit_solve_that_stops_early_says_what_to_change(scene, capfd, mo
     capfd.readouterr()
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=50.0) == {"FINISHED"}
     out = capfd.readouterr().out
-    assert "stopped before converging: use a smaller Time Step, and more Steps for as much smoothing" in out
+    assert "stopped before converging: use a smaller Time Step, and more Solver Steps for as much smoothing" in out
 
 
 def test_curvature_with_modifiers(scene):
@@ -419,7 +419,7 @@ def test_panels_draw_every_button(scene, mode):
         assert ("set", idname, "method", "UNIFORM") in log
     assert ("set", "mesh.lapis_enhance", "method", "UNIFORM") in log and ("set", "mesh.lapis_enhance", "method", "COTAN") in log
     assert log.count(("prop", "clamp_weights")) == 2 and ("prop", "method") in log
-    # Implicit smoothing's steps are solves: the button takes its own Steps, not the Iterations.
+    # Implicit smoothing's steps are solves: the button takes its own Solver Steps, not the Iterations.
     implicit = log.index(("set", "mesh.lapis_smooth", "method", "IMPLICIT"))
     assert ("set", "mesh.lapis_smooth", "iterations", settings.implicit_steps) == log[implicit + 1]
     assert settings.implicit_steps == 2 and settings.iterations == 10
@@ -502,6 +502,35 @@ def test_taubin_and_implicit_smoothing_equal_the_core(scene):
     np.testing.assert_allclose(positions(obj), expected, atol=1e-6)
     radius = np.linalg.norm(positions(obj), axis=1)
     assert radius.std() < np.linalg.norm(before, axis=1).std() / 2  # the noise is smoothed away
+
+
+def test_implicit_smoothing_counts_solver_steps_under_one_name_and_step_stays_lambda(scene, capfd):
+    """"Step" (lambda), "Steps" (the implicit count) and "Time Step" stood side by side, and the
+    implicit count's field in the redo panel had the tooltip of Iterations."""
+    from types import SimpleNamespace
+
+    settings = bpy.context.scene.lapis
+    props = settings.bl_rna.properties
+    assert props["step"].name == "Step" and "lambda" in props["step"].description
+    assert props["implicit_steps"].name == "Solver Steps" and "Iterations" in props["implicit_steps"].description
+    assert "Solver Step" in props["time_step"].description
+    # The redo panel shows the implicit count as Solver Steps, and its tooltip (Iterations') says so.
+    rna = bpy.ops.mesh.lapis_smooth.get_rna_type()
+    assert "Solver Steps" in rna.properties["iterations"].description
+    drawn = []
+
+    class Layout(_Recorder):
+        def prop(self, data, name, **kwargs):
+            drawn.append((name, kwargs.get("text")))
+
+    for method in ("IMPLICIT", "UNIFORM"):
+        operator = SimpleNamespace(**{p.identifier: getattr(p, "default", None) for p in rna.properties})
+        operator.method = method
+        bpy.types.MESH_OT_lapis_smooth.draw(SimpleNamespace(layout=Layout([]), **vars(operator)), bpy.context)
+    assert ("iterations", "Solver Steps") in drawn and ("iterations", "Iterations") in drawn
+    add_mesh("Sphere", *icosphere(2))
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2) == {"FINISHED"}
+    assert "(implicit, 2 solver steps)" in capfd.readouterr().out
 
 
 def test_implicit_smoothing_keeps_separate_parts_in_place_and_refuses_a_step_that_spreads_them(scene):
@@ -1588,7 +1617,7 @@ def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, c
     out = capfd.readouterr().out
     assert out.startswith("Warning: Smoothed 162 vertices of 'Small'")
     assert "; 1 part shrank to " in out and "% of its size or less (big implicit steps draw small closed parts " \
-        "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or Preserve Volume" in out
+        "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or Preserve Volume" in out
     # Below 1 % a part is all but gone: said so, not as "8.3e-26 %".
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
     assert "; 1 part shrank to almost nothing, below 1 % of its size, (big implicit steps" in capfd.readouterr().out

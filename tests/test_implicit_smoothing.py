@@ -208,7 +208,7 @@ def test_a_step_that_spreads_the_mesh_out_is_refused(case, monkeypatch):
 
         monkeypatch.setattr(implicit_smoothing, "_cg", spreading_solve)
         kwargs = dict(iterations=3, time_step=1.0)
-    with pytest.raises(ValueError, match="implicit smoothing went unstable at this time step: after step "
+    with pytest.raises(ValueError, match="implicit smoothing went unstable at this time step: after solver step "
                                          r"\d+ the mesh spread out .* times .*use a smaller Time Step"):
         smooth_implicit(V, topo(V, F), **kwargs)
 

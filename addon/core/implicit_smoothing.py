@@ -581,7 +581,7 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         if not growth <= MAX_SPREAD_GROWTH:
             worst = int(np.argmax(np.where(np.isnan(growths), np.inf, growths)))
             _refuse_unresolved_part(V, part == worst, float(lengths[worst]), time_unit)
-            raise ValueError(f"implicit smoothing went unstable at this time step: after step {i + 1} the mesh "
+            raise ValueError(f"implicit smoothing went unstable at this time step: after solver step {i + 1} the mesh "
                              f"spread out {growth:.3g} times (smoothing only draws it together); use a smaller "
                              "Time Step")
         if progress is not None:

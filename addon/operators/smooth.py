@@ -241,8 +241,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
     bl_label = "Lapis Smooth"
 
     method: EnumProperty(name="Method", items=SMOOTH_METHOD_ITEMS, default="UNIFORM",
-                         description="The smoothing: uniform or Laplace-Beltrami steps, Taubin "
-                                     "(without shrinking) or implicit (Iterations are its solver steps of Time Step)")
+                         description="The smoothing: uniform or Laplace-Beltrami iterations, Taubin (without "
+                                     "shrinking) or implicit (Solver Steps of Time Step, passed as iterations)")
     clamp_weights: clamp_weights_property()
     iterations: iterations_property()
     step: step_property()
@@ -264,8 +264,8 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         layout = self.layout
         layout.use_property_split = True
         draw_method(layout, self)
-        # (Implicit smoothing's iterations are its steps, as the sidebar calls them.)
-        layout.prop(self, "iterations", text="Steps" if self.method == "IMPLICIT" else "Iterations")
+        # (Implicit smoothing's iterations are its solver steps, as the sidebar calls them.)
+        layout.prop(self, "iterations", text="Solver Steps" if self.method == "IMPLICIT" else "Iterations")
         if self.method != "IMPLICIT":
             layout.prop(self, "step")
         draw_vertex_group(layout, self, context)
@@ -287,7 +287,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                 X, info = smooth_implicit(V, topology, iterations, time_step, weights, preserve_volume, progress)
                 if not info.converged:
                     self.implicit_notes.append("the implicit solver stopped before converging: "
-                                               "use a smaller Time Step, and more Steps for as much smoothing")
+                                               "use a smaller Time Step, and more Solver Steps for as much smoothing")
                 if preserve_volume and not info.volume_preserved and info.message:
                     self.implicit_notes.append(info.message)
                 if info.shrunk_parts:
@@ -297,7 +297,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                             f"{'its' if info.shrunk_parts == 1 else 'their'} size,")
                     self.implicit_notes.append(
                         f"{plural(info.shrunk_parts, 'part')} shrank {size} (big implicit steps draw small closed "
-                        "parts together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Steps, or "
+                        "parts together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or "
                         "Preserve Volume")
                 return X
 
@@ -308,7 +308,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         """What to make smaller when this call flipped too many triangles (as the panel names it)."""
         if self.method == "UNIFORM":
             return "fewer Iterations or a smaller Step"
-        return {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step or fewer Steps"}.get(
+        return {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step or fewer Solver Steps"}.get(
             self.method, "a smaller Step")
 
     def taubin_growth_note(self):
@@ -334,8 +334,9 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                                  smoother=self.smoother())
         if results is None:
             return {"CANCELLED"}
-        flipped = write_all(self, targets, results, advice="use a smaller step" + (
-            " or pass band" if self.method == "TAUBIN" else " or time step" if self.method == "IMPLICIT" else ""))
+        # (as the redo panel names them: implicit smoothing has no Step)
+        flipped = write_all(self, targets, results, advice="use " + {
+            "TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step"}.get(self.method, "a smaller Step"))
         if flipped is None:
             return {"CANCELLED"}
         stuck = fixed_advice(targets) + self.taubin_growth_note()
@@ -344,9 +345,9 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             stuck += "; " + "; ".join(dict.fromkeys(notes))
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
+        count = "solver step" if self.method == "IMPLICIT" else "iteration"
         report_summary(self, level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
-                                    f"({METHOD_LABEL[self.method]}{clamp}, "
-                                    f"{plural(self.iterations, 'step' if self.method == 'IMPLICIT' else 'iteration')})"
+                                    f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, count)})"
                              + mirror_note(targets)
                              + flip_advice(flipped, targets, self.flip_change(), self.method != "UNIFORM") + stuck
                              + unmoved_note(targets, stuck) + stale_values_note(context, targets))
