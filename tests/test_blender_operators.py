@@ -257,6 +257,36 @@ def test_edit_mode_writes_leave_the_normals_of_the_new_shape(scene, op, props):
         np.testing.assert_allclose(a, b, atol=1e-6)
 
 
+@pytest.mark.parametrize("kind, unit", [("UNIFORM_MEAN", " units (object space);"),
+                                        ("MEAN", " per unit (object space);"),
+                                        ("GAUSSIAN", " per unit² (object space);")])
+def test_the_curvature_summary_names_its_units_and_a_readable_duration(scene, capfd, kind, unit):
+    """It said "in 0.00 s" for a fast call, and gave no units: H is 1/length, K 1/length², and H_U
+    (half the distance to the neighbours' average) a length, in the mesh's own coordinates."""
+    import re
+
+    add_mesh("Sphere", *icosphere(2))
+    capfd.readouterr()
+    assert bpy.ops.mesh.lapis_curvature(kind=kind) == {"FINISHED"}
+    out = capfd.readouterr().out
+    took = r"(under 1 ms|\d+ ms|\d\.\d\d s)"
+    assert re.search(r"of 162 vertices of 'Sphere' in " + took + r": [-\d.e]+ to [-\d.e]+" + re.escape(unit), out), out
+    assert "0.00 s" not in out
+    if kind == "UNIFORM_MEAN":
+        assert "per unit" not in out  # (a length, not 1/length)
+    capfd.readouterr()
+    for display, named in (("shape_index", False), ("curvedness", True)):  # (the shape index has no unit)
+        assert bpy.ops.mesh.lapis_principal_curvatures(display=display) == {"FINISHED"}
+        assert ("per unit (object space)" in capfd.readouterr().out) == named
+
+
+def test_durations_in_summaries_read_well():
+    from addon.operators.common import duration
+
+    assert [duration(s) for s in (0.0, 0.0004, 0.0031, 0.0994, 0.1, 0.742, 9.99, 12.34, 250.0)] == [
+        "under 1 ms", "under 1 ms", "3 ms", "99 ms", "0.10 s", "0.74 s", "9.99 s", "12.3 s", "250 s"]
+
+
 def test_edit_mode_reports_count_the_selected_vertices(scene, capfd):
     V, F = grid_plane(12, 12, jitter=0.3, seed=1)
     obj = add_mesh("Grid", V, F)

@@ -187,6 +187,19 @@ def plural(count, word):
     return f"{count:,} {word}{'' if count == 1 else 's'}"
 
 
+def duration(seconds):
+    """How long a call took, for its summary: "under 1 ms", "3 ms", "0.74 s", "12.5 s", "140 s"
+    (two decimals of a second printed a fast call as "0.00 s")."""
+    ms = round(seconds * 1000)
+    if ms < 1:
+        return "under 1 ms"
+    if ms < 100:
+        return f"{ms} ms"
+    if seconds < 9.995:
+        return f"{seconds:.2f} s"
+    return f"{seconds:.1f} s" if seconds < 99.95 else f"{seconds:.0f} s"
+
+
 def report_zero_area(operator, data, defined, area):
     """Warn about triangles of zero area whose corners are not coincident (collinear, to the float32
     rounding of Blender's positions: a T-junction, a vertex on an edge), which leave their vertices

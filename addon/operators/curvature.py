@@ -13,8 +13,9 @@ from ..core.curvature import FLOAT32_ROUNDING
 from ..core.manifold import robust_curvature
 from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, item_description, percentile_property,
                           range_max_property, range_min_property, range_mode_property)
-from .common import (LapisOperatorMixin, Progress, describe, load_targets, outward, report_summary, report_wound_inward,
-                     report_zero_area, reusing_memory, target_objects, typed, wound_inward_throughout)
+from .common import (LapisOperatorMixin, Progress, describe, duration, load_targets, outward, report_summary,
+                     report_wound_inward, report_zero_area, reusing_memory, target_objects, typed,
+                     wound_inward_throughout)
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
 ATTRIBUTE_NAMES = {
@@ -293,12 +294,20 @@ class ShownCurvature:
             setattr(settings, key, value)
 
 
-def summary(values, defined, lo, hi, targets=()):
-    """The report's numbers: the values' span and grey count over all ``targets``, and the colour
-    range (of the first target, which the legend shows, when there are several)."""
+#: The unit of each quantity's numbers, after them in the report: lengths of the mesh's own
+#: coordinates (object space: the object's scale is not applied). H_U is a length, H and the
+#: principal curvatures 1/length, K 1/length² (:data:`LENGTH_POWER`); the shape index has none.
+UNIT_WORDS = {1: " units (object space)", -1: " per unit (object space)", -2: " per unit² (object space)"}
+
+
+def summary(values, defined, lo, hi, targets=(), name=None):
+    """The report's numbers: the values' span (with the unit of the quantity ``name``) and grey
+    count over all ``targets``, and the colour range (of the first target, which the legend
+    shows, when there are several)."""
     undefined = len(defined) - int(np.count_nonzero(defined))
     shown = values if not undefined else values[defined]
-    span = f"{shown.min():.4g} to {shown.max():.4g}" if len(shown) else "no defined values"
+    unit = UNIT_WORDS.get(LENGTH_POWER.get(name), "")
+    span = f"{shown.min():.4g} to {shown.max():.4g}{unit}" if len(shown) else "no defined values"
     whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
     return (f"{span}; colour range {lo:.4g} to {hi:.4g}{whose}"
             + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (grey)"
@@ -377,6 +386,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         settings = getattr(context.scene, "lapis", None)
         if settings is not None:  # (what Live Curvature Colours recomputes with)
             settings.legend_area = self.area
-        report_summary(self, {"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in "
-                                       f"{self.clock() - start:.2f} s: {summary(*first, targets)}")
+        took = duration(self.clock() - start)
+        report_summary(self, {"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in {took}: "
+                                       f"{summary(*first, targets, ATTRIBUTE_NAMES[self.kind])}")
         return {"FINISHED"}

@@ -6,8 +6,8 @@ from bpy.props import EnumProperty
 from ..core.enhancement import blend
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, load_targets, report_summary, reusing_memory,
-                     typed)
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, duration, load_targets, report_summary,
+                     reusing_memory, typed)
 from .smooth import (ENHANCE_CHANGE, METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice,
                      mirror_note, plural, smooth_targets, stale_values_note, unmoved_note, write_all)
 
@@ -65,7 +65,7 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
         stuck = fixed_advice(targets)
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
-        report_summary(self, level, f"Enhanced {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
+        report_summary(self, level, f"Enhanced {describe(targets, selection=True)} in {duration(self.clock() - start)} "
                                     f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')}, "
                                     f"alpha {self.alpha:g})" + mirror_note(targets)
                              + flip_advice(flipped, targets, ENHANCE_CHANGE) + stuck

@@ -8,8 +8,8 @@ from ..core.enhancement import enhance_and_repair
 from ..core.quality import flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
-                     report_summary, reusing_memory, typed)
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, duration, load_targets,
+                     plural, report_summary, reusing_memory, typed)
 from .smooth import (draw_vertex_group, fixed_advice, mirror_note, stale_values_note, unmoved_note, vertex_weights,
                      write_all)
 
@@ -89,7 +89,7 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
         if len(unchanged) == len(targets):  # (the outcome first: the details run past a status bar)
             message = f"Nothing changed: {describe(targets, selection=True)} not enhanced {settings_text}"
         else:
-            message = (f"Enhanced and repaired {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
+            message = (f"Enhanced and repaired {describe(targets, selection=True)} in {duration(self.clock() - start)} "
                        f"{settings_text}")
         stuck = fixed_advice(targets)
         message += (mirror_note(targets) + stuck + ("" if unchanged else unmoved_note(targets, stuck))

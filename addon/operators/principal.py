@@ -7,8 +7,8 @@ from bpy.props import EnumProperty
 from ..blender.mesh_io import note_values_computed, write_point_values
 from ..core.curvature import FLOAT32_ROUNDING, curvedness, flat_curvedness, principal_curvatures, shape_index
 from ..properties import AREA_ITEMS
-from .common import (LapisOperatorMixin, describe, load_targets, outward, report_summary, report_wound_inward,
-                     report_zero_area, reusing_memory)
+from .common import (LapisOperatorMixin, describe, duration, load_targets, outward, report_summary,
+                     report_wound_inward, report_zero_area, reusing_memory)
 from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary, too_large_for_attributes
 
 #: The shapes the shape index's numbers stand for.
@@ -88,6 +88,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
             shown.append((values[self.display], defined))
         colormap = "viridis" if self.display == "curvedness" else "coolwarm"
         first = self.publish(context, targets, self.display, shown, colormap)
-        report_summary(self, {"INFO"}, f"Principal curvatures of {describe(targets)} in {self.clock() - start:.2f} s; "
-                                       f"{QUANTITY_LABEL[self.display]}: {summary(*first, targets)}")
+        report_summary(self, {"INFO"}, f"Principal curvatures of {describe(targets)} in "
+                                       f"{duration(self.clock() - start)}; {QUANTITY_LABEL[self.display]}: "
+                                       f"{summary(*first, targets, self.display)}")
         return {"FINISHED"}

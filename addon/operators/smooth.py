@@ -14,8 +14,8 @@ from ..properties import (SMOOTH_METHOD_ITEMS, TAUBIN_LAPLACIAN_ITEMS, clamp_wei
                           invert_vertex_group_property, item_description, iterations_property, pass_band_property,
                           preserve_volume_property, step_property, time_step_property, vertex_group_property)
 from . import common
-from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, load_targets, plural,
-                     report_summary, reusing_memory, typed)
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, duration, load_targets,
+                     plural, report_summary, reusing_memory, typed)
 from .curvature import legend_mesh_names
 
 METHOD_LABEL = {"UNIFORM": "uniform", "COTAN": "Laplace-Beltrami", "TAUBIN": "Taubin", "IMPLICIT": "implicit"}
@@ -335,8 +335,9 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         if results is None:
             return {"CANCELLED"}
         # (as the redo panel names them: implicit smoothing has no Step)
-        flipped = write_all(self, targets, results, advice="use " + {
-            "TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step"}.get(self.method, "a smaller Step"))
+        advice = {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step"}.get(self.method,
+                                                                                                 "a smaller Step")
+        flipped = write_all(self, targets, results, advice="use " + advice)
         if flipped is None:
             return {"CANCELLED"}
         stuck = fixed_advice(targets) + self.taubin_growth_note()
@@ -346,7 +347,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         level = {"WARNING"} if flipped or stuck else {"INFO"}
         clamp = ", weights clamped" if self.clamp_weights and self.method == "COTAN" else ""
         count = "solver step" if self.method == "IMPLICIT" else "iteration"
-        report_summary(self, level, f"Smoothed {describe(targets, selection=True)} in {self.clock() - start:.2f} s "
+        report_summary(self, level, f"Smoothed {describe(targets, selection=True)} in {duration(self.clock() - start)} "
                                     f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, count)})"
                              + mirror_note(targets)
                              + flip_advice(flipped, targets, self.flip_change(), self.method != "UNIFORM") + stuck
