@@ -186,7 +186,21 @@ def test_non_manifold_edges_are_fixed(scene, op, props, capfd):
     np.testing.assert_array_equal(after[[a, b]], before[[a, b]])
     if op == "lapis_curvature":
         assert (_values(obj, props)[[a, b]] == 0).all()
-    assert "1 non-manifold edge" in capfd.readouterr().out
+    out = capfd.readouterr().out
+    assert "1 non-manifold edge" in out
+    _assert_defect_says_what_it_means_here(out, op)
+
+
+def _assert_defect_says_what_it_means_here(out, op):
+    """A curvature call's defect warning speaks of curvature, a smoothing's or enhancement's of
+    moving (both said "not moved and get no curvature")."""
+    warning = next(line for line in out.splitlines() if "non-manifold edge" in line or "bow-tie vert" in line)
+    if op in ("lapis_curvature", "lapis_principal_curvatures"):
+        assert ": the vertices there get no curvature and show grey (to see them:" in warning
+        assert "moved" not in warning
+    else:
+        assert ": the vertices there are not moved (to see them:" in warning
+        assert "curvature" not in warning and "grey" not in warning
 
 
 @pytest.mark.parametrize("op, props", OPERATORS + [
@@ -240,7 +254,9 @@ def test_bowtie_vertex_is_fixed_and_undefined(scene, op, props, capfd):
         assert values[shared] == 0 and values[unused] == 0
     else:
         assert not np.array_equal(after, before)
-    assert "1 bow-tie vertex" in capfd.readouterr().out
+    out = capfd.readouterr().out
+    assert "1 bow-tie vertex" in out
+    _assert_defect_says_what_it_means_here(out, op)
 
 
 def test_inconsistent_orientation_warns_only_where_it_matters(scene, capfd):

@@ -118,9 +118,11 @@ def _loose_edge_count(mesh):
     return int(len(used) - used.sum())
 
 
-def defect_notes(data, orientation_matters=False, coincident=False):
+def defect_notes(data, orientation_matters=False, coincident=False, moves=False):
     """Warnings about defects Lapis works around: non-manifold edges, bow-ties, orientation, coincident
-    vertices (and, once the curvature is known, :func:`report_zero_area`, :func:`report_wound_inward`)."""
+    vertices (and, once the curvature is known, :func:`report_zero_area`, :func:`report_wound_inward`).
+    ``moves``: the call moves vertices (smoothing, enhancement), so a defect is said to keep vertices
+    in place; else it computes curvature, and a defect is said to leave vertices without a value."""
     topology = data.topology
     notes = []
     # Counts of the connectivity alone: kept with it (a recount at each call: 3-4 ms at 1M).
@@ -129,9 +131,10 @@ def defect_notes(data, orientation_matters=False, coincident=False):
     if nonmanifold or bowties:
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
-        notes.append(" and ".join(p for p in parts if p) + ": the vertices there are not moved and get no "
-                     "curvature (to see them: in Edit Mode, Select > Select All by Trait > Non Manifold, and on an "
-                     "open mesh untick Boundaries in its panel)")
+        effect = "are not moved" if moves else "get no curvature and show grey"
+        notes.append(" and ".join(p for p in parts if p) + f": the vertices there {effect} (to see them: in Edit "
+                     "Mode, Select > Select All by Trait > Non Manifold, and on an open mesh untick Boundaries in its "
+                     "panel)")
     if not data.evaluated:  # (the base mesh's edges against its own faces')
         loose = len(data.mesh.edges) - len(topology.edges)
         if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
@@ -454,7 +457,8 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
                              f"{', '.join(repr(name) for name in hidden)} off in Edit Mode: With Modifiers used "
                              "the mesh as Edit Mode shows it, without them (Object Mode, or their Edit Mode "
                              "display, includes them)")
-        notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident)]
+        # (The operators that move vertices are those that need a selection in Edit Mode.)
+        notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident, moves=need_selection)]
         if notes:
             warn(operator, f"'{data.object.name}' " + "; ".join(notes))
     return loaded
