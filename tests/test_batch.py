@@ -1671,7 +1671,9 @@ def test_obj_objects_that_share_vertices_count_a_dropped_vertex_once(tmp_path):
 #: OBJ files of several objects, for what Blender's importer keeps of them: the corners of a
 #: face or polyline up to the first that is not a vertex read yet (a forward one, 0, out of
 #: range), relative numbers, v/vt/vn corners, a face continued on the next line, an object of
-#: vertices only, an object name used twice.
+#: vertices only, an object name used twice; lines indented with spaces, tabs or other control
+#: bytes, a CRLF file, "o" with no name (after a blank: a new object; alone on its line: no object
+#: line at all, to the importer).
 OBJ_USES = [
     "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 5 5 5\nf 1 2 3\no B\nf 2 4 3\n",
     "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 2 3 5\no B\nv 1 1 0\nv 5 5 5\nv 6 6 6\nf 99 1 2\nf 4 0 1\n"
@@ -1679,6 +1681,9 @@ OBJ_USES = [
     "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 5 5 5\nv 6 6 6\nv 7 7 7\nf 1/1/1 2//2 3\no B\nl 4 99 5\n"
     "l 2 3 99\nl 6\no C\nl 99 7\nf 1 \\\n 3 4\n",
     "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\no B\nv 1 1 0\nv 5 5 5\no A\nf 1 2 4\nf 3 2 1\n",
+    "  o A\n  v 0 0 0\n\tv 1 0 0\nv 0 1 0\nv 5 5 5\n\x0bf 1 2 3\n \t o B\nv 1 1 0\n  f 2 3 5\n\t l 4 2\nf\x0b3 2 1\n",
+    "o A\r\nv 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nv 1 1 0\r\nf 1 2 3\r\no\r\nf 2 4 3\r\n\r\n  o\t\r\nl 1 4\r\n",
+    "o A\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\no \nf 2 4 3\no\nf 1 2 4\n  o\nf 4 3 1\n",
 ]
 
 #: Prints, for each OBJ named, the vertices of its objects in all, and of the objects read as one.
@@ -1707,6 +1712,7 @@ def test_obj_vertex_uses_are_those_of_blenders_importer(tmp_path):
     blender = [tuple(map(int, line.split()[1:])) for line in proc.stdout.splitlines() if line.startswith("counts ")]
     assert [lapisbatch.inputs.obj_vertex_uses(str(path)) for path in paths] == blender
     assert blender[0] == (6, 4)  # (the first: two objects share two vertices)
+    assert blender[4:] == [(8, 5), (8, 4), (7, 4)]  # (the indented lines, the objects without a name count)
 
 
 NONFINITE = "2 vertices with NaN or infinite coordinates (Blender's importer would read them as 0): fix them first"
@@ -1747,6 +1753,11 @@ def test_nonfinite_vertices_spellings_and_layouts(tmp_path):
     assert scan("spellings.obj") == 4  # too large for float32 is infinite too; a 4th number (w) is no coordinate
     (tmp_path / "first.obj").write_text("v nan 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nf 1 2 3\r\n")
     assert scan("first.obj") == 1
+    # Indented vertex lines are read by Blender's importer (a NaN there as 0): scanned too, and counted.
+    found = {}
+    (tmp_path / "indented.obj").write_text("  v inf 0 0\nv 1 0 0\n\tv 0 nan 0\n \x0cv 0 0 1\n  vn nan 0 0\nf 1 2 3\n")
+    assert lapisbatch.inputs.nonfinite_vertices(str(tmp_path / "indented.obj"), found) == 2
+    assert found["vertices"] == 4
     exponents = V.copy()
     exponents[7] = np.nan
     with open(tmp_path / "exponents.obj", "w") as f:

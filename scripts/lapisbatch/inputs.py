@@ -253,12 +253,17 @@ def _mapped(handle):
     return mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
 
 
+#: What Blender's OBJ importer takes for a space, before a line's keyword and after it: any byte up
+#: to the space but the newline (an indented line is read, "o\r" of a CRLF file starts an object).
+_OBJ_BLANK = rb"[\x00-\x09\x0b-\x20]"
+
+
 def _obj_nonfinite(handle, found=None):
-    """OBJ: the "v x y z [w]" lines (not vn, vt, vp); their number goes into ``found``."""
+    """OBJ: the "v x y z [w]" lines (not vn, vt, vp), indented too; their number goes into ``found``."""
     data = _mapped(handle)
     # A pattern that starts with a literal newline is searched fast; the first line on its own.
-    rows = re.findall(rb"\nv[ \t]([^\n]*)", data)
-    first = re.match(rb"v[ \t]([^\n]*)", data)
+    rows = re.findall(rb"\n" + _OBJ_BLANK + rb"*v" + _OBJ_BLANK + rb"([^\n]*)", data)
+    first = re.match(_OBJ_BLANK + rb"*v" + _OBJ_BLANK + rb"([^\n]*)", data)
     rows = ([first.group(1)] if first else []) + rows
     if found is not None:
         found["vertices"] = len(rows)
@@ -276,7 +281,9 @@ def obj_vertex_uses(path):
     that (the first number is what Blender imports, which tells that this reader read the file
     as it did). As the importer, it counts the corners of an ``f`` or ``l`` line up to the first
     that is not a vertex read yet (a forward number, one out of range: that face or polyline is
-    dropped, with a warning); lines continued with a backslash are joined. A line it cannot read
+    dropped, with a warning); lines continued with a backslash are joined, indented ones read, and
+    an ``o`` and a blank with no name after it start an object (``o`` alone on its line is no
+    object line: the importer warns and goes on, :data:`_OBJ_BLANK`). A line it cannot read
     (a comment after the corners) makes it say None. At a million vertices in two objects (2
     million triangles, 74 MB) 3 s on the test machine, against 2.2 s for Blender's import: it
     is read only for an OBJ of several objects."""
@@ -292,15 +299,18 @@ def _obj_vertex_uses(data):
 
     if b"\\" in data:
         data = re.sub(rb"\\\r?\n", b" ", data)
+    if re.match(_OBJ_BLANK, data) or re.search(rb"\n" + _OBJ_BLANK, data):  # (indented lines: as the importer)
+        data = re.sub(rb"(?m)^" + _OBJ_BLANK + rb"+", b"", data)
     raw = np.frombuffer(data, np.uint8)
     starts = np.concatenate(([0], np.flatnonzero(raw == ord("\n")) + 1))
     starts = starts[starts + 1 < len(raw)]
-    keyword = np.where((raw[starts + 1] == ord(" ")) | (raw[starts + 1] == ord("\t")), raw[starts], 0)
+    # (a keyword is one letter and a blank: "o" alone on its line is no object, "o " one without a name)
+    keyword = np.where((raw[starts + 1] <= ord(" ")) & (raw[starts + 1] != ord("\n")), raw[starts], 0)
     is_vertex = keyword == ord("v")
     lines = np.flatnonzero((keyword == ord("f")) | (keyword == ord("l")))
     read = (np.cumsum(is_vertex) - is_vertex)[lines]  # (the vertices before each face or polyline)
     objects = np.cumsum(keyword == ord("o"))[lines]
-    rows = re.findall(rb"(?m)^[fl][ \t]([^\n]*)", data)
+    rows = re.findall(rb"(?m)^[fl]" + _OBJ_BLANK + rb"([^\n]*)", data)
     if len(rows) != len(lines):
         return None
     numbers, apart = _corners(rows)
