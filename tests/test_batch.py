@@ -5,6 +5,7 @@ Blender runs the script in a subprocess with this same interpreter (``sys.execut
 so the file tests whichever bpy the suite runs under; it skips cleanly without bpy.
 """
 
+import errno
 import glob
 import importlib.util
 import os
@@ -1264,7 +1265,8 @@ SIGNAL_THEN_FAILED_COMMIT = textwrap.dedent("""
 @pytest.mark.parametrize("mode", [[], ["-k"]], ids=["all-or-nothing", "keep-going"])
 def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, inputs, mode):
     """The signal held through the renames was dropped when one of them failed: the run exited 1,
-    as if it had not been stopped. It exits as stopped, and says why the commit failed too."""
+    as if it had not been stopped. It exits as stopped, and says why the commit failed too; the
+    rename done before the failed one is taken back (it stayed, and the line counted it)."""
     import json
 
     out, report = tmp_path / "out", tmp_path / "run.json"
@@ -1275,9 +1277,8 @@ def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, input
     assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
     failure = f"cannot write {out / 'ball.csv'}: its temporary file .ball.lapis-tmp-"
     lines = proc.stderr.strip().splitlines()
-    assert lines[-1] == ("lapis_batch: terminated (nothing of the unfinished work was written; "
-                         "1 file of the finished work was)"), proc.stderr
-    assert listing(out) == ["ball.ply"]
+    assert lines[-1] == "lapis_batch: terminated (nothing of the unfinished work was written)", proc.stderr
+    assert listing(out) == []
     data = json.loads(report.read_text())
     assert data["exit_code"] == 128 + 15 and data["errors"] == lines
     [ball] = [r for r in data["inputs"] if r["input"] == str(inputs / "ball.obj")]
@@ -1285,6 +1286,7 @@ def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, input
         assert len(lines) == 1 and ball["status"] == "FAILED" and ball["error"].startswith(failure)
     else:  # (the run's own error line)
         assert len(lines) == 2 and lines[0].startswith(f"lapis_batch: error: {failure}"), proc.stderr
+        assert lines[0].endswith("; no output was changed (the 1 file renamed into place before it was taken back)")
 
 @needs_bpy
 def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
@@ -1571,6 +1573,136 @@ def test_a_temporary_removed_by_another_program_is_a_clean_error(tmp_path):
         outputs.commit(lambda line: None)
     outputs.discard()
     assert not (tmp_path / "a.ply").exists()
+
+
+def staged_outputs(folder, names, text="new"):
+    """Outputs of ``names`` in ``folder``, staged (each file holds ``text``)."""
+    outputs = lapisbatch.outputs.Outputs()
+    outputs.stage([(str(folder / name), lambda tmp: open(tmp, "w").write(text)) for name in names], "in.obj")
+    return outputs
+
+
+def test_a_rename_that_fails_takes_back_the_commits_renames(tmp_path):
+    """All or nothing: the outputs renamed into place before the one that failed stayed there,
+    the files they had replaced lost; now they are taken back and those files put back."""
+    (tmp_path / "a.ply").write_text("old a")
+    outputs = staged_outputs(tmp_path, ["a.ply", "b.ply", "c.ply"])
+    tmp = outputs.staged[2][1]
+    os.remove(tmp)  # (a program that took it for a leftover)
+    written = len(lapisbatch.outputs._files_written)
+    with pytest.raises(lapisbatch.common.BatchError) as failure:
+        outputs.commit(lambda line: None)
+    outputs.discard()
+    assert str(failure.value) == (
+        f"cannot write {tmp_path / 'c.ply'}: its temporary file {os.path.basename(tmp)} was removed meanwhile (by "
+        "another program); no output was changed (the 2 files renamed into place before it were taken back)")
+    assert sorted(os.listdir(tmp_path)) == ["a.ply"] and (tmp_path / "a.ply").read_text() == "old a"
+    assert len(lapisbatch.outputs._files_written) == written  # (the "terminated" line counts none of them)
+
+
+@pytest.mark.parametrize("fails", ["folder made read-only", "folder put in its place"])
+def test_a_rename_that_fails_changes_no_output(tmp_path, monkeypatch, fails):
+    """The rename of two/b.ply fails as in a folder made read-only once one/a.ply is in place (as
+    root, the test cannot make one: every link and rename into it fails), or as when a folder of
+    its name was made after the commit's check."""
+    (tmp_path / "one").mkdir()
+    (tmp_path / "one" / "a.ply").write_text("old a")
+    outputs = staged_outputs(tmp_path, ["one/a.ply", "two/b.ply", "two/c.ply"])
+    (tmp_path / "two" / "b.ply").write_text("old b")
+    real_link, real_replace = os.link, os.replace
+    a, b, two = str(tmp_path / "one" / "a.ply"), str(tmp_path / "two" / "b.ply"), str(tmp_path / "two")
+
+    def read_only(dst):
+        if fails == "folder made read-only" and os.path.dirname(dst) == two and os.path.exists(a) \
+                and open(a).read() == "new":
+            raise PermissionError(errno.EACCES, "Permission denied")
+
+    def link(src, dst, **kwargs):
+        read_only(dst)
+        return real_link(src, dst, **kwargs)
+
+    def replace(src, dst):
+        read_only(dst)
+        if fails == "folder put in its place" and dst == b and os.path.basename(src).startswith(".b.lapis-tmp-"):
+            os.remove(b)  # (another program: the new b is about to be renamed in)
+            os.mkdir(b)
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(os, "link", link)
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(lapisbatch.common.BatchError) as failure:
+        outputs.commit(lambda line: None)
+    outputs.discard()
+    monkeypatch.undo()
+    why = "Permission denied" if fails == "folder made read-only" else "Is a directory"
+    assert str(failure.value) == (f"cannot write {b}: {why}; no output was changed (the 1 file renamed into place "
+                                  "before it was taken back)")
+    assert os.listdir(tmp_path / "one") == ["a.ply"] and open(a).read() == "old a"
+    assert os.listdir(two) == ["b.ply"]
+    if fails == "folder made read-only":
+        assert open(b).read() == "old b"
+    else:  # (the folder stays: not ours)
+        assert os.path.isdir(b)
+
+
+def test_a_commit_keeps_no_replaced_file_and_moves_no_folder(tmp_path, monkeypatch):
+    """A commit that succeeds leaves no file it replaced beside its outputs; on a file system
+    without hard links they are moved aside instead, and a folder is never moved."""
+    (tmp_path / "a.ply").write_text("old a")
+    staged_outputs(tmp_path, ["a.ply", "b.ply"]).commit(lambda line: None)
+    assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply"] and (tmp_path / "a.ply").read_text() == "new"
+
+    def no_link(src, dst, **kwargs):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "link", no_link)
+    outputs = staged_outputs(tmp_path, ["a.ply", "b.ply"], "newer")
+    os.remove(outputs.staged[1][1])
+    with pytest.raises(lapisbatch.common.BatchError, match="no output was changed"):
+        outputs.commit(lambda line: None)
+    outputs.discard()
+    assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply"]
+    assert [(tmp_path / name).read_text() for name in ("a.ply", "b.ply")] == ["new", "new"]
+    staged_outputs(tmp_path, ["a.ply"], "newest").commit(lambda line: None)
+    assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply"] and (tmp_path / "a.ply").read_text() == "newest"
+    (tmp_path / "d").mkdir()
+    with pytest.raises(IsADirectoryError):
+        lapisbatch.outputs._keep_aside(str(tmp_path / "d"), 0)
+    assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply", "d"]
+
+
+def test_a_commit_that_cannot_be_taken_back_says_what_is_left(tmp_path, monkeypatch):
+    (tmp_path / "a.ply").write_text("old a")
+    outputs = staged_outputs(tmp_path, ["a.ply", "b.ply", "c.ply"])
+    os.remove(outputs.staged[2][1])
+    real_replace, real_remove = os.replace, os.remove
+    a, b, undoing = str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), []
+
+    def replace(src, dst):  # (from the failed rename on, neither a nor b can be changed)
+        if undoing and dst == a:
+            raise PermissionError(errno.EACCES, "Permission denied")
+        try:
+            return real_replace(src, dst)
+        except FileNotFoundError:
+            undoing.append(True)
+            raise
+
+    def remove(path):
+        if undoing and path == b:
+            raise PermissionError(errno.EACCES, "Permission denied")
+        return real_remove(path)
+
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(os, "remove", remove)
+    with pytest.raises(lapisbatch.common.BatchError) as failure:
+        outputs.commit(lambda line: None)
+    monkeypatch.undo()
+    outputs.discard()
+    [aside] = [name for name in os.listdir(tmp_path) if name.startswith(".a.")]
+    assert str(failure.value).endswith(
+        f"(by another program); and 2 files could not be taken back ({a}'s earlier file is {tmp_path / aside}: move "
+        f"it back by hand; {b} is this run's: remove it by hand)")
+    assert (tmp_path / aside).read_text() == "old a" and (tmp_path / "a.ply").read_text() == "new"
 
 
 #: Runs the script with Blender's exporter of SHORT_FORMAT made to write SHORT_BY bytes short

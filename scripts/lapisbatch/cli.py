@@ -126,7 +126,9 @@ outputs:
 all or nothing, or each input on its own:
   By default (one process, no --keep-going) the run is one transaction: it stops at
   the first failing input and writes nothing at all; outputs are written to
-  temporary files and renamed into place only when every input and step succeeded.
+  temporary files and renamed into place only when every input and step succeeded;
+  a rename that fails then (a folder made read-only) takes back those before it and
+  puts back the files they replaced: "cannot write X: ...; no output was changed".
   With --keep-going or --jobs N (N > 1) each input is independent: a failing input
   is reported and the others go on; each input's outputs are still all or nothing
   (a failed input leaves none of its files, not even temporary ones, also when its

@@ -4,12 +4,13 @@ temporaries of killed runs removed; the .npy and .csv writers, and the checks th
 exporters wrote a whole file."""
 
 import contextlib
+import errno
 import hashlib
 import os
 import signal
 import sys
 
-from .common import PROCESS_TAG, VALUE_ATTRIBUTES, BatchError, _TEMPORARY, _temporary_name
+from .common import PROCESS_TAG, VALUE_ATTRIBUTES, BatchError, _TEMPORARY, _plural, _temporary_name
 from .inputs import _PLY_TYPES
 from .signals import _signals_held
 
@@ -61,26 +62,36 @@ class Outputs:
         return len(items)
 
     def commit(self, log, hold=False):
-        """Rename the staged files into place; returns their final paths. SIGTERM and SIGINT wait
-        until the last rename (all or nothing); with ``hold`` until the caller, having kept the
-        record of what was written, calls :func:`signals._honour_held_signal` (the run's own commits:
-        without it, a signal between the renames and that record made the report say nothing
-        was written). Without ``hold`` (a test's commit) they are let go at the end."""
+        """Rename the staged files into place; returns their final paths. All or nothing: a rename
+        that fails (a folder made read-only, a folder put in an output's place meanwhile) undoes
+        those before it, and the files they replaced are put back (each is kept under a temporary
+        name until every rename is done: :func:`_keep_aside`). SIGTERM and SIGINT wait until the
+        last rename; with ``hold`` until the caller, having kept the record of what was written,
+        calls :func:`signals._honour_held_signal` (the run's own commits: without it, a signal
+        between the renames and that record made the report say nothing was written). Without
+        ``hold`` (a test's commit) they are let go at the end."""
         with _signals_held(defer=True, keep=hold):
             for final, _ in self.staged:  # before any rename: all or nothing
                 if os.path.isdir(final):
                     raise BatchError(f"cannot write {final}: a folder of that name is in the way")
-            written = []
-            for final, tmp in self.staged:
+            done = []  # (final path, the file it replaced, kept aside, or None)
+            for k, (final, tmp) in enumerate(self.staged):
+                aside = None
                 try:
+                    aside = _keep_aside(final, len(self.staged) + k)
                     os.replace(tmp, final)
-                except FileNotFoundError:
-                    raise BatchError(f"cannot write {final}: its temporary file {os.path.basename(tmp)} was "
-                                     "removed meanwhile (by another program)") from None
-                written.append(final)
+                except OSError as error:
+                    raise BatchError(_failed_commit(final, tmp, error, done, aside)) from None
+                done.append((final, aside))
+                _test_crash_hook(os.path.basename(final), "commit")
+            for _, aside in done:  # (all in place: the replaced files go)
+                if aside is not None:
+                    with contextlib.suppress(OSError):
+                        os.remove(aside)
+            written = [final for final, _ in done]
+            for final in written:
                 _files_written.append(final)
                 log(f"  wrote {final}")
-                _test_crash_hook(os.path.basename(final), "commit")
             self.staged, self.created, self.claimed = [], [], []
         for final in written:  # (still held: until the caller has kept its record)
             _test_crash_hook(os.path.basename(final), "committed")
@@ -121,6 +132,57 @@ class Outputs:
                 self.created.insert(0, path)
         except OSError as error:
             raise BatchError(f"cannot create folder {path}: {error.strerror or error}") from None
+
+
+def _keep_aside(final, k):
+    """Keep the file ``final`` a commit is about to replace under a temporary name (k-th of the
+    commit), to put it back if a later rename fails; returns that name, or None if there is no
+    such file. A hard link, so that ``final`` is never missing meanwhile; moved aside where the
+    file system has none. Raises OSError if neither can be done (the folder is read-only)."""
+    if not os.path.lexists(final):
+        return None
+    if os.path.isdir(final):  # (made since the check: never moved aside, as an output's old file)
+        raise IsADirectoryError(errno.EISDIR, "a folder of that name is in the way")
+    folder, name = os.path.split(os.path.abspath(final))
+    aside = os.path.join(folder, _temporary_name(folder, name, k))
+    try:
+        os.link(final, aside, follow_symlinks=False)
+    except (OSError, NotImplementedError):
+        os.replace(final, aside)
+    return aside
+
+
+def _failed_commit(final, tmp, error, done, aside):
+    """Undo a commit whose rename of ``tmp`` to ``final`` failed with ``error``: the renames
+    ``done`` before it, last first (the new file removed, or the one it replaced put back), and
+    ``final``'s ``aside`` (:func:`_keep_aside`). Returns the error message: what failed, and that
+    nothing was changed, or what could not be put back."""
+    if isinstance(error, FileNotFoundError) and not os.path.exists(tmp):
+        why = f"its temporary file {os.path.basename(tmp)} was removed meanwhile (by another program)"
+    else:
+        why = error.strerror or str(error)
+    n, undo = len(done), list(done)
+    if aside is not None and not os.path.lexists(final):  # (moved aside, not linked: put back too)
+        undo.append((final, aside))
+    elif aside is not None:
+        with contextlib.suppress(OSError):
+            os.remove(aside)
+    left = []  # (final path, where the file it replaced is, or None)
+    for path, old in reversed(undo):
+        try:
+            if old is None:
+                os.remove(path)
+            else:
+                os.replace(old, path)
+        except OSError:
+            left.append((path, old))
+    message = f"cannot write {final}: {why}"
+    if not left:
+        undone = f" (the {_plural(n, 'file')} renamed into place before it {'was' if n == 1 else 'were'} taken back)"
+        return message + "; no output was changed" + (undone if n else "")
+    names = "; ".join(f"{path} is this run's: remove it by hand" if old is None else
+                      f"{path}'s earlier file is {old}: move it back by hand" for path, old in reversed(left))
+    return message + f"; and {_plural(len(left), 'file')} could not be taken back ({names})"
 
 
 class Claims:
