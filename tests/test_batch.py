@@ -1155,6 +1155,31 @@ def test_a_signal_to_the_whole_jobs_run_fails_no_input(tmp_path, inputs):
     data = json.loads(report.read_text())
     assert [r["status"] for r in data["inputs"]] == ["ok", "interrupted", "not run", "not run"]
 
+@needs_bpy
+@pytest.mark.parametrize("mode", [["-k"], ["-j", "2"]], ids=["keep-going", "jobs"])
+def test_a_stopped_independent_run_still_tells_the_earlier_errors(tmp_path, inputs, mode):
+    """The errors of the inputs that failed before a signal stopped the run were only in --report:
+    they are on stderr too, before the "terminated" line, as at the end of a run that is not stopped."""
+    import json
+
+    write_obj(tmp_path / "nan.obj", *broken_sphere())
+    # (with --jobs a missing file: failed before any worker starts, so before the signal)
+    first = tmp_path / ("nan.obj" if mode == ["-k"] else "missing.obj")
+    out, report = tmp_path / "out", tmp_path / "run.json"
+    proc = subprocess.run([sys.executable, SCRIPT, str(first), str(inputs / "ball.obj"), str(inputs / "torus.ply"),
+                           *mode, "--out", str(out), "-q", "--report", str(report)],
+                          capture_output=True, text=True, timeout=300, start_new_session=True,
+                          env=dict(os.environ, LAPIS_BATCH_TEST_CRASH="ball.", LAPIS_BATCH_TEST_SIGNAL="TERM",
+                                   LAPIS_BATCH_TEST_AT="committed", LAPIS_BATCH_TEST_GROUP="1"))
+    assert proc.returncode == 128 + 15, (proc.stdout, proc.stderr)
+    error = f"lapis_batch: error: {first}: " + (NONFINITE if mode == ["-k"] else "no such file")
+    lines = [line for line in proc.stderr.splitlines() if not line.startswith("lapis_batch: warning: ")]
+    assert lines[0] == error and len(lines) == 2, proc.stderr  # (with --jobs torus may be done too)
+    assert lines[1].startswith("lapis_batch: terminated (nothing of the unfinished work was written; ")
+    data = json.loads(report.read_text())
+    assert data["errors"] == lines and [r["status"] for r in data["inputs"]][:2] == ["FAILED", "ok"]
+
+
 #: A sitecustomize that sends this process a signal when it first imports a given module: a
 #: signal that lands inside Blender's start (``import bpy``), where no hook of the script reaches.
 SIGNAL_ON_IMPORT = textwrap.dedent("""
@@ -1281,12 +1306,12 @@ def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, input
     assert listing(out) == []
     data = json.loads(report.read_text())
     assert data["exit_code"] == 128 + 15 and data["errors"] == lines
+    # (the run's own error line; with -k the input's, told before the run stops, as any earlier failure)
+    assert len(lines) == 2 and lines[0].startswith(f"lapis_batch: error: {failure}"), proc.stderr
+    assert lines[0].endswith("; no output was changed (the 1 file renamed into place before it was taken back)")
     [ball] = [r for r in data["inputs"] if r["input"] == str(inputs / "ball.obj")]
-    if mode:  # (the input's record says why it failed, as with any input a stopped run had failed)
-        assert len(lines) == 1 and ball["status"] == "FAILED" and ball["error"].startswith(failure)
-    else:  # (the run's own error line)
-        assert len(lines) == 2 and lines[0].startswith(f"lapis_batch: error: {failure}"), proc.stderr
-        assert lines[0].endswith("; no output was changed (the 1 file renamed into place before it was taken back)")
+    if mode:
+        assert ball["status"] == "FAILED" and ball["error"].startswith(failure)
 
 @needs_bpy
 def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):

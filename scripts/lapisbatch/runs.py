@@ -86,33 +86,33 @@ def run_independent(plan):
                           "outputs": [], "error": inp.problem}
     todo = [i for i, record in enumerate(records) if record is None]
     workers = min(plan.jobs, len(todo))
-    if workers > 1:
-        if any(step.deferred or _one_ended_range(step) for step in plan.steps):  # a usage error must
-            with _signals_held():  # (as in Session)
-                import bpy  # noqa: F401  (stop the run before any work; only for what the table cannot say)
-                from _lapis import ensure_lapis
+    try:
+        if workers > 1:
+            if any(step.deferred or _one_ended_range(step) for step in plan.steps):  # a usage error must
+                with _signals_held():  # (as in Session)
+                    import bpy  # noqa: F401  (stop the run before any work; only for what the table cannot say)
+                    from _lapis import ensure_lapis
 
-                ensure_lapis()
-            resolve_steps(plan.steps, bpy)
-        WorkerPool(plan, workers, log).run(todo, records)
-    elif todo:
-        session = _open_session(plan, log)
-        claims = Claims()
-        try:
-            for i in todo:
-                report._in_progress.add(plan.inputs[i].path)
-                records[i] = process_one(session, plan, plan.inputs[i], log, claims)
-                report._in_progress.discard(plan.inputs[i].path)
-                _report_done(log, i, records, len(records))
-                _honour_held_signal()  # (one that came while its outputs were renamed into place)
-        finally:
-            session.close()
-    # (an input that failed on another's output name: that file is this run's, not an earlier run's)
-    written = {os.path.abspath(path) for record in records for path in record["outputs"]}
-    for inp, record in zip(plan.inputs, records):
-        if record["status"] != "ok":
-            record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
-    failed = [r for r in records if r["status"] != "ok"]
+                    ensure_lapis()
+                resolve_steps(plan.steps, bpy)
+            WorkerPool(plan, workers, log).run(todo, records)
+        elif todo:
+            session = _open_session(plan, log)
+            claims = Claims()
+            try:
+                for i in todo:
+                    report._in_progress.add(plan.inputs[i].path)
+                    records[i] = process_one(session, plan, plan.inputs[i], log, claims)
+                    report._in_progress.discard(plan.inputs[i].path)
+                    _report_done(log, i, records, len(records))
+                    _honour_held_signal()  # (one that came while its outputs were renamed into place)
+            finally:
+                session.close()
+    except KeyboardInterrupt:  # a signal stopped the run: the inputs that failed before it still say why
+        for record in _failures(plan, records):
+            _stderr_line(f"lapis_batch: error: {record['error']}")
+        raise
+    failed = _failures(plan, records)
     not_run = sum(r["status"] == "not run" for r in failed)  # (a signal stopped their --jobs worker first)
     print(summary_table(records, plan.out_dir), flush=True)
     n = sum(len(r['outputs']) for r in records)
@@ -125,6 +125,19 @@ def run_independent(plan):
     for record in failed:
         _stderr_line(f"lapis_batch: error: {record['error']}")
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def _failures(plan, records):
+    """The records of the inputs that failed (of those done: a stopped run has None for the others),
+    each error completed with the files an earlier run left under the input's name
+    (:func:`_earlier_outputs_note`)."""
+    done = [record for record in records if record is not None]
+    # (an input that failed on another's output name: that file is this run's, not an earlier run's)
+    written = {os.path.abspath(path) for record in done for path in record["outputs"]}
+    for inp, record in zip(plan.inputs, records):
+        if record is not None and record["status"] != "ok":
+            record["error"] = (record["error"] or "") + _earlier_outputs_note(plan, inp, written)
+    return [record for record in done if record["status"] != "ok"]
 
 
 def earlier_outputs(plan, inp):
