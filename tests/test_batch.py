@@ -2061,6 +2061,80 @@ def test_claims_of_a_failed_input_are_given_back_to_the_other_workers(tmp_path):
     assert len(os.listdir(folder)) == 3  # two.s.A.ply, its .csv, crash.ply (now other.obj's)
 
 
+class FakeWorker:
+    """A --jobs worker process that never does any work: what the parent sends it and whether
+    it was stopped. ``on_start`` runs as the parent starts it (in the parent's slot thread)."""
+
+    on_start = None
+    started = []
+
+    def __init__(self, *args, **kwargs):
+        self.pid, self.sent, self.code, self.born = 999999999, [], None, time.monotonic()
+        self.stdin = self
+        FakeWorker.started.append(self)
+        if FakeWorker.on_start:
+            FakeWorker.on_start()
+
+    def write(self, text):
+        self.sent.append(text)
+
+    def flush(self):
+        pass
+
+    def close(self):
+        if self.code is None:
+            self.code = 0
+
+    def terminate(self):
+        self.code = -signal.SIGTERM
+
+    kill = terminate
+
+    def poll(self):
+        if self.code is None and time.monotonic() - self.born > 3:  # (never left running: a failed test ends)
+            self.code = 1
+        return self.code
+
+    def wait(self, timeout=None):
+        while self.poll() is None:
+            time.sleep(0.01)
+        return self.code
+
+
+def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, monkeypatch):
+    """A worker started (for the next input) while the run was being stopped was not among those
+    the run stopped: it was sent that input, and the run exited while it went on to write it."""
+    import _thread
+
+    names = [str(tmp_path / name) for name in ("a.obj", "b.obj")]
+    for name in names:
+        open(name, "w").close()
+    pool = lapisbatch.jobs.WorkerPool(parse_args([*names, "--out", str(tmp_path / "o")]), 1, lambda line: None)
+
+    def stop_the_run():  # (a Ctrl-C as the worker starts; it is done once the run has stopped the others)
+        _thread.interrupt_main()
+        deadline = time.monotonic() + 3
+        while pool.pending and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    monkeypatch.setattr(FakeWorker, "on_start", staticmethod(stop_the_run))
+    monkeypatch.setattr(FakeWorker, "started", [])
+    monkeypatch.setattr(lapisbatch.jobs.subprocess, "Popen", FakeWorker)
+    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)  # (what the run's handler sets)
+    monkeypatch.setattr(lapisbatch.report, "_in_progress", set())
+    previous = signal.signal(signal.SIGINT, lapisbatch.signals._stop_on)
+    start = time.monotonic()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pool.run([0, 1], [None, None])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert lapisbatch.signals._signalled == signal.SIGINT
+    [worker] = FakeWorker.started
+    assert worker.sent == [] and worker.code == -signal.SIGTERM
+    assert time.monotonic() - start < 2 and lapisbatch.report._in_progress == set()
+
+
 # --------------------------------------------------------------------------- coordinates through OBJ outputs
 
 def obj_vertices(path):

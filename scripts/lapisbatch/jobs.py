@@ -54,7 +54,9 @@ class WorkerPool:
     was on: its temporary files are removed here (they carry its pid), and a new worker takes the
     next input. An input it had not started when a signal stopped it (once it had sent its last
     input's record, or while its Blender started) is "not run". Once a signal stops this process,
-    the workers' inputs are left to the report: "interrupted" if started, else "not run".
+    no worker is sent another input (:attr:`stopped`, checked as each is sent), the workers are
+    stopped (also one that was starting then) and their inputs left to the report: "interrupted"
+    if started, else "not run".
     """
 
     def __init__(self, plan, workers, log):
@@ -64,6 +66,7 @@ class WorkerPool:
         self.records = None
         self.job_dir = None
         self.procs = []
+        self.stopped = False  # set (under the lock) once the run stops: no worker gets another input
         self.existing = set()  # output folders that existed before the run
 
     def run(self, todo, records):
@@ -87,7 +90,8 @@ class WorkerPool:
                 while thread.is_alive():
                     thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
         except BaseException:
-            with self.lock:
+            with self.lock:  # (a worker started from now on stops itself: see _spawn)
+                self.stopped = True
                 self.pending.clear()
                 procs = list(self.procs)
             for proc in procs:  # stop the workers; they discard their staged files (SIGINT/SIGTERM)
@@ -116,6 +120,9 @@ class WorkerPool:
         proc.lapis_err = err
         with self.lock:
             self.procs.append(proc)
+            stopped = self.stopped
+        if stopped:  # (the run stopped while it started: it was not among the workers stopped then)
+            proc.terminate()
         return proc
 
     def _slot(self, k):
@@ -130,13 +137,15 @@ class WorkerPool:
                 proc = self._spawn(k, generation)
             result = os.path.join(self.job_dir, f"result-{i}.json")
             start = time.perf_counter()
-            with self.lock:
+            with self.lock:  # (a signal the run has had by now keeps the input from the worker)
+                if self.stopped or signals._signalled is not None:
+                    break
                 report._in_progress.add(inp.path)
-            try:
-                proc.stdin.write(json.dumps({"index": i, "path": inp.path, "subdir": inp.subdir}) + "\n")
-                proc.stdin.flush()
-            except OSError:
-                pass  # it died already: reported below
+                try:
+                    proc.stdin.write(json.dumps({"index": i, "path": inp.path, "subdir": inp.subdir}) + "\n")
+                    proc.stdin.flush()
+                except OSError:
+                    pass  # it died already: reported below
             while not os.path.exists(result) and proc.poll() is None:
                 time.sleep(0.02)
             if os.path.exists(result):
