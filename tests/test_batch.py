@@ -2103,7 +2103,8 @@ class FakeWorker:
 
 def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, monkeypatch):
     """A worker started (for the next input) while the run was being stopped was not among those
-    the run stopped: it was sent that input, and the run exited while it went on to write it."""
+    the run stopped: it was sent that input, and the run exited while it went on to write it. And
+    the run waits for its slots to end once stopped (it looks for what their workers started)."""
     import _thread
 
     names = [str(tmp_path / name) for name in ("a.obj", "b.obj")]
@@ -2116,6 +2117,7 @@ def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, mo
         deadline = time.monotonic() + 3
         while pool.pending and time.monotonic() < deadline:
             time.sleep(0.01)
+        time.sleep(0.1)  # (the run waits for this slot: on Python 3.11 a Thread.join did not, once interrupted)
 
     monkeypatch.setattr(FakeWorker, "on_start", staticmethod(stop_the_run))
     monkeypatch.setattr(FakeWorker, "started", [])

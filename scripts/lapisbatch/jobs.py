@@ -79,16 +79,17 @@ class WorkerPool:
                 folder = os.path.dirname(folder)
         remove_dead_job_folders()
         self.job_dir = tempfile.mkdtemp(prefix=f"{_JOB_PREFIX}{PROCESS_TAG}-{os.getpid()}-")
-        threads = []
+        # (each slot's end, not Thread.join: on Python 3.11 a join that Ctrl-C cut short takes its
+        # thread for ended, and the next join returns at once, the thread still running)
+        ended = [threading.Event() for _ in range(self.workers)]
         try:
             with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
                 json.dump(self.plan.to_json(), handle)
-            threads = [threading.Thread(target=self._slot, args=(k,), daemon=True) for k in range(self.workers)]
-            for thread in threads:
-                thread.start()
-            for thread in threads:
-                while thread.is_alive():
-                    thread.join(0.2)  # short joins: Ctrl-C reaches the main thread
+            for k in range(self.workers):
+                threading.Thread(target=self._slot_then, args=(k, ended[k]), daemon=True).start()
+            for event in ended:
+                while not event.wait(0.2):  # short waits: Ctrl-C reaches the main thread
+                    pass
         except BaseException:
             with self.lock:  # (a worker started from now on stops itself: see _spawn)
                 self.stopped = True
@@ -102,8 +103,8 @@ class WorkerPool:
                     proc.wait(10)
                 except subprocess.TimeoutExpired:
                     proc.kill()
-            for thread in threads:  # (they look in the job folder for what their worker started)
-                thread.join(5)
+            for event in ended:  # (they look in the job folder for what their worker started)
+                event.wait(5)
             raise
         finally:  # no worker runs any more
             self._remove_empty_new_folders(todo)
@@ -124,6 +125,12 @@ class WorkerPool:
         if stopped:  # (the run stopped while it started: it was not among the workers stopped then)
             proc.terminate()
         return proc
+
+    def _slot_then(self, k, ended):
+        try:
+            self._slot(k)
+        finally:
+            ended.set()
 
     def _slot(self, k):
         proc, generation = None, 0
