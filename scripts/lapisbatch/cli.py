@@ -57,7 +57,7 @@ steps (applied in the order given; each --step calls one Lapis operator):
                                                 (default uniform; cotan = Laplace-Beltrami;
                                                 taubin = lambda|mu, no shrinkage; implicit =
                                                 backward Euler Laplace-Beltrami)
-      iterations  0..100000                     (default 10; implicit: steps)
+      iterations  0..100000                     (default 10; implicit: solver steps)
       step        0..1                          lambda (default 0.5)
       clamp_weights 0 | 1                       cotan: negative cotan weights -> 0 (default 0)
       taubin_laplacian uniform | cotan          taubin: the Laplacian stepped along
@@ -73,9 +73,9 @@ steps (applied in the order given; each --step calls one Lapis operator):
       step        0..1                          (default 0.5)
       clamp_weights, vertex_group, invert_vertex_group   as for smooth
   enhance_repair[:METHOD][,key=value...]  (or repair)  mesh.lapis_enhance_repair
-      The exercise's Figure 7 as one step: ROUNDS x (enhance, then uniform smoothing
-      that repairs flipped triangles); a round that cannot be repaired is undone and
-      the step stops there (Blender prints a warning).
+      Enhance and Repair (README figure 7) as one step: ROUNDS x (enhance, then
+      uniform smoothing that repairs flipped triangles); a round that cannot be
+      repaired is undone and the step stops there (Blender prints a warning).
       rounds      1..100                        (default 2)
       method, iterations, alpha, step, clamp_weights   the enhancement, as for enhance
       repair_iterations 0..1000                 uniform iterations per round (default 3)
