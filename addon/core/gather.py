@@ -141,9 +141,10 @@ class GatherPlan:
         """:meth:`sums` of a table stored row by row: ``table: (w,R)``, ``out: (w,n)`` float64.
 
         For tables the kernels fill row by row (contiguous writes). Each chunk gathers its rows
-        of every table row in one ``np.take`` and adds them in one reduction (a call per table
-        row and rank cost 20 % more at 1M vertices on two threads: the threads take turns for
-        the GIL between calls).
+        of every table row in one ``np.take`` and adds them in one reduction, straight into
+        ``out`` where its owners are consecutive (a gather, a reduction and a scattered copy per
+        table row made the Laplace–Beltrami gather 1.5x slower at 1M vertices on two threads,
+        which take turns for the GIL between numpy calls).
 
         ``apply(owners, sums)``, if given, gets each chunk's sums ``(w,k)`` instead of ``out``
         (which may then be None), ``owners`` a slice where they are consecutive (else their
