@@ -2876,3 +2876,30 @@ def test_constraints_that_cannot_touch_a_scale_leave_it_applied(tmp_path):
     radius = np.linalg.norm(positions - positions.mean(axis=0), axis=1)
     assert np.median(radius) == pytest.approx(2.0, rel=0.02)
     assert np.median(H) == pytest.approx(0.5, rel=0.05)  # values of the sphere written: radius 2
+
+
+def test_progress_and_warning_lines_are_written_whole(monkeypatch):
+    """A line and its newline go out in one write: print writes them apart, and with
+    PYTHONUNBUFFERED (write-through streams, as CI has) --jobs workers sharing stdout ran two
+    lines together ('... 0.7578/tmp/torus.ply: [1/2] smooth ...', then both newlines)."""
+    writes = {"stdout": [], "stderr": []}
+
+    class Recorder:
+        def __init__(self, name):
+            self.name = name
+
+        def write(self, text):
+            writes[self.name].append(text)
+            return len(text)
+
+        def flush(self):
+            pass
+
+    monkeypatch.setattr(sys, "stdout", Recorder("stdout"))
+    monkeypatch.setattr(sys, "stderr", Recorder("stderr"))
+    monkeypatch.setattr(lapisbatch.report, "_line_prefix", "in/ball.obj: ")
+    monkeypatch.setattr(lapisbatch.report, "_report", None)
+    lapisbatch.report._echo("[1/2] smooth method=UNIFORM: 0.01 s")
+    lapisbatch.report._stderr_line("lapis_batch: warning: in/ball.obj: 3 bow-tie vertices")
+    assert writes == {"stdout": ["in/ball.obj: [1/2] smooth method=UNIFORM: 0.01 s\n"],
+                      "stderr": ["lapis_batch: warning: in/ball.obj: 3 bow-tie vertices\n"]}

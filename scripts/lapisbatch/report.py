@@ -26,7 +26,15 @@ def _stderr_line(line):
     """A warning or error line on stderr, kept for --report too."""
     if _report is not None:
         _report["warnings" if line.startswith("lapis_batch: warning: ") else "errors"].append(line)
-    print(line, file=sys.stderr, flush=True)
+    _write_line(sys.stderr, line)
+
+
+def _write_line(stream, line):
+    """``line`` and its newline in one write: ``print`` writes them apart, and with
+    PYTHONUNBUFFERED (write-through streams) that is two writes, between which another --jobs
+    worker's line could land (two lines run together, the newlines after both)."""
+    stream.write(line + "\n")
+    stream.flush()
 
 
 #: --report: what the run did, filled as it goes (see :func:`write_report`), else None.
@@ -106,7 +114,7 @@ def _echo(line):
     whose lines interleave with the other workers' (:data:`_line_prefix`)."""
     if _line_prefix and line.startswith("lapis: " + _line_prefix):  # (name the input once)
         line = line[len("lapis: " + _line_prefix):]
-    print(_line_prefix + line, flush=True)
+    _write_line(sys.stdout, _line_prefix + line)
 
 
 #: In a --jobs worker: "INPUT: " for the input it is on, put before each of its progress lines.
