@@ -677,9 +677,11 @@ THREADED_BLOCK_TRIANGLES = 32768
 def cotan_direction_pull(X, topology, work):
     """``L̄_B = Σ w_i (x_i - x) / Σ w_i`` as (3,n) from ``X: (3,n)``; 0 where ``Σ w_i ≤ 0``.
 
-    The iterations' kernel: :func:`vertex_sums` of the cotan terms with the topology's
+    One evaluation in vertex order: :func:`vertex_sums` of the cotan terms with the topology's
     :func:`corner_plan` (each vertex gathers its corners' rows; on all cores, identical for
-    any number of threads), reusing ``work``'s arrays from one iteration to the next.
+    any number of threads), reusing ``work``'s arrays from one call to the next. The smoothing
+    iterations compute the same bits in plan order, fused with their update
+    (:func:`.smoothing._iterate_cotan`, tested against this).
     """
     S, W = vertex_sums(X, topology.corners_by_triangle_corner, ("cotan",), work=work,
                        plan=corner_plan(topology))["cotan"]
