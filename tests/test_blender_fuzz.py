@@ -6,7 +6,8 @@ icosphere, an open quad grid or a jittered triangle grid), damages it in the lis
 every operator that changes data, in Object Mode and, for smoothing and enhancement, in Edit Mode
 on all vertices. The rules of issue 4 must hold every time: no traceback, FINISHED with only finite
 numbers written and the element counts unchanged, or a refusal that leaves positions and attributes
-as they were. (Run with many more seeds while developing: ``LAPIS_FUZZ_SEEDS=200``.)
+as they were. (Run with many more seeds while developing: ``LAPIS_FUZZ_SEEDS=200``, and
+``LAPIS_FUZZ_FIRST_SEED=5000`` for combinations other than the usual seeds 1000, 1001, ….)
 """
 
 import os
@@ -46,6 +47,7 @@ CASES = [
     ("flipped", "collinear", "isolated", "glued_vertex", "scale", "holes"),
 ]
 EXTRA_SEEDS = int(os.environ.get("LAPIS_FUZZ_SEEDS", "0"))
+FIRST_SEED = int(os.environ.get("LAPIS_FUZZ_FIRST_SEED", "1000"))
 
 
 def _quad_grid(k, rng):
@@ -170,7 +172,8 @@ def test_cases_cover_every_defect():
 @pytest.mark.skipif(not EXTRA_SEEDS, reason="set LAPIS_FUZZ_SEEDS=N for N random combinations")
 @pytest.mark.parametrize("seed", range(EXTRA_SEEDS))
 def test_random_defect_combinations(scene, seed):
-    rng = np.random.default_rng(1000 + seed)
+    seed += FIRST_SEED
+    rng = np.random.default_rng(seed)
     defects = tuple(d for d in DEFECTS if rng.random() < (0.08 if d == "nan" else 0.3))
-    V, F = damaged_mesh(1000 + seed, defects)
-    _check_every_operator(V, F, f"seed {1000 + seed} {defects}")
+    V, F = damaged_mesh(seed, defects)
+    _check_every_operator(V, F, f"seed {seed} {defects}")
