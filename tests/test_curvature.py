@@ -466,6 +466,29 @@ def test_gaussian_curvature_shares_the_mean_curvature_pass_at_the_same_rounding(
     assert calls == [4 * FLOAT32_ROUNDING, 4 * 2.0 ** -53]
 
 
+@pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
+def test_values_do_not_depend_on_what_ran_before(request, mesh):
+    """Every curvature has the same bits on a new topology as on one that smoothing, enhancement
+    and other curvature calls have used at other positions (with their gather plans and tables
+    built), and asked in another order: each vertex's terms are always added in one order."""
+    from addon.core import enhance, laplace_beltrami, smooth, uniform_laplacian
+
+    V, P = request.getfixturevalue(mesh)
+    fresh = all_quantities(V, topo(V, P))
+    used = topo(V, P)
+    moved = V + 1e-3 * np.sin(7.0 * V[:, [1, 2, 0]])
+    for method in ("UNIFORM", "COTAN"):
+        smooth(moved, used, method, 2)
+        enhance(moved, used, method, 2, 2.0)
+    laplace_beltrami(moved, used), uniform_laplacian(moved, used), principal_curvatures(moved, used)
+    gaussian_curvature(V, used, area="voronoi")  # first, at the positions compared
+    again = all_quantities(V, used)
+    assert fresh.keys() == again.keys()
+    for name in fresh:
+        np.testing.assert_array_equal(again[name][1], fresh[name][1], err_msg=name)
+        np.testing.assert_array_equal(again[name][0], fresh[name][0], err_msg=name)
+
+
 def test_a_far_loose_vertex_does_not_make_other_triangles_thin():
     # The rounding is each triangle's own: a vertex (or a part) far away, stored as coarsely as
     # its coordinates make it, says nothing about the triangles near the origin.

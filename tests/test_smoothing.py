@@ -271,19 +271,22 @@ def test_smoothing_commutes_with_scaling(method, s):
 @pytest.mark.parametrize("chunk", [7, 16384])
 @pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
 def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, chunk):
-    """The iterations' gather plan (valence groups, chunked) gives the bincount path's Laplacian."""
+    """The iterations' gather plan (valence groups, chunked) gives the Laplacian of neighbour sums
+    scattered with ``bincount`` over the edge table, in both directions."""
     from addon.core import gather, laplace
 
     monkeypatch.setattr(gather, "CHUNK_ROWS", chunk)
     V, P = request.getfixturevalue(mesh)
     V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbours, L = 0
     t = topo(V, P)
-    X = np.ascontiguousarray(V.T)
-    push, defined = laplace._uniform_laplacian_soa(X, t, laplace.Workspace())
-    pull, defined_pull = laplace.uniform_laplacian_points(np.ascontiguousarray(X.T), t, laplace.Workspace())
-    pull = pull.T
-    np.testing.assert_array_equal(defined_pull, defined)
-    assert not defined[-1] and np.all(pull[:, -1] == 0.0)
+    target = np.concatenate((t.edges[:, 0], t.edges[:, 1]))
+    source = np.concatenate((t.edges[:, 1], t.edges[:, 0]))
+    valence = np.bincount(target, minlength=len(V))
+    sums = np.stack([np.bincount(target, weights=V[source, c], minlength=len(V)) for c in range(3)], axis=1)
+    push = np.where(valence[:, None] > 0, sums / np.maximum(valence, 1)[:, None] - V, 0.0)
+    pull, defined = laplace.uniform_laplacian_points(V, t, laplace.Workspace())
+    np.testing.assert_array_equal(defined, valence > 0)
+    assert not defined[-1] and np.all(pull[-1] == 0.0)
     assert len({d for d, *_ in laplace.uniform_plan(t).chunks}) > 1 or mesh == "fandisk"
     np.testing.assert_allclose(pull, push, rtol=0, atol=1e-14 * np.abs(V).max())
 

@@ -396,21 +396,6 @@ def _vertex_areas_soa(n, T, geometry, area):
     return _corner_sum(T, per_corner, n)
 
 
-def _neighbour_sums(X, topology, work):
-    """``Σ_i x_i`` over each vertex's edge neighbours, per coordinate: (3,n) from ``X: (3,n)``.
-
-    (Cutting this into parts on threads was measured: no faster on 2 cores; gather and
-    scatter of 6M values are bound by memory bandwidth, not by the core.)
-    """
-    target, source = topology.directed_edges
-    n = topology.n_vertices
-    gathered = work.get("neighbour", source.shape)
-    S = work.get("neighbour_sum", (3, n))
-    for c in range(3):
-        S[c] = np.bincount(target, weights=_take(X[c], source, gathered), minlength=n)
-    return S
-
-
 def _neighbours_by_vertex(edges, n):
     """(2E,) int64: every vertex's edge neighbours in ascending order, vertex after vertex (CSR).
 
@@ -572,26 +557,6 @@ def cotan_plan(topology):
     return topology.cached("cotan_plan", lambda: CotanPlan(topology))
 
 
-def _uniform_laplacian_soa(X, topology, work):
-    """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbour.
-
-    Gather and ``bincount`` per coordinate: for a single evaluation (the iterations use
-    :func:`uniform_laplacian_points` and a plan).
-    """
-    valence = topology.valence
-    defined = valence > 0
-    L = work.get("uniform_laplacian", X.shape)
-    S = _neighbour_sums(X, topology, work)
-    all_defined = defined.all()
-    count = valence if all_defined else np.maximum(valence, 1)
-    for c in range(3):
-        np.divide(S[c], count, out=L[c])
-        L[c] -= X[c]
-    if not all_defined:
-        L[:, ~defined] = 0.0
-    return L, defined
-
-
 def uniform_laplacian_points(P, topology, work):
     """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbour.
 
@@ -619,14 +584,11 @@ def uniform_laplacian(V, topology):
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
     neighbours are undefined and get ``L = 0`` (boundary vertices are defined here;
     :func:`~.curvature.uniform_mean_curvature` leaves them undefined, as every curvature does).
+    Always evaluated on the :func:`uniform_plan` (built once and cached), so a vertex's
+    neighbours are added in the same order whatever ran before: the same bits every time.
     """
     V = check_finite(V, topology)
-    # One evaluation: the pull plan pays off over iterations only, so it is used when already built.
-    if topology.has_table("uniform_plan"):
-        return uniform_laplacian_points(V, topology, Workspace())
-    X = np.ascontiguousarray(V.T)
-    L, defined = _uniform_laplacian_soa(X, topology, Workspace())
-    return L.T, defined
+    return uniform_laplacian_points(V, topology, Workspace())
 
 
 def _cotan_corner_values(geometry, out, f):

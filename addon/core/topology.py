@@ -515,20 +515,6 @@ class MeshTopology:
         return self.cached("valence", build)
 
     @property
-    def directed_edges(self):
-        """``(target, source)``: (2e,) int64 each, every edge in both directions.
-
-        The uniform Laplacian's neighbour sums gather ``x[source]`` and add it into ``target``.
-        (Sorting by target was measured: no faster for ``np.bincount``, and the sort costs.)
-        """
-
-        def build():
-            e = self.edges
-            return np.concatenate((e[:, 0], e[:, 1])), np.concatenate((e[:, 1], e[:, 0]))
-
-        return self.cached("directed_edges", build)
-
-    @property
     def corners_by_triangle_corner(self):
         """(3,m) int64 contiguous: ``[k, t]`` is the vertex at corner ``k`` of triangle ``t``."""
         return self.cached("triangles_soa", lambda: np.ascontiguousarray(self.triangles.T))

@@ -267,7 +267,7 @@ def outward(values, defined):
 #: Connectivity tables an operator will need, by name (see ``load_targets(prepare=...)``).
 PREPARATIONS = {
     "corner_plan": lambda data: laplace.corner_plan(data.topology),  # curvature, Laplace-Beltrami
-    "uniform_plan": lambda data: laplace.uniform_plan(data.topology),  # uniform iterations
+    "uniform_plan": lambda data: laplace.uniform_plan(data.topology),  # uniform iterations, curvature
     "cotan_plan": lambda data: laplace.cotan_plan(data.topology),  # Laplace-Beltrami iterations
 }
 

@@ -357,7 +357,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         signed = self.signed and self.kind == "MEAN"
         targets = load_targets(self, context, evaluated=self.use_evaluated, orientation_matters=signed,
                                coincident=self.kind != "UNIFORM_MEAN",
-                               prepare=() if self.kind == "UNIFORM_MEAN" else ("corner_plan",),
+                               prepare=("uniform_plan",) if self.kind == "UNIFORM_MEAN" else ("corner_plan",),
                                writes=(ATTRIBUTE_NAMES[self.kind], ATTRIBUTE_NAMES[self.kind] + COLOR_SUFFIX))
         if targets is None:
             return {"CANCELLED"}
