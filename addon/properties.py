@@ -1,4 +1,4 @@
-"""Scene settings shared by the sidebar's buttons, and the colour legend of the last curvature."""
+"""Scene settings shared by the sidebar's buttons, and the color legend of the last curvature."""
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, StringProperty
@@ -8,9 +8,9 @@ AREA_ITEMS = (
     ("VORONOI", "Mixed Voronoi", "Mixed Voronoi area (Meyer et al. 2003): more accurate on irregular meshes"),
 )
 METHOD_ITEMS = (
-    ("UNIFORM", "Uniform", "Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x) per iteration: moves "
+    ("UNIFORM", "Uniform", "Uniform Laplacian smoothing, x' = x + Step (neighbors' average - x) per iteration: moves "
                            "vertices along the surface too and evens out triangles"),
-    ("COTAN", "Laplace-Beltrami", "Laplace-Beltrami smoothing, x' = x + Step (cotan-weighted neighbours' average - x), "
+    ("COTAN", "Laplace-Beltrami", "Laplace-Beltrami smoothing, x' = x + Step (cotan-weighted neighbors' average - x), "
                                   "weights recomputed every iteration: moves vertices mostly along the normal"),
 )
 SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
@@ -21,7 +21,7 @@ SMOOTH_METHOD_ITEMS = METHOD_ITEMS + (
 )
 TAUBIN_LAPLACIAN_ITEMS = (
     ("UNIFORM", "Uniform", "Taubin steps along the uniform Laplacian"),
-    ("COTAN", "Laplace-Beltrami", "Taubin steps along the cotan-normalised Laplace-Beltrami operator"),
+    ("COTAN", "Laplace-Beltrami", "Taubin steps along the cotan-normalized Laplace-Beltrami operator"),
 )
 KIND_ITEMS = (
     ("UNIFORM_MEAN", "Uniform Laplacian", "Uniform mean curvature H_U = |L_U| / 2, from the uniform Laplacian L_U "
@@ -32,7 +32,7 @@ KIND_ITEMS = (
 )
 RANGE_ITEMS = (
     ("PERCENTILE", "Percentile", "Clamp to a percentile range of the values (5 %-95 % by default), so a few outliers "
-                                 "do not wash the colours out"),
+                                 "do not wash the colors out"),
     ("MANUAL", "Manual", "Clamp to a fixed minimum and maximum"),
 )
 LEGEND_SWATCHES = 7
@@ -51,7 +51,7 @@ def iterations_property(default=10):
 
 def step_property():
     return FloatProperty(name="Step", description="Step size (lambda) of each smoothing iteration: the share of "
-                         "the way to the neighbours' average a vertex moves",
+                         "the way to the neighbors' average a vertex moves",
                          default=0.5, min=0.0, max=1.0)
 
 
@@ -92,14 +92,14 @@ def time_step_property():
 
 
 def range_mode_property():
-    return EnumProperty(name="Colour Range", items=RANGE_ITEMS, default="PERCENTILE",
-                        description="The values the colour map spans: a percentile range of them (5 %-95 % by "
+    return EnumProperty(name="Color Range", items=RANGE_ITEMS, default="PERCENTILE",
+                        description="The values the color map spans: a percentile range of them (5 %-95 % by "
                                     "default), or Min and Max as typed")
 
 
 def percentile_property():
     return FloatProperty(name="Clamp %", default=5.0, min=0.0, max=49.0, subtype="PERCENTAGE",
-                         description="Percent of values clamped at each end of the colour range")
+                         description="Percent of values clamped at each end of the color range")
 
 
 def range_min_property():
@@ -122,13 +122,13 @@ RECOLOR_PROPERTIES = ("range_mode", "percentile", "range_min", "range_max")
 
 
 def _recolor():
-    """Changing the colour range in the sidebar recolours the shown values at once."""
+    """Changing the color range in the sidebar recolors the shown values at once."""
     try:
         from .operators.curvature import recolor_from_settings
 
         recolor_from_settings(bpy.context)
     except Exception as error:  # a notification must never raise into the UI
-        print(f"Lapis: could not recolour: {error}")
+        print(f"Lapis: could not recolor: {error}")
 
 
 class LapisSettings(bpy.types.PropertyGroup):
@@ -167,14 +167,14 @@ class LapisSettings(bpy.types.PropertyGroup):
     percentile: percentile_property()
     range_min: range_min_property()
     range_max: range_max_property()
-    live_curvature: BoolProperty(name="Live Curvature Colours", default=False,
+    live_curvature: BoolProperty(name="Live Curvature Colors", default=False,
                                  description="Live enhancement: recompute the shown curvature at every alpha "
                                              "(slower on big meshes)")
     # Legend of the last curvature computed in this scene (written by the operator).
     legend_attribute: StringProperty(name="Attribute", default="")
     legend_min: FloatProperty(name="Min")
     legend_max: FloatProperty(name="Max")
-    legend_colormap: StringProperty(name="Colour Map", default="")
+    legend_colormap: StringProperty(name="Color Map", default="")
     legend_undefined: IntProperty(name="Undefined", default=0)
     legend_histogram: StringProperty(name="Histogram", default="")
     legend_stale: BoolProperty(name="Stale", default=False,
@@ -185,7 +185,7 @@ class LapisSettings(bpy.types.PropertyGroup):
                                 description="The vertex area the shown curvature was computed with")
 
 
-# Colour swatches of the legend, low to high: one colour property each so the panel can draw them.
+# Color swatches of the legend, low to high: one color property each so the panel can draw them.
 for _i in range(LEGEND_SWATCHES):
     LapisSettings.__annotations__[f"legend_color_{_i}"] = FloatVectorProperty(
         name="", subtype="COLOR_GAMMA", size=3, min=0.0, max=1.0)

@@ -19,7 +19,7 @@ def button(layout, idname, settings, text, icon="NONE", **fixed):
     """An operator button that carries the sidebar's settings.
 
     Every scene setting whose name is also a property of the operator is
-    passed on (iterations, α, step, mask, colour range …), then ``fixed``
+    passed on (iterations, α, step, mask, color range …), then ``fixed``
     (the button's own kind or method).
     """
     op = layout.operator(idname, text=text, icon=icon)
@@ -115,7 +115,7 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             if settings.legend_histogram:
                 box.label(text=settings.legend_histogram)
             if settings.legend_undefined:
-                box.label(text=f"{settings.legend_undefined:,} without a value: grey")
+                box.label(text=f"{settings.legend_undefined:,} without a value: gray")
             if settings.legend_stale:
                 box.label(text="Smoothed or enhanced since: compute again", icon="ERROR")
             box.operator("mesh.lapis_export_values", text="Export Curvature Values…", icon="EXPORT")

@@ -1074,7 +1074,7 @@ def test_jobs_crash_leaves_no_folder_and_spares_the_others(tmp_path):
 
 @needs_bpy
 def test_sigterm_writes_nothing_and_says_so(tmp_path, inputs):
-    # A scheduler's SIGTERM (timeout, job cancelled) ends the run like Ctrl-C: the staged files go.
+    # A scheduler's SIGTERM (timeout, job canceled) ends the run like Ctrl-C: the staged files go.
     out = tmp_path / "out"
     proc = run_batch(inputs / "ball.obj", inputs / "torus.ply", "--out", out, "--values", "csv",
                      "--step", "curvature", env={"LAPIS_BATCH_TEST_CRASH": "torus.", "LAPIS_BATCH_TEST_SIGNAL": "TERM"})
@@ -1392,7 +1392,7 @@ def test_quiet_prints_nothing_and_a_lapis_ply_read_back_drops_its_stale_colours(
     assert first.stdout.splitlines()[-1:] == [f"Outputs in {tmp_path / 'a'}"], first.stdout
     for noise in ("import of", "export of", "Info:", "lapis-tmp", "step 1"):
         assert noise not in first.stdout, first.stdout
-    # The colours not shown (the first curvature's) go as float channels, read back as values.
+    # The colors not shown (the first curvature's) go as float channels, read back as values.
     assert "mean_curvature_uniform_color_r" in read_ply(tmp_path / "a" / "ball.ply").dtype.names
     again = run_batch(tmp_path / "a" / "ball.ply", "--out", tmp_path / "b", "-q", "--step", "smooth")
     assert again.returncode == 0, again.stderr

@@ -35,7 +35,7 @@ def test_principal_curvatures_shape_index_and_curvedness_on_a_torus(scene):
 
 
 def test_shape_index_of_a_rotated_plane_is_flat(scene):
-    # A grid rotated and applied (float32 positions): rounding noise coloured as cups and caps before.
+    # A grid rotated and applied (float32 positions): rounding noise colored as cups and caps before.
     bpy.ops.mesh.primitive_grid_add(x_subdivisions=20, y_subdivisions=20, size=2, rotation=(0.7, 0.4, 0.2))
     bpy.ops.object.transform_apply(rotation=True)
     obj = bpy.context.object
@@ -658,7 +658,7 @@ def test_live_colours_stay_current_through_apply_and_stale_through_cancel(scene,
     H, _ = robust_curvature(positions(obj), loop.session.targets[0].topology, "MEAN")
     np.testing.assert_allclose(attribute(obj, "mean_curvature"), H.astype(np.float32), rtol=1e-5, atol=1e-6)
     assert "computed at other positions" not in _export_report(tmp_path, capfd)
-    # Stale before a session, stale after its Cancel (the colours it showed are gone again).
+    # Stale before a session, stale after its Cancel (the colors it showed are gone again).
     bpy.ops.mesh.lapis_smooth(iterations=1)
     assert settings.legend_stale
     loop = _LiveLoop()
@@ -708,7 +708,7 @@ def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
     from addon.properties import RECOLOR_PROPERTIES
 
     assert set(RECOLOR_PROPERTIES) == {"range_mode", "percentile", "range_min", "range_max"}
-    obj = import_mesh("hemisphere.obj")  # has a boundary: grey vertices must stay grey
+    obj = import_mesh("hemisphere.obj")  # has a boundary: gray vertices must stay gray
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")
     values = attribute(obj, "gaussian_curvature").copy()
     before = attribute(obj, "gaussian_curvature_color").copy()
@@ -721,14 +721,14 @@ def test_changing_the_colour_range_in_the_sidebar_recolours_at_once(scene):
     assert not np.array_equal(after, before)
     np.testing.assert_array_equal(after[grey], before[grey])
     assert (scene.lapis.legend_min, scene.lapis.legend_max) == (pytest.approx(0.9), pytest.approx(1.1))  # as typed
-    # Same colours as computing with that range in the first place (up to the float32 values used).
+    # Same colors as computing with that range in the first place (up to the float32 values used).
     bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN", range_mode="MANUAL", range_min=0.9, range_max=1.1)
     np.testing.assert_allclose(attribute(obj, "gaussian_curvature_color"), after, atol=1e-5)
 
 
 def test_the_sidebar_range_recolours_only_the_meshes_the_legend_describes(scene):
     # B holds unsigned mean curvature (viridis), A then signed (coolwarm, the legend's): with
-    # both selected a range change gave B's values coolwarm colours.
+    # both selected a range change gave B's values coolwarm colors.
     from addon.operators.curvature import recolor_from_settings
 
     V, F = icosphere(3)
@@ -957,7 +957,7 @@ def test_a_flat_plane_shows_as_flat(scene, kind, name):
     bpy.ops.mesh.lapis_curvature(kind=kind, signed=True)
     values = attribute(obj, name)
     assert np.abs(values).max() < 1e-9  # rounding noise only
-    # The colour range is not stretched over the noise: every defined vertex gets the map's middle.
+    # The color range is not stretched over the noise: every defined vertex gets the map's middle.
     from addon.operators.curvature import noise_floor
 
     assert noise_floor(name, V) > 1e3 * np.abs(values).max()
@@ -986,7 +986,7 @@ def test_export_and_recolour_in_edit_mode(scene, tmp_path, monkeypatch, copies):
     lo, hi = np.percentile(K, [25, 75])
     m = max(abs(lo), abs(hi))
     assert scene.lapis.legend_max == pytest.approx(m, rel=1e-5)
-    assert len(refused) == (0 if copies else 3)  # curvature, export, recolour
+    assert len(refused) == (0 if copies else 3)  # curvature, export, recolor
 
 
 class _LiveLoop:
@@ -1181,9 +1181,9 @@ def test_disabling_lapis_during_a_live_enhancement_restores_the_mesh(scene):
 
 @pytest.mark.parametrize("mode", ["OBJECT", "EDIT"])
 def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_buttons(scene, mode):
-    """Cancel puts back the values, colours and legend computed before, bit for bit, also when
+    """Cancel puts back the values, colors and legend computed before, bit for bit, also when
     they were computed with other options than the sidebar's (the redo panel's area and range);
-    while the session runs the colours follow α with the area they were computed with."""
+    while the session runs the colors follow α with the area they were computed with."""
     obj = import_mesh("bunny.obj")
     settings = scene.lapis
     settings.area = "BARYCENTRIC"
@@ -1196,7 +1196,7 @@ def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_b
     settings.live_curvature = True
     loop = _LiveLoop(clamp_weights=True)
     loop.tick(5.0)
-    assert not np.allclose(shown(obj, "mean_curvature"), before[0])  # the colours follow α
+    assert not np.allclose(shown(obj, "mean_curvature"), before[0])  # the colors follow α
     from addon.core.manifold import robust_curvature
 
     H, _ = robust_curvature(_shown_positions(obj), loop.session.targets[0].topology, "MEAN", area="voronoi")
@@ -1204,7 +1204,7 @@ def test_live_enhancement_cancel_restores_the_shown_curvature_and_blocks_other_b
     assert not bpy.ops.mesh.lapis_smooth.poll()  # whatever they did, Cancel would throw it away
     assert not bpy.ops.mesh.lapis_curvature.poll()
     assert loop.tick(event="ESC") == {"CANCELLED"}
-    assert loop.reports[-1] == ({"INFO"}, "Live enhancement cancelled: mesh restored")
+    assert loop.reports[-1] == ({"INFO"}, "Live enhancement canceled: mesh restored")
     np.testing.assert_array_equal(shown(obj, "mean_curvature"), before[0])
     np.testing.assert_array_equal(shown(obj, "mean_curvature_color"), before[1])
     assert (settings.legend_min, settings.legend_max, settings.legend_histogram,
@@ -1313,7 +1313,7 @@ def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until
     assert ("prop", "lapis_live_alpha") in log and ("prop", "alpha") not in log
     # Only what acts on the session: any other setting edited would add an undo step
     assert {entry[1] for entry in log if entry[0] == "prop"} == {"lapis_live_alpha"}
-    # The Curvature and Smooth panels are greyed out: their settings are Scene properties too.
+    # The Curvature and Smooth panels are grayed out: their settings are Scene properties too.
     for name in ("VIEW3D_PT_lapis_curvature", "VIEW3D_PT_lapis_smooth"):
         panel = type("FakePanel", (), {"layout": _Recorder([])})()
         getattr(bpy.types, name).draw(panel, bpy.context)
@@ -1324,7 +1324,7 @@ def test_live_alpha_lives_on_the_window_manager_and_leaves_the_scene_alone_until
     assert not np.array_equal(positions(obj), original)
     loop.tick(event="ESC")
     np.testing.assert_array_equal(positions(obj), original)
-    assert settings.alpha == pytest.approx(2.0)  # cancelled: the scene keeps its α
+    assert settings.alpha == pytest.approx(2.0)  # canceled: the scene keeps its α
     log.clear()
     bpy.types.VIEW3D_PT_lapis_enhance.draw(fake, bpy.context)
     assert ("prop", "alpha") in log and ("prop", "lapis_live_alpha") not in log
@@ -1391,14 +1391,14 @@ def test_each_button_has_its_own_tooltip_naming_what_it_computes(scene):
     curvature = {kind: tooltip("MESH_OT_lapis_curvature", kind=kind) for kind in ("UNIFORM_MEAN", "MEAN", "GAUSSIAN")}
     # The button says "Uniform Laplacian", the report "uniform mean curvature": the tooltip names both.
     assert curvature["UNIFORM_MEAN"].startswith("Uniform mean curvature H_U = |L_U| / 2, from the uniform Laplacian")
-    assert curvature["UNIFORM_MEAN"].endswith("Stored per vertex as 'mean_curvature_uniform', shown as the colours "
+    assert curvature["UNIFORM_MEAN"].endswith("Stored per vertex as 'mean_curvature_uniform', shown as the colors "
                                               "'mean_curvature_uniform_color'")
     assert "'mean_curvature_color'" in curvature["MEAN"] and "H = 1/r" in curvature["MEAN"]
     assert "Signed" not in curvature["MEAN"]
     assert "with Signed, positive where convex" in tooltip("MESH_OT_lapis_curvature", kind="MEAN", signed=True)
     assert "'gaussian_curvature'" in curvature["GAUSSIAN"] and "angle sum" in curvature["GAUSSIAN"]
     smooth = {method: tooltip("MESH_OT_lapis_smooth", method=method) for method in ("UNIFORM", "COTAN", "TAUBIN", "IMPLICIT")}
-    assert smooth["UNIFORM"].startswith("Uniform Laplacian smoothing, x' = x + Step (neighbours' average - x)")
+    assert smooth["UNIFORM"].startswith("Uniform Laplacian smoothing, x' = x + Step (neighbors' average - x)")
     assert "cotan-weighted" in smooth["COTAN"] and "Pass Band" in smooth["TAUBIN"] and "backward Euler" in smooth["IMPLICIT"]
     enhance = {method: tooltip("MESH_OT_lapis_enhance", method=method) for method in ("UNIFORM", "COTAN")}
     assert enhance["COTAN"].startswith("Exaggerate detail: x* = x_out + alpha (x_in - x_out)")
@@ -1546,7 +1546,7 @@ def test_the_vertex_group_row_has_one_name_in_the_sidebar_and_the_redo_panels(sc
 
 def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
     """An artist does not know which exercise Lapis reproduces: no label, tooltip or message says
-    "the exercise" or "(Figure 7)"; each describes the behaviour itself."""
+    "the exercise" or "(Figure 7)"; each describes the behavior itself."""
     obj = add_mesh("Sphere", *icosphere(2))
     obj.vertex_groups.new(name="group")
     bpy.ops.mesh.lapis_curvature(kind="MEAN")  # (the legend is drawn too)

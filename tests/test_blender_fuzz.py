@@ -144,7 +144,7 @@ def _check_every_operator(V, F, label):
             assert (len(obj.data.vertices), len(obj.data.polygons)) == counts, where
             after, attributes_after = positions(obj), _point_attributes(obj)
             if result != {"FINISHED"}:
-                assert error, f"{where}: cancelled without saying why"
+                assert error, f"{where}: canceled without saying why"
                 np.testing.assert_array_equal(after, before, err_msg=f"{where}: refused ({error}) but moved")
                 assert attributes_after.keys() == attributes_before.keys(), f"{where}: refused but wrote"
                 continue

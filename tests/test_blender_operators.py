@@ -32,14 +32,14 @@ def test_curvature_attribute_equals_core(scene, kind, area):
 
 
 def test_a_scans_own_colours_stay_the_rendered_and_exported_ones(scene):
-    """Curvature colours become the active (shown) colour attribute; the render colour, which
-    renders and PLY exports use, moves only from none or another Lapis colour."""
+    """Curvature colors become the active (shown) color attribute; the render color, which
+    renders and PLY exports use, moves only from none or another Lapis color."""
     V, F = icosphere(2)
     obj = add_mesh("Scan", V, F)
     colors = obj.data.color_attributes
-    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # no colours before: it is rendered too
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # no colors before: it is rendered too
     assert colors[colors.render_color_index].name == "mean_curvature_color"
-    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")  # in place of another Lapis colour
+    bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN")  # in place of another Lapis color
     assert colors[colors.render_color_index].name == "gaussian_curvature_color"
     scan = colors.new("Col", "FLOAT_COLOR", "POINT")
     colors.active_color = scan
@@ -93,7 +93,7 @@ def test_colour_range_is_the_exercise_percentile_clamp(scene):
     assert scene.lapis.legend_max == pytest.approx(hi, rel=1e-5)
     assert scene.lapis.legend_colormap == "viridis"
     colors = attribute(obj, "mean_curvature_color")
-    # Everything at or beyond the clamp shares the end colours.
+    # Everything at or beyond the clamp shares the end colors.
     np.testing.assert_allclose(colors[H >= hi][:, :3], colors[np.argmax(H)][None, :3].repeat((H >= hi).sum(), 0),
                                atol=1e-6)
     bpy.ops.mesh.lapis_curvature(kind="MEAN", range_mode="MANUAL", range_min=1.0, range_max=2.0)
@@ -108,7 +108,7 @@ def test_boundary_vertices_are_grey(scene):
     K = attribute(obj, "gaussian_curvature")
     boundary = topo.boundary_vertices
     assert boundary.any()
-    assert np.ptp(colors[boundary][:, :3], axis=0).max() == 0  # one neutral colour
+    assert np.ptp(colors[boundary][:, :3], axis=0).max() == 0  # one neutral color
     assert np.allclose(colors[boundary][0, 0], colors[boundary][0, 1])
     assert (K[boundary] == 0).all()
     np.testing.assert_allclose(np.median(K[~boundary]), 1.0, rtol=1e-2)
@@ -159,14 +159,14 @@ def test_boundary_never_moves(scene):
 def test_the_report_and_legend_count_the_grey_vertices_of_every_mesh(scene, capfd):
     V, F = icosphere(2)
     closed = add_mesh("Closed", V * 2, F)
-    bpy.context.view_layer.objects.active = closed  # first: it has no grey vertex
+    bpy.context.view_layer.objects.active = closed  # first: it has no gray vertex
     opened = import_mesh("hemisphere.obj")
     closed.select_set(True)
     bpy.context.view_layer.objects.active = closed
     boundary = int(topology(opened).boundary_vertices.sum())
     assert bpy.ops.mesh.lapis_curvature(kind="GAUSSIAN") == {"FINISHED"}
     report = capfd.readouterr().out
-    assert f"{boundary:,} vertices without a value (grey)" in report
+    assert f"{boundary:,} vertices without a value (gray)" in report
     assert scene.lapis.legend_undefined == boundary
     K = np.concatenate([attribute(o, "gaussian_curvature") for o in (closed, opened)])
     shown = K[K != 0]
@@ -262,7 +262,7 @@ def test_edit_mode_writes_leave_the_normals_of_the_new_shape(scene, op, props):
                                         ("GAUSSIAN", " per unit² (object space);")])
 def test_the_curvature_summary_names_its_units_and_a_readable_duration(scene, capfd, kind, unit):
     """It said "in 0.00 s" for a fast call, and gave no units: H is 1/length, K 1/length², and H_U
-    (half the distance to the neighbours' average) a length, in the mesh's own coordinates."""
+    (half the distance to the neighbors' average) a length, in the mesh's own coordinates."""
     import re
 
     add_mesh("Sphere", *icosphere(2))

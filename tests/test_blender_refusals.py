@@ -271,7 +271,7 @@ def _refused_by_every_operator(obj, message):
     before, names = positions(obj), set(obj.data.attributes.keys())
     for op, props in OPERATORS + [("lapis_principal_curvatures", {}), ("lapis_enhance_repair", {}),
                                   ("lapis_enhance_live", {})]:
-        assert not getattr(bpy.ops.mesh, op).poll()  # the button is greyed out, its tooltip says why
+        assert not getattr(bpy.ops.mesh, op).poll()  # the button is grayed out, its tooltip says why
         _call_expecting_error(op, props, message)
     np.testing.assert_array_equal(positions(obj), before)
     assert set(obj.data.attributes.keys()) == names

@@ -80,7 +80,7 @@ def test_single_triangle_nothing_moves_and_says_so(scene, capfd):
         np.testing.assert_array_equal(after, before)
     out = capfd.readouterr().out
     assert "nothing moved: every vertex is on a boundary" in out
-    assert "3 vertices without a value (grey)" in out
+    assert "3 vertices without a value (gray)" in out
 
 
 # -- zero-area, collinear, duplicate vertices, slivers --------------------------------------------------
@@ -132,7 +132,7 @@ def test_a_t_junction_anywhere_gets_no_false_mean_curvature(scene, capfd):
     add_mesh("Loose", np.vstack((V, [[1e4, 0.0, 0.0]])), F)
     _run_all_finite(bpy.context.active_object, "lapis_curvature", dict(kind="MEAN"))
     out = capfd.readouterr().out
-    assert "; 1 vertex without a value (grey)" in out and "zero area" not in out
+    assert "; 1 vertex without a value (gray)" in out and "zero area" not in out
 
 
 def test_duplicate_vertices_get_no_curvature_and_a_warning(scene, capfd):
@@ -196,11 +196,11 @@ def _assert_defect_says_what_it_means_here(out, op):
     moving (both said "not moved and get no curvature")."""
     warning = next(line for line in out.splitlines() if "non-manifold edge" in line or "bow-tie vert" in line)
     if op in ("lapis_curvature", "lapis_principal_curvatures"):
-        assert ": the vertices there get no curvature and show grey (to see them:" in warning
+        assert ": the vertices there get no curvature and show gray (to see them:" in warning
         assert "moved" not in warning
     else:
         assert ": the vertices there are not moved (to see them:" in warning
-        assert "curvature" not in warning and "grey" not in warning
+        assert "curvature" not in warning and "gray" not in warning
 
 
 @pytest.mark.parametrize("op, props", OPERATORS + [
@@ -297,7 +297,7 @@ def test_closed_mesh_wound_inward_warns_and_its_signed_curvature_is_taken_toward
     for name, expected in principal.items():  # max and min swap back: the same as the outward mesh's
         np.testing.assert_allclose(attribute(inward, name), expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max(),
                                    err_msg=name)
-    # Live curvature colours recompute the shown values the same way.
+    # Live curvature colors recompute the shown values the same way.
     from addon.blender.mesh_io import read_mesh
     from addon.operators.curvature import recompute_shown_curvature
 
@@ -652,7 +652,7 @@ def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
     V = np.asarray(V, dtype=np.float64)
     hinge = int(np.argmin(np.hypot(V[:, 0] - 0.5, V[:, 1] - 0.5)))
     beside = int(np.argmin(np.hypot(V[:, 0] - 5 / 12, V[:, 1] - 0.5)))
-    V[hinge] += 1.6 * (V[beside] - V[hinge])  # pushed past its neighbour: a fold
+    V[hinge] += 1.6 * (V[beside] - V[hinge])  # pushed past its neighbor: a fold
     obj = add_mesh("Folded", V, F)
     bpy.ops.object.mode_set(mode="EDIT")
     try:
@@ -844,7 +844,7 @@ def test_smoothing_that_undoes_a_fold_reports_no_flip(scene, capfd):
     from addon.core.primitives import grid_plane
 
     V, F = grid_plane(10, 10)
-    V[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbour: two of its triangles fold over
+    V[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbor: two of its triangles fold over
     obj = add_mesh("Folded", V, F)
     assert bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=2) == {"FINISHED"}
     assert count_flipped_triangles(V, positions(obj), MeshTopology.from_triangles(len(V), F)) == 2  # (orientation)

@@ -1,4 +1,4 @@
-"""Values to colours: the exercise's percentile clamp, diverging maps centred on zero, the noise floor."""
+"""Values to colors: the exercise's percentile clamp, diverging maps centered on zero, the noise floor."""
 
 import numpy as np
 import pytest
@@ -77,7 +77,7 @@ def test_lookup_table_matches_exact_srgb_interpolation(colormap):
 
 def test_map_colors_nan_gets_the_middle_and_infinities_the_ends():
     rgba = map_colors(np.array([np.nan, np.inf, -np.inf, 0.5, 1.0, 0.0]), None, 0.0, 1.0, "coolwarm")
-    np.testing.assert_array_equal(rgba[0], rgba[3])  # NaN: the middle colour
+    np.testing.assert_array_equal(rgba[0], rgba[3])  # NaN: the middle color
     np.testing.assert_array_equal(rgba[1], rgba[4])  # +inf clamps to the top
     np.testing.assert_array_equal(rgba[2], rgba[5])  # -inf to the bottom
     np.testing.assert_allclose(rgba[4, :3], srgb_to_linear(COLORMAPS["coolwarm"][-1]), rtol=1e-6)
@@ -127,7 +127,7 @@ def test_sorted_percentiles_equal_numpys_to_the_last_bit():
         a = np.sort(rng.standard_normal(n) * 10.0 ** rng.uniform(-8, 8))
         percents = [0.0, 5.0, 95.0, 100.0, 49.9, 50.1, float(rng.uniform(0, 100))]
         assert sorted_percentiles(a, percents) == np.percentile(a, percents).tolist()
-    ties = np.sort(rng.integers(0, 3, 101).astype(float))  # equal neighbours, integers
+    ties = np.sort(rng.integers(0, 3, 101).astype(float))  # equal neighbors, integers
     assert sorted_percentiles(ties, [5.0, 95.0]) == np.percentile(ties, [5.0, 95.0]).tolist()
 
 
@@ -147,7 +147,7 @@ def test_bad_range_and_map_arguments_are_refused_clearly():
     values = np.linspace(0.0, 1.0, 11)
     with pytest.raises(ValueError, match=r"^percentile must be a number from 0 to 50, not nan$"):
         color_range(values, percentile=np.nan)  # (numpy's own message came out)
-    with pytest.raises(ValueError, match=r"^a manual colour range must be two finite numbers, not \(nan, 1.0\)$"):
+    with pytest.raises(ValueError, match=r"^a manual color range must be two finite numbers, not \(nan, 1.0\)$"):
         color_range(values, mode="MANUAL", manual=(np.nan, 1.0))
     with pytest.raises(ValueError, match=r"^colormap must be one of \('viridis', 'coolwarm'\), not 'jet'$"):
         map_colors(values, None, 0.0, 1.0, "jet")  # (a bare KeyError)

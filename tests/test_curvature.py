@@ -193,7 +193,7 @@ def test_flat_planes_have_zero_curvature(jitter, tilted):
 
 def test_quad_mesh_matches_its_explicit_triangulation():
     """A quad torus gives the same cotan/angle/area quantities as triangles (0,1,2),(0,2,3),
-    but its uniform Laplacian sees 4 neighbours, not 6."""
+    but its uniform Laplacian sees 4 neighbors, not 6."""
     nu, nv = 48, 16
     V, _ = torus(nu, nv)
     i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
@@ -321,7 +321,7 @@ def degenerate_cases():
     dd = np.ones(n, bool)
     dd[F[(F == a).any(1) & (F == b).any(1)].reshape(-1)] = False
     cases["coincident vertices"] = (Vd, F, dd)
-    # a vertex flattened onto the segment of two neighbours (collinear, zero-area triangle): its
+    # a vertex flattened onto the segment of two neighbors (collinear, zero-area triangle): its
     # cotangents are infinite, so mean curvature leaves its corners undefined; the angle sum
     # (0, 0, π are the limits) keeps Gaussian curvature right.
     Vc = V.copy()

@@ -60,7 +60,7 @@ def test_sums_by_row_of_consecutive_and_scattered_owners(members):
 
 
 def test_a_vertex_of_very_high_valence(monkeypatch):
-    """One owner with 5,000 items (a fan centre) and many with 1: one chunk each way, exact sums."""
+    """One owner with 5,000 items (a fan center) and many with 1: one chunk each way, exact sums."""
     owners = np.concatenate((np.zeros(5000, dtype=np.int64), np.arange(1, 301)))
     table = np.random.default_rng(2).normal(size=(len(owners), 3))
     plan = GatherPlan(np.bincount(owners), items_by_owner(owners, 301), chunk_rows=64)

@@ -164,7 +164,7 @@ def test_volume_preserved_exactly_closed_mesh():
 
 def test_separate_parts_are_smoothed_as_if_alone():
     """One time unit and one volume rescale for the whole mesh pushed two spheres apart
-    (centres ±3 → ±16.7) and let a larger part change a smaller one's result."""
+    (centers ±3 → ±16.7) and let a larger part change a smaller one's result."""
     from addon.core.implicit_smoothing import part_time_scales
 
     V, F = icosphere(2)

@@ -28,8 +28,8 @@ def _double_cone():
     k = 6
     ring = np.stack([np.cos(np.arange(k) * 2 * np.pi / k), np.sin(np.arange(k) * 2 * np.pi / k)], axis=1)
     V = [[0, 0, 0]]
-    V += [[x, y, 1.0] for x, y in ring] + [[0, 0, 1.0]]  # 1..6 ring up, 7 cap centre
-    V += [[x, y, -1.0] for x, y in ring] + [[0, 0, -1.0]]  # 8..13 ring down, 14 cap centre
+    V += [[x, y, 1.0] for x, y in ring] + [[0, 0, 1.0]]  # 1..6 ring up, 7 cap center
+    V += [[x, y, -1.0] for x, y in ring] + [[0, 0, -1.0]]  # 8..13 ring down, 14 cap center
     F = []
     for i in range(k):
         a, b = 1 + i, 1 + (i + 1) % k

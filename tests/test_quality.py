@@ -47,7 +47,7 @@ def test_pushing_one_vertex_through_the_plane_flips_only_its_fan():
     t = MeshTopology.from_triangles(len(V), F)
     c = 3 * 7 + 3
     W = V.copy()
-    # move the centre vertex far across a neighbour's opposite edges, in-plane
+    # move the center vertex far across a neighbor's opposite edges, in-plane
     W[c, :2] += np.array([2.5, 2.5]) / 6
     flipped = flipped_triangles(V, W, t)
     assert flipped.any()
@@ -201,7 +201,7 @@ def test_folded_triangles_are_those_against_their_neighbours():
     every = np.arange(len(F))
     assert not folded_triangles(V, t, every).any()  # a plane: none
     W = V.copy()
-    W[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbour
+    W[55] += 1.6 * (V[56] - V[55])  # pushed past its neighbor
     folded = folded_triangles(W, t, every)
     normal_z = np.cross(W[F[:, 1]] - W[F[:, 0]], W[F[:, 2]] - W[F[:, 0]])[:, 2]
     np.testing.assert_array_equal(np.flatnonzero(folded), np.flatnonzero(normal_z < 0))  # the two turned over
@@ -232,14 +232,14 @@ def test_new_flips_leave_out_folds_undone_not_folds_of_mixed_winding():
     m = MeshTopology.from_triangles(len(V), G)
     assert folded_triangles(V, m, np.arange(len(G))).any()
     W = V.copy()
-    W[60] += 1.6 * (V[61] - V[60])  # the seam vertex (0.5, 0.5), pushed past its neighbour along y
+    W[60] += 1.6 * (V[61] - V[60])  # the seam vertex (0.5, 0.5), pushed past its neighbor along y
     turned = flipped_triangles(V, W, m).nonzero()[0]
     assert len(turned) == 2 and not (~folded_triangles(V, m, turned)).any()
     assert len(new_flips(V, W, m)) == 2
 
 
 def _patch_flipped(V, inside):
-    """``V`` with the vertices ``inside`` (bool) mirrored in x about the patch's centre: the triangles
+    """``V`` with the vertices ``inside`` (bool) mirrored in x about the patch's center: the triangles
     within turn over together (and agree with each other), its rim folds."""
     W = V.copy()
     centre = V[inside, 0].mean()

@@ -1,4 +1,4 @@
-"""Smoothing: Jacobi steps, cotan vs uniform behaviour, planes, boundary, weights, reference, robustness."""
+"""Smoothing: Jacobi steps, cotan vs uniform behavior, planes, boundary, weights, reference, robustness."""
 
 import numpy as np
 import pytest
@@ -277,7 +277,7 @@ def test_uniform_pull_plan_matches_the_scatter_sums(request, monkeypatch, mesh, 
 
     monkeypatch.setattr(gather, "CHUNK_ROWS", chunk)
     V, P = request.getfixturevalue(mesh)
-    V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbours, L = 0
+    V = np.vstack((V, [[9.0, 9.0, 9.0]]))  # an isolated vertex: no neighbors, L = 0
     t = topo(V, P)
     target = np.concatenate((t.edges[:, 0], t.edges[:, 1]))
     source = np.concatenate((t.edges[:, 1], t.edges[:, 0]))

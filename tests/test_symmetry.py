@@ -1,4 +1,4 @@
-"""addon.core.symmetry: mirror partners by position, against a brute-force nearest-neighbour search."""
+"""addon.core.symmetry: mirror partners by position, against a brute-force nearest-neighbor search."""
 
 import numpy as np
 import pytest

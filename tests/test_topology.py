@@ -64,7 +64,7 @@ def test_uniform_laplacian_on_quads_uses_four_neighbours():
     c = 2 * 5 + 2  # interior vertex (2,2)
     nbrs = [c - 5, c + 5, c - 1, c + 1]
     np.testing.assert_allclose(L[c], V[nbrs].mean(axis=0) - V[c], rtol=0, atol=1e-15)
-    # a triangulated copy would average six neighbours and give something else
+    # a triangulated copy would average six neighbors and give something else
     Lt, _ = uniform_laplacian(V, MeshTopology.from_triangles(len(V), t.triangles))
     assert np.linalg.norm(Lt[c] - L[c]) > 1e-3
 

@@ -708,7 +708,7 @@ def read_point_attributes(data, requests):
     for FLOAT, (n,4) for FLOAT_COLOR, or None if the mesh has no such attribute.
 
     In Edit Mode the attributes live in the edit mesh (the mesh's own arrays are stale there):
-    it is synced once and read through a copy (:func:`_synced_copy`; at 1M vertices a colour
+    it is synced once and read through a copy (:func:`_synced_copy`; at 1M vertices a color
     attribute takes 0.86 s element by element, 0.23 s with the sync).
     """
     if not data.edit_mode:
@@ -758,12 +758,12 @@ LAPIS_COLORS = frozenset(name + "_color" for name in VALUE_ATTRIBUTES)
 
 
 def write_point_colors(data, name, rgba):
-    """Store ``rgba: (n,4)`` (scene-linear) as a FLOAT_COLOR POINT colour attribute.
+    """Store ``rgba: (n,4)`` (scene-linear) as a FLOAT_COLOR POINT color attribute.
 
-    Makes it the active colour attribute, so Solid shading in Attribute mode shows it at once
-    (exporters that write the active colour, PLY and OBJ, then write it too). It becomes the
-    render colour (what renders use) only in place of none or of another Lapis colour: a scan's
-    own colours stay the rendered ones.
+    Makes it the active color attribute, so Solid shading in Attribute mode shows it at once
+    (exporters that write the active color, PLY and OBJ, then write it too). It becomes the
+    render color (what renders use) only in place of none or of another Lapis color: a scan's
+    own colors stay the rendered ones.
     """
     _write_point_attribute(data, name, "FLOAT_COLOR", rgba)
     mesh = data.mesh

@@ -7,7 +7,7 @@ gathering), :mod:`.laplace`
 :mod:`.smoothing` (explicit), :mod:`.taubin`, :mod:`.implicit_smoothing`,
 :mod:`.enhancement`, :mod:`.quality` (flipped triangles), :mod:`.manifold`
 (bow-ties, orientation, coincident vertices), :mod:`.clamped` (cotan
-smoothing with clamped weights), :mod:`.colormap` (value → colour),
+smoothing with clamped weights), :mod:`.colormap` (value → color),
 :mod:`.value_export`, :mod:`.symmetry` (mirror partners, for Mesh Symmetry X),
 :mod:`.primitives` (shapes with analytic curvature); and two helpers of the
 kernels: :mod:`.parallel` (threads over parts of an array) and :mod:`.memory`

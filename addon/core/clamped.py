@@ -3,9 +3,9 @@
 The reference (SPEC 1.2, 2.2) uses ``w_ij = cot α_ij + cot β_ij`` as it is.
 Where the two angles opposite an edge add up to more than 180° (obtuse or
 sliver triangles) ``w_ij < 0``: the vertex is pulled *away* from that
-neighbour. ``clamp=True`` replaces each edge weight by ``max(w_ij, 0)``
+neighbor. ``clamp=True`` replaces each edge weight by ``max(w_ij, 0)``
 (the whole edge weight, not each cotangent), which makes every step a convex
-combination of the neighbours where the weight sum is positive. Default off:
+combination of the neighbors where the weight sum is positive. Default off:
 the exact specification. ``docs/robustness.md`` has the measurements.
 
 Same conventions as :mod:`.smoothing`: Jacobi iterations, weights recomputed

@@ -1,10 +1,10 @@
-"""Per-vertex values to colours, the way the exercise's viewer shows them.
+"""Per-vertex values to colors, the way the exercise's viewer shows them.
 
 The reference range is robust: the 5th to 95th percentile of the defined
 values (values outside are clamped), so a few outliers do not wash the map
 out. Unsigned quantities use a sequential map (viridis); signed ones a
-diverging map (cool–warm) centred on zero. Vertices without a defined value
-are neutral grey. Colours are returned scene-linear, as Blender's
+diverging map (cool–warm) centered on zero. Vertices without a defined value
+are neutral gray. Colors are returned scene-linear, as Blender's
 FLOAT_COLOR attributes store them.
 """
 
@@ -32,7 +32,7 @@ COLORMAPS = {
     ]),
 }
 
-#: Colour of vertices without a value (boundary, degenerate), sRGB.
+#: Color of vertices without a value (boundary, degenerate), sRGB.
 UNDEFINED_SRGB = (0.35, 0.35, 0.35)
 
 
@@ -77,7 +77,7 @@ def sorted_percentiles(ascending, percents):
 
 def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=(0.0, 1.0),
                 diverging=False, min_span=0.0, presorted=None):
-    """The value range ``(lo, hi)`` a colour map spans.
+    """The value range ``(lo, hi)`` a color map spans.
 
     ``mode='PERCENTILE'``: the ``percentile``-th to ``(100 - percentile)``-th
     percentile of the defined values (5 → the exercise's 5 %–95 % clamp; 0 →
@@ -86,7 +86,7 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     neutral middle (a manual range is the user's: ``(0.9, 1.1)`` on a Gaussian map stays that).
     ``min_span``: a percentile range narrower than this (``hi - lo``, or the
     half-width when diverging) is widened to it, so rounding noise on a flat
-    region is not stretched over the whole colour map. ``presorted``: :func:`sorted_defined`
+    region is not stretched over the whole color map. ``presorted``: :func:`sorted_defined`
     of ``values, defined``, if the caller has it (the same range, faster).
 
     NaN and infinite values are left out of a percentile range (they gave ``(nan, nan)``); a
@@ -95,7 +95,7 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     if mode == "MANUAL":
         lo, hi = float(manual[0]), float(manual[1])
         if not (np.isfinite(lo) and np.isfinite(hi)):
-            raise ValueError(f"a manual colour range must be two finite numbers, not ({lo}, {hi})")
+            raise ValueError(f"a manual color range must be two finite numbers, not ({lo}, {hi})")
     elif mode == "PERCENTILE":
         p = float(percentile)
         if not np.isfinite(p):
@@ -132,14 +132,14 @@ def color_range(values, defined=None, mode="PERCENTILE", percentile=5.0, manual=
     return lo, hi
 
 
-#: Lookup-table entries per colour-map segment: linear interpolation between them is within
-#: 1e-6 of the exact sRGB-interpolated colour, and skips a power function per channel.
+#: Lookup-table entries per color-map segment: linear interpolation between them is within
+#: 1e-6 of the exact sRGB-interpolated color, and skips a power function per channel.
 _LUT_STEPS = 256
 _luts = {}
 
 
 def _linear_lut(colormap):
-    """``(colours (L,4), steps (L,4))`` float32: scene-linear RGBA of ``colormap`` sampled finely
+    """``(colors (L,4), steps (L,4))`` float32: scene-linear RGBA of ``colormap`` sampled finely
     (the control points exactly; alpha 1), and each entry's difference to the next (alpha 0,
     and 0 after the last entry)."""
     lut = _luts.get(colormap)
@@ -159,10 +159,10 @@ def _linear_lut(colormap):
 
 
 def map_colors(values, defined, lo, hi, colormap="viridis"):
-    """RGBA ``(n,4) float32`` scene-linear colours of ``values`` clamped to ``[lo, hi]``.
+    """RGBA ``(n,4) float32`` scene-linear colors of ``values`` clamped to ``[lo, hi]``.
 
     The map is interpolated in sRGB between its control points, then converted to linear.
-    A NaN value, or an empty ``[lo, hi]``, gets the map's middle colour. ``values: (n,)``,
+    A NaN value, or an empty ``[lo, hi]``, gets the map's middle color. ``values: (n,)``,
     ``defined: (n,) bool`` or None, ``colormap`` one of :data:`COLORMAPS` (``ValueError``
     otherwise).
     """

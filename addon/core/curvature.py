@@ -201,7 +201,7 @@ def mean_curvature(V, topology, area="barycentric", signed=False, rounding=None)
     L, _, defined = _laplace_beltrami_from_sums(*sums["cotan"], sums["area"], topology)
     H = 0.5 * np.sqrt(np.einsum("ij,ij->i", L, L))
     if signed:
-        # The normal's length does not change the sign: no need to normalise it.
+        # The normal's length does not change the sign: no need to normalize it.
         normal = sums["normal"]
         along = L[:, 0] * normal[0] + L[:, 1] * normal[1] + L[:, 2] * normal[2]
         H = np.where(along > 0.0, -H, H)

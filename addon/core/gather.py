@@ -1,7 +1,7 @@
 """Per-vertex sums by gathering ("pull") instead of scattering with ``np.bincount`` ("push").
 
 Smoothing evaluates the same sums over the same connectivity every iteration: each vertex
-adds up rows of a table (its neighbours' positions for the uniform Laplacian, its corners'
+adds up rows of a table (its neighbors' positions for the uniform Laplacian, its corners'
 cotan terms for Laplace–Beltrami). A :class:`GatherPlan`, built once per topology, lists
 each vertex's items; vertices with the same number ``d`` of items are taken a chunk at a time,
 their items' rows gathered with one ``np.take`` (all columns of a row at once) and added as
@@ -195,7 +195,7 @@ def plan_order(members, n):
 
 
 class ConsecutivePlan:
-    """A plan whose items are rows of the owners themselves (each vertex sums its neighbours'
+    """A plan whose items are rows of the owners themselves (each vertex sums its neighbors'
     positions), on vertices renumbered so that every chunk's owners are consecutive: *plan
     order* (:func:`plan_order`).
 

@@ -318,7 +318,7 @@ def _part_spread(X, part, count):
 
 #: A step that leaves a part more than this many times as spread out as the input is refused:
 #: diffusion only contracts, and volume-preserving smoothing rounds a shape, which brings its
-#: vertices closer to their centre; a growth means a solve or a rescale went wrong.
+#: vertices closer to their center; a growth means a solve or a rescale went wrong.
 MAX_SPREAD_GROWTH = 2.0
 
 

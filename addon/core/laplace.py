@@ -3,12 +3,12 @@
 The public functions take positions ``V: (n,3) float64``; the kernels behind them (names with
 ``_soa``, and those taking ``X``) take ``X: (3,n)``, one row per coordinate, so each pass runs
 over one contiguous row. Results are per vertex and come with ``defined: (n,) bool`` telling
-where the value means something: for ``L_U`` every vertex with a neighbour (boundary vertices
+where the value means something: for ``L_U`` every vertex with a neighbor (boundary vertices
 too), for ``L_B`` only those off the boundary (``topology.fixed_vertices``), with a positive
 area and weight sum.
 
 Sign convention: both Laplacians point from a vertex towards the average of
-its neighbours, so on a convex surface they point *inwards* (against the
+its neighbors, so on a convex surface they point *inwards* (against the
 outward normal). On a sphere of radius r, ``L_B ≈ -(2/r) n``.
 
 Degenerate triangles (area ≤ 1e-12 × longest edge², i.e. zero-area and
@@ -156,7 +156,7 @@ class TriangleGeometry:
         cot: (m,3) float64, cotangent of the angle at each corner (0 on degenerate triangles)
         sq_len: (m,3) float64, squared length of the edge opposite each corner
         valid: (m,) bool, False for degenerate triangles
-        normal: (m,3) float64, unnormalised normal ``(p1-p0) × (p2-p0)`` (None in the kernels'
+        normal: (m,3) float64, unnormalized normal ``(p1-p0) × (p2-p0)`` (None in the kernels'
             blocks that do not sum normals)
         dot: (m,3) float64, dot product of the two edge vectors at each corner
         edge_vectors: (3,3,m) float64, ``edge_vectors[k, c]`` is coordinate ``c`` of ``e_k``, the
@@ -397,13 +397,13 @@ def _vertex_areas_soa(n, T, geometry, area):
 
 
 def _neighbours_by_vertex(edges, n):
-    """(2E,) int64: every vertex's edge neighbours in ascending order, vertex after vertex (CSR).
+    """(2E,) int64: every vertex's edge neighbors in ascending order, vertex after vertex (CSR).
 
     ``edges (E,2)`` sorted by ``(a, b)`` with ``a < b`` already lists each vertex's larger
-    neighbours in order; only the smaller ones need a sort (of E keys, not 2E).
+    neighbors in order; only the smaller ones need a sort (of E keys, not 2E).
     """
     a, b = edges[:, 0], edges[:, 1]
-    smaller_count = np.bincount(b, minlength=n)  # neighbours below each vertex
+    smaller_count = np.bincount(b, minlength=n)  # neighbors below each vertex
     valence = smaller_count + np.bincount(a, minlength=n)
     first = np.cumsum(valence) - valence
     out = np.empty(2 * len(edges), dtype=np.int64)
@@ -450,12 +450,12 @@ def _walked_and_rest(topology):
 
 def _neighbour_tables(topology):
     """``(walked, others)``: ``(members (k,), rows (d,k))`` tables of the vertices' edge
-    neighbours. ``walked`` lists corners (a neighbour is ``corner_verts[next_corner[c]]``),
+    neighbors. ``walked`` lists corners (a neighbor is ``corner_verts[next_corner[c]]``),
     ``others`` vertex ids.
 
-    Around a vertex the fan walk visited, the corners' next corners are its neighbours, each
+    Around a vertex the fan walk visited, the corners' next corners are its neighbors, each
     once (every edge there has exactly two polygons): no sort of the edges. The other vertices'
-    neighbours come from the edge table.
+    neighbors come from the edge table.
     """
     n = topology.n_vertices
     walked, rest = _walked_and_rest(topology)
@@ -464,14 +464,14 @@ def _neighbour_tables(topology):
         edges = topology.edges  # (E,2), a < b, sorted by (a, b)
         edges = edges[rest[edges[:, 0]] | rest[edges[:, 1]]]
         counts = np.bincount(edges.reshape(-1), minlength=n)
-        # Those edges also list their walked ends' neighbours, in part: leave them out.
+        # Those edges also list their walked ends' neighbors, in part: leave them out.
         keep = np.repeat(rest, counts)
         others = owner_tables(np.where(rest, counts, 0), _neighbours_by_vertex(edges, n)[keep])
     return walked, others
 
 
 def uniform_plan(topology):
-    """The vertices' edge neighbours as a :class:`~.gather.ConsecutivePlan` (in plan order),
+    """The vertices' edge neighbors as a :class:`~.gather.ConsecutivePlan` (in plan order),
     cached with the topology: what the uniform Laplacian's evaluations and iterations run on."""
 
     def build():
@@ -558,9 +558,9 @@ def cotan_plan(topology):
 
 
 def uniform_laplacian_points(P, topology, work):
-    """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbour.
+    """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbor.
 
-    One evaluation on the :func:`uniform_plan` (each vertex gathers its neighbours' rows and
+    One evaluation on the :func:`uniform_plan` (each vertex gathers its neighbors' rows and
     adds them chunk by chunk, :mod:`.gather`), as ``L = (1/N)·Σ x_j - x``. The smoothers' iterations
     run the same plan on positions kept in plan order (:func:`.smoothing.smooth_uniform`).
     Returns ``(L, defined)``; ``L`` is one of ``work``'s arrays.
@@ -579,13 +579,13 @@ def uniform_laplacian_points(P, topology, work):
 
 
 def uniform_laplacian(V, topology):
-    """Uniform Laplacian ``L_U(v) = (1/N) Σ_i (x_i - x)`` over polygon-edge neighbours.
+    """Uniform Laplacian ``L_U(v) = (1/N) Σ_i (x_i - x)`` over polygon-edge neighbors.
 
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
-    neighbours are undefined and get ``L = 0`` (boundary vertices are defined here;
+    neighbors are undefined and get ``L = 0`` (boundary vertices are defined here;
     :func:`~.curvature.uniform_mean_curvature` leaves them undefined, as every curvature does).
     Always evaluated on the :func:`uniform_plan` (built once and cached), so a vertex's
-    neighbours are added in the same order whatever ran before: the same bits every time.
+    neighbors are added in the same order whatever ran before: the same bits every time.
     """
     V = check_finite(V, topology)
     return uniform_laplacian_points(V, topology, Workspace())
@@ -678,7 +678,7 @@ def vertex_sums(X, T, quantities, area="barycentric", work=None, corner_parts=No
       :func:`cotan_laplacian_terms` sums;
     - ``"area"``: ``A (n,)``, the vertex area of kind ``area`` (see :func:`vertex_areas`);
     - ``"angle"``: ``(n,)`` the sum of the interior angles at the vertex (radians);
-    - ``"normal"``: a list of three (n,) rows, the sum of the (unnormalised) normals of the
+    - ``"normal"``: a list of three (n,) rows, the sum of the (unnormalized) normals of the
       valid triangles.
 
     Returns a dict of those, and under ``"degenerate"`` the (k,) int64 ascending indices of the
@@ -806,7 +806,7 @@ def _corner_areas(g, area):
 
 
 def cotan_laplacian_terms(V, triangles, geometry):
-    """Unnormalised cotan sums per vertex.
+    """Unnormalized cotan sums per vertex.
 
     Returns ``(S (n,3), W (n,))`` with ``S(v) = Σ_i w_i (x_i - x)`` and
     ``W(v) = Σ_i w_i``, where ``w_i = cot α_i + cot β_i`` (one term on a

@@ -1,6 +1,6 @@
 """Defects real scans have: bow-tie vertices, inconsistent orientation, coincident vertices.
 
-Pure numpy, vectorised (no per-vertex Python loops), no bpy. Everything here
+Pure numpy, vectorized (no per-vertex Python loops), no bpy. Everything here
 works on a :class:`~.topology.MeshTopology` without changing it; results that
 depend only on connectivity are cached in the topology's cache, so repeated
 operator calls on the same mesh pay once.
@@ -21,7 +21,7 @@ operator calls on the same mesh pay once.
 Fans are first walked (:func:`.fans.fan_walk`), which settles every interior vertex of a
 manifold surface; around the others they are found as connected components of polygon
 corners: two corners at the same vertex are linked when their polygons share an edge
-through that vertex. Components are labelled by hooking and pointer jumping (a few numpy
+through that vertex. Components are labeled by hooking and pointer jumping (a few numpy
 passes, O(log fan size) rounds).
 """
 
@@ -101,7 +101,7 @@ def fans_per_vertex(topology):
         rest = topology.referenced_vertices & ~single
         if not rest.any():
             return single.astype(np.int64)
-        # Boundary, non-manifold and inconsistently oriented neighbourhoods, and real bow-ties:
+        # Boundary, non-manifold and inconsistently oriented neighborhoods, and real bow-ties:
         # label the components of the corner graph, restricted to the corners of those vertices.
         return np.where(single, 1, _general_fans(topology, rest))
 
@@ -121,7 +121,7 @@ def _general_fans(topology, wanted):
         cv = topology.corner_verts
         c = len(cv)
         # Number corners vertex by vertex: every link joins corners of one vertex, so the
-        # labelling's gathers then stay within a few cache lines (3x faster at 1M vertices).
+        # labeling's gathers then stay within a few cache lines (3x faster at 1M vertices).
         rank = np.empty(c, dtype=np.int64)
         by_vertex = items_by_owner(cv, topology.n_vertices)
         rank[by_vertex] = np.arange(c, dtype=np.int64)

@@ -79,7 +79,7 @@ def reuse_freed_memory():
     with _lock:
         _depth += 1
         if _depth == 1:
-            # Both succeed or the allocator simply keeps its previous behaviour.
+            # Both succeed or the allocator simply keeps its previous behavior.
             mallopt(_M_MMAP_THRESHOLD, _LARGE)
             mallopt(_M_TRIM_THRESHOLD, _LARGE)
     try:

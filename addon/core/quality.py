@@ -44,9 +44,9 @@ def folded_triangles(V, topology, candidates):
     other triangles' normals at two or more of its three corners.
 
     What tells a fold from a flip that undid one: smoothing a scan turns its folded triangles back
-    into line with their neighbours, and :func:`flipped_triangles` counts them too (orientation
+    into line with their neighbors, and :func:`flipped_triangles` counts them too (orientation
     against the start). A triangle alone (no other triangle at its corners) is not folded; nor is
-    one of zero area. A triangle wound against its neighbours looks folded, and so can one on a
+    one of zero area. A triangle wound against its neighbors looks folded, and so can one on a
     ridge sharper than 45°: compare the states before and after (the operators leave a turned
     triangle out of their flip count only when it was folded before and is not after; the core's
     :func:`count_flipped_triangles` counts every turned one). Sums only the triangles at the
@@ -99,7 +99,7 @@ def _edge_neighbours(T):
 
 def creased_triangles(V, topology, candidates):
     """(k,) bool: which of the triangles ``candidates`` ((k,) int) have an edge across which a
-    neighbouring triangle's normal points against their own at ``V: (n,3) float64`` (finite,
+    neighboring triangle's normal points against their own at ``V: (n,3) float64`` (finite,
     checked by the caller): a dihedral angle above 90°, a fold edge. Triangles of zero area
     have no normal to compare and are not creased; on an edge of three or more triangles, the
     triangles are compared in pairs along their order in the mesh."""
@@ -258,7 +258,7 @@ def _triangle_normals_soa(X, T, work):
 
 
 def _triangle_normals(V, T):
-    """(3,m) unnormalised normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
+    """(3,m) unnormalized normals ``(p1-p0) × (p2-p0)`` of corners ``T: (3,m)`` at ``V: (n,3)``.
 
     The same numbers as :attr:`TriangleGeometry.normal`, without the rest of the geometry;
     block by block, so the scratch arrays stay in cache.

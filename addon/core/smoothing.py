@@ -1,4 +1,4 @@
-"""Explicit Laplacian smoothing: uniform and Laplace–Beltrami (cotan-normalised).
+"""Explicit Laplacian smoothing: uniform and Laplace–Beltrami (cotan-normalized).
 
 One iteration is a Jacobi step: every vertex is updated from the previous
 iteration's positions, never in place. Cotan weights are recomputed from the
@@ -140,14 +140,14 @@ def _iterate_uniform(V, topology, iterations, steps, weights, progress, diverged
     """:func:`_iterate_steps` with the uniform Laplacian, each step done in one pass per chunk.
 
     ``x + s·w·((1/N)·Σ x_j - x)`` is computed as ``(1 - s·w)·x + (s·w/N)·Σ x_j`` on positions
-    kept in plan order (:class:`~.gather.ConsecutivePlan`): each chunk gathers its neighbours,
+    kept in plan order (:class:`~.gather.ConsecutivePlan`): each chunk gathers its neighbors,
     adds them and writes its vertices' new rows while they are in the CPU cache. The same
     numbers up to rounding in the last bits; a vertex with ``w = 0`` keeps its exact position.
     """
     V = check_finite(V, topology)
     plan = uniform_plan(topology)
     valence = topology.valence[plan.order]
-    # No neighbour (a polygon made of one repeated vertex): L_U = 0, so it does not move.
+    # No neighbor (a polygon made of one repeated vertex): L_U = 0, so it does not move.
     w = np.where(valence > 0, movable_weights(topology, weights)[plan.order], 0.0)
     of_neighbours = w / np.maximum(valence, 1)
     coefficients = [((1.0 - s * w)[:, None], (s * of_neighbours)[:, None]) for s in steps]
@@ -218,7 +218,7 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
     """Uniform Laplacian smoothing: ``x' = x + λ L_U(v)``, ``iterations`` times.
 
     Moves vertices along the surface as well as across it (the result
-    depends on the triangulation); it tends to regularise triangle shapes.
+    depends on the triangulation); it tends to regularize triangle shapes.
     ``V: (n,3)`` (not modified); returns the smoothed ``(n,3) float64``. All vertices move at
     once from the previous iteration's positions (Jacobi); ``topology.fixed_vertices`` never move
     (boundary, non-manifold and unused vertices; bow-ties too with a :class:`~.manifold.RobustTopology`,
@@ -231,7 +231,7 @@ def smooth_uniform(V, topology, iterations=10, step=0.5, weights=None, progress=
 
 
 def smooth_cotan(V, topology, iterations=10, step=0.5, weights=None, progress=None):
-    """Laplace–Beltrami smoothing: ``x' = x + λ L̄_B(v)`` with cotan-normalised weights.
+    """Laplace–Beltrami smoothing: ``x' = x + λ L̄_B(v)`` with cotan-normalized weights.
 
     Moves vertices (almost) only along the surface normal, so the
     triangulation's shape is kept. Weights are recomputed every iteration;

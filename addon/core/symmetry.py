@@ -22,7 +22,7 @@ MIRROR_TOLERANCE = 2e-5
 #: Candidate pairs examined at once: bounds the memory of a dense cluster (about 0.3 GB).
 _PAIRS_PER_CHUNK = 1 << 23
 _CORNERS = np.array([(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-# Odd 64-bit multipliers of the cell hash (splitmix64's and xxhash's), and splitmix64's finaliser.
+# Odd 64-bit multipliers of the cell hash (splitmix64's and xxhash's), and splitmix64's finalizer.
 _HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
 _MIX = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
 #: Cell indices at most this large: a vertex farther out (beyond about 4.5e10 at Blender's
@@ -142,7 +142,7 @@ def _nearest_partners(V, images, sources, tolerance):
     scaled = images / cell
     base = np.floor(scaled)
     # The ball of radius tolerance (half a cell) around an image meets the cell it is in and, on
-    # each axis, the neighbour on the side it is nearer: 8 cells, from ``base`` shifted so.
+    # each axis, the neighbor on the side it is nearer: 8 cells, from ``base`` shifted so.
     base -= scaled - base < 0.5
     base = base.astype(np.int64)
     starts = np.empty((8, len(sources)), dtype=np.int64)

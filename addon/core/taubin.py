@@ -17,7 +17,7 @@ attenuated; ``f(1/λ) = 0``. Hence ``μ = 1 / (k_PB − 1/λ)``; the defaults
 
 Directions, weights and boundary follow :mod:`.smoothing` exactly:
 ``'UNIFORM'`` the uniform Laplacian ``L_U`` of SPEC 1.1 (polygon edges, the
-uniform smoother's own iteration), ``'COTAN'`` the cotan-normalised ``L̄_B`` of
+uniform smoother's own iteration), ``'COTAN'`` the cotan-normalized ``L̄_B`` of
 SPEC 2.2 (:func:`.laplace.cotan_direction_pull`, recomputed from the current
 geometry before *every* λ and μ step). Boundary, non-manifold and unused
 vertices never move; ``weights`` in [0,1] scale both steps of a vertex
@@ -99,7 +99,7 @@ def smooth_taubin(V, topology, method="UNIFORM", iterations=10, lam=0.5, pass_ba
         Connectivity of ``V``.
     method : {'UNIFORM', 'COTAN'}
         Laplacian direction: uniform ``L_U`` (moves vertices along the surface
-        too, regularising triangles) or cotan-normalised ``L̄_B`` (moves them
+        too, regularizing triangles) or cotan-normalized ``L̄_B`` (moves them
         mostly along the normal; weights recomputed before every step).
     iterations : int ≥ 0
         Number of λ|μ pairs (one iteration = one λ step then one μ step).

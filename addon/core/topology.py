@@ -17,7 +17,7 @@ Conventions
   strongly bent quads), and n-gons by ear clipping: the Blender layer passes
   Blender's own triangles for such meshes, read at the start of each call.
 - Edges are the polygons' own edges, never the triangulation's diagonals:
-  the uniform Laplacian sees a quad's four neighbours, not five.
+  the uniform Laplacian sees a quad's four neighbors, not five.
 - A *boundary edge* has exactly one incident polygon; a *non-manifold edge*
   has three or more. Vertices on either are *fixed*: smoothing never moves
   them and their curvature is reported as undefined.
@@ -506,7 +506,7 @@ class MeshTopology:
 
     @property
     def valence(self):
-        """(n,) int64 number of distinct edge neighbours (polygon edges only)."""
+        """(n,) int64 number of distinct edge neighbors (polygon edges only)."""
 
         def build():
             e = self.edges

@@ -131,7 +131,7 @@ def defect_notes(data, orientation_matters=False, coincident=False, moves=False)
     if nonmanifold or bowties:
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
-        effect = "are not moved" if moves else "get no curvature and show grey"
+        effect = "are not moved" if moves else "get no curvature and show gray"
         notes.append(" and ".join(p for p in parts if p) + f": the vertices there {effect} (to see them: in Edit "
                      "Mode, Select > Select All by Trait > Non Manifold, and on an open mesh untick Boundaries in its "
                      "panel)")
@@ -141,7 +141,7 @@ def defect_notes(data, orientation_matters=False, coincident=False, moves=False)
             loose = _loose_edge_count(data.mesh)
         if loose > 0:
             notes.append(f"{plural(loose, 'loose edge')} (in no face): Lapis uses the faces' "
-                         "edges only, so a loose edge makes no neighbours (in Edit Mode, Select > Select All by "
+                         "edges only, so a loose edge makes no neighbors (in Edit Mode, Select > Select All by "
                          "Trait > Loose Geometry shows them)")
     if orientation_matters:
         flipped = manifold.inconsistent_edge_count(topology)
@@ -338,7 +338,7 @@ def _attribute_in_the_way(obj, names):
     """A refusal naming the first of the attribute ``names`` that ``obj``'s mesh already has as
     another type or on another domain than Lapis writes (FLOAT_COLOR for ``*_color``, else
     FLOAT, on vertices), or None. Such an attribute is the user's own (an INT ``mean_curvature``
-    on faces, a byte colour): replacing it would delete its data."""
+    on faces, a byte color): replacing it would delete its data."""
     attributes = obj.data.attributes
     for name in names:
         attr = attributes.get(name)

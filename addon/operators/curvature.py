@@ -1,4 +1,4 @@
-"""``mesh.lapis_curvature``: per-vertex curvature as a FLOAT attribute and a colour attribute."""
+"""``mesh.lapis_curvature``: per-vertex curvature as a FLOAT attribute and a color attribute."""
 
 import bpy
 import numpy as np
@@ -28,7 +28,7 @@ KIND_LABEL = {"UNIFORM_MEAN": "Uniform mean curvature", "MEAN": "Mean curvature"
 
 
 def colormap_for(kind, signed):
-    """Diverging map centred on zero for signed quantities, sequential otherwise."""
+    """Diverging map centered on zero for signed quantities, sequential otherwise."""
     return "coolwarm" if kind == "GAUSSIAN" or (kind == "MEAN" and signed) else "viridis"
 
 
@@ -37,7 +37,7 @@ def _linear_to_srgb(c):
 
 
 def store_legend(scene, name, values, defined, lo, hi, colormap, presorted=None, current=None):
-    """Remember what the panel's legend shows: range, colour map, histogram, undefined count.
+    """Remember what the panel's legend shows: range, color map, histogram, undefined count.
 
     ``presorted``: :func:`~..core.colormap.sorted_defined` of ``values, defined`` if known.
     ``current=True``: the values were just computed (no longer stale); None leaves that as it was."""
@@ -58,14 +58,14 @@ def store_legend(scene, name, values, defined, lo, hi, colormap, presorted=None,
 
 
 def show_vertex_colors(context):
-    """Switch the 3D Viewport's Solid shading to show the active colour attribute."""
+    """Switch the 3D Viewport's Solid shading to show the active color attribute."""
     space = getattr(context, "space_data", None)
     if space is not None and space.type == "VIEW_3D" and space.shading.type == "SOLID":
         space.shading.color_type = "VERTEX"
 
 
 class ColorRangeMixin:
-    """Colour-range properties shared by the curvature operators."""
+    """Color-range properties shared by the curvature operators."""
 
     range_mode: range_mode_property()
     percentile: percentile_property()
@@ -91,7 +91,7 @@ class ColorRangeMixin:
 
 
 def range_of(ranges, values, defined, diverging, min_span=0.0, presorted=None):
-    """The colour range from an object with ``range_mode``, ``percentile``, ``range_min``, ``range_max``
+    """The color range from an object with ``range_mode``, ``percentile``, ``range_min``, ``range_max``
     (the operator's own properties, or the scene settings)."""
     return color_range(values, defined, ranges.range_mode, typed(ranges.percentile),
                        (typed(ranges.range_min), typed(ranges.range_max)), diverging=diverging,
@@ -107,7 +107,7 @@ NOISE_FLOOR = 1e-8
 
 
 def noise_floor(name, positions):
-    """The smallest colour span worth showing for ``name`` on a mesh at ``positions (n,3)``."""
+    """The smallest color span worth showing for ``name`` on a mesh at ``positions (n,3)``."""
     power = LENGTH_POWER.get(name)
     if power is None or positions is None or len(positions) == 0:
         return 0.0
@@ -143,8 +143,8 @@ def publish_values(context, targets, name, results, colormap, ranges, fixed_rang
     """Write ``results`` [(values, defined)] per target as ``name`` (if ``values``) and ``name_color``.
     ``at``: per target, the positions the values were computed at, if not those read.
 
-    ``fixed_range=(lo, hi)`` overrides the colour range. Returns ``(values, defined, lo, hi)``
-    for the report: the values of all targets, the first target's colour range (the legend shows
+    ``fixed_range=(lo, hi)`` overrides the color range. Returns ``(values, defined, lo, hi)``
+    for the report: the values of all targets, the first target's color range (the legend shows
     its range and histogram, and counts the vertices without a value on all of them).
     """
     first = None
@@ -182,12 +182,12 @@ def _undefined_linear():
 
 
 def recolor_from_settings(context):
-    """Recolour the legend's attribute on the selected meshes with the scene's colour range.
+    """Recolor the legend's attribute on the selected meshes with the scene's color range.
 
     What the sidebar does while the user drags the range: no recomputation, only the
-    colour map. Vertices without a value are recognised by their neutral grey. Only the meshes
+    color map. Vertices without a value are recognized by their neutral gray. Only the meshes
     the legend's values were computed on: another mesh's values of the same name may have
-    another colour map (unsigned mean curvature is viridis, signed coolwarm).
+    another color map (unsigned mean curvature is viridis, signed coolwarm).
     """
     settings = context.scene.lapis
     name = settings.legend_attribute
@@ -210,9 +210,9 @@ def recolor_from_settings(context):
 
 def recompute_shown_curvature(context, targets, positions):
     """Recompute the legend's curvature (if it is one of the three kinds) at new ``positions``,
-    with the vertex area it was computed with and the sidebar's colour range.
+    with the vertex area it was computed with and the sidebar's color range.
 
-    Live enhancement calls this after each α so the colours follow the mesh.
+    Live enhancement calls this after each α so the colors follow the mesh.
     """
     settings = context.scene.lapis
     kind = {v: k for k, v in ATTRIBUTE_NAMES.items()}.get(settings.legend_attribute)
@@ -220,7 +220,7 @@ def recompute_shown_curvature(context, targets, positions):
         return
     signed = kind == "MEAN" and settings.legend_colormap == "coolwarm"
     area = (settings.legend_area or settings.area).lower()
-    # On the positions as Blender stores them (float32), so the colours describe the mesh shown.
+    # On the positions as Blender stores them (float32), so the colors describe the mesh shown.
     stored = [np.asarray(P, dtype=np.float32) for P in positions]
     results = []
     for d, P in zip(targets, stored):
@@ -265,8 +265,8 @@ LEGEND_SETTINGS = ("legend_attribute", "legend_min", "legend_max", "legend_color
 
 
 class ShownCurvature:
-    """The legend and its attribute's values and colours on ``targets`` as they are now, to be
-    put back exactly (a cancelled live enhancement whose colours followed α)."""
+    """The legend and its attribute's values and colors on ``targets`` as they are now, to be
+    put back exactly (a canceled live enhancement whose colors followed α)."""
 
     def __init__(self, context, targets):
         settings = context.scene.lapis
@@ -283,7 +283,7 @@ class ShownCurvature:
         for data, arrays, records in zip(targets, self.arrays, self.records):
             restore_values_records(data.mesh, records)  # (stale before stays stale)
             for (name, data_type), array in zip(self.requests, arrays):
-                if array is None:  # made by the recolouring: not there before
+                if array is None:  # made by the recoloring: not there before
                     remove_point_attribute(data, name)
                 elif data_type == "FLOAT":
                     write_point_values(data, name, array)
@@ -301,21 +301,21 @@ UNIT_WORDS = {1: " units (object space)", -1: " per unit (object space)", -2: " 
 
 
 def summary(values, defined, lo, hi, targets=(), name=None):
-    """The report's numbers: the values' span (with the unit of the quantity ``name``) and grey
-    count over all ``targets``, and the colour range (of the first target, which the legend
+    """The report's numbers: the values' span (with the unit of the quantity ``name``) and gray
+    count over all ``targets``, and the color range (of the first target, which the legend
     shows, when there are several)."""
     undefined = len(defined) - int(np.count_nonzero(defined))
     shown = values if not undefined else values[defined]
     unit = UNIT_WORDS.get(LENGTH_POWER.get(name), "")
     span = f"{shown.min():.4g} to {shown.max():.4g}{unit}" if len(shown) else "no defined values"
     whose = f" on '{targets[0].object.name}'" if len(targets) > 1 else ""
-    return (f"{span}; colour range {lo:.4g} to {hi:.4g}{whose}"
-            + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (grey)"
+    return (f"{span}; color range {lo:.4g} to {hi:.4g}{whose}"
+            + (f"; {undefined:,} {'vertex' if undefined == 1 else 'vertices'} without a value (gray)"
                if undefined else ""))
 
 
 class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Operator):
-    """Compute per-vertex curvature and show it as vertex colours"""
+    """Compute per-vertex curvature and show it as vertex colors"""
 
     bl_idname = "mesh.lapis_curvature"
     bl_label = "Lapis Curvature"
@@ -339,7 +339,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         signed = ("; with Signed, positive where convex and negative where concave"
                   if kind == "MEAN" and getattr(properties, "signed", False) else "")
         return (f"{item_description(KIND_ITEMS, kind)}{signed}. Stored per vertex as '{name}', shown as the "
-                f"colours '{name}{COLOR_SUFFIX}'")
+                f"colors '{name}{COLOR_SUFFIX}'")
 
     def draw(self, context):
         layout = self.layout
@@ -384,7 +384,7 @@ class MESH_OT_lapis_curvature(ColorRangeMixin, LapisOperatorMixin, bpy.types.Ope
         first = self.publish(context, targets, ATTRIBUTE_NAMES[self.kind], results,
                              colormap_for(self.kind, signed))
         settings = getattr(context.scene, "lapis", None)
-        if settings is not None:  # (what Live Curvature Colours recomputes with)
+        if settings is not None:  # (what Live Curvature Colors recomputes with)
             settings.legend_area = self.area
         took = duration(self.clock() - start)
         report_summary(self, {"INFO"}, f"{KIND_LABEL[self.kind]} of {describe(targets)} in {took}: "

@@ -191,7 +191,7 @@ class MESH_OT_lapis_enhance_live(LapisOperatorMixin, bpy.types.Operator):
         if event.type == "ESC" and event.value == "PRESS" or settings.live_request == "CANCEL":
             self._stop(context)
             self._restore(context)
-            self.report({"INFO"}, "Live enhancement cancelled: mesh restored")
+            self.report({"INFO"}, "Live enhancement canceled: mesh restored")
             return {"CANCELLED"}
         if event.type == "TIMER" and alpha != self.last_alpha:
             try:

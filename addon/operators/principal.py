@@ -13,7 +13,7 @@ from .curvature import COLOR_SUFFIX, ColorRangeMixin, summary, too_large_for_att
 
 #: The shapes the shape index's numbers stand for.
 SHAPE_INDEX_NAMES = "-1 cup, -0.5 rut, 0 saddle, 0.5 ridge, 1 cap"
-#: What each attribute holds; the colour attribute shows the one chosen in ``display``.
+#: What each attribute holds; the color attribute shows the one chosen in ``display``.
 QUANTITIES = (
     ("principal_curvature_max", "Maximum Principal", "k1 = H + sqrt(H² - K), signed (1/length)"),
     ("principal_curvature_min", "Minimum Principal", "k2 = H - sqrt(H² - K), signed (1/length)"),
@@ -35,7 +35,7 @@ class MESH_OT_lapis_principal_curvatures(ColorRangeMixin, LapisOperatorMixin, bp
     area: EnumProperty(name="Area", items=AREA_ITEMS, default="VORONOI",
                        description="Vertex area of the underlying mean and Gaussian curvature")
     display: EnumProperty(name="Show", items=[(a, b, c) for a, b, c in QUANTITIES], default="shape_index",
-                          description="Which quantity the colour attribute shows")
+                          description="Which quantity the color attribute shows")
 
     def draw(self, context):
         layout = self.layout

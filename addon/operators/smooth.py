@@ -123,7 +123,7 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
             continue
         # Not folds the result undid (folded before, not after): smoothing a scan turns its folds
         # back into line, and an enhanced mesh's flipped patches. Folded before and after (a
-        # triangle wound against its neighbours, a sharp ridge): counted, as a new fold there
+        # triangle wound against its neighbors, a sharp ridge): counted, as a new fold there
         # cannot be told apart. (Both states finite: the positions as read were checked, the
         # result just now.)
         flips, data.folds_undone = new_flips(before, after, data.topology, with_undone=True)
@@ -144,7 +144,7 @@ def stale_values_note(context, targets, current=()):
         shown_on = legend_mesh_names(settings)
         if any(d.mesh.name in shown_on and settings.legend_attribute in d.mesh.attributes for d in moved):
             settings.legend_stale = True
-    return "; curvature values and colours still describe the mesh before this change: compute them again"
+    return "; curvature values and colors still describe the mesh before this change: compute them again"
 
 
 def unmoved_note(targets, fixed_note):
