@@ -6,8 +6,8 @@
 One update = blend the cached smoothed mesh with a new α, write the
 positions to the Blender mesh, and let the depsgraph re-evaluate it (what a
 viewport redraw needs). The target (issue 8) is ≥ 20 updates/s at 100k
-vertices. ``--curvature`` also recomputes and recolours the shown mean curvature at
-every update (the sidebar's "Live Curvature Colours").
+vertices. ``--curvature`` also recomputes and recolors the shown mean curvature at
+every update (the sidebar's "Live Curvature Colors").
 """
 
 import argparse
@@ -25,9 +25,9 @@ def main():
     parser.add_argument("--vertices", type=int, default=100_000)
     parser.add_argument("--updates", type=int, default=60)
     parser.add_argument("--curvature", action="store_true",
-                        help="recompute the mean curvature colours at every update too")
-    parser.add_argument("--colour-range", action="store_true",
-                        help="drag the sidebar's colour range instead of alpha (recolouring only)")
+                        help="recompute the mean curvature colors at every update too")
+    parser.add_argument("--color-range", "--colour-range", dest="colour_range", action="store_true",
+                        help="drag the sidebar's color range instead of alpha (recoloring only)")
     args = parser.parse_args(script_args())
 
     import bpy
@@ -80,8 +80,8 @@ def main():
         bpy.context.view_layer.update()
     elapsed = time.perf_counter() - start
     rate = args.updates / elapsed
-    what = ("colour-range drag (recolouring)" if args.colour_range else
-            "live enhancement with curvature colours" if args.curvature else "live enhancement")
+    what = ("color-range drag (recoloring)" if args.colour_range else
+            "live enhancement with curvature colors" if args.curvature else "live enhancement")
     print(f"{what}, {len(V):,} vertices: setup (10 cotan iterations) {setup:.2f} s; "
           f"{args.updates} updates in {elapsed:.2f} s = {rate:.0f} updates/s "
           f"({1000 * elapsed / args.updates:.1f} ms each; target >= 20/s)")

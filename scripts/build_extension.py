@@ -43,10 +43,10 @@ def _not_python(folder, names):
 
 
 def stage(directory, package=PACKAGE):
-    """Copy the package's modules, the manifest and the licence into ``directory`` (the zip's root)."""
+    """Copy the package's modules, the manifest and the license into ``directory`` (the zip's root)."""
     shutil.copytree(package, directory, dirs_exist_ok=True, ignore=_not_python)
     shutil.copy2(MANIFEST, os.path.join(directory, "blender_manifest.toml"))
-    shutil.copy2(LICENSE, os.path.join(directory, "LICENSE"))  # (GPL-3.0 §4: the licence goes with the program)
+    shutil.copy2(LICENSE, os.path.join(directory, "LICENSE"))  # (GPL-3.0 §4: the license goes with the program)
 
 
 def build(output_dir):

@@ -14,10 +14,10 @@ measurements.json).
 
 Every mesh change in a figure is a call of ``bpy.ops.mesh.lapis_curvature`` /
 ``lapis_smooth`` / ``lapis_enhance`` on the imported mesh; the script only
-snapshots the resulting positions and colour attributes and renders each
+snapshots the resulting positions and color attributes and renders each
 snapshot with Cycles on the CPU (a soft three-point light plus a dim ambient
 world, neutral background, camera fitted to the union of all snapshots of a
-figure, so before/after panels share their framing). Panels, titles and colour
+figure, so before/after panels share their framing). Panels, titles and color
 bars are composed with matplotlib. The measurements (numpy, on Lapis' core
 and on the operators' results) go to ``docs/figures/measurements.json``;
 ``docs/figures/README_snippet.md`` lists every image with its parameters.
@@ -109,8 +109,8 @@ def setup_render():
     sc.render.resolution_percentage = 100
     sc.render.image_settings.file_format = "PNG"
     sc.render.image_settings.color_mode = "RGBA"
-    # Standard view transform: the colour maps come out as their sRGB control points (AgX/Filmic
-    # would desaturate them and the colour bar would not match).
+    # Standard view transform: the color maps come out as their sRGB control points (AgX/Filmic
+    # would desaturate them and the color bar would not match).
     sc.view_settings.view_transform = "Standard"
     sc.view_settings.look = "None"
     world = bpy.data.worlds.get("LapisWorld") or bpy.data.worlds.new("LapisWorld")
@@ -136,7 +136,7 @@ def import_mesh(filename):
     ob = bpy.context.selected_objects[0]
     bpy.context.view_layer.objects.active = ob
     ob.select_set(True)
-    # Imported colour attributes (PLY) would compete with ours.
+    # Imported color attributes (PLY) would compete with ours.
     for attr in list(ob.data.color_attributes):
         ob.data.color_attributes.remove(attr)
     return ob
@@ -275,7 +275,7 @@ def fit_camera(points, azimuth, elevation, lens=70.0, margin=1.06):
         p = points - center
         pr, pu, pb = p @ right, p @ up, p @ back
         d = max(np.max(np.abs(pr) / t + pb), np.max(np.abs(pu) / t + pb))
-        # Re-centre on the projected extent.
+        # Re-center on the projected extent.
         depth = d - pb
         xr, yu = pr / depth, pu / depth
         shift_r = 0.5 * (xr.max() + xr.min())
@@ -416,7 +416,7 @@ BACKGROUND = (0.965, 0.965, 0.97)
 
 
 def compose(paths, captions, out_name, title=None, colorbar=None, ncols=None):
-    """Panels side by side (identical crop), captions below, optional colour bar on the right.
+    """Panels side by side (identical crop), captions below, optional color bar on the right.
 
     ``colorbar``: dict(min, max, colormap, label, undefined) from the operator's legend.
     """
@@ -432,7 +432,7 @@ def compose(paths, captions, out_name, title=None, colorbar=None, ncols=None):
     panel_h = panel_w * h / w
     cb_w = 1.3 if colorbar else 0.0
     fig_w = max(panel_w * ncols + cb_w, 7.4)
-    x0 = (fig_w - cb_w - panel_w * ncols) / 2  # panels centred left of the colour bar
+    x0 = (fig_w - cb_w - panel_w * ncols) / 2  # panels centered left of the color bar
     cap_h = 0.75
     title_h = 0.5 if title else 0.1
     fig_h = nrows * (panel_h + cap_h) + title_h
@@ -477,7 +477,7 @@ def _dpi(fig_w):
 
 
 def _shrink_png(path, limit=380_000):
-    """Quantise a PNG to a 256-colour palette when it is over ``limit`` bytes."""
+    """Quantize a PNG to a 256-color palette when it is over ``limit`` bytes."""
     if os.path.getsize(path) <= limit:
         return
     from PIL import Image
@@ -585,18 +585,18 @@ def _curvature_figure(key, kind, label, title, filename, fig_title):
     paths = render_snapshots(ob, [snap], BUNNY_VIEW, key)
     # A diverging map's range is symmetric about zero: ±max(|5th|, |95th| percentile).
     span = "5th–95th percentile" if lg["colormap"] == "viridis" else "±max |5th, 95th percentile|"
-    cap = f"colour range {lg['min']:.4g} … {lg['max']:.4g} ({span}, clamped)"
+    cap = f"color range {lg['min']:.4g} … {lg['max']:.4g} ({span}, clamped)"
     compose(paths, [cap], filename, title=fig_title,
             colorbar={**lg, "label": label})
     MEASURE[key] = {"legend": lg, "min": float(values.min()), "max": float(values.max()),
                     "median": float(np.median(values))}
     record(key, filename, fig_title, [p], f"Values span {values.min():.4g} … {values.max():.4g}; "
-           f"the colours span {_range_words(lg)} {lg['min']:.4g} … {lg['max']:.4g} "
+           f"the colors span {_range_words(lg)} {lg['min']:.4g} … {lg['max']:.4g} "
            f"({lg['colormap']}), values outside are clamped.")
 
 
 def _range_words(legend):
-    """How the percentile colour range was made: a diverging map's is symmetric about zero."""
+    """How the percentile color range was made: a diverging map's is symmetric about zero."""
     if legend["colormap"] == "viridis":
         return "the 5th–95th percentile"
     return "± the larger magnitude of the 5th and 95th percentiles,"
@@ -630,7 +630,7 @@ def fig4():
     before = Snapshot(ob, "before", "mean_curvature_color")
     V0 = before.V
     p1 = op("smooth", method="UNIFORM", iterations=10, step=0.5)
-    # Same colour range as before, so the colours compare: MANUAL with the first legend.
+    # Same color range as before, so the colors compare: MANUAL with the first legend.
     p2 = op("curvature", kind="MEAN", range_mode="MANUAL", range_min=lg["min"], range_max=lg["max"])
     after = Snapshot(ob, "after", "mean_curvature_color")
     topo = topology_of(ob)
@@ -670,7 +670,7 @@ def fig5():
     paths = render_snapshots(ob, [before, after, before_c, after_c], FACE_VIEW, "fig5")
     compose(paths, ["scanned face (open mesh, 7,118 vertices)",
                     "after 10 Laplace–Beltrami iterations (λ = ½)",
-                    "mean curvature H before", "H after (same colour range; grey: boundary)"],
+                    "mean curvature H before", "H after (same color range; gray: boundary)"],
             "fig5_face_cotan_smoothing.png", title="5 · Scanned face: Laplace–Beltrami smoothing", ncols=2,
             colorbar={**lg, "label": "H (1/mm), same range in both"})
     diag = float(np.linalg.norm(before.V.max(0) - before.V.min(0)))
@@ -842,7 +842,7 @@ def drift():
                     f"10 Laplace–Beltrami iterations: the triangulation\nis kept (RMS tangential/normal = "
                     f"{res['COTAN']['tangential_over_normal']:.2f})",
                     "tangential move per vertex, uniform\n(drawn on the input shape)",
-                    "tangential move per vertex, Laplace–Beltrami\n(same colour scale)"],
+                    "tangential move per vertex, Laplace–Beltrami\n(same color scale)"],
             "drift_uniform_vs_cotan.png",
             title="E · Tangential drift: uniform vs Laplace–Beltrami smoothing (irregular mesh)",
             colorbar={"min": 0.0, "max": hi, "colormap": "viridis",
@@ -871,7 +871,7 @@ def _rms(a, b):
 
 
 def _bar(ax, bar):
-    """A horizontal colour bar in ``ax``: dict(min, max, colormap, label, ticks=[(v, text)])."""
+    """A horizontal color bar in ``ax``: dict(min, max, colormap, label, ticks=[(v, text)])."""
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import Normalize
 
@@ -890,7 +890,7 @@ def _bar(ax, bar):
 
 
 def compose_bars(paths, captions, out_name, title, bars, ncols=None, cap_h=0.8, note=None):
-    """Like :func:`compose` (identical crop, captions below), with a horizontal colour bar under
+    """Like :func:`compose` (identical crop, captions below), with a horizontal color bar under
     each panel whose ``bars[k]`` is a dict (None: no bar), so panels with different value
     encodings each carry their own scale."""
     import matplotlib.image as mpimg
@@ -1113,7 +1113,7 @@ def x3():
                                                   np.sqrt(np.mean(full_move[inside] ** 2))),
          "rms_move_soft_over_unmasked": float(np.sqrt(np.mean(move[soft] ** 2)) /
                                               np.sqrt(np.mean(full_move[soft] ** 2)))}
-    compose_bars(paths, ["input", "vertex group 'head' (weights as colours):\n"
+    compose_bars(paths, ["input", "vertex group 'head' (weights as colors):\n"
                          f"1 within {HEAD_RADII[0]:g}, 0 beyond {HEAD_RADII[1]:g} diagonals,\nsmoothstep between",
                          "enhance 20 Laplace–Beltrami iterations, α = 4,\nvertex_group='head': the body "
                          f"stays exactly\n(max move at weight 0: {m['max_move_weight_0']:g})"],
@@ -1227,7 +1227,7 @@ def x5():
     for v, t in ((lo, "5th percentile"), (hi, "95th percentile")):
         a1.axvline(v, color="0.2", lw=1.0, ls="--")
         a1.text(v, counts.max() * 1.27, f" {t} = {v:.4g}", fontsize=8.5, va="top", color="0.2")
-    a1.text(0.5 * (lo + hi), counts.max() * 1.12, "colour range (values outside are clamped)", fontsize=8.5,
+    a1.text(0.5 * (lo + hi), counts.max() * 1.12, "color range (values outside are clamped)", fontsize=8.5,
             ha="center", va="top", color="0.35")
     a1.set_xlim(0, top)
     a1.set_ylabel("vertices")
@@ -1565,7 +1565,7 @@ def write_beyond(x, settings):
           f"The clean bunny ({x1['vertices']:,} vertices) gets seeded noise along its vertex normals, "
           f"σ = {x1['noise']['sigma_over_mean_edge']} × the mean edge length "
           f"(`numpy.random.default_rng({x1['noise']['seed']})`, mean edge {x1['mean_edge']:.4g} mesh units); each run starts "
-          "from that same noisy mesh. Colours: the offset of each vertex from its clean position along the clean "
+          "from that same noisy mesh. Colors: the offset of each vertex from its clean position along the clean "
           "normal, in mean edge lengths (blue: moved inside), same scale in every panel.", "",
           "| run (each from the noisy mesh) | operator call | volume / clean | RMS distance to clean (% of diagonal) "
           "| mean normal offset (mean edges) | time |", "|---|---|---|---|---|---|",
@@ -1614,8 +1614,8 @@ def write_beyond(x, settings):
     L += ["",
           "`k1, k2 = H ± √max(H² − K, 0)` from the signed mean curvature and the Gaussian curvature (mixed Voronoi "
           "area), written as `principal_curvature_max`, `principal_curvature_min`, `shape_index` and `curvedness` "
-          "in one call; `display` only picks which one the colour attribute shows. The shape index "
-          "`S = (2/π) atan((k1 + k2)/(k1 − k2))` has a fixed meaning, so its colours are always the fixed range "
+          "in one call; `display` only picks which one the color attribute shows. The shape index "
+          "`S = (2/π) atan((k1 + k2)/(k1 − k2))` has a fixed meaning, so its colors are always the fixed range "
           "[−1, 1] (coolwarm): −1 cup, −0.5 rut, 0 saddle, +0.5 ridge, +1 cap. The convex forehead, nose, "
           "cheeks and chin are mostly ridge and cap (red); the eye sockets, the line of the mouth and the folds "
           "beside the nose are ruts and cups (blue), with saddles (white) where the two meet. Curvedness `C = √((k1² + k2²)/2)` (how strongly, "
@@ -1624,7 +1624,7 @@ def write_beyond(x, settings):
           "by strength. Share of the interior vertices per shape class (S in [−1, −0.75), [−0.75, −0.25), "
           "[−0.25, 0.25), [0.25, 0.75), [0.75, 1]): "
           + ", ".join(f"{k} {v * 100:.0f} %" for k, v in f.items())
-          + f"; the {x2['boundary_vertices']} boundary vertices have no value (grey). "
+          + f"; the {x2['boundary_vertices']} boundary vertices have no value (gray). "
           "Where a vertex is flat within the rounding of float32 positions (curvedness below 4 · 2⁻²⁴ · max|x| / h², "
           "the noise that rounding coordinates of magnitude up to max|x| leaves on a vertex whose edges have mean "
           "length h), S is 0, as on an exact plane: a tilted plane's rounding noise otherwise showed cups, ridges "
@@ -1687,9 +1687,9 @@ def write_beyond(x, settings):
           f"The CSV has the columns `{','.join(x5['csv_columns'])}` and {x5['rows']:,} rows; read back with numpy its "
           f"`mean_curvature` column equals the attribute to {x5['max_abs_difference_csv_vs_attribute']:.2g} "
           "(written with 9 significant digits; `file_format='NPY'` writes one float32 `.npy` per value "
-          "instead, plus `<name>.positions.npy`). The histogram shows why the colour range is clamped: the values "
+          "instead, plus `<name>.positions.npy`). The histogram shows why the color range is clamped: the values "
           f"have a long tail (up to {x5['max']:.4g} on the bunny's sharpest creases), and the 5th–95th "
-          f"percentile range {x5['legend_min']:.4g} … {x5['legend_max']:.4g} keeps the colours for the bulk "
+          f"percentile range {x5['legend_min']:.4g} … {x5['legend_max']:.4g} keeps the colors for the bulk "
           f"({x5['clamped_below']:,} vertices below and {x5['clamped_above']:,} above are clamped). The sidebar "
           "legend shows the same range and, as `scene.lapis.legend_histogram`, a 24-bin histogram of the "
           "clamped values on that range as block characters:", "",
@@ -1698,7 +1698,7 @@ def write_beyond(x, settings):
           "first holds the values below the 5th). Recomputed from the CSV's values with "
           "`addon.core.colormap.sparkline`, the string is "
           + ("identical." if x5["sparkline_matches_csv"] else "different (see measurements.json)."),
-          "Alongside it the panel shows `legend_min`, `legend_max`, the colour swatches and the count of "
+          "Alongside it the panel shows `legend_min`, `legend_max`, the color swatches and the count of "
           "vertices without a value.", ""]
 
     # X6
@@ -1719,7 +1719,7 @@ def write_beyond(x, settings):
           f"    {bench['output']}", "",
           f"{bench.get('updates_per_second', '?')} updates per second, well above the target of 20 (this VM's "
           "rate moves between runs: 310–424 over the thirteenth session's seven, 763 in an earlier session's)."
-          + (f" With `--curvature` (Live Curvature Colours: the mean curvature recomputed and recoloured at "
+          + (f" With `--curvature` (Live Curvature Colors: the mean curvature recomputed and recolored at "
              f"every update) {x6['benchmark_100k_curvature']['updates_per_second']} updates/s."
              if x6.get("benchmark_100k_curvature", {}).get("updates_per_second") else ""), ""]
 

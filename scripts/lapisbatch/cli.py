@@ -33,9 +33,9 @@ steps (applied in the order given; each --step calls one Lapis operator):
                   (Laplace-Beltrami), gaussian -> gaussian_curvature
       area        barycentric | voronoi         (default barycentric)
       signed      0 | 1                         (kind mean only, refused with the others; default 0)
-      range_mode  percentile | manual           colour range (default percentile)
+      range_mode  percentile | manual           color range (default percentile)
       percentile  0..49                         percent clamped at each end (default 5)
-      range_min, range_max                      colour range for range_mode=manual (min <= max;
+      range_min, range_max                      color range for range_mode=manual (min <= max;
                                                 defaults 0 and 1: range_min=5 alone is refused)
       use_evaluated 0 | 1                       on the evaluated mesh, its modifiers and shape
                                                 keys applied ("With Modifiers"; .blend inputs;
@@ -49,7 +49,7 @@ steps (applied in the order given; each --step calls one Lapis operator):
       writes principal_curvature_max, principal_curvature_min (k1 >= k2, signed),
       shape_index (-1 cup .. 0 saddle .. 1 cap) and curvedness, all four at once
       display     shape_index | curvedness | principal_curvature_max (max, k1)
-                  | principal_curvature_min (min, k2)   the colour map (default shape_index)
+                  | principal_curvature_min (min, k2)   the color map (default shape_index)
       area        voronoi | barycentric         (default voronoi)
       range_mode, percentile, range_min, range_max, use_evaluated   as for curvature
   smooth[:METHOD][,key=value...]    mesh.lapis_smooth
@@ -103,8 +103,8 @@ outputs:
   <name>.csv with columns vertex,x,y,z,<value attributes>.  --out FILE.ply,
   FILE.obj or FILE.blend names the output file itself (one input only).
   PLY files carry each curvature, principal curvature, shape index and curvedness
-  as a float vertex property and the last colour map as red/green/blue/alpha; OBJ
-  files carry the colour map as vertex colours.  PLY, .npy and .csv keep the float32
+  as a float vertex property and the last color map as red/green/blue/alpha; OBJ
+  files carry the color map as vertex colors.  PLY, .npy and .csv keep the float32
   positions exactly; an OBJ keeps 6 decimals of each coordinate (Blender's exporter
   has no precision option), so curvature recomputed from an OBJ output can differ
   from the values written beside it (by percent on a fine scan): feed PLY to the

@@ -198,7 +198,7 @@ class Claims:
 
     def __init__(self, folder=None):
         self.folder = folder
-        self.owners = {}  # normalised final path -> input
+        self.owners = {}  # normalized final path -> input
 
     def claim(self, final, owner):
         key = os.path.normcase(os.path.abspath(final))

@@ -369,11 +369,11 @@ class Session:
 
     # ---- steps
     def drop_stale(self, objects):
-        """Remove value attributes (and their colours) that no longer describe the moved mesh."""
+        """Remove value attributes (and their colors) that no longer describe the moved mesh."""
         dropped = set()
         for mesh in {o.data for o in objects}:
             for name in VALUE_ATTRIBUTES:
-                # (a Lapis PLY read back has its colours as float properties, one per channel)
+                # (a Lapis PLY read back has its colors as float properties, one per channel)
                 for attr_name in (name, name + "_color") + tuple(f"{name}_color_{c}" for c in "rgba"):
                     attr = mesh.attributes.get(attr_name)  # by name: 4.2 references go stale
                     if attr is not None:
@@ -636,7 +636,7 @@ def process_one(session, plan, inp, log, claims):
     record = {"input": inp.path, "status": "FAILED", "vertices": None, "outputs": [], "error": None}
     try:
         run_input(session, plan, inp, outputs, log, stats)
-        record["outputs"] = outputs.commit(log, hold=True)  # (the caller honours a held signal)
+        record["outputs"] = outputs.commit(log, hold=True)  # (the caller honors a held signal)
         record["status"] = "ok"
     except BatchError as error:
         record["error"] = str(error)

@@ -135,7 +135,7 @@ class Step:
         return self.name in MEASURING_STEPS
 
     def value_attribute(self):
-        """The attribute a measuring step shows in its colour map."""
+        """The attribute a measuring step shows in its color map."""
         if self.name == "curvature":
             return CURVATURE_ATTRIBUTES.get(self.params.get("kind", "MEAN"))
         if self.name == "principal":
@@ -220,13 +220,13 @@ def parse_step(text):
     return Step(name, params, deferred)
 
 
-#: The operators' colour range defaults (properties.range_min_property, range_max_property), for
+#: The operators' color range defaults (properties.range_min_property, range_max_property), for
 #: a range given by one end only; :func:`resolve_steps` checks again with the operator's RNA.
 RANGE_DEFAULTS = {"range_min": 0.0, "range_max": 1.0}
 
 
 def _reversed_range(name, params, defaults):
-    """The message for a colour range whose low end is above its high end, or None. An end not
+    """The message for a color range whose low end is above its high end, or None. An end not
     given is the operator's default: range_min=5 alone is 5 to 1."""
     if "range_min" not in params and "range_max" not in params:
         return None
@@ -240,7 +240,7 @@ def _reversed_range(name, params, defaults):
 
 
 def _one_ended_range(step):
-    """True for an operator step given one end of its colour range: the other is the operator's."""
+    """True for an operator step given one end of its color range: the other is the operator's."""
     return bool(step.operator) and ("range_min" in step.params) != ("range_max" in step.params)
 
 
