@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -1557,6 +1558,85 @@ def test_no_text_a_user_sees_points_to_the_exercise_or_its_figures(scene):
         assert "mask" not in text.lower(), text  # (the panels and Blender's modifiers say Vertex Group)
     for where, text in _addon_string_literals():
         assert "exercise" not in text.lower() and "figure " not in text.lower(), (where, text)
+
+
+#: British spellings no text a user sees may use: Blender's interface is in American English
+#: ("Color Attribute", "Neighbors", "Gray"), and so is Lapis'. Whole words (``\b``), so identifiers
+#: left as they were (``_edge_neighbours``, ``colour_range``) do not match; all-capital words are
+#: Blender's enum identifiers (``{'CANCELLED'}``).
+BRITISH = re.compile(r"\b(?:(?:re|un)?colour(?:s|ed|ing|ful|less)?|gre(?:y|ys|yed|ying|yish)"
+                     r"|neighbour(?:s|ing|hoods?)?|behaviour(?:s|al)?|(?:un)?normalis(?:e|ed|es|ing|ation)"
+                     r"|centre[sd]?|centring|favour(?:s|ed|ing|able|ite)?|analys(?:e|ed|es|ing)"
+                     r"|recognis(?:e|ed|es|ing)|minimis(?:e|ed|es|ing|ation)|optimis(?:e|ed|es|ing|ation)"
+                     r"|visualis(?:e|ed|es|ing|ation)|regularis(?:e|ed|es|ing)|labell(?:ed|ing)|cancell(?:ed|ing)"
+                     r"|licence|(?:un)?honour(?:s|ed|ing)?)\b", re.IGNORECASE)
+
+
+def _british(text):
+    return [word for word in BRITISH.findall(text) if not word.isupper()]
+
+
+class _FakeOperator:
+    """An operator's settings as plain attributes, with the class's methods (``draw_range``) bound to it."""
+
+    def __init__(self, cls, **values):
+        self.__dict__.update(values, _cls=cls)
+
+    def __getattr__(self, name):
+        import types
+
+        value = getattr(self._cls, name)
+        return types.MethodType(value, self) if isinstance(value, types.FunctionType) else value
+
+
+def _redo_panel_texts():
+    """The texts each Lapis operator's redo panel draws, for every value of its kind or method."""
+    import addon.operators
+
+    texts = []
+    for cls in addon.operators.classes:
+        if "draw" not in vars(cls):
+            continue
+        module, name = cls.bl_idname.split(".")
+        rna = getattr(getattr(bpy.ops, module), name).get_rna_type()
+        defaults = {p.identifier: getattr(p, "default", None) for p in rna.properties}
+        key = next((k for k in ("kind", "method") if k in rna.properties), None)
+        for value in [item.identifier for item in rna.properties[key].enum_items] if key else [None]:
+            values = dict(defaults, **({key: value} if key else {}))
+            cls.draw(_FakeOperator(cls, bl_rna=rna, layout=_TextRecorder([], texts), **values), bpy.context)
+    return [text for text in texts if text]
+
+
+def _script_string_literals():
+    """The string constants of the batch script (its --help, progress, warnings and errors), its
+    Blender-side half and the figure script (whose text is docs/beyond.md's)."""
+    import ast
+
+    scripts = pathlib.Path(__file__).resolve().parent.parent / "scripts"
+    paths = [scripts / "lapis_batch.py", scripts / "_lapis.py", scripts / "render_figures.py",
+             *sorted((scripts / "lapisbatch").glob("*.py"))]
+    return [(f"{path.name}:{node.lineno}", node.value) for path in paths
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8")))
+            if isinstance(node, ast.Constant) and isinstance(node.value, str)]
+
+
+def test_no_text_a_user_sees_is_in_british_spelling(scene):
+    """Lapis said colour, grey, neighbour, normalised, centred where Blender's own interface says
+    color, gray, neighbor: every name, tooltip, drawn label and message is American now."""
+    obj = add_mesh("Sphere", *icosphere(2))
+    obj.vertex_groups.new(name="group")
+    bpy.ops.mesh.lapis_curvature(kind="MEAN")  # (the legend is drawn too)
+    shown = _lapis_rna_texts() + _drawn_texts() + _redo_panel_texts()
+    assert "Color Range" in shown and "Live Curvature Colors" in shown and "Solver Steps" in shown
+    for text in shown:
+        assert not _british(text), text
+    # The add-on's and the scripts' literals: messages, tooltips, --help. Two are identifiers kept
+    # as they were (an operator attribute read with getattr, a scratch buffer's key).
+    kept = {"recoloured", "neighbour"}
+    for where, text in _addon_string_literals() + _script_string_literals():
+        assert text in kept or not _british(text), (where, text)
+    assert _british("Colour, grey; neighbours' centre") == ["Colour", "grey", "neighbours", "centre"]
+    assert not _british("colour_range _edge_neighbours {'CANCELLED'} color gray neighbor center")
 
 
 @pytest.mark.parametrize("mode", ["SCULPT", "WEIGHT_PAINT"])
