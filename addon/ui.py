@@ -5,7 +5,8 @@ import bpy
 
 from .operators.common import no_targets_reason, target_objects
 from .operators.enhance_live import live_running
-from .operators.principal import SHAPE_INDEX_NAMES
+from .operators.curvature import ATTRIBUTE_NAMES, KIND_LABEL
+from .operators.principal import QUANTITY_LABEL, SHAPE_INDEX_NAMES
 from .operators.smooth import draw_vertex_group
 from .properties import LEGEND_SWATCHES
 
@@ -34,6 +35,10 @@ def button(layout, idname, settings, text, icon="NONE", **fixed):
 
 #: What the legend's numbers mean where they name shapes (the shape index's fixed range -1 to 1).
 SHAPE_NAMES = {"shape_index": SHAPE_INDEX_NAMES}
+
+#: The legend's title for each attribute it can show: the curvature kinds as the reports name
+#: them, the principal quantities as the operator's Show menu does.
+LEGEND_TITLES = {**{ATTRIBUTE_NAMES[kind]: label for kind, label in KIND_LABEL.items()}, **QUANTITY_LABEL}
 
 #: Modes the operators work in (their poll says so in the others).
 MODES = {"OBJECT", "EDIT_MESH"}
@@ -103,7 +108,8 @@ class VIEW3D_PT_lapis_curvature(LapisPanelMixin, bpy.types.Panel):
             col.prop(settings, "range_max")
         if settings.legend_attribute:
             box = layout.box()
-            box.label(text=f"{settings.legend_attribute} ({settings.legend_colormap})")
+            title = LEGEND_TITLES.get(settings.legend_attribute, settings.legend_attribute)
+            box.label(text=f"{title} ({settings.legend_colormap})")
             row = box.row(align=True)
             for i in range(LEGEND_SWATCHES):
                 row.prop(settings, f"legend_color_{i}", text="")
