@@ -2244,7 +2244,7 @@ def test_values_of_a_shape_keyed_mesh_are_written_beside_its_evaluated_positions
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip().splitlines() == [  # (not 'Lapis used the basis shape')
         f"lapis_batch: warning: {tmp_path / 'keyed.blend'}: 'Ball' has shape keys: Lapis used the evaluated mesh, "
-        "the shape keys mixed in at their values (With Modifiers)"]
+        "the shape keys mixed in at their values (use_evaluated)"]
     H = np.median(np.load(out / "keyed.mean_curvature.npy"))
     assert H == pytest.approx(1 / 2, rel=0.03)  # measured on the keyed shape, radius 2
     radius = {
@@ -2526,7 +2526,7 @@ def test_operator_warnings_go_to_stderr_also_with_quiet(tmp_path, inputs, option
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip().splitlines() == [
         f"lapis_batch: warning: {inputs / 'displaced.blend'}: 'Icosphere' has modifiers: Lapis used the mesh "
-        "without them (With Modifiers uses them)"]
+        "without them (use_evaluated=True uses them)"]
     assert "has modifiers" not in proc.stdout
     assert sorted(os.listdir(out)) == ["ball.ply", "displaced.ply"]
 

@@ -1,5 +1,7 @@
 """Bad input through the operators: a clear error, 'CANCELLED', and the mesh exactly as it was."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -232,8 +234,8 @@ def test_a_users_attribute_of_another_type_or_domain_under_a_lapis_name_is_refus
     names = names_now()
     shown = {"INT": "Integer", "FLOAT": "Float", "BYTE_COLOR": "Byte Color", "FLOAT2": "2D Vector"}[data_type]
     _call_in_mode_expecting_error(mode, op, props,
-                                  f"already has its own attribute '{name}' \\({shown}, .*rename or delete it in "
-                                  "Object Data > Attributes")
+                                  f"already has its own attribute '{name}' \\({shown}, .*rename or delete it "
+                                  + re.escape(f"(obj.data.attributes.remove(obj.data.attributes['{name}']))"))
     assert names_now() == names
     attr = obj.data.attributes[name]
     assert (attr.data_type, attr.domain) == (data_type, domain)

@@ -6,6 +6,8 @@ by the bpy module ("Warning: ...", "Info: ..."), so they are read from the captu
 docs/robustness.md lists what each case does.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -196,10 +198,12 @@ def _assert_defect_says_what_it_means_here(out, op):
     moving (both said "not moved and get no curvature")."""
     warning = next(line for line in out.splitlines() if "non-manifold edge" in line or "bow-tie vert" in line)
     if op in ("lapis_curvature", "lapis_principal_curvatures"):
-        assert ": the vertices there get no curvature and show gray (to see them:" in warning
+        assert (": the vertices there get no curvature and show gray (to select them: in Edit Mode, "
+                "bpy.ops.mesh.select_non_manifold(") in warning
         assert "moved" not in warning
     else:
-        assert ": the vertices there are not moved (to see them:" in warning
+        assert (": the vertices there are not moved (to select them: in Edit Mode, "
+                "bpy.ops.mesh.select_non_manifold(") in warning
         assert "curvature" not in warning and "gray" not in warning
 
 
@@ -586,8 +590,10 @@ def test_values_beyond_float_attributes_are_refused_not_stored_as_inf(scene, mod
         bpy.ops.object.mode_set(mode="EDIT")
     try:
         with pytest.raises(RuntimeError, match=f"'Tiny': {what} reaches .*beyond the 3.4e\\+38 a float attribute "
-                                               "holds .*enlarge the mesh itself, in Edit Mode or by scaling the object "
-                                               "and then Object > Apply > Scale; mesh left unchanged"):
+                                               "holds .*enlarge the mesh itself, its vertices' coordinates, or by "
+                                               "scaling the object and then " + re.escape(
+                                                   "bpy.ops.object.transform_apply(location=False, rotation=False, "
+                                                   "scale=True); mesh left unchanged")):
             getattr(bpy.ops.mesh, op)(**props)
     finally:
         bpy.ops.object.mode_set(mode="OBJECT")
@@ -626,17 +632,21 @@ def test_the_flip_warning_offers_the_repair_that_can_work(monkeypatch):
     assert flip_advice(3, [mesh(1000, selection), mesh(1000, selection)], ENHANCE_CHANGE).startswith(
         "; 3 triangles flipped: undo (Ctrl+Z)")
     # Uniform smoothing made them: undo, not uniform smoothing again...
-    assert flip_advice(1, targets, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
+    uniform = ("fewer Iterations or a smaller Step", "fewer iterations or a smaller step")
+    assert flip_advice(1, targets, uniform, repair_hint=False).startswith(
         "; 1 triangle flipped: undo (Ctrl+Z) and use fewer Iterations or a smaller Step; ")
     # ...unless it was the repair: it turned folds back into line, and a few more finish it.
     repairing = [mesh(1000, undone=70), mesh(1000, undone=4)]
-    assert flip_advice(14, repairing, "fewer Iterations or a smaller Step", repair_hint=False).startswith(
+    assert flip_advice(14, repairing, uniform, repair_hint=False).startswith(
         "; 14 triangles flipped: 1-2 more iterations may repair them (this one turned 74 folded back into line); ")
-    # Headless (the batch script's log) no keys or menus: there is nothing to press.
+    # Headless (a script, the batch script's log) no keys or menus: there is nothing to press. The
+    # settings by their property identifiers, and the folds selected by the call the menu makes.
     monkeypatch.setattr(common, "with_interface", lambda: False)
-    assert flip_advice(21, targets, ENHANCE_CHANGE) == ("; 21 triangles flipped: use a smaller Alpha or fewer "
-                                                        "Iterations, or Enhance and Repair")
-    assert flip_advice(20, targets, ENHANCE_CHANGE) == "; 20 triangles flipped: try 2-3 iterations of uniform smoothing"
+    select = "; to select the folds: in Edit Mode, bpy.ops.mesh.edges_select_sharp(sharpness=math.radians(90))"
+    assert flip_advice(21, targets, ENHANCE_CHANGE) == ("; 21 triangles flipped: use a smaller alpha or fewer "
+                                                        "iterations, or bpy.ops.mesh.lapis_enhance_repair" + select)
+    assert flip_advice(20, targets, ENHANCE_CHANGE) == ("; 20 triangles flipped: try 2-3 iterations of uniform "
+                                                        "smoothing" + select)
 
 
 def test_the_flip_warnings_way_to_see_the_folds_selects_them(scene):
@@ -811,14 +821,14 @@ def test_modifiers_and_shape_keys_warn(scene, capfd):
     assert "has shape keys" in out and "has modifiers" not in out  # (the cage moves, as Blender's tools)
     bpy.ops.mesh.lapis_curvature(kind="MEAN")
     out = capfd.readouterr().out
-    assert "has modifiers: Lapis used the mesh without them (With Modifiers uses them)" in out
+    assert "has modifiers: Lapis used the mesh without them (use_evaluated=True uses them)" in out  # (headless)
     assert "has shape keys: Lapis used the basis shape" in out
     # With Modifiers reads the evaluated mesh, keys mixed in: not "the basis shape".
     obj.modifiers.remove(obj.modifiers["Subsurf"])  # (it changes the vertex count: refused there)
     bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
     out = capfd.readouterr().out
     assert "has shape keys: Lapis used the evaluated mesh, the shape keys mixed in at their values " \
-           "(With Modifiers)" in out
+           "(use_evaluated)" in out
     assert "basis shape" not in out and "has modifiers" not in out
 
 
@@ -851,3 +861,123 @@ def test_smoothing_that_undoes_a_fold_reports_no_flip(scene, capfd):
     out = capfd.readouterr().out
     assert "Smoothed 100 vertices of 'Folded'" in out and "flipped" not in out
     # (folds made are still reported: test_enormous_alpha_and_iterations_stay_finite_and_report_flips)
+
+
+# -- what to do, worded for the interface or for a script ---------------------------------------------------
+
+
+def _script_calls(message):
+    """The bpy calls a headless message advises, in order (``bpy.ops.mesh.select_loose()`` ...)."""
+    return re.findall(r"bpy\.ops\.\w+\.\w+\([^()]*\)", message)
+
+
+def _warning_of(out, words):
+    return next(line for line in out.splitlines() if line.startswith("Warning: ") and words in line)
+
+
+def test_headless_the_defect_warnings_give_the_calls_that_select_or_fix_the_defect(scene, capfd, monkeypatch):
+    """Without Blender's interface (``--background``, the bpy module: a pipeline's script) a menu
+    path helps nobody: the warnings name the operator calls instead, and those calls select the
+    vertices the warning is about, or fix the defect so that it is not warned about again."""
+    import bmesh
+    from addon.operators import common
+
+    def selected_after(obj, calls):
+        bpy.context.view_layer.objects.active = obj
+        bpy.ops.object.mode_set(mode="EDIT")
+        try:
+            bpy.ops.mesh.select_mode(type="VERT")
+            bpy.ops.mesh.select_all(action="DESELECT")
+            for call in calls:
+                assert eval(call, {"bpy": bpy}) == {"FINISHED"}, call
+            return {v.index for v in bmesh.from_edit_mesh(obj.data).verts if v.select}
+        finally:
+            bpy.ops.object.mode_set(mode="OBJECT")
+
+    def only(obj):
+        for other in bpy.context.selected_objects:
+            other.select_set(False)
+        obj.select_set(True)
+        bpy.context.view_layer.objects.active = obj
+
+    # A fin (an edge of three faces): its edge's two vertices are selected.
+    V, F, (a, b) = _with_fin(*_bumpy())
+    fin = add_mesh("Fin", V, F)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    warning = _warning_of(capfd.readouterr().out, "non-manifold edge")
+    assert "Select >" not in warning and "untick" not in warning
+    calls = _script_calls(warning)
+    assert calls == ["bpy.ops.mesh.select_non_manifold(extend=False, use_boundary=False)"]
+    assert selected_after(fin, calls) == {a, b}
+    # A bow-tie vertex: selected by the same call.
+    V, F, shared, unused = _bowtie()
+    bowtie = add_mesh("Bowtie", V, F)
+    only(bowtie)
+    assert bpy.ops.mesh.lapis_smooth() == {"FINISHED"}
+    warning = _warning_of(capfd.readouterr().out, "bow-tie vert")
+    assert shared in selected_after(bowtie, _script_calls(warning))
+    # A loose edge: its two vertices.
+    V, F = _bumpy()
+    mesh = bpy.data.meshes.new("Wire")
+    far = len(V) // 2
+    mesh.from_pydata(V.tolist(), [(0, far)], F.tolist())
+    wire = bpy.data.objects.new("Wire", mesh)
+    scene.collection.objects.link(wire)
+    only(wire)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    warning = _warning_of(capfd.readouterr().out, "loose edge")
+    assert _script_calls(warning) == ["bpy.ops.mesh.select_mode(type='EDGE')", "bpy.ops.mesh.select_loose()"]
+    assert selected_after(wire, _script_calls(warning)) == {0, far}
+    # Faces wound inward: the calls turn them outward, and the warning is gone.
+    V, F = _bumpy()
+    inward = add_mesh("Inward", V, np.asarray(F)[:, ::-1])
+    only(inward)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True) == {"FINISHED"}
+    warning = _warning_of(capfd.readouterr().out, "wound inward")
+    calls = _script_calls(warning)
+    assert calls == ["bpy.ops.mesh.select_all(action='SELECT')", "bpy.ops.mesh.normals_make_consistent(inside=False)"]
+    selected_after(inward, calls)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True) == {"FINISHED"}
+    assert "wound inward" not in capfd.readouterr().out
+    # With the interface, the menus and the tick boxes, as before.
+    monkeypatch.setattr(common, "with_interface", lambda: True)
+    only(fin)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    warning = _warning_of(capfd.readouterr().out, "non-manifold edge")
+    assert ("(to see them: in Edit Mode, Select > Select All by Trait > Non Manifold, and on an open mesh untick "
+            "Boundaries in its panel)") in warning and "bpy.ops" not in warning
+    only(wire)
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN") == {"FINISHED"}
+    assert "(in Edit Mode's edge select mode, Select > Select All by Trait > Loose Geometry shows them)" in _warning_of(
+        capfd.readouterr().out, "loose edge")
+    V, F = _bumpy()
+    only(add_mesh("Inward", V, np.asarray(F)[:, ::-1]))
+    assert bpy.ops.mesh.lapis_curvature(kind="MEAN", signed=True) == {"FINISHED"}
+    assert "(to fix them: in Edit Mode, select all, then Mesh > Normals > Recalculate Outside)" in _warning_of(
+        capfd.readouterr().out, "wound inward")
+
+
+def test_the_directions_helper_words_advice_for_the_interface_or_a_script(monkeypatch):
+    from addon.operators import common
+
+    monkeypatch.setattr(common, "with_interface", lambda: True)
+    assert common.directions("untick With Modifiers", "call with use_evaluated=False") == "untick With Modifiers"
+    monkeypatch.setattr(common, "with_interface", lambda: False)
+    assert common.directions("untick With Modifiers", "call with use_evaluated=False") == \
+        "call with use_evaluated=False"
+    monkeypatch.undo()
+    assert common.with_interface() is not bpy.app.background and not common.with_interface()  # (tests: headless)
+
+
+def test_with_modifiers_refusals_say_how_to_leave_the_modifiers_out(scene, monkeypatch):
+    from addon.operators import common
+
+    obj = add_mesh("Sub", *_bumpy())
+    obj.modifiers.new("Subsurf", "SUBSURF")
+    with pytest.raises(RuntimeError, match=re.escape("its modifiers change the vertex count (162 to ") + ".*"
+                       + re.escape("apply them first (bpy.ops.object.modifier_apply), or call with "
+                                   "use_evaluated=False")):
+        bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)
+    monkeypatch.setattr(common, "with_interface", lambda: True)
+    with pytest.raises(RuntimeError, match="apply them first, or untick With Modifiers"):
+        bpy.ops.mesh.lapis_curvature(kind="MEAN", use_evaluated=True)

@@ -412,6 +412,14 @@ def _mirror_selection(mesh, source, selected, n):
     return selected.copy(), _read_point_flag(source, ".select_vert", "select", n)
 
 
+def _apply_or_leave_out_modifiers():
+    """What to do when the evaluated mesh cannot be read onto the base mesh (With Modifiers)."""
+    from ..operators.common import directions  # (it imports this module)
+
+    return directions("apply them first, or untick With Modifiers",
+                      "apply them first (bpy.ops.object.modifier_apply), or call with use_evaluated=False")
+
+
 def read_mesh(obj, depsgraph=None):
     """Arrays of ``obj``'s base mesh (modifiers not applied; the basis shape, or in Edit Mode the
     shape key Edit Mode shows when it is not the basis).
@@ -434,14 +442,14 @@ def read_mesh(obj, depsgraph=None):
             if len(source.vertices) != n:
                 raise ValueError(
                     f"'{obj.name}': its modifiers change the vertex count ({n:,} to "
-                    f"{len(source.vertices):,}); apply them first, or untick With Modifiers"
+                    f"{len(source.vertices):,}); {_apply_or_leave_out_modifiers()}"
                 )
             positions = read_positions(source)
             if not _keeps_vertex_order(mesh, source, positions):
                 raise ValueError(
                     f"'{obj.name}': its modifiers renumber the vertices, or move them and change the edges "
                     "(e.g. Build's random order, a Sort Elements node), so Lapis cannot tell which value belongs "
-                    "to which vertex; apply them first, or untick With Modifiers"
+                    f"to which vertex; {_apply_or_leave_out_modifiers()}"
                 )
             # Kept under the base mesh (the evaluated one is new at every call: each call added an
             # entry, 168 MB at 300k vertices, until the cache's cap), apart from its own topology.

@@ -544,8 +544,8 @@ def smooth_implicit(V, topology, iterations=1, time_step=1.0, weights=None, pres
         solid = np.bincount(triangle_part, minlength=count) > 0  # (parts with triangles)
         if not structure.closed_oriented:
             info.message = ("volume not preserved: the mesh is not closed (or its faces are not "
-                            "consistently oriented), so it encloses no volume (untick Preserve Volume, or close "
-                            "its holes first)")
+                            "consistently oriented), so it encloses no volume (close its holes first, or smooth "
+                            "without preserving the volume)")
         elif not np.all(volumes[solid] != 0.0):
             info.message = "volume not preserved: a part of the mesh encloses zero volume"
         else:

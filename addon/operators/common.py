@@ -13,8 +13,8 @@ from ..core.memory import return_freed_memory, reuse_freed_memory
 from ..core.parallel import run_concurrently
 
 __all__ = ["LapisOperatorMixin", "PREPARATIONS", "Progress", "SMOOTHING_PREPARATIONS", "reusing_memory",
-           "target_objects", "load_targets", "locked_reason", "outward", "poll_targets", "report_wound_inward",
-           "typed", "wound_inward_throughout"]
+           "target_objects", "directions", "load_targets", "locked_reason", "outward", "poll_targets",
+           "report_wound_inward", "typed", "wound_inward_throughout"]
 
 
 def target_objects(context):
@@ -57,15 +57,22 @@ def locked_reason(obj):
     if not getattr(obj.data, "is_editable", True):  # linked from a library: changes would be lost
         library = getattr(obj.data.library, "filepath", "") or "a library"
         return (f"'{obj.name}' uses mesh '{obj.data.name}' linked from {library}, which Lapis cannot change: "
-                "make it local first (Object > Relations > Make Local > Selected Objects and Data; Selected "
-                "Objects alone leaves the mesh linked)")
+                "make it local first (" + _make_local() + ")")
     if getattr(obj.data, "override_library", None) is not None:
         # Editable, but Blender keeps no geometry edits on an overridden mesh: positions written
         # are ignored, attributes dropped on save (Blender's own Edit Mode refuses it too).
         return (f"'{obj.name}' uses mesh '{obj.data.name}', a library override, whose geometry Blender does "
-                "not let Lapis change: make it local first (Object > Relations > Make Local > Selected Objects and "
-                "Data)")
+                "not let Lapis change: make it local first (" + _make_local(both=False) + ")")
     return None
+
+
+def _make_local(both=True):
+    """How to make a selected object's mesh local (``both``: and say what leaves it linked)."""
+    if with_interface():
+        return ("Object > Relations > Make Local > Selected Objects and Data"
+                + ("; Selected Objects alone leaves the mesh linked" if both else ""))
+    return ("bpy.ops.object.make_local(type='SELECT_OBDATA') with the object selected"
+            + ("; type='SELECT_OBJECT' leaves the mesh linked" if both else ""))
 
 
 def poll_targets(cls, context):
@@ -132,29 +139,36 @@ def defect_notes(data, orientation_matters=False, coincident=False, moves=False)
         parts = [plural(nonmanifold, "non-manifold edge") if nonmanifold else "",
                  f"{bowties:,} bow-tie vert{'ices' if bowties != 1 else 'ex'}" if bowties else ""]
         effect = "are not moved" if moves else "get no curvature and show gray"
-        notes.append(" and ".join(p for p in parts if p) + f": the vertices there {effect} (to see them: in Edit "
-                     "Mode, Select > Select All by Trait > Non Manifold, and on an open mesh untick Boundaries in its "
-                     "panel)")
+        see = directions("to see them: in Edit Mode, Select > Select All by Trait > Non Manifold, and on an open "
+                         "mesh untick Boundaries in its panel",
+                         "to select them: in Edit Mode, bpy.ops.mesh.select_non_manifold(extend=False, "
+                         "use_boundary=False)")
+        notes.append(" and ".join(p for p in parts if p) + f": the vertices there {effect} ({see})")
     if not data.evaluated:  # (the base mesh's edges against its own faces')
         loose = len(data.mesh.edges) - len(topology.edges)
         if loose > 0:  # (rare: count the edges no corner uses; a face using a vertex twice has an a-a edge)
             loose = _loose_edge_count(data.mesh)
         if loose > 0:
             notes.append(f"{plural(loose, 'loose edge')} (in no face): Lapis uses the faces' "
-                         "edges only, so a loose edge makes no neighbors (in Edit Mode, Select > Select All by "
-                         "Trait > Loose Geometry shows them)")
+                         "edges only, so a loose edge makes no neighbors ("
+                         # (In vertex select mode it selects vertices without edges only.)
+                         + directions("in Edit Mode's edge select mode, Select > Select All by Trait > Loose "
+                                      "Geometry shows them",
+                                      "in Edit Mode, bpy.ops.mesh.select_mode(type='EDGE'), then "
+                                      "bpy.ops.mesh.select_loose() selects them") + ")")
     if orientation_matters:
         flipped = manifold.inconsistent_edge_count(topology)
         if flipped:
             notes.append(f"{plural(flipped, 'edge')} between faces of opposite orientation: "
-                         "the sign of the curvature is unreliable there (to fix: in Edit Mode, select all, then "
-                         "Mesh > Normals > Recalculate Outside)")
+                         f"the sign of the curvature is unreliable there (to fix: {recalculate_outside()})")
     if coincident:
         count = int(manifold.coincident_triangles(data.positions, topology).sum())
         if count:
             notes.append(f"{plural(count, 'triangle')} with coincident vertices: their vertices "
-                         "get no curvature (to fix: in Edit Mode, select all, then Mesh > Clean Up > Merge by "
-                         "Distance)")
+                         "get no curvature (to fix: "
+                         + directions("in Edit Mode, select all, then Mesh > Clean Up > Merge by Distance",
+                                      "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
+                                      "bpy.ops.mesh.remove_doubles()") + ")")
     return notes
 
 
@@ -170,6 +184,20 @@ def with_interface():
     name keys and menus (not so in ``blender --background`` nor in the bpy module, which has a
     window all the same: the batch script's log)."""
     return not bpy.app.background
+
+
+def directions(ui, script):
+    """Advice worded for whoever reads it: ``ui`` (menus, keys, ticks, the panels' labels) with
+    Blender's interface (:func:`with_interface`), else ``script``, what a script or the batch
+    script does instead (the bpy call, the operator property's identifier)."""
+    return ui if with_interface() else script
+
+
+def recalculate_outside():
+    """How to make every face point outward, in :func:`directions`' wording."""
+    return directions("in Edit Mode, select all, then Mesh > Normals > Recalculate Outside",
+                      "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
+                      "bpy.ops.mesh.normals_make_consistent(inside=False)")
 
 
 def report_summary(operator, level, message):
@@ -218,8 +246,12 @@ def report_zero_area(operator, data, defined, area):
     if count:
         warn(operator, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
                        "area (collinear corners, to the rounding of the positions): their vertices get "
-                       "no mean curvature (to fix: in Edit Mode, select all, then Mesh > Clean Up > "
-                       "Degenerate Dissolve, then Face > Triangulate Faces)")
+                       "no mean curvature (to fix: "
+                       + directions("in Edit Mode, select all, then Mesh > Clean Up > Degenerate Dissolve, then "
+                                    "Face > Triangulate Faces",
+                                    "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
+                                    "bpy.ops.mesh.dissolve_degenerate(), then bpy.ops.mesh.quads_convert_to_tris()")
+                       + ")")
 
 
 def _winding(data, area, positions=None):
@@ -249,13 +281,11 @@ def report_wound_inward(operator, data, area):
     if winding == "inward":
         warn(operator, f"'{data.object.name}' has faces wound inward (its closed surface encloses a "
                        "negative volume): signed curvature is taken towards its outside, against its "
-                       "normals (to fix them: in Edit Mode, select all, then Mesh > Normals > "
-                       "Recalculate Outside)")
+                       f"normals (to fix them: {recalculate_outside()})")
     elif winding == "mixed":
         warn(operator, f"'{data.object.name}' encloses a negative volume, but its closed parts are "
                        "wound both ways: signed curvature follows each part's normals, and is negative "
-                       "where an inside-out part bulges out (to fix: in Edit Mode, select all, then "
-                       "Mesh > Normals > Recalculate Outside)")
+                       f"where an inside-out part bulges out (to fix: {recalculate_outside()})")
     return winding == "inward"
 
 
@@ -347,7 +377,9 @@ def _attribute_in_the_way(obj, names):
             where = DOMAIN_WORDS.get(attr.domain, attr.domain.title())
             return (f"'{obj.name}' already has its own attribute '{name}' ({_type_name(attr, attr.data_type)}, "
                     f"{where}) where Lapis writes {_type_name(attr, wanted)} values on vertices: rename or delete it "
-                    "in Object Data > Attributes (mesh left unchanged)")
+                    + directions("in Object Data > Attributes",
+                                 f"(obj.data.attributes.remove(obj.data.attributes['{name}']))")
+                    + " (mesh left unchanged)")
     return None
 
 
@@ -355,7 +387,7 @@ def _shape_key_note(data, changes):
     """Which shape Lapis used (and, for the operators that move vertices, changed)."""
     if data.evaluated:  # (With Modifiers: the keys are mixed in, as the viewport shows them)
         return ("has shape keys: Lapis used the evaluated mesh, the shape keys mixed in at their values "
-                "(With Modifiers)")
+                f"({directions('With Modifiers', 'use_evaluated')})")
     if data.shape_key is not None:
         return (f"has shape keys: Lapis used {'and changed ' if changes else ''}shape key "
                 f"'{data.shape_key.name}', the one Edit Mode shows")
@@ -447,7 +479,8 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
         # (Curvature only, which offers With Modifiers: smoothing moves the base mesh, the cage,
         # as Blender's own vertex tools do, and a warning there could only be ignored.)
         if not need_selection and not evaluated and any(m.show_viewport for m in data.object.modifiers):
-            notes.append("has modifiers: Lapis used the mesh without them (With Modifiers uses them)")
+            notes.append("has modifiers: Lapis used the mesh without them "
+                         f"({directions('With Modifiers', 'use_evaluated=True')} uses them)")
         if evaluated:
             notes += _other_users_note(context, data, depsgraph)
         if evaluated and data.edit_mode:  # Blender evaluates Edit Mode without these
@@ -455,8 +488,9 @@ def load_targets(operator, context, need_selection=False, evaluated=False, orien
             if hidden:
                 notes.append(f"has modifier{'s' if len(hidden) != 1 else ''} "
                              f"{', '.join(repr(name) for name in hidden)} off in Edit Mode: With Modifiers used "
-                             "the mesh as Edit Mode shows it, without them (Object Mode, or their Edit Mode "
-                             "display, includes them)")
+                             "the mesh as Edit Mode shows it, without them (Object Mode, or "
+                             + directions("their Edit Mode display", "their show_in_editmode")
+                             + ", includes them)")
         # (The operators that move vertices are those that need a selection in Edit Mode.)
         notes += ["has " + note for note in defect_notes(data, orientation_matters, coincident, moves=need_selection)]
         if notes:

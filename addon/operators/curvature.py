@@ -13,8 +13,8 @@ from ..core.curvature import FLOAT32_ROUNDING
 from ..core.manifold import robust_curvature
 from ..properties import (AREA_ITEMS, KIND_ITEMS, LEGEND_SWATCHES, item_description, percentile_property,
                           range_max_property, range_min_property, range_mode_property)
-from .common import (LapisOperatorMixin, Progress, describe, duration, load_targets, outward, report_summary,
-                     report_wound_inward, report_zero_area, reusing_memory, target_objects, typed,
+from .common import (LapisOperatorMixin, Progress, describe, directions, duration, load_targets, outward,
+                     report_summary, report_wound_inward, report_zero_area, reusing_memory, target_objects, typed,
                      wound_inward_throughout)
 
 #: Attribute names by kind (public interface: scripts and users rely on them).
@@ -130,8 +130,11 @@ def too_large_for_attributes(targets, results, label):
         if not largest <= FLOAT_ATTRIBUTE_MAX:
             # (Lapis reads the mesh's own coordinates: an object scale changes nothing.)
             return (f"'{data.object.name}': {label} reaches {largest:.3g}, beyond the {FLOAT_ATTRIBUTE_MAX:.3g} a "
-                    "float attribute holds (the mesh is tiny: enlarge the mesh itself, in Edit Mode or by scaling the "
-                    "object and then Object > Apply > Scale; mesh left unchanged)")
+                    "float attribute holds (the mesh is tiny: enlarge the mesh itself, "
+                    + directions("in Edit Mode or by scaling the object and then Object > Apply > Scale",
+                                 "its vertices' coordinates, or by scaling the object and then "
+                                 "bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)")
+                    + "; mesh left unchanged)")
     return None
 
 

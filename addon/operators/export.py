@@ -8,6 +8,7 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..blender.mesh_io import VALUE_ATTRIBUTES, MeshData, read_point_attributes, read_positions, stale_values
 from ..core.value_export import write_values_csv, write_values_npy
+from .common import directions
 
 
 def lapis_values(obj):
@@ -39,7 +40,9 @@ class MESH_OT_lapis_export_values(bpy.types.Operator, ExportHelper):
     def poll(cls, context):
         obj = context.active_object
         if obj is None or obj.type != "MESH":
-            cls.poll_message_set("Make a mesh object active (click it): its values are exported")
+            cls.poll_message_set(directions("Make a mesh object active (click it)",
+                                            "Make a mesh object active (view_layer.objects.active = obj)")
+                                 + ": its values are exported")
             return False
         # (by name and type only: poll runs at every redraw of the legend, and reading the values
         # costs ~1 ms per 500k vertices and attribute)
