@@ -150,6 +150,13 @@ def test_an_implicit_solve_that_stops_early_says_what_to_change(scene, capfd, mo
     add_mesh("Noisy", V * (1 + 0.05 * np.random.default_rng(2).standard_normal((len(V), 1))), F)
     capfd.readouterr()
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=50.0) == {"FINISHED"}
+    out = capfd.readouterr().out  # (headless: the settings as the operator's properties)
+    assert ("stopped before converging: use a smaller time_step, and more iterations (solver steps) for as much "
+            "smoothing") in out
+    from addon.operators import common
+
+    monkeypatch.setattr(common, "with_interface", lambda: True)  # (the redo panel's names)
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=2, time_step=50.0) == {"FINISHED"}
     out = capfd.readouterr().out
     assert "stopped before converging: use a smaller Time Step, and more Solver Steps for as much smoothing" in out
 
@@ -564,7 +571,7 @@ def test_reports_say_when_curvature_values_are_stale(scene, capfd):
     assert not scene.lapis.legend_stale
     bpy.ops.mesh.lapis_enhance(iterations=0)  # nothing moves: nothing is stale
     out = capfd.readouterr().out
-    assert "nothing moved with these settings" in out and "compute them again" not in out
+    assert "; nothing moved: 0 iterations" in out and "compute them again" not in out
     assert not scene.lapis.legend_stale
     bpy.ops.mesh.lapis_enhance(iterations=2)
     out = capfd.readouterr().out
@@ -1520,7 +1527,35 @@ def test_the_export_operator_has_one_name_in_the_sidebar_the_menu_and_f3(scene):
         assert [text for text in texts if "Export" in text] == [label + "…"], name
 
 
-def test_the_vertex_group_row_has_one_name_in_the_sidebar_and_the_redo_panels(scene, capfd):
+def test_the_legend_is_titled_with_a_readable_name_of_what_it_shows(scene):
+    """The legend's title was the attribute's identifier ("principal_curvature_max (coolwarm)"):
+    it names the quantity as the principal operator's Show menu does, and the curvature kinds as
+    the reports do."""
+    from addon.operators.curvature import KIND_LABEL
+
+    add_mesh("Sphere", *icosphere(2))
+    display = {item.identifier: item.name
+               for item in bpy.ops.mesh.lapis_principal_curvatures.get_rna_type().properties["display"].enum_items}
+    assert set(display) == {"principal_curvature_max", "principal_curvature_min", "shape_index", "curvedness"}
+
+    def title():
+        texts = []
+        bpy.types.VIEW3D_PT_lapis_curvature.draw(type("Fake", (), {"layout": _TextRecorder([], texts)})(),
+                                                 bpy.context)
+        colormap = bpy.context.scene.lapis.legend_colormap
+        return next(text for text in texts if text.endswith(f" ({colormap})"))
+
+    for identifier, name in display.items():
+        assert bpy.ops.mesh.lapis_principal_curvatures(display=identifier) == {"FINISHED"}
+        assert bpy.context.scene.lapis.legend_attribute == identifier
+        assert title() == f"{name} ({bpy.context.scene.lapis.legend_colormap})"
+    assert "Maximum Principal" in display.values() and "Shape Index" in display.values()
+    for kind, label in KIND_LABEL.items():
+        assert bpy.ops.mesh.lapis_curvature(kind=kind) == {"FINISHED"}
+        assert title() == f"{label} ({bpy.context.scene.lapis.legend_colormap})"
+
+
+def test_the_vertex_group_row_has_one_name_in_the_sidebar_and_the_redo_panels(scene, capfd, monkeypatch):
     """The sidebar called it "Mask", the redo panels "Vertex Group" (as Blender's modifiers do)."""
     from types import SimpleNamespace
 
@@ -1538,6 +1573,14 @@ def test_the_vertex_group_row_has_one_name_in_the_sidebar_and_the_redo_panels(sc
     assert len(searches) == 5
     assert all(entry[1] == "vertex_group" and entry[2] == "Vertex Group" for entry in searches), searches
     # The refusal of a group the mesh lacks names the field as the panels do.
+    # (headless, the property: a script sets it)
+    with pytest.raises(RuntimeError):
+        bpy.ops.mesh.lapis_smooth(vertex_group="Gone")
+    out = capfd.readouterr().out + capfd.readouterr().err
+    assert "'Sphere' has no vertex group 'Gone': set vertex_group to one of its vertex groups, or to ''" in out
+    from addon.operators import common
+
+    monkeypatch.setattr(common, "with_interface", lambda: True)
     with pytest.raises(RuntimeError):
         bpy.ops.mesh.lapis_smooth(vertex_group="Gone")
     out = capfd.readouterr().out + capfd.readouterr().err
@@ -1690,16 +1733,149 @@ def test_enhance_and_repair_says_when_no_round_was_kept(scene, capfd):
     assert "; nothing moved: every vertex is on a boundary" in capfd.readouterr().out
 
 
-def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, capfd):
+def test_implicit_smoothing_warns_when_a_part_shrinks_to_almost_nothing(scene, capfd, monkeypatch):
+    from addon.operators import common
+
     V, F = icosphere(2)
-    add_mesh("Small", V, F)
+    obj = add_mesh("Small", V, F)
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=3.0) == {"FINISHED"}  # (to ~4 %)
     out = capfd.readouterr().out
     assert out.startswith("Warning: Smoothed 162 vertices of 'Small'")
     assert "; 1 part shrank to " in out and "% of its size or less (big implicit steps draw small closed parts " \
-        "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or Preserve Volume" in out
+        "together fast): use a smaller time_step or fewer iterations, or preserve_volume=True" in out  # (headless)
+    monkeypatch.setattr(common, "with_interface", lambda: True)
+    obj.data.vertices.foreach_set("co", np.asarray(V, dtype=np.float32).reshape(-1))
+    obj.data.update()
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=3.0) == {"FINISHED"}
+    assert "together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or Preserve Volume" \
+        in capfd.readouterr().out
+    monkeypatch.undo()
     # Below 1 % a part is all but gone: said so, not as "8.3e-26 %".
     assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=5, time_step=10.0) == {"FINISHED"}
     assert "; 1 part shrank to almost nothing, below 1 % of its size, (big implicit steps" in capfd.readouterr().out
     bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=1, time_step=1.0)
     assert "shrank" not in capfd.readouterr().out
+
+
+# -- a call that moves nothing says why --------------------------------------------------------------------
+
+
+def _summary(out):
+    return [line for line in out.splitlines() if line.startswith(("Info: ", "Warning: "))][-1]
+
+
+@pytest.mark.parametrize("op, props", [
+    ("lapis_smooth", dict(method="UNIFORM")), ("lapis_smooth", dict(method="COTAN")),
+    ("lapis_smooth", dict(method="TAUBIN")), ("lapis_smooth", dict(method="IMPLICIT")),
+    ("lapis_enhance", dict(method="COTAN")), ("lapis_enhance_repair", dict(method="UNIFORM"))])
+def test_a_call_that_moves_nothing_names_the_cause(scene, capfd, monkeypatch, op, props):
+    """"Nothing moved with these settings" named no setting, and a vertex group that pins every
+    vertex was said to be a boundary, "or not selected, or of weight 0": each cause is named."""
+    from addon.operators import common
+
+    call = getattr(bpy.ops.mesh, op)
+
+    def unmoved(obj, expected, **more):
+        before = positions(obj)
+        capfd.readouterr()
+        assert call(**props, **more) == {"FINISHED"}
+        summary = _summary(capfd.readouterr().out)
+        np.testing.assert_array_equal(positions(obj), before)
+        assert summary.endswith(expected) or expected + "; " in summary, summary
+        assert summary.count("nothing moved") == 1, summary
+
+    V, F = icosphere(2)
+    obj = add_mesh("Sphere", V * (1 + 0.05 * np.sin(7 * V[:, :1])), F)
+    # A vertex group without vertices, or all of weight 1 and inverted.
+    group = obj.vertex_groups.new(name="Pin")
+    unmoved(obj, "; nothing moved: vertex group 'Pin' gives every vertex weight 0 (it is empty, or its weights are "
+                 "0)", vertex_group="Pin")
+    group.add(range(len(V)), 1.0, "REPLACE")
+    unmoved(obj, "; nothing moved: the inverted vertex group 'Pin' gives every vertex weight 0 (its weights are "
+                 "all 1)", vertex_group="Pin", invert_vertex_group=True)
+    # The settings: no iterations, a step of 0, alpha 1.
+    if op == "lapis_smooth":
+        count = "solver steps" if props["method"] == "IMPLICIT" else "iterations"
+        unmoved(obj, f"; nothing moved: 0 {count}", iterations=0)
+        if props["method"] in ("UNIFORM", "COTAN"):  # (implicit's Time Step is at least 1e-6; Taubin refuses 0)
+            unmoved(obj, "; nothing moved: step=0", step=0.0)
+            monkeypatch.setattr(common, "with_interface", lambda: True)
+            unmoved(obj, "; nothing moved: a Step of 0", step=0.0)
+            monkeypatch.undo()
+    elif op == "lapis_enhance":
+        unmoved(obj, "; nothing moved: 0 iterations", iterations=0)
+        unmoved(obj, "; nothing moved: step=0", step=0.0)
+        unmoved(obj, "; nothing moved: alpha=1, which gives the mesh back as it was", alpha=1.0)
+    else:  # (its repair's uniform iterations move the mesh unless there are none, or the step is 0)
+        unmoved(obj, "; nothing moved: step=0", step=0.0)
+        unmoved(obj, "; nothing moved: alpha=1, which gives the mesh back as it was, and 0 repair iterations",
+                alpha=1.0, repair_iterations=0)
+    # A flat strip: every vertex on the boundary.
+    strip = add_mesh("Strip", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (1, 1, 0)], [(0, 1, 2), (1, 3, 2)])
+    obj.select_set(False)
+    unmoved(strip, "; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie, and those "
+                   "never move")
+    # A grid whose vertex group lets only its boundary move: both causes.
+    V, F = grid_plane(9, 9)
+    V = np.asarray(V, dtype=float)
+    V[:, 2] = 0.1 * np.sin(5 * V[:, 0]) * np.cos(4 * V[:, 1])  # (not flat: it would move)
+    grid = add_mesh("Grid", V, F)
+    strip.select_set(False)
+    rim = np.flatnonzero((V[:, 0] == 0) | (V[:, 0] == 1) | (V[:, 1] == 0) | (V[:, 1] == 1))
+    grid.vertex_groups.new(name="Rim").add(rim.tolist(), 1.0, "REPLACE")
+    unmoved(grid, "; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie, or of weight 0 "
+                  "in vertex group 'Rim', and those never move", vertex_group="Rim")
+
+
+@pytest.mark.parametrize("op, props, expected", [
+    # Laplace-Beltrami on a regular grid: its cotan weights balance exactly, in float64 too.
+    ("lapis_smooth", dict(method="COTAN"), "; nothing moved: the Laplacian is zero at every vertex that may move"),
+    ("lapis_enhance", dict(method="COTAN"), "; nothing moved: the Laplacian is zero at every vertex that may move"),
+    # Uniform: its neighbours' mean is the vertex up to float64's rounding, far below float32's. It
+    # was reported as moved ("Smoothed ...", nothing more), the float64 results differing.
+    ("lapis_smooth", dict(method="UNIFORM"), "; nothing moved: every change was below the float32 rounding"),
+    ("lapis_enhance", dict(method="UNIFORM"), "; nothing moved: every change was below the float32 rounding"),
+    ("lapis_smooth", dict(method="TAUBIN"), "; nothing moved: every change was below the float32 rounding"),
+])
+def test_smoothing_a_flat_regular_grid_moves_nothing_and_says_why(scene, capfd, op, props, expected):
+    obj = add_mesh("Grid", *grid_plane(13, 13))
+    before = positions(obj)
+    capfd.readouterr()
+    assert getattr(bpy.ops.mesh, op)(**props, iterations=3) == {"FINISHED"}
+    np.testing.assert_array_equal(positions(obj), before)
+    assert expected in _summary(capfd.readouterr().out)
+
+
+def test_an_implicit_result_beyond_blenders_coordinates_is_refused(scene, capfd, monkeypatch):
+    """The smooth operator's overflow refusal for implicit smoothing. No time step overflows (a
+    step that spreads the mesh out is refused by the core as unstable), but Preserve Volume's
+    rescaling can, near float32's largest numbers: a flat ellipsoid drawn rounder grows back
+    thicker, past the half of float32's maximum that Lapis writes. The mesh is left unchanged."""
+    from addon.operators import common
+
+    limit = float(np.finfo(np.float32).max) / 2
+    V, F = icosphere(2)
+    s = 1e37
+    V = V * [s, s, 0.2 * s]
+    V[:, 2] += limit - 0.2 * s * 1.02  # (its top 2 % of its height below the limit)
+    obj = add_mesh("Flat", V, F)
+    before = positions(obj)
+    assert np.abs(before).max() < limit
+    with pytest.raises(RuntimeError, match=re.escape(
+            "'Flat': the result would overflow Blender's coordinates; move or scale the mesh nearer the origin, or "
+            "call with preserve_volume=False (mesh left unchanged)")):
+        bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=1.0, preserve_volume=True)
+    np.testing.assert_array_equal(positions(obj), before)
+    monkeypatch.setattr(common, "with_interface", lambda: True)
+    with pytest.raises(RuntimeError, match=re.escape("nearer the origin, or untick Preserve Volume (mesh left")):
+        bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=1.0, preserve_volume=True)
+    np.testing.assert_array_equal(positions(obj), before)
+    # Without Preserve Volume it shrinks, and fits.
+    assert bpy.ops.mesh.lapis_smooth(method="IMPLICIT", iterations=3, time_step=1.0) == {"FINISHED"}
+    assert np.abs(positions(obj)).max() < limit
+    # A mesh already beyond the limit: no setting helps, and the refusal says so.
+    obj.data.vertices.foreach_set("co", (before + [0, 0, 0.05 * limit]).astype(np.float32).reshape(-1))
+    obj.data.update()
+    with pytest.raises(RuntimeError, match=re.escape("overflow Blender's coordinates; its coordinates reach beyond "
+                                                     "1.7e+38 already: move or scale it nearer the origin")):
+        bpy.ops.mesh.lapis_smooth(method="UNIFORM", iterations=1)

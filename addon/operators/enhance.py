@@ -9,7 +9,7 @@ from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, 
 from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, describe, duration, load_targets, report_summary,
                      reusing_memory, typed)
 from .smooth import (ENHANCE_CHANGE, METHOD_LABEL, draw_method, draw_vertex_group, fixed_advice, flip_advice,
-                     mirror_note, plural, smooth_targets, stale_values_note, unmoved_note, write_all)
+                     idle_setting, mirror_note, plural, smooth_targets, stale_values_note, unmoved_note, write_all)
 
 
 class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
@@ -69,5 +69,6 @@ class MESH_OT_lapis_enhance(LapisOperatorMixin, bpy.types.Operator):
                                     f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, 'iteration')}, "
                                     f"alpha {self.alpha:g})" + mirror_note(targets)
                              + flip_advice(flipped, targets, ENHANCE_CHANGE) + stuck
-                             + unmoved_note(targets, stuck) + stale_values_note(context, targets))
+                             + unmoved_note(targets, stuck, idle_setting(self.iterations, typed(self.step), alpha))
+                             + stale_values_note(context, targets))
         return {"FINISHED"}

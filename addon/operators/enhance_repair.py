@@ -8,10 +8,10 @@ from ..core.enhancement import enhance_and_repair
 from ..core.quality import flipped_triangles
 from ..properties import (METHOD_ITEMS, alpha_property, clamp_weights_property, invert_vertex_group_property,
                           iterations_property, step_property, vertex_group_property)
-from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, duration, load_targets,
-                     plural, report_summary, reusing_memory, typed)
-from .smooth import (draw_vertex_group, fixed_advice, mirror_note, stale_values_note, unmoved_note, vertex_weights,
-                     write_all)
+from .common import (SMOOTHING_PREPARATIONS, LapisOperatorMixin, Progress, describe, directions, duration,
+                     load_targets, plural, report_summary, reusing_memory, typed)
+from .smooth import (draw_vertex_group, fixed_advice, idle_setting, mirror_note, stale_values_note, unmoved_note,
+                     vertex_weights, write_all)
 
 
 class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
@@ -92,7 +92,13 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
             message = (f"Enhanced and repaired {describe(targets, selection=True)} in {duration(self.clock() - start)} "
                        f"{settings_text}")
         stuck = fixed_advice(targets)
-        message += (mirror_note(targets) + stuck + ("" if unchanged else unmoved_note(targets, stuck))
+        # (The repair's uniform iterations take the Step too: with one, the enhancement moving
+        # nothing is not enough.)
+        idle = idle_setting(1, typed(self.step))
+        if idle is None and self.repair_iterations == 0:
+            idle = idle_setting(self.iterations, alpha=typed(self.alpha))
+            idle = idle and idle + ", and 0 repair iterations"
+        message += (mirror_note(targets) + stuck + ("" if unchanged else unmoved_note(targets, stuck, idle))
                     + stale_values_note(context, targets))
         # The repair checked the selection's own result; X Mirror's partners, put at their images
         # afterwards, can fold triangles where the two sides meet.
@@ -104,7 +110,8 @@ class MESH_OT_lapis_enhance_repair(LapisOperatorMixin, bpy.types.Operator):
                         for d, r in zip(targets, results) if d.mirror_followed)
             if extra > 0:
                 folds = (f"; {plural(extra, 'triangle')} flipped where the X Mirror partners "
-                         f"meet the selection (select across the mirror plane, or turn X Mirror off)")
+                         "meet the selection (select across the mirror plane, or "
+                         + directions("turn X Mirror off", "set the mesh's use_mirror_x to False") + ")")
         message += folds
         if stops:
             # (not "more repair iterations": uniform iterations turn slivers over by themselves too,

@@ -28,15 +28,22 @@ def vertex_weights(operator, data):
     report) when the group does not exist.
     """
     weights = data.selected.astype(float) if data.edit_mode else None
+    data.some_selected = not data.selected.all()  # (Edit Mode: a part selected, for fixed_advice)
     name = operator.vertex_group
     if name:
         if name not in data.object.vertex_groups:
-            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}': choose one of its "
-                                       "vertex groups, or leave Vertex Group empty (mesh left unchanged)")
+            choose = common.directions("choose one of its vertex groups, or leave Vertex Group empty",
+                                       "set vertex_group to one of its vertex groups, or to ''")
+            operator.report({"ERROR"}, f"'{data.object.name}' has no vertex group '{name}': {choose} "
+                                       "(mesh left unchanged)")
             return False
         group = read_vertex_group(data.object, name, operator.invert_vertex_group)
         weights = group if weights is None else weights * group
-        data.selected = data.selected & (group > 0)  # what may move, for the report
+        may_move = data.selected & (group > 0)  # what may move, for the report
+        # (Which vertices the group keeps in place, for fixed_advice: all of them, some, none.)
+        pins = int(np.count_nonzero(data.selected)) - int(np.count_nonzero(may_move))
+        data.pinned_by_group = (name, operator.invert_vertex_group, not may_move.any()) if pins else None
+        data.selected = may_move
     return weights
 
 
@@ -105,6 +112,8 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     limit = float(np.finfo(np.float32).max) / 2
     for data, after in zip(targets, results):
         if not largest_magnitude(after) < limit:  # (NaN and inf fail it too: one pass, no temporaries)
+            if not largest_magnitude(data.positions) < limit:  # (no setting helps: the mesh is there already)
+                advice = f"its coordinates reach beyond {limit:.3g} already: move or scale it nearer the origin"
             operator.report({"ERROR"}, f"'{data.object.name}': the result would overflow Blender's "
                                        f"coordinates; {advice} (mesh left unchanged)")
             return None
@@ -112,10 +121,14 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
     for k, (data, after) in enumerate(zip(targets, results)):
         before = data.positions
         after = mirrored(data, after)
-        differs = after != before
+        # As Blender keeps them, float32: a change below their rounding (smoothing a flat regular
+        # grid: its Laplacian is zero up to rounding) moves nothing.
+        differs = after.astype(np.float32) != before
         moved = differs[:, 0] | differs[:, 1] | differs[:, 2]  # (any(axis=1): slow)
         write_positions(data, after, changed=moved if changed is None else changed[k])
         data.moved = bool(moved.any())
+        # (only asked when nothing moved: then whether anything changed before the rounding)
+        data.changed_below_rounding = not data.moved and not np.array_equal(after, before)
         pairs = x_mirror_pairs(data)
         data.mirror_followed = int(moved[np.unique(pairs[1])].sum()) if pairs is not None else 0
         data.folds_undone = 0
@@ -147,12 +160,34 @@ def stale_values_note(context, targets, current=()):
     return "; curvature values and colors still describe the mesh before this change: compute them again"
 
 
-def unmoved_note(targets, fixed_note):
-    """After :func:`write_all`: "; nothing moved" when no vertex did for another reason than
-    :func:`fixed_advice`'s (0 iterations, a step of 0, α = 1), else ""."""
+def idle_setting(iterations, step=None, alpha=None, count="iteration"):
+    """The setting that makes a call move nothing whatever the mesh, for :func:`unmoved_note`:
+    0 iterations (``count``: "solver step" for implicit smoothing), a step of 0, α = 1
+    (x_out + 1 (x_in - x_out) is the input); else None."""
+    if iterations == 0:
+        return f"0 {count}s"
+    if step == 0.0:
+        return common.directions("a Step of 0", "step=0")
+    if alpha == 1.0:
+        return common.directions("an Alpha of 1", "alpha=1") + ", which gives the mesh back as it was"
+    return None
+
+
+def unmoved_note(targets, fixed_note, idle=None):
+    """After :func:`write_all`: "; nothing moved: <why>" when no vertex did for another reason
+    than :func:`fixed_advice`'s, else "". ``idle``: :func:`idle_setting`'s, the settings' reason
+    (0 iterations, a step of 0, α = 1); else the mesh's: every change was below the float32
+    rounding of its coordinates, or there was none (the Laplacian is zero at every vertex that
+    may move: the mesh is already smooth there, as a flat regular grid is)."""
     if fixed_note or any(d.moved for d in targets):
         return ""
-    return "; nothing moved with these settings"
+    if idle:
+        return f"; nothing moved: {idle}"
+    if any(getattr(d, "changed_below_rounding", False) for d in targets):
+        return ("; nothing moved: every change was below the float32 rounding of the coordinates (the mesh is "
+                "already smooth where it may move)")
+    return ("; nothing moved: the Laplacian is zero at every vertex that may move (the mesh is already smooth "
+            "there, as a flat regular grid is)")
 
 
 def mirror_note(targets):
@@ -167,13 +202,35 @@ def mirror_note(targets):
     return note
 
 
+def _pinned_reason(data):
+    """Why none of ``data``'s vertices could move (:func:`fixed_advice`), one cause if it is one."""
+    which = "selected vertex" if data.edit_mode and getattr(data, "some_selected", False) else "vertex"
+    pinned = getattr(data, "pinned_by_group", None)
+    if pinned is None:
+        return f"every {which} is on a boundary, a non-manifold edge or a bow-tie, and those never move"
+    name, inverted, every = pinned
+    group = f"the inverted vertex group '{name}'" if inverted else f"vertex group '{name}'"
+    if every:  # (the group alone pins them all)
+        return (f"{group} gives every {which} weight 0 "
+                + ("(its weights are all 1)" if inverted else "(it is empty, or its weights are 0)"))
+    return (f"every {which} is on a boundary, a non-manifold edge or a bow-tie, or of weight 0 in {group}, "
+            "and those never move")
+
+
 def fixed_advice(targets):
-    """A note when no vertex can move at all (every one fixed or unselected), else ""."""
+    """A note when no vertex can move at all (every one fixed, unselected or of weight 0), else "":
+    its one cause when every target has the same (:func:`_pinned_reason`)."""
     if any((~d.topology.fixed_vertices & d.selected).any() for d in targets):
         return ""
+    reasons = {_pinned_reason(d) for d in targets}
+    reason = reasons.pop() if len(reasons) == 1 else None
     if any(d.mirror_followed for d in targets):  # (only the X Mirror partners moved, to their images)
+        if reason:
+            return f"; no selected vertex moved: {reason}"
         return ("; no selected vertex moved: every one is on a boundary, a non-manifold edge or a bow-tie "
                 "(or of weight 0 in the vertex group), and those never move")
+    if reason:
+        return f"; nothing moved: {reason}"
     return ("; nothing moved: every vertex is on a boundary, a non-manifold edge or a bow-tie "
             "(or not selected, or of weight 0 in the vertex group), and those never move")
 
@@ -190,15 +247,18 @@ def draw_method(layout, operator):
         layout.prop(operator, "preserve_volume")
 
 
-#: What to make smaller when an enhancement flipped too many triangles to repair.
-ENHANCE_CHANGE = "a smaller Alpha or fewer Iterations, or Enhance and Repair"
+#: What to make smaller when an enhancement flipped too many triangles to repair: with the
+#: interface and headless (:func:`.common.directions`).
+ENHANCE_CHANGE = ("a smaller Alpha or fewer Iterations, or Enhance and Repair",
+                  "a smaller alpha or fewer iterations, or bpy.ops.mesh.lapis_enhance_repair")
 #: Above this share of a call's triangles flipped, a few uniform iterations will not repair them.
 MANY_FLIPS = 0.01
 
 
 def flip_advice(flipped, targets, change, repair_hint=True):
     """The flipped-triangle warning, after :func:`write_all`. ``change``: what to make smaller on
-    undo (the operator's settings, as the panel names them). A few flips: uniform smoothing
+    undo, ``(ui, script)`` (the operator's settings as the panel names them, and their property
+    identifiers: :func:`.common.directions`). A few flips: uniform smoothing
     repairs them. More than :data:`MANY_FLIPS` of the triangles that could move (the selection's
     in Edit Mode): a few iterations would not, so undo and change the settings. ``repair_hint``
     False (uniform smoothing made them): undo, unless the call was the repair itself (it turned
@@ -206,8 +266,7 @@ def flip_advice(flipped, targets, change, repair_hint=True):
     if not flipped:
         return ""
     undone = sum(getattr(d, "folds_undone", 0) for d in targets)
-    interface = common.with_interface()  # (headless, as in a batch log, no keys or menus)
-    again = f": undo (Ctrl+Z) and use {change}" if interface else f": use {change}"
+    again = common.directions(f": undo (Ctrl+Z) and use {change[0]}", f": use {change[1]}")
     if not repair_hint:
         hint = (f": 1-2 more iterations may repair them (this one turned {undone:,} folded back into line)" if undone
                 else again)
@@ -217,7 +276,9 @@ def flip_advice(flipped, targets, change, repair_hint=True):
         hint = ": try 2-3 iterations of uniform smoothing"
     # (Blender's own tool finds them: a fold is an edge whose faces' normals are over 90° apart.)
     return (f"; {plural(flipped, 'triangle')} flipped" + hint
-            + ("; to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°" if interface else ""))
+            + common.directions("; to see the folds: in Edit Mode, Select > Sharp Edges with Sharpness 90°",
+                                "; to select the folds: in Edit Mode, "
+                                "bpy.ops.mesh.edges_select_sharp(sharpness=math.radians(90))"))
 
 
 def _movable_triangles(targets):
@@ -286,8 +347,9 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
             def implicit(V, topology, iterations, step, weights, progress):
                 X, info = smooth_implicit(V, topology, iterations, time_step, weights, preserve_volume, progress)
                 if not info.converged:
-                    self.implicit_notes.append("the implicit solver stopped before converging: "
-                                               "use a smaller Time Step, and more Solver Steps for as much smoothing")
+                    self.implicit_notes.append("the implicit solver stopped before converging: " + common.directions(
+                        "use a smaller Time Step, and more Solver Steps for as much smoothing",
+                        "use a smaller time_step, and more iterations (solver steps) for as much smoothing"))
                 if preserve_volume and not info.volume_preserved and info.message:
                     self.implicit_notes.append(info.message)
                 if info.shrunk_parts:
@@ -297,19 +359,27 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                             f"{'its' if info.shrunk_parts == 1 else 'their'} size,")
                     self.implicit_notes.append(
                         f"{plural(info.shrunk_parts, 'part')} shrank {size} (big implicit steps draw small closed "
-                        "parts together fast): undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or "
-                        "Preserve Volume")
+                        "parts together fast): " + common.directions(
+                            "undo (Ctrl+Z) and use a smaller Time Step or fewer Solver Steps, or Preserve Volume",
+                            "use a smaller time_step or fewer iterations, or preserve_volume=True"))
                 return X
 
             return implicit
         return explicit_smoother(self.method, self.clamp_weights)
 
     def flip_change(self):
-        """What to make smaller when this call flipped too many triangles (as the panel names it)."""
-        if self.method == "UNIFORM":
-            return "fewer Iterations or a smaller Step"
-        return {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step or fewer Solver Steps"}.get(
-            self.method, "a smaller Step")
+        """What to make smaller when this call flipped too many triangles, ``(ui, script)`` (as the
+        panel names it, and as the operator's properties: :func:`flip_advice`)."""
+        return {"UNIFORM": ("fewer Iterations or a smaller Step", "fewer iterations or a smaller step"),
+                "TAUBIN": ("a smaller Step or Pass Band", "a smaller step or pass_band"),
+                "IMPLICIT": ("a smaller Time Step or fewer Solver Steps", "a smaller time_step or fewer iterations"),
+                }.get(self.method, ("a smaller Step", "a smaller step"))
+
+    def idle_setting(self):
+        """:func:`idle_setting` of this call (implicit smoothing has no Step: its solver steps count)."""
+        if self.method == "IMPLICIT":
+            return idle_setting(self.iterations, count="solver step")
+        return idle_setting(self.iterations, typed(self.step))
 
     def taubin_growth_note(self):
         """A warning when Taubin's pass-band boost grew some frequencies noticeably over the run, else ""."""
@@ -334,10 +404,15 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                                  smoother=self.smoother())
         if results is None:
             return {"CANCELLED"}
-        # (as the redo panel names them: implicit smoothing has no Step)
-        advice = {"TAUBIN": "a smaller Step or Pass Band", "IMPLICIT": "a smaller Time Step"}.get(self.method,
-                                                                                                 "a smaller Step")
-        flipped = write_all(self, targets, results, advice="use " + advice)
+        # (as the redo panel names them, or their properties)
+        advice = "use " + common.directions(*{"TAUBIN": ("a smaller Step or Pass Band", "a smaller step or pass_band"),
+                                              }.get(self.method, ("a smaller Step", "a smaller step")))
+        if self.method == "IMPLICIT":
+            # (No time step overflows: the core refuses one that spreads the mesh out. Near the
+            # largest coordinates, the volume's rescaling can: a flat part grows back thicker.)
+            advice = "move or scale the mesh nearer the origin" + (common.directions(
+                ", or untick Preserve Volume", ", or call with preserve_volume=False") if self.preserve_volume else "")
+        flipped = write_all(self, targets, results, advice=advice)
         if flipped is None:
             return {"CANCELLED"}
         stuck = fixed_advice(targets) + self.taubin_growth_note()
@@ -351,5 +426,5 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
                                     f"({METHOD_LABEL[self.method]}{clamp}, {plural(self.iterations, count)})"
                              + mirror_note(targets)
                              + flip_advice(flipped, targets, self.flip_change(), self.method != "UNIFORM") + stuck
-                             + unmoved_note(targets, stuck) + stale_values_note(context, targets))
+                             + unmoved_note(targets, stuck, self.idle_setting()) + stale_values_note(context, targets))
         return {"FINISHED"}
