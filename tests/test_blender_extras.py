@@ -406,7 +406,7 @@ def test_panels_draw_every_button(scene, mode):
     assert operators == {"mesh.lapis_curvature", "mesh.lapis_principal_curvatures", "mesh.lapis_smooth",
                          "mesh.lapis_enhance", "mesh.lapis_enhance_repair", "mesh.lapis_export_values",
                          "mesh.lapis_enhance_live"}
-    assert ("label", "gaussian_curvature (coolwarm)") in log
+    assert ("label", "Gaussian curvature (coolwarm)") in log
     assert ("label", "162 vertices") in log  # the header counts what the buttons act on
     assert (("label", "Smooth, Enhance: selected vertices only") in log) == (mode == "EDIT")
     assert ("prop", "alpha") in log and ("prop", "iterations") in log
