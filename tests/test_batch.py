@@ -6,6 +6,7 @@ so the file tests whichever bpy the suite runs under; it skips cleanly without b
 """
 
 import errno
+import functools
 import glob
 import importlib.util
 import os
@@ -1314,6 +1315,46 @@ def test_a_signal_during_a_commit_that_fails_still_stops_the_run(tmp_path, input
         assert ball["status"] == "FAILED" and ball["error"].startswith(failure)
 
 @needs_bpy
+@pytest.mark.parametrize("mode", [[], ["-j", "2"]], ids=["one process", "jobs"])
+def test_a_commit_killed_halfway_keeps_the_earlier_file_and_says_how_to_put_it_back(tmp_path, inputs, mode):
+    """SIGKILL right after a commit's first rename: the new ball.ply is beside the earlier
+    ball.csv, and the earlier ball.ply is kept aside, its only copy. No run removes it (the next
+    run's sweep did, as a temporary file): the next run (with --jobs, the parent at once, in the
+    input's error) says what it is and how to put it back, and that puts it back."""
+    import re
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "ball.ply").write_text("old ply")
+    (out / "ball.csv").write_text("old csv")
+    others = [inputs / "torus.ply"] if mode else []
+    args = [inputs / "ball.obj", *others, "--out", out, "--values", "csv", "--step", "curvature", "-q", *mode]
+    proc = run_batch(*args, env={"LAPIS_BATCH_TEST_CRASH": "ball.ply", "LAPIS_BATCH_TEST_AT": "commit"})
+    [kept] = [name for name in os.listdir(out) if lapisbatch.common._KEPT.fullmatch(name)]
+    assert (out / kept).read_text() == "old ply" and (out / "ball.csv").read_text() == "old csv"
+    assert (out / "ball.ply").read_bytes().startswith(b"ply\n")
+    told = (f"{out / kept} is the earlier {out / 'ball.ply'}, kept aside by a run (pid {kept.split('-')[3]}) that did "
+            "not finish renaming its outputs into place")
+    if mode:  # (the worker died: the parent says so in ball's error, and goes on)
+        assert proc.returncode == EXIT_FAILED, proc.stderr
+        [line] = proc.stderr.strip().splitlines()
+        assert line.startswith(f"lapis_batch: error: {inputs / 'ball.obj'}: the worker process was killed by SIGKILL "
+                               f"while processing it; {told}"), line
+    else:
+        assert proc.returncode == -signal.SIGKILL, proc.stderr
+    proc = run_batch(*args)
+    assert proc.returncode == 0, proc.stderr
+    [line] = proc.stderr.strip().splitlines()
+    assert line.startswith(f"lapis_batch: warning: {told}"), line
+    assert (out / kept).read_text() == "old ply" and (out / "ball.csv").read_text() != "old csv"
+    assert sorted(os.listdir(out)) == sorted([kept, "ball.ply", "ball.csv"] + [f"torus.{ext}" for ext in ("ply", "csv")
+                                                                               if others])
+    [restore] = re.findall(r"put it back with (mv -- \S+ \S+),", line)
+    subprocess.run(restore, shell=True, check=True)
+    assert (out / "ball.ply").read_text() == "old ply" and kept not in os.listdir(out)
+
+
+@needs_bpy
 def test_a_killed_jobs_runs_folder_is_removed_by_the_next(tmp_path, inputs):
     scratch = tmp_path / "scratch"
     scratch.mkdir()
@@ -1625,6 +1666,19 @@ def test_a_rename_that_fails_takes_back_the_commits_renames(tmp_path):
     assert len(lapisbatch.outputs._files_written) == written  # (the "terminated" line counts none of them)
 
 
+def commit_failing(monkeypatch, outputs, **wrappers):
+    """Commit ``outputs`` on a file system that fails as ``wrappers`` say: each (name=function)
+    is called as ``function(real, *args)`` in place of ``os.<name>``, ``real`` the os function.
+    Returns the commit's BatchError, once os is whole again and the outputs are discarded."""
+    with monkeypatch.context() as patch:
+        for name, wrapper in wrappers.items():
+            patch.setattr(os, name, functools.partial(wrapper, getattr(os, name)))
+        with pytest.raises(BatchError) as failure:
+            outputs.commit(lambda line: None)
+    outputs.discard()
+    return failure.value
+
+
 @pytest.mark.parametrize("fails", ["folder made read-only", "folder put in its place"])
 def test_a_rename_that_fails_changes_no_output(tmp_path, monkeypatch, fails):
     """The rename of two/b.ply fails as in a folder made read-only once one/a.ply is in place (as
@@ -1634,7 +1688,6 @@ def test_a_rename_that_fails_changes_no_output(tmp_path, monkeypatch, fails):
     (tmp_path / "one" / "a.ply").write_text("old a")
     outputs = staged_outputs(tmp_path, ["one/a.ply", "two/b.ply", "two/c.ply"])
     (tmp_path / "two" / "b.ply").write_text("old b")
-    real_link, real_replace = os.link, os.replace
     a, b, two = str(tmp_path / "one" / "a.ply"), str(tmp_path / "two" / "b.ply"), str(tmp_path / "two")
 
     def read_only(dst):
@@ -1642,26 +1695,21 @@ def test_a_rename_that_fails_changes_no_output(tmp_path, monkeypatch, fails):
                 and open(a).read() == "new":
             raise PermissionError(errno.EACCES, "Permission denied")
 
-    def link(src, dst, **kwargs):
+    def link(real, src, dst, **kwargs):
         read_only(dst)
-        return real_link(src, dst, **kwargs)
+        return real(src, dst, **kwargs)
 
-    def replace(src, dst):
+    def replace(real, src, dst):
         read_only(dst)
         if fails == "folder put in its place" and dst == b and os.path.basename(src).startswith(".b.lapis-tmp-"):
             os.remove(b)  # (another program: the new b is about to be renamed in)
             os.mkdir(b)
-        return real_replace(src, dst)
+        return real(src, dst)
 
-    monkeypatch.setattr(os, "link", link)
-    monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(lapisbatch.common.BatchError) as failure:
-        outputs.commit(lambda line: None)
-    outputs.discard()
-    monkeypatch.undo()
+    failure = commit_failing(monkeypatch, outputs, link=link, replace=replace)
     why = "Permission denied" if fails == "folder made read-only" else "Is a directory"
-    assert str(failure.value) == (f"cannot write {b}: {why}; no output was changed (the 1 file renamed into place "
-                                  "before it was taken back)")
+    assert str(failure) == (f"cannot write {b}: {why}; no output was changed (the 1 file renamed into place "
+                            "before it was taken back)")
     assert os.listdir(tmp_path / "one") == ["a.ply"] and open(a).read() == "old a"
     assert os.listdir(two) == ["b.ply"]
     if fails == "folder made read-only":
@@ -1696,38 +1744,98 @@ def test_a_commit_keeps_no_replaced_file_and_moves_no_folder(tmp_path, monkeypat
     assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply", "d"]
 
 
-def test_a_commit_that_cannot_be_taken_back_says_what_is_left(tmp_path, monkeypatch):
+def test_a_commit_that_cannot_be_taken_back_says_what_is_left(tmp_path, monkeypatch, capsys):
+    """A rename that fails, and then the undo of one before it: a.ply's earlier file stays kept
+    aside, the only copy of it. The error names it and says how to put it back, and no clean-up
+    removes it, neither this run's nor a later run's (it had a temporary file's name, which the
+    next run's sweep removed once this process was gone) nor a --jobs parent's after its worker."""
     (tmp_path / "a.ply").write_text("old a")
     outputs = staged_outputs(tmp_path, ["a.ply", "b.ply", "c.ply"])
     os.remove(outputs.staged[2][1])
-    real_replace, real_remove = os.replace, os.remove
     a, b, undoing = str(tmp_path / "a.ply"), str(tmp_path / "b.ply"), []
 
-    def replace(src, dst):  # (from the failed rename on, neither a nor b can be changed)
+    def replace(real, src, dst):  # (from the failed rename on, neither a nor b can be changed)
         if undoing and dst == a:
             raise PermissionError(errno.EACCES, "Permission denied")
         try:
-            return real_replace(src, dst)
+            return real(src, dst)
         except FileNotFoundError:
             undoing.append(True)
             raise
 
-    def remove(path):
+    def remove(real, path):
         if undoing and path == b:
             raise PermissionError(errno.EACCES, "Permission denied")
-        return real_remove(path)
+        return real(path)
 
-    monkeypatch.setattr(os, "replace", replace)
-    monkeypatch.setattr(os, "remove", remove)
-    with pytest.raises(lapisbatch.common.BatchError) as failure:
-        outputs.commit(lambda line: None)
-    monkeypatch.undo()
-    outputs.discard()
+    failure = commit_failing(monkeypatch, outputs, replace=replace, remove=remove)
     [aside] = [name for name in os.listdir(tmp_path) if name.startswith(".a.")]
-    assert str(failure.value).endswith(
-        f"(by another program); and 2 files could not be taken back ({a}'s earlier file is {tmp_path / aside}: move "
-        f"it back by hand; {b} is this run's: remove it by hand)")
+    kept = str(tmp_path / aside)
+    assert lapisbatch.common._KEPT.fullmatch(aside) and not lapisbatch.common._TEMPORARY.fullmatch(aside)
+    restore = f"mv -- {kept} {a}"
+    assert str(failure).endswith(
+        f"(by another program); and 2 files could not be taken back ({a}'s earlier file is kept as {kept}, which "
+        f"no run removes: put it back with {restore}; {b} is this run's: remove it by hand)")
     assert (tmp_path / aside).read_text() == "old a" and (tmp_path / "a.ply").read_text() == "new"
+
+    # The clean-ups, once this process is gone: a later run's sweep of the folder, and a --jobs
+    # parent's after a worker that died (it removes the worker's temporary files by its pid).
+    monkeypatch.setattr(lapisbatch.outputs, "_process_runs", lambda pid: False)
+    monkeypatch.setattr(lapisbatch.outputs, "_swept", set())
+    monkeypatch.setattr(lapisbatch.report, "_report", None)
+    monkeypatch.setattr(lapisbatch.report, "_warnings", None)
+    capsys.readouterr()
+    lapisbatch.outputs.remove_dead_temporaries(str(tmp_path))
+    warning = capsys.readouterr().err
+    assert warning.startswith(f"lapis_batch: warning: {kept} is the earlier {a}, kept aside by a run (pid "
+                              f"{os.getpid()}) that did not finish renaming its outputs into place"), warning
+    assert f"({a} holds a newer file, and that run's other outputs may be new or earlier ones); no run removes " \
+           f"it: put it back with {restore}, or, to keep the newer one, remove it\n" in warning
+    pool = lapisbatch.jobs.WorkerPool(parse_args([str(tmp_path / "a.obj"), "--out", str(tmp_path)]), 2, None)
+    pool.job_dir = str(tmp_path / "job")
+    assert pool._clean_after_crash(os.getpid(), Input(str(tmp_path / "a.obj"))) == [warning.strip()[22:]]
+    assert sorted(os.listdir(tmp_path)) == [aside, "a.ply", "b.ply"] and (tmp_path / aside).read_text() == "old a"
+    # What the message says to do puts the earlier file back.
+    subprocess.run(restore, shell=True, check=True)
+    assert sorted(os.listdir(tmp_path)) == ["a.ply", "b.ply"] and (tmp_path / "a.ply").read_text() == "old a"
+
+
+def gone_pid():
+    """A pid no process has now."""
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    return gone.pid
+
+
+def test_a_file_kept_aside_by_a_killed_commit_is_told_and_kept_unless_it_is_the_output(tmp_path, monkeypatch):
+    """What a killed commit left kept aside: a hard link of an output whose rename never came is
+    removed (nothing is lost); one an output's name was cut short for is named after its output."""
+    tag, dead = lapisbatch.common.PROCESS_TAG, gone_pid()
+    (tmp_path / "a.ply").write_text("old a")
+    os.link(tmp_path / "a.ply", tmp_path / f".a.lapis-kept-{tag}-{dead}-3.ply")
+    (tmp_path / "b.ply").write_text("new b")
+    (tmp_path / f".b.lapis-kept-{tag}-{dead}-4.ply").write_text("old b")  # (b.ply renamed in: the only copy)
+    (tmp_path / f".c.lapis-kept-{tag}-{dead}-5.ply").write_text("old c")  # (moved aside: no hard links)
+    long = "x" * 220 + ".mean_curvature.npy"
+    (tmp_path / long).write_text("new")
+    with monkeypatch.context() as patch:  # (named by the killed run)
+        patch.setattr(os, "getpid", lambda: dead)
+        cut = lapisbatch.common._temporary_name(str(tmp_path), long, 6, "kept")
+    assert not cut.startswith("." + long[:-4])
+    (tmp_path / cut).write_text("old")
+    others = [f".d.lapis-kept-{tag}-{os.getpid()}-1.ply",  # a run that is still at its commit
+              f".d.lapis-kept-0badc0de-{dead}-1.ply"]  # another host's or container's
+    for name in others:
+        (tmp_path / name).write_text("x")
+    messages = lapisbatch.outputs.kept_aside_left(str(tmp_path))
+    assert [message.split(", kept aside by a run ")[0] for message in messages] == [
+        f"{tmp_path / f'.b.lapis-kept-{tag}-{dead}-4.ply'} is the earlier {tmp_path / 'b.ply'}",
+        f"{tmp_path / f'.c.lapis-kept-{tag}-{dead}-5.ply'} is the earlier {tmp_path / 'c.ply'}",
+        f"{tmp_path / cut} is the earlier {tmp_path / long}"], messages
+    assert f"({tmp_path / 'c.ply'} is missing); no run removes it: put it back with mv -- " in messages[1]
+    assert sorted(os.listdir(tmp_path)) == sorted([f".b.lapis-kept-{tag}-{dead}-4.ply", f".c.lapis-kept-{tag}-{dead}-5.ply",
+                                                   cut, "a.ply", "b.ply", long, *others])
+    assert lapisbatch.outputs.kept_aside_left(str(tmp_path), os.getpid())[0].startswith(str(tmp_path / others[0]))
 
 
 #: Runs the script with Blender's exporter of SHORT_FORMAT made to write SHORT_BY bytes short

@@ -55,21 +55,28 @@ def _process_tag():
 PROCESS_TAG = _process_tag()
 
 
-def _temporary_mark(pid):
-    """What a temporary file's name holds after its stem: ``lapis-tmp-<tag>-<pid>``."""
-    return f"lapis-tmp-{PROCESS_TAG}-{pid}"
+def _temporary_mark(pid, kind="tmp"):
+    """What a temporary file's name holds after its stem: ``lapis-tmp-<tag>-<pid>`` (``kind``
+    "kept": ``lapis-kept-<tag>-<pid>``, a file a commit keeps aside, see :data:`_KEPT`)."""
+    return f"lapis-{kind}-{PROCESS_TAG}-{pid}"
 
 
-def _temporary_name(folder, name, k):
-    """``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` for the file ``name`` (an output, the report);
-    its stem cut short when that would be longer than the folder's longest name (255 bytes: 30
-    more than ``name``, so a valid name of 226 bytes or more failed, blaming the final file)."""
-    stem, ext = os.path.splitext(name)
-    tail = f".{_temporary_mark(os.getpid())}-{k}{ext}"
+def _longest_name(folder):
+    """The longest file name ``folder`` takes, in bytes."""
     try:
-        longest = os.pathconf(folder, "PC_NAME_MAX")
+        return os.pathconf(folder, "PC_NAME_MAX")
     except (OSError, ValueError, AttributeError):
-        longest = 255
+        return 255
+
+
+def _temporary_name(folder, name, k, kind="tmp"):
+    """``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>`` for the file ``name`` (an output, the report;
+    ``kind`` "kept": ``lapis-kept-``, the earlier file of an output a commit keeps aside); its
+    stem cut short when that would be longer than the folder's longest name (255 bytes: 30 more
+    than ``name``, so a valid name of 226 bytes or more failed, blaming the final file)."""
+    stem, ext = os.path.splitext(name)
+    tail = f".{_temporary_mark(os.getpid(), kind)}-{k}{ext}"
+    longest = _longest_name(folder)
     room = longest - 1 - len(os.fsencode(tail))
     if len(os.fsencode(stem)) > room:  # (no half UTF-8 character; the pid and k keep it unique)
         stem = os.fsencode(stem)[:max(room, 0)].decode("utf-8", "ignore") or "x"
@@ -79,3 +86,10 @@ def _temporary_name(folder, name, k):
 #: The name of a temporary file (:func:`_temporary_name`), ``.<stem>.lapis-tmp-<tag>-<pid>-<k><ext>``:
 #: what :func:`outputs.remove_dead_temporaries` looks for.
 _TEMPORARY = re.compile(r"\..+\.lapis-tmp-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9]+(\.[^.]+)?")
+
+#: The name of an output's earlier file that a commit keeps aside until its last rename is done
+#: (:func:`outputs._keep_aside`), ``.<stem>.lapis-kept-<tag>-<pid>-<k><ext>``: a name apart from
+#: :data:`_TEMPORARY`, so that no clean-up removes it with the temporary files. A commit that
+#: could not finish (killed, or a rename it could not take back) leaves it as the only copy of
+#: what the user had: :func:`outputs.kept_aside_left` finds it and says how to put it back.
+_KEPT = re.compile(r"\.(?P<stem>.+)\.lapis-kept-(?P<tag>[0-9a-f]{8})-(?P<pid>[0-9]+)-[0-9]+(?P<ext>\.[^.]+)?")

@@ -78,6 +78,9 @@ class WorkerPool:
                 self.existing.add(folder)
                 folder = os.path.dirname(folder)
         remove_dead_job_folders()
+        # (once here, not in each worker: what killed runs left in the output folders, see remove_dead_temporaries)
+        for folder in sorted({os.path.abspath(self.plan.folder(self.plan.inputs[i])) for i in todo}):
+            outputs.remove_dead_temporaries(folder)
         self.job_dir = tempfile.mkdtemp(prefix=f"{_JOB_PREFIX}{PROCESS_TAG}-{os.getpid()}-")
         # (each slot's end, not Thread.join: on Python 3.11 a join that Ctrl-C cut short takes its
         # thread for ended, and the next join returns at once, the thread still running)
@@ -164,7 +167,8 @@ class WorkerPool:
                 record = {"input": inp.path, "status": "not run" if stopped else "FAILED", "vertices": None,
                           "outputs": [], "seconds": 0.0 if stopped else time.perf_counter() - start,
                           "error": self._crash_message(proc, inp, started)}
-                self._clean_after_crash(proc.pid, inp)
+                for kept in self._clean_after_crash(proc.pid, inp):  # (killed as it renamed its outputs)
+                    record["error"] += f"; {kept}"
                 proc.lapis_err.close()
                 proc = None
                 if signals._signalled is not None:  # (the signal reached the worker too: the report says it)
@@ -206,8 +210,10 @@ class WorkerPool:
         return f"{inp.path}: the worker process {how} {when}{last}"
 
     def _clean_after_crash(self, pid, inp):
-        """Remove what the dead worker staged for ``inp``. The folders it made are removed at the
-        end of the run if still empty (now, another worker may be about to write into them)."""
+        """Remove what the dead worker staged for ``inp``; returns what it left of a commit that it
+        did not finish (:func:`outputs.kept_aside_left`: the earlier files of outputs, kept aside,
+        which are never removed). The folders it made are removed at the end of the run if still
+        empty (now, another worker may be about to write into them)."""
         folder = os.path.abspath(self.plan.folder(inp))
         for tmp in glob.glob(os.path.join(glob.escape(folder), f".*.{_temporary_mark(pid)}-*")):
             with contextlib.suppress(OSError):
@@ -217,6 +223,7 @@ class WorkerPool:
             with contextlib.suppress(OSError):
                 if "." not in os.path.basename(name) and Claims._read_claim(name) == inp.path:
                     os.remove(name)
+        return outputs.kept_aside_left(folder, pid)
 
     def _remove_empty_new_folders(self, todo):
         """Once no worker runs: the output folders this run made that stayed empty (failed inputs)."""

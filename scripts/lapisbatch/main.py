@@ -124,9 +124,9 @@ def main(argv=None):
             return worker_main(argv[1])
         if report_path:
             _check_report_path(report_path)  # (before any work: not found out after the outputs)
+            report._report = {"warnings": [], "errors": [], "inputs": []}
             # (the report of a run killed while it wrote it left its temporary file there)
             outputs.remove_dead_temporaries(os.path.dirname(os.path.abspath(report_path)))
-            report._report = {"warnings": [], "errors": [], "inputs": []}
         plan = parse_args(argv)
         if report_path:  # (a killed run must not leave an earlier run's report, saying exit code 0)
             report._report["planned"] = [inp.path for inp in plan.inputs]

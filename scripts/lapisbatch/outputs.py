@@ -7,10 +7,13 @@ import contextlib
 import errno
 import hashlib
 import os
+import shlex
 import signal
 import sys
 
-from .common import PROCESS_TAG, VALUE_ATTRIBUTES, BatchError, _TEMPORARY, _plural, _temporary_name
+from . import report
+from .common import (PROCESS_TAG, VALUE_ATTRIBUTES, BatchError, _KEPT, _TEMPORARY, _longest_name, _plural,
+                     _temporary_name)
 from .inputs import _PLY_TYPES
 from .signals import _signals_held
 
@@ -144,7 +147,7 @@ def _keep_aside(final, k):
     if os.path.isdir(final):  # (made since the check: never moved aside, as an output's old file)
         raise IsADirectoryError(errno.EISDIR, "a folder of that name is in the way")
     folder, name = os.path.split(os.path.abspath(final))
-    aside = os.path.join(folder, _temporary_name(folder, name, k))
+    aside = os.path.join(folder, _temporary_name(folder, name, k, "kept"))
     try:
         os.link(final, aside, follow_symlinks=False)
     except (OSError, NotImplementedError):
@@ -181,8 +184,74 @@ def _failed_commit(final, tmp, error, done, aside):
         undone = f" (the {_plural(n, 'file')} renamed into place before it {'was' if n == 1 else 'were'} taken back)"
         return message + "; no output was changed" + (undone if n else "")
     names = "; ".join(f"{path} is this run's: remove it by hand" if old is None else
-                      f"{path}'s earlier file is {old}: move it back by hand" for path, old in reversed(left))
+                      f"{path}'s earlier file is kept as {old}, which no run removes: {_put_back(old, path)}"
+                      for path, old in reversed(left))
     return message + f"; and {_plural(len(left), 'file')} could not be taken back ({names})"
+
+
+def _put_back(kept, final):
+    """How to put the earlier file ``kept`` aside back in ``final``'s place: the command."""
+    return f"put it back with mv -- {shlex.quote(kept)} {shlex.quote(final)}"
+
+
+def kept_aside_left(folder, pid=None):
+    """The earlier files of outputs that a commit kept aside in ``folder`` (:func:`_keep_aside`,
+    :data:`common._KEPT`) and its process left there: those of processes of this host that no
+    longer run, or those of ``pid`` (a --jobs worker that died). Such a commit did not finish:
+    it was killed between its renames (SIGKILL, the OOM killer, a power cut), or a rename failed
+    and one it had done could not be taken back. The file kept aside may then be the only copy
+    of what the output held before, so it is never removed, but for one that is still the
+    output's own file (a hard link made just before a rename that never came: nothing is lost).
+    Returns a message for each of the others: what it is, and how to put it back."""
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return []
+    messages = []
+    for name in sorted(names):
+        match = _KEPT.fullmatch(name)
+        if match is None or match["tag"] != PROCESS_TAG or (
+                int(match["pid"]) != pid if pid is not None else _process_runs(int(match["pid"]))):
+            continue
+        kept, final = os.path.join(folder, name), _kept_for(folder, name, match, names)
+        if final is not None and _same_file(kept, final):
+            with contextlib.suppress(OSError):
+                os.remove(kept)
+            continue
+        what = f"the earlier {final}" if final is not None else \
+            f"the earlier file of an output in {folder} whose name starts with {match['stem']!r} (its name cut short)"
+        if final is None:
+            now, how = "", "put it back under that name by hand"
+        elif not os.path.lexists(final):
+            now, how = f" ({final} is missing)", _put_back(kept, final)
+        else:
+            now, how = f" ({final} holds a newer file, and that run's other outputs may be new or earlier ones)", \
+                f"{_put_back(kept, final)}, or, to keep the newer one, remove it"
+        messages.append(f"{kept} is {what}, kept aside by a run (pid {match['pid']}) that did not finish renaming "
+                        f"its outputs into place: it was killed, or a rename failed and could not be taken "
+                        f"back{now}; no run removes it: {how}")
+    return messages
+
+
+def _kept_for(folder, name, match, names):
+    """The path of the output whose earlier file ``name`` is (:data:`common._KEPT` ``match``), or
+    None where its stem was cut short (:func:`common._temporary_name`) and no one file fits."""
+    final = match["stem"] + (match["ext"] or "")
+    if final in names or len(os.fsencode(name)) < _longest_name(folder) - 3:  # (not cut: 3 for a half UTF-8 character)
+        return os.path.join(folder, final)
+    stem, ext = match["stem"], match["ext"] or ""
+    fits = [other for other in names if other.startswith(stem) and other.endswith(ext) and other != name
+            and len(other) > len(final) and not _KEPT.fullmatch(other) and not _TEMPORARY.fullmatch(other)]
+    return os.path.join(folder, fits[0]) if len(fits) == 1 else None
+
+
+def _same_file(a, b):
+    """Whether the names ``a`` and ``b`` are one file (not following symbolic links)."""
+    try:
+        first, second = os.lstat(a), os.lstat(b)
+    except OSError:
+        return False
+    return (first.st_dev, first.st_ino) == (second.st_dev, second.st_ino)
 
 
 class Claims:
@@ -271,6 +340,10 @@ def remove_dead_temporaries(folder):
     a pid reused since), or of another host or container (whose pids mean other processes), is
     left alone. Once per folder and process; POSIX only (on Windows ``os.kill`` would terminate
     the process instead of probing it).
+
+    The earlier files of outputs a commit of such a process kept aside are not temporary files:
+    a warning says what each is and how to put it back (:func:`kept_aside_left`; in a --jobs
+    run, its parent tells them, see :meth:`jobs.WorkerPool.run`).
     """
     if os.name != "posix" or folder in _swept:
         return
@@ -285,6 +358,9 @@ def remove_dead_temporaries(folder):
             continue
         with contextlib.suppress(OSError):  # (gone already: another run cleaned it meanwhile)
             os.remove(os.path.join(folder, name))
+    # (a --jobs run's parent tells those of its output folders, once, before its workers start)
+    for message in kept_aside_left(folder) if not _IN_WORKER else ():
+        report._warn(message)
 
 
 def _process_runs(pid):
