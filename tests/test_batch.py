@@ -34,6 +34,7 @@ import lapisbatch.blender_output  # noqa: E402
 import lapisbatch.common  # noqa: E402
 import lapisbatch.inputs  # noqa: E402
 import lapisbatch.jobs  # noqa: E402
+import lapisbatch.main  # noqa: E402
 import lapisbatch.outputs  # noqa: E402
 import lapisbatch.report  # noqa: E402
 import lapisbatch.runs  # noqa: E402
@@ -2243,6 +2244,101 @@ def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, mo
     [worker] = FakeWorker.started
     assert worker.sent == [] and worker.code == -signal.SIGTERM
     assert time.monotonic() - start < 2 and lapisbatch.report._in_progress == set()
+
+
+def test_a_second_ctrl_c_while_a_jobs_run_stops_lets_it_finish_its_clean_up(tmp_path, monkeypatch):
+    """A Ctrl-C as the run stops its first worker, and another as it removes its job folder: the
+    first cut the stopping short (the second worker was left at work, and went on to write its
+    input after the run had said it was interrupted), the other left the job folder. Both wait
+    now until the clean-up is done, and the run ends as interrupted (KeyboardInterrupt: 130)."""
+    import _thread
+    import threading
+
+    names = [str(tmp_path / name) for name in ("a.obj", "b.obj")]
+    for name in names:
+        open(name, "w").close()
+    pool = lapisbatch.jobs.WorkerPool(parse_args([*names, "--out", str(tmp_path / "o")]), 2, lambda line: None)
+    terminated, removed = [], []
+
+    def terminate(self):  # (the first worker stopped: Ctrl-C again)
+        if not terminated:
+            _thread.interrupt_main()
+            time.sleep(0.05)  # (the handler runs in this thread: before the next worker is stopped)
+        terminated.append(self)
+        self.code = -signal.SIGTERM
+
+    real_rmtree = shutil.rmtree
+
+    def rmtree(path, **kwargs):  # (and once more as the job folder goes)
+        _thread.interrupt_main()
+        time.sleep(0.05)
+        removed.append(path)
+        return real_rmtree(path, **kwargs)
+
+    def ctrl_c_once_both_work():
+        deadline = time.monotonic() + 3
+        while len(pool.procs) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        _thread.interrupt_main()
+
+    monkeypatch.setattr(FakeWorker, "started", [])
+    monkeypatch.setattr(FakeWorker, "terminate", terminate)
+    monkeypatch.setattr(lapisbatch.jobs.subprocess, "Popen", FakeWorker)
+    monkeypatch.setattr(lapisbatch.jobs.shutil, "rmtree", rmtree)
+    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)
+    monkeypatch.setattr(lapisbatch.report, "_in_progress", set())
+    previous = signal.signal(signal.SIGINT, lapisbatch.signals._stop_on)
+    threading.Thread(target=ctrl_c_once_both_work, daemon=True).start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pool.run([0, 1], [None, None])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert lapisbatch.signals._signalled == signal.SIGINT
+    assert lapisbatch.signals._held is None and lapisbatch.signals._deferred is None
+    assert not signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGTERM, signal.SIGINT}
+    assert len(FakeWorker.started) == 2 and sorted(map(id, terminated)) == sorted(map(id, FakeWorker.started))
+    assert removed == [pool.job_dir] and not os.path.exists(pool.job_dir)
+    assert not os.path.exists(tmp_path / "o")
+
+
+def test_a_signal_while_a_stopped_run_ends_leaves_its_exit_code_and_report(tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C as a stopped run tells so and writes its --report escaped main: a
+    traceback, the report left saying 'running', an exit code not 130."""
+    import _thread
+    import json
+
+    def stopped_run(plan):
+        lapisbatch.signals._signalled = signal.SIGINT
+        raise KeyboardInterrupt
+
+    real_write = lapisbatch.main.write_report
+
+    def write_report(path, code, status="finished"):
+        if code is not None:
+            _thread.interrupt_main()
+            time.sleep(0.05)
+        return real_write(path, code, status)
+
+    open(tmp_path / "a.obj", "w").close()
+    monkeypatch.setattr(lapisbatch.main, "run", stopped_run)
+    monkeypatch.setattr(lapisbatch.main, "write_report", write_report)
+    monkeypatch.setattr(lapisbatch.outputs, "_files_written", [])  # (other tests' commits in this process)
+    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)
+    monkeypatch.setattr(lapisbatch.report, "_report", None)
+    previous = [signal.getsignal(signum) for signum in (signal.SIGTERM, signal.SIGINT)]
+    try:
+        code = lapisbatch.main.main([str(tmp_path / "a.obj"), "--report", str(tmp_path / "run.json")])
+    except KeyboardInterrupt:  # (not through to pytest, which would stop the whole session)
+        pytest.fail("the second Ctrl-C went through main")
+    finally:
+        for signum, handler in zip((signal.SIGTERM, signal.SIGINT), previous):
+            signal.signal(signum, handler)
+    assert code == 130
+    assert capsys.readouterr().err == "lapis_batch: interrupted (nothing of the unfinished work was written)\n"
+    report = json.loads((tmp_path / "run.json").read_text())
+    assert (report["status"], report["exit_code"]) == ("finished", 130)
+    assert lapisbatch.signals._held is None and lapisbatch.signals._deferred is None
 
 
 # --------------------------------------------------------------------------- coordinates through OBJ outputs

@@ -22,7 +22,7 @@ from .inputs import Input
 from .outputs import Claims, _process_runs
 from .report import _logger, _report_done, _stderr_line
 from .session import _open_session, process_one
-from .signals import _honour_held_signal
+from .signals import _honour_held_signal, _signals_held
 
 WORKER_FLAG = "--lapis-worker"
 #: What a worker runs: the batch script beside this package (its entry point, which puts the
@@ -56,7 +56,8 @@ class WorkerPool:
     input's record, or while its Blender started) is "not run". Once a signal stops this process,
     no worker is sent another input (:attr:`stopped`, checked as each is sent), the workers are
     stopped (also one that was starting then) and their inputs left to the report: "interrupted"
-    if started, else "not run".
+    if started, else "not run". Another signal meanwhile (a second Ctrl-C) waits until that and
+    the clean-up are done.
     """
 
     def __init__(self, plan, workers, log):
@@ -85,6 +86,7 @@ class WorkerPool:
         # (each slot's end, not Thread.join: on Python 3.11 a join that Ctrl-C cut short takes its
         # thread for ended, and the next join returns at once, the thread still running)
         ended = [threading.Event() for _ in range(self.workers)]
+        stopping = False
         try:
             with open(os.path.join(self.job_dir, "plan.json"), "w") as handle:
                 json.dump(self.plan.to_json(), handle)
@@ -94,24 +96,38 @@ class WorkerPool:
                 while not event.wait(0.2):  # short waits: Ctrl-C reaches the main thread
                     pass
         except BaseException:
-            with self.lock:  # (a worker started from now on stops itself: see _spawn)
-                self.stopped = True
-                self.pending.clear()
-                procs = list(self.procs)
-            for proc in procs:  # stop the workers; they discard their staged files (SIGINT/SIGTERM)
-                if proc.poll() is None:
-                    proc.terminate()
-            for proc in procs:
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-            for event in ended:  # (they look in the job folder for what their worker started)
-                event.wait(5)
+            stopping = True
             raise
-        finally:  # no worker runs any more
-            self._remove_empty_new_folders(todo)
-            shutil.rmtree(self.job_dir, ignore_errors=True)  # (plan, results, the workers' claims)
+        finally:
+            # A second Ctrl-C (or a SIGTERM after it) waits until this is done: it cut the stopping
+            # short, and the clean-up, so that workers went on writing after the run had stopped and
+            # their temporary files, the new folders and the job folder were left. It is honoured
+            # after, as any held signal (a stopped run exits as stopped all the same).
+            with _signals_held():
+                if stopping:
+                    self._stop_workers(ended)
+                # (no worker runs any more)
+                self._remove_empty_new_folders(todo)
+                shutil.rmtree(self.job_dir, ignore_errors=True)  # (plan, results, the workers' claims)
+
+    def _stop_workers(self, ended):
+        """The run is stopping: no worker gets another input, those at work are stopped (they
+        discard their staged files, SIGTERM), and their slots end (each removes what its worker
+        left: :meth:`_clean_after_crash`)."""
+        with self.lock:  # (a worker started from now on stops itself: see _spawn)
+            self.stopped = True
+            self.pending.clear()
+            procs = list(self.procs)
+        for proc in procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in procs:
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        for event in ended:  # (they look in the job folder for what their worker started)
+            event.wait(5)
 
     def _next(self):
         with self.lock:

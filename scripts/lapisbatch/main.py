@@ -98,11 +98,12 @@ def _end_relay(relay):
 def _stopped():
     """The line of a run a signal stopped (SIGTERM: "terminated", SIGINT: "interrupted"); returns
     its exit code."""
-    n = len(outputs._files_written)
-    done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
-    stopped = "terminated" if signals._signalled == signal.SIGTERM else "interrupted"
-    _stderr_line(f"lapis_batch: {stopped} (nothing of the unfinished work was written{done})")
-    return 128 + signal.SIGTERM if signals._signalled == signal.SIGTERM else 130
+    with signals._signals_dropped():  # (a second Ctrl-C cut it short, with a traceback)
+        n = len(outputs._files_written)
+        done = f"; {_plural(n, 'file')} of the finished work {'was' if n == 1 else 'were'}" if n else ""
+        stopped = "terminated" if signals._signalled == signal.SIGTERM else "interrupted"
+        _stderr_line(f"lapis_batch: {stopped} (nothing of the unfinished work was written{done})")
+        return 128 + signal.SIGTERM if signals._signalled == signal.SIGTERM else 130
 
 
 def main(argv=None):
@@ -138,7 +139,8 @@ def main(argv=None):
     except SystemExit as done:  # --help
         code = done.code if isinstance(done.code, int) else EXIT_OK
     except BatchError as error:
-        _stderr_line(f"lapis_batch: error: {error}")
+        with signals._signals_dropped():  # (a held one is honoured below)
+            _stderr_line(f"lapis_batch: error: {error}")
         code = error.code
         try:
             # A signal held off through a commit that then failed (all or nothing): the run was
@@ -155,12 +157,13 @@ def main(argv=None):
                      "(set LAPIS_DEBUG=1 for the traceback)")
         code = EXIT_FAILED
     if report_path and report._report is not None:
-        try:
-            write_report(report_path, code)
-        except OSError as error:
-            print(f"lapis_batch: error: cannot write the report {report_path}: {error.strerror or error}",
-                  file=sys.stderr, flush=True)
-            code = code or EXIT_FAILED
+        with signals._signals_dropped():  # (the run is over: a signal would leave the report unwritten)
+            try:
+                write_report(report_path, code)
+            except OSError as error:
+                print(f"lapis_batch: error: cannot write the report {report_path}: {error.strerror or error}",
+                      file=sys.stderr, flush=True)
+                code = code or EXIT_FAILED
     return code
 
 

@@ -101,22 +101,27 @@ class Outputs:
         return written
 
     def discard(self):
-        for _, tmp in self.staged:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-        # A failed input writes none of its files: holding their names would fail another input
-        # that writes one of them for nothing.
-        for final, owner in self.claimed:
-            self.claims.release(final, owner)
-        self.claimed = []
-        # A --jobs worker leaves the folders: another worker may be about to write into them
-        # (the parent removes the empty ones at the end of the run).
-        for folder in self.created if not _IN_WORKER else ():
-            try:
-                os.rmdir(folder)  # only if still empty
-            except OSError:
-                pass
-        self.staged, self.created = [], []
+        """Remove the staged files, give back the claims, remove the folders made (if empty).
+        SIGTERM and SIGINT wait till the end, and then until the caller honours them
+        (:func:`signals._honour_held_signal`; as a commit's): a second Ctrl-C, as the first one's
+        KeyboardInterrupt goes through here, left temporary files."""
+        with _signals_held(defer=True):
+            for _, tmp in self.staged:
+                if os.path.exists(tmp):
+                    os.remove(tmp)
+            # A failed input writes none of its files: holding their names would fail another input
+            # that writes one of them for nothing.
+            for final, owner in self.claimed:
+                self.claims.release(final, owner)
+            self.claimed = []
+            # A --jobs worker leaves the folders: another worker may be about to write into them
+            # (the parent removes the empty ones at the end of the run).
+            for folder in self.created if not _IN_WORKER else ():
+                try:
+                    os.rmdir(folder)  # only if still empty
+                except OSError:
+                    pass
+            self.staged, self.created = [], []
 
     def _make_folder(self, folder):
         missing = []

@@ -32,11 +32,13 @@ def _stop_on(signum, frame):
 def _signals_held(defer=False, keep=False):
     """Hold SIGTERM and SIGINT off while the body runs, then stop the run if one came meanwhile.
 
-    For two windows where a KeyboardInterrupt does harm: Blender's start (``import bpy`` runs its
+    For the windows where a KeyboardInterrupt does harm: Blender's start (``import bpy`` runs its
     load_scripts, which catches the exception and goes on: the run was done to the end and exited
     0, or left numpy half imported and crashed with SIGSEGV or failed its input with a bogus
-    error) and Lapis' registration; and a commit's renames (stopped halfway, some of the files
-    were in place while the run said none were). The signals are blocked in this thread
+    error) and Lapis' registration; a commit's renames (stopped halfway, some of the files were
+    in place while the run said none were); and clean-ups, above all those of a run that a
+    signal is stopping already, which a second Ctrl-C cut short (a --jobs run's workers left
+    running, temporary files and folders left). The signals are blocked in this thread
     (``pthread_sigmask``: Blender's threads started meanwhile inherit that) and noted by the
     handler when another thread gets one; a pending one is taken (``sigwait``) and raised as the
     handler would, at the end, or with ``defer`` only when :func:`_honour_held_signal` is called.
@@ -88,6 +90,25 @@ def _honour_held_signal():
     if _held_since is not None:
         (previous,), _held_since = _held_since, None
         _let_signals_go(previous)
-    if _deferred is not None:
-        _signalled, _deferred = _deferred, None
+    if _deferred is not None:  # (SIGTERM wins, also over the signal that stopped the run before)
+        _signalled = signal.SIGTERM if signal.SIGTERM in (_signalled, _deferred) else _deferred
+        _deferred = None
         raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _signals_dropped():
+    """Hold SIGTERM and SIGINT off while the body runs, and then forget those that came: for the
+    end of a run whose exit code is known (the line of a stopped run, the --report), which a
+    signal could only cut short, with a traceback and an exit code that was not the run's (its
+    report unwritten, or saying another). Past it, :func:`main.run_as_script` ignores them."""
+    global _deferred
+    if _held is not None:  # (held already: by a commit, until its caller honours it)
+        yield
+        return
+    before = _deferred  # (one a failed commit held is still to be honoured)
+    try:
+        with _signals_held(defer=True):
+            yield
+    finally:
+        _deferred = before
