@@ -129,6 +129,11 @@ all or nothing, or each input on its own:
   temporary files and renamed into place only when every input and step succeeded;
   a rename that fails then (a folder made read-only) takes back those before it and
   puts back the files they replaced: "cannot write X: ...; no output was changed".
+  Until the last rename, each replaced file is kept as .NAME.lapis-kept-TAG-PID-K.EXT;
+  one that cannot be put back (or that a run killed between its renames left) is
+  never removed by any run: the error, or the next run that writes to its folder,
+  names it and the mv command that puts it back (a --jobs run's parent tells those a
+  worker killed mid-commit left in the input's error).
   With --keep-going or --jobs N (N > 1) each input is independent: a failing input
   is reported and the others go on; each input's outputs are still all or nothing
   (a failed input leaves none of its files, not even temporary ones, also when its
@@ -166,7 +171,8 @@ exit codes:
      were). A signal that arrives while Blender starts, or while an input's outputs are
      renamed into place, takes effect once that is done: it never leaves half of them
      renamed (a rename that fails meanwhile is reported, and the exit code is still 143
-     or 130).
+     or 130). A second Ctrl-C while a run stops waits until it has stopped its --jobs
+     workers and removed its temporary files and folders.
   A run that succeeds with degraded results (an operator's warning: modifiers left
   out, bow-tie vertices, flipped triangles, a solver that stopped early; an importer
   that dropped faces, as one line with the count of its like; an OBJ's vertices that
