@@ -1834,9 +1834,16 @@ def test_a_file_kept_aside_by_a_killed_commit_is_told_and_kept_unless_it_is_the_
         f"{tmp_path / f'.c.lapis-kept-{tag}-{dead}-5.ply'} is the earlier {tmp_path / 'c.ply'}",
         f"{tmp_path / cut} is the earlier {tmp_path / long}"], messages
     assert f"({tmp_path / 'c.ply'} is missing); no run removes it: put it back with mv -- " in messages[1]
-    assert sorted(os.listdir(tmp_path)) == sorted([f".b.lapis-kept-{tag}-{dead}-4.ply", f".c.lapis-kept-{tag}-{dead}-5.ply",
-                                                   cut, "a.ply", "b.ply", long, *others])
+    left = [f".b.lapis-kept-{tag}-{dead}-4.ply", f".c.lapis-kept-{tag}-{dead}-5.ply", cut, "a.ply", "b.ply", long]
+    assert sorted(os.listdir(tmp_path)) == sorted(left + others)
     assert lapisbatch.outputs.kept_aside_left(str(tmp_path), os.getpid())[0].startswith(str(tmp_path / others[0]))
+    # A commit of this process keeps d.ply's earlier file under its own name: one that a run left
+    # whose pid this process has now (reused since) had it replaced, and then removed.
+    monkeypatch.setattr(lapisbatch.report, "_report", None)
+    monkeypatch.setattr(lapisbatch.report, "_warnings", None)
+    (tmp_path / "d.ply").write_text("old d")
+    staged_outputs(tmp_path, ["d.ply"]).commit(lambda line: None)  # (kept as number 1, as others[0])
+    assert (tmp_path / "d.ply").read_text() == "new" and (tmp_path / others[0]).read_text() == "x"
 
 
 #: Runs the script with Blender's exporter of SHORT_FORMAT made to write SHORT_BY bytes short

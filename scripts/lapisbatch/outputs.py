@@ -146,17 +146,26 @@ def _keep_aside(final, k):
     """Keep the file ``final`` a commit is about to replace under a temporary name (k-th of the
     commit), to put it back if a later rename fails; returns that name, or None if there is no
     such file. A hard link, so that ``final`` is never missing meanwhile; moved aside where the
-    file system has none. Raises OSError if neither can be done (the folder is read-only)."""
+    file system has none. Never in place of a kept file a killed run left (whose pid this process
+    has now). Raises OSError if neither can be done (the folder is read-only)."""
     if not os.path.lexists(final):
         return None
     if os.path.isdir(final):  # (made since the check: never moved aside, as an output's old file)
         raise IsADirectoryError(errno.EISDIR, "a folder of that name is in the way")
     folder, name = os.path.split(os.path.abspath(final))
-    aside = os.path.join(folder, _temporary_name(folder, name, k, "kept"))
-    try:
-        os.link(final, aside, follow_symlinks=False)
-    except (OSError, NotImplementedError):
-        os.replace(final, aside)
+    while True:
+        aside = os.path.join(folder, _temporary_name(folder, name, k, "kept"))
+        try:
+            os.link(final, aside, follow_symlinks=False)
+            return aside
+        except FileExistsError:  # (one a killed run left, whose pid this process has now: never replaced)
+            k += 1 << 20
+        except (OSError, NotImplementedError):
+            break
+    while os.path.lexists(aside):
+        k += 1 << 20
+        aside = os.path.join(folder, _temporary_name(folder, name, k, "kept"))
+    os.replace(final, aside)
     return aside
 
 
