@@ -102,7 +102,7 @@ class Outputs:
 
     def discard(self):
         """Remove the staged files, give back the claims, remove the folders made (if empty).
-        SIGTERM and SIGINT wait till the end, and then until the caller honours them
+        SIGTERM and SIGINT wait till the end, and then until the caller honors them
         (:func:`signals._honour_held_signal`; as a commit's): a second Ctrl-C, as the first one's
         KeyboardInterrupt goes through here, left temporary files."""
         with _signals_held(defer=True):

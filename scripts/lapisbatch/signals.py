@@ -103,7 +103,7 @@ def _signals_dropped():
     signal could only cut short, with a traceback and an exit code that was not the run's (its
     report unwritten, or saying another). Past it, :func:`main.run_as_script` ignores them."""
     global _deferred
-    if _held is not None:  # (held already: by a commit, until its caller honours it)
+    if _held is not None:  # (held already: by a commit, until its caller honors it)
         yield
         return
     before = _deferred  # (one a failed commit held is still to be honoured)
