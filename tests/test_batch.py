@@ -2217,6 +2217,21 @@ class FakeWorker:
         return self.code
 
 
+def _run_interrupted(pool, monkeypatch):
+    """``pool.run`` of two inputs on :class:`FakeWorker` processes, with the run's own SIGINT
+    handler, until a Ctrl-C the test makes stops it (KeyboardInterrupt)."""
+    monkeypatch.setattr(lapisbatch.jobs.subprocess, "Popen", FakeWorker)
+    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)  # (what the run's handler sets)
+    monkeypatch.setattr(lapisbatch.report, "_in_progress", set())
+    previous = signal.signal(signal.SIGINT, lapisbatch.signals._stop_on)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            pool.run([0, 1], [None, None])
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert lapisbatch.signals._signalled == signal.SIGINT
+
+
 def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, monkeypatch):
     """A worker started (for the next input) while the run was being stopped was not among those
     the run stopped: it was sent that input, and the run exited while it went on to write it. And
@@ -2237,17 +2252,8 @@ def test_a_jobs_run_stopped_while_a_worker_starts_gives_it_no_input(tmp_path, mo
 
     monkeypatch.setattr(FakeWorker, "on_start", staticmethod(stop_the_run))
     monkeypatch.setattr(FakeWorker, "started", [])
-    monkeypatch.setattr(lapisbatch.jobs.subprocess, "Popen", FakeWorker)
-    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)  # (what the run's handler sets)
-    monkeypatch.setattr(lapisbatch.report, "_in_progress", set())
-    previous = signal.signal(signal.SIGINT, lapisbatch.signals._stop_on)
     start = time.monotonic()
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            pool.run([0, 1], [None, None])
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    assert lapisbatch.signals._signalled == signal.SIGINT
+    _run_interrupted(pool, monkeypatch)
     [worker] = FakeWorker.started
     assert worker.sent == [] and worker.code == -signal.SIGTERM
     assert time.monotonic() - start < 2 and lapisbatch.report._in_progress == set()
@@ -2290,18 +2296,9 @@ def test_a_second_ctrl_c_while_a_jobs_run_stops_lets_it_finish_its_clean_up(tmp_
 
     monkeypatch.setattr(FakeWorker, "started", [])
     monkeypatch.setattr(FakeWorker, "terminate", terminate)
-    monkeypatch.setattr(lapisbatch.jobs.subprocess, "Popen", FakeWorker)
     monkeypatch.setattr(lapisbatch.jobs.shutil, "rmtree", rmtree)
-    monkeypatch.setattr(lapisbatch.signals, "_signalled", None)
-    monkeypatch.setattr(lapisbatch.report, "_in_progress", set())
-    previous = signal.signal(signal.SIGINT, lapisbatch.signals._stop_on)
     threading.Thread(target=ctrl_c_once_both_work, daemon=True).start()
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            pool.run([0, 1], [None, None])
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    assert lapisbatch.signals._signalled == signal.SIGINT
+    _run_interrupted(pool, monkeypatch)
     assert lapisbatch.signals._held is None and lapisbatch.signals._deferred is None
     assert not signal.pthread_sigmask(signal.SIG_BLOCK, []) & {signal.SIGTERM, signal.SIGINT}
     assert len(FakeWorker.started) == 2 and sorted(map(id, terminated)) == sorted(map(id, FakeWorker.started))
