@@ -49,6 +49,19 @@ def test_a_scans_own_colours_stay_the_rendered_and_exported_ones(scene):
     assert colors[colors.render_color_index].name == "Col"
 
 
+def test_the_meshes_lapis_keeps_sum_on_plans(scene):
+    """The topologies the operators keep between calls sum on the gather plans they build, always
+    (the core's test_values_do_not_depend_on_what_ran_before: so no call's values depend on
+    which operators ran before), and the uniform mean curvature call builds its plan."""
+    from addon.blender import mesh_io
+
+    import_mesh("bunny.obj")
+    mesh_io._topology_cache.clear()
+    assert bpy.ops.mesh.lapis_curvature(kind="UNIFORM_MEAN") == {"FINISHED"}
+    [kept] = mesh_io._topology_cache.values()
+    assert kept.sums_on_plans and kept.has_table("uniform_plan")
+
+
 def test_gaussian_after_mean_reuses_nothing_stale(scene):
     """Mean then Gaussian shares one pass over the triangles: the same values as Gaussian alone,
     and after the mesh moves, the values of the new positions."""

@@ -466,16 +466,24 @@ def test_gaussian_curvature_shares_the_mean_curvature_pass_at_the_same_rounding(
     assert calls == [4 * FLOAT32_ROUNDING, 4 * 2.0 ** -53]
 
 
+@pytest.mark.parametrize("on_plans", [False, True])
 @pytest.mark.parametrize("mesh", ["bunny", "hemisphere", "fandisk"])
-def test_values_do_not_depend_on_what_ran_before(request, mesh):
+def test_values_do_not_depend_on_what_ran_before(request, mesh, on_plans):
     """Every curvature has the same bits on a new topology as on one that smoothing, enhancement
     and other curvature calls have used at other positions (with their gather plans and tables
-    built), and asked in another order: each vertex's terms are always added in one order."""
+    built), and asked in another order: each vertex's terms are always added in one order, with
+    ``bincount`` (the numpy core's default) or on the plans (``sums_on_plans``, as in Blender)."""
     from addon.core import enhance, laplace_beltrami, smooth, uniform_laplacian
 
     V, P = request.getfixturevalue(mesh)
-    fresh = all_quantities(V, topo(V, P))
-    used = topo(V, P)
+
+    def topology():
+        t = topo(V, P)
+        t.sums_on_plans = on_plans
+        return t
+
+    fresh = all_quantities(V, topology())
+    used = topology()
     moved = V + 1e-3 * np.sin(7.0 * V[:, [1, 2, 0]])
     for method in ("UNIFORM", "COTAN"):
         smooth(moved, used, method, 2)

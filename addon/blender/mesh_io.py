@@ -343,6 +343,7 @@ def _topology(mesh, n_vertices, positions, owner, key=None):
     except ValueError as error:  # only a mesh Blender's own checks would reject
         raise ValueError(f"'{owner}' is not a valid mesh: {error} (Blender's mesh.validate() "
                          "repairs it; Lapis left it unchanged)") from None
+    topology.sums_on_plans = True  # (kept between calls, and the operators build the plans)
     topology.blender_triangles = triangles is not None
     topology.all_triangles = all_triangles
     # The corners as Blender gave them (int32), for the next call's check: comparing like with like

@@ -74,12 +74,14 @@ def uniform_mean_curvature(V, topology):
 
 
 def _summing(topology):
-    """How :func:`~.laplace.vertex_sums` adds up corners for ``topology``: always by gathering
-    with the corner plan (built once and cached; the operators build it beside their other
-    checks), so a vertex's terms are added in one order whatever ran before on the mesh and the
-    values are the same to the last bit (a ``bincount`` adds them in another order; the gather
-    is also faster once built: 260 vs 300 ms at 1M)."""
-    return {"plan": corner_plan(topology)}
+    """How :func:`~.laplace.vertex_sums` adds up corners for ``topology``: gathering with the
+    corner plan when the topology has ``sums_on_plans`` (the Blender layer's: the operators
+    build the plan beside their other checks; once built, a gather is faster than the scatter:
+    260 vs 300 ms at 1M), else one ``bincount`` per row. One way per topology, whatever other
+    calls built: the same bits every time."""
+    if topology.sums_on_plans:
+        return {"plan": corner_plan(topology)}
+    return {"corner_parts": topology.corner_index_by_part}
 
 
 #: Quantities that cost almost nothing beside others in one pass over the triangles: the angles

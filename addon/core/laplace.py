@@ -396,6 +396,21 @@ def _vertex_areas_soa(n, T, geometry, area):
     return _corner_sum(T, per_corner, n)
 
 
+def _neighbor_sums(X, topology, work):
+    """``Σ_i x_i`` over each vertex's edge neighbors, per coordinate: (3,n) from ``X: (3,n)``.
+
+    (Cutting this into parts on threads was measured: no faster on 2 cores; gather and
+    scatter of 6M values are bound by memory bandwidth, not by the core.)
+    """
+    target, source = topology.directed_edges
+    n = topology.n_vertices
+    gathered = work.get("neighbor", source.shape)
+    S = work.get("neighbor_sum", (3, n))
+    for c in range(3):
+        S[c] = np.bincount(target, weights=_take(X[c], source, gathered), minlength=n)
+    return S
+
+
 def _neighbours_by_vertex(edges, n):
     """(2E,) int64: every vertex's edge neighbors in ascending order, vertex after vertex (CSR).
 
@@ -557,6 +572,26 @@ def cotan_plan(topology):
     return topology.cached("cotan_plan", lambda: CotanPlan(topology))
 
 
+def _uniform_laplacian_soa(X, topology, work):
+    """``L_U`` as (3,n) from ``X: (3,n)``; 0 where the vertex has no neighbor.
+
+    Gather and ``bincount`` per coordinate: one evaluation with nothing to build (the iterations,
+    and topologies with ``sums_on_plans``, use :func:`uniform_laplacian_points` and a plan).
+    """
+    valence = topology.valence
+    defined = valence > 0
+    L = work.get("uniform_laplacian", X.shape)
+    S = _neighbor_sums(X, topology, work)
+    all_defined = defined.all()
+    count = valence if all_defined else np.maximum(valence, 1)
+    for c in range(3):
+        np.divide(S[c], count, out=L[c])
+        L[c] -= X[c]
+    if not all_defined:
+        L[:, ~defined] = 0.0
+    return L, defined
+
+
 def uniform_laplacian_points(P, topology, work):
     """``L_U`` as (n,3) from positions ``P: (n,3)`` float64; 0 where the vertex has no neighbor.
 
@@ -584,11 +619,15 @@ def uniform_laplacian(V, topology):
     Returns ``(L (n,3) float64, defined (n,) bool)``; vertices without
     neighbors are undefined and get ``L = 0`` (boundary vertices are defined here;
     :func:`~.curvature.uniform_mean_curvature` leaves them undefined, as every curvature does).
-    Always evaluated on the :func:`uniform_plan` (built once and cached), so a vertex's
-    neighbors are added in the same order whatever ran before: the same bits every time.
+    Summed on the :func:`uniform_plan` when the topology has ``sums_on_plans`` (the Blender
+    layer's), else by ``bincount``: one way per topology, so the same bits every time.
     """
     V = check_finite(V, topology)
-    return uniform_laplacian_points(V, topology, Workspace())
+    if topology.sums_on_plans:
+        return uniform_laplacian_points(V, topology, Workspace())
+    X = np.ascontiguousarray(V.T)
+    L, defined = _uniform_laplacian_soa(X, topology, Workspace())
+    return L.T, defined
 
 
 def _cotan_corner_values(geometry, out, f):

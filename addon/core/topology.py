@@ -233,6 +233,14 @@ class MeshTopology:
     everything made for its mesh.
     """
 
+    #: Whether per-vertex sums (curvature, one uniform Laplacian) gather on the cached plans of
+    #: :mod:`.laplace` (built once, then faster) instead of ``np.bincount`` (nothing to build):
+    #: fixed for a topology, so its results never depend on which tables earlier calls built (the
+    #: two add a vertex's terms in other orders: the last bits of float64 differ). The Blender
+    #: layer sets it on the meshes it keeps between operator calls; the numpy core's default
+    #: spares a single call the fan walk the plans need (0.3 s and 300 MB at 1M vertices).
+    sums_on_plans = False
+
     def __init__(self, n_vertices, corner_verts, face_sizes, triangles=None, triangle_face=None):
         self.n_vertices = check_count(n_vertices, "n_vertices")  # (42.9 was read as 42)
         self.corner_verts = _own(_index_array(corner_verts, "corner vertices"), corner_verts)
@@ -513,6 +521,20 @@ class MeshTopology:
             return np.bincount(e.reshape(-1), minlength=self.n_vertices).astype(np.int64)
 
         return self.cached("valence", build)
+
+    @property
+    def directed_edges(self):
+        """``(target, source)``: (2e,) int64 each, every edge in both directions.
+
+        The uniform Laplacian's neighbor sums gather ``x[source]`` and add it into ``target``.
+        (Sorting by target was measured: no faster for ``np.bincount``, and the sort costs.)
+        """
+
+        def build():
+            e = self.edges
+            return np.concatenate((e[:, 0], e[:, 1])), np.concatenate((e[:, 1], e[:, 0]))
+
+        return self.cached("directed_edges", build)
 
     @property
     def corners_by_triangle_corner(self):
