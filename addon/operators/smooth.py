@@ -41,7 +41,7 @@ def vertex_weights(operator, data):
         weights = group if weights is None else weights * group
         may_move = data.selected & (group > 0)  # what may move, for the report
         # (Which vertices the group keeps in place, for fixed_advice: all of them, some, none.)
-        pins = int(np.count_nonzero(data.selected)) - int(np.count_nonzero(may_move))
+        pins = not np.array_equal(may_move, data.selected)
         data.pinned_by_group = (name, operator.invert_vertex_group, not may_move.any()) if pins else None
         data.selected = may_move
     return weights
@@ -123,9 +123,10 @@ def write_all(operator, targets, results, advice="use a smaller alpha", changed=
         after = mirrored(data, after)
         # As Blender keeps them, float32: a change below their rounding (smoothing a flat regular
         # grid: its Laplacian is zero up to rounding) moves nothing.
-        differs = after.astype(np.float32) != before
+        stored = after.astype(np.float32)  # (what is written: converted once)
+        differs = stored != before
         moved = differs[:, 0] | differs[:, 1] | differs[:, 2]  # (any(axis=1): slow)
-        write_positions(data, after, changed=moved if changed is None else changed[k])
+        write_positions(data, stored, changed=moved if changed is None else changed[k])
         data.moved = bool(moved.any())
         # (only asked when nothing moved: then whether anything changed before the rounding)
         data.changed_below_rounding = not data.moved and not np.array_equal(after, before)
@@ -371,9 +372,14 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         """What to make smaller when this call flipped too many triangles, ``(ui, script)`` (as the
         panel names it, and as the operator's properties: :func:`flip_advice`)."""
         return {"UNIFORM": ("fewer Iterations or a smaller Step", "fewer iterations or a smaller step"),
-                "TAUBIN": ("a smaller Step or Pass Band", "a smaller step or pass_band"),
                 "IMPLICIT": ("a smaller Time Step or fewer Solver Steps", "a smaller time_step or fewer iterations"),
-                }.get(self.method, ("a smaller Step", "a smaller step"))
+                }.get(self.method) or self.smaller_step()
+
+    def smaller_step(self):
+        """The step setting to make smaller, ``(ui, script)``: Taubin's two, else Step."""
+        if self.method == "TAUBIN":
+            return "a smaller Step or Pass Band", "a smaller step or pass_band"
+        return "a smaller Step", "a smaller step"
 
     def idle_setting(self):
         """:func:`idle_setting` of this call (implicit smoothing has no Step: its solver steps count)."""
@@ -405,8 +411,7 @@ class MESH_OT_lapis_smooth(LapisOperatorMixin, bpy.types.Operator):
         if results is None:
             return {"CANCELLED"}
         # (as the redo panel names them, or their properties)
-        advice = "use " + common.directions(*{"TAUBIN": ("a smaller Step or Pass Band", "a smaller step or pass_band"),
-                                              }.get(self.method, ("a smaller Step", "a smaller step")))
+        advice = "use " + common.directions(*self.smaller_step())
         if self.method == "IMPLICIT":
             # (No time step overflows: the core refuses one that spreads the mesh out. Near the
             # largest coordinates, the volume's rescaling can: a flat part grows back thicker.)
