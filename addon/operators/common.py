@@ -68,11 +68,10 @@ def locked_reason(obj):
 
 def _make_local(both=True):
     """How to make a selected object's mesh local (``both``: and say what leaves it linked)."""
-    if with_interface():
-        return ("Object > Relations > Make Local > Selected Objects and Data"
-                + ("; Selected Objects alone leaves the mesh linked" if both else ""))
-    return ("bpy.ops.object.make_local(type='SELECT_OBDATA') with the object selected"
-            + ("; type='SELECT_OBJECT' leaves the mesh linked" if both else ""))
+    return directions("Object > Relations > Make Local > Selected Objects and Data"
+                      + ("; Selected Objects alone leaves the mesh linked" if both else ""),
+                      "bpy.ops.object.make_local(type='SELECT_OBDATA') with the object selected"
+                      + ("; type='SELECT_OBJECT' leaves the mesh linked" if both else ""))
 
 
 def poll_targets(cls, context):
@@ -166,9 +165,8 @@ def defect_notes(data, orientation_matters=False, coincident=False, moves=False)
         if count:
             notes.append(f"{plural(count, 'triangle')} with coincident vertices: their vertices "
                          "get no curvature (to fix: "
-                         + directions("in Edit Mode, select all, then Mesh > Clean Up > Merge by Distance",
-                                      "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
-                                      "bpy.ops.mesh.remove_doubles()") + ")")
+                         + on_the_whole_mesh("Mesh > Clean Up > Merge by Distance", "bpy.ops.mesh.remove_doubles()")
+                         + ")")
     return notes
 
 
@@ -193,11 +191,17 @@ def directions(ui, script):
     return ui if with_interface() else script
 
 
+def on_the_whole_mesh(ui, script):
+    """A fix applied to every vertex, in :func:`directions`' wording: in Edit Mode, select all,
+    then the ``ui`` menu steps or the ``script`` bpy calls."""
+    return directions(f"in Edit Mode, select all, then {ui}",
+                      f"in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then {script}")
+
+
 def recalculate_outside():
     """How to make every face point outward, in :func:`directions`' wording."""
-    return directions("in Edit Mode, select all, then Mesh > Normals > Recalculate Outside",
-                      "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
-                      "bpy.ops.mesh.normals_make_consistent(inside=False)")
+    return on_the_whole_mesh("Mesh > Normals > Recalculate Outside",
+                             "bpy.ops.mesh.normals_make_consistent(inside=False)")
 
 
 def report_summary(operator, level, message):
@@ -247,10 +251,9 @@ def report_zero_area(operator, data, defined, area):
         warn(operator, f"'{data.object.name}' has {plural(count, 'triangle')} of zero "
                        "area (collinear corners, to the rounding of the positions): their vertices get "
                        "no mean curvature (to fix: "
-                       + directions("in Edit Mode, select all, then Mesh > Clean Up > Degenerate Dissolve, then "
-                                    "Face > Triangulate Faces",
-                                    "in Edit Mode, bpy.ops.mesh.select_all(action='SELECT'), then "
-                                    "bpy.ops.mesh.dissolve_degenerate(), then bpy.ops.mesh.quads_convert_to_tris()")
+                       + on_the_whole_mesh("Mesh > Clean Up > Degenerate Dissolve, then Face > Triangulate Faces",
+                                           "bpy.ops.mesh.dissolve_degenerate(), then "
+                                           "bpy.ops.mesh.quads_convert_to_tris()")
                        + ")")
 
 
